@@ -1,0 +1,72 @@
+# Set-up, build, test and the main job, from nothing, idempotently.
+#   make demo   the paper end to end through the running graph -> results/
+#   make test   lint + every test (what .ci/run calls)
+SHELL := /bin/bash
+.SHELLFLAGS := -eu -o pipefail -c
+.DEFAULT_GOAL := help
+
+PYTHON ?= python3
+VENV := .venv
+VPY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+BUILD_STAMP := install/.built
+# The venv is the ROS underlay (ROS_SETUP.md): ament and CMake find the Jazzy wheels' share/ there.
+ROS_ENV := PATH="$(CURDIR)/$(VENV)/bin:$$PATH" AMENT_PREFIX_PATH="$(CURDIR)/$(VENV)" \
+	CMAKE_PREFIX_PATH="$(CURDIR)/$(VENV)" PYTHONWARNINGS=ignore::DeprecationWarning:setuptools
+RUN := $(ROS_ENV) bash -c 'source install/setup.bash && exec "$$@"' run
+PKG_SOURCES := $(shell find src -type f -not -name '*.pyc' -not -path '*/__pycache__/*' -not -path '*.egg-info*' 2>/dev/null)
+
+.PHONY: help venv build test lint pytest demo demo-quick bench soak clean distclean
+
+help:
+	@echo 'make demo   - set up, build and run the main job (writes results/)'
+	@echo 'make test   - set up, build, lint and run every test'
+	@echo 'make build  - set up and colcon build into install/'
+	@echo 'make bench  - benchmarks that print figures (per-sample cost, graph throughput)'
+	@echo 'make clean  - remove build/, install/, log/, results/ (distclean: also .venv)'
+
+$(STAMP): requirements.txt constraints.txt tools/check_platform.sh
+	@tools/check_platform.sh $(PYTHON)
+	@test -x $(VPY) || $(PYTHON) -m venv $(VENV)
+	@echo '[setup] installing pinned dependencies into $(VENV) (about a minute)'
+	@$(VPY) -m pip install --quiet --disable-pip-version-check \
+		-r requirements.txt -c constraints.txt
+	@touch $@
+
+venv: $(STAMP)
+
+$(BUILD_STAMP): $(STAMP) $(PKG_SOURCES)
+	@mkdir -p log
+	@echo '[build] colcon build -> install/'
+	@$(ROS_ENV) colcon --log-base log build --base-paths src --event-handlers console_cohesion- \
+		summary+ --cmake-args -DPython3_EXECUTABLE="$(CURDIR)/$(VPY)" -DBUILD_TESTING=OFF \
+		> log/colcon-build.txt 2>&1 || { mkdir -p log; tail -40 log/colcon-build.txt; exit 1; }
+	@tail -3 log/colcon-build.txt
+	@touch $@
+
+build: log $(BUILD_STAMP)
+
+log:
+	@mkdir -p log
+
+lint: $(STAMP)
+	@echo '[lint] ruff (ROS 2 style: 99 columns, single quotes)'
+	@$(VENV)/bin/ruff check src tests tools
+
+pytest: build
+	@$(RUN) $(VPY) -m pytest tests $(PYTEST_ARGS)
+
+test: lint pytest
+
+demo: build
+	@$(RUN) $(VPY) -m piezo_bringup.main_job --out results $(DEMO_ARGS)
+
+bench: build
+	@$(RUN) $(VPY) tools/bench_chain.py
+	@$(RUN) $(VPY) tools/bench_graph.py
+
+clean:
+	rm -rf build install log results .pytest_cache
+
+distclean: clean
+	rm -rf $(VENV)

@@ -1,0 +1,1 @@
+"""Bring-up of the piezo stage graph: in-process runner, experiments, bag recorder."""

@@ -1,0 +1,64 @@
+"""In-process runner: sim + compensation (and optional extra nodes) on one EventsExecutor.
+
+Reads the same parameter YAML as the launch files (``--params-file``), applies a namespace
+(``--namespace /x``) so several stages can run side by side. One process is the fastest
+graph here (ROS_SETUP.md: ~11 700 round trips/s on EventsExecutor); messages still go
+through the middleware, so every topic can be echoed and recorded from outside.
+
+    ros2 run piezo_bringup run_graph --params-file config/sim.yaml
+"""
+
+import argparse
+import os
+
+import rclpy
+from rclpy.executors import ExternalShutdownException
+
+from piezo_compensation.compensation_node import CompensationNode
+from piezo_compensation.ros_common import spin_events
+from piezo_sim.sim_node import SimNode
+
+
+def ros_args(params_files=(), namespace=None, use_sim_time=True, extra=()):
+    args = ['--ros-args']
+    for f in params_files:
+        args += ['--params-file', f]
+    if namespace:
+        args += ['-r', f'__ns:={namespace}']
+    args += ['-p', f'use_sim_time:={"true" if use_sim_time else "false"}']
+    return args + list(extra)
+
+
+def default_discovery():
+    """Keep discovery on this host unless the user chose otherwise (security default)."""
+    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+
+
+def make_nodes(context_args):
+    """Create sim and compensation nodes with the given --ros-args list."""
+    sim = SimNode(cli_args=context_args)
+    comp = CompensationNode(cli_args=context_args)
+    return sim, comp
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument('--params-file', action='append', default=[])
+    parser.add_argument('--namespace', default=None)
+    args, rest = parser.parse_known_args(argv)
+    default_discovery()
+    rclpy.init(args=rest)
+    nodes = make_nodes(ros_args(args.params_file, args.namespace))
+    try:
+        spin_events(nodes)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        for n in nodes:
+            n.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
+
+
+if __name__ == '__main__':
+    main()

@@ -1,0 +1,175 @@
+"""One control sample of the integrated controller (Fig. 11 of the paper).
+
+reference -> clamp to position limits -> (-measured) -> PI -> notch -> inverse P-I ->
+voltage clamp and slew limit -> voltage.  Switches: ``feedback_enabled`` off means the PI
+is bypassed (its output is the reference: open-loop); ``notch_enabled`` off bypasses the
+notch; ``feedforward_enabled`` off replaces the inverse P-I with the linear map
+v = voltage_scale_v * y / position_scale_m (the paper's uncompensated open loop, Fig. 8).
+
+The configuration is an immutable ``ChainConfig``; ``apply()`` swaps it in between two
+samples, so a step never sees half of an update (C5), and PI gain changes are bumpless.
+Safe state: ``latch_fault()`` freezes the integrator and ramps the output to the safe
+voltage within the slew limit until ``reset_fault()``.
+"""
+
+import math
+from dataclasses import dataclass, field, replace
+
+from .hysteresis import HysteresisParams, ModifiedPrandtlIshlinskii
+from .limits import OutputLimiter, VoltageLimits
+from .notch import Biquad, NotchParams, biquad_coefficients
+from .pi_controller import PIController
+
+
+@dataclass(frozen=True)
+class ChainConfig:
+    rate_hz: float = 20000.0
+    feedforward_enabled: bool = True
+    notch_enabled: bool = False
+    feedback_enabled: bool = True
+    hysteresis: HysteresisParams = field(default_factory=HysteresisParams)
+    notch: NotchParams = field(default_factory=NotchParams)
+    kp: float = 0.1
+    ki: float = 100.0
+    limits: VoltageLimits = field(default_factory=VoltageLimits)
+    position_min_m: float = 0.0
+    position_max_m: float = 75e-6
+    safe_voltage_v: float = 0.0
+
+    def validated(self):
+        """Return self, or raise ValueError naming the offending parameter."""
+        if not (math.isfinite(self.rate_hz) and self.rate_hz > 0):
+            raise ValueError('rate_hz must be > 0')
+        self.hysteresis.validated()
+        self.notch.validated(self.rate_hz)
+        self.limits.validated()
+        for name in ('kp', 'ki'):
+            g = getattr(self, name)
+            if not math.isfinite(g) or g < 0:
+                raise ValueError(f'pi.{name} = {g!r} must be a finite number >= 0')
+        if not (math.isfinite(self.position_min_m) and math.isfinite(self.position_max_m)
+                and self.position_min_m < self.position_max_m):
+            raise ValueError('limits.position_min_m must be < limits.position_max_m, finite')
+        if not (self.limits.voltage_min_v <= self.safe_voltage_v <= self.limits.voltage_max_v):
+            raise ValueError('safe_voltage_v must lie within the voltage limits')
+        return self
+
+    def with_(self, **changes):
+        return replace(self, **changes)
+
+
+class CompensationChain:
+    """Stateful per-sample controller; every block's state is explicit and resettable."""
+
+    def __init__(self, config, initial_voltage_v=None):
+        config.validated()
+        self.config = config
+        self.ts = 1.0 / config.rate_hz
+        self.inverse = ModifiedPrandtlIshlinskii(config.hysteresis)
+        self.notch = Biquad(biquad_coefficients(config.notch, config.rate_hz))
+        self.pi = PIController(config.kp, config.ki, self.ts)
+        self.limiter = OutputLimiter(config.limits, self.ts, initial_voltage_v)
+        self._set_integral_bounds(config)
+        self.fault = False
+        self.fault_reason = ''
+        # Published per sample (ControllerState):
+        self.reference_m = self.error_m = self.pi_output_m = self.notch_output_m = 0.0
+        self.voltage_v = self.limiter.last_v
+        self.position_limited = False
+        self.input_rejected = False
+
+    def _set_integral_bounds(self, c):
+        # The integrator only needs to reach the position range (plus its own size as margin
+        # for model error); beyond that it would just be wind-up.
+        span = c.position_max_m - c.position_min_m
+        self.pi.integral_min = c.position_min_m - span
+        self.pi.integral_max = c.position_max_m + span
+
+    def apply(self, config):
+        """Take a new validated configuration at this sample boundary."""
+        config.validated()
+        old = self.config
+        if config.rate_hz != old.rate_hz:
+            raise ValueError('rate_hz is read-only')
+        if config.hysteresis != old.hysteresis:
+            self.inverse.set_params(config.hysteresis)
+        if config.notch != old.notch:
+            self.notch.set_coefficients(biquad_coefficients(config.notch, config.rate_hz))
+        if (config.kp, config.ki) != (old.kp, old.ki):
+            self.pi.set_gains(config.kp, config.ki)
+        if config.limits != old.limits:
+            self.limiter.set_limits(config.limits, self.ts)
+        if config.notch_enabled and not old.notch_enabled:
+            self.notch.reset_to(self.pi_output_m)   # engage without a transient
+        if config.feedback_enabled and not old.feedback_enabled:
+            # Bumpless transfer from open loop: the integrator takes over the reference.
+            self.pi.reset(self.reference_m)
+        self._set_integral_bounds(config)
+        self.config = config
+
+    def latch_fault(self, reason):
+        """Safe state: integrator frozen, output ramps to the safe voltage."""
+        if not self.fault:
+            self.fault = True
+            self.fault_reason = reason
+        self.pi.frozen = True
+
+    def reset_fault(self):
+        """Explicit reset: back to control from the present output, integrator cleared."""
+        self.fault = False
+        self.fault_reason = ''
+        self.pi.frozen = False
+        self.pi.reset(0.0)
+        self.inverse.reset()
+        self.notch.reset_to(0.0)
+
+    def step_voltage(self, voltage_v, measured_m):
+        """Open-loop voltage sample (identification runs): only the last stage acts."""
+        if self.fault:
+            voltage_v = self.config.safe_voltage_v
+        self.reference_m = self.error_m = self.pi_output_m = self.notch_output_m = 0.0
+        self.position_limited = False
+        self.input_rejected = not math.isfinite(measured_m)
+        self.voltage_v = self.limiter.step(voltage_v)
+        return self.voltage_v
+
+    def step(self, reference_m, measured_m):
+        """One sample: returns the voltage [V] for the DAC (always finite, within limits)."""
+        c = self.config
+        lim = self.limiter
+        if not (math.isfinite(reference_m) and math.isfinite(measured_m)):
+            # Never integrate or filter a non-finite number: hold the output (the node
+            # rejects such samples before they get here; this is the last line).
+            self.input_rejected = True
+            self.voltage_v = lim.step(self.voltage_v)
+            return self.voltage_v
+        self.input_rejected = False
+        if self.fault:
+            self.voltage_v = lim.step(c.safe_voltage_v)
+            return self.voltage_v
+        r = reference_m
+        self.position_limited = r > c.position_max_m or r < c.position_min_m
+        if r > c.position_max_m:
+            r = c.position_max_m
+        elif r < c.position_min_m:
+            r = c.position_min_m
+        self.reference_m = r
+        if c.feedback_enabled:
+            e = r - measured_m
+            self.error_m = e
+            u = self.pi.step(e, lim.saturated_high or (lim.slew_limited and e > 0.0),
+                             lim.saturated_low or (lim.slew_limited and e < 0.0))
+        else:
+            self.error_m = r - measured_m
+            u = r
+        self.pi_output_m = u
+        if c.notch_enabled:
+            u = self.notch.step(u)
+        self.notch_output_m = u
+        if c.feedforward_enabled:
+            v = self.inverse.step(u)
+        else:
+            h = c.hysteresis
+            v = h.voltage_scale_v * u / h.position_scale_m
+        self.voltage_v = lim.step(v)
+        return self.voltage_v

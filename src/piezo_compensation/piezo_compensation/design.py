@@ -1,0 +1,154 @@
+"""Loop design: margins, closed-loop bandwidth and automatic PI tuning (§4.1, §5.1).
+
+Every figure is computed for the continuous model (as the paper does) and for the discrete
+loop at ``rate_hz`` as the node runs it: zero-order hold on the plant, one sample of
+computation delay (the command from sample k is applied from t_{k+1}), the Tustin notch
+and the forward-Euler PI of ``pi_controller``. python-control carries the sample time on
+every discrete system.
+
+Margins and bandwidth come from the frequency response on a dense log grid (vectorised, so
+the tuner can scan thousands of gain pairs); a test checks them against
+``control.stability_margins``.
+"""
+
+import math
+from dataclasses import dataclass
+
+import control
+import numpy as np
+
+from .notch import notch_discrete, notch_tf
+
+
+@dataclass
+class LoopFigures:
+    gain_margin_db: float
+    phase_margin_deg: float
+    bandwidth_hz: float
+    peak_db: float
+    stable: bool
+
+    def as_dict(self):
+        return {'gain_margin_db': self.gain_margin_db, 'phase_margin_deg': self.phase_margin_deg,
+                'bandwidth_hz': self.bandwidth_hz, 'peak_db': self.peak_db}
+
+
+def frequency_grid_hz(rate_hz=None, f_max_hz=None, n=4000):
+    top = f_max_hz or (0.4999 * rate_hz if rate_hz else 2e4)
+    return np.logspace(-1, math.log10(top), n)
+
+
+def plant(model, rate_hz=None):
+    """Plant as the controller sees it: continuous, or ZOH + one-sample delay at rate_hz."""
+    g = model.tf()
+    if rate_hz is None:
+        return g
+    ts = 1.0 / rate_hz
+    return control.sample_system(g, ts, method='zoh') * control.tf([1], [1, 0], ts)
+
+
+def pi_tf(kp, ki, rate_hz=None):
+    if rate_hz is None:
+        return control.tf([kp, ki], [1, 0])
+    ts = 1.0 / rate_hz
+    return control.tf([kp, ki * ts - kp], [1, -1], ts)
+
+
+def notch_sys(notch_params, rate_hz=None):
+    return notch_tf(notch_params) if rate_hz is None else notch_discrete(notch_params, rate_hz)
+
+
+def response(sys, f_hz):
+    """Complex frequency response at f_hz (continuous or discrete system)."""
+    return np.asarray(sys(np.exp(2j * np.pi * f_hz * sys.dt) if sys.isdtime() else
+                          2j * np.pi * f_hz)).reshape(-1)
+
+
+def _crossings(x):
+    return np.flatnonzero(np.sign(x[:-1]) != np.sign(x[1:]))
+
+
+def figures_from_response(L, f_hz):
+    """GM, PM, -3 dB bandwidth and |T| peak from an open-loop response L(f).
+
+    GM: the smallest 1/|L| where the phase crosses -180 deg (mod 360); PM: the smallest
+    180 + phase where |L| crosses 1; bandwidth: first frequency where |T| < -3 dB.
+    Stability (for a stable L with no open-loop RHP poles) requires GM > 0 dB and PM > 0.
+    """
+    mag = np.abs(L)
+    ph = np.unwrap(np.angle(L))
+    # distance from -180 deg (mod 360) in (-pi, pi]: zero at a phase crossover
+    w = np.mod(ph, 2 * np.pi) - np.pi
+    gm_db = math.inf
+    for i in _crossings(w):
+        if abs(w[i + 1] - w[i]) < np.pi:          # a real crossing, not the wrap jump
+            frac = w[i] / (w[i] - w[i + 1])
+            m = mag[i] + (mag[i + 1] - mag[i]) * frac
+            gm_db = min(gm_db, -20 * math.log10(m))
+    pm_deg = math.inf
+    for i in _crossings(mag - 1.0):
+        frac = (1.0 - mag[i]) / (mag[i + 1] - mag[i])
+        p = ph[i] + (ph[i + 1] - ph[i]) * frac
+        pm_deg = min(pm_deg, math.degrees(np.mod(p, 2 * np.pi) - np.pi))
+    T = L / (1 + L)
+    tmag = np.abs(T)
+    below = np.flatnonzero(tmag < 10 ** (-3 / 20))
+    bw = float(f_hz[below[0]]) if len(below) else float(f_hz[-1])
+    peak_db = float(20 * np.log10(np.max(tmag)))
+    return LoopFigures(float(gm_db), float(pm_deg), bw, peak_db, gm_db > 0 and pm_deg > 0)
+
+
+def loop_figures(model, kp, ki, notch_params=None, rate_hz=None, f_hz=None):
+    """Margins and bandwidth of the loop PI [* notch] * plant."""
+    f = frequency_grid_hz(rate_hz) if f_hz is None else f_hz
+    L = response(plant(model, rate_hz), f) * response(pi_tf(kp, ki, rate_hz), f)
+    if notch_params is not None:
+        L = L * response(notch_sys(notch_params, rate_hz), f)
+    return figures_from_response(L, f)
+
+
+def plant_gain_margin_db(model, notch_params=None, rate_hz=None):
+    """GM of the plant (optionally with notch) under unit proportional feedback."""
+    f = frequency_grid_hz(rate_hz)
+    L = response(plant(model, rate_hz), f)
+    if notch_params is not None:
+        L = L * response(notch_sys(notch_params, rate_hz), f)
+    return figures_from_response(L, f).gain_margin_db
+
+
+@dataclass
+class TuningResult:
+    kp: float
+    ki: float
+    figures: LoopFigures
+    candidates: int
+
+
+def autotune_pi(model, notch_params=None, rate_hz=None, gm_min_db=7.0, pm_min_deg=45.0,
+                peak_max_db=3.0, kp_grid=None, ki_grid=None):
+    """Largest-bandwidth PI gains meeting GM >= gm_min_db, PM >= pm_min_deg, |T| <= peak.
+
+    Exhaustive over a (kp, ki) grid: the search space is 2-D and the responses are cheap,
+    so a grid is simpler to trust than a local optimiser that can stop on a margin edge.
+    """
+    f = frequency_grid_hz(rate_hz, n=1500)
+    base = response(plant(model, rate_hz), f)
+    if notch_params is not None:
+        base = base * response(notch_sys(notch_params, rate_hz), f)
+    kp_grid = np.linspace(0.0, 1.5, 61) if kp_grid is None else kp_grid
+    ki_grid = np.logspace(1, 5, 81) if ki_grid is None else ki_grid
+    best = None
+    for kp in kp_grid:
+        for ki in ki_grid:
+            c = response(pi_tf(kp, ki, rate_hz), f) if rate_hz else kp + ki / (2j * np.pi * f)
+            fig = figures_from_response(base * c, f)
+            if not (fig.stable and fig.gain_margin_db >= gm_min_db
+                    and fig.phase_margin_deg >= pm_min_deg and fig.peak_db <= peak_max_db):
+                continue
+            if best is None or fig.bandwidth_hz > best[2].bandwidth_hz:
+                best = (float(kp), float(ki), fig)
+    if best is None:
+        raise ValueError('no PI gains on the grid meet the margins; relax them or check the model')
+    kp, ki, _ = best
+    return TuningResult(kp, ki, loop_figures(model, kp, ki, notch_params, rate_hz),
+                        len(kp_grid) * len(ki_grid))

@@ -1,0 +1,128 @@
+"""Modified Prandtl-Ishlinskii model with one-sided play operators (paper eq. 1-3).
+
+Used in the direct-inverse way: the model maps the desired displacement ``y`` [m] to the
+piezo voltage ``v`` [V] (eq. 2), so no model inversion is ever computed.
+
+Normalisation: ``x = y / position_scale_m`` (so thresholds are on [0, 1], eq. 3 with
+``||y||_inf = 1``), ``v = voltage_scale_v * (p1 x^3 + p2 x + sum_i b_i F_{r_i}[x])``.
+
+State is explicit (one float per operator) so that sample-by-sample and whole-array
+evaluation give identical numbers, and so that state can be saved and restored.
+"""
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+def default_thresholds(n_operators=10):
+    """Eq. 3 on the normalised input: r_i = i/n, i = 0 .. n-1."""
+    return [i / n_operators for i in range(n_operators)]
+
+
+@dataclass(frozen=True)
+class HysteresisParams:
+    """Coefficients of eq. 2 (dimensionless, on normalised input and output)."""
+
+    p1: float = 0.0
+    p2: float = 1.0
+    weights: tuple = (0.0,) * 10
+    thresholds: tuple = tuple(default_thresholds(10))
+    position_scale_m: float = 75e-6
+    voltage_scale_v: float = 150.0
+
+    def validated(self):
+        """Return self, or raise ValueError saying what is wrong."""
+        for name in ('p1', 'p2', 'position_scale_m', 'voltage_scale_v'):
+            if not np.isfinite(getattr(self, name)):
+                raise ValueError(f'hysteresis.{name} must be finite')
+        if self.position_scale_m <= 0 or self.voltage_scale_v <= 0:
+            raise ValueError('hysteresis scales must be > 0')
+        if len(self.weights) != len(self.thresholds):
+            raise ValueError(
+                f'hysteresis.weights has {len(self.weights)} entries but '
+                f'hysteresis.thresholds has {len(self.thresholds)}')
+        if len(self.thresholds) == 0:
+            raise ValueError('hysteresis.thresholds must not be empty')
+        if not all(np.isfinite(self.weights)) or not all(np.isfinite(self.thresholds)):
+            raise ValueError('hysteresis weights and thresholds must be finite')
+        if self.thresholds[0] != 0.0:
+            raise ValueError('hysteresis.thresholds must start at 0 (eq. 3)')
+        if any(b <= a for a, b in zip(self.thresholds, self.thresholds[1:])):
+            raise ValueError('hysteresis.thresholds must be strictly increasing')
+        return self
+
+
+def play_operators_batch(x, thresholds, state=None):
+    """One-sided play operators F_r[x] over a whole array (Fig. 3).
+
+    ``F_r[x](k) = max(x(k) - r, min(x(k), F_r[x](k-1)))``: the output lags a rising
+    input by r and follows a falling one. ``state`` holds F_r[x](k-1) per operator
+    (default 0: a stage that starts retracted). Returns (outputs [len(x), n], final state).
+    """
+    x = np.asarray(x, dtype=float)
+    r = np.asarray(thresholds, dtype=float)
+    z = np.zeros(len(r)) if state is None else np.array(state, dtype=float)
+    out = np.empty((len(x), len(r)))
+    # The recursion is sequential in time, vectorised across operators.
+    for k, xk in enumerate(x):
+        z = np.maximum(xk - r, np.minimum(xk, z))
+        out[k] = z
+    return out, z
+
+
+@dataclass
+class ModifiedPrandtlIshlinskii:
+    """Streaming evaluator of eq. 2 with caller-visible state (like lfilter's zi/zf)."""
+
+    params: HysteresisParams
+    state: list = field(default=None)
+
+    def __post_init__(self):
+        self.params.validated()
+        self._load(self.params)
+        if self.state is None:
+            self.state = [0.0] * len(self._r)
+
+    def _load(self, params):
+        # Plain Python floats: the per-sample path must not call numpy on scalars.
+        self._r = [float(r) for r in params.thresholds]
+        self._b = [float(b) for b in params.weights]
+        self._p1 = float(params.p1)
+        self._p2 = float(params.p2)
+        self._inv_pos = 1.0 / float(params.position_scale_m)
+        self._vscale = float(params.voltage_scale_v)
+
+    def set_params(self, params):
+        """Take new coefficients at a sample boundary; operator states are kept."""
+        params.validated()
+        if len(params.thresholds) != len(self._r):
+            self.state = [0.0] * len(params.thresholds)
+        self.params = params
+        self._load(params)
+
+    def step(self, y_m):
+        """One sample: desired displacement [m] -> voltage [V]."""
+        x = y_m * self._inv_pos
+        z = self.state
+        acc = self._p1 * x * x * x + self._p2 * x
+        for i, r in enumerate(self._r):
+            zi = z[i]
+            lo = x - r
+            if zi > x:
+                zi = x
+            if zi < lo:
+                zi = lo
+            z[i] = zi
+            acc += self._b[i] * zi
+        return self._vscale * acc
+
+    def evaluate(self, y_m, state=None):
+        """Whole array; returns (voltages [V], final state). Does not touch self.state."""
+        x = np.asarray(y_m, dtype=float) * self._inv_pos
+        ops, zf = play_operators_batch(x, self._r, self.state if state is None else state)
+        v = self._vscale * (self._p1 * x ** 3 + self._p2 * x + ops @ np.asarray(self._b))
+        return v, list(zf)
+
+    def reset(self):
+        self.state = [0.0] * len(self._r)

@@ -1,0 +1,101 @@
+"""Direct-inverse identification of the modified P-I model (paper §3.2).
+
+The fit is of *voltage as a function of displacement* (the inverse hysteresis), so the
+identified model cascades straight before the plant. With the thresholds fixed (eq. 3) the
+model is linear in theta = (p1, p2, b_0 .. b_{n-1}), so bounded linear least squares finds
+the exact optimum; PSO (as in the paper) minimises the same cost for comparison.
+
+Bounds the physics needs: the actuator's loops turn counter-clockwise in the (v, y) plane,
+so the inverse loops (y, v) turn clockwise. A one-sided play operator with positive weight
+makes counter-clockwise loops; the inverse therefore needs b_i <= 0 for every r_i > 0.
+b_0 multiplies F_0[x] = x, the same regressor as p2; it is fixed to 0 to keep the
+problem well posed (its effect is carried by p2).
+"""
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import lsq_linear
+
+from . import metrics, pso
+from .hysteresis import HysteresisParams, default_thresholds, play_operators_batch
+
+
+@dataclass
+class InverseFit:
+    params: HysteresisParams
+    method: str
+    sigma_h_pct: float
+    e_maxh_pct: float
+    fit_s: float
+    predicted_v: np.ndarray
+
+
+def regressors(y_m, thresholds, position_scale_m):
+    """Matrix Phi with v / voltage_scale = Phi @ theta (columns x^3, x, F_r0..F_rn-1)."""
+    x = np.asarray(y_m, float) / position_scale_m
+    ops, _ = play_operators_batch(x, thresholds)
+    return np.column_stack([x ** 3, x, ops])
+
+
+def _bounds(n_ops, thresholds, coeff_limit):
+    lo = np.full(n_ops + 2, -coeff_limit)
+    hi = np.full(n_ops + 2, coeff_limit)
+    for i, r in enumerate(thresholds):
+        if r > 0:
+            hi[2 + i] = 0.0                     # clockwise inverse loops
+        else:
+            lo[2 + i] = hi[2 + i] = 0.0         # b_0 collinear with p2
+    lo[1] = 0.0                                 # voltage rises with displacement
+    return lo, hi
+
+
+def _result(theta, thresholds, pos_scale, v_scale, v, phi, method, fit_s):
+    params = HysteresisParams(
+        p1=float(theta[0]), p2=float(theta[1]),
+        weights=tuple(float(b) for b in theta[2:]), thresholds=tuple(thresholds),
+        position_scale_m=pos_scale, voltage_scale_v=v_scale)
+    v_pred = v_scale * (phi @ theta)
+    return InverseFit(params, method, metrics.sigma_h_pct(v, v_pred),
+                      metrics.e_maxh_pct(v, v_pred), fit_s, v_pred)
+
+
+def fit_inverse(y_m, v_v, method='lsq', n_operators=10, position_scale_m=None,
+                voltage_scale_v=150.0, seed=0, coeff_limit=10.0, pso_options=None):
+    """Fit eq. 2 to a record of displacement y [m] and applied voltage v [V].
+
+    ``position_scale_m`` defaults to max(y) (eq. 3: ||y_h||_inf normalised to 1).
+    """
+    y = np.asarray(y_m, float)
+    v = np.asarray(v_v, float)
+    if y.shape != v.shape or y.ndim != 1 or len(y) < n_operators + 3:
+        raise ValueError('y and v must be 1-D arrays of equal length > n_operators + 2')
+    if not (np.all(np.isfinite(y)) and np.all(np.isfinite(v))):
+        raise ValueError('identification data contain NaN or inf')
+    pos_scale = float(position_scale_m or np.max(np.abs(y)))
+    thresholds = default_thresholds(n_operators)
+    t0 = time.perf_counter()
+    phi = regressors(y, thresholds, pos_scale)
+    target = v / voltage_scale_v
+    lo, hi = _bounds(n_operators, thresholds, coeff_limit)
+    if method == 'lsq':
+        theta = lsq_linear(phi, target, bounds=(lo, hi), method='bvls').x
+    elif method == 'pso':
+        free = lo < hi
+
+        def cost(particles):
+            full = np.zeros((particles.shape[0], len(lo)))
+            full[:, free] = particles
+            res = phi @ full.T - target[:, None]
+            return np.einsum('ij,ij->j', res, res)
+
+        opts = dict(n_particles=60, iterations=600, seed=seed)
+        opts.update(pso_options or {})
+        best = pso.minimise(cost, lo[free], hi[free], **opts)
+        theta = np.zeros(len(lo))
+        theta[free] = best.x
+    else:
+        raise ValueError(f"unknown method '{method}' (lsq or pso)")
+    fit_s = time.perf_counter() - t0
+    return _result(theta, thresholds, pos_scale, voltage_scale_v, v, phi, method, fit_s)

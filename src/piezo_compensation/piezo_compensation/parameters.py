@@ -1,0 +1,179 @@
+"""The compensation node's ROS parameters (DESIGN §3) as plain data, without rclpy.
+
+``SPECS`` lists every parameter: name, default, description with unit, read-only flag.
+``config_from_values`` turns a full name -> value mapping into a validated ``ChainConfig``
+(or raises ValueError with the reason), so the node's set-parameters callback and the
+offline tools share one validation. ``values_from_config`` goes the other way, for the
+parameter YAML the design and identification tools write.
+"""
+
+import math
+from dataclasses import dataclass
+
+import yaml
+
+from .chain import ChainConfig
+from .hysteresis import HysteresisParams
+from .limits import VoltageLimits
+from .notch import NotchParams
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    name: str
+    default: object
+    description: str
+    read_only: bool = False
+
+
+_D = ChainConfig()
+SPECS = (
+    ParamSpec('rate_hz', _D.rate_hz, 'control rate [Hz]; fixed at start-up', True),
+    ParamSpec('lockstep', True, 'step once per displacement sample (true) or on a wall-clock '
+              'timer at rate_hz (false)', True),
+    ParamSpec('feedforward.enabled', _D.feedforward_enabled,
+              'inverse P-I hysteresis compensation on (off: linear volts per metre)'),
+    ParamSpec('notch.enabled', _D.notch_enabled, 'notch filter (eq. 7) on'),
+    ParamSpec('feedback.enabled', _D.feedback_enabled, 'PI feedback on (off: open loop)'),
+    ParamSpec('hysteresis.p1', _D.hysteresis.p1, 'cubic coefficient of g(y) (eq. 2) [-]'),
+    ParamSpec('hysteresis.p2', _D.hysteresis.p2, 'linear coefficient of g(y) (eq. 2) [-]'),
+    ParamSpec('hysteresis.weights', list(_D.hysteresis.weights),
+              'play operator weights b(r_i) (eq. 2) [-]'),
+    ParamSpec('hysteresis.thresholds', list(_D.hysteresis.thresholds),
+              'play operator thresholds r_i, normalised, strictly increasing from 0 (eq. 3)'),
+    ParamSpec('hysteresis.position_scale_m', _D.hysteresis.position_scale_m,
+              'displacement that normalises to 1 [m]'),
+    ParamSpec('hysteresis.voltage_scale_v', _D.hysteresis.voltage_scale_v,
+              'voltage of a normalised output of 1 [V]'),
+    ParamSpec('notch.f0_hz', _D.notch.f0_hz, 'notch centre frequency [Hz], < 0.45 rate_hz'),
+    ParamSpec('notch.zeta1', _D.notch.zeta1, 'notch numerator damping [-], > 0'),
+    ParamSpec('notch.zeta2', _D.notch.zeta2, 'notch denominator damping [-], > 0'),
+    ParamSpec('pi.kp', _D.kp, 'proportional gain (metres of command per metre of error) [-]'),
+    ParamSpec('pi.ki', _D.ki, 'integral gain [1/s]'),
+    ParamSpec('limits.voltage_min_v', _D.limits.voltage_min_v, 'lowest piezo voltage [V]'),
+    ParamSpec('limits.voltage_max_v', _D.limits.voltage_max_v, 'highest piezo voltage [V]'),
+    ParamSpec('limits.slew_rate_v_per_s', _D.limits.slew_rate_v_per_s,
+              'largest voltage rate of change [V/s]'),
+    ParamSpec('limits.position_min_m', _D.position_min_m, 'lowest reference [m]'),
+    ParamSpec('limits.position_max_m', _D.position_max_m, 'highest reference [m]'),
+    ParamSpec('safe_voltage_v', _D.safe_voltage_v, 'voltage of the safe state [V]'),
+    ParamSpec('watchdog.timeout_s', 0.05,
+              'displacement older than this (wall clock) -> safe state [s]'),
+    ParamSpec('divergence.error_max_m', 30e-6,
+              'tracking error above this for divergence.dwell_s -> safe state [m]'),
+    ParamSpec('divergence.dwell_s', 0.02, 'time the error may stay above the bound [s]'),
+    ParamSpec('adc.saturation_dwell_s', 0.005,
+              'ADC pinned at a rail for longer than this -> safe state [s]'),
+    ParamSpec('setpoint.max_age_s', 1.0,
+              'setpoints stamped older than this (vs the node clock) are rejected [s]'),
+)
+SPEC_BY_NAME = {s.name: s for s in SPECS}
+_BOOL = {'feedforward.enabled', 'notch.enabled', 'feedback.enabled', 'lockstep'}
+_ARRAYS = {'hysteresis.weights', 'hysteresis.thresholds'}
+
+
+def default_values():
+    return {s.name: s.default for s in SPECS}
+
+
+def _number(values, name):
+    v = values[name]
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise ValueError(f'{name} must be a number, got {type(v).__name__}')
+    if not math.isfinite(v):
+        raise ValueError(f'{name} must be finite, got {v!r}')
+    return float(v)
+
+
+def check_types(values):
+    """Type check of every known parameter (ROS typing is per name, so is ours)."""
+    for name, v in values.items():
+        if name not in SPEC_BY_NAME:
+            continue
+        if name in _BOOL:
+            if not isinstance(v, bool):
+                raise ValueError(f'{name} must be a bool')
+        elif name in _ARRAYS:
+            if isinstance(v, (str, bytes)) or not hasattr(v, '__len__'):
+                raise ValueError(f'{name} must be a list of numbers')
+            for x in v:
+                if isinstance(x, bool) or not isinstance(x, (int, float)) \
+                        or not math.isfinite(x):
+                    raise ValueError(f'{name} must hold finite numbers only')
+        else:
+            _number(values, name)
+
+
+def config_from_values(values):
+    """Full mapping of parameter values -> validated ChainConfig (ValueError on any fault)."""
+    check_types(values)
+    g = ChainConfig(
+        rate_hz=_number(values, 'rate_hz'),
+        feedforward_enabled=values['feedforward.enabled'],
+        notch_enabled=values['notch.enabled'],
+        feedback_enabled=values['feedback.enabled'],
+        hysteresis=HysteresisParams(
+            p1=_number(values, 'hysteresis.p1'), p2=_number(values, 'hysteresis.p2'),
+            weights=tuple(float(x) for x in values['hysteresis.weights']),
+            thresholds=tuple(float(x) for x in values['hysteresis.thresholds']),
+            position_scale_m=_number(values, 'hysteresis.position_scale_m'),
+            voltage_scale_v=_number(values, 'hysteresis.voltage_scale_v')),
+        notch=NotchParams(_number(values, 'notch.f0_hz'), _number(values, 'notch.zeta1'),
+                          _number(values, 'notch.zeta2')),
+        kp=_number(values, 'pi.kp'), ki=_number(values, 'pi.ki'),
+        limits=VoltageLimits(_number(values, 'limits.voltage_min_v'),
+                             _number(values, 'limits.voltage_max_v'),
+                             _number(values, 'limits.slew_rate_v_per_s')),
+        position_min_m=_number(values, 'limits.position_min_m'),
+        position_max_m=_number(values, 'limits.position_max_m'),
+        safe_voltage_v=_number(values, 'safe_voltage_v'))
+    for name in ('watchdog.timeout_s', 'divergence.error_max_m', 'divergence.dwell_s',
+                 'adc.saturation_dwell_s', 'setpoint.max_age_s'):
+        if _number(values, name) <= 0:
+            raise ValueError(f'{name} must be > 0')
+    return g.validated()
+
+
+def hysteresis_values(params):
+    return {'hysteresis.p1': params.p1, 'hysteresis.p2': params.p2,
+            'hysteresis.weights': list(params.weights),
+            'hysteresis.thresholds': list(params.thresholds),
+            'hysteresis.position_scale_m': params.position_scale_m,
+            'hysteresis.voltage_scale_v': params.voltage_scale_v}
+
+
+def write_parameter_file(path, values, comment, node_name='compensation'):
+    """A ROS 2 parameter file (``ros2 param load`` / ``--params-file``), with a header."""
+    doc = {node_name: {'ros__parameters': {k: _plain(v) for k, v in values.items()}}}
+    with open(path, 'w') as f:
+        for line in comment.strip().splitlines():
+            f.write(f'# {line}\n')
+        yaml.safe_dump(doc, f, sort_keys=False, default_flow_style=None)
+
+
+def read_parameter_file(path, node_name=None):
+    """Flat name -> value of the first (or named) node in a ROS 2 parameter file."""
+    with open(path) as f:
+        doc = yaml.safe_load(f) or {}
+    for name, body in doc.items():
+        if node_name in (None, name, name.lstrip('/')) or name in ('/**', '**'):
+            return dict(_flatten(body.get('ros__parameters', {})))
+    raise ValueError(f'{path}: no parameters for node {node_name!r}')
+
+
+def _flatten(d, prefix=''):
+    for k, v in d.items():
+        if isinstance(v, dict):
+            yield from _flatten(v, f'{prefix}{k}.')
+        else:
+            yield f'{prefix}{k}', v
+
+
+def _plain(v):
+    if isinstance(v, (list, tuple)):
+        return [_plain(x) for x in v]
+    if isinstance(v, bool):
+        return v
+    if isinstance(v, (int, float)):
+        return float(v)     # every numeric parameter is a double: 100 must load as 100.0
+    return v

@@ -1,0 +1,1 @@
+"""Simulated piezo stage: the plant model (no rclpy) and the lockstep simulator node."""

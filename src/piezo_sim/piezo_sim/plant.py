@@ -1,0 +1,199 @@
+"""The simulated stage of DESIGN §4, without rclpy.
+
+command [V] -> DAC (0-10 V, 16 bit, ZOH) -> amplifier (x15, clamp 0-150 V) -> asymmetric
+rate-independent hysteresis -> creep -> vibration (eq. 8, unity DC, exact ZOH) -> strain
+gauge (7.5 um/V, white noise) -> ADC (0-10 V, 16 bit) -> measured displacement [m].
+
+The hysteresis is deliberately *not* the compensator's model: a classical (two-sided)
+Prandtl-Ishlinskii bank of 48 play operators with an exponential density, followed by a
+quadratic output map that makes the loops asymmetric. The compensator's 10 one-sided
+operators and cubic therefore meet real model error, as on a real stack.
+
+Creep: three first-order lags (0.1, 1, 10 s) in parallel with the instantaneous path,
+static gain 1, so a held voltage drifts by ~2 % of the step over 10 s.
+
+Timing (DESIGN §3): ``step(v)`` is called with the command in force from t_k; it returns
+the sample y(t_k) (taken just after the DAC update, so the biproper eq. 8 feed-through acts
+at once) and advances every state to t_{k+1}. Streaming equals batch: ``run`` is a loop of
+``step``.
+"""
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import signal
+
+
+def paper_vibration_zpk():
+    """Eq. 8 zeros and poles [rad/s] and printed gain."""
+    zeros = [121400.0, 10555 + 4222j, 10555 - 4222j, -547.5 + 12510j, -547.5 - 12510j]
+    poles = [-62080.0, -8500 + 5749j, -8500 - 5749j, -502.5 + 11792j, -502.5 - 11792j]
+    return zeros, poles, -0.017996
+
+
+@dataclass(frozen=True)
+class PlantParams:
+    rate_hz: float = 20000.0
+    dac_bits: int = 16
+    dac_full_scale_v: float = 10.0
+    amplifier_gain: float = 15.0
+    amplifier_max_v: float = 150.0
+    # hysteresis (normalised input u = V / amplifier_max_v)
+    hysteresis_operators: int = 48
+    hysteresis_threshold_max: float = 0.45
+    hysteresis_decay: float = 8.0
+    hysteresis_width: float = 0.22
+    hysteresis_quadratic: float = 0.28
+    stroke_m: float = 75e-6
+    # creep
+    creep_time_constants_s: tuple = (0.1, 1.0, 10.0)
+    creep_gains: tuple = (0.007, 0.007, 0.007)
+    # vibration
+    vibration_enabled: bool = True
+    vibration_zeros: tuple = tuple(paper_vibration_zpk()[0])
+    vibration_poles: tuple = tuple(paper_vibration_zpk()[1])
+    vibration_gain_scale: float = 1.0
+    vibration_frequency_scale: float = 1.0
+    # sensor and ADC
+    sensor_gain_m_per_v: float = 7.5e-6
+    sensor_noise_m: float = 3e-9
+    adc_bits: int = 16
+    adc_full_scale_v: float = 10.0
+    sensor_sign: float = 1.0
+    seed: int = 0
+
+
+@dataclass
+class PlantOutput:
+    position_m: float
+    sensor_voltage_v: float
+    adc_saturated: bool
+    piezo_voltage_v: float
+
+
+class PiezoStagePlant:
+    """Stateful plant; ``step`` is the per-sample path (plain floats, no numpy scalars)."""
+
+    NOISE_BLOCK = 4096
+
+    def __init__(self, params=PlantParams()):
+        self.p = params
+        self._build()
+        self.reset()
+
+    def _build(self):
+        p = self.p
+        n = p.hysteresis_operators
+        self._r = [p.hysteresis_threshold_max * j / (n - 1) for j in range(n)]
+        dens = [math.exp(-p.hysteresis_decay * r) for r in self._r]
+        s = sum(dens)
+        # weights: the r = 0 operator is the elastic part; the rest make the loop width
+        self._w = [(1.0 - p.hysteresis_width) if j == 0 else p.hysteresis_width * d / (s - 1.0)
+                   for j, d in enumerate(dens)]
+        self._hyst_norm = self._hysteresis_major_top()
+        ts = 1.0 / p.rate_hz
+        self._creep_a = [math.exp(-ts / tau) for tau in p.creep_time_constants_s]
+        self._creep_g = [float(g) for g in p.creep_gains]
+        self._creep_norm = 1.0 / (1.0 + sum(self._creep_g))
+        self._dac_lsb = p.dac_full_scale_v / (2 ** p.dac_bits - 1)
+        self._dac_max_code = 2 ** p.dac_bits - 1
+        self._adc_lsb = p.adc_full_scale_v / (2 ** p.adc_bits - 1)
+        self._adc_max_code = 2 ** p.adc_bits - 1
+        if p.vibration_enabled:
+            z = np.asarray(p.vibration_zeros) * p.vibration_frequency_scale
+            pl = np.asarray(p.vibration_poles) * p.vibration_frequency_scale
+            num = np.real(np.poly(z))
+            den = np.real(np.poly(pl))
+            num = num * (np.polyval(den, 0) / np.polyval(num, 0)) * p.vibration_gain_scale
+            a, b, c, d, _ = signal.cont2discrete(signal.tf2ss(num, den), ts, method='zoh')
+            self._A = [[float(v) for v in row] for row in a]
+            self._B = [float(v) for v in b[:, 0]]
+            self._C = [float(v) for v in c[0]]
+            self._D = float(d[0, 0])
+        else:
+            self._A, self._B, self._C, self._D = [], [], [], 1.0
+
+    def _hysteresis_major_top(self):
+        # Output of the hysteresis core at full input after a monotonic rise from 0.
+        return self._shape(sum(w * max(1.0 - r, 0.0) for w, r in zip(self._w, self._r)))
+
+    def _shape(self, s):
+        q = self.p.hysteresis_quadratic
+        return (1.0 - q) * s + q * s * s
+
+    def reset(self):
+        self._play = [0.0] * len(self._r)
+        self._creep = [0.0] * len(self._creep_a)
+        self._x = [0.0] * len(self._B)
+        self._rng = np.random.default_rng(self.p.seed)
+        self._noise = []
+        self._noise_i = 0
+        self.k = 0
+
+    def _next_noise(self):
+        if self._noise_i >= len(self._noise):
+            self._noise = self._rng.standard_normal(self.NOISE_BLOCK).tolist()
+            self._noise_i = 0
+        v = self._noise[self._noise_i]
+        self._noise_i += 1
+        return v
+
+    def piezo_voltage(self, command_v):
+        """DAC quantisation of command/gain, then the amplifier's gain and clamp."""
+        p = self.p
+        dac_v = command_v / p.amplifier_gain
+        code = round(dac_v / self._dac_lsb) if math.isfinite(dac_v) else 0
+        code = min(max(code, 0), self._dac_max_code)
+        v = code * self._dac_lsb * p.amplifier_gain
+        return min(max(v, 0.0), p.amplifier_max_v)
+
+    def hysteresis(self, piezo_v):
+        """Static (rate-independent) part: piezo voltage -> displacement [m]."""
+        u = piezo_v / self.p.amplifier_max_v
+        s = 0.0
+        play = self._play
+        for j, r in enumerate(self._r):
+            z = play[j]
+            if z < u - r:
+                z = u - r
+            elif z > u + r:
+                z = u + r
+            play[j] = z
+            s += self._w[j] * z
+        return self.p.stroke_m * self._shape(s) / self._hyst_norm
+
+    def step(self, command_v):
+        """Command in force from t_k -> measured sample at t_k; advance to t_{k+1}."""
+        p = self.p
+        v = self.piezo_voltage(command_v)
+        h = self.hysteresis(v)
+        creep = self._creep
+        acc = h
+        for i, g in enumerate(self._creep_g):
+            acc += g * creep[i]
+        w = acc * self._creep_norm
+        x = self._x
+        y = self._D * w
+        for i, ci in enumerate(self._C):
+            y += ci * x[i]
+        if x:
+            A = self._A
+            self._x = [sum(A[i][j] * x[j] for j in range(len(x))) + self._B[i] * w
+                       for i in range(len(x))]
+        for i, a in enumerate(self._creep_a):
+            creep[i] = a * creep[i] + (1.0 - a) * h
+        self.true_position_m = y
+        sensor_v = p.sensor_sign * (y + p.sensor_noise_m * self._next_noise()) \
+            / p.sensor_gain_m_per_v
+        code = round(sensor_v / self._adc_lsb)
+        saturated = code <= 0 or code >= self._adc_max_code
+        code = min(max(code, 0), self._adc_max_code)
+        meas_v = code * self._adc_lsb
+        self.k += 1
+        return PlantOutput(meas_v * p.sensor_gain_m_per_v, meas_v, saturated, v)
+
+    def run(self, commands_v):
+        """Batch: measured positions [m] for a whole command array (a loop of step)."""
+        return np.array([self.step(float(c)).position_m for c in commands_v])
+

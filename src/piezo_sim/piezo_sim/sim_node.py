@@ -1,0 +1,202 @@
+"""sim_node: the simulated stage in place of the hardware (DESIGN §3 timing, §4 plant).
+
+Lockstep (default): this node owns /clock. It publishes displacement(t_k), waits for the
+command stamped with sample k, steps the plant (the command acts from t_{k+1}) and only
+then advances time. A command that does not arrive within ``lockstep.command_timeout_s``
+(wall clock) is reported in the log and /diagnostics and the last command is held, as a
+DAC would hold it: the simulation never hangs silently.
+
+Free-running (``lockstep: false``): a wall-clock timer at rate_hz with the latest command
+held, a stand-in for the hardware driver.
+"""
+
+import math
+import time
+
+import rclpy
+from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.node import Node
+from rosgraph_msgs.msg import Clock
+
+from piezo_compensation.ros_common import CLOCK_QOS, DATA_QOS, DIAG_QOS, declare, \
+    diagnostic_array, spin_events
+from piezo_interfaces.msg import CommandVoltage, Displacement
+
+from .plant import PiezoStagePlant, PlantParams
+
+_P = PlantParams()
+PARAMS = (
+    ('rate_hz', _P.rate_hz, 'simulation sample rate [Hz]'),
+    ('lockstep', True, 'own /clock and advance only when the command for a sample arrives'),
+    ('lockstep.command_timeout_s', 1.0, 'wall-clock wait for a command before it is '
+     'reported missing and the last one held [s]'),
+    ('lockstep.wait_for_peers', True, 'start the clock only once displacement has a '
+     'subscriber and command_voltage a publisher'),
+    ('seed', _P.seed, 'seed of the sensor noise'),
+    ('dac.bits', _P.dac_bits, 'DAC resolution [bit]'),
+    ('dac.full_scale_v', _P.dac_full_scale_v, 'DAC full scale [V]'),
+    ('amplifier.gain', _P.amplifier_gain, 'piezo amplifier gain [V/V]'),
+    ('amplifier.max_v', _P.amplifier_max_v, 'amplifier output clamp [V]'),
+    ('stroke_m', _P.stroke_m, 'displacement at full voltage on the major loop [m]'),
+    ('hysteresis.width', _P.hysteresis_width, 'share of the play operators [-]'),
+    ('hysteresis.quadratic', _P.hysteresis_quadratic, 'asymmetry of the output map [-]'),
+    ('creep.gains', list(_P.creep_gains), 'creep lag gains [-]'),
+    ('creep.time_constants_s', list(_P.creep_time_constants_s), 'creep lags [s]'),
+    ('vibration.enabled', _P.vibration_enabled, 'eq. 8 dynamics on'),
+    ('vibration.gain_scale', _P.vibration_gain_scale, 'vibration DC gain factor [-]'),
+    ('vibration.frequency_scale', _P.vibration_frequency_scale, 'factor on all eq. 8 '
+     'zeros and poles [-]'),
+    ('sensor.gain_m_per_v', _P.sensor_gain_m_per_v, 'strain gauge gain [m/V]'),
+    ('sensor.noise_m', _P.sensor_noise_m, 'sensor white noise sigma [m]'),
+    ('sensor.sign', _P.sensor_sign, 'sensor polarity (+1; -1 to test inverted wiring)'),
+    ('adc.bits', _P.adc_bits, 'ADC resolution [bit]'),
+    ('adc.full_scale_v', _P.adc_full_scale_v, 'ADC full scale [V]'),
+)
+
+
+def plant_params_from(values):
+    return PlantParams(
+        rate_hz=float(values['rate_hz']), dac_bits=int(values['dac.bits']),
+        dac_full_scale_v=values['dac.full_scale_v'], amplifier_gain=values['amplifier.gain'],
+        amplifier_max_v=values['amplifier.max_v'], stroke_m=values['stroke_m'],
+        hysteresis_width=values['hysteresis.width'],
+        hysteresis_quadratic=values['hysteresis.quadratic'],
+        creep_gains=tuple(values['creep.gains']),
+        creep_time_constants_s=tuple(values['creep.time_constants_s']),
+        vibration_enabled=values['vibration.enabled'],
+        vibration_gain_scale=values['vibration.gain_scale'],
+        vibration_frequency_scale=values['vibration.frequency_scale'],
+        sensor_gain_m_per_v=values['sensor.gain_m_per_v'],
+        sensor_noise_m=values['sensor.noise_m'], sensor_sign=values['sensor.sign'],
+        adc_bits=int(values['adc.bits']), adc_full_scale_v=values['adc.full_scale_v'],
+        seed=int(values['seed']))
+
+
+class SimNode(Node):
+    def __init__(self, **kwargs):
+        super().__init__('sim', **kwargs)
+        self.values = {n: declare(self, n, d, desc, read_only=True) for n, d, desc in PARAMS}
+        self.plant = PiezoStagePlant(plant_params_from(self.values))
+        self.rate_hz = self.values['rate_hz']
+        self.lockstep = self.values['lockstep']
+        self.pub_disp = self.create_publisher(Displacement, 'displacement', DATA_QOS)
+        self.pub_clock = self.create_publisher(Clock, '/clock', CLOCK_QOS) \
+            if self.lockstep else None
+        self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', DIAG_QOS)
+        self.create_subscription(CommandVoltage, 'command_voltage', self._on_command, DATA_QOS)
+        self.k = 0
+        self.command_v = 0.0            # the DAC holds 0 V until the first command
+        self.rejected_commands = 0
+        self.clamped_commands = 0
+        self.missed_commands = 0
+        self.stale_commands = 0
+        self._started = False
+        self._waiting_since = None
+        self._msg = Displacement()
+        self._clock = Clock()
+        self._t0 = time.monotonic()
+        self._k0 = 0
+        steady = rclpy.clock.Clock(clock_type=rclpy.clock.ClockType.STEADY_TIME)
+        if self.lockstep:
+            self.create_timer(0.05, self._on_lockstep_supervisor, clock=steady)
+        else:
+            self._started = True
+            self.create_timer(1.0 / self.rate_hz, self._on_free_run, clock=steady)
+        self.create_timer(1.0, self._publish_diagnostics, clock=steady)
+
+    def _stamp(self, k):
+        ns = int(round(k * 1e9 / self.rate_hz))
+        t = Time(sec=ns // 10**9, nanosec=ns % 10**9)
+        return t
+
+    def _publish_sample(self, out):
+        stamp = self._stamp(self.k - 1)
+        if self.pub_clock is not None:
+            self._clock.clock = stamp
+            self.pub_clock.publish(self._clock)
+        m = self._msg
+        m.header.stamp = stamp
+        m.header.frame_id = 'stage'
+        m.sample_index = self.k - 1
+        m.position_m = out.position_m
+        m.sensor_voltage_v = out.sensor_voltage_v
+        m.adc_saturated = out.adc_saturated
+        self.pub_disp.publish(m)
+        self._waiting_since = time.monotonic()
+
+    def _accept(self, v):
+        if not math.isfinite(v):
+            self.rejected_commands += 1
+            return self.command_v
+        if v < 0.0 or v > self.plant.p.amplifier_max_v:
+            self.clamped_commands += 1          # the amplifier clamps it, as a real one does
+        return v
+
+    def _advance(self):
+        # plant.step(command in force from t_k) -> sample at t_k; self.k counts samples out
+        out = self.plant.step(self.command_v)
+        self.k += 1
+        self._publish_sample(out)
+
+    def _on_command(self, msg):
+        v = self._accept(msg.voltage_v)
+        if not self.lockstep:
+            self.command_v = v
+            return
+        if not self._started or msg.sample_index != self.k - 1:
+            self.stale_commands += 1            # late duplicate, or for another sample
+            return
+        self.command_v = v
+        self._advance()
+
+    def _on_lockstep_supervisor(self):
+        now = time.monotonic()
+        if not self._started:
+            if self.values['lockstep.wait_for_peers'] and (
+                    self.count_subscribers('displacement') == 0
+                    or self.count_publishers('command_voltage') == 0):
+                return
+            self._started = True
+            self.get_logger().info('peers present: starting the lockstep clock')
+            self._advance()
+            return
+        if now - self._waiting_since > self.values['lockstep.command_timeout_s']:
+            self.missed_commands += 1
+            self.get_logger().warn(
+                f'no command for sample {self.k - 1} within '
+                f"{self.values['lockstep.command_timeout_s']:g} s; holding "
+                f'{self.command_v:.3f} V and advancing', throttle_duration_sec=5.0)
+            self._advance()
+
+    def _on_free_run(self):
+        self._advance()
+
+    def _publish_diagnostics(self):
+        now = time.monotonic()
+        rate = (self.k - self._k0) / max(now - self._t0, 1e-9)
+        self._t0, self._k0 = now, self.k
+        ok = self.missed_commands == 0
+        self.pub_diag.publish(diagnostic_array(
+            self, 'simulated stage', ok, 'lockstep' if self.lockstep else 'free-running',
+            {'samples': self.k, 'steps_per_s_wall': rate, 'sim_time_s': self.k / self.rate_hz,
+             'missed_commands': self.missed_commands, 'stale_commands': self.stale_commands,
+             'rejected_commands': self.rejected_commands,
+             'clamped_commands': self.clamped_commands, 'command_v': self.command_v}))
+
+
+def main(args=None):
+    rclpy.init(args=args)
+    node = SimNode()
+    try:
+        spin_events([node])
+    except (KeyboardInterrupt, rclpy.executors.ExternalShutdownException):
+        pass
+    finally:
+        node.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
+
+
+if __name__ == '__main__':
+    main()
