@@ -47,7 +47,7 @@ def _bounds(n_ops, thresholds, coeff_limit):
             hi[2 + i] = 0.0                     # clockwise inverse loops
         else:
             lo[2 + i] = hi[2 + i] = 0.0         # b_0 collinear with p2
-    lo[1] = 0.0                                 # voltage rises with displacement
+    lo[1], hi[1] = 0.0, 2.0 * coeff_limit        # voltage rises with displacement
     return lo, hi
 
 
@@ -62,10 +62,12 @@ def _result(theta, thresholds, pos_scale, v_scale, v, phi, method, fit_s):
 
 
 def fit_inverse(y_m, v_v, method='lsq', n_operators=10, position_scale_m=None,
-                voltage_scale_v=150.0, seed=0, coeff_limit=10.0, pso_options=None):
+                voltage_scale_v=150.0, seed=0, coeff_limit=1.0, pso_options=None):
     """Fit eq. 2 to a record of displacement y [m] and applied voltage v [V].
 
     ``position_scale_m`` defaults to max(y) (eq. 3: ||y_h||_inf normalised to 1).
+    Bounds (both methods): |p1| <= coeff_limit, 0 <= p2 <= 2 coeff_limit,
+    -coeff_limit <= b_i <= 0; with voltage_scale_v the stroke voltage these hold wide margins.
     """
     y = np.asarray(y_m, float)
     v = np.asarray(v_v, float)
@@ -79,22 +81,21 @@ def fit_inverse(y_m, v_v, method='lsq', n_operators=10, position_scale_m=None,
     phi = regressors(y, thresholds, pos_scale)
     target = v / voltage_scale_v
     lo, hi = _bounds(n_operators, thresholds, coeff_limit)
+    free = lo < hi                                   # b_0 is fixed at 0
+    theta = np.zeros(len(lo))
     if method == 'lsq':
-        theta = lsq_linear(phi, target, bounds=(lo, hi), method='bvls').x
+        theta[free] = lsq_linear(phi[:, free], target, bounds=(lo[free], hi[free]),
+                                 method='bvls').x
     elif method == 'pso':
-        free = lo < hi
-
         def cost(particles):
             full = np.zeros((particles.shape[0], len(lo)))
             full[:, free] = particles
             res = phi @ full.T - target[:, None]
             return np.einsum('ij,ij->j', res, res)
 
-        opts = dict(n_particles=60, iterations=600, seed=seed)
+        opts = dict(n_particles=80, iterations=2000, patience=300, seed=seed)
         opts.update(pso_options or {})
-        best = pso.minimise(cost, lo[free], hi[free], **opts)
-        theta = np.zeros(len(lo))
-        theta[free] = best.x
+        theta[free] = pso.minimise(cost, lo[free], hi[free], **opts).x
     else:
         raise ValueError(f"unknown method '{method}' (lsq or pso)")
     fit_s = time.perf_counter() - t0

@@ -94,7 +94,7 @@ class SimNode(Node):
         self._started = False
         self._waiting_since = None
         self._msg = Displacement()
-        self._clock = Clock()
+        self._clock_msg = Clock()
         self._t0 = time.monotonic()
         self._k0 = 0
         steady = rclpy.clock.Clock(clock_type=rclpy.clock.ClockType.STEADY_TIME)
@@ -113,8 +113,8 @@ class SimNode(Node):
     def _publish_sample(self, out):
         stamp = self._stamp(self.k - 1)
         if self.pub_clock is not None:
-            self._clock.clock = stamp
-            self.pub_clock.publish(self._clock)
+            self._clock_msg.clock = stamp
+            self.pub_clock.publish(self._clock_msg)
         m = self._msg
         m.header.stamp = stamp
         m.header.frame_id = 'stage'

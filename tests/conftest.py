@@ -1,0 +1,44 @@
+"""Test set-up: an isolated DDS domain on localhost, and helpers for graph tests."""
+
+import os
+import random
+import sys
+import time
+
+import pytest
+
+# A domain of our own so parallel runs on one machine (or a user's graph) never cross-talk.
+os.environ.setdefault('ROS_DOMAIN_ID', str(random.Random(os.getpid()).randint(1, 100)))
+os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+INSTALL = os.path.join(ROOT, 'install')
+
+
+def installed_executable(pkg, exe):
+    """Where `ros2 run pkg exe` looks: install/<pkg>/lib/<pkg>/<exe>."""
+    return os.path.join(INSTALL, pkg, 'lib', pkg, exe)
+
+
+@pytest.fixture
+def rclpy_context():
+    import rclpy
+    ctx = rclpy.context.Context()
+    rclpy.init(context=ctx)
+    yield ctx
+    try:
+        rclpy.shutdown(context=ctx)
+    except Exception:  # noqa: BLE001 - already shut down by the test
+        pass
+
+
+def spin_until(executor, predicate, timeout_s=20.0):
+    t0 = time.monotonic()
+    while not predicate():
+        if time.monotonic() - t0 > timeout_s:
+            return False
+        executor.spin_once(timeout_sec=0.05)
+    return True
+
+
+sys.path.insert(0, os.path.dirname(__file__))

@@ -1,0 +1,86 @@
+"""Notch (eq. 7, 9), biquad vs lfilter, PI anti-windup and bumpless gains, limiter."""
+
+import math
+
+import numpy as np
+import pytest
+from scipy import signal
+
+from piezo_compensation.limits import OutputLimiter, VoltageLimits
+from piezo_compensation.models import paper_model
+from piezo_compensation.notch import (Biquad, NotchParams, biquad_coefficients,
+                                      notch_discrete, notch_from_model)
+from piezo_compensation.pi_controller import PIController
+
+
+def test_notch_from_eq8_gives_eq9():
+    n = notch_from_model(paper_model().tf())
+    w0 = 2 * math.pi * n.f0_hz
+    print(f'f0 {n.f0_hz:.1f} Hz, 2 z1 w0 = {2 * n.zeta1 * w0:.1f}, 2 z2 w0 = {2 * w0:.0f}'
+          ' (paper: 1005, 23 115)')
+    assert n.f0_hz == pytest.approx(1878, abs=1)
+    assert 2 * n.zeta1 * w0 == pytest.approx(1005, abs=1)
+    assert 2 * n.zeta2 * w0 == pytest.approx(23600, abs=10)
+
+
+def test_notch_refuses_f0_above_0_45_fs():
+    with pytest.raises(ValueError, match='0.45'):
+        notch_discrete(NotchParams(f0_hz=9001.0), 20000.0)
+
+
+def test_prewarped_notch_has_its_minimum_at_f0():
+    p = NotchParams(1878.0, 0.0426, 1.0)
+    sysd = notch_discrete(p, 20000.0)
+    mag = abs(sysd(np.exp(2j * np.pi * p.f0_hz / 20000.0)))
+    assert mag == pytest.approx(p.zeta1 / p.zeta2, rel=1e-6)
+
+
+def test_biquad_streaming_equals_lfilter_and_batch():
+    c = biquad_coefficients(NotchParams(1878.0, 0.0426, 1.0), 20000.0)
+    x = np.random.default_rng(0).standard_normal(5000)
+    ref = signal.lfilter([c[0], c[1], c[2]], [1.0, c[3], c[4]], x)
+    bq = Biquad(c)
+    stream = np.array([bq.step(float(v)) for v in x])
+    batch, zf = Biquad(c).filter(x)
+    assert np.allclose(stream, ref, atol=1e-12)
+    assert np.array_equal(stream, batch)
+    assert zf == bq.state
+
+
+def test_pi_anti_windup_bounds_the_integrator_for_10_s_at_the_clamp():
+    ts = 1 / 20000
+    pi = PIController(0.1, 400.0, ts, integral_min=-75e-6, integral_max=150e-6)
+    for _ in range(int(10 / ts)):                     # 10 s against the upper clamp
+        pi.step(50e-6, saturated_high=True)
+    assert pi.integral == 0.0                          # conditional integration: frozen
+    pi2 = PIController(0.1, 400.0, ts, integral_min=-75e-6, integral_max=150e-6)
+    for _ in range(int(10 / ts)):                      # unflagged: the clamp still bounds it
+        pi2.step(50e-6)
+    assert pi2.integral == 150e-6
+
+
+def test_pi_gain_change_is_bumpless():
+    pi = PIController(0.1, 100.0, 1e-4)
+    for _ in range(100):
+        before = pi.step(1e-6)
+    pi.set_gains(0.5, 400.0)
+    # output for the same error right after the change equals the output before it,
+    # apart from one sample of integration
+    after = pi.kp * 1e-6 + pi.integral
+    assert after == pytest.approx(before + 100.0 * 1e-4 * 1e-6, rel=1e-9)
+
+
+@pytest.mark.parametrize('v', [float('nan'), float('inf'), -float('inf'), 1e308, -1e308, -1e-9])
+def test_limiter_keeps_voltage_legal_whatever_arrives(v):
+    ts = 1 / 20000
+    lim = OutputLimiter(VoltageLimits(0.0, 150.0, 2e5), ts, initial_v=75.0)
+    out = lim.step(v)
+    assert 0.0 <= out <= 150.0 and abs(out - 75.0) <= 2e5 * ts + 1e-12
+
+
+def test_full_range_step_follows_within_slew_and_never_past_the_clamp():
+    ts = 1 / 20000
+    lim = OutputLimiter(VoltageLimits(0.0, 150.0, 2e5), ts)
+    out = [lim.step(400.0) for _ in range(100)]
+    steps = np.diff([0.0] + out)
+    assert np.all(steps <= 2e5 * ts + 1e-12) and max(out) == 150.0

@@ -1,0 +1,50 @@
+"""Modified P-I model (eq. 1-3): operators, streaming equals batch, state save/restore."""
+
+import numpy as np
+import pytest
+
+from piezo_compensation.hysteresis import (HysteresisParams, ModifiedPrandtlIshlinskii,
+                                           default_thresholds, play_operators_batch)
+
+
+def test_thresholds_follow_eq3():
+    assert default_thresholds(10) == pytest.approx([i / 10 for i in range(10)])
+
+
+def test_one_sided_play_operator_lags_rising_and_follows_falling():
+    x = np.array([0.0, 0.5, 1.0, 0.8, 0.2, 0.6])
+    out, _ = play_operators_batch(x, [0.3])
+    # rising: x - r once past r; falling: stays until x comes down to it, then follows x
+    assert out[:, 0] == pytest.approx([0.0, 0.2, 0.7, 0.7, 0.2, 0.3])
+
+
+def _model():
+    rng = np.random.default_rng(3)
+    return HysteresisParams(p1=0.1, p2=1.2, weights=tuple(-0.05 * rng.random(10)),
+                            position_scale_m=60e-6, voltage_scale_v=150.0)
+
+
+def test_streaming_equals_batch_and_state_restores():
+    y = 30e-6 + 25e-6 * np.sin(np.linspace(0, 12, 3000)) * np.linspace(1, 0.3, 3000)
+    m = ModifiedPrandtlIshlinskii(_model())
+    batch, zf = m.evaluate(y)
+    stream = np.array([m.step(float(v)) for v in y])
+    # same operators exactly; the weighted sum differs only in floating-point order
+    assert np.max(np.abs(stream - batch)) < 1e-9
+    assert m.state == pytest.approx(zf, abs=0)
+    # split the record at a saved state: the second half from that state equals the whole
+    m2 = ModifiedPrandtlIshlinskii(_model())
+    first, z_mid = m2.evaluate(y[:1500])
+    second, _ = m2.evaluate(y[1500:], state=z_mid)
+    assert np.array_equal(np.concatenate([first, second]), batch)  # batch vs batch: exact
+
+
+@pytest.mark.parametrize('bad, reason', [
+    (dict(weights=(0.0,) * 9), 'entries'),
+    (dict(thresholds=(0.1,) + tuple(default_thresholds(10))[1:]), 'start at 0'),
+    (dict(thresholds=(0.0, 0.2, 0.1) + (0.5,) * 7), 'strictly increasing'),
+    (dict(p1=float('nan')), 'finite'),
+])
+def test_invalid_parameters_are_refused_with_a_reason(bad, reason):
+    with pytest.raises(ValueError, match=reason):
+        HysteresisParams(**bad).validated()
