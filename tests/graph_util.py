@@ -1,0 +1,58 @@
+"""In-process graph helpers for tests: nodes, a recorder node, service calls."""
+
+import rclpy
+from rclpy.experimental import EventsExecutor
+
+from conftest import spin_until
+from piezo_compensation.ros_common import STATE_QOS
+from piezo_interfaces.msg import ControllerState
+from piezo_interfaces.srv import StartTrajectory
+
+
+class Graph:
+    """sim + compensation + a probe node on one EventsExecutor, created in a given order."""
+
+    def __init__(self, context, params=(), sim=True):
+        from piezo_compensation.compensation_node import CompensationNode
+        self.ctx = context
+        self.ex = EventsExecutor(context=context)
+        args = ['--ros-args', '-p', 'use_sim_time:=true']
+        for name, value in params:
+            args += ['-p', f'{name}:={value}']
+        self.args = args
+        self.comp = CompensationNode(context=context, cli_args=args)
+        self.probe = rclpy.create_node('probe', context=context)
+        self.states = []
+        self.probe.create_subscription(ControllerState, 'controller_state',
+                                       self.states.append, STATE_QOS)
+        for n in (self.comp, self.probe):
+            self.ex.add_node(n)
+        self.sim = None
+        if sim:
+            self.start_sim()
+
+    def start_sim(self):
+        from piezo_sim.sim_node import SimNode
+        self.sim = SimNode(context=self.ctx, cli_args=self.args)
+        self.ex.add_node(self.sim)
+
+    def spin_until(self, predicate, timeout_s=30.0):
+        return spin_until(self.ex, predicate, timeout_s)
+
+    def call(self, srv_type, name, request, timeout_s=10.0):
+        cli = self.probe.create_client(srv_type, name)
+        assert cli.wait_for_service(timeout_sec=timeout_s), f'{name} not available'
+        fut = cli.call_async(request)
+        assert self.spin_until(fut.done, timeout_s), f'{name} did not answer'
+        return fut.result()
+
+    def start_trajectory(self, **fields):
+        return self.call(StartTrajectory, '/compensation/start_trajectory',
+                         StartTrajectory.Request(**fields))
+
+    def close(self):
+        for n in (self.sim, self.comp, self.probe):
+            if n is not None:
+                self.ex.remove_node(n)
+                n.destroy_node()
+        self.ex.shutdown()

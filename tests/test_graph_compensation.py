@@ -1,0 +1,105 @@
+"""Compensation node behaviours through the running graph (RELIABILITY A1, B1, C2, C4)."""
+
+import math
+
+import pytest
+from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+from rcl_interfaces.srv import GetParameters, SetParametersAtomically
+
+from graph_util import Graph
+from piezo_compensation.ros_common import DATA_QOS
+from piezo_interfaces.msg import Setpoint
+
+
+@pytest.fixture
+def graph(rclpy_context):
+    g = Graph(rclpy_context)
+    assert g.spin_until(lambda: len(g.states) > 100)
+    yield g
+    g.close()
+
+
+def _param(name, value):
+    if isinstance(value, bool):
+        v = ParameterValue(type=ParameterType.PARAMETER_BOOL, bool_value=value)
+    elif isinstance(value, str):
+        v = ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=value)
+    elif isinstance(value, list):
+        v = ParameterValue(type=ParameterType.PARAMETER_DOUBLE_ARRAY, double_array_value=value)
+    else:
+        v = ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=value)
+    return Parameter(name=name, value=v)
+
+
+def _set(graph, *params):
+    return graph.call(SetParametersAtomically, '/compensation/set_parameters_atomically',
+                      SetParametersAtomically.Request(parameters=list(params))).result
+
+
+def _get(graph, *names):
+    r = graph.call(GetParameters, '/compensation/get_parameters',
+                   GetParameters.Request(names=list(names)))
+    return [v.double_value for v in r.values]
+
+
+def test_setpoint_step_settles_within_1_pct(graph):
+    pub = graph.probe.create_publisher(Setpoint, 'setpoint', DATA_QOS)
+    graph.spin_until(lambda: graph.probe.count_subscribers('setpoint') > 0, 5)
+    pub.publish(Setpoint(position_m=30e-6))
+    assert graph.spin_until(lambda: graph.states[-1].reference_m == 30e-6, 10)
+    k0 = graph.states[-1].sample_index
+    assert graph.spin_until(lambda: graph.states[-1].sample_index > k0 + 4000, 30)
+    tail = [s.measured_m for s in graph.states[-1000:]]
+    assert max(abs(y - 30e-6) for y in tail) < 0.01 * 30e-6
+
+
+@pytest.mark.parametrize('params, reason', [
+    ([('pi.kp', float('nan'))], 'finite'),
+    ([('pi.ki', -5.0)], '>= 0'),
+    ([('pi.kp', 'fast')], 'type'),
+    ([('hysteresis.weights', [0.0, -0.1])], 'entries'),
+    ([('notch.f0_hz', 9500.0)], '0.45'),
+    ([('notch.zeta1', 0.0)], '> 0'),
+    ([('rate_hz', 1000.0)], 'read-only'),
+    ([('lockstep', False)], 'read-only'),
+])
+def test_bad_updates_are_rejected_with_a_reason_and_old_values_kept(graph, params, reason):
+    before = _get(graph, 'pi.kp', 'pi.ki', 'notch.f0_hz')
+    res = _set(graph, _param('pi.kp', 0.2), *[_param(n, v) for n, v in params])
+    assert not res.successful
+    assert reason in res.reason, res.reason
+    assert _get(graph, 'pi.kp', 'pi.ki', 'notch.f0_hz') == before   # atomic: kp not taken
+    assert graph.comp.chain.config.kp == 0.1
+
+
+def test_good_update_is_taken_at_a_sample_boundary(graph):
+    assert _set(graph, _param('pi.kp', 0.2), _param('pi.ki', 300.0)).successful
+    k = graph.states[-1].sample_index
+    assert graph.spin_until(lambda: graph.states[-1].sample_index > k + 2, 5)
+    assert (graph.comp.chain.config.kp, graph.comp.chain.config.ki) == (0.2, 300.0)
+    assert _get(graph, 'pi.kp', 'pi.ki') == [0.2, 300.0]
+
+
+def test_nan_setpoints_never_change_the_output(graph):
+    pub = graph.probe.create_publisher(Setpoint, 'setpoint', DATA_QOS)
+    graph.spin_until(lambda: graph.probe.count_subscribers('setpoint') > 0, 5)
+    pub.publish(Setpoint(position_m=10e-6))
+    assert graph.spin_until(lambda: graph.states[-1].reference_m == 10e-6, 10)
+    n = graph.comp.rejected_setpoints
+    for bad in (math.nan, math.inf, -math.inf, 1e308, -1e308):
+        pub.publish(Setpoint(position_m=bad))
+    assert graph.spin_until(lambda: graph.comp.rejected_setpoints >= n + 5, 10)
+    k = graph.states[-1].sample_index
+    graph.spin_until(lambda: graph.states[-1].sample_index > k + 500, 10)
+    assert all(s.reference_m == 10e-6 for s in graph.states[-500:])
+    assert all(math.isfinite(s.voltage_v) and 0 <= s.voltage_v <= 150 for s in graph.states)
+    assert graph.comp.rejected_setpoints == n + 5
+
+
+def test_stopped_displacement_stream_latches_the_safe_state(graph):
+    graph.ex.remove_node(graph.sim)           # the stage stops publishing
+    graph.sim.destroy_node()
+    graph.sim = None
+    assert graph.spin_until(lambda: graph.comp.chain.fault, 2.0)
+    assert 'displacement stream stopped' in graph.comp.chain.fault_reason
+    assert graph.comp.chain.pi.frozen

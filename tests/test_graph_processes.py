@@ -1,0 +1,99 @@
+"""Graph test with real processes: sim_node and compensation_node started as `ros2 run`
+would start them (installed executables), a test node exchanging real messages with both,
+and the compensation node's standard ~/set_parameters service."""
+
+import os
+import signal
+import subprocess
+import time
+
+import pytest
+import rclpy
+from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+from rcl_interfaces.srv import GetParameters, SetParameters
+from rclpy.experimental import EventsExecutor
+
+from conftest import installed_executable, spin_until
+from piezo_compensation.ros_common import DATA_QOS, STATE_QOS
+from piezo_interfaces.msg import CommandVoltage, ControllerState, Displacement, Setpoint
+
+
+@pytest.fixture
+def graph_processes():
+    procs = []
+    for pkg, exe in (('piezo_sim', 'sim_node'), ('piezo_compensation', 'compensation_node')):
+        path = installed_executable(pkg, exe)
+        assert os.access(path, os.X_OK), f'{path} is not where ros2 run looks'
+        procs.append(subprocess.Popen([path, '--ros-args', '-p', 'use_sim_time:=true'],
+                                      stdout=subprocess.PIPE, stderr=subprocess.STDOUT))
+    yield procs
+    for p in procs:
+        p.send_signal(signal.SIGINT)
+    for p in procs:
+        try:
+            p.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            p.kill()
+
+
+def _double(name, value):
+    return Parameter(name=name, value=ParameterValue(type=ParameterType.PARAMETER_DOUBLE,
+                                                     double_value=value))
+
+
+def test_two_processes_exchange_all_four_messages_and_set_parameters(graph_processes,
+                                                                     rclpy_context):
+    node = rclpy.create_node('graph_probe', context=rclpy_context)
+    ex = EventsExecutor(context=rclpy_context)
+    ex.add_node(node)
+    got = {'disp': [], 'cmd': [], 'state': []}
+    node.create_subscription(Displacement, 'displacement', got['disp'].append, DATA_QOS)
+    node.create_subscription(CommandVoltage, 'command_voltage', got['cmd'].append, DATA_QOS)
+    node.create_subscription(ControllerState, 'controller_state', got['state'].append,
+                             STATE_QOS)
+    pub = node.create_publisher(Setpoint, 'setpoint', DATA_QOS)
+    assert spin_until(ex, lambda: len(got['state']) > 200, 30), 'graph did not start'
+    # Setpoint (test -> compensation): a zero stamp is the `ros2 topic pub` default
+    target = 20e-6
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 20:
+        pub.publish(Setpoint(position_m=target))
+        spin_until(ex, lambda: False, 0.2)
+        if got['state'] and got['state'][-1].reference_m == target:
+            break
+    s = got['state'][-1]
+    assert s.reference_m == target
+    # Displacement (sim -> compensation) and CommandVoltage (compensation -> sim):
+    # the command for sample k carries sample k's stamp and index
+    by_k = {d.sample_index: d for d in got['disp']}
+    matched = [c for c in got['cmd'] if c.sample_index in by_k]
+    assert len(matched) > 100
+    c = matched[-1]
+    assert by_k[c.sample_index].header.stamp == c.header.stamp
+    assert 0.0 <= c.voltage_v <= 150.0
+    stamps = [d.header.stamp.sec * 10**9 + d.header.stamp.nanosec for d in got['disp']]
+    assert stamps[-1] > stamps[0]
+    # ControllerState agrees with the messages it was computed from
+    states = {x.sample_index: x for x in got['state']}
+    k = c.sample_index
+    assert states[k].measured_m == by_k[k].position_m
+    assert states[k].voltage_v == c.voltage_v
+    # the loop tracks the setpoint
+    assert spin_until(ex, lambda: abs(got['state'][-1].measured_m - target) < 0.01 * target,
+                      30)
+    # ~/set_parameters: one accepted, one refused with a reason
+    cli = node.create_client(SetParameters, '/compensation/set_parameters')
+    assert cli.wait_for_service(timeout_sec=10)
+    fut = cli.call_async(SetParameters.Request(parameters=[_double('pi.ki', 150.0),
+                                                           _double('pi.kp', -1.0)]))
+    assert spin_until(ex, fut.done, 10)
+    ok, bad = fut.result().results
+    assert ok.successful and not bad.successful and 'pi.kp' in bad.reason
+    get = node.create_client(GetParameters, '/compensation/get_parameters')
+    assert get.wait_for_service(timeout_sec=10)
+    fut = get.call_async(GetParameters.Request(names=['pi.ki', 'pi.kp']))
+    assert spin_until(ex, fut.done, 10)
+    ki, kp = fut.result().values
+    assert ki.double_value == 150.0 and kp.double_value == 0.1
+    ex.remove_node(node)
+    node.destroy_node()
