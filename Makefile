@@ -16,13 +16,12 @@ ROS_ENV := PATH="$(CURDIR)/$(VENV)/bin:$$PATH" AMENT_PREFIX_PATH="$(CURDIR)/$(VE
 RUN := $(ROS_ENV) bash -c 'source install/setup.bash && exec "$$@"' run
 PKG_SOURCES := $(shell find src -type f -not -name '*.pyc' -not -path '*/__pycache__/*' -not -path '*.egg-info*' 2>/dev/null)
 
-.PHONY: help venv build test lint pytest demo demo-quick bench soak clean distclean
+.PHONY: help venv build test lint pytest demo clean distclean
 
 help:
 	@echo 'make demo   - set up, build and run the main job (writes results/)'
 	@echo 'make test   - set up, build, lint and run every test'
 	@echo 'make build  - set up and colcon build into install/'
-	@echo 'make bench  - benchmarks that print figures (per-sample cost, graph throughput)'
 	@echo 'make clean  - remove build/, install/, log/, results/ (distclean: also .venv)'
 
 $(STAMP): requirements.txt constraints.txt tools/check_platform.sh
@@ -30,7 +29,7 @@ $(STAMP): requirements.txt constraints.txt tools/check_platform.sh
 	@test -x $(VPY) || $(PYTHON) -m venv $(VENV)
 	@echo '[setup] installing pinned dependencies into $(VENV) (about a minute)'
 	@$(VPY) -m pip install --quiet --disable-pip-version-check \
-		-r requirements.txt -c constraints.txt
+		-r requirements.txt -c constraints.txt 2>&1 | { grep -v 'is ignored: it is neither' || true; }
 	@touch $@
 
 venv: $(STAMP)
@@ -60,10 +59,6 @@ test: lint pytest
 
 demo: build
 	@$(RUN) $(VPY) -m piezo_bringup.main_job --out results $(DEMO_ARGS)
-
-bench: build
-	@$(RUN) $(VPY) tools/bench_chain.py
-	@$(RUN) $(VPY) tools/bench_graph.py
 
 clean:
 	rm -rf build install log results .pytest_cache

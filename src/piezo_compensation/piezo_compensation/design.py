@@ -27,10 +27,12 @@ class LoopFigures:
     bandwidth_hz: float
     peak_db: float
     stable: bool
+    tracking_bandwidth_hz: float = float('nan')
 
     def as_dict(self):
         return {'gain_margin_db': self.gain_margin_db, 'phase_margin_deg': self.phase_margin_deg,
-                'bandwidth_hz': self.bandwidth_hz, 'peak_db': self.peak_db}
+                'bandwidth_hz': self.bandwidth_hz, 'peak_db': self.peak_db,
+                'tracking_bandwidth_hz': self.tracking_bandwidth_hz}
 
 
 def frequency_grid_hz(rate_hz=None, f_max_hz=None, n=4000):
@@ -95,7 +97,12 @@ def figures_from_response(L, f_hz):
     below = np.flatnonzero(tmag < 10 ** (-3 / 20))
     bw = float(f_hz[below[0]]) if len(below) else float(f_hz[-1])
     peak_db = float(20 * np.log10(np.max(tmag)))
-    return LoopFigures(float(gm_db), float(pm_deg), bw, peak_db, gm_db > 0 and pm_deg > 0)
+    # Tracking bandwidth: first frequency where the error ratio |S| = |1 - T| exceeds -3 dB.
+    # |T| of a PI loop can hover near -3 dB over a wide band (kp/(1+kp) plateau), which makes
+    # the -3 dB bandwidth a poor tuning objective; |S| is what the tracking error follows.
+    above = np.flatnonzero(np.abs(1.0 / (1.0 + L)) > 10 ** (-3 / 20))
+    tbw = float(f_hz[above[0]]) if len(above) else float(f_hz[-1])
+    return LoopFigures(float(gm_db), float(pm_deg), bw, peak_db, gm_db > 0 and pm_deg > 0, tbw)
 
 
 def loop_figures(model, kp, ki, notch_params=None, rate_hz=None, f_hz=None):
@@ -125,11 +132,13 @@ class TuningResult:
 
 
 def autotune_pi(model, notch_params=None, rate_hz=None, gm_min_db=7.0, pm_min_deg=45.0,
-                peak_max_db=3.0, kp_grid=None, ki_grid=None):
-    """Largest-bandwidth PI gains meeting GM >= gm_min_db, PM >= pm_min_deg, |T| <= peak.
+                peak_max_db=3.0, kp_grid=None, ki_grid=None, s_at_1hz_max=0.01):
+    """PI gains of largest tracking bandwidth (|S| < -3 dB) meeting GM, PM and |T| peak.
 
     Exhaustive over a (kp, ki) grid: the search space is 2-D and the responses are cheap,
     so a grid is simpler to trust than a local optimiser that can stop on a margin edge.
+    ``s_at_1hz_max`` bounds |S| at 1 Hz so that the integral action is real (a large kp with
+    a negligible ki would otherwise win on |S| alone while leaving a static error).
     """
     f = frequency_grid_hz(rate_hz, n=1500)
     base = response(plant(model, rate_hz), f)
@@ -137,15 +146,19 @@ def autotune_pi(model, notch_params=None, rate_hz=None, gm_min_db=7.0, pm_min_de
         base = base * response(notch_sys(notch_params, rate_hz), f)
     kp_grid = np.linspace(0.0, 1.5, 61) if kp_grid is None else kp_grid
     ki_grid = np.logspace(1, 5, 81) if ki_grid is None else ki_grid
+    i1 = int(np.argmin(np.abs(f - 1.0)))
     best = None
     for kp in kp_grid:
         for ki in ki_grid:
             c = response(pi_tf(kp, ki, rate_hz), f) if rate_hz else kp + ki / (2j * np.pi * f)
-            fig = figures_from_response(base * c, f)
+            L = base * c
+            if abs(1.0 / (1.0 + L[i1])) > s_at_1hz_max:
+                continue
+            fig = figures_from_response(L, f)
             if not (fig.stable and fig.gain_margin_db >= gm_min_db
                     and fig.phase_margin_deg >= pm_min_deg and fig.peak_db <= peak_max_db):
                 continue
-            if best is None or fig.bandwidth_hz > best[2].bandwidth_hz:
+            if best is None or fig.tracking_bandwidth_hz > best[2].tracking_bandwidth_hz:
                 best = (float(kp), float(ki), fig)
     if best is None:
         raise ValueError('no PI gains on the grid meet the margins; relax them or check the model')

@@ -38,7 +38,7 @@ def minimise(cost_batch, lower, upper, n_particles=60, iterations=400, seed=0,
     evaluations = n_particles
     stall = 0
     it = 0
-    for it in range(1, iterations + 1):
+    for it in range(1, iterations + 1):  # noqa: B007 - it is returned
         r1, r2 = rng.random(x.shape), rng.random(x.shape)
         v = chi * (v + c1 * r1 * (best_x - x) + c2 * r2 * (best_x[g] - x))
         v = np.clip(v, -span, span)

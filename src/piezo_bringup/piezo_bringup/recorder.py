@@ -1,0 +1,52 @@
+"""Bag recording of raw middleware messages into rosbag2/MCAP with ``rosbags``.
+
+Subscriptions are raw (serialised CDR as received), so recording costs no
+deserialisation and the bag holds exactly what crossed the graph. The MCAP summary
+carries the message definitions and statistics that `ros2 bag info` reads.
+"""
+
+import time
+
+from rosbags.rosbag2 import StoragePlugin, Writer
+
+from piezo_compensation.bag_io import typestore
+
+
+class BagRecorder:
+    """Records chosen topics of a node's graph into one bag directory at a time."""
+
+    def __init__(self, node, topics, qos):
+        """topics: [(topic name, msg class, 'pkg/msg/Type')]"""
+        self.node = node
+        self.store = typestore()
+        self.writer = None
+        self.counts = {}
+        self._conns = {}
+        self._types = {}
+        for name, cls, type_name in topics:
+            node.create_subscription(cls, name, self._callback(name, type_name), qos, raw=True)
+
+    def _callback(self, topic, type_name):
+        def cb(raw):
+            if self.writer is not None:
+                self.writer.write(self._conns[topic], time.time_ns(), raw)
+                self.counts[topic] += 1
+        self._types[topic] = type_name
+        return cb
+
+    def start(self, path):
+        self.stop()
+        self.writer = Writer(path, version=9, storage_plugin=StoragePlugin.MCAP)
+        self.writer.open()
+        resolved = {}
+        for topic, type_name in self._types.items():
+            full = self.node.resolve_topic_name(topic)
+            resolved[topic] = self.writer.add_connection(full, type_name, typestore=self.store)
+        self._conns = resolved
+        self.counts = {t: 0 for t in self._types}
+
+    def stop(self):
+        if self.writer is not None:
+            self.writer.close()
+            self.writer = None
+        return dict(self.counts)

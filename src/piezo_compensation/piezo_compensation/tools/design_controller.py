@@ -1,0 +1,92 @@
+"""design_controller: notch and PI gains from a vibration model YAML (§4.1, §5.1).
+
+    ros2 run piezo_compensation design_controller --model MODEL.yaml --out DESIGN.yaml
+    ros2 run piezo_compensation design_controller --model MODEL.yaml --json
+
+Prints plant gain margins with and without the notch, the paper's Table 1 gains and the
+automatic tuning (largest bandwidth with GM >= 7 dB, PM >= 45 deg), for the continuous
+model and for the discrete loop at --rate-hz (ZOH + one sample of computation delay).
+The YAML is a ROS parameter file with notch.* and pi.* of the with-notch design.
+"""
+
+import argparse
+import json
+import sys
+
+from .. import design
+from ..models import load_model
+from ..notch import notch_from_model
+from ..parameters import write_parameter_file
+
+PAPER = {'plant_gm_db': 5.4, 'plant_notch_gm_db': 21.7,
+         'without_notch': {'kp': 0.1, 'ki': 100.0, 'gain_margin_db': 7.34,
+                           'phase_margin_deg': 115.0, 'bandwidth_hz': 67.0},
+         'with_notch': {'kp': 0.1, 'ki': 400.0, 'gain_margin_db': 7.02,
+                        'phase_margin_deg': 54.0, 'bandwidth_hz': 605.0}}
+
+
+def run_design(model, rate_hz, gm_min_db=7.0, pm_min_deg=45.0):
+    notch = notch_from_model(model.tf())
+    out = {'notch': {'f0_hz': notch.f0_hz, 'zeta1': notch.zeta1, 'zeta2': notch.zeta2},
+           'rate_hz': rate_hz}
+    for label, rate in (('continuous', None), ('discrete', rate_hz)):
+        d = {'gain_margin_db': {'plant': design.plant_gain_margin_db(model, None, rate),
+                                'plant_with_notch': design.plant_gain_margin_db(model, notch,
+                                                                                rate)}}
+        for name, n in (('without_notch', None), ('with_notch', notch)):
+            pk = PAPER[name]
+            t1 = design.loop_figures(model, pk['kp'], pk['ki'], n, rate)
+            auto = design.autotune_pi(model, n, rate, gm_min_db, pm_min_deg)
+            d[name] = {'kp': auto.kp, 'ki': auto.ki, **auto.figures.as_dict(),
+                       'table1_gains': {'kp': pk['kp'], 'ki': pk['ki'], **t1.as_dict()}}
+        out[label] = d
+    return notch, out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument('--model', required=True, help='vibration model YAML')
+    ap.add_argument('--out', help='parameter YAML to write (notch.*, pi.*)')
+    ap.add_argument('--rate-hz', type=float, default=20000.0)
+    ap.add_argument('--gm-min-db', type=float, default=7.0)
+    ap.add_argument('--pm-min-deg', type=float, default=45.0)
+    ap.add_argument('--json', action='store_true', help='one JSON document on stdout')
+    a = ap.parse_args(argv)
+    try:
+        model = load_model(a.model)
+        notch, out = run_design(model, a.rate_hz, a.gm_min_db, a.pm_min_deg)
+    except (ValueError, OSError) as exc:
+        sys.exit(f'design_controller: {exc}')
+    d = out['discrete']['with_notch']
+    if a.out:
+        write_parameter_file(a.out, {
+            'notch.f0_hz': notch.f0_hz, 'notch.zeta1': notch.zeta1, 'notch.zeta2': notch.zeta2,
+            'pi.kp': d['kp'], 'pi.ki': d['ki']},
+            f'Notch (eq. 7) and PI (eq. 11) designed by design_controller from {a.model}\n'
+            f"for the discrete loop at {a.rate_hz:g} Hz: GM {d['gain_margin_db']:.2f} dB, "
+            f"PM {d['phase_margin_deg']:.1f} deg, bandwidth {d['bandwidth_hz']:.0f} Hz.")
+    if a.json:
+        print(json.dumps(out))
+        return
+    print(f'notch: f0 {notch.f0_hz:.1f} Hz, zeta1 {notch.zeta1:.4f}, zeta2 {notch.zeta2:.2f}')
+    for label in ('continuous', 'discrete'):
+        o = out[label]
+        print(f'--- {label} ({a.rate_hz:g} Hz, ZOH + 1 sample delay)' if label == 'discrete'
+              else f'--- {label} model (as in the paper)')
+        print(f"plant GM {o['gain_margin_db']['plant']:6.2f} dB -> with notch "
+              f"{o['gain_margin_db']['plant_with_notch']:6.2f} dB   (paper 5.4 -> 21.7 dB)")
+        print(f"{'design':34s} {'kp':>6s} {'ki':>8s} {'GM dB':>7s} {'PM deg':>7s} {'BW Hz':>7s}"
+              f" {'|S|<-3dB Hz':>11s}")
+        for name in ('without_notch', 'with_notch'):
+            r, t, p = o[name], o[name]['table1_gains'], PAPER[name]
+            for tag, x in ((f'{name}: Table 1 gains', t), (f'{name}: automatic', r),
+                           (f'{name}: paper Table 1', p)):
+                print(f"{tag:34s} {x['kp']:6.3f} {x['ki']:8.1f} {x['gain_margin_db']:7.2f} "
+                      f"{x['phase_margin_deg']:7.1f} {x['bandwidth_hz']:7.1f} "
+                      f"{x.get('tracking_bandwidth_hz', float('nan')):11.1f}")
+    if a.out:
+        print(f'wrote {a.out}')
+
+
+if __name__ == '__main__':
+    main()

@@ -1,0 +1,63 @@
+"""identify_hysteresis: fit the direct-inverse modified P-I model from a recorded bag.
+
+    ros2 run piezo_compensation identify_hysteresis --bag DIR --out FILE.yaml
+
+The bag holds ``controller_state`` of an open-loop voltage run (e.g. triangles, §3.2).
+Voltage v_k acts from t_{k+1} (one-sample computation delay), so v_k is paired with the
+displacement measured at k+1. Writes a ROS parameter file with ``hysteresis.*``.
+"""
+
+import argparse
+import json
+import sys
+
+import numpy as np
+
+from ..bag_io import read_controller_state
+from ..identification import fit_inverse
+from ..parameters import hysteresis_values, write_parameter_file
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument('--bag', required=True, help='rosbag2 directory with controller_state')
+    ap.add_argument('--out', required=True, help='parameter YAML to write')
+    ap.add_argument('--method', choices=('lsq', 'pso'), default='lsq',
+                    help='which fit goes into the YAML (both are computed and printed)')
+    ap.add_argument('--operators', type=int, default=10)
+    ap.add_argument('--voltage-scale-v', type=float, default=150.0)
+    ap.add_argument('--seed', type=int, default=0, help='PSO seed')
+    ap.add_argument('--json', action='store_true', help='print one JSON document on stdout')
+    a = ap.parse_args(argv)
+    try:
+        s = read_controller_state(a.bag)
+    except (ValueError, RuntimeError, FileNotFoundError) as exc:
+        sys.exit(f'identify_hysteresis: {exc}')
+    ol = s['open_loop'].astype(bool)
+    if ol.sum() < 100:
+        sys.exit('identify_hysteresis: fewer than 100 open-loop samples in the bag')
+    idx = np.flatnonzero(ol[:-1])
+    v = s['voltage_v'][idx]
+    y = s['measured_m'][idx + 1]
+    fits = {m: fit_inverse(y, v, m, a.operators, voltage_scale_v=a.voltage_scale_v,
+                           seed=a.seed) for m in ('lsq', 'pso')}
+    chosen = fits[a.method]
+    summary = {m: {'sigma_h_pct': f.sigma_h_pct, 'e_maxh_pct': f.e_maxh_pct,
+                   'fit_s': f.fit_s} for m, f in fits.items()}
+    comment = (f'Direct-inverse modified P-I (eq. 2), {a.operators} operators, fitted by '
+               f'{a.method} on {len(v)} open-loop samples of {a.bag}.\n'
+               f'sigma_h {chosen.sigma_h_pct:.3f} %, e_maxh {chosen.e_maxh_pct:.3f} % '
+               f'(eq. 4-5); written by identify_hysteresis.')
+    write_parameter_file(a.out, hysteresis_values(chosen.params), comment)
+    if a.json:
+        print(json.dumps({'method': a.method, 'n_samples': int(len(v)), 'fits': summary,
+                          'params': hysteresis_values(chosen.params)}))
+    else:
+        for m, f in summary.items():
+            print(f"{m}: sigma_h {f['sigma_h_pct']:.3f} %  e_maxh {f['e_maxh_pct']:.3f} %  "
+                  f"fit {f['fit_s']:.3f} s")
+        print(f'wrote {a.out}')
+
+
+if __name__ == '__main__':
+    main()

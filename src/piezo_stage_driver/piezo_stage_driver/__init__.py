@@ -1,0 +1,1 @@
+"""Hardware driver package (lifecycle DAC/ADC driver): not implemented yet, see issue 6."""

@@ -1,0 +1,83 @@
+"""The main job, short records: every report key, finite plausible numbers, bags that read
+back with rosbags holding the topics and message counts the report says."""
+
+import json
+import math
+import os
+import subprocess
+import sys
+
+import pytest
+
+from piezo_compensation.bag_io import read_controller_state, topic_counts
+
+KEYS = {
+    'identification': {'hysteresis': ['method', 'n_operators', 'sigma_h_pct', 'e_maxh_pct',
+                                      'fit_s', 'pso'],
+                       'vibration': ['resonances', 'fit_error_pct']},
+    'design': {'notch': ['f0_hz', 'zeta1', 'zeta2'],
+               'gain_margin_db': ['plant', 'plant_with_notch'],
+               'without_notch': ['kp', 'ki', 'gain_margin_db', 'phase_margin_deg',
+                                 'bandwidth_hz'],
+               'with_notch': ['kp', 'ki', 'gain_margin_db', 'phase_margin_deg',
+                              'bandwidth_hz']},
+    'hysteresis': ['open_loop_emhe_pct', 'feedforward_emhe_pct', 'feedback_emhe_pct',
+                   'feedback_erms_pct'],
+    'step': ['rise_time_ms', 'settling_time_ms', 'steady_state_error_pct'],
+    'loop': ['steps', 'wall_s', 'steps_per_s', 'missed_steps'],
+}
+
+
+@pytest.fixture(scope='module')
+def report(tmp_path_factory):
+    out = tmp_path_factory.mktemp('results')
+    subprocess.run([sys.executable, '-m', 'piezo_bringup.main_job', '--out', str(out),
+                    '--quick'], check=True, timeout=600)
+    with open(out / 'report.json') as f:
+        return out, json.load(f)
+
+
+def _finite(x):
+    if isinstance(x, dict):
+        return all(_finite(v) for v in x.values())
+    if isinstance(x, list):
+        return all(_finite(v) for v in x)
+    return not isinstance(x, float) or math.isfinite(x)
+
+
+def test_report_has_every_key_and_finite_numbers(report):
+    _, r = report
+    assert r['source'] == 'ros_graph' and r['sample_rate_hz'] == 20000.0
+    for top, sub in KEYS.items():
+        if isinstance(sub, dict):
+            for k, fields in sub.items():
+                assert all(f in r[top][k] for f in fields), (top, k)
+        else:
+            assert all(f in r[top] for f in sub), top
+    for f in ('1', '10', '50', '100'):
+        assert {'without_vc_erms_pct', 'with_vc_erms_pct'} <= set(r['sine'][f])
+    assert _finite({k: v for k, v in r.items() if k != 'experiments'})
+
+
+def test_numbers_are_plausible(report):
+    _, r = report
+    h = r['hysteresis']
+    assert 5 < h['open_loop_emhe_pct'] < 30            # the stage has real hysteresis
+    assert h['feedforward_emhe_pct'] < h['open_loop_emhe_pct']
+    assert r['identification']['hysteresis']['sigma_h_pct'] < 5
+    assert any(abs(x['f_hz'] - 1878) < 50 for x in r['identification']['vibration']
+               ['resonances'])
+    assert r['loop']['missed_steps'] == 0 and r['loop']['steps'] > 10000
+
+
+def test_bags_read_back_with_the_reported_counts(report):
+    out, r = report
+    assert len(r['experiments']) >= 17
+    for name, x in r['experiments'].items():
+        bag = os.path.join(out, x['bag'])
+        counts = topic_counts(bag)
+        assert counts == {'/controller_state': x['messages']['controller_state']}, name
+        s = read_controller_state(bag)
+        assert (s['run_id'] == x['run_id']).sum() == x['samples_in_run'] > 0
+    assert os.path.getsize(out / 'report.md') > 1000
+    assert len(os.listdir(out / 'figures')) >= 10
