@@ -72,7 +72,7 @@ def test_numbers_are_plausible(report):
 
 def test_bags_read_back_with_the_reported_counts(report):
     out, r = report
-    assert len(r['experiments']) >= 17
+    assert len(r['experiments']) == 16   # 2 identification + 3 + step + 8 sines + 2
     for name, x in r['experiments'].items():
         bag = os.path.join(out, x['bag'])
         counts = topic_counts(bag)
