@@ -74,7 +74,11 @@ def test_two_processes_exchange_all_four_messages_and_set_parameters(graph_proce
     stamps = [d.header.stamp.sec * 10**9 + d.header.stamp.nanosec for d in got['disp']]
     assert stamps[-1] > stamps[0]
     # ControllerState agrees with the messages it was computed from
+    # (the last command may arrive before its state message: compare on a sample seen in all)
     states = {x.sample_index: x for x in got['state']}
+    both = [m for m in matched if m.sample_index in states]
+    assert len(both) > 100
+    c = both[-1]
     k = c.sample_index
     assert states[k].measured_m == by_k[k].position_m
     assert states[k].voltage_v == c.voltage_v
