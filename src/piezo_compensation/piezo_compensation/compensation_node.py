@@ -24,7 +24,7 @@ from . import trajectories
 from .chain import CompensationChain
 from .parameters import SPECS, config_from_values
 from .ros_common import DATA_QOS, DIAG_QOS, STATE_QOS, declare, diagnostic_array, spin_events
-from .timing_stats import TimingRing
+from .timing_stats import PeriodicSchedule, TimingRing
 
 
 class TrajectoryRun:
@@ -75,7 +75,6 @@ class CompensationNode(Node):
         self._adc_pinned = 0
         self._diverging = 0
         self._compute = TimingRing()
-        self._lateness = TimingRing()
         self._last_sample_wall = None
         self._diag_t0 = time.monotonic()
         self._diag_samples0 = 0
@@ -91,7 +90,7 @@ class CompensationNode(Node):
         self.create_timer(self._wd_period, self._on_watchdog, clock=steady)
         self.create_timer(1.0, self._publish_diagnostics, clock=steady)
         if not self._values['lockstep']:
-            self._tick_next = time.monotonic()
+            self._schedule = PeriodicSchedule(self._ts, time.monotonic())
             self.create_timer(self._ts, self._on_timer, clock=steady)
         self.get_logger().info(
             f"compensation at {self._values['rate_hz']:g} Hz, "
@@ -170,13 +169,7 @@ class CompensationNode(Node):
             self._latest = msg
 
     def _on_timer(self):
-        now = time.monotonic()
-        self._lateness.add(now - self._tick_next)
-        self._tick_next += self._ts
-        if now - self._tick_next > self._ts:       # overrun: skip, do not burst (D2)
-            skipped = int((now - self._tick_next) / self._ts)
-            self.missed_samples += skipped
-            self._tick_next += skipped * self._ts
+        self.missed_samples += self._schedule.tick(time.monotonic())
         if self._latest is not None:
             self._control(self._latest)
 
@@ -316,7 +309,7 @@ class CompensationNode(Node):
                   'rejected_samples': self.rejected_samples, 'faults': self.faults,
                   'fault_latched': self.chain.fault, 'fault_reason': self.chain.fault_reason}
         if not self._values['lockstep']:
-            l50, l99, lmax = self._lateness.percentiles()
+            l50, l99, lmax = self._schedule.lateness.percentiles()
             values.update(lateness_p50_us=l50 * 1e6, lateness_p99_us=l99 * 1e6,
                           lateness_max_us=lmax * 1e6)
         msg = self.chain.fault_reason or 'running'

@@ -1,14 +1,270 @@
-"""driver_node: placeholder. The lifecycle IIO driver is not implemented yet (issue 6).
+"""driver_node: lifecycle driver of the amplifier DAC and the strain-gauge ADC.
 
-It exits with an error instead of pretending to drive hardware.
+Transitions (ros2/demos lifecycle talker pattern) map onto :class:`DriverCore`:
+
+- configure: create the backend, open it, ramp what the DAC holds to ``safe_voltage_v``,
+  read back; the node is then *inactive*: no DAC writes, commands ignored.
+- activate: start the sample timer at ``rate_hz`` (steady clock): read ADC -> publish
+  ``displacement``, write the latest command (clamped, slew-limited). The output holds until
+  the first command after activation arrives, so a re-activation is bumpless.
+- deactivate: stop the timer, ramp to the safe voltage. cleanup / shutdown: ramp, close.
+- command watchdog: armed by the first command; no command for ``watchdog.timeout_s`` ->
+  fault latched, ramp to safe, until ``~/reset_fault`` (std_srvs/Trigger).
+- SIGINT / SIGTERM: the main loop leaves spinning and the safe voltage is written by direct
+  backend calls (``DriverCore.safe_exit``), not by a publish (ROS_SETUP pitfall 5).
+
+Parameters are read at configure; change them while unconfigured (cleanup, set, configure).
 """
 
-import sys
+import signal
+import time
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from rcl_interfaces.msg import SetParametersResult
+from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
+from rclpy.signals import SignalHandlerOptions
+from std_srvs.srv import Trigger
+
+from piezo_compensation.limits import VoltageLimits
+from piezo_compensation.ros_common import DATA_QOS, DIAG_QOS, declare, diagnostic_array
+from piezo_compensation.timing_stats import PeriodicSchedule
+from piezo_interfaces.msg import CommandVoltage, Displacement
+
+from . import backends
+from .driver_core import ACTIVE, DriverConfig, DriverCore
+
+_D = DriverConfig()
+_L = VoltageLimits()
+PARAMS = (
+    ('backend', 'iio', f'DAC/ADC backend: {", ".join(backends.names())}'),
+    ('iio.device_path', '/sys/bus/iio/devices/iio:device0', 'IIO device folder in sysfs'),
+    ('iio.dac_channel', 0, 'N of out_voltageN_raw'),
+    ('iio.adc_channel', 0, 'M of in_voltageM_raw'),
+    ('rate_hz', _D.rate_hz, 'sample rate of the ADC/DAC loop on the steady clock [Hz]'),
+    ('dac.bits', 16, 'DAC resolution [bit]'),
+    ('dac.full_scale_v', 10.0, 'DAC full scale, used when sysfs gives no scale [V]'),
+    ('amplifier.gain', _D.amplifier_gain, 'piezo volts per DAC volt [V/V]'),
+    ('adc.bits', 16, 'ADC resolution [bit]'),
+    ('adc.full_scale_v', 10.0, 'ADC full scale, used when sysfs gives no scale [V]'),
+    ('sensor.gain_m_per_v', _D.sensor_gain_m_per_v, 'strain gauge gain [m/V]'),
+    ('safe_voltage_v', _D.safe_voltage_v, 'piezo voltage of the safe state [V]'),
+    ('watchdog.timeout_s', _D.watchdog_timeout_s, 'longest gap between commands while '
+     'active before the fault ramp [s]'),
+    ('limits.voltage_min_v', _L.voltage_min_v, 'lowest piezo voltage ever written [V]'),
+    ('limits.voltage_max_v', _L.voltage_max_v, 'highest piezo voltage ever written [V]'),
+    ('limits.slew_rate_v_per_s', _L.slew_rate_v_per_s, 'largest piezo voltage rate [V/s]'),
+    ('write_retries', _D.write_retries, 'immediate retries of a failed DAC write'),
+    ('max_failed_writes', _D.max_failed_writes, 'failed samples in a row before a fault'),
+    ('max_bad_reads', _D.max_bad_reads, 'rejected ADC samples in a row before a fault'),
+    ('fake.loopback_m_per_v', 0.5e-6, 'fake backend only: metres per piezo volt'),
+)
+
+
+def config_from(values):
+    return DriverConfig(
+        rate_hz=float(values['rate_hz']), amplifier_gain=float(values['amplifier.gain']),
+        sensor_gain_m_per_v=float(values['sensor.gain_m_per_v']),
+        safe_voltage_v=float(values['safe_voltage_v']),
+        watchdog_timeout_s=float(values['watchdog.timeout_s']),
+        limits=VoltageLimits(float(values['limits.voltage_min_v']),
+                             float(values['limits.voltage_max_v']),
+                             float(values['limits.slew_rate_v_per_s'])),
+        write_retries=int(values['write_retries']),
+        max_failed_writes=int(values['max_failed_writes']),
+        max_bad_reads=int(values['max_bad_reads']))
+
+
+class DriverNode(LifecycleNode):
+    def __init__(self, backend_factory=None, **kwargs):
+        super().__init__('driver', **kwargs)
+        for name, default, desc in PARAMS:
+            declare(self, name, default, desc)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        # tests inject a backend instance; otherwise the `backend` parameter picks one
+        self._backend_factory = backend_factory
+        self.core = None
+        self.backend = None
+        self._timer = None
+        self._schedule = None
+        self._k = 0
+        self._msg = Displacement()
+        self._msg.header.frame_id = 'stage'
+        self._steady = rclpy.clock.Clock(clock_type=rclpy.clock.ClockType.STEADY_TIME)
+        self._pub_disp = self.create_lifecycle_publisher(Displacement, 'displacement', DATA_QOS)
+        self._pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', DIAG_QOS)
+        self.create_subscription(CommandVoltage, 'command_voltage', self._on_command, DATA_QOS)
+        self.create_service(Trigger, '~/reset_fault', self._on_reset)
+        self._diag_t0 = time.monotonic()
+        self._diag_samples0 = 0
+        self.create_timer(1.0, self._publish_diagnostics, clock=self._steady)
+        self.get_logger().info('driver unconfigured; configure to open the device')
+
+    def _values(self):
+        return {name: self.get_parameter(name).value for name, _, _ in PARAMS}
+
+    def _on_set_parameters(self, params):
+        if self.core is not None and self.core.state != 'unconfigured':
+            return SetParametersResult(successful=False, reason='driver parameters are read '
+                                       'at configure: cleanup first, then set and configure')
+        return SetParametersResult(successful=True)
+
+    # ------------------------------------------------------------ transitions
+    def on_configure(self, state):
+        values = self._values()
+        try:
+            self.backend = (self._backend_factory(values) if self._backend_factory
+                            else backends.create(values['backend'], values))
+            self.core = DriverCore(config_from(values), self.backend)
+            self.core.configure()
+        except (ValueError, backends.BackendError, OSError) as exc:
+            self.get_logger().error(f'configure failed: {exc}')
+            if self.core is not None:
+                self.core.safe_exit()
+            self.core = None
+            return TransitionCallbackReturn.FAILURE
+        self.get_logger().info(
+            f"configured backend {values['backend']!r}: DAC at {self.core.voltage_v:.3f} V "
+            f'(safe), {self.core.cfg.rate_hz:g} Hz')
+        return super().on_configure(state)
+
+    def on_activate(self, state):
+        self.core.activate()
+        self._schedule = PeriodicSchedule(self.core.ts, time.monotonic())
+        self._timer = self.create_timer(self.core.ts, self._on_tick, clock=self._steady)
+        self.get_logger().info('active: sampling and accepting command_voltage')
+        return super().on_activate(state)
+
+    def on_deactivate(self, state):
+        self._stop_timer()
+        self.core.deactivate()
+        self.get_logger().info(f'inactive: ramped to {self.core.voltage_v:.3f} V')
+        return super().on_deactivate(state)
+
+    def on_cleanup(self, state):
+        self._stop_timer()
+        self.core.cleanup()
+        self.core = None
+        return super().on_cleanup(state)
+
+    def on_shutdown(self, state):
+        self._stop_timer()
+        if self.core is not None:
+            self.core.safe_exit()
+        return super().on_shutdown(state)
+
+    def on_error(self, state):
+        self._stop_timer()
+        if self.core is not None:
+            self.core.safe_exit()
+            self.core = None
+        self.get_logger().error('error: safe voltage written, device closed')
+        return TransitionCallbackReturn.SUCCESS
+
+    def _stop_timer(self):
+        if self._timer is not None:
+            self.destroy_timer(self._timer)
+            self._timer = None
+
+    # ------------------------------------------------------------ per sample
+    def _on_command(self, msg):
+        core = self.core
+        if core is None:
+            return
+        if not core.on_command(msg.voltage_v, time.monotonic()) and core.state == ACTIVE \
+                and core.fault:
+            self.get_logger().warn(f'command ignored, fault latched: {core.fault_reason}',
+                                   throttle_duration_sec=5.0)
+
+    def _on_tick(self):
+        core = self.core
+        now = time.monotonic()
+        self._schedule.tick(now)
+        try:
+            was_fault = core.fault
+            s = core.tick(now)
+            if s is not None:
+                m = self._msg
+                m.header.stamp = self.get_clock().now().to_msg()
+                m.sample_index = self._k
+                m.position_m = s.position_m
+                m.sensor_voltage_v = s.adc_v
+                m.adc_saturated = s.saturated
+                self._pub_disp.publish(m)
+                self._k += 1
+            if core.fault and not was_fault:
+                self.get_logger().error(f'fault latched: {core.fault_reason}; ramping to '
+                                        f'{core.cfg.safe_voltage_v:g} V, call ~/reset_fault')
+        except Exception as exc:  # noqa: BLE001 - the callback boundary: never die (E2)
+            core.latch_fault(f'exception in the sample loop: {exc!r}')
+
+    def _on_reset(self, req, resp):
+        if self.core is None:
+            resp.success, resp.message = False, 'driver is not configured'
+            return resp
+        reason = self.core.reset_fault()
+        resp.success = True
+        resp.message = f'fault cleared ({reason})' if reason else 'no fault was latched'
+        self.get_logger().info(resp.message)
+        return resp
+
+    def _publish_diagnostics(self):
+        core = self.core
+        now = time.monotonic()
+        values = {'state': core.state if core else 'unconfigured'}
+        if core is not None:
+            n = core.n
+            rate = (n.samples - self._diag_samples0) / max(now - self._diag_t0, 1e-9)
+            self._diag_samples0 = n.samples
+            values.update(vars(n))
+            values.update(achieved_rate_hz=rate, voltage_v=core.voltage_v,
+                          fault_latched=core.fault, fault_reason=core.fault_reason)
+            if self._schedule is not None:
+                l50, l99, lmax = self._schedule.lateness.percentiles()
+                values.update(missed_ticks=self._schedule.missed, lateness_p50_us=l50 * 1e6,
+                              lateness_p99_us=l99 * 1e6, lateness_max_us=lmax * 1e6)
+        self._diag_t0 = now
+        ok = core is None or not core.fault
+        msg = (core.fault_reason if core is not None and core.fault else values['state'])
+        self._pub_diag.publish(diagnostic_array(self, 'driver', ok, msg, values))
+
+
+def run(node, should_stop):
+    """Spin on EventsExecutor with a finite timeout so signal flags are seen promptly."""
+    from rclpy.experimental import EventsExecutor
+    ex = EventsExecutor()
+    ex.add_node(node)
+    try:
+        while rclpy.ok() and not should_stop():
+            ex.spin_once(timeout_sec=0.05)
+    finally:
+        ex.remove_node(node)
+        ex.shutdown()
 
 
 def main(args=None):
-    sys.exit('driver_node: the hardware driver is not implemented yet (see issue 6); '
-             'use piezo_sim sim_node in its place')
+    # Our own signal handlers: rclpy's would shut the context down before the last safe
+    # write could run (ROS_SETUP pitfall 5).
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    stop = {'signal': None}
+
+    def on_signal(signum, _frame):
+        stop['signal'] = signum
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    node = DriverNode()
+    try:
+        run(node, lambda: stop['signal'] is not None)
+    finally:
+        if node.core is not None:
+            node.core.safe_exit()
+            node.get_logger().info(
+                f'exit on signal {stop["signal"]}: safe voltage {node.core.voltage_v:.3f} V '
+                'written directly to the device')
+        node.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
 
 
 if __name__ == '__main__':

@@ -1,0 +1,74 @@
+"""In-memory backend for tests and dry runs: a write log and injectable faults.
+
+The ADC reads a static loopback of the DAC (``fake.loopback_m_per_v`` metres per piezo volt
+through the sensor gain), so a closed loop on it settles; faults are switched on by setting
+attributes: ``write_failures`` (next n writes raise), ``adc_mode`` ('normal', 'frozen',
+'pinned_low', 'pinned_high', 'nan', 'error').
+"""
+
+import math
+import time
+
+from ..calibration import LinearConverter
+from .base import Backend, BackendError, register
+
+
+class FakeBackend(Backend):
+    def __init__(self, dac_bits=16, dac_full_scale_v=10.0, adc_bits=16, adc_full_scale_v=10.0,
+                 amplifier_gain=15.0, sensor_gain_m_per_v=7.5e-6, loopback_m_per_v=0.5e-6,
+                 initial_dac_v=0.0):
+        self._cfg = (dac_bits, dac_full_scale_v, adc_bits, adc_full_scale_v)
+        self._adc_v_per_dac_v = amplifier_gain * loopback_m_per_v / sensor_gain_m_per_v
+        self.held_dac_v = initial_dac_v     # survives close(): a real DAC holds its value
+        self.log = []                       # (monotonic s, dac_v, code) per successful write
+        self.write_failures = 0
+        self.adc_mode = 'normal'
+        self._frozen = None
+        self.is_open = False
+
+    def open(self):
+        db, dfs, ab, afs = self._cfg
+        self.dac = LinearConverter.from_full_scale(db, dfs)
+        self.adc = LinearConverter.from_full_scale(ab, afs)
+        self.is_open = True
+
+    def write_voltage(self, dac_v):
+        if not self.is_open:
+            raise BackendError('write on a closed device')
+        code, clamped = self.dac.code(dac_v)
+        if self.write_failures > 0:
+            self.write_failures -= 1
+            raise BackendError('injected DAC write failure')
+        self.held_dac_v = self.dac.volts(code)
+        self.log.append((time.monotonic(), self.held_dac_v, code))
+        return code, clamped
+
+    def read_voltage(self):
+        mode = self.adc_mode
+        if mode == 'error':
+            raise BackendError('injected ADC read failure')
+        if mode == 'nan':
+            return math.nan, -1
+        if mode == 'pinned_low':
+            return self.adc.volts(0), 0
+        if mode == 'pinned_high':
+            return self.adc.volts(self.adc.max_code), self.adc.max_code
+        if mode == 'frozen' and self._frozen is not None:
+            return self._frozen
+        code, _ = self.adc.code(self.held_dac_v * self._adc_v_per_dac_v)
+        self._frozen = (self.adc.volts(code), code)
+        return self._frozen
+
+    def read_back_voltage(self):
+        return self.held_dac_v
+
+    def close(self):
+        self.is_open = False
+
+
+def _factory(p):
+    return FakeBackend(p['dac.bits'], p['dac.full_scale_v'], p['adc.bits'], p['adc.full_scale_v'],
+                       p['amplifier.gain'], p['sensor.gain_m_per_v'], p['fake.loopback_m_per_v'])
+
+
+register('fake', _factory)

@@ -1,0 +1,285 @@
+"""The driver's logic without ROS: lifecycle states, the last-stage limits, watchdog, faults.
+
+The split follows control_toolbox's Pid / PidROS: :class:`DriverCore` owns the backend and
+every safety rule, and is tested on the fake backend in milliseconds; ``driver_node`` only
+maps lifecycle transitions, topics, timers and diagnostics onto it.
+
+Voltage chain of one write: commanded piezo volts -> :class:`OutputLimiter` (NaN guard,
+``limits.voltage_*`` clamp, slew limit) -> / ``amplifier.gain`` -> DAC volts -> the backend's
+converter (nearest legal code). The slew limit holds on every path, the safe-state ramps
+included, because each of them goes through the same limiter one sample at a time.
+"""
+
+import math
+import time
+from dataclasses import dataclass, field
+
+from piezo_compensation.limits import OutputLimiter, VoltageLimits
+
+from .backends import BackendError
+from .calibration import NonFiniteVoltageError
+
+UNCONFIGURED, INACTIVE, ACTIVE = 'unconfigured', 'inactive', 'active'
+
+
+@dataclass(frozen=True)
+class DriverConfig:
+    rate_hz: float = 2000.0
+    amplifier_gain: float = 15.0             # piezo volts per DAC volt
+    sensor_gain_m_per_v: float = 7.5e-6      # metres per ADC volt
+    safe_voltage_v: float = 0.0              # piezo volts
+    watchdog_timeout_s: float = 0.05
+    limits: VoltageLimits = field(default_factory=VoltageLimits)
+    write_retries: int = 2                   # immediate retries of one failed write
+    max_failed_writes: int = 3               # consecutive failed samples -> fault
+    max_bad_reads: int = 5                   # consecutive rejected ADC samples -> fault
+
+    def validated(self):
+        self.limits.validated()
+        finite = (self.rate_hz, self.amplifier_gain, self.sensor_gain_m_per_v,
+                  self.safe_voltage_v, self.watchdog_timeout_s)
+        if not all(isinstance(x, (int, float)) and math.isfinite(x) for x in finite):
+            raise ValueError('driver parameters must be finite numbers')
+        if self.rate_hz <= 0 or self.amplifier_gain <= 0 or self.watchdog_timeout_s <= 0:
+            raise ValueError('rate_hz, amplifier.gain and watchdog.timeout_s must be > 0')
+        if self.sensor_gain_m_per_v == 0:
+            raise ValueError('sensor.gain_m_per_v must not be 0')
+        if not self.limits.voltage_min_v <= self.safe_voltage_v <= self.limits.voltage_max_v:
+            raise ValueError('safe_voltage_v must lie inside limits.voltage_min_v..max_v')
+        if self.write_retries < 0 or self.max_failed_writes < 1 or self.max_bad_reads < 1:
+            raise ValueError('write_retries >= 0, max_failed_writes >= 1, max_bad_reads >= 1')
+        return self
+
+
+@dataclass
+class DriverCounters:
+    writes: int = 0
+    write_errors: int = 0
+    failed_writes: int = 0            # samples whose write failed after every retry
+    dac_clamps: int = 0               # code clamped to the converter's range
+    limit_clamps: int = 0             # voltage clamped to limits.voltage_*
+    slew_limited: int = 0
+    rejected_commands: int = 0        # NaN / inf commands
+    ignored_commands: int = 0         # arrived while not active or while faulted
+    watchdog_trips: int = 0
+    samples: int = 0
+    bad_reads: int = 0
+    adc_saturated: int = 0
+    faults: int = 0
+
+
+class Sample:
+    """One ADC reading, reused: the hot path fills it, it does not allocate."""
+
+    __slots__ = ('position_m', 'adc_v', 'code', 'saturated')
+
+    def __init__(self):
+        self.position_m = self.adc_v = 0.0
+        self.code = 0
+        self.saturated = False
+
+
+class DriverCore:
+    def __init__(self, config, backend, clock=time.monotonic, sleep=time.sleep):
+        self.cfg = config.validated()
+        self.backend = backend
+        self.clock, self.sleep = clock, sleep
+        self.ts = 1.0 / config.rate_hz
+        self.state = UNCONFIGURED
+        self.fault_reason = ''
+        self.n = DriverCounters()
+        self.limiter = None
+        self._command_v = None
+        self._last_command_s = None
+        self._failed_in_row = 0
+        self._bad_in_row = 0
+        self._sample = Sample()
+
+    # ------------------------------------------------------------ lifecycle
+    @property
+    def voltage_v(self):
+        """Piezo voltage last written (what the DAC holds), or NaN before configure."""
+        return self.limiter.last_v if self.limiter is not None else math.nan
+
+    @property
+    def fault(self):
+        return bool(self.fault_reason)
+
+    def configure(self):
+        """Open the device and bring it to the safe voltage; raises BackendError on failure.
+
+        The DAC may still hold a voltage from before a restart: it is read back and ramped
+        down within the slew limit, never stepped. If the device cannot say what it holds,
+        the safe voltage is written at once (nothing better is known).
+        """
+        self.backend.open()
+        held_dac_v = self.backend.read_back_voltage()
+        held_v = (held_dac_v * self.cfg.amplifier_gain
+                  if held_dac_v is not None and math.isfinite(held_dac_v) else None)
+        start = self.cfg.safe_voltage_v if held_v is None else held_v
+        self.limiter = OutputLimiter(self.cfg.limits, self.ts, initial_v=start)
+        if held_v is None:
+            self._write_limited(self.cfg.safe_voltage_v)
+        self.ramp_to_safe()
+        back = self.backend.read_back_voltage()
+        lsb_v = self.backend.dac.lsb_v * self.cfg.amplifier_gain
+        if back is not None and abs(back * self.cfg.amplifier_gain
+                                    - self.cfg.safe_voltage_v) > lsb_v:
+            raise BackendError(f'read-back {back * self.cfg.amplifier_gain:.4f} V after writing '
+                               f'the safe voltage {self.cfg.safe_voltage_v:.4f} V')
+        self._command_v = self._last_command_s = None
+        self.state = INACTIVE
+
+    def activate(self):
+        """Start accepting commands. Until the first one arrives the output holds."""
+        self._command_v = self._last_command_s = None
+        self.state = ACTIVE
+
+    def deactivate(self):
+        """Stop accepting commands and ramp to the safe voltage (blocking, within slew)."""
+        self.state = INACTIVE
+        self._command_v = self._last_command_s = None
+        self.ramp_to_safe()
+
+    def cleanup(self):
+        if self.limiter is not None:
+            self.ramp_to_safe()
+        self.backend.close()
+        self.state = UNCONFIGURED
+
+    def safe_exit(self):
+        """Best effort at process exit (signals, errors): ramp to safe by direct backend
+        calls, close. Never raises."""
+        try:
+            if self.limiter is not None:
+                self.state = INACTIVE
+                self.ramp_to_safe()
+        except Exception:  # noqa: BLE001 - exit path: keep going to close()
+            pass
+        try:
+            self.backend.close()
+        except Exception:  # noqa: BLE001
+            pass
+        self.state = UNCONFIGURED
+
+    # ------------------------------------------------------------ faults
+    def latch_fault(self, reason):
+        if not self.fault_reason:
+            self.n.faults += 1
+            self.fault_reason = reason
+
+    def reset_fault(self):
+        """Clear a latched fault. The output stays where the safe ramp left it until a
+        *new* command arrives: a command from before the fault is never replayed."""
+        reason = self.fault_reason
+        self.fault_reason = ''
+        self._command_v = self._last_command_s = None
+        self._failed_in_row = self._bad_in_row = 0
+        return reason
+
+    # ------------------------------------------------------------ per sample (hot path)
+    def on_command(self, voltage_v, now_s):
+        if self.state != ACTIVE or self.fault_reason:
+            self.n.ignored_commands += 1
+            return False
+        if not math.isfinite(voltage_v):
+            self.n.rejected_commands += 1
+            return False
+        self._command_v = voltage_v
+        self._last_command_s = now_s
+        return True
+
+    def tick(self, now_s):
+        """One sample while active: read the ADC, check the watchdog, write the DAC.
+
+        Returns the :class:`Sample` to publish, or None when the reading was rejected or the
+        driver is not active (an inactive driver never writes the DAC).
+        """
+        if self.state != ACTIVE:
+            return None
+        sample = self._read()
+        if (self._last_command_s is not None and not self.fault_reason
+                and now_s - self._last_command_s > self.cfg.watchdog_timeout_s):
+            self.n.watchdog_trips += 1
+            self.latch_fault('command watchdog: no command_voltage for '
+                             f'{self.cfg.watchdog_timeout_s:g} s')
+        if self.fault_reason:
+            target = self.cfg.safe_voltage_v
+        elif self._command_v is None:
+            target = self.limiter.last_v          # hold: armed by the first command
+        else:
+            target = self._command_v
+        self._write_limited(target)
+        return sample
+
+    def _read(self):
+        s = self._sample
+        try:
+            adc_v, code = self.backend.read_voltage()
+        except BackendError:
+            adc_v = math.nan
+            code = -1
+        if not math.isfinite(adc_v):
+            self.n.bad_reads += 1
+            self._bad_in_row += 1
+            if self._bad_in_row >= self.cfg.max_bad_reads:
+                self.latch_fault(f'{self._bad_in_row} ADC readings in a row rejected')
+            return None
+        self._bad_in_row = 0
+        self.n.samples += 1
+        s.adc_v = adc_v
+        s.code = code
+        s.position_m = adc_v * self.cfg.sensor_gain_m_per_v
+        s.saturated = self.backend.adc.saturated(code)
+        if s.saturated:
+            self.n.adc_saturated += 1
+        return s
+
+    def _write_limited(self, target_v):
+        lim = self.limiter
+        previous = lim.last_v
+        v = lim.step(target_v)
+        if lim.saturated_high or lim.saturated_low:
+            self.n.limit_clamps += 1
+        if lim.slew_limited:
+            self.n.slew_limited += 1
+        dac_v = v / self.cfg.amplifier_gain
+        for _ in range(self.cfg.write_retries + 1):
+            try:
+                _, clamped = self.backend.write_voltage(dac_v)
+            except NonFiniteVoltageError:      # unreachable behind the limiter; kept as a guard
+                lim.last_v = previous
+                self.latch_fault('non-finite voltage reached the DAC conversion')
+                return False
+            except BackendError:
+                self.n.write_errors += 1
+                continue
+            self.n.writes += 1
+            self.n.dac_clamps += clamped
+            self._failed_in_row = 0
+            return True
+        # The DAC still holds the previous value: keep the limiter in step with it.
+        lim.last_v = previous
+        self.n.failed_writes += 1
+        self._failed_in_row += 1
+        if self._failed_in_row >= self.cfg.max_failed_writes:
+            self.latch_fault(f'DAC write failed on {self._failed_in_row} samples in a row')
+        return False
+
+    def ramp_to_safe(self):
+        """Ramp to the safe voltage one slew-limited sample at a time, sleeping one period
+        between writes. Gives up (fault latched) if writes keep failing."""
+        safe = self.cfg.safe_voltage_v
+        lim = self.limiter
+        steps = int(abs(lim.last_v - safe) / lim.max_step) + 2
+        budget = steps + (self.cfg.write_retries + 1) * self.cfg.max_failed_writes
+        for _ in range(budget):
+            if lim.last_v == safe:
+                return True
+            self._write_limited(safe)
+            if lim.last_v != safe:
+                self.sleep(self.ts)
+        ok = lim.last_v == safe
+        if not ok:
+            self.latch_fault(f'could not reach the safe voltage (holding {lim.last_v:.3f} V)')
+        return ok

@@ -1,0 +1,42 @@
+"""Helpers for driver tests: a fake IIO sysfs tree and the RELIABILITY invariants."""
+
+import math
+import os
+
+
+def make_iio_tree(root, dac_code=0, adc_code=0, scale=True):
+    """A folder that looks like /sys/bus/iio/devices/iio:deviceN for a 0-10 V 16-bit pair."""
+    os.makedirs(root, exist_ok=True)
+    files = {'out_voltage0_raw': f'{dac_code}\n', 'in_voltage0_raw': f'{adc_code}\n'}
+    if scale:
+        files['out_voltage0_scale'] = f'{10000 / 65536!r}\n'     # mV per LSB
+        files['in_voltage_scale'] = f'{10000 / 65536!r}\n'       # shared form
+    for name, text in files.items():
+        with open(os.path.join(root, name), 'w') as f:
+            f.write(text)
+    return root
+
+
+def read_code(root, name='out_voltage0_raw'):
+    with open(os.path.join(root, name)) as f:
+        return int(f.read())
+
+
+def check_invariants(log, gain=15.0, vmin=0.0, vmax=150.0, slew_v_per_s=2e5, rate_hz=2000.0,
+                     bits=16, lsb_v=10.0 / 65536):
+    """RELIABILITY invariants on a write log of (t, dac_v, code). Returns the count checked.
+
+    The slew bound is per write (the driver's limiter steps once per write), with one LSB of
+    quantisation allowed on top.
+    """
+    step = slew_v_per_s / rate_hz + gain * lsb_v
+    prev = None
+    for _, dac_v, code in log:
+        assert isinstance(code, int) and 0 <= code <= 2 ** bits - 1, code
+        v = dac_v * gain
+        assert math.isfinite(v)
+        assert vmin - gain * lsb_v <= v <= vmax + gain * lsb_v, v
+        if prev is not None:
+            assert abs(v - prev) <= step + 1e-9, (prev, v, step)
+        prev = v
+    return len(log)

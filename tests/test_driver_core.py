@@ -1,0 +1,225 @@
+"""Driver core on the fake backend and a fake IIO sysfs tree (RELIABILITY B3, E1, E5, E7, A4).
+
+No ROS here: DriverCore is the whole safety logic of the driver node.
+"""
+
+import math
+
+import pytest
+
+from driver_util import check_invariants, make_iio_tree, read_code
+from piezo_compensation.limits import VoltageLimits
+from piezo_stage_driver.backends import BackendError
+from piezo_stage_driver.backends.fake import FakeBackend
+from piezo_stage_driver.backends.iio import IioBackend
+from piezo_stage_driver.calibration import LinearConverter, NonFiniteVoltageError
+from piezo_stage_driver.driver_core import DriverConfig, DriverCore
+
+DAC = LinearConverter.from_full_scale(16, 10.0)
+
+
+class FakeClock:
+    def __init__(self):
+        self.t = 0.0
+
+    def __call__(self):
+        return self.t
+
+    def sleep(self, dt):
+        self.t += dt
+
+
+def make_core(backend=None, **cfg):
+    clock = FakeClock()
+    backend = backend or FakeBackend()
+    core = DriverCore(DriverConfig(**cfg), backend, clock=clock, sleep=clock.sleep)
+    return core, backend, clock
+
+
+def run(core, clock, commands):
+    for v in commands:
+        if v is not None:
+            core.on_command(v, clock.t)
+        clock.t += core.ts
+        core.tick(clock.t)
+
+
+def iio(root):
+    return IioBackend(root, 0, 0, 16, 10.0, 16, 10.0)
+
+
+@pytest.mark.parametrize('with_scale_files', [True, False])
+def test_iio_75_v_through_gain_15_writes_the_code_of_5_v(tmp_path, with_scale_files):
+    root = make_iio_tree(str(tmp_path / 'iio:device0'), scale=with_scale_files)
+    core, be, clock = make_core(iio(root), limits=VoltageLimits(slew_rate_v_per_s=1e9))
+    core.configure()
+    core.activate()
+    run(core, clock, [75.0])
+    print('75 V -> code', read_code(root), '(5 V on a 0-10 V 16-bit DAC = 32768)')
+    assert read_code(root) == 32768
+    core.cleanup()
+    assert read_code(root) == 0
+
+
+def test_iio_adc_code_becomes_metres(tmp_path):
+    root = make_iio_tree(str(tmp_path / 'dev'), adc_code=13107)    # 2.0000 V
+    core, be, clock = make_core(iio(root))
+    core.configure()
+    core.activate()
+    clock.t += core.ts
+    s = core.tick(clock.t)
+    expected = 13107 * 10.0 / 65536 * 7.5e-6
+    print(f'code 13107 -> {s.position_m * 1e6:.6f} um (expected {expected * 1e6:.6f})')
+    assert s.position_m == pytest.approx(expected, rel=1e-12)
+    assert not s.saturated
+    with open(f'{root}/in_voltage0_raw', 'w') as f:
+        f.write('65535\n')
+    assert core.tick(clock.t).saturated
+
+
+def test_iio_missing_device_or_channel_is_a_clear_error(tmp_path):
+    with pytest.raises(BackendError, match='does not exist'):
+        iio(str(tmp_path / 'nope')).open()
+    root = make_iio_tree(str(tmp_path / 'dev'))
+    with pytest.raises(BackendError, match='out_voltage3_raw'):
+        IioBackend(root, 3, 0, 16, 10.0, 16, 10.0).open()
+
+
+def test_e7_voltage_to_code_edge_cases():
+    lsb = DAC.lsb_v
+    top = DAC.max_code * lsb
+    cases = {'max': (top, 65535, False), 'max+1LSB': (top + lsb, 65535, True),
+             'max-1LSB': (top - lsb, 65534, False), '-1e-9 V': (-1e-9, 0, False),
+             'full scale 10 V': (10.0, 65535, True), '-1 V': (-1.0, 0, True)}
+    for name, (v, code, clamped) in cases.items():
+        got = DAC.code(v)
+        print(f'{name:>16}: {v!r} V -> {got}')
+        assert got == (code, clamped)
+        assert isinstance(got[0], int)
+    for bad in (math.nan, math.inf, -math.inf):
+        with pytest.raises(NonFiniteVoltageError):
+            DAC.code(bad)
+
+
+def test_e7_nan_and_inf_commands_never_reach_a_code():
+    core, be, clock = make_core()
+    core.configure()
+    core.activate()
+    run(core, clock, [10.0] * 5 + [math.nan, math.inf, -math.inf] + [None] * 3)
+    assert core.n.rejected_commands == 3
+    assert all(code == be.log[4][2] for _, _, code in be.log[4:])
+    check_invariants(be.log)
+
+
+def test_a4_full_range_step_follows_the_slew_limit_and_clamp():
+    core, be, clock = make_core(limits=VoltageLimits(slew_rate_v_per_s=1e5))
+    core.configure()
+    core.activate()
+    run(core, clock, [1e6] * 10 + [-1e6] * 10)
+    volts = [dac_v * 15 for _, dac_v, _ in be.log]
+    print('full-range step, piezo V per write:', [round(v, 2) for v in volts[:6]], '...')
+    assert max(volts) <= 150.0 + 15 * DAC.lsb_v and min(volts) >= 0.0
+    assert volts[0] == pytest.approx(50.0, abs=0.01)      # 1e5 V/s at 2 kHz = 50 V per sample
+    assert core.n.limit_clamps == 20
+    check_invariants(be.log, slew_v_per_s=1e5)
+
+
+def test_e5_restart_with_140_v_held_ramps_down_never_jumps():
+    be = FakeBackend(initial_dac_v=140.0 / 15)
+    core, be, clock = make_core(be, limits=VoltageLimits(slew_rate_v_per_s=2e4))
+    core.configure()
+    volts = [dac_v * 15 for _, dac_v, _ in be.log]
+    print(f'configure from 140 V: {len(volts)} writes, {volts[0]:.1f} -> {volts[-1]:.1f} V, '
+          f'{clock.t * 1e3:.2f} ms')
+    assert volts[-1] == 0.0 and core.voltage_v == 0.0
+    assert all(b < a for a, b in zip(volts, volts[1:]))
+    check_invariants([(0, 140 / 15, 0)] + be.log, slew_v_per_s=2e4)
+    # the first command after activation is slew-limited from the safe voltage
+    core.activate()
+    run(core, clock, [140.0])
+    assert be.log[-1][1] * 15 == pytest.approx(10.0, abs=0.01)
+
+
+def test_watchdog_ramps_to_safe_and_latches_until_reset():
+    core, be, clock = make_core(watchdog_timeout_s=0.01,
+                                limits=VoltageLimits(slew_rate_v_per_s=2e4))
+    core.configure()
+    core.activate()
+    run(core, clock, [100.0] * 20)                  # 10 V per sample: reaches 100 V
+    assert core.voltage_v == 100.0
+    run(core, clock, [None] * 40)                   # 20 ms without a command
+    assert core.fault and 'watchdog' in core.fault_reason and core.n.watchdog_trips == 1
+    assert core.voltage_v == 0.0
+    run(core, clock, [100.0] * 5)                   # ignored while latched
+    assert core.voltage_v == 0.0 and core.n.ignored_commands == 5
+    core.reset_fault()
+    run(core, clock, [None] * 5)                    # no replay of the old command
+    assert core.voltage_v == 0.0 and not core.fault
+    run(core, clock, [20.0] * 5)
+    assert core.voltage_v == 20.0
+    check_invariants(be.log, slew_v_per_s=2e4)
+
+
+def test_e1_write_error_once_is_retried_k_times_faults():
+    core, be, clock = make_core(watchdog_timeout_s=1.0)
+    core.configure()
+    core.activate()
+    be.write_failures = 1
+    run(core, clock, [30.0] * 3)
+    assert core.n.write_errors == 1 and core.n.failed_writes == 0 and not core.fault
+    be.write_failures = 3 * 3                       # every retry of 3 samples
+    run(core, clock, [60.0] * 3)
+    print('after 9 injected failures:', core.fault_reason, vars(core.n))
+    assert core.fault and 'DAC write failed' in core.fault_reason
+    run(core, clock, [None] * 5)                    # writes work again: the ramp to safe
+    assert core.voltage_v == 0.0
+    check_invariants(be.log)
+
+
+@pytest.mark.parametrize('mode', ['nan', 'error'])
+def test_b3_bad_adc_samples_rejected_then_fault(mode):
+    core, be, clock = make_core(watchdog_timeout_s=1.0)
+    core.configure()
+    core.activate()
+    run(core, clock, [40.0] * 5)
+    be.adc_mode = mode
+    samples = []
+    for _ in range(4):
+        core.on_command(40.0, clock.t)
+        clock.t += core.ts
+        samples.append(core.tick(clock.t))
+    assert samples == [None] * 4 and not core.fault
+    run(core, clock, [40.0])
+    assert core.fault and 'ADC' in core.fault_reason and core.n.bad_reads == 5
+    run(core, clock, [None] * 5)
+    assert core.voltage_v == 0.0
+    check_invariants(be.log)
+
+
+def test_e6_core_lifecycle_sweep_keeps_invariants():
+    core, be, clock = make_core(watchdog_timeout_s=1.0,
+                                limits=VoltageLimits(slew_rate_v_per_s=4e4))
+    core.configure()
+    core.activate()
+    run(core, clock, [120.0] * 10)
+    core.deactivate()
+    n = len(be.log)
+    assert core.voltage_v == 0.0
+    run(core, clock, [None])
+    core.on_command(80.0, clock.t)                   # inactive: ignored, no write
+    assert core.n.ignored_commands == 1
+    core.activate()
+    assert len(be.log) == n
+    run(core, clock, [None] * 3)                     # holds until a new command
+    assert core.voltage_v == 0.0
+    run(core, clock, [60.0] * 5)
+    core.cleanup()
+    assert core.voltage_v == 0.0 and not be.is_open
+    print(f'lifecycle sweep: {check_invariants(be.log, slew_v_per_s=4e4)} writes checked')
+
+
+def test_bad_driver_configuration_is_refused():
+    for kw in (dict(rate_hz=0.0), dict(amplifier_gain=math.nan), dict(safe_voltage_v=200.0),
+               dict(sensor_gain_m_per_v=0.0), dict(max_bad_reads=0)):
+        with pytest.raises(ValueError):
+            DriverConfig(**kw).validated()
