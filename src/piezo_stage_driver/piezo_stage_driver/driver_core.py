@@ -118,9 +118,10 @@ class DriverCore:
                   if held_dac_v is not None and math.isfinite(held_dac_v) else None)
         start = self.cfg.safe_voltage_v if held_v is None else held_v
         self.limiter = OutputLimiter(self.cfg.limits, self.ts, initial_v=start)
-        if held_v is None:
-            self._write_limited(self.cfg.safe_voltage_v)
         self.ramp_to_safe()
+        # Always one explicit write of the safe voltage: a read-back may be a cached value.
+        if not self._write_limited(self.cfg.safe_voltage_v):
+            raise BackendError('the safe voltage could not be written at configure')
         back = self.backend.read_back_voltage()
         lsb_v = self.backend.dac.lsb_v * self.cfg.amplifier_gain
         if back is not None and abs(back * self.cfg.amplifier_gain

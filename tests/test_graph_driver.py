@@ -1,0 +1,197 @@
+"""Driver node graph tests (RELIABILITY E3, E4, E5, E6): real lifecycle services and topics.
+
+E3/E6 run the node in this process on the fake backend, so every DAC write is in its log;
+E4/E5 run `driver_node` as a process on a fake IIO sysfs tree and read what it left there.
+"""
+
+import os
+import signal
+import subprocess
+import time
+
+import pytest
+import rclpy
+from lifecycle_msgs.msg import Transition
+from lifecycle_msgs.srv import ChangeState, GetState
+from rclpy.experimental import EventsExecutor
+from std_srvs.srv import Trigger
+
+from conftest import installed_executable, spin_until
+from driver_util import check_invariants, make_iio_tree, read_code
+from piezo_compensation.ros_common import DATA_QOS
+from piezo_interfaces.msg import CommandVoltage, Displacement
+from piezo_stage_driver.backends.fake import FakeBackend
+
+RATE_HZ = 1000.0
+SLEW = 2e4          # 20 V per sample at 1 kHz: ramps are visible in the log
+
+
+class Probe:
+    def __init__(self, ctx, *extra_nodes):
+        self.node = rclpy.create_node('driver_probe', context=ctx)
+        self.ex = EventsExecutor(context=ctx)
+        for n in (self.node,) + extra_nodes:
+            self.ex.add_node(n)
+        self.pub = self.node.create_publisher(CommandVoltage, 'command_voltage', DATA_QOS)
+        self.disp = []
+        self.node.create_subscription(Displacement, 'displacement', self.disp.append, DATA_QOS)
+        self.change = self.node.create_client(ChangeState, '/driver/change_state')
+        self.get = self.node.create_client(GetState, '/driver/get_state')
+
+    def spin(self, seconds, command_v=None):
+        """Spin for ``seconds``, publishing ``command_v`` at 200 Hz if given."""
+        t_end = time.monotonic() + seconds
+        t_pub = 0.0
+        while (now := time.monotonic()) < t_end:
+            if command_v is not None and now >= t_pub:
+                self.pub.publish(CommandVoltage(voltage_v=command_v))
+                t_pub = now + 0.005
+            self.ex.spin_once(timeout_sec=0.001)
+
+    def until(self, predicate, timeout_s=10.0):
+        return spin_until(self.ex, predicate, timeout_s)
+
+    def call(self, client, request, timeout_s=10.0):
+        assert client.wait_for_service(timeout_sec=timeout_s), client.srv_name
+        fut = client.call_async(request)
+        assert self.until(fut.done, timeout_s), f'{client.srv_name} did not answer'
+        return fut.result()
+
+    def wait_ready(self, timeout_s=20.0):
+        """Until get_state answers. A service can be discovered before the server has
+        matched our reply reader (a DDS race): an idempotent request, retried, settles it
+        before a non-idempotent transition is sent."""
+        assert self.get.wait_for_service(timeout_sec=timeout_s), 'driver did not come up'
+        t_end = time.monotonic() + timeout_s
+        while time.monotonic() < t_end:
+            fut = self.get.call_async(GetState.Request())
+            if self.until(fut.done, 1.0):
+                return fut.result().current_state.label
+        raise AssertionError('/driver/get_state never answered')
+
+    def transition(self, tid):
+        return self.call(self.change, ChangeState.Request(transition=Transition(id=tid))).success
+
+    def state(self):
+        return self.call(self.get, GetState.Request()).current_state.label
+
+
+def _args(**params):
+    base = dict(rate_hz=RATE_HZ, **{'limits.slew_rate_v_per_s': SLEW})
+    base.update(params)
+    args = ['--ros-args']
+    for k, v in base.items():
+        args += ['-p', f'{k}:={v}']
+    return args
+
+
+def test_e6_lifecycle_sweep_and_e3_watchdog_in_process(rclpy_context):
+    from piezo_stage_driver.driver_node import DriverNode
+    fake = FakeBackend()
+    node = DriverNode(backend_factory=lambda values: fake, context=rclpy_context,
+                      cli_args=_args(backend='fake', **{'watchdog.timeout_s': 0.2}))
+    p = Probe(rclpy_context, node)
+    try:
+        assert p.state() == 'unconfigured' and fake.log == []
+        assert p.transition(Transition.TRANSITION_CONFIGURE)
+        assert p.state() == 'inactive' and fake.log[-1][2] == 0       # configure wrote 0 V
+        n_configured = len(fake.log)
+        p.spin(0.3, command_v=90.0)                                    # inactive: ignored
+        assert len(fake.log) == n_configured and p.disp == []
+        assert p.transition(Transition.TRANSITION_ACTIVATE)
+        p.spin(0.5, command_v=90.0)
+        assert node.core.voltage_v == 90.0 and len(p.disp) > 100
+        assert p.transition(Transition.TRANSITION_DEACTIVATE)
+        assert node.core.voltage_v == 0.0
+        n_deactivated = len(fake.log)
+        p.spin(0.3, command_v=90.0)
+        assert len(fake.log) == n_deactivated                           # no writes inactive
+        assert p.transition(Transition.TRANSITION_ACTIVATE)
+        p.spin(0.1)                                                     # holds: bumpless
+        assert node.core.voltage_v == 0.0
+        p.spin(0.3, command_v=50.0)
+        assert node.core.voltage_v == 50.0
+        # E3: the command publisher stops -> watchdog -> ramp to safe, latched
+        t_stop = time.monotonic()
+        assert p.until(lambda: node.core.fault, 5.0)
+        detect_s = time.monotonic() - t_stop
+        p.spin(0.1)
+        assert 'watchdog' in node.core.fault_reason and node.core.voltage_v == 0.0
+        print(f'E3 watchdog (timeout 0.2 s) tripped after {detect_s:.3f} s, ramped to 0 V')
+        p.spin(0.2, command_v=70.0)                                     # latched: ignored
+        assert node.core.voltage_v == 0.0
+        reset = p.call(p.node.create_client(Trigger, '/driver/reset_fault'), Trigger.Request())
+        assert reset.success and 'watchdog' in reset.message
+        p.spin(0.3, command_v=70.0)
+        assert node.core.voltage_v == 70.0
+        assert p.transition(Transition.TRANSITION_DEACTIVATE)
+        assert p.transition(Transition.TRANSITION_CLEANUP)
+        assert p.state() == 'unconfigured' and not fake.is_open
+        assert p.transition(Transition.TRANSITION_UNCONFIGURED_SHUTDOWN)
+        assert p.state() == 'finalized'
+        n = check_invariants(fake.log, slew_v_per_s=SLEW, rate_hz=RATE_HZ)
+        print(f'E6 sweep: {n} DAC writes, all within 0-150 V and {SLEW / RATE_HZ:g} V/sample')
+        assert fake.log[-1][2] == 0
+    finally:
+        p.ex.shutdown()
+        node.destroy_node()
+        p.node.destroy_node()
+
+
+def _start_driver(tree, **params):
+    exe = installed_executable('piezo_stage_driver', 'driver_node')
+    return subprocess.Popen([exe] + _args(backend='iio', **{'iio.device_path': tree},
+                                          **params),
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+@pytest.mark.parametrize('signum', [signal.SIGTERM, signal.SIGINT])
+def test_e4_signal_leaves_the_safe_voltage_in_sysfs(tmp_path, rclpy_context, signum):
+    tree = make_iio_tree(str(tmp_path / 'iio:device0'))
+    proc = _start_driver(tree, **{'watchdog.timeout_s': 2.0})
+    p = Probe(rclpy_context)
+    try:
+        assert p.wait_ready() == 'unconfigured'
+        assert p.transition(Transition.TRANSITION_CONFIGURE)
+        assert p.transition(Transition.TRANSITION_ACTIVATE)
+        p.spin(0.5, command_v=120.0)
+        held = read_code(tree)
+        assert held == round(120.0 / 15 / (10 / 65536))                 # 52429
+        proc.send_signal(signum)
+        out, _ = proc.communicate(timeout=10)
+        print(f'{signal.Signals(signum).name}: code {held} before, {read_code(tree)} after, '
+              f'exit {proc.returncode}; last log line: {out.strip().splitlines()[-1]}')
+        assert proc.returncode == 0
+        assert read_code(tree) == 0
+        assert 'written directly' in out
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        p.ex.shutdown()
+        p.node.destroy_node()
+
+
+def test_e5_restart_with_140_v_held_comes_up_at_the_safe_voltage(tmp_path, rclpy_context):
+    code_140 = round(140.0 / 15 / (10 / 65536))
+    tree = make_iio_tree(str(tmp_path / 'iio:device0'), dac_code=code_140)
+    proc = _start_driver(tree)
+    p = Probe(rclpy_context)
+    try:
+        assert p.wait_ready() == 'unconfigured'
+        assert read_code(tree) == code_140            # unconfigured: nothing written
+        assert p.transition(Transition.TRANSITION_CONFIGURE)
+        assert read_code(tree) == 0
+        assert p.transition(Transition.TRANSITION_ACTIVATE)
+        p.spin(0.5)                                   # no command: holds the safe voltage
+        assert read_code(tree) == 0
+        print(f'E5: held code {code_140} (140 V) -> configure -> {read_code(tree)} (0 V)')
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+        p.ex.shutdown()
+        p.node.destroy_node()
+    assert proc.returncode == 0 and os.path.exists(tree)
