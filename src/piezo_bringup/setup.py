@@ -23,6 +23,7 @@ setup(
     entry_points={
         'console_scripts': [
             'run_graph = piezo_bringup.run_graph:main',
+            'run_hardware = piezo_bringup.run_hardware:main',
             'record_bag = piezo_bringup.record_bag:main',
             'paper_demo = piezo_bringup.main_job:main',
         ],

@@ -90,7 +90,7 @@ class CompensationNode(Node):
         self.create_timer(self._wd_period, self._on_watchdog, clock=steady)
         self.create_timer(1.0, self._publish_diagnostics, clock=steady)
         if not self._values['lockstep']:
-            self._schedule = PeriodicSchedule(self._ts, time.monotonic())
+            self._schedule = PeriodicSchedule(self._ts, time.monotonic() + self._ts)
             self.create_timer(self._ts, self._on_timer, clock=steady)
         self.get_logger().info(
             f"compensation at {self._values['rate_hz']:g} Hz, "
@@ -169,7 +169,8 @@ class CompensationNode(Node):
             self._latest = msg
 
     def _on_timer(self):
-        self.missed_samples += self._schedule.tick(time.monotonic())
+        if not self._schedule.tick(time.monotonic()):
+            return
         if self._latest is not None:
             self._control(self._latest)
 
@@ -298,7 +299,8 @@ class CompensationNode(Node):
         self._diag_t0, self._diag_samples0 = now, self.samples
         c50, c99, cmax = self._compute.percentiles()
         values = {'achieved_rate_hz': rate, 'samples': self.samples,
-                  'missed_samples': self.missed_samples,
+                  'missed_samples': self.missed_samples + (
+                      0 if self._values['lockstep'] else self._schedule.missed(now)),
                   'duplicate_samples': self.duplicate_samples,
                   'compute_p50_us': c50 * 1e6, 'compute_p99_us': c99 * 1e6,
                   'compute_max_us': cmax * 1e6,

@@ -1,5 +1,7 @@
 """Fixed-size ring of timing samples: O(1) add in the hot path, percentiles off it."""
 
+import math
+
 import numpy as np
 
 
@@ -27,29 +29,39 @@ class TimingRing:
 
 
 class PeriodicSchedule:
-    """Ideal tick times of a fixed-rate loop: lateness of each tick, overruns skipped.
+    """The ideal tick grid of a fixed-rate loop: lateness, missed ticks, bursts refused.
 
-    After an overrun of more than one period the schedule jumps forward and counts the
-    skipped ticks instead of running them back to back: a burst of catch-up steps would
-    apply stale commands (RELIABILITY D2).
+    With rclpy's EventsExecutor a timer's phase is kept by a timer thread while callbacks
+    queue behind a busy executor, so a late callback may be followed at once by the next
+    one. ``tick()`` refuses a call that comes less than half a period after the previous
+    one (a burst of catch-up steps would write stale commands faster than the slew limit
+    assumes, RELIABILITY D2). Lateness is the delay past the latest grid point; missed
+    ticks are grid points that passed without an accepted call.
     """
 
-    __slots__ = ('period_s', 'next_s', 'missed', 'lateness')
+    __slots__ = ('period_s', 'first_s', 'calls', 'bursts', 'last_s', 'lateness')
 
-    def __init__(self, period_s, start_s, ring_size=4096):
-        self.period_s = period_s
-        self.next_s = start_s
-        self.missed = 0
+    def __init__(self, period_s, first_tick_s, ring_size=4096):
+        # rclpy keeps timer periods in integer nanoseconds: use the same period, or the
+        # grid would drift against the timer by up to 1 ns per tick.
+        self.period_s = round(period_s * 1e9) * 1e-9
+        self.first_s = first_tick_s
+        self.calls = 0
+        self.bursts = 0
+        self.last_s = -math.inf
         self.lateness = TimingRing(ring_size)
 
     def tick(self, now_s):
-        """Record a tick at ``now_s``; returns the number of ticks skipped before it."""
-        self.lateness.add(now_s - self.next_s)
-        self.next_s += self.period_s
-        behind = now_s - self.next_s
-        if behind > self.period_s:
-            skipped = int(behind / self.period_s)
-            self.missed += skipped
-            self.next_s += skipped * self.period_s
-            return skipped
-        return 0
+        """Record a timer call at ``now_s``; False means: a burst, skip this step."""
+        if now_s - self.last_s < 0.5 * self.period_s:
+            self.bursts += 1
+            return False
+        self.last_s = now_s
+        self.calls += 1
+        self.lateness.add((now_s - self.first_s) % self.period_s)
+        return True
+
+    def missed(self, now_s):
+        """Grid points up to ``now_s`` without an accepted call."""
+        expected = int((now_s - self.first_s) / self.period_s) + 1
+        return max(0, expected - self.calls)

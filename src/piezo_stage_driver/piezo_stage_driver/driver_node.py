@@ -130,7 +130,7 @@ class DriverNode(LifecycleNode):
 
     def on_activate(self, state):
         self.core.activate()
-        self._schedule = PeriodicSchedule(self.core.ts, time.monotonic())
+        self._schedule = PeriodicSchedule(self.core.ts, time.monotonic() + self.core.ts)
         self._timer = self.create_timer(self.core.ts, self._on_tick, clock=self._steady)
         self.get_logger().info('active: sampling and accepting command_voltage')
         return super().on_activate(state)
@@ -179,7 +179,8 @@ class DriverNode(LifecycleNode):
     def _on_tick(self):
         core = self.core
         now = time.monotonic()
-        self._schedule.tick(now)
+        if not self._schedule.tick(now):
+            return
         try:
             was_fault = core.fault
             s = core.tick(now)
@@ -221,7 +222,9 @@ class DriverNode(LifecycleNode):
                           fault_latched=core.fault, fault_reason=core.fault_reason)
             if self._schedule is not None:
                 l50, l99, lmax = self._schedule.lateness.percentiles()
-                values.update(missed_ticks=self._schedule.missed, lateness_p50_us=l50 * 1e6,
+                values.update(missed_ticks=self._schedule.missed(now),
+                              burst_ticks_skipped=self._schedule.bursts,
+                              lateness_p50_us=l50 * 1e6,
                               lateness_p99_us=l99 * 1e6, lateness_max_us=lmax * 1e6)
         self._diag_t0 = now
         ok = core is None or not core.fault

@@ -1,9 +1,10 @@
 """In-memory backend for tests and dry runs: a write log and injectable faults.
 
 The ADC reads a static loopback of the DAC (``fake.loopback_m_per_v`` metres per piezo volt
-through the sensor gain), so a closed loop on it settles; faults are switched on by setting
-attributes: ``write_failures`` (next n writes raise), ``adc_mode`` ('normal', 'frozen',
-'pinned_low', 'pinned_high', 'nan', 'error').
+through the sensor gain) on top of ``sensor_offset_v`` (a bridge offset, so that 0 V does not
+read as an ADC pinned at its lower rail), so a closed loop on it settles. Faults are switched
+on by setting attributes: ``write_failures`` (next n writes raise), ``adc_mode`` ('normal',
+'frozen', 'pinned_low', 'pinned_high', 'nan', 'error').
 """
 
 import math
@@ -16,9 +17,10 @@ from .base import Backend, BackendError, register
 class FakeBackend(Backend):
     def __init__(self, dac_bits=16, dac_full_scale_v=10.0, adc_bits=16, adc_full_scale_v=10.0,
                  amplifier_gain=15.0, sensor_gain_m_per_v=7.5e-6, loopback_m_per_v=0.5e-6,
-                 initial_dac_v=0.0):
+                 initial_dac_v=0.0, sensor_offset_v=0.1):
         self._cfg = (dac_bits, dac_full_scale_v, adc_bits, adc_full_scale_v)
         self._adc_v_per_dac_v = amplifier_gain * loopback_m_per_v / sensor_gain_m_per_v
+        self.sensor_offset_v = sensor_offset_v
         self.held_dac_v = initial_dac_v     # survives close(): a real DAC holds its value
         self.log = []                       # (monotonic s, dac_v, code) per successful write
         self.write_failures = 0
@@ -55,7 +57,7 @@ class FakeBackend(Backend):
             return self.adc.volts(self.adc.max_code), self.adc.max_code
         if mode == 'frozen' and self._frozen is not None:
             return self._frozen
-        code, _ = self.adc.code(self.held_dac_v * self._adc_v_per_dac_v)
+        code, _ = self.adc.code(self.sensor_offset_v + self.held_dac_v * self._adc_v_per_dac_v)
         self._frozen = (self.adc.volts(code), code)
         return self._frozen
 

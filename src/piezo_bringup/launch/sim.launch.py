@@ -1,0 +1,31 @@
+"""Simulated stage: sim_node + compensation_node in lockstep (DESIGN §3).
+
+    ros2 launch piezo_bringup sim.launch.py [namespace:=/x] [params_file:=...]
+
+Discovery stays on localhost unless ROS_AUTOMATIC_DISCOVERY_RANGE is set (security default).
+"""
+
+import os
+
+from ament_index_python.packages import get_package_share_directory
+from launch import LaunchDescription
+from launch.actions import DeclareLaunchArgument, SetEnvironmentVariable
+from launch.substitutions import EnvironmentVariable, LaunchConfiguration
+from launch_ros.actions import Node
+
+
+def generate_launch_description():
+    share = get_package_share_directory('piezo_bringup')
+    params = LaunchConfiguration('params_file')
+    ns = LaunchConfiguration('namespace')
+    return LaunchDescription([
+        DeclareLaunchArgument('params_file', default_value=os.path.join(share, 'config',
+                                                                        'sim.yaml')),
+        DeclareLaunchArgument('namespace', default_value=''),
+        SetEnvironmentVariable('ROS_AUTOMATIC_DISCOVERY_RANGE', EnvironmentVariable(
+            'ROS_AUTOMATIC_DISCOVERY_RANGE', default_value='LOCALHOST')),
+        Node(package='piezo_sim', executable='sim_node', name='sim', namespace=ns,
+             parameters=[params], output='screen'),
+        Node(package='piezo_compensation', executable='compensation_node',
+             name='compensation', namespace=ns, parameters=[params], output='screen'),
+    ])

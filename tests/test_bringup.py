@@ -1,0 +1,126 @@
+"""Bringup: the parameter YAML matches the nodes, the hardware graph runs on its YAML, and the
+launch files name executables and files that exist.
+
+`ros2 launch` is not installable here (ROS_SETUP.md), so the launch files are checked
+statically; the in-process runners start the same nodes with the same YAML.
+"""
+
+import ast
+import os
+import subprocess
+import sys
+
+import pytest
+import rclpy
+import yaml
+from rclpy.experimental import EventsExecutor
+
+from conftest import INSTALL, ROOT, installed_executable, spin_until
+from piezo_compensation.ros_common import DATA_QOS, STATE_QOS
+from piezo_interfaces.msg import ControllerState, Setpoint
+
+CONFIG = os.path.join(ROOT, 'src', 'piezo_bringup', 'config')
+LAUNCH = os.path.join(ROOT, 'src', 'piezo_bringup', 'launch')
+
+
+def _node_classes():
+    from piezo_compensation.compensation_node import CompensationNode
+    from piezo_sim.sim_node import SimNode
+    from piezo_stage_driver.driver_node import DriverNode
+    return {'sim': SimNode, 'compensation': CompensationNode, 'driver': DriverNode}
+
+
+@pytest.mark.parametrize('name', ['sim.yaml', 'hardware.yaml'])
+def test_every_yaml_parameter_is_declared_by_its_node(name, rclpy_context):
+    with open(os.path.join(CONFIG, name)) as f:
+        doc = yaml.safe_load(f)
+    classes = _node_classes()
+    for node_name, body in doc.items():
+        node = classes[node_name](context=rclpy_context)
+        declared = set(node._parameters)
+        unknown = set(body['ros__parameters']) - declared
+        node.destroy_node()
+        assert not unknown, f'{name}: {node_name} does not declare {sorted(unknown)}'
+
+
+def test_hardware_graph_on_its_yaml_tracks_a_setpoint_on_the_fake_backend(rclpy_context):
+    from piezo_bringup.run_graph import ros_args
+    from piezo_bringup.run_hardware import activate, make_hardware_nodes
+    from piezo_stage_driver.backends.fake import FakeBackend
+    fake = FakeBackend()
+    args = ros_args([os.path.join(CONFIG, 'hardware.yaml')], use_sim_time=False,
+                    extra=['-p', 'backend:=fake'])
+    driver, comp = make_hardware_nodes(args, backend_factory=lambda v: fake,
+                                       context=rclpy_context)
+    probe = rclpy.create_node('probe', context=rclpy_context)
+    states = []
+    probe.create_subscription(ControllerState, 'controller_state', states.append, STATE_QOS)
+    pub = probe.create_publisher(Setpoint, 'setpoint', DATA_QOS)
+    ex = EventsExecutor(context=rclpy_context)
+    for n in (driver, comp, probe):
+        ex.add_node(n)
+    try:
+        activate(driver)
+        assert spin_until(ex, lambda: len(states) > 100, 10)
+        target = 10e-6
+
+        def tracking():
+            pub.publish(Setpoint(position_m=target))
+            return abs(states[-1].measured_m - target) < 0.01 * target
+        assert spin_until(ex, tracking, 15), states[-1]
+        print(f'hardware graph on the fake backend: {driver.core.n.samples} samples, '
+              f'measured {states[-1].measured_m * 1e6:.4f} um for {target * 1e6:g} um, '
+              f'{fake.log[-1][1] * 15:.3f} V')
+        assert driver.core.n.faults == 0 and comp.faults == 0
+    finally:
+        driver.core.safe_exit()
+        assert fake.log[-1][2] == 0
+        for n in (driver, comp, probe):
+            ex.remove_node(n)
+            n.destroy_node()
+        ex.shutdown()
+
+
+def test_run_hardware_executable_runs_and_exits_at_the_safe_voltage():
+    exe = installed_executable('piezo_bringup', 'run_hardware')
+    out = subprocess.run([exe, '--params-file', os.path.join(CONFIG, 'hardware.yaml'),
+                          '-p', 'backend:=fake', '--duration-s', '1.5'],
+                         capture_output=True, text=True, timeout=60)
+    print(out.stderr.strip().splitlines()[-1])
+    assert out.returncode == 0, out.stderr
+    assert 'safe voltage 0.000 V written' in out.stderr
+
+
+def _launch_nodes(path):
+    """(package, executable) of every Node/LifecycleNode call in a launch file."""
+    tree = ast.parse(open(path).read())
+    found = []
+    for call in ast.walk(tree):
+        if isinstance(call, ast.Call) and getattr(call.func, 'id', '') in ('Node',
+                                                                           'LifecycleNode'):
+            kw = {k.arg: k.value.value for k in call.keywords
+                  if isinstance(k.value, ast.Constant)}
+            found.append((kw['package'], kw['executable']))
+    return found
+
+
+@pytest.mark.parametrize('name, expected', [
+    ('sim.launch.py', {('piezo_sim', 'sim_node'), ('piezo_compensation', 'compensation_node')}),
+    ('hardware.launch.py', {('piezo_stage_driver', 'driver_node'),
+                            ('piezo_compensation', 'compensation_node')})])
+def test_launch_files_start_installed_executables_with_installed_yaml(name, expected):
+    path = os.path.join(INSTALL, 'piezo_bringup', 'share', 'piezo_bringup', 'launch', name)
+    assert os.path.exists(path), 'launch file not installed'
+    compile(open(path).read(), path, 'exec')
+    nodes = set(_launch_nodes(path))
+    assert nodes == expected
+    for pkg, exe in nodes:
+        assert os.access(installed_executable(pkg, exe), os.X_OK), (pkg, exe)
+    yaml_name = name.replace('.launch.py', '.yaml')
+    assert os.path.exists(os.path.join(INSTALL, 'piezo_bringup', 'share', 'piezo_bringup',
+                                       'config', yaml_name))
+    assert "'LOCALHOST'" in open(path).read()
+
+
+if __name__ == '__main__':
+    sys.exit(pytest.main([__file__, '-q']))
