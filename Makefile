@@ -16,12 +16,13 @@ ROS_ENV := PATH="$(CURDIR)/$(VENV)/bin:$$PATH" AMENT_PREFIX_PATH="$(CURDIR)/$(VE
 RUN := $(ROS_ENV) bash -c 'source install/setup.bash && exec "$$@"' run
 PKG_SOURCES := $(shell find src -type f -not -name '*.pyc' -not -path '*/__pycache__/*' -not -path '*.egg-info*' 2>/dev/null)
 
-.PHONY: help venv build test lint pytest demo clean distclean
+.PHONY: help venv build test lint pytest demo bench clean distclean
 
 help:
 	@echo 'make demo   - set up, build and run the main job (writes results/)'
 	@echo 'make test   - set up, build, lint and run every test'
 	@echo 'make build  - set up and colcon build into install/'
+	@echo 'make bench  - benchmarks: per-sample cost, graph throughput, hardware loop rate'
 	@echo 'make clean  - remove build/, install/, log/, results/ (distclean: also .venv)'
 
 $(STAMP): requirements.txt constraints.txt tools/check_platform.sh
@@ -50,7 +51,7 @@ log:
 
 lint: $(STAMP)
 	@echo '[lint] ruff (ROS 2 style: 99 columns, single quotes)'
-	@$(VENV)/bin/ruff check src tests tools
+	@$(VENV)/bin/ruff check src tests tools benchmarks
 
 pytest: build
 	@$(RUN) $(VPY) -m pytest tests $(PYTEST_ARGS)
@@ -59,6 +60,15 @@ test: lint pytest
 
 demo: build
 	@$(RUN) $(VPY) -m piezo_bringup.main_job --out results $(DEMO_ARGS)
+
+# Figures, not pass/fail: speed is measured here, never asserted in timed tests.
+bench: build
+	@echo '[bench] per-sample cost of the core, LSQ vs PSO'
+	@$(RUN) $(VPY) benchmarks/bench_core.py
+	@echo '[bench] graph throughput vs bare rclpy ping-pong'
+	@$(RUN) $(VPY) benchmarks/bench_graph.py 2>&1 | grep -v '^\[INFO\]'
+	@echo '[bench] wall-clock rate of driver + compensation'
+	@$(RUN) $(VPY) benchmarks/bench_hardware_rate.py 2>&1 | grep -v '^\[INFO\]'
 
 clean:
 	rm -rf build install log results .pytest_cache

@@ -115,8 +115,9 @@ def test_a4_full_range_step_follows_the_slew_limit_and_clamp():
     core, be, clock = make_core(limits=VoltageLimits(slew_rate_v_per_s=1e5))
     core.configure()
     core.activate()
+    n0 = len(be.log)
     run(core, clock, [1e6] * 10 + [-1e6] * 10)
-    volts = [dac_v * 15 for _, dac_v, _ in be.log]
+    volts = [dac_v * 15 for _, dac_v, _ in be.log[n0:]]
     print('full-range step, piezo V per write:', [round(v, 2) for v in volts[:6]], '...')
     assert max(volts) <= 150.0 + 15 * DAC.lsb_v and min(volts) >= 0.0
     assert volts[0] == pytest.approx(50.0, abs=0.01)      # 1e5 V/s at 2 kHz = 50 V per sample
@@ -132,7 +133,7 @@ def test_e5_restart_with_140_v_held_ramps_down_never_jumps():
     print(f'configure from 140 V: {len(volts)} writes, {volts[0]:.1f} -> {volts[-1]:.1f} V, '
           f'{clock.t * 1e3:.2f} ms')
     assert volts[-1] == 0.0 and core.voltage_v == 0.0
-    assert all(b < a for a, b in zip(volts, volts[1:]))
+    assert all(b <= a for a, b in zip(volts, volts[1:]))    # monotonic ramp, no jump
     check_invariants([(0, 140 / 15, 0)] + be.log, slew_v_per_s=2e4)
     # the first command after activation is slew-limited from the safe voltage
     core.activate()

@@ -3,7 +3,8 @@
 # missed samples on the 2-core development machine (benchmarks/bench_hardware_rate.py:
 # 1000 Hz 0.80 %, 1500 Hz 1.33 %, 2000 Hz 2.77 % missed). Re-run the benchmark on your
 # machine. Below 4.2 kHz the 1.88 kHz resonance is beyond Nyquist: the notch cannot be
-# realised there and stays off; re-run design_controller for this rate.
+# realised there and stays off (notch.f0_hz must still be < 0.45 rate_hz to validate, so it
+# holds a placeholder); re-run design_controller for this rate.
 driver:
   ros__parameters:
     backend: iio
@@ -30,6 +31,7 @@ compensation:
     watchdog.timeout_s: 0.05
     feedforward.enabled: true
     notch.enabled: false
+    notch.f0_hz: 400.0           # placeholder, unused while notch.enabled is false
     feedback.enabled: true
     limits.voltage_min_v: 0.0
     limits.voltage_max_v: 150.0

@@ -47,7 +47,7 @@ def main(argv=None):
     parser.add_argument('--namespace', default=None)
     parser.add_argument('--duration-s', type=float, default=0.0, help='0: until a signal')
     parser.add_argument('-p', dest='params', action='append', default=[],
-                        help="extra parameter name:=value for every node (as ros2 run -p)")
+                        help='extra parameter name:=value for every node (as ros2 run -p)')
     args = parser.parse_args(argv)
     default_discovery()
     rclpy.init(signal_handler_options=SignalHandlerOptions.NO)

@@ -41,9 +41,7 @@ class ChainConfig:
         if not (math.isfinite(self.rate_hz) and self.rate_hz > 0):
             raise ValueError('rate_hz must be > 0')
         self.hysteresis.validated()
-        # A notch above 0.45 fs cannot be realised; that only matters while it is enabled
-        # (a 2 kHz hardware loop cannot see a 1.88 kHz resonance and runs without it).
-        self.notch.validated(self.rate_hz if self.notch_enabled else math.inf)
+        self.notch.validated(self.rate_hz)
         self.limits.validated()
         for name in ('kp', 'ki'):
             g = getattr(self, name)
@@ -60,13 +58,6 @@ class ChainConfig:
         return replace(self, **changes)
 
 
-def _notch_coefficients(config):
-    """The notch biquad, or a pass-through while a disabled notch is beyond 0.45 fs."""
-    if config.notch.f0_hz < 0.45 * config.rate_hz:
-        return biquad_coefficients(config.notch, config.rate_hz)
-    return (1.0, 0.0, 0.0, 0.0, 0.0)
-
-
 class CompensationChain:
     """Stateful per-sample controller; every block's state is explicit and resettable."""
 
@@ -75,7 +66,7 @@ class CompensationChain:
         self.config = config
         self.ts = 1.0 / config.rate_hz
         self.inverse = ModifiedPrandtlIshlinskii(config.hysteresis)
-        self.notch = Biquad(_notch_coefficients(config))
+        self.notch = Biquad(biquad_coefficients(config.notch, config.rate_hz))
         self.pi = PIController(config.kp, config.ki, self.ts)
         self.limiter = OutputLimiter(config.limits, self.ts, initial_voltage_v)
         self._set_integral_bounds(config)
@@ -102,8 +93,8 @@ class CompensationChain:
             raise ValueError('rate_hz is read-only')
         if config.hysteresis != old.hysteresis:
             self.inverse.set_params(config.hysteresis)
-        if (config.notch, config.notch_enabled) != (old.notch, old.notch_enabled):
-            self.notch.set_coefficients(_notch_coefficients(config))
+        if config.notch != old.notch:
+            self.notch.set_coefficients(biquad_coefficients(config.notch, config.rate_hz))
         if (config.kp, config.ki) != (old.kp, old.ki):
             self.pi.set_gains(config.kp, config.ki)
         if config.limits != old.limits:

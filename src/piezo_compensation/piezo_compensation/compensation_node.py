@@ -82,6 +82,7 @@ class CompensationNode(Node):
         # Messages reused every sample: the hot path fills fields, it does not allocate.
         self._cmd = CommandVoltage()
         self._state = ControllerState()
+        self._state_wanted = True
 
         wd = self._values['watchdog.timeout_s']
         self._wd_period = wd / 4.0
@@ -131,6 +132,7 @@ class CompensationNode(Node):
         self._setpoint_m = y
 
     def _on_start(self, req, resp):
+        self._refresh_state_wanted()
         try:
             values = trajectories.generate(
                 req.kind, self._values['rate_hz'], req.duration_s, req.amplitude, req.offset,
@@ -261,6 +263,8 @@ class CompensationNode(Node):
         cmd.sample_index = msg.sample_index
         cmd.voltage_v = v
         self.pub_cmd.publish(cmd)
+        if not self._state_wanted:
+            return
         s = self._state
         s.header.stamp = msg.header.stamp
         s.sample_index = msg.sample_index
@@ -281,7 +285,14 @@ class CompensationNode(Node):
         self.pub_state.publish(s)
 
     # ---------------------------------------------------------------- supervision
+    def _refresh_state_wanted(self):
+        # A publish costs ~20 us here even with nobody listening: controller_state (a
+        # diagnostic stream, one per sample) is only filled and published while someone
+        # subscribes. Checked every watchdog period and when a trajectory starts.
+        self._state_wanted = self.pub_state.get_subscription_count() > 0
+
     def _on_watchdog(self):
+        self._refresh_state_wanted()
         now = time.monotonic()
         if now - self._wd_last_tick > 2 * self._wd_period + self._values['watchdog.timeout_s']:
             # This process itself was not running (paused, swapped, blocked by a caller):

@@ -33,6 +33,8 @@ PARAMS = (
      'reported missing and the last one held [s]'),
     ('lockstep.wait_for_peers', True, 'start the clock only once displacement has a '
      'subscriber and command_voltage a publisher'),
+    ('clock.publish_every_samples', 10, '/clock is published on every n-th sample (sample '
+     'stamps stay exact; 10 = 0.5 ms of sim time at 20 kHz, a publish saved 9 times in 10)'),
     ('seed', _P.seed, 'seed of the sensor noise'),
     ('dac.bits', _P.dac_bits, 'DAC resolution [bit]'),
     ('dac.full_scale_v', _P.dac_full_scale_v, 'DAC full scale [V]'),
@@ -79,6 +81,11 @@ class SimNode(Node):
         self.values = {n: declare(self, n, d, desc, read_only=True) for n, d, desc in PARAMS}
         self.plant = PiezoStagePlant(plant_params_from(self.values))
         self.rate_hz = self.values['rate_hz']
+        self._clock_every = max(1, int(self.values['clock.publish_every_samples']))
+        if self.get_parameter('use_sim_time').value:
+            # The sim owns /clock: following its own clock would only add a callback per
+            # publish. Its own time stays the wall clock.
+            self.set_parameters([rclpy.parameter.Parameter('use_sim_time', value=False)])
         self.lockstep = self.values['lockstep']
         self.pub_disp = self.create_publisher(Displacement, 'displacement', DATA_QOS)
         self.pub_clock = self.create_publisher(Clock, '/clock', CLOCK_QOS) \
@@ -112,7 +119,7 @@ class SimNode(Node):
 
     def _publish_sample(self, out):
         stamp = self._stamp(self.k - 1)
-        if self.pub_clock is not None:
+        if self.pub_clock is not None and (self.k - 1) % self._clock_every == 0:
             self._clock_msg.clock = stamp
             self.pub_clock.publish(self._clock_msg)
         m = self._msg

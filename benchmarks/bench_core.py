@@ -1,0 +1,99 @@
+"""Per-sample cost of the hot path, and LSQ vs PSO identification (printed figures).
+
+At 20 kHz a sample has 50 us; this prints what each block costs per call in this Python,
+the memory the chain allocates while stepping (tracemalloc), and both identification
+methods on the same 10^4-sample open-loop record.
+
+    .venv/bin/python benchmarks/bench_core.py
+"""
+
+import time
+import tracemalloc
+
+import numpy as np
+
+from piezo_compensation import trajectories
+from piezo_compensation.chain import ChainConfig, CompensationChain
+from piezo_compensation.hysteresis import ModifiedPrandtlIshlinskii, HysteresisParams
+from piezo_compensation.identification import fit_inverse
+from piezo_compensation.limits import OutputLimiter, VoltageLimits
+from piezo_compensation.notch import Biquad, NotchParams, biquad_coefficients
+from piezo_compensation.pi_controller import PIController
+from piezo_sim.offline import run_closed_loop
+from piezo_sim.plant import PiezoStagePlant, PlantParams
+from piezo_stage_driver.backends.fake import FakeBackend
+from piezo_stage_driver.driver_core import DriverConfig, DriverCore
+
+RATE = 20000.0
+N = 100_000
+
+
+def per_call_us(fn, args_seq):
+    t0 = time.perf_counter()
+    for a in args_seq:
+        fn(*a)
+    return (time.perf_counter() - t0) / len(args_seq) * 1e6
+
+
+def main():
+    rng = np.random.default_rng(0)
+    ref = list(map(float, 30e-6 + 20e-6 * np.sin(np.arange(N) * 2 * np.pi * 50 / RATE)))
+    meas = [r + float(e) for r, e in zip(ref, rng.normal(0, 1e-8, N))]
+    pairs = list(zip(ref, meas))
+    full = ChainConfig(rate_hz=RATE, feedforward_enabled=True, notch_enabled=True,
+                       feedback_enabled=True)
+    rows = []
+    chain = CompensationChain(full)
+    rows.append(('chain.step (inverse P-I + notch + PI + limiter)', per_call_us(chain.step,
+                                                                               pairs)))
+    ff = CompensationChain(full.with_(notch_enabled=False, feedback_enabled=False))
+    rows.append(('chain.step feedforward only', per_call_us(ff.step, pairs)))
+    inv = ModifiedPrandtlIshlinskii(HysteresisParams())
+    rows.append(('inverse P-I step (10 operators)', per_call_us(inv.step, [(r,) for r in ref])))
+    bq = Biquad(biquad_coefficients(NotchParams(), RATE))
+    rows.append(('notch biquad step', per_call_us(bq.step, [(r,) for r in ref])))
+    pi = PIController(0.1, 1000.0, 1 / RATE)
+    rows.append(('PI step', per_call_us(pi.step, [(r - m,) for r, m in pairs])))
+    lim = OutputLimiter(VoltageLimits(), 1 / RATE)
+    rows.append(('output limiter step', per_call_us(lim.step, [(r * 5e6,) for r in ref])))
+    core = DriverCore(DriverConfig(rate_hz=RATE, watchdog_timeout_s=1e9), FakeBackend())
+    core.configure()
+    core.activate()
+    core.on_command(10.0, 0.0)
+    rows.append(('driver core tick (fake backend: read + write)',
+                 per_call_us(core.tick, [(0.0,)] * (N // 10))))
+    plant = PiezoStagePlant(PlantParams())
+    rows.append(('sim plant step', per_call_us(plant.step, [(r * 2e6,) for r in ref[:N // 4]])))
+
+    print(f'per-sample cost at {RATE:g} Hz (budget 50 us), {N} calls each:')
+    for name, us in rows:
+        print(f'  {name:<50} {us:7.2f} us  ({us / 50 * 100:5.1f} % of 50 us)')
+
+    chain = CompensationChain(full)
+    for r, m in pairs[:1000]:
+        chain.step(r, m)
+    tracemalloc.start()
+    base = tracemalloc.get_traced_memory()[0]
+    for r, m in pairs[1000:11000]:
+        chain.step(r, m)
+    cur, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    print(f'chain.step memory over 10 000 steps: net {cur - base} B, peak {peak - base} B '
+          '(Python floats are objects; no container grows)')
+
+    # identification: open-loop triangle on the simulated stage, 10^4 samples
+    plant = PiezoStagePlant(PlantParams())
+    v = trajectories.generate('multi_amplitude', RATE, duration_s=0.5, amplitude=70.0,
+                              offset=75.0, frequency_hz=14.0)
+    rec = run_closed_loop(plant, CompensationChain(full.with_(feedback_enabled=False)),
+                          voltages_v=v)
+    y, vv = rec.measured_m, rec.voltage_v
+    print(f'identification on {len(y)} samples (open-loop multi-amplitude voltage record):')
+    for method in ('lsq', 'pso'):
+        fit = fit_inverse(y, vv, method=method, seed=1)
+        print(f'  {method}: sigma_h {fit.sigma_h_pct:.3f} %, e_maxh {fit.e_maxh_pct:.3f} %, '
+              f'{fit.fit_s * 1e3:.1f} ms')
+
+
+if __name__ == '__main__':
+    main()
