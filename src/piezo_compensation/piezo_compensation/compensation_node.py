@@ -22,8 +22,10 @@ from diagnostic_msgs.msg import DiagnosticArray
 
 from . import trajectories
 from .chain import CompensationChain
-from .parameters import SPECS, config_from_values
-from .ros_common import DATA_QOS, DIAG_QOS, STATE_QOS, declare, diagnostic_array, spin_events
+from .parameters import SPECS, config_from_values, supervisor_limits_from_values
+from .supervision import LoopSupervisor
+from .ros_common import DATA_QOS, DIAG_QOS, SETPOINT_QOS, STATE_QOS, QosWatch, declare, \
+    diagnostic_array, spin_events
 from .timing_stats import PeriodicSchedule, TimingRing
 
 
@@ -48,8 +50,11 @@ class CompensationNode(Node):
         self.pub_cmd = self.create_publisher(CommandVoltage, 'command_voltage', DATA_QOS)
         self.pub_state = self.create_publisher(ControllerState, 'controller_state', STATE_QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', DIAG_QOS)
-        self.create_subscription(Displacement, 'displacement', self._on_displacement, DATA_QOS)
-        self.create_subscription(Setpoint, 'setpoint', self._on_setpoint, DATA_QOS)
+        self.qos_watch = QosWatch(self)
+        self.create_subscription(Displacement, 'displacement', self._on_displacement, DATA_QOS,
+                                 event_callbacks=self.qos_watch.callbacks('displacement'))
+        self.create_subscription(Setpoint, 'setpoint', self._on_setpoint, SETPOINT_QOS,
+                                 event_callbacks=self.qos_watch.callbacks('setpoint'))
         self.create_service(StartTrajectory, '~/start_trajectory', self._on_start)
         self.create_service(StopTrajectory, '~/stop_trajectory', self._on_stop)
         self.create_service(Trigger, '~/reset_fault', self._on_reset)
@@ -71,9 +76,7 @@ class CompensationNode(Node):
         self.slew_limited_samples = 0
         self.position_limited_samples = 0
         self.faults = 0
-        self._bad_in_row = 0
-        self._adc_pinned = 0
-        self._diverging = 0
+        self.supervisor = LoopSupervisor(supervisor_limits_from_values(self._values), self._ts)
         self._compute = TimingRing()
         self._last_sample_wall = None
         self._diag_t0 = time.monotonic()
@@ -108,6 +111,7 @@ class CompensationNode(Node):
         except (ValueError, TypeError) as exc:
             return SetParametersResult(successful=False, reason=str(exc))
         self._values = values
+        self._pending_supervision = supervisor_limits_from_values(values)
         self._pending = config          # taken at the next sample boundary
         return SetParametersResult(successful=True)
 
@@ -158,7 +162,7 @@ class CompensationNode(Node):
     def _on_reset(self, req, resp):
         reason = self.chain.fault_reason
         self.chain.reset_fault()
-        self._bad_in_row = self._adc_pinned = self._diverging = 0
+        self.supervisor.reset()
         resp.success = True
         resp.message = f'fault cleared ({reason})' if reason else 'no fault was latched'
         return resp
@@ -207,26 +211,21 @@ class CompensationNode(Node):
         self.samples += 1
         if self._pending is not None:
             self.chain.apply(self._pending)
+            self.supervisor.set_limits(self._pending_supervision)
             self._pending = None
         if self._pending_run is not None and k >= self._pending_run.start_k:
             self._run, self._pending_run = self._pending_run, None
         chain = self.chain
         y = msg.position_m
-        if not math.isfinite(y):
+        finite = math.isfinite(y)
+        if not finite:
             self.rejected_samples += 1
-            self._bad_in_row += 1
-            if self._bad_in_row >= 5:
-                self._fault('sensor: 5 non-finite samples in a row')
             y = self._last_y if math.isfinite(self._last_y) else 0.0
         else:
-            self._bad_in_row = 0
             self._last_y = y
-        if msg.adc_saturated:
-            self._adc_pinned += 1
-            if self._adc_pinned * self._ts > self._values['adc.saturation_dwell_s']:
-                self._fault('sensor: ADC pinned at a rail')
-        else:
-            self._adc_pinned = 0
+        reason = self.supervisor.measurement(finite, msg.adc_saturated)
+        if reason:
+            self._fault(reason)
         run = self._run
         if run is not None:
             i = k - run.start_k
@@ -239,13 +238,9 @@ class CompensationNode(Node):
             ref = run.values[i] if run is not None else self._setpoint_m
             v = chain.step(ref, y)
             if chain.config.feedback_enabled and not chain.fault:
-                if abs(chain.error_m) > self._values['divergence.error_max_m']:
-                    self._diverging += 1
-                    if self._diverging * self._ts > self._values['divergence.dwell_s']:
-                        self._fault('divergence: tracking error beyond bound '
-                                    '(unstable gains or inverted sensor?)')
-                else:
-                    self._diverging = 0
+                reason = self.supervisor.loop(chain.error_m, chain.limiter.slew_limited)
+                if reason:
+                    self._fault(reason)
         lim = chain.limiter
         if lim.saturated_high or lim.saturated_low:
             self.saturated_samples += 1
@@ -320,6 +315,7 @@ class CompensationNode(Node):
                   'position_limited_samples': self.position_limited_samples,
                   'rejected_setpoints': self.rejected_setpoints,
                   'rejected_samples': self.rejected_samples, 'faults': self.faults,
+                  'incompatible_qos_events': self.qos_watch.events,
                   'fault_latched': self.chain.fault, 'fault_reason': self.chain.fault_reason}
         if not self._values['lockstep']:
             l50, l99, lmax = self._schedule.lateness.percentiles()

@@ -16,6 +16,7 @@ from .chain import ChainConfig
 from .hysteresis import HysteresisParams
 from .limits import VoltageLimits
 from .notch import NotchParams
+from .supervision import SupervisorLimits
 
 
 @dataclass(frozen=True)
@@ -57,11 +58,17 @@ SPECS = (
     ParamSpec('limits.position_min_m', _D.position_min_m, 'lowest reference [m]'),
     ParamSpec('limits.position_max_m', _D.position_max_m, 'highest reference [m]'),
     ParamSpec('safe_voltage_v', _D.safe_voltage_v, 'voltage of the safe state [V]'),
-    ParamSpec('watchdog.timeout_s', 0.05,
-              'displacement older than this (wall clock) -> safe state [s]'),
+    ParamSpec('watchdog.timeout_s', 0.2,
+              'displacement older than this (wall clock) -> safe state [s]; 0.2 s tolerates '
+              'discovery stalls of a simulated graph on a busy machine, hardware.yaml uses '
+              '0.05 s'),
     ParamSpec('divergence.error_max_m', 30e-6,
               'tracking error above this for divergence.dwell_s -> safe state [m]'),
     ParamSpec('divergence.dwell_s', 0.02, 'time the error may stay above the bound [s]'),
+    ParamSpec('instability.window_s', 0.01,
+              'averaging window of the slew-limited share (instability detector) [s]'),
+    ParamSpec('instability.slew_fraction', 0.3,
+              'slew-limited share of samples above which the loop counts as unstable [-]'),
     ParamSpec('adc.saturation_dwell_s', 0.005,
               'ADC pinned at a rail for longer than this -> safe state [s]'),
     ParamSpec('setpoint.max_age_s', 1.0,
@@ -127,11 +134,24 @@ def config_from_values(values):
         position_min_m=_number(values, 'limits.position_min_m'),
         position_max_m=_number(values, 'limits.position_max_m'),
         safe_voltage_v=_number(values, 'safe_voltage_v'))
+    supervisor_limits_from_values(values)
+    if _number(values, 'setpoint.max_age_s') <= 0:
+        raise ValueError('setpoint.max_age_s must be > 0')
+    return g.validated()
+
+
+def supervisor_limits_from_values(values):
     for name in ('watchdog.timeout_s', 'divergence.error_max_m', 'divergence.dwell_s',
-                 'adc.saturation_dwell_s', 'setpoint.max_age_s'):
+                 'adc.saturation_dwell_s', 'instability.window_s',
+                 'instability.slew_fraction'):
         if _number(values, name) <= 0:
             raise ValueError(f'{name} must be > 0')
-    return g.validated()
+    return SupervisorLimits(
+        divergence_error_max_m=_number(values, 'divergence.error_max_m'),
+        divergence_dwell_s=_number(values, 'divergence.dwell_s'),
+        adc_dwell_s=_number(values, 'adc.saturation_dwell_s'),
+        instability_window_s=_number(values, 'instability.window_s'),
+        instability_slew_fraction=_number(values, 'instability.slew_fraction'))
 
 
 def hysteresis_values(params):

@@ -14,6 +14,10 @@ DATA_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
 # controller_state may be recorded at the full loop rate: a deeper queue absorbs bursts.
 STATE_QOS = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
                        durability=DurabilityPolicy.VOLATILE, history=HistoryPolicy.KEEP_LAST)
+# setpoint: the latest value wins, so the reader keeps one. A flood of setpoints then
+# overwrites in the middleware instead of queueing callbacks in front of the loop (A5).
+SETPOINT_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                          durability=DurabilityPolicy.VOLATILE, history=HistoryPolicy.KEEP_LAST)
 CLOCK_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
                        durability=DurabilityPolicy.VOLATILE, history=HistoryPolicy.KEEP_LAST)
 DIAG_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
@@ -73,3 +77,26 @@ def spin_events(nodes, until=None):
         for n in nodes:
             ex.remove_node(n)
         ex.shutdown()
+
+
+class QosWatch:
+    """Incompatible-QoS events on a node's subscriptions: logged as errors and counted.
+
+    rclpy's default handler only warns; a setpoint publisher that can never connect
+    (best-effort against our reliable subscription) is an error a user must see (F1).
+    """
+
+    def __init__(self, node):
+        self._node = node
+        self.events = 0
+
+    def callbacks(self, topic):
+        from rclpy.event_handler import SubscriptionEventCallbacks
+
+        def on_incompatible(status):
+            self.events += 1
+            self._node.get_logger().error(
+                f"'{topic}': a publisher with incompatible QoS was refused (policy id "
+                f'{status.last_policy_kind}); ours is reliable, volatile, keep-last '
+                '(README "Topics and QoS")')
+        return SubscriptionEventCallbacks(incompatible_qos=on_incompatible)

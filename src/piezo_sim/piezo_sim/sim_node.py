@@ -19,7 +19,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 
-from piezo_compensation.ros_common import CLOCK_QOS, DATA_QOS, DIAG_QOS, declare, \
+from piezo_compensation.ros_common import CLOCK_QOS, DATA_QOS, DIAG_QOS, QosWatch, declare, \
     diagnostic_array, spin_events
 from piezo_interfaces.msg import CommandVoltage, Displacement
 
@@ -91,7 +91,9 @@ class SimNode(Node):
         self.pub_clock = self.create_publisher(Clock, '/clock', CLOCK_QOS) \
             if self.lockstep else None
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', DIAG_QOS)
-        self.create_subscription(CommandVoltage, 'command_voltage', self._on_command, DATA_QOS)
+        self.qos_watch = QosWatch(self)
+        self.create_subscription(CommandVoltage, 'command_voltage', self._on_command, DATA_QOS,
+                                 event_callbacks=self.qos_watch.callbacks('command_voltage'))
         self.k = 0
         self.command_v = 0.0            # the DAC holds 0 V until the first command
         self.rejected_commands = 0
@@ -189,7 +191,8 @@ class SimNode(Node):
             {'samples': self.k, 'steps_per_s_wall': rate, 'sim_time_s': self.k / self.rate_hz,
              'missed_commands': self.missed_commands, 'stale_commands': self.stale_commands,
              'rejected_commands': self.rejected_commands,
-             'clamped_commands': self.clamped_commands, 'command_v': self.command_v}))
+             'clamped_commands': self.clamped_commands, 'command_v': self.command_v,
+             'incompatible_qos_events': self.qos_watch.events}))
 
 
 def main(args=None):

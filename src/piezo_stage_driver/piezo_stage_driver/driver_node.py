@@ -27,7 +27,8 @@ from rclpy.signals import SignalHandlerOptions
 from std_srvs.srv import Trigger
 
 from piezo_compensation.limits import VoltageLimits
-from piezo_compensation.ros_common import DATA_QOS, DIAG_QOS, declare, diagnostic_array
+from piezo_compensation.ros_common import DATA_QOS, DIAG_QOS, QosWatch, declare, \
+    diagnostic_array
 from piezo_compensation.timing_stats import PeriodicSchedule
 from piezo_interfaces.msg import CommandVoltage, Displacement
 
@@ -93,7 +94,9 @@ class DriverNode(LifecycleNode):
         self._steady = rclpy.clock.Clock(clock_type=rclpy.clock.ClockType.STEADY_TIME)
         self._pub_disp = self.create_lifecycle_publisher(Displacement, 'displacement', DATA_QOS)
         self._pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', DIAG_QOS)
-        self.create_subscription(CommandVoltage, 'command_voltage', self._on_command, DATA_QOS)
+        self.qos_watch = QosWatch(self)
+        self.create_subscription(CommandVoltage, 'command_voltage', self._on_command, DATA_QOS,
+                                 event_callbacks=self.qos_watch.callbacks('command_voltage'))
         self.create_service(Trigger, '~/reset_fault', self._on_reset)
         self._diag_t0 = time.monotonic()
         self._diag_samples0 = 0
@@ -212,7 +215,8 @@ class DriverNode(LifecycleNode):
     def _publish_diagnostics(self):
         core = self.core
         now = time.monotonic()
-        values = {'state': core.state if core else 'unconfigured'}
+        values = {'state': core.state if core else 'unconfigured',
+                  'incompatible_qos_events': self.qos_watch.events}
         if core is not None:
             n = core.n
             rate = (n.samples - self._diag_samples0) / max(now - self._diag_t0, 1e-9)

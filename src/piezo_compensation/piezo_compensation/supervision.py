@@ -1,0 +1,77 @@
+"""Per-sample fault detection of the closed loop (RELIABILITY B2, B3, B4, C3), without ROS.
+
+Each detector turns a symptom that persists into a fault reason; the node latches it and the
+chain goes to its safe state. All counters are plain ints/floats updated in O(1):
+
+- bad samples: ``max_bad_samples`` non-finite measurements in a row (B3);
+- ADC pinned: the ADC at a rail for longer than ``adc_dwell_s`` (B2);
+- divergence: |error| above ``divergence_error_max_m`` for longer than ``divergence_dwell_s``
+  (B4: an inverted sensor drives the error away, the loop cannot pull it back);
+- instability: the share of slew-limited samples, averaged over ``instability_window_s``,
+  above ``instability_slew_fraction`` (C3). An unstable loop here oscillates near the
+  resonance with a swing the slew limit cuts on most samples (55-100 % in the offline
+  tests), while its error can stay below the divergence bound; a legitimate full-range
+  step is slew-limited for ~15 samples (a share of ~7 % at its peak), a 100 Hz 60 um sine
+  not at all.
+"""
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class SupervisorLimits:
+    divergence_error_max_m: float = 30e-6
+    divergence_dwell_s: float = 0.02
+    adc_dwell_s: float = 0.005
+    instability_window_s: float = 0.01
+    instability_slew_fraction: float = 0.3
+    max_bad_samples: int = 5
+
+
+class LoopSupervisor:
+    __slots__ = ('ts', 'lim', 'bad_in_row', 'adc_pinned', 'diverging', 'slew_share', '_alpha')
+
+    def __init__(self, limits, ts):
+        self.ts = ts
+        self.set_limits(limits)
+        self.reset()
+
+    def set_limits(self, limits):
+        self.lim = limits
+        self._alpha = min(1.0, self.ts / limits.instability_window_s)
+
+    def reset(self):
+        self.bad_in_row = self.adc_pinned = self.diverging = 0
+        self.slew_share = 0.0
+
+    def measurement(self, finite, adc_saturated):
+        """Check one measurement; returns a fault reason or ''."""
+        if not finite:
+            self.bad_in_row += 1
+            if self.bad_in_row >= self.lim.max_bad_samples:
+                return f'sensor: {self.bad_in_row} non-finite samples in a row'
+        else:
+            self.bad_in_row = 0
+        if adc_saturated:
+            self.adc_pinned += 1
+            if self.adc_pinned * self.ts > self.lim.adc_dwell_s:
+                return 'sensor: ADC pinned at a rail'
+        else:
+            self.adc_pinned = 0
+        return ''
+
+    def loop(self, error_m, slew_limited):
+        """Check one closed-loop step; returns a fault reason or ''."""
+        if error_m > self.lim.divergence_error_max_m or \
+                error_m < -self.lim.divergence_error_max_m:
+            self.diverging += 1
+            if self.diverging * self.ts > self.lim.divergence_dwell_s:
+                return ('divergence: tracking error beyond bound '
+                        '(unstable gains or inverted sensor?)')
+        else:
+            self.diverging = 0
+        self.slew_share += self._alpha * ((1.0 if slew_limited else 0.0) - self.slew_share)
+        if self.slew_share > self.lim.instability_slew_fraction:
+            return (f'instability: slew-limited on {self.slew_share * 100:.0f} % of the last '
+                    f'{self.lim.instability_window_s * 1e3:g} ms (oscillating loop)')
+        return ''

@@ -1,0 +1,363 @@
+"""RELIABILITY cases of the compensation node not covered elsewhere: A2, A3, A5, B2, B4, C3,
+C5, D1, D2, E2, F1 (docs/reliability.md maps every case to its test).
+
+Graph tests run sim + compensation in one process in lockstep; the invariants are checked on
+the voltages the compensation node emitted (controller_state = what the sim received).
+"""
+
+import math
+import subprocess
+import sys
+import time
+
+import pytest
+import rclpy
+from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+from conftest import spin_until
+from graph_util import Graph
+from piezo_compensation.ros_common import DATA_QOS, DIAG_QOS
+from piezo_compensation.timing_stats import PeriodicSchedule
+from piezo_interfaces.msg import Setpoint
+from test_graph_compensation import _param, _set
+
+RATE = 20000.0
+SLEW_STEP_V = 2e5 / RATE
+
+
+def check_voltages(states):
+    """Invariants on the emitted voltages: limits, slew, finite."""
+    prev = None
+    for s in states:
+        v = s.voltage_v
+        assert math.isfinite(v) and 0.0 <= v <= 150.0, v
+        if prev is not None:
+            assert abs(v - prev) <= SLEW_STEP_V + 1e-9, (prev, v)
+        prev = v
+    return len(states)
+
+
+def _graph(ctx, params=()):
+    g = Graph(ctx, params=params)
+    assert g.spin_until(lambda: len(g.states) > 100)
+    g.pub = g.probe.create_publisher(Setpoint, 'setpoint', DATA_QOS)
+    g.spin_until(lambda: g.probe.count_subscribers('setpoint') > 0, 5)
+    return g
+
+
+def _fault_after_setpoint(g, target_m, timeout_s=20.0):
+    g.pub.publish(Setpoint(position_m=target_m))
+    assert g.spin_until(lambda: g.states[-1].reference_m == target_m, 10)
+    k0 = g.states[-1].sample_index
+    assert g.spin_until(lambda: g.states[-1].fault, timeout_s), 'no fault latched'
+    k_fault = next(s.sample_index for s in g.states if s.fault)
+    return (k_fault - k0) / RATE
+
+
+def _rail_dwell_s(states):
+    longest = run = 0
+    for s in states:
+        run = run + 1 if s.voltage_v >= 150.0 or s.voltage_v <= 0.0 and s.reference_m > 1e-6 \
+            else 0
+        longest = max(longest, run)
+    return longest / RATE
+
+
+def test_b2_adc_pinned_latches_the_safe_state_without_windup(rclpy_context):
+    # a 10 um sensor range: a 20 um setpoint drives the ADC into its upper rail
+    g = _graph(rclpy_context, [('sensor.gain_m_per_v', 1e-6)])
+    try:
+        t = _fault_after_setpoint(g, 20e-6)
+        assert 'ADC pinned' in g.comp.chain.fault_reason
+        pi = g.comp.chain.pi
+        assert pi.frozen and pi.integral_min <= pi.integral <= pi.integral_max
+        k = g.states[-1].sample_index
+        g.spin_until(lambda: g.states[-1].sample_index > k + 2000, 10)
+        assert g.states[-1].voltage_v == 0.0
+        print(f'B2: ADC pinned -> fault {t * 1e3:.2f} ms after the setpoint; '
+              f'integral {pi.integral * 1e6:.2f} um (bound {pi.integral_max * 1e6:.0f} um); '
+              f'{check_voltages(g.states)} voltages checked')
+    finally:
+        g.close()
+
+
+def test_b4_inverted_sensor_is_caught_by_the_divergence_detector(rclpy_context):
+    # the pinned-ADC detector is slowed down so the divergence path has to act
+    g = _graph(rclpy_context, [('sensor.sign', -1.0), ('adc.saturation_dwell_s', 1.0)])
+    try:
+        t = _fault_after_setpoint(g, 40e-6)
+        assert 'divergence' in g.comp.chain.fault_reason
+        dwell = _rail_dwell_s(g.states)
+        print(f'B4: inverted sensor -> divergence fault {t * 1e3:.2f} ms after the setpoint; '
+              f'longest dwell at a rail {dwell * 1e3:.2f} ms')
+        assert t < 0.1 and dwell < 0.05
+        check_voltages(g.states)
+    finally:
+        g.close()
+
+
+def test_c3_destabilising_gains_are_detected(rclpy_context):
+    g = _graph(rclpy_context)
+    try:
+        g.pub.publish(Setpoint(position_m=40e-6))
+        k = g.states[-1].sample_index
+        g.spin_until(lambda: g.states[-1].sample_index > k + 4000, 10)
+        assert not g.comp.chain.fault
+        assert _set(g, _param('pi.kp', 8.0), _param('pi.ki', 1e5)).successful
+        k1 = g.states[-1].sample_index
+        assert g.spin_until(lambda: g.states[-1].fault, 20), 'instability not detected'
+        k_fault = next(s.sample_index for s in g.states if s.fault)
+        print(f'C3: kp 8, ki 1e5 -> fault "{g.comp.chain.fault_reason}" after '
+              f'{(k_fault - k1) / RATE * 1e3:.2f} ms')
+        check_voltages(g.states)
+    finally:
+        g.close()
+
+
+def _supervised_offline(kp, ki, ref):
+    from piezo_compensation.chain import CompensationChain
+    from piezo_compensation.parameters import config_from_values, default_values, \
+        supervisor_limits_from_values
+    from piezo_compensation.supervision import LoopSupervisor
+    from piezo_sim.offline import run_closed_loop
+    from piezo_sim.plant import PiezoStagePlant, PlantParams
+    values = default_values()
+    values.update({'pi.kp': kp, 'pi.ki': ki})
+    chain = CompensationChain(config_from_values(values))
+    sup = LoopSupervisor(supervisor_limits_from_values(values), 1 / RATE)
+    reasons = []
+    original = chain.step
+
+    def supervised(r, y):
+        v = original(r, y)
+        reason = sup.loop(chain.error_m, chain.limiter.slew_limited)
+        if reason:
+            reasons.append(reason)
+        return v
+    chain.step = supervised
+    run_closed_loop(PiezoStagePlant(PlantParams()), chain, references_m=ref)
+    return reasons
+
+
+@pytest.mark.parametrize('kp, ki', [(1.0, 1000.0), (3.0, 1000.0), (8.0, 1e5), (0.5, 3e4)])
+def test_c3_supervisor_flags_unstable_gains_offline(kp, ki):
+    """U: the detector on the offline plant holding 40 um with destabilising gains."""
+    import numpy as np
+    reasons = _supervised_offline(kp, ki, np.full(8000, 40e-6))
+    print(f'kp {kp}, ki {ki}: first fault "{reasons[0] if reasons else None}"')
+    assert reasons and reasons[0].startswith(('instability', 'divergence'))
+
+
+def test_c3_supervisor_leaves_a_full_step_and_a_100_hz_sine_alone():
+    import numpy as np
+    t = np.arange(8000) / RATE
+    for ref in (np.where(t < 0.05, 0.0, 70e-6), 37.5e-6 + 30e-6 * np.sin(2 * np.pi * 100 * t),
+                np.where(t < 0.05, 70e-6, 0.0)):
+        assert _supervised_offline(0.1, 1000.0, ref) == []
+
+
+def test_e2_exception_in_the_control_step_latches_the_safe_state(rclpy_context):
+    g = _graph(rclpy_context)
+    try:
+        g.pub.publish(Setpoint(position_m=30e-6))
+        k = g.states[-1].sample_index
+        g.spin_until(lambda: g.states[-1].sample_index > k + 2000, 10)
+        chain = g.comp.chain
+        original = chain.step
+
+        def boom(*args):
+            chain.step = original
+            raise RuntimeError('injected')
+        chain.step = boom
+        assert g.spin_until(lambda: chain.fault, 5)
+        assert 'exception' in chain.fault_reason and 'injected' in chain.fault_reason
+        k = g.states[-1].sample_index
+        assert g.spin_until(lambda: g.states[-1].sample_index > k + 2000, 10)  # still running
+        assert g.states[-1].voltage_v == 0.0
+        print(f'E2: {chain.fault_reason}; loop kept running, ramped to 0 V; '
+              f'{check_voltages(g.states)} voltages checked')
+    finally:
+        g.close()
+
+
+def test_a2_out_of_range_setpoint_is_clamped_and_flagged(rclpy_context):
+    g = _graph(rclpy_context)
+    try:
+        g.pub.publish(Setpoint(position_m=100e-6))          # limits.position_max_m = 75 um
+        assert g.spin_until(lambda: g.states[-1].position_limited, 10)
+        assert g.states[-1].reference_m == 75e-6
+        g.pub.publish(Setpoint(position_m=-5e-6))
+        assert g.spin_until(lambda: g.states[-1].reference_m == 0.0, 10)
+        assert g.states[-1].position_limited and g.comp.position_limited_samples > 0
+        check_voltages(g.states)
+    finally:
+        g.close()
+
+
+def test_a3_stamp_rule_zero_is_now_far_future_and_stale_are_rejected(rclpy_context):
+    g = _graph(rclpy_context, [('setpoint.max_age_s', 0.01)])
+    try:
+        assert g.spin_until(lambda: g.comp.get_clock().now().nanoseconds > 2e8, 30)
+
+        def stamped(ns, y):
+            m = Setpoint(position_m=y)
+            m.header.stamp = Time(sec=ns // 10**9, nanosec=ns % 10**9)
+            return m
+        now = g.comp.get_clock().now().nanoseconds
+        n0 = g.comp.rejected_setpoints
+        # one at a time: the setpoint reader keeps only the latest message (depth 1)
+        g.pub.publish(stamped(now + 10 * 10**9, 11e-6))          # 10 s in the future
+        assert g.spin_until(lambda: g.comp.rejected_setpoints == n0 + 1, 10)
+        g.pub.publish(stamped(now - 10**8, 12e-6))               # 0.1 s old (limit 0.01 s)
+        assert g.spin_until(lambda: g.comp.rejected_setpoints == n0 + 2, 10)
+        g.pub.publish(Setpoint(position_m=13e-6))                 # zero stamp: "now"
+        assert g.spin_until(lambda: g.states[-1].reference_m == 13e-6, 10)
+        now = g.comp.get_clock().now().nanoseconds
+        g.pub.publish(stamped(now, 14e-6))                        # fresh stamp
+        assert g.spin_until(lambda: g.states[-1].reference_m == 14e-6, 10)
+        assert g.comp.rejected_setpoints == n0 + 2
+    finally:
+        g.close()
+
+
+FLOOD = '''
+import sys, time, rclpy
+from piezo_compensation.ros_common import DATA_QOS
+from piezo_interfaces.msg import Setpoint
+rclpy.init()
+node = rclpy.create_node('setpoint_flood')
+pub = node.create_publisher(Setpoint, 'setpoint', DATA_QOS)
+t0 = time.monotonic()
+while node.count_subscribers('setpoint') == 0 and time.monotonic() - t0 < 10:
+    time.sleep(0.01)
+msg = Setpoint()
+n = 0
+t0 = time.monotonic()
+while time.monotonic() - t0 < float(sys.argv[1]):
+    n += 1
+    msg.position_m = 1e-6 + (n % 1000) * 1e-8
+    pub.publish(msg)
+rate = n / (time.monotonic() - t0)
+msg.position_m = 33e-6
+for _ in range(20):
+    pub.publish(msg)
+    time.sleep(0.05)
+print(f'{n} {rate:.0f}')
+'''
+
+
+def test_a5_setpoint_flood_latest_wins_and_the_loop_keeps_its_pace(rclpy_context):
+    g = _graph(rclpy_context)
+    try:
+        k0, t0 = g.states[-1].sample_index, time.monotonic()
+        g.spin_until(lambda: False, 1.0)
+        base_rate = (g.states[-1].sample_index - k0) / (time.monotonic() - t0)
+        flood = subprocess.Popen([sys.executable, '-c', FLOOD, '3.0'], stdout=subprocess.PIPE,
+                                 text=True)
+        assert g.spin_until(lambda: g.states[-1].reference_m > 0.5e-6, 20), 'flood not seen'
+        k1, t1 = g.states[-1].sample_index, time.monotonic()
+        g.spin_until(lambda: False, 1.5)
+        flood_rate = (g.states[-1].sample_index - k1) / (time.monotonic() - t1)
+        assert g.spin_until(lambda: g.states[-1].reference_m == 33e-6, 20)
+        n, pub_rate = flood.communicate(timeout=20)[0].split()
+        print(f'A5: {n} setpoints at {pub_rate} /s from another process; loop {base_rate:.0f} '
+              f'-> {flood_rate:.0f} samples/s during the flood; the last one is the reference')
+        assert g.comp.rejected_setpoints == 0
+        # Not "unaffected" on this 2-core machine: the flood process takes one core and the
+        # middleware's receive thread in ours competes with the loop for the other. What the
+        # node controls: no callback queue (setpoint depth 1), so the loop keeps running.
+        assert flood_rate > 0.1 * base_rate
+    finally:
+        g.close()
+
+
+def test_c5_parameter_storm_never_uses_a_torn_set(rclpy_context):
+    g = _graph(rclpy_context)
+    try:
+        chain = g.comp.chain
+        a = (0.1, 1000.0, 20e-6)
+        b = (0.15, 800.0, 25e-6)
+        seen = set()
+        c0 = chain.config
+        initial = (c0.kp, c0.ki, c0.hysteresis.position_scale_m)
+        original = chain.step
+
+        def recording_step(ref, y):
+            c = g.comp.chain.config
+            seen.add((c.kp, c.ki, c.hysteresis.position_scale_m))
+            return original(ref, y)
+        chain.step = recording_step
+        t_end = time.monotonic() + 1.0
+        i = 0
+        while time.monotonic() < t_end:
+            kp, ki, scale = (a, b)[i % 2]
+            res = _set(g, _param('pi.kp', kp), _param('pi.ki', ki),
+                       _param('hysteresis.position_scale_m', scale))
+            assert res.successful
+            i += 1
+            g.spin_until(lambda: False, 0.01)
+        torn = seen - {a, b, initial}
+        print(f'C5: {i} atomic updates in 1 s; configurations seen by the step: {sorted(seen)}')
+        assert not torn, torn
+        assert {a, b} <= seen
+    finally:
+        g.close()
+
+
+def test_d2_overrun_is_counted_and_no_burst_runs():
+    period = 1e-3
+    s = PeriodicSchedule(period, first_tick_s=period)
+    calls = [1e-3, 2e-3, 3e-3, 6.2e-3, 6.3e-3, 7e-3, 8e-3]   # overrun, then a queued burst
+    ran = [s.tick(t) for t in calls]
+    assert ran == [True, True, True, True, False, True, True]
+    assert s.missed(8e-3) == 2 and s.bursts == 1
+    p50, p99, pmax = s.lateness.percentiles()
+    assert pmax == pytest.approx(0.2e-3, abs=1e-9)
+
+
+def test_d1_lateness_and_missed_samples_reported_under_cpu_load(rclpy_context):
+    from piezo_compensation.compensation_node import CompensationNode
+    from piezo_sim.sim_node import SimNode
+    args = ['--ros-args', '-p', 'lockstep:=false', '-p', 'rate_hz:=2000.0',
+            '-p', 'notch.enabled:=false', '-p', 'notch.f0_hz:=800.0',
+            '-p', 'adc.saturation_dwell_s:=10.0']
+    sim = SimNode(context=rclpy_context, cli_args=args)
+    comp = CompensationNode(context=rclpy_context, cli_args=args)
+    probe = rclpy.create_node('diag_probe', context=rclpy_context)
+    diags = []
+    probe.create_subscription(DiagnosticArray, '/diagnostics', lambda m: diags.extend(
+        st for st in m.status if st.name.endswith('controller')), DIAG_QOS)
+    ex = rclpy.experimental.EventsExecutor(context=rclpy_context)
+    for n in (sim, comp, probe):
+        ex.add_node(n)
+    burners = [subprocess.Popen([sys.executable, '-c', 'while True: pass']) for _ in range(2)]
+    try:
+        assert spin_until(ex, lambda: len(diags) >= 3, 15)
+    finally:
+        for b in burners:
+            b.kill()
+            b.wait()
+        for n in (sim, comp, probe):
+            ex.remove_node(n)
+            n.destroy_node()
+        ex.shutdown()
+    vals = {kv.key: kv.value for kv in diags[-1].values}
+    print('D1 under 2 busy processes:', {k: vals[k] for k in (
+        'achieved_rate_hz', 'lateness_p50_us', 'lateness_p99_us', 'lateness_max_us',
+        'missed_samples')})
+    for k in ('lateness_p50_us', 'lateness_p99_us', 'lateness_max_us'):
+        assert math.isfinite(float(vals[k])) and float(vals[k]) >= 0.0
+    assert int(vals['missed_samples']) >= 0 and float(vals['achieved_rate_hz']) > 0
+
+
+def test_f1_incompatible_qos_publisher_is_reported(rclpy_context):
+    g = _graph(rclpy_context)
+    try:
+        best_effort = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
+        g.probe.create_publisher(Setpoint, 'setpoint', best_effort)
+        assert g.spin_until(lambda: g.comp.qos_watch.events > 0, 10)
+        print(f'F1: {g.comp.qos_watch.events} incompatible-QoS event(s) logged as errors')
+    finally:
+        g.close()
