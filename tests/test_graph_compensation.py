@@ -89,7 +89,7 @@ def test_nan_setpoints_never_change_the_output(graph):
     for i, bad in enumerate((math.nan, math.inf, -math.inf, 1e308, -1e308)):
         # one at a time: the setpoint reader keeps only the latest message (depth 1)
         pub.publish(Setpoint(position_m=bad))
-        assert graph.spin_until(lambda: graph.comp.rejected_setpoints >= n + i + 1, 10)
+        assert graph.spin_until(lambda i=i: graph.comp.rejected_setpoints >= n + i + 1, 10)
     k = graph.states[-1].sample_index
     graph.spin_until(lambda: graph.states[-1].sample_index > k + 500, 10)
     assert all(s.reference_m == 10e-6 for s in graph.states[-500:])
