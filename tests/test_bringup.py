@@ -35,7 +35,8 @@ def test_every_yaml_parameter_is_declared_by_its_node(name, rclpy_context):
     with open(os.path.join(CONFIG, name)) as f:
         doc = yaml.safe_load(f)
     classes = _node_classes()
-    for node_name, body in doc.items():
+    for key, body in doc.items():
+        node_name = key.split('/')[-1]           # '/**/sim' matches a sim in any namespace
         node = classes[node_name](context=rclpy_context)
         declared = set(node._parameters)
         unknown = set(body['ros__parameters']) - declared
@@ -120,6 +121,14 @@ def test_launch_files_start_installed_executables_with_installed_yaml(name, expe
     assert os.path.exists(os.path.join(INSTALL, 'piezo_bringup', 'share', 'piezo_bringup',
                                        'config', yaml_name))
     assert "'LOCALHOST'" in open(path).read()
+
+
+def test_multi_stage_launch_includes_the_sim_launch_for_x_y_z():
+    path = os.path.join(INSTALL, 'piezo_bringup', 'share', 'piezo_bringup', 'launch',
+                        'multi_stage.launch.py')
+    text = open(path).read()
+    compile(text, path, 'exec')
+    assert "'sim.launch.py'" in text and "('/x', '/y', '/z')" in text
 
 
 if __name__ == '__main__':

@@ -5,7 +5,7 @@
 # machine. Below 4.2 kHz the 1.88 kHz resonance is beyond Nyquist: the notch cannot be
 # realised there and stays off (notch.f0_hz must still be < 0.45 rate_hz to validate, so it
 # holds a placeholder); re-run design_controller for this rate.
-driver:
+/**/driver:
   ros__parameters:
     backend: iio
     iio.device_path: /sys/bus/iio/devices/iio:device0
@@ -23,7 +23,7 @@ driver:
     limits.voltage_min_v: 0.0
     limits.voltage_max_v: 150.0
     limits.slew_rate_v_per_s: 200000.0
-compensation:
+/**/compensation:
   ros__parameters:
     use_sim_time: false
     rate_hz: 1000.0

@@ -24,8 +24,10 @@ def generate_launch_description():
         DeclareLaunchArgument('namespace', default_value=''),
         SetEnvironmentVariable('ROS_AUTOMATIC_DISCOVERY_RANGE', EnvironmentVariable(
             'ROS_AUTOMATIC_DISCOVERY_RANGE', default_value='LOCALHOST')),
+        # /clock is absolute: each stage keeps its own under its namespace
         Node(package='piezo_sim', executable='sim_node', name='sim', namespace=ns,
-             parameters=[params], output='screen'),
+             parameters=[params], remappings=[('/clock', [ns, '/clock'])], output='screen'),
         Node(package='piezo_compensation', executable='compensation_node',
-             name='compensation', namespace=ns, parameters=[params], output='screen'),
+             name='compensation', namespace=ns, parameters=[params],
+             remappings=[('/clock', [ns, '/clock'])], output='screen'),
     ])

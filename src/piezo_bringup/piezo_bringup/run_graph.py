@@ -1,11 +1,13 @@
 """In-process runner: sim + compensation (and optional extra nodes) on one EventsExecutor.
 
 Reads the same parameter YAML as the launch files (``--params-file``), applies a namespace
-(``--namespace /x``) so several stages can run side by side. One process is the fastest
+(``--namespace /x``; repeat it for several stages side by side in one process: each stage
+gets its own sim, compensation, parameters and ``<ns>/clock``). One process is the fastest
 graph here (ROS_SETUP.md: ~11 700 round trips/s on EventsExecutor); messages still go
 through the middleware, so every topic can be echoed and recorded from outside.
 
     ros2 run piezo_bringup run_graph --params-file config/sim.yaml
+    ros2 run piezo_bringup run_graph --namespace /x --namespace /y --namespace /z
 """
 
 import argparse
@@ -24,7 +26,8 @@ def ros_args(params_files=(), namespace=None, use_sim_time=True, extra=()):
     for f in params_files:
         args += ['--params-file', f]
     if namespace:
-        args += ['-r', f'__ns:={namespace}']
+        # /clock is absolute: each lockstep stage keeps its own clock under its namespace
+        args += ['-r', f'__ns:={namespace}', '-r', f'/clock:={namespace.rstrip("/")}/clock']
     args += ['-p', f'use_sim_time:={"true" if use_sim_time else "false"}']
     return args + list(extra)
 
@@ -34,21 +37,31 @@ def default_discovery():
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
 
 
-def make_nodes(context_args):
+def make_nodes(context_args, context=None):
     """Create sim and compensation nodes with the given --ros-args list."""
-    sim = SimNode(cli_args=context_args)
-    comp = CompensationNode(cli_args=context_args)
+    kw = {} if context is None else {'context': context}
+    sim = SimNode(cli_args=context_args, **kw)
+    comp = CompensationNode(cli_args=context_args, **kw)
     return sim, comp
+
+
+def make_stages(namespaces, params_files=(), context=None):
+    """sim + compensation per namespace ([None] for one stage at the root)."""
+    nodes = []
+    for ns in namespaces or [None]:
+        nodes += make_nodes(ros_args(params_files, ns), context)
+    return nodes
 
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('--params-file', action='append', default=[])
-    parser.add_argument('--namespace', default=None)
+    parser.add_argument('--namespace', action='append', default=[],
+                        help='stage namespace, e.g. /x; repeat for several stages')
     args, rest = parser.parse_known_args(argv)
     default_discovery()
     rclpy.init(args=rest)
-    nodes = make_nodes(ros_args(args.params_file, args.namespace))
+    nodes = make_stages(args.namespace, args.params_file)
     try:
         spin_events(nodes)
     except (KeyboardInterrupt, ExternalShutdownException):
