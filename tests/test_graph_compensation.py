@@ -59,7 +59,7 @@ def test_setpoint_step_settles_within_1_pct(graph):
     ([('pi.kp', 'fast')], 'type'),
     ([('hysteresis.weights', [0.0, -0.1])], 'entries'),
     ([('notch.f0_hz', 9500.0)], '0.45'),
-    ([('notch.zeta1', 0.0)], '> 0'),
+    ([('notch.zeta1', 0.0)], '(0, 10]'),
     ([('rate_hz', 1000.0)], 'read-only'),
     ([('lockstep', False)], 'read-only'),
 ])

@@ -28,11 +28,12 @@ class NotchParams:
         for name in ('f0_hz', 'zeta1', 'zeta2'):
             if not math.isfinite(getattr(self, name)):
                 raise ValueError(f'notch.{name} must be finite')
-        if self.zeta1 <= 0 or self.zeta2 <= 0:
-            raise ValueError('notch damping zeta1 and zeta2 must be > 0')
-        if not 0 < self.f0_hz < 0.45 * rate_hz:
+        if not (0 < self.zeta1 <= 10 and 0 < self.zeta2 <= 10):
+            raise ValueError('notch damping zeta1 and zeta2 must be in (0, 10]')
+        # Below 1 Hz a notch is meaningless and its discretisation ill-conditioned.
+        if not 1.0 <= self.f0_hz < 0.45 * rate_hz:
             raise ValueError(
-                f'notch.f0_hz = {self.f0_hz:g} Hz must be in (0, 0.45*rate_hz = '
+                f'notch.f0_hz = {self.f0_hz:g} Hz must be in [1, 0.45*rate_hz = '
                 f'{0.45 * rate_hz:g} Hz)')
         return self
 

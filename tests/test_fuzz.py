@@ -1,0 +1,169 @@
+"""Fuzzing the running compensation node with hypothesis (RELIABILITY A6, C2; issue 9).
+
+>= 10 000 generated setpoint messages (NaN, inf, huge, subnormal, random stamps) go to the
+running node's setpoint callback, 1 000 of them through the topic as well, and >= 1 000
+parameter update sets (wrong types, lengths, NaN, unstable gains, unknown names) through
+`~/set_parameters_atomically`, while sim and compensation run in lockstep. Afterwards the
+invariants are checked on every voltage the node emitted, and the node must still answer.
+"""
+
+import math
+
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from rcl_interfaces.srv import GetParameters, SetParametersAtomically
+from rclpy.parameter import Parameter
+
+from graph_util import Graph
+from piezo_compensation.parameters import SPECS, config_from_values
+from piezo_compensation.ros_common import DATA_QOS
+from piezo_interfaces.msg import Setpoint
+
+RATE = 20000.0
+N_SETPOINTS = 10_000
+N_TOPIC = 1_000
+N_PARAM_SETS = 1_200
+
+
+def fuzz(n):
+    return settings(max_examples=n, deadline=None, database=None, derandomize=True,
+                    suppress_health_check=list(HealthCheck))
+
+positions = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True, allow_subnormal=True),
+    st.sampled_from([math.nan, math.inf, -math.inf, 1e308, -1e308, 5e-324, -0.0, 0.0, 75e-6,
+                     75.0001e-6, -1e-12, 1.0, 1.0000001]),
+    st.floats(min_value=-10e-6, max_value=90e-6))
+stamps = st.one_of(st.just((0, 0)),                 # the `ros2 topic pub` default: "now"
+                   st.tuples(st.integers(0, 2**31 - 1), st.integers(0, 999_999_999)))
+
+
+def _setpoint(y, stamp):
+    m = Setpoint(position_m=y)
+    m.header.stamp.sec, m.header.stamp.nanosec = stamp
+    return m
+
+
+def check_voltages(states, vmin=0.0, vmax=150.0, slew=2e5):
+    prev = None
+    for s in states:
+        v = s.voltage_v
+        assert math.isfinite(v) and vmin <= v <= vmax, v
+        if prev is not None:
+            assert abs(v - prev) <= slew / RATE + 1e-9, (prev, v)
+        prev = v
+    return len(states)
+
+
+@pytest.fixture
+def graph(rclpy_context):
+    g = Graph(rclpy_context)
+    assert g.spin_until(lambda: len(g.states) > 100)
+    yield g
+    g.close()
+
+
+def _still_answers(g):
+    r = g.call(GetParameters, '/compensation/get_parameters',
+               GetParameters.Request(names=['pi.kp', 'rate_hz']))
+    assert len(r.values) == 2 and r.values[1].double_value == RATE
+    config_from_values(g.comp._values)            # what is in force is a valid set
+
+
+def test_a6_fuzzed_setpoints_keep_the_invariants(graph):
+    g = graph
+    n = {'cb': 0, 'topic': 0}
+    before = (g.comp.rejected_setpoints, len(g.states))
+
+    @fuzz(N_SETPOINTS)
+    @given(positions, stamps)
+    def via_callback(y, stamp):
+        g.comp._on_setpoint(_setpoint(y, stamp))
+        n['cb'] += 1
+        g.ex.spin_once(timeout_sec=0.0)
+        s = g.comp._setpoint_m
+        assert math.isfinite(s) and abs(s) <= 1.0
+
+    via_callback()
+    pub = g.probe.create_publisher(Setpoint, 'setpoint', DATA_QOS)
+    g.spin_until(lambda: g.probe.count_subscribers('setpoint') > 0, 5)
+
+    @fuzz(N_TOPIC)
+    @given(positions, stamps)
+    def via_topic(y, stamp):
+        pub.publish(_setpoint(y, stamp))
+        n['topic'] += 1
+        g.ex.spin_once(timeout_sec=0.0)
+
+    via_topic()
+    k = g.states[-1].sample_index
+    assert g.spin_until(lambda: g.states[-1].sample_index > k + 1000, 20)
+    _still_answers(g)
+    checked = check_voltages(g.states)
+    rejected = g.comp.rejected_setpoints - before[0]
+    print(f'A6: {n["cb"]} setpoints into the callback + {n["topic"]} through the topic; '
+          f'{rejected} rejected; {checked} voltages checked, all legal; '
+          f'{len(g.states) - before[1]} samples ran during the fuzz')
+    assert n['cb'] >= N_SETPOINTS and n['topic'] >= N_TOPIC and rejected > 0
+
+
+def _values_for(spec):
+    bad = st.one_of(st.booleans(), st.integers(-10**6, 10**6), st.text(max_size=5),
+                    st.floats(allow_nan=True, allow_infinity=True),
+                    st.lists(st.floats(allow_nan=True, allow_infinity=True), max_size=12))
+    d = spec.default
+    if isinstance(d, bool):
+        good = st.booleans()
+    elif isinstance(d, list):
+        good = st.lists(st.floats(-2.0, 2.0), min_size=len(d), max_size=len(d))
+    elif isinstance(d, float):
+        good = st.floats(min_value=d * 0.5 - 1.0, max_value=d * 2.0 + 1.0) if d else \
+            st.floats(-1.0, 1.0)
+    else:
+        good = st.just(d)
+    return st.one_of(good, bad)
+
+
+param_sets = st.lists(
+    st.one_of(*[st.tuples(st.just(s.name), _values_for(s)) for s in SPECS],
+              st.tuples(st.sampled_from(['no.such', 'pi']), st.floats())),
+    min_size=1, max_size=4, unique_by=lambda pair: pair[0])
+
+
+def test_c2_fuzzed_parameter_sets_are_validated_and_the_node_keeps_answering(graph):
+    g = graph
+    counts = {'sets': 0, 'accepted': 0}
+    hist = {'vmin': [0.0], 'vmax': [150.0], 'slew': [2e5]}
+    cli = g.probe.create_client(SetParametersAtomically,
+                                '/compensation/set_parameters_atomically')
+    assert cli.wait_for_service(timeout_sec=10)
+
+    @fuzz(N_PARAM_SETS)
+    @given(param_sets)
+    def update(pairs):
+        req = SetParametersAtomically.Request(parameters=[
+            Parameter(name, value=v).to_parameter_msg() for name, v in pairs])
+        fut = cli.call_async(req)
+        assert g.spin_until(fut.done, 10), 'node stopped answering'
+        counts['sets'] += 1
+        res = fut.result().result
+        if res.successful:
+            counts['accepted'] += 1
+            vals = g.comp._values
+            hist['vmin'].append(vals['limits.voltage_min_v'])
+            hist['vmax'].append(vals['limits.voltage_max_v'])
+            hist['slew'].append(vals['limits.slew_rate_v_per_s'])
+        else:
+            assert res.reason
+
+    update()
+    k = g.states[-1].sample_index
+    assert g.spin_until(lambda: g.states[-1].sample_index > k + 1000, 20)
+    _still_answers(g)
+    checked = check_voltages(g.states, min(hist['vmin']), max(hist['vmax']),
+                             max(hist['slew']))
+    print(f'C2 fuzz: {counts["sets"]} parameter sets, {counts["accepted"]} accepted, '
+          f'{counts["sets"] - counts["accepted"]} refused with a reason; faults latched '
+          f'{g.comp.faults}; {checked} voltages checked, all legal')
+    assert counts['sets'] >= 1_000
