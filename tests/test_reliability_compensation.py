@@ -361,3 +361,40 @@ def test_f1_incompatible_qos_publisher_is_reported(rclpy_context):
         print(f'F1: {g.comp.qos_watch.events} incompatible-QoS event(s) logged as errors')
     finally:
         g.close()
+
+
+def test_b3_supervisor_faults_on_k_non_finite_samples_in_a_row():
+    from piezo_compensation.supervision import LoopSupervisor, SupervisorLimits
+    sup = LoopSupervisor(SupervisorLimits(max_bad_samples=5), 1 / RATE)
+    assert [sup.measurement(False, False) for _ in range(4)] == [''] * 4
+    assert sup.measurement(True, False) == ''                 # a good one resets the count
+    reasons = [sup.measurement(False, False) for _ in range(5)]
+    assert reasons[:4] == [''] * 4 and 'non-finite' in reasons[4]
+
+
+def test_c1_unreachable_setpoint_for_10_s_then_reachable_recovers_without_overshoot():
+    """U: offline loop, voltage capped at 100 V (~50 um) while 70 um is asked for 10 s."""
+    import numpy as np
+    from piezo_compensation.chain import CompensationChain
+    from piezo_compensation.parameters import config_from_values, default_values
+    from piezo_sim.offline import run_closed_loop
+    from piezo_sim.plant import PiezoStagePlant, PlantParams
+    values = default_values()
+    values['limits.voltage_max_v'] = 100.0
+    chain = CompensationChain(config_from_values(values))
+    n_stuck, n_after = int(10 * RATE), int(0.05 * RATE)
+    ref = np.concatenate([np.full(n_stuck, 70e-6), np.full(n_after, 30e-6)])
+    rec = run_closed_loop(PiezoStagePlant(PlantParams()), chain, references_m=ref)
+    stuck_y = rec.measured_m[n_stuck - 1]
+    after = rec.measured_m[n_stuck:]
+    undershoot = max(0.0, 30e-6 - after.min())
+    settle = np.flatnonzero(np.abs(after - 30e-6) > 0.01 * 30e-6)
+    settle_ms = (settle[-1] + 1) / RATE * 1e3 if settle.size else 0.0
+    pi = chain.pi
+    print(f'C1: 10 s at the 100 V clamp held {stuck_y * 1e6:.2f} um (integral '
+          f'{pi.integral * 1e6:.2f} um, bound {pi.integral_max * 1e6:.0f}); then 30 um: '
+          f'undershoot {undershoot * 1e9:.1f} nm, within 1 % after {settle_ms:.2f} ms')
+    assert rec.voltage_v[:n_stuck].max() <= 100.0
+    assert pi.integral_min <= pi.integral <= pi.integral_max
+    assert undershoot < 0.05 * abs(stuck_y - 30e-6)
+    assert settle_ms < 100.0           # default gains (ki 100 /s); the designed ones are faster

@@ -25,6 +25,7 @@ setup(
         'console_scripts': [
             'run_graph = piezo_bringup.run_graph:main',
             'run_hardware = piezo_bringup.run_hardware:main',
+            'soak = piezo_bringup.soak:main',
             'record_bag = piezo_bringup.record_bag:main',
             'paper_demo = piezo_bringup.main_job:main',
         ],

@@ -1,0 +1,264 @@
+"""Soak run: the graph for a long time with a fault injected every few seconds (issue 9).
+
+One process: a simulated stage (sim + compensation, lockstep) and a hardware-like stage
+under ``/hw`` (driver on the fake backend + compensation stepping per sample, wall clock).
+Faults cycle through: displacement stream stopped, NaN setpoint burst, parameter storm,
+ADC pinned, sim node killed and restarted, compensation of /hw stopped (driver watchdog).
+Each must be detected (fault latched or input refused) and recovered from (reset, tracking
+within 1 % again). Every voltage either compensation node emits is checked against the
+invariants (finite, 0-150 V, slew) as it arrives.
+
+    make soak SOAK_S=600           # default 3600 s
+    ros2 run piezo_bringup soak --duration-s 600 --fault-every-s 5
+"""
+
+import argparse
+import dataclasses
+import math
+import os
+import time
+
+import rclpy
+from rcl_interfaces.srv import SetParametersAtomically
+from rclpy.experimental import EventsExecutor
+from rclpy.parameter import Parameter
+from std_srvs.srv import Trigger
+
+from piezo_compensation.compensation_node import CompensationNode
+from piezo_compensation.ros_common import DATA_QOS, STATE_QOS
+from piezo_interfaces.msg import ControllerState, Setpoint
+from piezo_sim.sim_node import SimNode
+from piezo_stage_driver.backends.fake import FakeBackend
+
+from .run_graph import default_discovery, ros_args
+from .run_hardware import activate, make_hardware_nodes
+
+SIM_RATE = 20000.0
+SLEW_V_PER_S = 2e5
+TARGET = {'': 30e-6, '/hw': 10e-6}
+
+
+def rss_mb():
+    with open(f'/proc/{os.getpid()}/status') as f:
+        for line in f:
+            if line.startswith('VmRSS:'):
+                return int(line.split()[1]) / 1024.0
+    return math.nan
+
+
+class InvariantMonitor:
+    """Checks each emitted voltage as it arrives; keeps counts, not messages."""
+
+    def __init__(self, rate_hz):
+        self.max_step = SLEW_V_PER_S / rate_hz + 1e-9
+        self.prev = None
+        self.samples = 0
+        self.breaks = 0
+        self.last = None
+
+    def __call__(self, s):
+        v = s.voltage_v
+        ok = math.isfinite(v) and 0.0 <= v <= 150.0
+        if ok and self.prev is not None and abs(v - self.prev) > self.max_step:
+            ok = False
+        if not ok:
+            self.breaks += 1
+        self.prev = v if math.isfinite(v) else self.prev
+        self.samples += 1
+        self.last = s
+
+
+class Soak:
+    def __init__(self):
+        self.ex = EventsExecutor()
+        self.sim_args = ros_args(use_sim_time=True)
+        self.sim = SimNode(cli_args=self.sim_args)
+        self.comp = CompensationNode(cli_args=self.sim_args)
+        self.fake = FakeBackend()
+        hw_args = ros_args(namespace='/hw', use_sim_time=False, extra=[
+            '-p', 'rate_hz:=1000.0', '-p', 'notch.enabled:=false', '-p', 'notch.f0_hz:=400.0',
+            '-p', 'backend:=fake', '-p', 'watchdog.timeout_s:=0.1'])
+        self.driver, self.hw_comp = make_hardware_nodes(hw_args, lambda v: self.fake)
+        self.probe = rclpy.create_node('soak_probe')
+        self.mon = {'': InvariantMonitor(SIM_RATE), '/hw': InvariantMonitor(1000.0)}
+        self.pubs = {}
+        for ns in TARGET:
+            self.probe.create_subscription(ControllerState, f'{ns}/controller_state',
+                                           self.mon[ns], STATE_QOS)
+            self.pubs[ns] = self.probe.create_publisher(Setpoint, f'{ns}/setpoint', DATA_QOS)
+        for n in (self.sim, self.comp, self.driver, self.hw_comp, self.probe):
+            self.ex.add_node(n)
+        self.clients = {
+            'reset': self.probe.create_client(Trigger, '/compensation/reset_fault'),
+            'reset_hw': self.probe.create_client(Trigger, '/hw/compensation/reset_fault'),
+            'reset_driver': self.probe.create_client(Trigger, '/hw/driver/reset_fault'),
+            'params': self.probe.create_client(SetParametersAtomically,
+                                               '/compensation/set_parameters_atomically')}
+        activate(self.driver)
+        self.injected = self.detected = self.recovered = 0
+        self.failures = []
+        self._last_pub = 0.0
+
+    # ------------------------------------------------------------ helpers
+    def spin(self, seconds=0.0, until=None):
+        t_end = time.monotonic() + seconds
+        while True:
+            now = time.monotonic()
+            if now - self._last_pub > 0.1:            # hold the setpoints, 10 Hz
+                self._last_pub = now
+                for ns, y in TARGET.items():
+                    self.pubs[ns].publish(Setpoint(position_m=y))
+            if until is not None and until():
+                return True
+            if now >= t_end:
+                return until is None
+            self.ex.spin_once(timeout_sec=0.01)
+
+    def call(self, name, req):
+        cli = self.clients[name]
+        if not cli.wait_for_service(timeout_sec=5):
+            return None
+        fut = cli.call_async(req)
+        self.spin(5.0, fut.done)
+        return fut.result()
+
+    def tracking(self, ns):
+        s = self.mon[ns].last
+        return (s is not None and not s.fault
+                and abs(s.measured_m - TARGET[ns]) < 0.01 * TARGET[ns])
+
+    def reset_all(self):
+        for name in ('reset', 'reset_hw', 'reset_driver'):
+            self.call(name, Trigger.Request())
+
+    # ------------------------------------------------------------ faults
+    def f_stream_stop(self):
+        self.ex.remove_node(self.sim)
+        ok = self.spin(2.0, lambda: self.comp.chain.fault)
+        self.ex.add_node(self.sim)
+        # A command that arrived while the sim was away raises no event: the sim reports it
+        # missing after lockstep.command_timeout_s and advances. Let that tail pass.
+        k = self.sim.k
+        self.spin(3.0, lambda: self.sim.k > k + 100)
+        return ok
+
+    def f_nan_burst(self):
+        n0 = self.comp.rejected_setpoints
+        for _ in range(20):
+            self.pubs[''].publish(Setpoint(position_m=math.nan))
+            self.spin(0.005)
+        return self.spin(2.0, lambda: self.comp.rejected_setpoints > n0)
+
+    def f_param_storm(self):
+        refused = 0
+        for i in range(60):
+            bad = i % 3 == 2
+            kp = -1.0 if bad else (0.1 if i % 2 else 0.11)
+            res = self.call('params', SetParametersAtomically.Request(parameters=[
+                Parameter('pi.kp', value=kp).to_parameter_msg()]))
+            if res is not None and bad and not res.result.successful:
+                refused += 1
+        self.call('params', SetParametersAtomically.Request(parameters=[
+            Parameter('pi.kp', value=0.1).to_parameter_msg()]))
+        return refused == 20
+
+    def f_adc_pinned(self):
+        plant = self.sim.plant
+        original = plant.step
+        left = [400]
+
+        def pinned(v):
+            out = original(v)
+            if left[0] > 0:
+                left[0] -= 1
+                return dataclasses.replace(out, adc_saturated=True)
+            plant.step = original
+            return out
+        plant.step = pinned
+        ok = self.spin(2.0, lambda: 'ADC pinned' in self.comp.chain.fault_reason)
+        self.spin(2.0, lambda: plant.step is original)     # the pinned spell is over
+        return ok
+
+    def f_restart_sim(self):
+        self.ex.remove_node(self.sim)
+        self.spin(0.3)                 # events already queued for it drain first
+        self.sim.destroy_node()
+        self.sim = SimNode(cli_args=self.sim_args)
+        self.ex.add_node(self.sim)
+        return self.spin(3.0, lambda: self.comp.chain.fault and self.sim.k > 100)
+
+    def f_driver_watchdog(self):
+        self.ex.remove_node(self.hw_comp)
+        ok = self.spin(2.0, lambda: self.driver.core.fault)
+        self.ex.add_node(self.hw_comp)
+        return ok and 'watchdog' in self.driver.core.fault_reason
+
+    FAULTS = ('stream_stop', 'nan_burst', 'param_storm', 'adc_pinned', 'restart_sim',
+              'driver_watchdog')
+
+    def inject(self, i, faults=FAULTS):
+        name = faults[i % len(faults)]
+        self.injected += 1
+        if getattr(self, f'f_{name}')():
+            self.detected += 1
+        else:
+            self.failures.append(f'{name}: not detected (faults latched: '
+                                 f'{self.comp.chain.fault_reason!r}, '
+                                 f'{self.driver.core.fault_reason!r}; sim missed commands '
+                                 f'{self.sim.missed_commands}, stale {self.sim.stale_commands})')
+        self.reset_all()
+        if self.spin(5.0, lambda: self.tracking('') and self.tracking('/hw')):
+            self.recovered += 1
+        else:
+            self.failures.append(f'{name}: not recovered')
+
+    # ------------------------------------------------------------ report
+    def line(self, elapsed, rss0):
+        samples = sum(m.samples for m in self.mon.values())
+        l99 = self.driver._schedule.lateness.percentiles()[1] * 1e6
+        return (f'{elapsed:7.0f} s  samples {samples}  rate {samples / elapsed:.0f}/s  '
+                f'lateness p99 (driver) {l99:.0f} us  faults injected {self.injected} '
+                f'detected {self.detected} recovered {self.recovered}  invariant breaks '
+                f'{sum(m.breaks for m in self.mon.values())}  RSS {rss0:.1f} -> {rss_mb():.1f} MB')
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument('--duration-s', type=float, default=3600.0)
+    parser.add_argument('--fault-every-s', type=float, default=5.0)
+    parser.add_argument('--report-every-s', type=float, default=60.0)
+    parser.add_argument('--faults', nargs='+', choices=Soak.FAULTS, default=Soak.FAULTS)
+    a = parser.parse_args(argv)
+    default_discovery()
+    rclpy.init()
+    soak = Soak()
+    rss0 = rss_mb()
+    t0 = time.monotonic()
+    next_fault, next_report, i = t0 + a.fault_every_s, t0 + a.report_every_s, 0
+    print(f'soak: {a.duration_s:g} s, a fault every {a.fault_every_s:g} s '
+          f'({", ".join(a.faults)})', flush=True)
+    try:
+        soak.spin(10.0, lambda: soak.tracking('') and soak.tracking('/hw'))
+        while (now := time.monotonic()) - t0 < a.duration_s:
+            if now >= next_fault:
+                soak.inject(i, a.faults)
+                i += 1
+                next_fault = time.monotonic() + a.fault_every_s
+            if now >= next_report:
+                print(soak.line(now - t0, rss0), flush=True)
+                next_report += a.report_every_s
+            soak.spin(0.05)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        soak.driver.core.safe_exit()
+    for f in soak.failures:
+        print('  ' + f)
+    breaks = sum(m.breaks for m in soak.mon.values())
+    print('SOAK SUMMARY ' + soak.line(time.monotonic() - t0, rss0).strip(), flush=True)
+    rclpy.try_shutdown()
+    return 0 if breaks == 0 and not soak.failures else 1
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
