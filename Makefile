@@ -16,13 +16,14 @@ ROS_ENV := PATH="$(CURDIR)/$(VENV)/bin:$$PATH" AMENT_PREFIX_PATH="$(CURDIR)/$(VE
 RUN := $(ROS_ENV) bash -c 'source install/setup.bash && exec "$$@"' run
 PKG_SOURCES := $(shell find src -type f -not -name '*.pyc' -not -path '*/__pycache__/*' -not -path '*.egg-info*' 2>/dev/null)
 
-.PHONY: help venv build test lint pytest demo bench clean distclean
+.PHONY: help venv build test lint pytest demo bench soak clean distclean
 
 help:
 	@echo 'make demo   - set up, build and run the main job (writes results/)'
 	@echo 'make test   - set up, build, lint and run every test'
 	@echo 'make build  - set up and colcon build into install/'
 	@echo 'make bench  - benchmarks: per-sample cost, graph throughput, hardware loop rate'
+	@echo 'make soak   - SOAK_S seconds (default 3600) of faults on a running graph'
 	@echo 'make clean  - remove build/, install/, log/, results/ (distclean: also .venv)'
 
 $(STAMP): requirements.txt constraints.txt tools/check_platform.sh
@@ -69,6 +70,12 @@ bench: build
 	@$(RUN) $(VPY) benchmarks/bench_graph.py 2>&1 | grep -v '^\[INFO\]'
 	@echo '[bench] wall-clock rate of driver + compensation'
 	@$(RUN) $(VPY) benchmarks/bench_hardware_rate.py 2>&1 | grep -v '^\[INFO\]'
+
+SOAK_S ?= 3600
+# Not part of `make test`: the graph for SOAK_S seconds with a fault every 5 s.
+soak: build
+	@$(RUN) $(VPY) -u -m piezo_bringup.soak --duration-s $(SOAK_S) 2>&1 | \
+		grep --line-buffered -v '^\[INFO\]\|^\[WARN\]\|^\[ERROR\]'
 
 clean:
 	rm -rf build install log results .pytest_cache

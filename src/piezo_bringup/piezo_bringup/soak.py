@@ -133,13 +133,14 @@ class Soak:
 
     # ------------------------------------------------------------ faults
     def f_stream_stop(self):
-        self.ex.remove_node(self.sim)
+        # The sim keeps stepping but its displacement messages are not sent, as when a
+        # sensor link drops. (Removing the node from the executor instead would lose the
+        # events of messages that arrive meanwhile: EventsExecutor would then take every
+        # later command one message late.)
+        sim = self.sim
+        sim.pub_disp.publish = lambda msg: None
         ok = self.spin(2.0, lambda: self.comp.chain.fault)
-        self.ex.add_node(self.sim)
-        # A command that arrived while the sim was away raises no event: the sim reports it
-        # missing after lockstep.command_timeout_s and advances. Let that tail pass.
-        k = self.sim.k
-        self.spin(3.0, lambda: self.sim.k > k + 100)
+        del sim.pub_disp.publish
         return ok
 
     def f_nan_burst(self):

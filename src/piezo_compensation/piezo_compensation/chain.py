@@ -77,6 +77,8 @@ class CompensationChain:
         self.voltage_v = self.limiter.last_v
         self.position_limited = False
         self.input_rejected = False
+        self._ff_active = False
+        self._ff_last = 0.0
 
     def _set_integral_bounds(self, c):
         # The integrator only needs to reach the position range (plus its own size as margin
@@ -133,8 +135,20 @@ class CompensationChain:
         self.voltage_v = self.limiter.step(voltage_v)
         return self.voltage_v
 
-    def step(self, reference_m, measured_m):
-        """One sample: returns the voltage [V] for the DAC (always finite, within limits)."""
+    def _switch_feedforward(self, feedforward_m):
+        # Bumpless 2-DOF switching: with the feedforward on, u = u_ff + N(PI); the PI
+        # integral (and the notch state) hand over / take back the feedforward's value.
+        shift = -feedforward_m if feedforward_m is not None else self._ff_last
+        self.pi.integral += shift
+        self.notch.reset_to(self.pi_output_m + shift)
+        self._ff_active = feedforward_m is not None
+
+    def step(self, reference_m, measured_m, feedforward_m=None):
+        """One sample: returns the voltage [V] for the DAC (always finite, within limits).
+
+        ``feedforward_m``: the 2-DOF feedforward for this sample [m] (``feedforward.py``),
+        added after the notch, before the inverse P-I; None = one degree of freedom.
+        """
         c = self.config
         lim = self.limiter
         if not (math.isfinite(reference_m) and math.isfinite(measured_m)):
@@ -154,6 +168,9 @@ class CompensationChain:
         elif r < c.position_min_m:
             r = c.position_min_m
         self.reference_m = r
+        ff = feedforward_m
+        if (ff is not None) != self._ff_active and c.feedback_enabled:
+            self._switch_feedforward(ff)
         if c.feedback_enabled:
             e = r - measured_m
             self.error_m = e
@@ -166,6 +183,9 @@ class CompensationChain:
         if c.notch_enabled:
             u = self.notch.step(u)
         self.notch_output_m = u
+        if ff is not None:
+            self._ff_last = ff
+            u = ff + u if c.feedback_enabled else ff
         if c.feedforward_enabled:
             v = self.inverse.step(u)
         else:

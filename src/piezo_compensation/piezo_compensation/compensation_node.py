@@ -20,7 +20,7 @@ from piezo_interfaces.msg import CommandVoltage, ControllerState, Displacement, 
 from piezo_interfaces.srv import StartTrajectory, StopTrajectory
 from diagnostic_msgs.msg import DiagnosticArray
 
-from . import trajectories
+from . import feedforward, trajectories
 from .chain import CompensationChain
 from .parameters import SPECS, config_from_values, supervisor_limits_from_values
 from .supervision import LoopSupervisor
@@ -30,10 +30,11 @@ from .timing_stats import PeriodicSchedule, TimingRing
 
 
 class TrajectoryRun:
-    __slots__ = ('run_id', 'values', 'start_k', 'open_loop', 'kind')
+    __slots__ = ('run_id', 'values', 'start_k', 'open_loop', 'kind', 'ff')
 
-    def __init__(self, run_id, values, start_k, open_loop, kind):
+    def __init__(self, run_id, values, start_k, open_loop, kind, ff=None):
         self.run_id, self.values, self.start_k = run_id, values, start_k
+        self.ff = ff                  # 2-DOF feedforward per sample [m], or None
         self.open_loop, self.kind = open_loop, kind
 
 
@@ -77,6 +78,8 @@ class CompensationNode(Node):
         self.position_limited_samples = 0
         self.faults = 0
         self.supervisor = LoopSupervisor(supervisor_limits_from_values(self._values), self._ts)
+        self._setpoint_m = 0.0
+        self._preview = self._make_preview()
         self._compute = TimingRing()
         self._last_sample_wall = None
         self._diag_t0 = time.monotonic()
@@ -99,6 +102,13 @@ class CompensationNode(Node):
         self.get_logger().info(
             f"compensation at {self._values['rate_hz']:g} Hz, "
             f"{'lockstep on displacement' if self._values['lockstep'] else 'wall-clock timer'}")
+
+    def _make_preview(self):
+        v = self._values
+        taps = v['two_dof.fir_taps']
+        if v['two_dof.enabled'] and v['two_dof.stream_preview'] and len(taps) > 1:
+            return feedforward.PreviewFir(taps, self._setpoint_m)
+        return None
 
     # ---------------------------------------------------------------- parameters
     def _on_set_parameters(self, params):
@@ -148,8 +158,14 @@ class CompensationNode(Node):
         run_id = self._next_run_id
         self._next_run_id += 1
         start_k = self._last_k + 1
+        ff = None
+        if self._values['two_dof.enabled'] and not req.open_loop_voltage:
+            c = self.chain.config
+            clamped = values.clip(c.position_min_m, c.position_max_m)
+            ff = feedforward.apply(self._values['two_dof.fir_taps'], clamped,
+                                   before_m=self.chain.reference_m).tolist()
         self._pending_run = TrajectoryRun(run_id, values.tolist(), start_k,
-                                          req.open_loop_voltage, req.kind)
+                                          req.open_loop_voltage, req.kind, ff)
         resp.success, resp.run_id, resp.start_sample_index = True, run_id, start_k
         resp.message = f'{req.kind} run {run_id}: {len(values)} samples from k={start_k}'
         return resp
@@ -213,6 +229,7 @@ class CompensationNode(Node):
             self.chain.apply(self._pending)
             self.supervisor.set_limits(self._pending_supervision)
             self._pending = None
+            self._preview = self._make_preview()
         if self._pending_run is not None and k >= self._pending_run.start_k:
             self._run, self._pending_run = self._pending_run, None
         chain = self.chain
@@ -232,11 +249,18 @@ class CompensationNode(Node):
             if i >= len(run.values):
                 self._setpoint_m = run.values[-1] if not run.open_loop else self._setpoint_m
                 self._run = run = None
+                if self._preview is not None:
+                    self._preview.reset(self._setpoint_m)
         if run is not None and run.open_loop:
             v = chain.step_voltage(run.values[i], y)
+        elif run is not None:
+            v = chain.step(run.values[i], y, run.ff[i] if run.ff is not None else None)
+        elif self._preview is not None:
+            ref, ff = self._preview.step(self._setpoint_m)
+            v = chain.step(ref, y, ff)
         else:
-            ref = run.values[i] if run is not None else self._setpoint_m
-            v = chain.step(ref, y)
+            v = chain.step(self._setpoint_m, y)
+        if run is None or not run.open_loop:
             if chain.config.feedback_enabled and not chain.fault:
                 reason = self.supervisor.loop(chain.error_m, chain.limiter.slew_limited)
                 if reason:

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import yaml
 
 from .chain import ChainConfig
+from .feedforward import validate_taps
 from .hysteresis import HysteresisParams
 from .limits import VoltageLimits
 from .notch import NotchParams
@@ -65,6 +66,15 @@ SPECS = (
     ParamSpec('divergence.error_max_m', 30e-6,
               'tracking error above this for divergence.dwell_s -> safe state [m]'),
     ParamSpec('divergence.dwell_s', 0.02, 'time the error may stay above the bound [s]'),
+    ParamSpec('two_dof.enabled', False,
+              '2-DOF: model-inverse feedforward (two_dof.fir_taps) in parallel with PI + '
+              'notch on built-in trajectories (exact preview)'),
+    ParamSpec('two_dof.fir_taps', [1.0],
+              'stable inverse of the vibration model, lags -P..P (odd count, DC gain 1), '
+              'from design_controller --two-dof [-]'),
+    ParamSpec('two_dof.stream_preview', False,
+              'also on setpoint messages: the reference is then delayed by P samples '
+              '(the preview latency, P = (len(two_dof.fir_taps) - 1) / 2)'),
     ParamSpec('instability.window_s', 0.01,
               'averaging window of the slew-limited share (instability detector) [s]'),
     ParamSpec('instability.slew_fraction', 0.3,
@@ -75,8 +85,9 @@ SPECS = (
               'setpoints stamped older than this (vs the node clock) are rejected [s]'),
 )
 SPEC_BY_NAME = {s.name: s for s in SPECS}
-_BOOL = {'feedforward.enabled', 'notch.enabled', 'feedback.enabled', 'lockstep'}
-_ARRAYS = {'hysteresis.weights', 'hysteresis.thresholds'}
+_BOOL = {'feedforward.enabled', 'notch.enabled', 'feedback.enabled', 'lockstep',
+         'two_dof.enabled', 'two_dof.stream_preview'}
+_ARRAYS = {'hysteresis.weights', 'hysteresis.thresholds', 'two_dof.fir_taps'}
 
 
 def default_values():
@@ -135,6 +146,7 @@ def config_from_values(values):
         position_max_m=_number(values, 'limits.position_max_m'),
         safe_voltage_v=_number(values, 'safe_voltage_v'))
     supervisor_limits_from_values(values)
+    validate_taps([float(t) for t in values['two_dof.fir_taps']])
     if _number(values, 'setpoint.max_age_s') <= 0:
         raise ValueError('setpoint.max_age_s must be > 0')
     return g.validated()

@@ -18,8 +18,10 @@ class OfflineRecord:
     true_position_m: np.ndarray
 
 
-def run_closed_loop(plant, chain, references_m=None, voltages_v=None, initial_v=0.0):
-    """Run n samples; ``references_m`` for closed-loop/feedforward, ``voltages_v`` open loop."""
+def run_closed_loop(plant, chain, references_m=None, voltages_v=None, initial_v=0.0,
+                    feedforward_m=None):
+    """Run n samples; ``references_m`` for closed-loop/feedforward, ``voltages_v`` open loop;
+    ``feedforward_m`` the 2-DOF feedforward per sample (``feedforward.apply``)."""
     seq = voltages_v if voltages_v is not None else references_m
     n = len(seq)
     ref, meas, volt, true = (np.empty(n) for _ in range(4))
@@ -27,7 +29,12 @@ def run_closed_loop(plant, chain, references_m=None, voltages_v=None, initial_v=
     for k in range(n):
         y = out.position_m
         x = float(seq[k])
-        v = chain.step_voltage(x, y) if voltages_v is not None else chain.step(x, y)
+        if voltages_v is not None:
+            v = chain.step_voltage(x, y)
+        elif feedforward_m is not None:
+            v = chain.step(x, y, float(feedforward_m[k]))
+        else:
+            v = chain.step(x, y)
         ref[k], meas[k], volt[k], true[k] = chain.reference_m, y, v, plant.true_position_m
         out = plant.step(v)
     return OfflineRecord(ref, meas, volt, true)

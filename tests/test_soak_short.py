@@ -1,0 +1,22 @@
+"""A 20-second soak (the `make soak` script, shortened): every injected fault detected and
+recovered from, no invariant break. Keeps the soak script from rotting; the long run is
+`make soak SOAK_S=...`."""
+
+import re
+import subprocess
+import sys
+
+
+def test_short_soak_detects_and_recovers_every_fault():
+    out = subprocess.run([sys.executable, '-u', '-m', 'piezo_bringup.soak', '--duration-s', '20',
+                          '--fault-every-s', '1.5', '--report-every-s', '10'],
+                         capture_output=True, text=True, timeout=180)
+    summary = out.stdout.strip().splitlines()[-1]
+    print(summary)
+    m = re.search(r'faults injected (\d+) detected (\d+) recovered (\d+)\s+invariant breaks '
+                  r'(\d+)', summary)
+    assert m, out.stdout + out.stderr[-2000:]
+    injected, detected, recovered, breaks = map(int, m.groups())
+    assert injected >= 6 and detected == injected and recovered == injected, out.stdout
+    assert breaks == 0
+    assert out.returncode == 0
