@@ -55,7 +55,9 @@ def test_report_has_every_key_and_finite_numbers(report):
         else:
             assert all(f in r[top] for f in sub), top
     for f in ('1', '10', '50', '100'):
-        assert {'without_vc_erms_pct', 'with_vc_erms_pct'} <= set(r['sine'][f])
+        assert {'without_vc_erms_pct', 'with_vc_erms_pct', 'two_dof_erms_pct'} <= set(
+            r['sine'][f])
+    assert {'preview_samples', 'max_gain', 'cutoff_hz'} <= set(r['design']['two_dof'])
     assert _finite({k: v for k, v in r.items() if k != 'experiments'})
 
 
@@ -68,11 +70,13 @@ def test_numbers_are_plausible(report):
     assert any(abs(x['f_hz'] - 1878) < 50 for x in r['identification']['vibration']
                ['resonances'])
     assert r['loop']['missed_steps'] == 0 and r['loop']['steps'] > 10000
+    for f in ('50', '100'):                             # 2-DOF beats feedback alone
+        assert r['sine'][f]['two_dof_erms_pct'] < r['sine'][f]['with_vc_erms_pct']
 
 
 def test_bags_read_back_with_the_reported_counts(report):
     out, r = report
-    assert len(r['experiments']) == 16   # 2 identification + 3 + step + 8 sines + 2
+    assert len(r['experiments']) == 21   # 2 identification + 3 + step + 12 sines + 3
     for name, x in r['experiments'].items():
         bag = os.path.join(out, x['bag'])
         counts = topic_counts(bag)

@@ -219,10 +219,15 @@ def main(argv=None):
         prog.step('loading the identified and designed coefficients (set_parameters_atomically)')
         notch = {f'notch.{k}': v for k, v in dj['notch'].items()}
         e.set_params(notch)
+        e.set_params({'two_dof.fir_taps': read_parameter_file(dyaml)['two_dof.fir_taps']})
+        R['design']['two_dof'] = dj['two_dof']
         nv = {'notch.enabled': False, 'feedback.enabled': True, 'feedforward.enabled': True,
               'pi.kp': dd['without_notch']['kp'], 'pi.ki': dd['without_notch']['ki']}
         vc = {'notch.enabled': True, 'feedback.enabled': True, 'feedforward.enabled': True,
               'pi.kp': dd['with_notch']['kp'], 'pi.ki': dd['with_notch']['ki']}
+        tdof = dict(vc, **{'two_dof.enabled': True})
+        vc = dict(vc, **{'two_dof.enabled': False})
+        nv = dict(nv, **{'two_dof.enabled': False})
         # 5. experiments
         prog.step('Figs. 8, 7, 14: multi-amplitude open loop, feedforward, feedback')
         fm = 20.0 if q else 5.0
@@ -230,9 +235,11 @@ def main(argv=None):
                   duration_s=7 / fm)
         skip = 1 / fm
         raw['fig8'] = e.run('fig8_open_loop', {'feedforward.enabled': False,
-                                               'feedback.enabled': False}, skip, **ma)
+                                               'feedback.enabled': False,
+                                               'two_dof.enabled': False}, skip, **ma)
         raw['fig7'] = e.run('fig7_feedforward', {'feedforward.enabled': True,
-                                                 'feedback.enabled': False}, skip, **ma)
+                                                 'feedback.enabled': False,
+                                                 'two_dof.enabled': False}, skip, **ma)
         raw['fig14'] = e.run('fig14_feedback', vc, skip, **ma)
         hy = {}
         for key, fig in (('open_loop', 'fig8'), ('feedforward', 'fig7'), ('feedback', 'fig14')):
@@ -252,24 +259,29 @@ def main(argv=None):
                      'settling_time_ms': 1e3 * metrics.settling_time_s(tt, yy, 10e-6, 30e-6),
                      'steady_state_error_pct': metrics.steady_state_error_pct(
                          yy[-40:], 30e-6, 10e-6)}
-        prog.step('Table 2 / Fig. 16: sines 1, 10, 50, 100 Hz over 60 um, with and without VC')
+        prog.step('Table 2 / Fig. 16: sines 1, 10, 50, 100 Hz over 60 um, without VC, with VC, '
+                  '2-DOF')
         R['sine'] = {}
         for f in SINE_FREQS:
             dur = max(2.0 / f, 0.1) if not q else max(0.3 / f if f == 1 else 2.0 / f, 0.04)
             sk = 0.2 * dur
             row = {}
-            for tag, params in (('without_vc', nv), ('with_vc', vc)):
+            for tag, params in (('without_vc', nv), ('with_vc', vc), ('two_dof', tdof)):
                 name = f'sine_{f}hz_{tag}'
                 raw[name] = e.run(name, params, sk, kind='sine', amplitude=30e-6,
                                   offset=37.5e-6, frequency_hz=float(f), duration_s=dur)
                 w = _window(raw[name], sk)
                 row[f'{tag}_erms_pct'] = metrics.e_rms_pct(w['measured_m'], w['reference_m'])
             R['sine'][str(f)] = row
-        prog.step('Fig. 15: 50 Hz triangle with and without VC')
-        for tag, params in (('without_vc', nv), ('with_vc', vc)):
+        prog.step('Fig. 15: 50 Hz triangle without VC, with VC, 2-DOF')
+        R['triangle_50hz'] = {}
+        for tag, params in (('without_vc', nv), ('with_vc', vc), ('two_dof', tdof)):
             raw[f'fig15_{tag}'] = e.run(f'fig15_triangle_{tag}', params, 0.02,
                                         kind='triangle', amplitude=30e-6, offset=37.5e-6,
                                         frequency_hz=50.0, duration_s=0.1)
+            w = _window(raw[f'fig15_{tag}'], 0.02)
+            R['triangle_50hz'][f'{tag}_erms_pct'] = metrics.e_rms_pct(w['measured_m'],
+                                                                      w['reference_m'])
         R['loop'] = {'steps': e.total_steps, 'wall_s': e.wall_in_loop,
                      'steps_per_s': e.total_steps / e.wall_in_loop,
                      'missed_steps': int(e.sim.missed_commands + e.comp.missed_samples)}

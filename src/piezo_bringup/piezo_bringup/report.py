@@ -52,6 +52,13 @@ def _rows(R):
         r = R['sine'][f]
         rows.append((f'sine {f} Hz e_rms without VC [%]', r['without_vc_erms_pct'], p0))
         rows.append((f'sine {f} Hz e_rms with VC [%]', r['with_vc_erms_pct'], p1))
+        rows.append((f'sine {f} Hz e_rms 2-DOF (beyond the paper) [%]',
+                     r['two_dof_erms_pct'], f'target <= {p1 / 3:.3g}' if f in ('50', '100')
+                     else f'target <= {p1:.3g}'))
+    t = R['triangle_50hz']
+    rows.append(('50 Hz triangle e_rms noVC / VC / 2-DOF [%]',
+                 f"{t['without_vc_erms_pct']:.3g} / {t['with_vc_erms_pct']:.3g} / "
+                 f"{t['two_dof_erms_pct']:.3g}", '-'))
     return rows
 
 
@@ -153,12 +160,12 @@ def write_all(out, R, raw, hparams):
     _save(fig, out, 'fig10_frequency_response.png')
     _tracking(out, 'fig13_step.png', 'Fig. 13 step-like trajectory (PI + notch)', raw['fig13'],
               0.0)
-    for tag in ('without_vc', 'with_vc'):
+    for tag in ('without_vc', 'with_vc', 'two_dof'):
         _tracking(out, f'fig15_triangle_50hz_{tag}.png', f'Fig. 15 50 Hz triangle, {tag}',
                   raw[f'fig15_{tag}'], 0.02)
-    fig, axs = plt.subplots(2, 4, figsize=(16, 6))
+    fig, axs = plt.subplots(3, 4, figsize=(16, 9))
     for j, fq in enumerate(('1', '10', '50', '100')):
-        for i, tag in enumerate(('without_vc', 'with_vc')):
+        for i, tag in enumerate(('without_vc', 'with_vc', 'two_dof')):
             dd = raw[f'sine_{fq}hz_{tag}']
             axs[i, j].plot(dd['t'] * 1e3, dd['reference_m'] * 1e6, label='desired')
             axs[i, j].plot(dd['t'] * 1e3, dd['measured_m'] * 1e6, '--', label='measured')
@@ -179,6 +186,14 @@ def _write_md(out, R):
              '| figure | ours | paper |', '|---|---|---|']
     for name, ours, paper in _rows(R):
         lines.append(f'| {name} | {_fmt(ours)} | {_fmt(paper)} |')
+    lines += ['', '## Table 2: sine tracking e_rms [%] over 60 um', '',
+              '| f | without VC | with VC | 2-DOF (ours, beyond the paper) | paper without VC '
+              '| paper with VC |', '|---|---|---|---|---|---|']
+    for f, (p0, p1) in PAPER_SINE.items():
+        r = R['sine'][f]
+        lines.append(f"| {f} Hz | {_fmt(r['without_vc_erms_pct'])} | "
+                     f"{_fmt(r['with_vc_erms_pct'])} | {_fmt(r['two_dof_erms_pct'])} | "
+                     f'{p0} | {p1} |')
     lp = R['loop']
     lines += ['', f"Graph: {lp['steps']} samples in {lp['wall_s']:.1f} s "
               f"({lp['steps_per_s']:.0f} samples/s), missed {lp['missed_steps']}.", '',
@@ -191,7 +206,9 @@ def _write_md(out, R):
               'tuning picks larger gains under the same GM >= 7 dB, PM >= 45 deg rule.',
               '- Sine tracking with VC is limited by the non-minimum-phase zeros of eq. 8 '
               '(the plant alone lags ~12 deg at 100 Hz): a causal feedback loop cannot reach '
-              "the paper's 0.32 % / 0.93 % at 50 / 100 Hz; see issue 8 (2-DOF feedforward).",
+              "the paper's 0.32 % / 0.93 % at 50 / 100 Hz. The 2-DOF rows add a stable "
+              'inverse of the identified model as feedforward (feedforward.py); what is left '
+              'is mostly the inverse P-I model error, which only feedback reduces.',
               '', '## Figures', '']
     for f in sorted(os.listdir(os.path.join(out, 'figures'))):
         lines.append(f'![{f}](figures/{f})')

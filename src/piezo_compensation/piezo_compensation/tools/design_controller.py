@@ -6,14 +6,16 @@
 Prints plant gain margins with and without the notch, the paper's Table 1 gains and the
 automatic tuning (largest bandwidth with GM >= 7 dB, PM >= 45 deg), for the continuous
 model and for the discrete loop at --rate-hz (ZOH + one sample of computation delay).
-The YAML is a ROS parameter file with notch.* and pi.* of the with-notch design.
+The YAML is a ROS parameter file with notch.* and pi.* of the with-notch design, and
+two_dof.fir_taps: the stable inverse of the model for 2-DOF tracking (feedforward.py;
+enable it with two_dof.enabled).
 """
 
 import argparse
 import json
 import sys
 
-from .. import design
+from .. import design, feedforward
 from ..models import load_model
 from ..notch import notch_from_model
 from ..parameters import write_parameter_file
@@ -43,6 +45,13 @@ def run_design(model, rate_hz, gm_min_db=7.0, pm_min_deg=45.0):
     return notch, out
 
 
+def run_two_dof(model, rate_hz, preview_samples, cutoff_hz, stop_hz):
+    fir = feedforward.design_inverse_fir(model, rate_hz, preview_samples, cutoff_hz, stop_hz)
+    return fir, {'preview_samples': fir.preview_samples, 'cutoff_hz': fir.cutoff_hz,
+                 'stop_hz': fir.stop_hz, 'max_gain': fir.max_gain,
+                 'in_band_error': fir.model_fit_error, 'taps': len(fir.taps)}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--model', required=True, help='vibration model YAML')
@@ -50,21 +59,32 @@ def main(argv=None):
     ap.add_argument('--rate-hz', type=float, default=20000.0)
     ap.add_argument('--gm-min-db', type=float, default=7.0)
     ap.add_argument('--pm-min-deg', type=float, default=45.0)
+    ap.add_argument('--preview-samples', type=int, default=80,
+                    help='2-DOF inverse: preview P (taps at lags -P..P)')
+    ap.add_argument('--ff-cutoff-hz', type=float, default=1000.0,
+                    help='2-DOF inverse: full gain up to here')
+    ap.add_argument('--ff-stop-hz', type=float, default=1500.0,
+                    help='2-DOF inverse: zero gain from here (keep it below the notch)')
     ap.add_argument('--json', action='store_true', help='one JSON document on stdout')
     a = ap.parse_args(argv)
     try:
         model = load_model(a.model)
         notch, out = run_design(model, a.rate_hz, a.gm_min_db, a.pm_min_deg)
+        fir, out['two_dof'] = run_two_dof(model, a.rate_hz, a.preview_samples,
+                                          a.ff_cutoff_hz, a.ff_stop_hz)
     except (ValueError, OSError) as exc:
         sys.exit(f'design_controller: {exc}')
     d = out['discrete']['with_notch']
     if a.out:
         write_parameter_file(a.out, {
             'notch.f0_hz': notch.f0_hz, 'notch.zeta1': notch.zeta1, 'notch.zeta2': notch.zeta2,
-            'pi.kp': d['kp'], 'pi.ki': d['ki']},
+            'pi.kp': d['kp'], 'pi.ki': d['ki'], 'two_dof.fir_taps': list(fir.taps)},
             f'Notch (eq. 7) and PI (eq. 11) designed by design_controller from {a.model}\n'
             f"for the discrete loop at {a.rate_hz:g} Hz: GM {d['gain_margin_db']:.2f} dB, "
-            f"PM {d['phase_margin_deg']:.1f} deg, bandwidth {d['bandwidth_hz']:.0f} Hz.")
+            f"PM {d['phase_margin_deg']:.1f} deg, bandwidth {d['bandwidth_hz']:.0f} Hz.\n"
+            f'two_dof.fir_taps: stable inverse, preview {fir.preview_samples} samples, '
+            f'full gain to {fir.cutoff_hz:g} Hz, zero from {fir.stop_hz:g} Hz, '
+            f'max |F| {fir.max_gain:.3f}.')
     if a.json:
         print(json.dumps(out))
         return
@@ -84,6 +104,11 @@ def main(argv=None):
                 print(f"{tag:34s} {x['kp']:6.3f} {x['ki']:8.1f} {x['gain_margin_db']:7.2f} "
                       f"{x['phase_margin_deg']:7.1f} {x['bandwidth_hz']:7.1f} "
                       f"{x.get('tracking_bandwidth_hz', float('nan')):11.1f}")
+    t = out['two_dof']
+    print(f"2-DOF inverse: {t['taps']} taps, preview {t['preview_samples']} samples "
+          f"({t['preview_samples'] / a.rate_hz * 1e3:.1f} ms), full gain to {t['cutoff_hz']:g} "
+          f"Hz, zero from {t['stop_hz']:g} Hz, max |F| {t['max_gain']:.3f}, "
+          f"max |G F - W| {t['in_band_error']:.4f}")
     if a.out:
         print(f'wrote {a.out}')
 
