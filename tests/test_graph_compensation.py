@@ -99,8 +99,8 @@ def test_nan_setpoints_never_change_the_output(graph):
 
 def test_stopped_displacement_stream_latches_the_safe_state(graph):
     graph.ex.remove_node(graph.sim)           # the stage stops publishing
-    graph.sim.destroy_node()
-    graph.sim = None
+    sim, graph.sim = graph.sim, None
     assert graph.spin_until(lambda: graph.comp.chain.fault, 2.0)
+    sim.destroy_node()                        # after the events queued for it drained
     assert 'displacement stream stopped' in graph.comp.chain.fault_reason
     assert graph.comp.chain.pi.frozen

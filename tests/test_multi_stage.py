@@ -52,9 +52,10 @@ def test_three_stages_track_independently_and_a_fault_stays_local(rclpy_context)
             assert comps[ns].get_clock().now().nanoseconds > 0
         # fault on /y: its sim stops
         ex.remove_node(sims['/y'])
-        sims['/y'].destroy_node()
         nodes.remove(sims['/y'])
+        # destroyed only after the events already queued for it have drained
         assert spin_until(ex, lambda: comps['/y'].chain.fault, 5)
+        sims['/y'].destroy_node()
         n = {ns: len(states[ns]) for ns in ('/x', '/z')}
         assert spin_until(ex, lambda: all(len(states[ns]) > n[ns] + 4000
                                           for ns in ('/x', '/z')), 30)

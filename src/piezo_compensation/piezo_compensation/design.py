@@ -40,6 +40,15 @@ def frequency_grid_hz(rate_hz=None, f_max_hz=None, n=4000):
     return np.logspace(-1, math.log10(top), n)
 
 
+def model_grid_hz(model, rate_hz=None, n=4000):
+    """Design grid: up to Nyquist (or 20 kHz), but not beyond the band the model was fitted
+    to (``valid_max_hz``): a margin read off an extrapolation would steer the design."""
+    top = 0.4999 * rate_hz if rate_hz else 2e4
+    if getattr(model, 'valid_max_hz', None):
+        top = min(top, model.valid_max_hz)
+    return frequency_grid_hz(f_max_hz=top, n=n)
+
+
 def plant(model, rate_hz=None):
     """Plant as the controller sees it: continuous, or ZOH + one-sample delay at rate_hz."""
     g = model.tf()
@@ -107,7 +116,7 @@ def figures_from_response(L, f_hz):
 
 def loop_figures(model, kp, ki, notch_params=None, rate_hz=None, f_hz=None):
     """Margins and bandwidth of the loop PI [* notch] * plant."""
-    f = frequency_grid_hz(rate_hz) if f_hz is None else f_hz
+    f = model_grid_hz(model, rate_hz) if f_hz is None else f_hz
     L = response(plant(model, rate_hz), f) * response(pi_tf(kp, ki, rate_hz), f)
     if notch_params is not None:
         L = L * response(notch_sys(notch_params, rate_hz), f)
@@ -116,7 +125,7 @@ def loop_figures(model, kp, ki, notch_params=None, rate_hz=None, f_hz=None):
 
 def plant_gain_margin_db(model, notch_params=None, rate_hz=None):
     """GM of the plant (optionally with notch) under unit proportional feedback."""
-    f = frequency_grid_hz(rate_hz)
+    f = model_grid_hz(model, rate_hz)
     L = response(plant(model, rate_hz), f)
     if notch_params is not None:
         L = L * response(notch_sys(notch_params, rate_hz), f)
@@ -140,7 +149,7 @@ def autotune_pi(model, notch_params=None, rate_hz=None, gm_min_db=7.0, pm_min_de
     ``s_at_1hz_max`` bounds |S| at 1 Hz so that the integral action is real (a large kp with
     a negligible ki would otherwise win on |S| alone while leaving a static error).
     """
-    f = frequency_grid_hz(rate_hz, n=1500)
+    f = model_grid_hz(model, rate_hz, n=1500)
     base = response(plant(model, rate_hz), f)
     if notch_params is not None:
         base = base * response(notch_sys(notch_params, rate_hz), f)

@@ -8,6 +8,7 @@ Model YAML (written by ``identify_vibration``, read by ``design_controller`` and
       gain: k0                         # as identified (or printed)
       normalise_dc: true               # scale so that G(0) = 1
       delay_s: 0.0                     # pure delay not in the zeros/poles [s]
+      valid_max_hz: 3500.0             # optional: fitted up to here; margins not beyond
 
 Why normalise: the hysteresis-compensated plant maps metres of reference to metres of
 displacement, so its DC gain is 1 by construction. The printed k0 = -0.017996 gives
@@ -30,6 +31,9 @@ class VibrationModel:
     gain: float
     normalise_dc: bool = True
     delay_s: float = 0.0
+    # Highest frequency the model was fitted to (None: trusted everywhere). Above it an
+    # identified model only extrapolates, so the design tools do not evaluate margins there.
+    valid_max_hz: float = None
 
     def dc_gain_raw(self):
         z, p = np.asarray(self.zeros), np.asarray(self.poles)
@@ -58,7 +62,8 @@ class VibrationModel:
             'zeros_rad_s': [[float(z.real), float(z.imag)] for z in self.zeros],
             'poles_rad_s': [[float(p.real), float(p.imag)] for p in self.poles],
             'gain': float(self.gain), 'normalise_dc': bool(self.normalise_dc),
-            'delay_s': float(self.delay_s)}}
+            'delay_s': float(self.delay_s),
+            **({} if self.valid_max_hz is None else {'valid_max_hz': float(self.valid_max_hz)})}}
 
     @classmethod
     def from_dict(cls, d):
@@ -66,8 +71,9 @@ class VibrationModel:
         try:
             zeros = tuple(complex(a, b) for a, b in m['zeros_rad_s'])
             poles = tuple(complex(a, b) for a, b in m['poles_rad_s'])
+            vmax = m.get('valid_max_hz')
             model = cls(zeros, poles, float(m['gain']), bool(m.get('normalise_dc', True)),
-                        float(m.get('delay_s', 0.0)))
+                        float(m.get('delay_s', 0.0)), None if vmax is None else float(vmax))
         except (KeyError, TypeError, ValueError) as exc:
             raise ValueError(f'not a vibration model: {exc}') from None
         if len(zeros) > len(poles) or any(p.real >= 0 for p in poles):

@@ -8,6 +8,7 @@ reference y_h of Fig. 9); output y = ``measured_m``. Writes a model YAML for
 """
 
 import argparse
+import dataclasses
 import json
 import sys
 
@@ -45,7 +46,7 @@ def main(argv=None):
         f.write(f'# Vibration model identified by identify_vibration from {a.bag}\n'
                 f'# fit error {fit.fit_error_pct:.3f} % over 20-{a.f_max_hz:g} Hz; loop delay '
                 f'of {fit.removed_delay_s * 1e6:.1f} us divided out\n')
-        doc = fit.model.to_dict()
+        doc = dataclasses.replace(fit.model, valid_max_hz=a.f_max_hz).to_dict()
         doc['identification'] = {'fit_error_pct': fit.fit_error_pct, 'resonances': res}
         yaml.safe_dump(doc, f, sort_keys=False)
     if a.json:
