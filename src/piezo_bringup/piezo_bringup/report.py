@@ -113,8 +113,46 @@ def _loop(out, name, title, d, window):
     _save(fig, out, name)
 
 
+def _fig12(out, R):
+    """Open loop C*G and closed loop T with and without the notch, designed gains, on the
+    identified model, discrete at the loop rate (as the node runs it)."""
+    from piezo_compensation import design
+    from piezo_compensation.models import load_model
+    from piezo_compensation.notch import NotchParams
+    model = load_model(os.path.join(out, 'params', 'vibration_model.yaml'))
+    rate = R['sample_rate_hz']
+    f = design.model_grid_hz(model, rate, n=2000)
+    g = design.response(design.plant(model, rate), f)
+    n = R['design']['notch']
+    notch = design.response(design.notch_sys(NotchParams(n['f0_hz'], n['zeta1'], n['zeta2']),
+                                             rate), f)
+    fig, ax = plt.subplots(1, 3, figsize=(15, 4))
+    for tag, nf in (('without_notch', 1.0), ('with_notch', notch)):
+        d = R['design'][tag]
+        L = g * nf * design.response(design.pi_tf(d['kp'], d['ki'], rate), f)
+        T = L / (1 + L)
+        lab = (f"{tag.replace('_', ' ')}: kp {d['kp']:.3g}, ki {d['ki']:.4g}, "
+               f"GM {d['gain_margin_db']:.1f} dB, PM {d['phase_margin_deg']:.0f} deg")
+        ax[0].semilogx(f, 20 * np.log10(np.abs(L)), label=lab)
+        ax[1].semilogx(f, np.degrees(np.unwrap(np.angle(L))), label=tag)
+        ax[2].semilogx(f, 20 * np.log10(np.abs(T)),
+                       label=f"{tag}: -3 dB at {d['bandwidth_hz']:.0f} Hz")
+    for a, t, yl in ((ax[0], '(a) open loop |C G|', 'dB'), (ax[1], '(a) open loop phase',
+                                                           'deg'),
+                     (ax[2], '(b) closed loop |T|', 'dB')):
+        a.set_title(f'Fig. 12 {t}')
+        a.set_xlabel('frequency [Hz]')
+        a.set_ylabel(yl)
+        a.grid(True, which='both', alpha=0.3)
+        a.legend(fontsize=7)
+    ax[1].axhline(-180, color='k', lw=0.6)
+    ax[2].axhline(-3, color='k', lw=0.6, ls=':')
+    _save(fig, out, 'fig12_loop_with_without_notch.png')
+
+
 def write_all(out, R, raw, hparams):
     os.makedirs(os.path.join(out, 'figures'), exist_ok=True)
+    _fig12(out, R)
     # Fig. 6: inverse hysteresis, measured vs model
     d = raw['hyst_id']
     p = HysteresisParams(p1=hparams['hysteresis.p1'], p2=hparams['hysteresis.p2'],
@@ -198,12 +236,18 @@ def _write_md(out, R):
     lines += ['', f"Graph: {lp['steps']} samples in {lp['wall_s']:.1f} s "
               f"({lp['steps_per_s']:.0f} samples/s), missed {lp['missed_steps']}.", '',
               '## Why ours differ', '',
-              '- The design uses the vibration model identified through the graph, which '
-              'includes our simulated stage (eq. 8 normalised to unity DC gain). With that '
-              'normalisation the plant gain margin is about -1.7 dB, not 5.4 dB: the printed '
-              'k0 and the 7.5 um/V factor give a loop gain the paper does not state '
-              'consistently, so Table 1 gains give far lower bandwidth here and our automatic '
-              'tuning picks larger gains under the same GM >= 7 dB, PM >= 45 deg rule.',
+              '- The design uses the vibration model identified through the graph from our '
+              'simulated stage (eq. 8 normalised to unity DC gain), evaluated only up to the '
+              f"{R['identification']['vibration'].get('valid_max_hz', 3500):g} Hz it was "
+              'fitted to. Its plant gain margin is '
+              f"{R['design']['gain_margin_db']['plant']:.2f} dB without and "
+              f"{R['design']['gain_margin_db']['plant_with_notch']:.2f} dB with the notch "
+              '(paper 5.4 / 21.7 dB): with unity DC gain the resonance peak already crosses '
+              '0 dB, which the printed k0 hides (it gives DC 0.0486). So Table 1 gains give '
+              'a far lower bandwidth here, and the automatic tuning (largest |S| bandwidth '
+              'with GM >= 7 dB, PM >= 45 deg) picks larger gains; the notch raises the plant '
+              'margin but the tuned gains come out the same with and without it, because the '
+              'phase lag of ZOH + one-sample delay, not the resonance, limits them.',
               '- Sine tracking with VC is limited by the non-minimum-phase zeros of eq. 8 '
               '(the plant alone lags ~12 deg at 100 Hz): a causal feedback loop cannot reach '
               "the paper's 0.32 % / 0.93 % at 50 / 100 Hz. The 2-DOF rows add a stable "

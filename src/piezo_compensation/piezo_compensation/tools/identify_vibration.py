@@ -50,7 +50,8 @@ def main(argv=None):
         doc['identification'] = {'fit_error_pct': fit.fit_error_pct, 'resonances': res}
         yaml.safe_dump(doc, f, sort_keys=False)
     if a.json:
-        print(json.dumps({'fit_error_pct': fit.fit_error_pct, 'resonances': res}))
+        print(json.dumps({'fit_error_pct': fit.fit_error_pct, 'resonances': res,
+                          'valid_max_hz': a.f_max_hz}))
     else:
         for r in res:
             print(f"resonance {r['f_hz']:.1f} Hz, zeta {r['zeta']:.4f}")
