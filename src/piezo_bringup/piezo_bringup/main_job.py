@@ -146,6 +146,9 @@ class Experimenter:
             n.destroy_node()
 
 
+NOMINAL_STROKE_M = 75e-6        # data-sheet stroke at 150 V (DESIGN §4)
+
+
 def _window(d, t0):
     m = d['t'] >= t0
     return {k: v[m] for k, v in d.items()}
@@ -234,12 +237,24 @@ def main(argv=None):
         ma = dict(kind='multi_amplitude', amplitude=25e-6, offset=30e-6, frequency_hz=fm,
                   duration_s=7 / fm)
         skip = 1 / fm
+        # Open loop (Fig. 8) drives the stage through its nominal linear map, 150 V <-> the
+        # 75 um stroke of the data sheet (DESIGN §4); the best straight line through the
+        # identification loop is reported beside it.
+        hd = raw['hyst_id']
+        yv, vv = hd['measured_m'][1:], hd['voltage_v'][:-1]
+        lsq_volts_per_m = float(np.dot(vv, yv) / np.dot(yv, yv))
+        volts_per_m = 150.0 / NOMINAL_STROKE_M
+        hscale = {k: hparams[k] for k in ('hysteresis.position_scale_m',
+                                          'hysteresis.voltage_scale_v')}
         raw['fig8'] = e.run('fig8_open_loop', {'feedforward.enabled': False,
                                                'feedback.enabled': False,
-                                               'two_dof.enabled': False}, skip, **ma)
-        raw['fig7'] = e.run('fig7_feedforward', {'feedforward.enabled': True,
-                                                 'feedback.enabled': False,
-                                                 'two_dof.enabled': False}, skip, **ma)
+                                               'two_dof.enabled': False,
+                                               'hysteresis.voltage_scale_v': 150.0,
+                                               'hysteresis.position_scale_m':
+                                                   150.0 / volts_per_m}, skip, **ma)
+        raw['fig7'] = e.run('fig7_feedforward', dict(hscale, **{
+            'feedforward.enabled': True, 'feedback.enabled': False,
+            'two_dof.enabled': False}), skip, **ma)
         raw['fig14'] = e.run('fig14_feedback', vc, skip, **ma)
         hy = {}
         for key, fig in (('open_loop', 'fig8'), ('feedforward', 'fig7'), ('feedback', 'fig14')):
@@ -247,6 +262,8 @@ def main(argv=None):
             hy[f'{key}_emhe_pct'] = metrics.e_mhe_pct(w['measured_m'], w['reference_m'])
             if key == 'feedback':
                 hy['feedback_erms_pct'] = metrics.e_rms_pct(w['measured_m'], w['reference_m'])
+        hy['open_loop_linear_map_um_per_150v'] = 150.0 / volts_per_m * 1e6
+        hy['lsq_line_um_per_150v'] = 150.0 / lsq_volts_per_m * 1e6
         R['hysteresis'] = hy
         prog.step('Fig. 13: step-like trajectory')
         raw['fig13'] = e.run('fig13_step', vc, 0.0, kind='steps', levels=[10e-6, 30e-6, 50e-6,
