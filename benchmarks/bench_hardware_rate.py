@@ -24,7 +24,7 @@ def run_at(rate_hz, seconds):
     rclpy.init(context=ctx)
     params = ['-p', f'rate_hz:={float(rate_hz)!r}', '-p', 'backend:=fake',
               '-p', 'notch.enabled:=false', '-p', 'watchdog.timeout_s:=0.5']
-    fake = FakeBackend()
+    fake = FakeBackend(log_limit=10000)
     driver, comp = make_hardware_nodes(ros_args(use_sim_time=False, extra=params),
                                        backend_factory=lambda v: fake, context=ctx)
     ex = EventsExecutor(context=ctx)

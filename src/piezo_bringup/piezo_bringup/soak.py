@@ -74,7 +74,7 @@ class Soak:
         self.sim_args = ros_args(use_sim_time=True)
         self.sim = SimNode(cli_args=self.sim_args)
         self.comp = CompensationNode(cli_args=self.sim_args)
-        self.fake = FakeBackend()
+        self.fake = FakeBackend(log_limit=10000)
         hw_args = ros_args(namespace='/hw', use_sim_time=False, extra=[
             '-p', 'rate_hz:=1000.0', '-p', 'notch.enabled:=false', '-p', 'notch.f0_hz:=400.0',
             '-p', 'backend:=fake', '-p', 'watchdog.timeout_s:=0.1'])

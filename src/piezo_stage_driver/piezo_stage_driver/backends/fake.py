@@ -7,6 +7,7 @@ on by setting attributes: ``write_failures`` (next n writes raise), ``adc_mode``
 'frozen', 'pinned_low', 'pinned_high', 'nan', 'error').
 """
 
+import collections
 import math
 import time
 
@@ -17,12 +18,14 @@ from .base import Backend, BackendError, register
 class FakeBackend(Backend):
     def __init__(self, dac_bits=16, dac_full_scale_v=10.0, adc_bits=16, adc_full_scale_v=10.0,
                  amplifier_gain=15.0, sensor_gain_m_per_v=7.5e-6, loopback_m_per_v=0.5e-6,
-                 initial_dac_v=0.0, sensor_offset_v=0.1):
+                 initial_dac_v=0.0, sensor_offset_v=0.1, log_limit=None):
         self._cfg = (dac_bits, dac_full_scale_v, adc_bits, adc_full_scale_v)
         self._adc_v_per_dac_v = amplifier_gain * loopback_m_per_v / sensor_gain_m_per_v
         self.sensor_offset_v = sensor_offset_v
         self.held_dac_v = initial_dac_v     # survives close(): a real DAC holds its value
-        self.log = []                       # (monotonic s, dac_v, code) per successful write
+        # (monotonic s, dac_v, code) per successful write; a list (tests slice it), or the
+        # last log_limit writes for long dry runs so memory stays flat
+        self.log = [] if log_limit is None else collections.deque(maxlen=log_limit)
         self.write_failures = 0
         self.adc_mode = 'normal'
         self._frozen = None
@@ -70,7 +73,8 @@ class FakeBackend(Backend):
 
 def _factory(p):
     return FakeBackend(p['dac.bits'], p['dac.full_scale_v'], p['adc.bits'], p['adc.full_scale_v'],
-                       p['amplifier.gain'], p['sensor.gain_m_per_v'], p['fake.loopback_m_per_v'])
+                       p['amplifier.gain'], p['sensor.gain_m_per_v'], p['fake.loopback_m_per_v'],
+                       log_limit=10000)
 
 
 register('fake', _factory)
