@@ -89,10 +89,11 @@ def main():
                           voltages_v=v)
     y, vv = rec.measured_m, rec.voltage_v
     print(f'identification on {len(y)} samples (open-loop multi-amplitude voltage record):')
-    for method in ('lsq', 'pso'):
-        fit = fit_inverse(y, vv, method=method, seed=1)
+    fits = {m: fit_inverse(y, vv, method=m, seed=1) for m in ('lsq', 'pso')}
+    for method, fit in fits.items():
         print(f'  {method}: sigma_h {fit.sigma_h_pct:.3f} %, e_maxh {fit.e_maxh_pct:.3f} %, '
               f'{fit.fit_s * 1e3:.1f} ms')
+    print(f"  PSO / LSQ wall time: {fits['pso'].fit_s / fits['lsq'].fit_s:.0f}x")
 
 
 if __name__ == '__main__':

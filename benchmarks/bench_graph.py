@@ -2,8 +2,10 @@
 
 One process: sim + compensation in lockstep on one EventsExecutor, and two bare nodes
 bouncing a std_msgs/Int64 (one message each way per round trip, like one lockstep sample:
-displacement out, command back). Then the same two as separate processes. The ratio says
-how much of the middleware's round-trip budget our nodes leave unused; the per-sample
+displacement out, command back). Then the same two as separate processes. Beside each, the
+sim with the lightest possible controller (an echo of one fixed command per sample), which
+separates the sim's cost from the compensation node's. The ratio says how much of the
+middleware's round-trip budget our nodes use; the per-sample
 Python work (plant ~20 us, controller ~2 us, message fill/publish) bounds it.
 
     .venv/bin/python benchmarks/bench_graph.py [--seconds 5]
@@ -22,6 +24,54 @@ from std_msgs.msg import Int64
 from piezo_compensation.ros_common import DATA_QOS
 
 ECHO = '--echo'
+ECHO_CONTROLLER = '--echo-controller'
+
+
+def _echo_controller(ctx):
+    """The lightest lockstep controller: one command per displacement, same index/stamp."""
+    from piezo_interfaces.msg import CommandVoltage, Displacement
+    node = rclpy.create_node('echo_controller', context=ctx)
+    pub = node.create_publisher(CommandVoltage, 'command_voltage', DATA_QOS)
+    cmd = CommandVoltage(voltage_v=30.0)
+
+    def on_sample(m):
+        cmd.header.stamp = m.header.stamp
+        cmd.sample_index = m.sample_index
+        pub.publish(cmd)
+    node.create_subscription(Displacement, 'displacement', on_sample, DATA_QOS)
+    return node
+
+
+def sim_with_echo(seconds, in_process):
+    from piezo_sim.sim_node import SimNode
+    ctx = rclpy.context.Context()
+    rclpy.init(context=ctx)
+    sim = SimNode(context=ctx, cli_args=['--ros-args'])
+    ex = EventsExecutor(context=ctx)
+    ex.add_node(sim)
+    child = echo = None
+    if in_process:
+        echo = _echo_controller(ctx)
+        ex.add_node(echo)
+    else:
+        child = subprocess.Popen([sys.executable, __file__, ECHO_CONTROLLER])
+    t_end = time.monotonic() + 20
+    while sim.k < 100 and time.monotonic() < t_end:
+        ex.spin_once(timeout_sec=0.05)
+    k0, t0 = sim.k, time.monotonic()
+    while time.monotonic() - t0 < seconds:
+        ex.spin_once(timeout_sec=0.05)
+    rate = (sim.k - k0) / (time.monotonic() - t0)
+    if child:
+        child.terminate()
+        child.wait()
+    for n in (sim, echo):
+        if n is not None:
+            ex.remove_node(n)
+            n.destroy_node()
+    ex.shutdown()
+    rclpy.shutdown(context=ctx)
+    return rate
 
 
 def _echo_node(ctx, name='pong'):
@@ -150,6 +200,14 @@ def graph_processes(seconds):
 
 
 def main():
+    if ECHO_CONTROLLER in sys.argv:
+        rclpy.init()
+        node = _echo_controller(None)
+        try:
+            rclpy.spin(node)
+        except Exception:  # noqa: BLE001 - terminated by the parent
+            pass
+        return
     if ECHO in sys.argv:
         rclpy.init()
         node = _echo_node(None)
@@ -165,12 +223,16 @@ def main():
     pp1 = ping_pong(a.seconds, in_process=True)
     g1, missed = graph_in_process(a.seconds)
     g1s, _ = graph_in_process(a.seconds, with_state_subscriber=True)
+    e1 = sim_with_echo(a.seconds, in_process=True)
     pp2 = ping_pong(a.seconds, in_process=False)
     g2 = graph_processes(a.seconds)
+    e2 = sim_with_echo(a.seconds, in_process=False)
     print(f'{"":<30} {"round trips/s":>14} {"closed-loop samples/s":>22} {"ratio":>6}')
     print(f'{"one process (EventsExecutor)":<30} {pp1:14.0f} {g1:22.0f} {g1 / pp1:6.2f}')
     print(f'{"  + controller_state listener":<30} {pp1:14.0f} {g1s:22.0f} {g1s / pp1:6.2f}')
+    print(f'{"  sim + echo controller":<30} {pp1:14.0f} {e1:22.0f} {e1 / pp1:6.2f}')
     print(f'{"two processes":<30} {pp2:14.0f} {g2:22.0f} {g2 / pp2:6.2f}')
+    print(f'{"  sim + echo controller":<30} {pp2:14.0f} {e2:22.0f} {e2 / pp2:6.2f}')
     print(f'missed lockstep commands in one process: {missed}; '
           f'simulated time runs at {g1 / 20000:.3f}x real time at 20 kHz')
 

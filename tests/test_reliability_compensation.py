@@ -398,3 +398,49 @@ def test_c1_unreachable_setpoint_for_10_s_then_reachable_recovers_without_oversh
     assert pi.integral_min <= pi.integral <= pi.integral_max
     assert undershoot < 0.05 * abs(stuck_y - 30e-6)
     assert settle_ms < 100.0           # default gains (ki 100 /s); the designed ones are faster
+
+
+def test_d2_one_overrun_in_a_running_timer_loop_is_counted_without_a_burst(rclpy_context):
+    """G: compensation on its wall-clock timer (2 kHz) against a free-running sim; one step
+    takes 2 periods. The missed ticks are counted and no catch-up steps follow it closer
+    than half a period apart."""
+    from piezo_compensation.compensation_node import CompensationNode
+    from piezo_sim.sim_node import SimNode
+    period = 1 / 2000.0
+    args = ['--ros-args', '-p', 'lockstep:=false', '-p', 'rate_hz:=2000.0',
+            '-p', 'notch.enabled:=false', '-p', 'notch.f0_hz:=800.0']
+    sim = SimNode(context=rclpy_context, cli_args=args)
+    comp = CompensationNode(context=rclpy_context, cli_args=args)
+    ex = rclpy.experimental.EventsExecutor(context=rclpy_context)
+    for n in (sim, comp):
+        ex.add_node(n)
+    try:
+        assert spin_until(ex, lambda: comp.samples > 500, 15)
+        chain = comp.chain
+        original = chain.step
+        calls = []
+        state = {'overrun_at': None}
+
+        def step(*a):
+            now = time.monotonic()
+            calls.append(now)
+            if state['overrun_at'] is None and len(calls) == 200:
+                state['overrun_at'] = now
+                time.sleep(2 * period)                     # one 2-period overrun
+            return original(*a)
+        chain.step = step
+        sched = comp._schedule
+        assert spin_until(ex, lambda: len(calls) > 600, 15)
+        i = calls.index(state['overrun_at'])
+        after = calls[i + 1:i + 20]
+        gaps = [b - a for a, b in zip([calls[i]] + after, after)]
+        print(f'D2: missed ticks so far {sched.missed(time.monotonic())}, bursts refused '
+              f'{sched.bursts}; gaps after the overrun (us): '
+              f'{[round(g * 1e6) for g in gaps[:6]]}')
+        assert sched.missed(time.monotonic()) >= 1
+        assert min(gaps) >= 0.5 * period
+    finally:
+        for n in (sim, comp):
+            ex.remove_node(n)
+            n.destroy_node()
+        ex.shutdown()
