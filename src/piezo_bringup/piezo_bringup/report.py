@@ -188,6 +188,13 @@ def write_all(out, R, raw, hparams):
     m = (f > 10) & (f < 5000)
     fig, ax = plt.subplots(figsize=(8, 4))
     ax.semilogx(f[m], 20 * np.log10(np.abs(h[m])), label='measured (H1, through the graph)')
+    from piezo_compensation import design
+    from piezo_compensation.models import load_model, paper_model
+    for model, lab, st in ((load_model(os.path.join(out, 'params', 'vibration_model.yaml')),
+                            'identified 5th-order model', '--'),
+                           (paper_model(), "paper's eq. 8 (unity DC gain)", ':')):
+        g = design.response(model.tf(), f[m])
+        ax.semilogx(f[m], 20 * np.log10(np.abs(g)), st, label=lab)
     ax.set_xlabel('frequency [Hz]')
     ax.set_ylabel('|y / y_h| [dB]')
     res = R['identification']['vibration']['resonances']
