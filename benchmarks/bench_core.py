@@ -14,9 +14,11 @@ import numpy as np
 
 from piezo_compensation import trajectories
 from piezo_compensation.chain import ChainConfig, CompensationChain
+from piezo_compensation.feedforward import PreviewFir, design_inverse_fir
 from piezo_compensation.hysteresis import ModifiedPrandtlIshlinskii, HysteresisParams
 from piezo_compensation.identification import fit_inverse
 from piezo_compensation.limits import OutputLimiter, VoltageLimits
+from piezo_compensation.models import paper_model
 from piezo_compensation.notch import Biquad, NotchParams, biquad_coefficients
 from piezo_compensation.pi_controller import PIController
 from piezo_sim.offline import run_closed_loop
@@ -48,6 +50,12 @@ def main():
                                                                                pairs)))
     ff = CompensationChain(full.with_(notch_enabled=False, feedback_enabled=False))
     rows.append(('chain.step feedforward only', per_call_us(ff.step, pairs)))
+    chain2 = CompensationChain(full)
+    rows.append(('chain.step with a 2-DOF feedforward sample',
+                 per_call_us(chain2.step, [(r, m, r) for r, m in pairs])))
+    fir = PreviewFir(design_inverse_fir(paper_model(), RATE, 80).taps, ref[0])
+    rows.append(('2-DOF PreviewFir step (161 taps, streamed setpoints)',
+                 per_call_us(fir.step, [(r,) for r in ref[:N // 4]])))
     inv = ModifiedPrandtlIshlinskii(HysteresisParams())
     rows.append(('inverse P-I step (10 operators)', per_call_us(inv.step, [(r,) for r in ref])))
     bq = Biquad(biquad_coefficients(NotchParams(), RATE))

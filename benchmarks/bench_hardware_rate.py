@@ -23,7 +23,8 @@ def run_at(rate_hz, seconds):
     ctx = rclpy.context.Context()
     rclpy.init(context=ctx)
     params = ['-p', f'rate_hz:={float(rate_hz)!r}', '-p', 'backend:=fake',
-              '-p', 'notch.enabled:=false', '-p', 'watchdog.timeout_s:=0.5']
+              '-p', 'notch.enabled:=false', '-p', f'notch.f0_hz:={0.4 * rate_hz!r}',
+              '-p', 'watchdog.timeout_s:=0.5']
     fake = FakeBackend(log_limit=10000)
     driver, comp = make_hardware_nodes(ros_args(use_sim_time=False, extra=params),
                                        backend_factory=lambda v: fake, context=ctx)

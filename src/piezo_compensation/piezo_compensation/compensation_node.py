@@ -352,7 +352,12 @@ class CompensationNode(Node):
 
 def main(args=None):
     rclpy.init(args=args)
-    node = CompensationNode()
+    try:
+        node = CompensationNode()
+    except ValueError as exc:          # an invalid parameter set at start-up: say which
+        rclpy.logging.get_logger('compensation').fatal(f'invalid parameters: {exc}')
+        rclpy.try_shutdown()
+        raise SystemExit(2) from None
     try:
         spin_events([node])
     except (KeyboardInterrupt, rclpy.executors.ExternalShutdownException):

@@ -114,7 +114,7 @@ def validate_taps(taps, max_abs_tap=50.0):
 class PreviewFir:
     """Streaming form for setpoints: delays the reference by P samples, so the taps are
     causal. ``step(r)`` returns (r[k-P], u_ff[k-P]). Ring buffer, no allocation per sample
-    (a plain loop over 2P+1 taps: ~4 us for P = 40 here)."""
+    (a plain loop over 2P+1 taps: 7.5 us for P = 80 here, `make bench`)."""
 
     __slots__ = ('taps', 'n', 'p', 'buf', 'i')
 
