@@ -199,23 +199,23 @@ def graph_processes(seconds):
     return (k1 - k0) / (t1 - t0)
 
 
+CHILDREN = {ECHO: _echo_node, ECHO_CONTROLLER: _echo_controller}
+
+
+def _serve_child(make_node):
+    """The other process of a two-process measurement: spin one node until terminated."""
+    rclpy.init()
+    node = make_node(None)
+    try:
+        rclpy.spin(node)
+    except Exception:  # noqa: BLE001 - terminated by the parent
+        pass
+
+
 def main():
-    if ECHO_CONTROLLER in sys.argv:
-        rclpy.init()
-        node = _echo_controller(None)
-        try:
-            rclpy.spin(node)
-        except Exception:  # noqa: BLE001 - terminated by the parent
-            pass
-        return
-    if ECHO in sys.argv:
-        rclpy.init()
-        node = _echo_node(None)
-        try:
-            rclpy.spin(node)
-        except Exception:  # noqa: BLE001 - terminated by the parent
-            pass
-        return
+    for flag, make_node in CHILDREN.items():
+        if flag in sys.argv:
+            return _serve_child(make_node)
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('--seconds', type=float, default=5.0)
     a = parser.parse_args()

@@ -32,6 +32,16 @@ def rclpy_context():
         pass
 
 
+@pytest.fixture
+def graph(rclpy_context):
+    """sim + compensation + probe in one process, running (100 samples seen)."""
+    from graph_util import Graph
+    g = Graph(rclpy_context)
+    assert g.spin_until(lambda: len(g.states) > 100)
+    yield g
+    g.close()
+
+
 def spin_until(executor, predicate, timeout_s=20.0):
     t0 = time.monotonic()
     while not predicate():

@@ -1,4 +1,6 @@
-"""In-process graph helpers for tests: nodes, a recorder node, service calls."""
+"""In-process graph helpers for tests: nodes, a recorder node, service calls, invariants."""
+
+import math
 
 import rclpy
 from rclpy.experimental import EventsExecutor
@@ -39,6 +41,11 @@ class Graph:
     def spin_until(self, predicate, timeout_s=30.0):
         return spin_until(self.ex, predicate, timeout_s)
 
+    def run_samples(self, n, timeout_s=10.0):
+        """Spin until the controller has published n more samples."""
+        k = self.states[-1].sample_index
+        return self.spin_until(lambda: self.states[-1].sample_index > k + n, timeout_s)
+
     def call(self, srv_type, name, request, timeout_s=10.0):
         cli = self.probe.create_client(srv_type, name)
         assert cli.wait_for_service(timeout_sec=timeout_s), f'{name} not available'
@@ -56,3 +63,16 @@ class Graph:
                 self.ex.remove_node(n)
                 n.destroy_node()
         self.ex.shutdown()
+
+
+def check_voltages(states, vmin=0.0, vmax=150.0, slew_v_per_s=2e5, rate_hz=20000.0):
+    """RELIABILITY invariants on emitted voltages (finite, within limits, slew per sample);
+    returns how many were checked."""
+    prev = None
+    for s in states:
+        v = s.voltage_v
+        assert math.isfinite(v) and vmin <= v <= vmax, v
+        if prev is not None:
+            assert abs(v - prev) <= slew_v_per_s / rate_hz + 1e-9, (prev, v)
+        prev = v
+    return len(states)

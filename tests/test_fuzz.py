@@ -9,13 +9,12 @@ invariants are checked on every voltage the node emitted, and the node must stil
 
 import math
 
-import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from rcl_interfaces.srv import GetParameters, SetParametersAtomically
 from rclpy.parameter import Parameter
 
-from graph_util import Graph
+from graph_util import check_voltages
 from piezo_compensation.parameters import SPECS, config_from_values
 from piezo_compensation.ros_common import DATA_QOS
 from piezo_interfaces.msg import Setpoint
@@ -43,25 +42,6 @@ def _setpoint(y, stamp):
     m = Setpoint(position_m=y)
     m.header.stamp.sec, m.header.stamp.nanosec = stamp
     return m
-
-
-def check_voltages(states, vmin=0.0, vmax=150.0, slew=2e5):
-    prev = None
-    for s in states:
-        v = s.voltage_v
-        assert math.isfinite(v) and vmin <= v <= vmax, v
-        if prev is not None:
-            assert abs(v - prev) <= slew / RATE + 1e-9, (prev, v)
-        prev = v
-    return len(states)
-
-
-@pytest.fixture
-def graph(rclpy_context):
-    g = Graph(rclpy_context)
-    assert g.spin_until(lambda: len(g.states) > 100)
-    yield g
-    g.close()
 
 
 def _still_answers(g):
@@ -162,7 +142,7 @@ def test_c2_fuzzed_parameter_sets_are_validated_and_the_node_keeps_answering(gra
     assert g.spin_until(lambda: g.states[-1].sample_index > k + 1000, 20)
     _still_answers(g)
     checked = check_voltages(g.states, min(hist['vmin']), max(hist['vmax']),
-                             max(hist['slew']))
+                             max(hist['slew']), RATE)
     print(f'C2 fuzz: {counts["sets"]} parameter sets, {counts["accepted"]} accepted, '
           f'{counts["sets"] - counts["accepted"]} refused with a reason; faults latched '
           f'{g.comp.faults}; {checked} voltages checked, all legal')

@@ -6,17 +6,8 @@ import pytest
 from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
 from rcl_interfaces.srv import GetParameters, SetParametersAtomically
 
-from graph_util import Graph
 from piezo_compensation.ros_common import DATA_QOS
 from piezo_interfaces.msg import Setpoint
-
-
-@pytest.fixture
-def graph(rclpy_context):
-    g = Graph(rclpy_context)
-    assert g.spin_until(lambda: len(g.states) > 100)
-    yield g
-    g.close()
 
 
 def _param(name, value):

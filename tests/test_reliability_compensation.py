@@ -17,26 +17,13 @@ from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 
 from conftest import spin_until
-from graph_util import Graph
+from graph_util import Graph, check_voltages
 from piezo_compensation.ros_common import DATA_QOS, DIAG_QOS
 from piezo_compensation.timing_stats import PeriodicSchedule
 from piezo_interfaces.msg import Setpoint
 from test_graph_compensation import _param, _set
 
 RATE = 20000.0
-SLEW_STEP_V = 2e5 / RATE
-
-
-def check_voltages(states):
-    """Invariants on the emitted voltages: limits, slew, finite."""
-    prev = None
-    for s in states:
-        v = s.voltage_v
-        assert math.isfinite(v) and 0.0 <= v <= 150.0, v
-        if prev is not None:
-            assert abs(v - prev) <= SLEW_STEP_V + 1e-9, (prev, v)
-        prev = v
-    return len(states)
 
 
 def _graph(ctx, params=()):
@@ -73,8 +60,7 @@ def test_b2_adc_pinned_latches_the_safe_state_without_windup(rclpy_context):
         assert 'ADC pinned' in g.comp.chain.fault_reason
         pi = g.comp.chain.pi
         assert pi.frozen and pi.integral_min <= pi.integral <= pi.integral_max
-        k = g.states[-1].sample_index
-        g.spin_until(lambda: g.states[-1].sample_index > k + 2000, 10)
+        g.run_samples(2000)
         assert g.states[-1].voltage_v == 0.0
         print(f'B2: ADC pinned -> fault {t * 1e3:.2f} ms after the setpoint; '
               f'integral {pi.integral * 1e6:.2f} um (bound {pi.integral_max * 1e6:.0f} um); '
@@ -102,8 +88,7 @@ def test_c3_destabilising_gains_are_detected(rclpy_context):
     g = _graph(rclpy_context)
     try:
         g.pub.publish(Setpoint(position_m=40e-6))
-        k = g.states[-1].sample_index
-        g.spin_until(lambda: g.states[-1].sample_index > k + 4000, 10)
+        g.run_samples(4000)
         assert not g.comp.chain.fault
         assert _set(g, _param('pi.kp', 8.0), _param('pi.ki', 1e5)).successful
         k1 = g.states[-1].sample_index
@@ -162,8 +147,7 @@ def test_e2_exception_in_the_control_step_latches_the_safe_state(rclpy_context):
     g = _graph(rclpy_context)
     try:
         g.pub.publish(Setpoint(position_m=30e-6))
-        k = g.states[-1].sample_index
-        g.spin_until(lambda: g.states[-1].sample_index > k + 2000, 10)
+        g.run_samples(2000)
         chain = g.comp.chain
         original = chain.step
 
@@ -173,8 +157,7 @@ def test_e2_exception_in_the_control_step_latches_the_safe_state(rclpy_context):
         chain.step = boom
         assert g.spin_until(lambda: chain.fault, 5)
         assert 'exception' in chain.fault_reason and 'injected' in chain.fault_reason
-        k = g.states[-1].sample_index
-        assert g.spin_until(lambda: g.states[-1].sample_index > k + 2000, 10)  # still running
+        assert g.run_samples(2000)  # still running
         assert g.states[-1].voltage_v == 0.0
         print(f'E2: {chain.fault_reason}; loop kept running, ramped to 0 V; '
               f'{check_voltages(g.states)} voltages checked')
