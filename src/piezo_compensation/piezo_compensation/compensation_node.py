@@ -25,7 +25,7 @@ from .chain import CompensationChain
 from .parameters import SPECS, config_from_values, supervisor_limits_from_values
 from .supervision import LoopSupervisor
 from .ros_common import DATA_QOS, DIAG_QOS, SETPOINT_QOS, STATE_QOS, QosWatch, declare, \
-    diagnostic_array, spin_events
+    diagnostic_array, run_node
 from .timing_stats import PeriodicSchedule, TimingRing
 
 
@@ -351,21 +351,7 @@ class CompensationNode(Node):
 
 
 def main(args=None):
-    rclpy.init(args=args)
-    try:
-        node = CompensationNode()
-    except ValueError as exc:          # an invalid parameter set at start-up: say which
-        rclpy.logging.get_logger('compensation').fatal(f'invalid parameters: {exc}')
-        rclpy.try_shutdown()
-        raise SystemExit(2) from None
-    try:
-        spin_events([node])
-    except (KeyboardInterrupt, rclpy.executors.ExternalShutdownException):
-        pass
-    finally:
-        node.destroy_node()
-        if rclpy.ok():
-            rclpy.shutdown()
+    run_node(CompensationNode, 'compensation', args)
 
 
 if __name__ == '__main__':

@@ -100,3 +100,24 @@ class QosWatch:
                 f'{status.last_policy_kind}); ours is reliable, volatile, keep-last '
                 '(README "Topics and QoS")')
         return SubscriptionEventCallbacks(incompatible_qos=on_incompatible)
+
+
+def run_node(node_class, name, args=None):
+    """``main()`` of a plain node: init, build (an invalid start-up parameter set ends in one
+    FATAL line and exit code 2, not a traceback), spin until SIGINT, clean up."""
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+    rclpy.init(args=args)
+    try:
+        node = node_class()
+    except ValueError as exc:
+        rclpy.logging.get_logger(name).fatal(f'invalid parameters: {exc}')
+        rclpy.try_shutdown()
+        raise SystemExit(2) from None
+    try:
+        spin_events([node])
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()

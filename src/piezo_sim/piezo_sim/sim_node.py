@@ -20,7 +20,7 @@ from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 
 from piezo_compensation.ros_common import CLOCK_QOS, DATA_QOS, DIAG_QOS, QosWatch, declare, \
-    diagnostic_array, spin_events
+    diagnostic_array, run_node
 from piezo_interfaces.msg import CommandVoltage, Displacement
 
 from .plant import PiezoStagePlant, PlantParams
@@ -196,16 +196,7 @@ class SimNode(Node):
 
 
 def main(args=None):
-    rclpy.init(args=args)
-    node = SimNode()
-    try:
-        spin_events([node])
-    except (KeyboardInterrupt, rclpy.executors.ExternalShutdownException):
-        pass
-    finally:
-        node.destroy_node()
-        if rclpy.ok():
-            rclpy.shutdown()
+    run_node(SimNode, 'sim', args)
 
 
 if __name__ == '__main__':
