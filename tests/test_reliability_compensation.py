@@ -304,8 +304,7 @@ def test_d1_lateness_and_missed_samples_reported_under_cpu_load(rclpy_context):
     from piezo_compensation.compensation_node import CompensationNode
     from piezo_sim.sim_node import SimNode
     args = ['--ros-args', '-p', 'lockstep:=false', '-p', 'rate_hz:=2000.0',
-            '-p', 'notch.enabled:=false', '-p', 'notch.f0_hz:=800.0',
-            '-p', 'adc.saturation_dwell_s:=10.0']
+            '-p', 'notch.enabled:=false', '-p', 'notch.f0_hz:=800.0']
     sim = SimNode(context=rclpy_context, cli_args=args)
     comp = CompensationNode(context=rclpy_context, cli_args=args)
     probe = rclpy.create_node('diag_probe', context=rclpy_context)
@@ -353,6 +352,29 @@ def test_b3_supervisor_faults_on_k_non_finite_samples_in_a_row():
     assert sup.measurement(True, False) == ''                 # a good one resets the count
     reasons = [sup.measurement(False, False) for _ in range(5)]
     assert reasons[:4] == [''] * 4 and 'non-finite' in reasons[4]
+
+
+def test_b2_rail_noise_at_rest_is_not_a_pinned_adc_at_a_low_rate():
+    """A stage at rest at 0 V reads code 0 on ~60 % of its samples (noise around the rail).
+    At 2 kHz the 5 ms dwell is 10 samples: the 64-sample floor keeps noise from tripping it,
+    while an ADC that really is pinned still faults, after 65 samples (32.5 ms)."""
+    import numpy as np
+    from piezo_compensation.supervision import LoopSupervisor, SupervisorLimits
+    from piezo_sim.plant import PiezoStagePlant, PlantParams
+    plant = PiezoStagePlant(PlantParams(rate_hz=2000.0))
+    flags = [plant.step(0.0).adc_saturated for _ in range(200_000)]       # 100 s at rest
+    share = float(np.mean(flags))
+    assert 0.4 < share < 0.8
+    sup = LoopSupervisor(SupervisorLimits(adc_dwell_s=0.005), 1 / 2000.0)
+    assert not any(sup.measurement(True, f) for f in flags)
+    sup.reset()
+    pinned = [sup.measurement(True, True) for _ in range(70)]
+    assert pinned.index('sensor: ADC pinned at a rail') == 64
+    fast = LoopSupervisor(SupervisorLimits(adc_dwell_s=0.005), 1 / RATE)   # 20 kHz: 100
+    assert [fast.measurement(True, True) for _ in range(101)].index(
+        'sensor: ADC pinned at a rail') == 100
+    print(f'B2: at rest {share * 100:.0f} % of 200 000 samples at the rail, no fault; '
+          f'pinned: fault on sample 65 at 2 kHz, 101 at 20 kHz')
 
 
 def test_c1_unreachable_setpoint_for_10_s_then_reachable_recovers_without_overshoot():

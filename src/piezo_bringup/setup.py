@@ -28,6 +28,7 @@ setup(
             'soak = piezo_bringup.soak:main',
             'record_bag = piezo_bringup.record_bag:main',
             'paper_demo = piezo_bringup.main_job:main',
+            'identify_stage = piezo_bringup.identify_stage:main',
         ],
     },
 )

@@ -13,27 +13,19 @@ every figure of the report is computed from the bags.
 import argparse
 import json
 import os
-import subprocess
-import sys
 import time
 
 import numpy as np
 import rclpy
-from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
-from rcl_interfaces.srv import SetParametersAtomically
-from rclpy.experimental import EventsExecutor
 
 from piezo_compensation import metrics
-from piezo_compensation.bag_io import read_controller_state, topic_counts
+from piezo_compensation.bag_io import topic_counts
 from piezo_compensation.compensation_node import CompensationNode
 from piezo_compensation.parameters import read_parameter_file
-from piezo_compensation.ros_common import STATE_QOS
-from piezo_interfaces.msg import ControllerState
-from piezo_interfaces.srv import StartTrajectory
 from piezo_sim.sim_node import SimNode
 
-from . import report
-from .recorder import BagRecorder
+from . import report, stage_identification
+from .graph_client import GraphClient
 
 RATE = 20000.0
 SINE_FREQS = (1, 10, 50, 100)
@@ -51,101 +43,6 @@ class Progress:
               flush=True)
 
 
-class Experimenter:
-    """A client of the graph: parameters, trajectory services, and a bag per experiment."""
-
-    def __init__(self, out_dir, quick):
-        self.out = out_dir
-        self.quick = quick
-        os.makedirs(os.path.join(out_dir, 'bags'), exist_ok=True)
-        os.makedirs(os.path.join(out_dir, 'params'), exist_ok=True)
-        args = ['--ros-args', '-p', 'use_sim_time:=true']
-        self.sim = SimNode(cli_args=args)
-        self.comp = CompensationNode(cli_args=args)
-        self.node = rclpy.create_node('experimenter', cli_args=args)
-        self.ex = EventsExecutor()
-        for n in (self.sim, self.comp, self.node):
-            self.ex.add_node(n)
-        self.rec = BagRecorder(self.node, [('controller_state', ControllerState,
-                                            'piezo_interfaces/msg/ControllerState')], STATE_QOS)
-        self.start_cli = self.node.create_client(StartTrajectory,
-                                                 '/compensation/start_trajectory')
-        self.param_cli = self.node.create_client(SetParametersAtomically,
-                                                 '/compensation/set_parameters_atomically')
-        self.experiments = {}
-        self.total_steps = 0
-        self.wall_in_loop = 0.0
-
-    def spin_until(self, pred, timeout_s=60.0):
-        t0 = time.monotonic()
-        while not pred():
-            if time.monotonic() - t0 > timeout_s:
-                raise TimeoutError('the graph did not answer in time')
-            self.ex.spin_once(timeout_sec=0.05)
-
-    def call(self, cli, req):
-        self.spin_until(lambda: cli.service_is_ready(), 20)
-        fut = cli.call_async(req)
-        self.spin_until(fut.done, 20)
-        return fut.result()
-
-    def set_params(self, values):
-        ps = []
-        for name, v in values.items():
-            if isinstance(v, bool):
-                pv = ParameterValue(type=ParameterType.PARAMETER_BOOL, bool_value=v)
-            elif isinstance(v, (list, tuple)):
-                pv = ParameterValue(type=ParameterType.PARAMETER_DOUBLE_ARRAY,
-                                    double_array_value=[float(x) for x in v])
-            else:
-                pv = ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=float(v))
-            ps.append(Parameter(name=name, value=pv))
-        res = self.call(self.param_cli, SetParametersAtomically.Request(parameters=ps)).result
-        if not res.successful:
-            raise RuntimeError(f'parameter update refused: {res.reason}')
-
-    def run(self, name, params, n_skip_s=0.0, **traj):
-        """Run one trajectory with ``params`` set, recording it to bags/<name>."""
-        if params:
-            self.set_params(params)
-        bag = os.path.join(self.out, 'bags', name)
-        if os.path.exists(bag):
-            import shutil
-            shutil.rmtree(bag)
-        self.rec.start(bag)
-        t0 = time.monotonic()
-        resp = self.call(self.start_cli, StartTrajectory.Request(**traj))
-        if not resp.success:
-            raise RuntimeError(f'{name}: {resp.message}')
-        n = int(round(traj['duration_s'] * RATE)) if traj.get('kind') != 'table' \
-            else len(traj['samples'])
-        self.spin_until(lambda: self.rec.counts['controller_state'] >= n + 50, 600)
-        self.wall_in_loop += time.monotonic() - t0
-        counts = self.rec.stop()
-        self.total_steps += n
-        s = read_controller_state(bag)
-        sel = s['run_id'] == resp.run_id
-        data = {k: v[sel] for k, v in s.items()}
-        t = (data['sample_index'] - resp.start_sample_index) / RATE
-        data['t'] = t
-        dur = n / RATE
-        self.experiments[name] = {'bag': f'bags/{name}', 'window_s': [n_skip_s, dur],
-                                  'run_id': int(resp.run_id),
-                                  'messages': {'controller_state': counts['controller_state']},
-                                  'samples_in_run': int(sel.sum())}
-        return data
-
-    def tool(self, exe, *args):
-        cmd = [sys.executable, '-m', f'piezo_compensation.tools.{exe}', *args, '--json']
-        out = subprocess.run(cmd, check=True, capture_output=True, text=True)
-        return json.loads(out.stdout)
-
-    def close(self):
-        for n in (self.sim, self.comp, self.node):
-            self.ex.remove_node(n)
-            n.destroy_node()
-
-
 NOMINAL_STROKE_M = 75e-6        # data-sheet stroke at 150 V (DESIGN §4)
 
 
@@ -156,13 +53,8 @@ def _window(d, t0):
 
 def hysteresis_voltage_table(quick):
     """Triangles of decreasing amplitude from 0 V (paper Fig. 6a), rate-independent plant."""
-    f = 20.0 if quick else 5.0
-    parts = []
-    for peak in (130.0, 100.0, 70.0, 40.0):
-        n = int(RATE / f)
-        ph = np.arange(n) / n
-        parts.append(peak * np.where(ph < 0.5, 2 * ph, 2 - 2 * ph))
-    return np.concatenate(parts)
+    return stage_identification.voltage_triangles(RATE, 20.0 if quick else 5.0,
+                                                  (130.0, 100.0, 70.0, 40.0))
 
 
 def main(argv=None):
@@ -173,42 +65,33 @@ def main(argv=None):
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     q = a.quick
     rclpy.init()
-    e = Experimenter(a.out, q)
+    args = ['--ros-args', '-p', 'use_sim_time:=true']
+    e = GraphClient(a.out, local_nodes=(SimNode(cli_args=args), CompensationNode(cli_args=args)),
+                    cli_args=args)
+    sim, comp = e.local_nodes
     prog = Progress(8)
     R = {'source': 'ros_graph', 'sample_rate_hz': RATE}
     raw = {}
     t_start = time.monotonic()
     try:
-        e.spin_until(lambda: e.sim.k > 10, 30)
+        e.spin_until(lambda: sim.k > 10, 30)
+        if e.connect() != RATE:
+            raise RuntimeError(f'the compensation node runs at {e.rate_hz} Hz, not {RATE}')
         # 1. hysteresis identification, open-loop voltage triangles
         prog.step('hysteresis identification: open-loop triangular voltage (§3.2)')
-        volts = hysteresis_voltage_table(q)
-        raw['hyst_id'] = e.run('hysteresis_identification', {}, kind='table',
-                               open_loop_voltage=True, samples=volts.tolist(),
-                               duration_s=len(volts) / RATE)
-        hyaml = os.path.join(a.out, 'params', 'hysteresis.yaml')
-        hj = e.tool('identify_hysteresis', '--bag',
-                    os.path.join(a.out, 'bags', 'hysteresis_identification'), '--out', hyaml)
-        hparams = read_parameter_file(hyaml)
-        e.set_params(hparams)
+        raw['hyst_id'], hj, hparams = stage_identification.identify_hysteresis(
+            e, hysteresis_voltage_table(q))
         R['identification'] = {'hysteresis': {
             'method': 'lsq', 'n_operators': len(hparams['hysteresis.weights']),
             **hj['fits']['lsq'], 'pso': hj['fits']['pso']}}
         # 2. vibration identification on the hysteresis-compensated plant
         prog.step('vibration identification: band-limited white noise (§4.2)')
-        raw['vib_id'] = e.run('vibration_identification',
-                              {'feedback.enabled': False, 'notch.enabled': False,
-                               'feedforward.enabled': True},
-                              kind='noise', offset=30e-6, amplitude=1e-6, frequency_hz=5000.0,
-                              duration_s=0.5 if q else 3.0, seed=7)
-        myaml = os.path.join(a.out, 'params', 'vibration_model.yaml')
-        vj = e.tool('identify_vibration', '--bag',
-                    os.path.join(a.out, 'bags', 'vibration_identification'), '--out', myaml)
+        raw['vib_id'], vj, myaml = stage_identification.identify_vibration(
+            e, offset_m=30e-6, amplitude_m=1e-6, duration_s=0.5 if q else 3.0)
         R['identification']['vibration'] = vj
         # 3. design
         prog.step('design: notch (§4.1) and PI gains (§5.1)')
-        dyaml = os.path.join(a.out, 'params', 'design.yaml')
-        dj = e.tool('design_controller', '--model', myaml, '--out', dyaml)
+        dj, dyaml = stage_identification.design(e, myaml)
         dd = dj['discrete']
         R['design'] = {'notch': dj['notch'], 'gain_margin_db': dd['gain_margin_db'],
                        'without_notch': {k: dd['without_notch'][k] for k in
@@ -301,7 +184,7 @@ def main(argv=None):
                                                                       w['reference_m'])
         R['loop'] = {'steps': e.total_steps, 'wall_s': e.wall_in_loop,
                      'steps_per_s': e.total_steps / e.wall_in_loop,
-                     'missed_steps': int(e.sim.missed_commands + e.comp.missed_samples)}
+                     'missed_steps': int(sim.missed_commands + comp.missed_samples)}
         R['experiments'] = e.experiments
         for x in e.experiments.values():
             x['bag_topics'] = topic_counts(os.path.join(a.out, x['bag']))

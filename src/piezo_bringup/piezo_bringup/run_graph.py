@@ -14,10 +14,10 @@ import argparse
 import os
 
 import rclpy
-from rclpy.executors import ExternalShutdownException
 
 from piezo_compensation.compensation_node import CompensationNode
-from piezo_compensation.ros_common import spin_events
+from piezo_compensation.ros_common import exit_on_invalid_parameters, init_with_stop_signals, \
+    spin_events
 from piezo_sim.sim_node import SimNode
 
 
@@ -60,12 +60,13 @@ def main(argv=None):
                         help='stage namespace, e.g. /x; repeat for several stages')
     args, rest = parser.parse_known_args(argv)
     default_discovery()
-    rclpy.init(args=rest)
-    nodes = make_stages(args.namespace, args.params_file)
+    stopped = init_with_stop_signals(rest)
     try:
-        spin_events(nodes)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
+        nodes = make_stages(args.namespace, args.params_file)
+    except ValueError as exc:
+        exit_on_invalid_parameters('run_graph', exc)
+    try:
+        spin_events(nodes, until=stopped)
     finally:
         for n in nodes:
             n.destroy_node()

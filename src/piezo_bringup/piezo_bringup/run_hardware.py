@@ -20,6 +20,7 @@ from rclpy.experimental import EventsExecutor
 from rclpy.signals import SignalHandlerOptions
 
 from piezo_compensation.compensation_node import CompensationNode
+from piezo_compensation.ros_common import exit_on_invalid_parameters
 from piezo_stage_driver.driver_node import DriverNode
 
 from .run_graph import default_discovery, ros_args
@@ -57,8 +58,11 @@ def main(argv=None):
     extra = []
     for p in args.params:
         extra += ['-p', p]
-    driver, comp = make_hardware_nodes(ros_args(args.params_file, args.namespace,
-                                                use_sim_time=False, extra=extra))
+    try:
+        driver, comp = make_hardware_nodes(ros_args(args.params_file, args.namespace,
+                                                    use_sim_time=False, extra=extra))
+    except ValueError as exc:
+        exit_on_invalid_parameters('run_hardware', exc)
     ex = EventsExecutor()
     ex.add_node(driver)
     ex.add_node(comp)

@@ -28,6 +28,9 @@ class LoopFigures:
     peak_db: float
     stable: bool
     tracking_bandwidth_hz: float = float('nan')
+    # -20 log10 |L| at the top of the grid: beyond the band the model was fitted to the phase
+    # is unknown, so a design must keep the loop gain there below 0 dB by the GM it asks for
+    edge_margin_db: float = float('inf')
 
     def as_dict(self):
         return {'gain_margin_db': self.gain_margin_db, 'phase_margin_deg': self.phase_margin_deg,
@@ -111,7 +114,9 @@ def figures_from_response(L, f_hz):
     # the -3 dB bandwidth a poor tuning objective; |S| is what the tracking error follows.
     above = np.flatnonzero(np.abs(1.0 / (1.0 + L)) > 10 ** (-3 / 20))
     tbw = float(f_hz[above[0]]) if len(above) else float(f_hz[-1])
-    return LoopFigures(float(gm_db), float(pm_deg), bw, peak_db, gm_db > 0 and pm_deg > 0, tbw)
+    edge_db = -20 * math.log10(max(float(mag[-1]), 1e-300))
+    return LoopFigures(float(gm_db), float(pm_deg), bw, peak_db, gm_db > 0 and pm_deg > 0, tbw,
+                       edge_db)
 
 
 def loop_figures(model, kp, ki, notch_params=None, rate_hz=None, f_hz=None):
@@ -138,16 +143,25 @@ class TuningResult:
     ki: float
     figures: LoopFigures
     candidates: int
+    s_at_1hz_max: float         # the |S(1 Hz)| bound the gains were found under
+
+
+# |S(1 Hz)| bounds tried in turn: a slow loop (a 1-2 kHz hardware rate, where the delay and
+# an aliased resonance leave little gain) cannot reach 1 %; a weaker integral action that is
+# stable with margins is more use to it than no design at all. The bound used is reported.
+S_AT_1HZ_STEPS = (0.01, 0.03, 0.1, 0.3)
 
 
 def autotune_pi(model, notch_params=None, rate_hz=None, gm_min_db=7.0, pm_min_deg=45.0,
                 peak_max_db=3.0, kp_grid=None, ki_grid=None, s_at_1hz_max=0.01):
-    """PI gains of largest tracking bandwidth (|S| < -3 dB) meeting GM, PM and |T| peak.
+    """PI gains of largest tracking bandwidth (|S| < -3 dB) meeting GM, PM and |T| peak,
+    with |L| at the top of the model's band at least GM below 0 dB (``edge_margin_db``).
 
     Exhaustive over a (kp, ki) grid: the search space is 2-D and the responses are cheap,
     so a grid is simpler to trust than a local optimiser that can stop on a margin edge.
     ``s_at_1hz_max`` bounds |S| at 1 Hz so that the integral action is real (a large kp with
-    a negligible ki would otherwise win on |S| alone while leaving a static error).
+    a negligible ki would otherwise win on |S| alone while leaving a static error); when no
+    gains meet it, the looser bounds of ``S_AT_1HZ_STEPS`` are tried in turn.
     """
     f = model_grid_hz(model, rate_hz, n=1500)
     base = response(plant(model, rate_hz), f)
@@ -156,21 +170,27 @@ def autotune_pi(model, notch_params=None, rate_hz=None, gm_min_db=7.0, pm_min_de
     kp_grid = np.linspace(0.0, 1.5, 61) if kp_grid is None else kp_grid
     ki_grid = np.logspace(1, 5, 81) if ki_grid is None else ki_grid
     i1 = int(np.argmin(np.abs(f - 1.0)))
-    best = None
-    for kp in kp_grid:
-        for ki in ki_grid:
-            c = response(pi_tf(kp, ki, rate_hz), f) if rate_hz else kp + ki / (2j * np.pi * f)
-            L = base * c
-            if abs(1.0 / (1.0 + L[i1])) > s_at_1hz_max:
+    # C = kp + ki * I(f), linear in the gains (pi_tf): one response, then plain arithmetic
+    integral = response(pi_tf(0.0, 1.0, rate_hz), f)
+    s_1hz = {(float(kp), float(ki)): abs(1.0 / (1.0 + base[i1] * (kp + ki * integral[i1])))
+             for kp in kp_grid for ki in ki_grid}
+    figures = {}            # margins are the costly part: each pair once, only when needed
+    for bound in sorted({s_at_1hz_max, *(b for b in S_AT_1HZ_STEPS if b > s_at_1hz_max)}):
+        best = None
+        for key, s1 in s_1hz.items():
+            if s1 > bound:
                 continue
-            fig = figures_from_response(L, f)
+            if key not in figures:
+                figures[key] = figures_from_response(base * (key[0] + key[1] * integral), f)
+            fig = figures[key]
             if not (fig.stable and fig.gain_margin_db >= gm_min_db
+                    and fig.edge_margin_db >= gm_min_db
                     and fig.phase_margin_deg >= pm_min_deg and fig.peak_db <= peak_max_db):
                 continue
-            if best is None or fig.tracking_bandwidth_hz > best[2].tracking_bandwidth_hz:
-                best = (float(kp), float(ki), fig)
-    if best is None:
-        raise ValueError('no PI gains on the grid meet the margins; relax them or check the model')
-    kp, ki, _ = best
-    return TuningResult(kp, ki, loop_figures(model, kp, ki, notch_params, rate_hz),
-                        len(kp_grid) * len(ki_grid))
+            if best is None or fig.tracking_bandwidth_hz > best[1].tracking_bandwidth_hz:
+                best = (key, fig)
+        if best is not None:
+            (kp, ki), _ = best
+            return TuningResult(kp, ki, loop_figures(model, kp, ki, notch_params, rate_hz),
+                                len(s_1hz), bound)
+    raise ValueError('no PI gains on the grid meet the margins; relax them or check the model')

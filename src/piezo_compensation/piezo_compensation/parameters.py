@@ -80,7 +80,7 @@ SPECS = (
     ParamSpec('instability.slew_fraction', 0.3,
               'slew-limited share of samples above which the loop counts as unstable [-]'),
     ParamSpec('adc.saturation_dwell_s', 0.005,
-              'ADC pinned at a rail for longer than this -> safe state [s]'),
+              'ADC pinned at a rail for longer than this (and >= 64 samples) -> safe state [s]'),
     ParamSpec('setpoint.max_age_s', 1.0,
               'setpoints stamped older than this (vs the node clock) are rejected [s]'),
 )

@@ -39,9 +39,31 @@ def descriptor(description, default, read_only=False, min_value=None, max_value=
 
 
 def declare(node, name, default, description, read_only=False):
-    """Declare a parameter with a typed descriptor and return its value."""
-    return node.declare_parameter(name, default,
-                                  descriptor(description, default, read_only)).value
+    """Declare a parameter with a typed descriptor and return its value.
+
+    A start-up override of the wrong type raises ValueError with the parameter's name, except
+    whole numbers for a double (``-p rate_hz:=20000``, ``-p weights:=[1, 0]``), which are
+    taken as the doubles they mean: rclpy itself would refuse them with a traceback.
+    """
+    from rclpy.exceptions import InvalidParameterTypeException
+    from rclpy.parameter import Parameter
+    desc = descriptor(description, default, read_only)
+    try:
+        return node.declare_parameter(name, default, desc).value
+    except InvalidParameterTypeException:
+        pass
+    # rclpy keeps the start-up overrides in Node._parameter_overrides (no public accessor)
+    given = node._parameter_overrides[name].value
+    if isinstance(default, float) and isinstance(given, int) and not isinstance(given, bool):
+        node._parameter_overrides[name] = Parameter(name, Parameter.Type.DOUBLE, float(given))
+    elif isinstance(default, (list, tuple)) and isinstance(given, (list, tuple)) and all(
+            isinstance(x, int) and not isinstance(x, bool) for x in given):
+        node._parameter_overrides[name] = Parameter(name, Parameter.Type.DOUBLE_ARRAY,
+                                                    [float(x) for x in given])
+    else:
+        kind = 'double' if isinstance(default, float) else type(default).__name__
+        raise ValueError(f'{name}:={given!r} is not a {kind}')
+    return node.declare_parameter(name, default, desc).value
 
 
 def diagnostic_array(node, status_name, level_ok, message, values, hardware_id=''):
@@ -102,22 +124,44 @@ class QosWatch:
         return SubscriptionEventCallbacks(incompatible_qos=on_incompatible)
 
 
+def exit_on_invalid_parameters(logger_name, exc):
+    """One FATAL line and exit code 2 for a start-up parameter set a node refused."""
+    import rclpy
+    rclpy.logging.get_logger(logger_name).fatal(f'invalid parameters: {exc}')
+    rclpy.try_shutdown()
+    raise SystemExit(2) from None
+
+
+def init_with_stop_signals(args=None):
+    """rclpy.init with our own SIGINT/SIGTERM handlers; returns ``stopped()``.
+
+    With rclpy's handlers a Ctrl-C shuts the context down under a running callback, whose
+    next publish then fails with a traceback ("publisher's context is invalid"). Here the
+    signal only sets a flag; the spin loop ends between callbacks and the nodes shut down
+    in order.
+    """
+    import signal
+
+    import rclpy
+    from rclpy.signals import SignalHandlerOptions
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    got = []
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda signum, _frame: got.append(signum))
+    return lambda: bool(got)
+
+
 def run_node(node_class, name, args=None):
     """``main()`` of a plain node: init, build (an invalid start-up parameter set ends in one
-    FATAL line and exit code 2, not a traceback), spin until SIGINT, clean up."""
+    FATAL line and exit code 2, not a traceback), spin until SIGINT/SIGTERM, clean up."""
     import rclpy
-    from rclpy.executors import ExternalShutdownException
-    rclpy.init(args=args)
+    stopped = init_with_stop_signals(args)
     try:
         node = node_class()
     except ValueError as exc:
-        rclpy.logging.get_logger(name).fatal(f'invalid parameters: {exc}')
-        rclpy.try_shutdown()
-        raise SystemExit(2) from None
+        exit_on_invalid_parameters(name, exc)
     try:
-        spin_events([node])
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
+        spin_events([node], until=stopped)
     finally:
         node.destroy_node()
         rclpy.try_shutdown()

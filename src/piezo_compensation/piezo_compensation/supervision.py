@@ -4,7 +4,11 @@ Each detector turns a symptom that persists into a fault reason; the node latche
 chain goes to its safe state. All counters are plain ints/floats updated in O(1):
 
 - bad samples: ``max_bad_samples`` non-finite measurements in a row (B3);
-- ADC pinned: the ADC at a rail for longer than ``adc_dwell_s`` (B2);
+- ADC pinned: the ADC at a rail for longer than ``adc_dwell_s`` and for at least
+  ``MIN_PINNED_SAMPLES`` samples in a row (B2). A stage at rest at 0 V reads the lower rail
+  on about half of its samples (sensor noise around code 0); at 2 kHz a 5 ms dwell is 10
+  samples, which noise alone fills about once a second. 64 in a row at p = 0.6 is ~1e-14
+  per sample, while a pinned ADC fills them at any rate;
 - divergence: |error| above ``divergence_error_max_m`` for longer than ``divergence_dwell_s``
   (B4: an inverted sensor drives the error away, the loop cannot pull it back);
 - instability: the share of slew-limited samples, averaged over ``instability_window_s``,
@@ -16,6 +20,8 @@ chain goes to its safe state. All counters are plain ints/floats updated in O(1)
 """
 
 from dataclasses import dataclass
+
+MIN_PINNED_SAMPLES = 64
 
 
 @dataclass(frozen=True)
@@ -29,7 +35,8 @@ class SupervisorLimits:
 
 
 class LoopSupervisor:
-    __slots__ = ('ts', 'lim', 'bad_in_row', 'adc_pinned', 'diverging', 'slew_share', '_alpha')
+    __slots__ = ('ts', 'lim', 'bad_in_row', 'adc_pinned', 'diverging', 'slew_share', '_alpha',
+                 '_adc_pinned_max')
 
     def __init__(self, limits, ts):
         self.ts = ts
@@ -39,6 +46,7 @@ class LoopSupervisor:
     def set_limits(self, limits):
         self.lim = limits
         self._alpha = min(1.0, self.ts / limits.instability_window_s)
+        self._adc_pinned_max = max(MIN_PINNED_SAMPLES, limits.adc_dwell_s / self.ts)
 
     def reset(self):
         self.bad_in_row = self.adc_pinned = self.diverging = 0
@@ -54,7 +62,7 @@ class LoopSupervisor:
             self.bad_in_row = 0
         if adc_saturated:
             self.adc_pinned += 1
-            if self.adc_pinned * self.ts > self.lim.adc_dwell_s:
+            if self.adc_pinned > self._adc_pinned_max:
                 return 'sensor: ADC pinned at a rail'
         else:
             self.adc_pinned = 0

@@ -28,7 +28,7 @@ from std_srvs.srv import Trigger
 
 from piezo_compensation.limits import VoltageLimits
 from piezo_compensation.ros_common import DATA_QOS, DIAG_QOS, QosWatch, declare, \
-    diagnostic_array
+    diagnostic_array, exit_on_invalid_parameters
 from piezo_compensation.timing_stats import PeriodicSchedule
 from piezo_interfaces.msg import CommandVoltage, Displacement
 
@@ -260,7 +260,10 @@ def main(args=None):
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
-    node = DriverNode()
+    try:
+        node = DriverNode()
+    except ValueError as exc:
+        exit_on_invalid_parameters('driver', exc)
     try:
         run(node, lambda: stop['signal'] is not None)
     finally:

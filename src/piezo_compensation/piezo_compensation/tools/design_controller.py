@@ -27,20 +27,40 @@ PAPER = {'plant_gm_db': 5.4, 'plant_notch_gm_db': 21.7,
                         'phase_margin_deg': 54.0, 'bandwidth_hz': 605.0}}
 
 
+def usable_notch(model, rate_hz):
+    """(notch, None) or (None, why not): the model may have no resonance, or its least
+    damped one may be beyond what the loop rate can realise (0.45 * rate_hz)."""
+    try:
+        return notch_from_model(model.tf()).validated(rate_hz), None
+    except ValueError as exc:
+        return None, str(exc)
+
+
+def _tuning(model, notch, rate, gm_min_db, pm_min_deg):
+    auto = design.autotune_pi(model, notch, rate, gm_min_db, pm_min_deg)
+    return {'kp': auto.kp, 'ki': auto.ki, **auto.figures.as_dict(),
+            's_at_1hz_max': auto.s_at_1hz_max}
+
+
 def run_design(model, rate_hz, gm_min_db=7.0, pm_min_deg=45.0):
-    notch = notch_from_model(model.tf())
-    out = {'notch': {'f0_hz': notch.f0_hz, 'zeta1': notch.zeta1, 'zeta2': notch.zeta2},
-           'rate_hz': rate_hz}
+    """Margins and PI tunings without and (where a notch is usable) with the notch."""
+    notch, why_not = usable_notch(model, rate_hz)
+    out = {'notch': None if notch is None else {'f0_hz': notch.f0_hz, 'zeta1': notch.zeta1,
+                                                'zeta2': notch.zeta2},
+           'notch_unusable': why_not, 'rate_hz': rate_hz}
     for label, rate in (('continuous', None), ('discrete', rate_hz)):
-        d = {'gain_margin_db': {'plant': design.plant_gain_margin_db(model, None, rate),
-                                'plant_with_notch': design.plant_gain_margin_db(model, notch,
-                                                                                rate)}}
+        d = {'gain_margin_db': {
+            'plant': design.plant_gain_margin_db(model, None, rate),
+            'plant_with_notch': None if notch is None else
+            design.plant_gain_margin_db(model, notch, rate)}}
         for name, n in (('without_notch', None), ('with_notch', notch)):
+            if name == 'with_notch' and notch is None:
+                d[name] = None
+                continue
             pk = PAPER[name]
             t1 = design.loop_figures(model, pk['kp'], pk['ki'], n, rate)
-            auto = design.autotune_pi(model, n, rate, gm_min_db, pm_min_deg)
-            d[name] = {'kp': auto.kp, 'ki': auto.ki, **auto.figures.as_dict(),
-                       'table1_gains': {'kp': pk['kp'], 'ki': pk['ki'], **t1.as_dict()}}
+            d[name] = dict(_tuning(model, n, rate, gm_min_db, pm_min_deg),
+                           table1_gains={'kp': pk['kp'], 'ki': pk['ki'], **t1.as_dict()})
         out[label] = d
     return notch, out
 
@@ -74,36 +94,56 @@ def main(argv=None):
                                           a.ff_cutoff_hz, a.ff_stop_hz)
     except (ValueError, OSError) as exc:
         sys.exit(f'design_controller: {exc}')
-    d = out['discrete']['with_notch']
+    d = out['discrete']['with_notch' if notch is not None else 'without_notch']
     if a.out:
-        write_parameter_file(a.out, {
-            'notch.f0_hz': notch.f0_hz, 'notch.zeta1': notch.zeta1, 'notch.zeta2': notch.zeta2,
-            'pi.kp': d['kp'], 'pi.ki': d['ki'], 'two_dof.fir_taps': list(fir.taps)},
-            f'Notch (eq. 7) and PI (eq. 11) designed by design_controller from {a.model}\n'
+        values = {'pi.kp': d['kp'], 'pi.ki': d['ki'], 'two_dof.fir_taps': list(fir.taps)}
+        if notch is not None:
+            values = {'notch.enabled': True, 'notch.f0_hz': notch.f0_hz,
+                      'notch.zeta1': notch.zeta1, 'notch.zeta2': notch.zeta2, **values}
+            what = 'Notch (eq. 7) and PI (eq. 11)'
+        else:
+            values = {'notch.enabled': False, **values}
+            what = f'PI (eq. 11) without a notch ({out["notch_unusable"]})'
+        write_parameter_file(
+            a.out, values,
+            f'{what} designed by design_controller from {a.model}\n'
             f"for the discrete loop at {a.rate_hz:g} Hz: GM {d['gain_margin_db']:.2f} dB, "
-            f"PM {d['phase_margin_deg']:.1f} deg, bandwidth {d['bandwidth_hz']:.0f} Hz.\n"
+            f"PM {d['phase_margin_deg']:.1f} deg, bandwidth {d['bandwidth_hz']:.0f} Hz, "
+            f"|S(1 Hz)| <= {d['s_at_1hz_max']:g}.\n"
             f'two_dof.fir_taps: stable inverse, preview {fir.preview_samples} samples, '
             f'full gain to {fir.cutoff_hz:g} Hz, zero from {fir.stop_hz:g} Hz, '
             f'max |F| {fir.max_gain:.3f}.')
     if a.json:
         print(json.dumps(out))
         return
-    print(f'notch: f0 {notch.f0_hz:.1f} Hz, zeta1 {notch.zeta1:.4f}, zeta2 {notch.zeta2:.2f}')
+    if notch is not None:
+        print(f'notch: f0 {notch.f0_hz:.1f} Hz, zeta1 {notch.zeta1:.4f}, '
+              f'zeta2 {notch.zeta2:.2f}')
+    else:
+        print(f'no notch: {out["notch_unusable"]}')
     for label in ('continuous', 'discrete'):
         o = out[label]
         print(f'--- {label} ({a.rate_hz:g} Hz, ZOH + 1 sample delay)' if label == 'discrete'
               else f'--- {label} model (as in the paper)')
-        print(f"plant GM {o['gain_margin_db']['plant']:6.2f} dB -> with notch "
-              f"{o['gain_margin_db']['plant_with_notch']:6.2f} dB   (paper 5.4 -> 21.7 dB)")
+        gm = o['gain_margin_db']
+        with_notch = 'n/a' if gm['plant_with_notch'] is None else \
+            f"{gm['plant_with_notch']:6.2f} dB"
+        print(f"plant GM {gm['plant']:6.2f} dB -> with notch {with_notch}   "
+              f'(paper 5.4 -> 21.7 dB)')
         print(f"{'design':34s} {'kp':>6s} {'ki':>8s} {'GM dB':>7s} {'PM deg':>7s} {'BW Hz':>7s}"
               f" {'|S|<-3dB Hz':>11s}")
         for name in ('without_notch', 'with_notch'):
+            if o[name] is None:
+                continue
             r, t, p = o[name], o[name]['table1_gains'], PAPER[name]
             for tag, x in ((f'{name}: Table 1 gains', t), (f'{name}: automatic', r),
                            (f'{name}: paper Table 1', p)):
                 print(f"{tag:34s} {x['kp']:6.3f} {x['ki']:8.1f} {x['gain_margin_db']:7.2f} "
                       f"{x['phase_margin_deg']:7.1f} {x['bandwidth_hz']:7.1f} "
                       f"{x.get('tracking_bandwidth_hz', float('nan')):11.1f}")
+            if r['s_at_1hz_max'] > 0.01:
+                print(f'{"":34s} (no gains reach |S(1 Hz)| <= 0.01 here: tuned for '
+                      f"<= {r['s_at_1hz_max']:g})")
     t = out['two_dof']
     print(f"2-DOF inverse: {t['taps']} taps, preview {t['preview_samples']} samples "
           f"({t['preview_samples'] / a.rate_hz * 1e3:.1f} ms), full gain to {t['cutoff_hz']:g} "

@@ -1,0 +1,196 @@
+"""A client of a running stage graph: parameters, trajectory runs, a bag per run, the tools.
+
+Used by the main job (which also hosts the sim and compensation nodes in its own executor)
+and by ``identify_stage`` (which attaches to whatever graph is running: a simulated stage, or
+a driver on real hardware, under any namespace). Everything goes through the compensation
+node's standard parameter services and its ``~/start_trajectory`` service, as a user's script
+would do it; ``controller_state`` of each run is recorded to rosbag2/MCAP and read back.
+"""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+
+import rclpy
+from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+from rcl_interfaces.srv import GetParameters, SetParametersAtomically
+from rclpy.experimental import EventsExecutor
+
+from piezo_compensation.bag_io import read_controller_state
+from piezo_compensation.ros_common import STATE_QOS
+from piezo_interfaces.msg import ControllerState
+from piezo_interfaces.srv import StartTrajectory
+
+from .recorder import BagRecorder
+
+
+def parameter_value(v):
+    """A Python value (bool, float, int, list of floats) as an rcl_interfaces ParameterValue."""
+    if isinstance(v, bool):
+        return ParameterValue(type=ParameterType.PARAMETER_BOOL, bool_value=v)
+    if isinstance(v, (list, tuple)):
+        return ParameterValue(type=ParameterType.PARAMETER_DOUBLE_ARRAY,
+                              double_array_value=[float(x) for x in v])
+    return ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=float(v))
+
+
+def python_value(pv):
+    """The inverse of ``parameter_value`` for the types the compensation node declares."""
+    t = pv.type
+    if t == ParameterType.PARAMETER_BOOL:
+        return pv.bool_value
+    if t == ParameterType.PARAMETER_DOUBLE:
+        return pv.double_value
+    if t == ParameterType.PARAMETER_INTEGER:
+        return pv.integer_value
+    if t == ParameterType.PARAMETER_DOUBLE_ARRAY:
+        return list(pv.double_array_value)
+    if t == ParameterType.PARAMETER_STRING:
+        return pv.string_value
+    raise ValueError(f'parameter type {t} is not used by the compensation node')
+
+
+class GraphClient:
+    """Drives ``<namespace>/compensation`` and records its ``controller_state`` per run.
+
+    ``local_nodes`` are spun by this client's executor too (the main job's in-process graph);
+    without them the client only talks to nodes elsewhere on the graph.
+    """
+
+    def __init__(self, out_dir, namespace='', node_name='experimenter', local_nodes=(),
+                 cli_args=None, service_timeout_s=20.0):
+        self.out = out_dir
+        os.makedirs(os.path.join(out_dir, 'bags'), exist_ok=True)
+        os.makedirs(os.path.join(out_dir, 'params'), exist_ok=True)
+        ns = namespace.rstrip('/')
+        if ns and not ns.startswith('/'):
+            ns = '/' + ns
+        self.namespace = ns
+        self.node = rclpy.create_node(node_name, namespace=ns or None, cli_args=cli_args)
+        self.local_nodes = list(local_nodes)
+        self.ex = EventsExecutor()
+        for n in self.local_nodes + [self.node]:
+            self.ex.add_node(n)
+        self.service_timeout_s = service_timeout_s
+        self.rec = BagRecorder(self.node, [('controller_state', ControllerState,
+                                            'piezo_interfaces/msg/ControllerState')], STATE_QOS)
+        # Beside the raw recording, a decoded subscription tells when the run's last sample
+        # has gone by (a count alone cannot: on another process the answer of start_trajectory
+        # can arrive after hundreds of the run's samples).
+        self._seen = 0
+        self._last_k_of_run = {}
+        self.node.create_subscription(ControllerState, 'controller_state', self._track,
+                                      STATE_QOS)
+        comp = f'{ns}/compensation'
+        self.start_cli = self.node.create_client(StartTrajectory, f'{comp}/start_trajectory')
+        self.param_cli = self.node.create_client(SetParametersAtomically,
+                                                 f'{comp}/set_parameters_atomically')
+        self.get_cli = self.node.create_client(GetParameters, f'{comp}/get_parameters')
+        self.experiments = {}
+        self.total_steps = 0
+        self.wall_in_loop = 0.0
+        self.rate_hz = None
+
+    def _track(self, m):
+        self._seen += 1
+        self._last_k_of_run[m.run_id] = m.sample_index
+
+    def spin_until(self, pred, timeout_s=60.0, what='the graph did not answer in time'):
+        t0 = time.monotonic()
+        while not pred():
+            if time.monotonic() - t0 > timeout_s:
+                raise TimeoutError(what)
+            self.ex.spin_once(timeout_sec=0.05)
+
+    def call(self, cli, req):
+        self.spin_until(cli.service_is_ready, self.service_timeout_s,
+                        f'service {cli.srv_name} not available: is the compensation node '
+                        f'running under namespace {self.namespace or "/"}?')
+        fut = cli.call_async(req)
+        self.spin_until(fut.done, self.service_timeout_s, f'no answer from {cli.srv_name}')
+        return fut.result()
+
+    def get_params(self, names):
+        """Current values of the compensation node's parameters, by name."""
+        res = self.call(self.get_cli, GetParameters.Request(names=list(names)))
+        out = {}
+        for name, pv in zip(names, res.values):
+            if pv.type == ParameterType.PARAMETER_NOT_SET:
+                raise KeyError(f'the compensation node has no parameter {name!r}')
+            out[name] = python_value(pv)
+        return out
+
+    def connect(self):
+        """Wait for the compensation node and read the rate it runs at."""
+        self.rate_hz = float(self.get_params(['rate_hz'])['rate_hz'])
+        return self.rate_hz
+
+    def set_params(self, values):
+        """All of ``values`` in one atomic update; raises with the node's reason if refused."""
+        ps = [Parameter(name=k, value=parameter_value(v)) for k, v in values.items()]
+        res = self.call(self.param_cli, SetParametersAtomically.Request(parameters=ps)).result
+        if not res.successful:
+            raise RuntimeError(f'parameter update refused: {res.reason}')
+
+    def run(self, name, params, n_skip_s=0.0, **traj):
+        """Run one trajectory with ``params`` set, recording it to bags/<name>.
+
+        Returns the run's columns of ``controller_state`` with ``t`` [s] from the run start.
+        Raises if the bag holds fewer samples of the run than it has (nothing lost silently).
+        """
+        if self.rate_hz is None:
+            self.connect()
+        rate = self.rate_hz
+        if params:
+            self.set_params(params)
+        bag = os.path.join(self.out, 'bags', name)
+        if os.path.exists(bag):
+            shutil.rmtree(bag)
+        self.rec.start(bag)
+        seen0 = self._seen
+        self._last_k_of_run.clear()
+        t0 = time.monotonic()
+        resp = self.call(self.start_cli, StartTrajectory.Request(**traj))
+        if not resp.success:
+            self.rec.stop()
+            raise RuntimeError(f'{name}: {resp.message}')
+        n = int(round(traj['duration_s'] * rate)) if traj.get('kind') != 'table' \
+            else len(traj['samples'])
+        last_k = resp.start_sample_index + n - 1
+        self.spin_until(lambda: self._last_k_of_run.get(resp.run_id, -1) >= last_k,
+                        600.0 + 3.0 * n / rate, f'{name}: controller_state stopped arriving')
+        # the raw subscription receives the same messages: wait until it has them all
+        self.spin_until(lambda: self.rec.counts['controller_state'] >= self._seen - seen0,
+                        10.0, f'{name}: the recorder fell behind')
+        self.wall_in_loop += time.monotonic() - t0
+        counts = self.rec.stop()
+        self.total_steps += n
+        s = read_controller_state(bag)
+        sel = s['run_id'] == resp.run_id
+        if int(sel.sum()) < n:
+            raise RuntimeError(f"{name}: the bag holds {int(sel.sum())} of the run's {n} "
+                               f'samples (controller_state lost on the way)')
+        data = {k: v[sel] for k, v in s.items()}
+        data['t'] = (data['sample_index'] - resp.start_sample_index) / rate
+        self.experiments[name] = {'bag': f'bags/{name}', 'window_s': [n_skip_s, n / rate],
+                                  'run_id': int(resp.run_id),
+                                  'messages': {'controller_state': counts['controller_state']},
+                                  'samples_in_run': int(sel.sum())}
+        return data
+
+    def tool(self, exe, *args):
+        """Run one of piezo_compensation's tools, as a user would, and parse its --json."""
+        cmd = [sys.executable, '-m', f'piezo_compensation.tools.{exe}', *args, '--json']
+        out = subprocess.run(cmd, capture_output=True, text=True)
+        if out.returncode != 0:
+            raise RuntimeError(f'{exe} failed: {out.stderr.strip() or out.stdout.strip()}')
+        return json.loads(out.stdout)
+
+    def close(self):
+        self.rec.stop()
+        for n in self.local_nodes + [self.node]:
+            self.ex.remove_node(n)
+            n.destroy_node()

@@ -1,0 +1,120 @@
+"""The paper's identification and design steps (§3.2, §4.2, §4.1, §5.1) on a running graph.
+
+Each step drives the compensation node through a ``GraphClient``, records the run and hands
+the bag to the same tool a user would run on it. Shared by the main job (simulated stage at
+20 kHz) and ``identify_stage`` (any stage, any rate). Excitation bands and the design's
+2-DOF band scale with the loop rate: at 20 kHz they are the main job's 5 kHz noise band,
+3.5 kHz fit band and 1.0/1.5 kHz feedforward edges.
+"""
+
+import os
+
+import numpy as np
+
+from piezo_compensation.parameters import read_parameter_file
+
+# Bands of the excitation and the fit: 5 kHz and 3.5 kHz (the main job's, where the paper's
+# modes lie), but never beyond 0.45 and 0.4 of the loop rate: a slow loop needs its model up
+# to where its own phase crosses -180 deg, so the design can see its margins.
+NOISE_BAND_HZ, NOISE_BAND_PER_RATE = 5000.0, 0.45
+FIT_BAND_HZ, FIT_BAND_PER_RATE = 3500.0, 0.4
+FF_CUTOFF_PER_RATE = 0.05       # 2-DOF inverse edges (20 kHz: 1000 and 1500 Hz)
+FF_STOP_PER_RATE = 0.075
+NOTCH_MAX_PER_RATE = 0.45       # the compensation node's own limit on notch.f0_hz
+
+
+def noise_band_hz(rate_hz):
+    return min(NOISE_BAND_HZ, NOISE_BAND_PER_RATE * rate_hz)
+
+
+def fit_band_hz(rate_hz):
+    return min(FIT_BAND_HZ, FIT_BAND_PER_RATE * rate_hz)
+
+
+def default_order(rate_hz):
+    """Poles (= zeros) of the vibration model: eq. 8's five where the loop sees the paper's
+    modes (>= 10 kHz); three below, where they alias to one mode (2 kHz: 1.88 kHz -> 119 Hz)
+    and a fifth-order fit adds a spurious undamped pair."""
+    return 5 if rate_hz >= 10000.0 else 3
+
+
+def voltage_triangles(rate_hz, frequency_hz, peaks_v):
+    """Open-loop triangles from 0 V of decreasing peak (paper Fig. 6a), one period each."""
+    n = int(rate_hz / frequency_hz)
+    ph = np.arange(n) / n
+    return np.concatenate([p * np.where(ph < 0.5, 2 * ph, 2 - 2 * ph) for p in peaks_v])
+
+
+def identify_hysteresis(client, volts, method='lsq'):
+    """§3.2: an open-loop voltage table, then ``identify_hysteresis`` on its bag.
+
+    Loads the identified ``hysteresis.*`` into the node (the vibration run needs the
+    compensated plant). Returns (run columns, tool JSON, parameter dict).
+    """
+    raw = client.run('hysteresis_identification', {}, kind='table', open_loop_voltage=True,
+                     samples=[float(v) for v in volts], duration_s=len(volts) / client.rate_hz)
+    path = os.path.join(client.out, 'params', 'hysteresis.yaml')
+    report = client.tool('identify_hysteresis', '--bag', _bag(client, 'hysteresis_identification'),
+                         '--out', path, '--method', method)
+    params = read_parameter_file(path)
+    client.set_params(params)
+    return raw, report, params
+
+
+def identify_vibration(client, offset_m, amplitude_m, duration_s, order=None, seed=7):
+    """§4.2: band-limited white noise on the hysteresis-compensated plant (no feedback, no
+    notch), then ``identify_vibration``. Returns (run columns, tool JSON, model YAML path)."""
+    rate = client.rate_hz
+    order = default_order(rate) if order is None else order
+    raw = client.run('vibration_identification',
+                     {'feedback.enabled': False, 'notch.enabled': False,
+                      'feedforward.enabled': True, 'two_dof.enabled': False},
+                     kind='noise', offset=offset_m, amplitude=amplitude_m,
+                     frequency_hz=noise_band_hz(rate), duration_s=duration_s, seed=seed)
+    path = os.path.join(client.out, 'params', 'vibration_model.yaml')
+    report = client.tool('identify_vibration', '--bag', _bag(client, 'vibration_identification'),
+                         '--out', path, '--rate-hz', repr(rate),
+                         '--f-max-hz', repr(fit_band_hz(rate)), '--order', str(order))
+    return raw, report, path
+
+
+def design(client, model_path):
+    """§4.1 and §5.1: ``design_controller`` for the loop rate. Returns (tool JSON, YAML path)."""
+    rate = client.rate_hz
+    path = os.path.join(client.out, 'params', 'design.yaml')
+    report = client.tool('design_controller', '--model', model_path, '--out', path,
+                         '--rate-hz', repr(rate),
+                         '--ff-cutoff-hz', repr(FF_CUTOFF_PER_RATE * rate),
+                         '--ff-stop-hz', repr(FF_STOP_PER_RATE * rate))
+    return report, path
+
+
+def controller_values(design_report, design_path, rate_hz, fit_band_hz):
+    """The parameters to run with, and why the notch is on or off.
+
+    The notch is used only where it can act: a resonance in the model, its centre inside the
+    band the model was fitted to and below the node's limit of 0.45 * rate_hz. Otherwise (a
+    loop too slow to see the resonance, e.g. 1 kHz hardware) the notch stays off and the PI
+    gains are the ones tuned without it.
+    """
+    notch = design_report['notch']
+    if notch is None:
+        usable, why = False, f'notch off: {design_report["notch_unusable"]}'
+    else:
+        f0 = notch['f0_hz']
+        usable = f0 < NOTCH_MAX_PER_RATE * rate_hz and f0 <= fit_band_hz
+        why = (f'notch at {f0:.1f} Hz (zeta1 {notch["zeta1"]:.4f}, zeta2 {notch["zeta2"]:g})'
+               if usable else
+               f'notch off: the least damped mode at {f0:.1f} Hz is beyond '
+               f'{min(NOTCH_MAX_PER_RATE * rate_hz, fit_band_hz):.0f} Hz '
+               f'(fit band {fit_band_hz:.0f} Hz, rate {rate_hz:g} Hz)')
+    d = design_report['discrete']['with_notch' if usable else 'without_notch']
+    values = {'notch.enabled': usable, 'pi.kp': d['kp'], 'pi.ki': d['ki'],
+              'two_dof.fir_taps': read_parameter_file(design_path)['two_dof.fir_taps']}
+    if usable:
+        values.update({f'notch.{k}': v for k, v in notch.items()})
+    return values, d, why
+
+
+def _bag(client, name):
+    return os.path.join(client.out, 'bags', name)
