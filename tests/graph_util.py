@@ -76,3 +76,16 @@ def check_voltages(states, vmin=0.0, vmax=150.0, slew_v_per_s=2e5, rate_hz=20000
             assert abs(v - prev) <= slew_v_per_s / rate_hz + 1e-9, (prev, v)
         prev = v
     return len(states)
+
+
+def stop_process(p, timeout_s=10.0):
+    """SIGINT, as Ctrl-C would; kill only if it does not exit. Returns the exit code."""
+    import signal
+    import subprocess
+    if p.poll() is None:
+        p.send_signal(signal.SIGINT)
+    try:
+        return p.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        p.kill()
+        return p.wait()

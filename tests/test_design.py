@@ -32,3 +32,54 @@ def test_notch_raises_the_plant_gain_margin_and_autotune_meets_its_constraints()
     print(f'autotune kp {t.kp:.3f} ki {t.ki:.0f}: {t.figures}')
     assert t.figures.gain_margin_db >= 7.0 and t.figures.phase_margin_deg >= 45.0
     assert t.figures.bandwidth_hz > design.loop_figures(m, 0.1, 400, n, 20000.0).bandwidth_hz
+
+
+def test_a_slow_loop_relaxes_the_1hz_bound_instead_of_giving_up():
+    """1 kHz (the hardware default): no PI reaches |S(1 Hz)| <= 1 % with GM >= 7 dB; the
+    next bound (3 %) is used and reported, and the margins still hold."""
+    t = design.autotune_pi(paper_model(), None, 1000.0)
+    print(f'1 kHz: kp {t.kp} ki {t.ki:.0f}, |S(1 Hz)| <= {t.s_at_1hz_max}: {t.figures}')
+    assert t.s_at_1hz_max == 0.03
+    assert t.figures.gain_margin_db >= 7.0 and t.figures.phase_margin_deg >= 45.0
+    assert design.autotune_pi(paper_model(), None, 20000.0).s_at_1hz_max == 0.01
+
+
+def test_no_design_trusts_a_band_that_ends_before_the_phase_crossover():
+    """A model fitted only to 300 Hz shows no phase crossover: GM reads 'inf'. The loop gain
+    at the band edge must still be GM below 0 dB, which rules the kp 1.375 design out."""
+    import dataclasses
+
+    from piezo_compensation.models import VibrationModel
+    z, p, k = [-547.5 + 12510j, -547.5 - 12510j], [-502.5 + 11792j, -502.5 - 11792j], 1.0
+    m = dataclasses.replace(VibrationModel(tuple(z), tuple(p), k), valid_max_hz=300.0)
+    risky = design.loop_figures(m, 1.375, 562.0, None, 20000.0)
+    assert risky.gain_margin_db == float('inf') and risky.edge_margin_db < 7.0
+    t = design.autotune_pi(m, None, 20000.0)
+    print(f'band to 300 Hz: kp {t.kp} ki {t.ki:.0f}: edge margin '
+          f'{t.figures.edge_margin_db:.2f} dB')
+    assert t.figures.edge_margin_db >= 7.0
+
+
+def test_stage_yaml_keeps_the_notch_off_where_the_loop_cannot_use_it(tmp_path):
+    from piezo_bringup.stage_identification import controller_values, default_order, \
+        fit_band_hz, noise_band_hz
+    from piezo_compensation.parameters import write_parameter_file
+    path = tmp_path / 'design.yaml'
+    write_parameter_file(path, {'two_dof.fir_taps': [0.25, 0.5, 0.25]}, 'test')
+    rep = {'notch': {'f0_hz': 1878.0, 'zeta1': 0.04, 'zeta2': 1.0}, 'notch_unusable': None,
+           'discrete': {'with_notch': {'kp': 0.2, 'ki': 1000.0},
+                        'without_notch': {'kp': 0.1, 'ki': 300.0}}}
+    v, d, why = controller_values(rep, path, 20000.0, fit_band_hz(20000.0))
+    assert v['notch.enabled'] and v['notch.f0_hz'] == 1878.0 and v['pi.ki'] == 1000.0
+    assert v['two_dof.fir_taps'] == [0.25, 0.5, 0.25]
+    v, d, why = controller_values(rep, path, 4000.0, fit_band_hz(4000.0))      # 0.45 fs
+    assert not v['notch.enabled'] and 'notch.f0_hz' not in v and v['pi.ki'] == 300.0
+    assert '1878.0 Hz is beyond' in why
+    rep = dict(rep, notch=None, notch_unusable='the model has no resonance')
+    v, d, why = controller_values(rep, path, 20000.0, 3500.0)
+    assert not v['notch.enabled'] and 'no resonance' in why
+    # the main job's bands at 20 kHz, scaled down for slow loops
+    assert (noise_band_hz(20000.0), fit_band_hz(20000.0), default_order(20000.0)) == \
+        (5000.0, 3500.0, 5)
+    assert (noise_band_hz(2000.0), fit_band_hz(2000.0), default_order(2000.0)) == \
+        (900.0, 800.0, 3)

@@ -3,7 +3,6 @@ would start them (installed executables), a test node exchanging real messages w
 and the compensation node's standard ~/set_parameters service."""
 
 import os
-import signal
 import subprocess
 import time
 
@@ -14,6 +13,7 @@ from rcl_interfaces.srv import GetParameters, SetParameters
 from rclpy.experimental import EventsExecutor
 
 from conftest import installed_executable, spin_until
+from graph_util import stop_process
 from piezo_compensation.ros_common import DATA_QOS, STATE_QOS
 from piezo_interfaces.msg import CommandVoltage, ControllerState, Displacement, Setpoint
 
@@ -28,12 +28,7 @@ def graph_processes():
                                       stdout=subprocess.PIPE, stderr=subprocess.STDOUT))
     yield procs
     for p in procs:
-        p.send_signal(signal.SIGINT)
-    for p in procs:
-        try:
-            p.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            p.kill()
+        stop_process(p)
 
 
 def _double(name, value):

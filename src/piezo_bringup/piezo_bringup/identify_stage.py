@@ -52,6 +52,8 @@ def parse_args(argv):
                     help='peak of the largest open-loop triangle [V] (others 77, 54, 31 %%)')
     ap.add_argument('--triangle-hz', type=float, default=5.0,
                     help='open-loop triangle frequency [Hz]: slow, hysteresis is rate-free')
+    ap.add_argument('--rest-s', type=float, default=3.0,
+                    help='0 V open loop before the triangles [s]: lets creep settle')
     ap.add_argument('--noise-amplitude-m', type=float, default=1e-6,
                     help='noise amplitude around the middle of the measured stroke [m]')
     ap.add_argument('--noise-s', type=float, default=3.0, help='length of the noise run [s]')
@@ -66,7 +68,8 @@ def parse_args(argv):
     ap.add_argument('--timeout-s', type=float, default=20.0,
                     help='how long to wait for the compensation node')
     a = ap.parse_args(argv)
-    for name in ('voltage_max_v', 'triangle_hz', 'noise_amplitude_m', 'noise_s', 'verify_hz'):
+    for name in ('voltage_max_v', 'triangle_hz', 'noise_amplitude_m', 'noise_s', 'verify_hz',
+                 'rest_s'):
         v = getattr(a, name)
         if not (np.isfinite(v) and v > 0):
             ap.error(f'--{name.replace("_", "-")} must be a positive number, not {v}')
@@ -82,11 +85,15 @@ def identify(c, a, t0):
     rate = c.rate_hz
     vmax = min(a.voltage_max_v, c.get_params(['limits.voltage_max_v'])['limits.voltage_max_v'])
     peaks = [vmax * f for f in (1.0, 100 / 130, 70 / 130, 40 / 130)]
-    volts = sid.voltage_triangles(rate, a.triangle_hz, peaks)
-    _say(t0, f'1/3 open-loop triangles 0-{vmax:.0f} V at {a.triangle_hz:g} Hz '
-             f'({len(volts) / rate:.1f} s)')
-    hyst_run, hj, hparams = sid.identify_hysteresis(c, volts, a.method)
-    y = hyst_run['measured_m']
+    # Creep remembers where the stage was held: a rest at 0 V in the same open-loop run (the
+    # node would fall back to its setpoint between two runs) lets it decay, so that the
+    # triangles see the rate-independent loop the model describes. The fit leaves it out.
+    rest = int(round(a.rest_s * rate))
+    volts = np.concatenate([np.zeros(rest), sid.voltage_triangles(rate, a.triangle_hz, peaks)])
+    _say(t0, f'1/3 open-loop triangles 0-{vmax:.0f} V at {a.triangle_hz:g} Hz after '
+             f'{a.rest_s:g} s at 0 V ({len(volts) / rate:.1f} s)')
+    hyst_run, hj, hparams = sid.identify_hysteresis(c, volts, a.method, skip_samples=rest)
+    y = hyst_run['measured_m'][rest:]
     y_lo, y_hi = float(np.min(y)), float(np.max(y))
     f = hj['fits'][a.method]
     _say(t0, f'    stroke {y_lo * 1e6:.2f}-{y_hi * 1e6:.2f} um; {a.method}: sigma_h '

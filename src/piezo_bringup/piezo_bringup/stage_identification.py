@@ -45,8 +45,9 @@ def voltage_triangles(rate_hz, frequency_hz, peaks_v):
     return np.concatenate([p * np.where(ph < 0.5, 2 * ph, 2 - 2 * ph) for p in peaks_v])
 
 
-def identify_hysteresis(client, volts, method='lsq'):
-    """§3.2: an open-loop voltage table, then ``identify_hysteresis`` on its bag.
+def identify_hysteresis(client, volts, method='lsq', skip_samples=0):
+    """§3.2: an open-loop voltage table, then ``identify_hysteresis`` on its bag (leaving out
+    its first ``skip_samples``: a rest at 0 V).
 
     Loads the identified ``hysteresis.*`` into the node (the vibration run needs the
     compensated plant). Returns (run columns, tool JSON, parameter dict).
@@ -55,7 +56,7 @@ def identify_hysteresis(client, volts, method='lsq'):
                      samples=[float(v) for v in volts], duration_s=len(volts) / client.rate_hz)
     path = os.path.join(client.out, 'params', 'hysteresis.yaml')
     report = client.tool('identify_hysteresis', '--bag', _bag(client, 'hysteresis_identification'),
-                         '--out', path, '--method', method)
+                         '--out', path, '--method', method, '--skip-samples', str(skip_samples))
     params = read_parameter_file(path)
     client.set_params(params)
     return raw, report, params

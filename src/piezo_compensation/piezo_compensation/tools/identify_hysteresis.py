@@ -27,16 +27,27 @@ def main(argv=None):
     ap.add_argument('--operators', type=int, default=10)
     ap.add_argument('--voltage-scale-v', type=float, default=150.0)
     ap.add_argument('--seed', type=int, default=0, help='PSO seed')
+    ap.add_argument('--skip-samples', type=int, default=0,
+                    help='samples at the start of the run to leave out (a rest at 0 V)')
     ap.add_argument('--json', action='store_true', help='print one JSON document on stdout')
     a = ap.parse_args(argv)
     try:
         s = read_controller_state(a.bag)
     except (ValueError, RuntimeError, FileNotFoundError) as exc:
         sys.exit(f'identify_hysteresis: {exc}')
+    # The open-loop run with the most samples; v_k acts from t_{k+1}, so it is paired with
+    # y_{k+1}, and only where k+1 is the next sample of the same run (nothing lost between).
     ol = s['open_loop'].astype(bool)
-    if ol.sum() < 100:
-        sys.exit('identify_hysteresis: fewer than 100 open-loop samples in the bag')
-    idx = np.flatnonzero(ol[:-1])
+    runs = s['run_id'][ol]
+    if len(runs) == 0:
+        sys.exit('identify_hysteresis: no open-loop samples in the bag')
+    in_run = ol & (s['run_id'] == np.bincount(runs).argmax())
+    k = s['sample_index'].astype(np.int64)
+    first = k[in_run][0] + max(a.skip_samples, 0)
+    idx = np.flatnonzero(in_run[:-1] & in_run[1:] & (k[1:] == k[:-1] + 1) & (k[:-1] >= first))
+    if len(idx) < 100:
+        sys.exit(f'identify_hysteresis: {len(idx)} usable open-loop samples in the bag, '
+                 'need at least 100')
     v = s['voltage_v'][idx]
     y = s['measured_m'][idx + 1]
     fits = {m: fit_inverse(y, v, m, a.operators, voltage_scale_v=a.voltage_scale_v,

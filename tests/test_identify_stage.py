@@ -1,0 +1,119 @@
+"""identify_stage as a user runs it: its own process, against a graph in another process under
+a namespace, at a rate other than the main job's (2 kHz: the 1.88 kHz resonance aliases and the
+notch has to stay off or move), then ``ros2 param load`` of what it wrote."""
+
+import json
+import os
+import subprocess
+
+import pytest
+import rclpy
+from rcl_interfaces.srv import GetParameters
+from rclpy.experimental import EventsExecutor
+from rclpy.parameter_client import AsyncParameterClient
+
+from conftest import installed_executable, spin_until
+from graph_util import stop_process
+from piezo_bringup.graph_client import python_value
+from piezo_bringup.identify_stage import TOUCHED
+from piezo_compensation.parameters import read_parameter_file
+
+RATE = 2000.0
+NS = '/x'
+QUICK = ['--triangle-hz', '5', '--noise-s', '1']
+
+
+@pytest.fixture(scope='module')
+def stage_graph():
+    p = subprocess.Popen([installed_executable('piezo_bringup', 'run_graph'), '--namespace', NS,
+                          '--ros-args', '-p', f'rate_hz:={RATE:g}', '-p', 'notch.f0_hz:=400.0'],
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    yield p
+    stop_process(p)
+
+
+def identify(out, *args, timeout=300):
+    r = subprocess.run([installed_executable('piezo_bringup', 'identify_stage'), '--out',
+                        str(out), *args], capture_output=True, text=True, timeout=timeout)
+    print(r.stdout, r.stderr)
+    return r
+
+
+def get_params(ctx, names):
+    node = rclpy.create_node('param_probe', context=ctx)
+    ex = EventsExecutor(context=ctx)
+    ex.add_node(node)
+    try:
+        cli = node.create_client(GetParameters, f'{NS}/compensation/get_parameters')
+        assert cli.wait_for_service(timeout_sec=20)
+        fut = cli.call_async(GetParameters.Request(names=list(names)))
+        assert spin_until(ex, fut.done, 20)
+        return {n: python_value(v) for n, v in zip(names, fut.result().values)}
+    finally:
+        ex.remove_node(node)
+        node.destroy_node()
+
+
+def test_without_load_the_node_keeps_its_parameters(stage_graph, rclpy_context, tmp_path):
+    before = get_params(rclpy_context, TOUCHED)
+    r = identify(tmp_path, '--namespace', NS, *QUICK)
+    assert r.returncode == 0, r.stderr
+    assert 'parameters are as they were' in r.stderr
+    assert get_params(rclpy_context, TOUCHED) == before
+    summary = json.loads((tmp_path / 'identification.json').read_text())
+    assert summary['rate_hz'] == RATE and summary['namespace'] == NS
+    assert 'verify' not in summary
+    for bag in ('hysteresis_identification', 'vibration_identification'):
+        assert (tmp_path / 'bags' / bag / 'metadata.yaml').exists()
+
+
+def test_load_then_ros2_param_load_of_stage_yaml(stage_graph, rclpy_context, tmp_path):
+    r = identify(tmp_path, '--namespace', NS, '--load', *QUICK)
+    assert r.returncode == 0, r.stderr
+    for step in ('1/3 open-loop triangles', '2/3 white noise', '3/3 notch and PI design',
+                 'wrote', 'loaded;'):
+        assert step in r.stdout
+    values = read_parameter_file(tmp_path / 'stage.yaml')
+    assert len(values['hysteresis.weights']) == 10
+    assert values['pi.kp'] > 0 and values['pi.ki'] > 0
+    if values['notch.enabled']:
+        assert values['notch.f0_hz'] < 0.45 * RATE
+    summary = json.loads((tmp_path / 'identification.json').read_text())
+    lo, hi = summary['stroke_m']
+    assert 40e-6 < hi - lo < 80e-6                       # 0-130 V on the 75 um stage
+    assert summary['hysteresis']['lsq']['sigma_h_pct'] < 2.0
+    v = summary['verify']
+    assert v['frequency_hz'] == 10.0 and 0.0 < v['erms_pct'] < 50.0
+    # --load put stage.yaml into the running node
+    now = get_params(rclpy_context, list(values))
+    for k, want in values.items():
+        assert now[k] == pytest.approx(want, rel=1e-12), k
+    # what `ros2 param load /x/compensation stage.yaml` does (rclpy's own parameter client)
+    node = rclpy.create_node('loader', context=rclpy_context)
+    ex = EventsExecutor(context=rclpy_context)
+    ex.add_node(node)
+    try:
+        client = AsyncParameterClient(node, f'{NS}/compensation')
+        assert client.wait_for_services(timeout_sec=20)
+        fut = client.load_parameter_file(str(tmp_path / 'stage.yaml'))
+        assert spin_until(ex, fut.done, 20)
+        results = fut.result().results
+        assert len(results) == len(values) and all(x.successful for x in results)
+    finally:
+        ex.remove_node(node)
+        node.destroy_node()
+    print(f"identify_stage at {RATE:g} Hz: {summary['notch']}; PI kp {values['pi.kp']:g} ki "
+          f"{values['pi.ki']:g}; 10 Hz sine e_rms {v['erms_pct']:.2f} %")
+
+
+def test_no_graph_is_one_clear_line(tmp_path):
+    r = identify(tmp_path, '--namespace', '/nobody', '--timeout-s', '2', timeout=60)
+    assert r.returncode == 1
+    assert 'not available' in r.stderr and 'Traceback' not in r.stderr
+    r = identify(tmp_path, '--noise-s', '-1', timeout=60)
+    assert r.returncode == 2 and '--noise-s must be a positive number' in r.stderr
+
+
+def test_the_graph_survived(stage_graph):
+    assert stage_graph.poll() is None, 'run_graph died during identification'
+    assert os.path.exists(installed_executable('piezo_bringup', 'identify_stage'))
