@@ -133,3 +133,16 @@ def test_multi_stage_launch_includes_the_sim_launch_for_x_y_z():
 
 if __name__ == '__main__':
     sys.exit(pytest.main([__file__, '-q']))
+
+
+@pytest.mark.parametrize('frame_id', ['', 's', 'st', 'stage', 'stage_x_1', 'a' * 13])
+def test_controller_state_index_reads_rclpy_serialisation(frame_id):
+    from rclpy.serialization import serialize_message
+
+    from piezo_bringup.recorder import controller_state_index
+    from piezo_interfaces.msg import ControllerState
+    for k, run_id in ((0, 0), (1, 7), (2**40 + 3, 2**32 - 1)):
+        m = ControllerState(sample_index=k, run_id=run_id, reference_m=1.5e-5)
+        m.header.frame_id = frame_id
+        m.header.stamp.sec, m.header.stamp.nanosec = 12, 345
+        assert controller_state_index(serialize_message(m)) == (k, run_id)

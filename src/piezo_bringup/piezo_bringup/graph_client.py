@@ -24,7 +24,7 @@ from piezo_compensation.ros_common import STATE_QOS
 from piezo_interfaces.msg import ControllerState
 from piezo_interfaces.srv import StartTrajectory
 
-from .recorder import BagRecorder
+from .recorder import BagRecorder, controller_state_index
 
 
 def parameter_value(v):
@@ -75,15 +75,13 @@ class GraphClient:
         for n in self.local_nodes + [self.node]:
             self.ex.add_node(n)
         self.service_timeout_s = service_timeout_s
-        self.rec = BagRecorder(self.node, [('controller_state', ControllerState,
-                                            'piezo_interfaces/msg/ControllerState')], STATE_QOS)
-        # Beside the raw recording, a decoded subscription tells when the run's last sample
-        # has gone by (a count alone cannot: on another process the answer of start_trajectory
-        # can arrive after hundreds of the run's samples).
-        self._seen = 0
+        # Every message's (sample_index, run_id) tells when a run's last sample has gone by
+        # (a count alone cannot: on another process the answer of start_trajectory can arrive
+        # after hundreds of the run's samples).
         self._last_k_of_run = {}
-        self.node.create_subscription(ControllerState, 'controller_state', self._track,
-                                      STATE_QOS)
+        self.rec = BagRecorder(self.node, [('controller_state', ControllerState,
+                                            'piezo_interfaces/msg/ControllerState')], STATE_QOS,
+                               peek=self._track)
         comp = f'{ns}/compensation'
         self.start_cli = self.node.create_client(StartTrajectory, f'{comp}/start_trajectory')
         self.param_cli = self.node.create_client(SetParametersAtomically,
@@ -94,9 +92,9 @@ class GraphClient:
         self.wall_in_loop = 0.0
         self.rate_hz = None
 
-    def _track(self, m):
-        self._seen += 1
-        self._last_k_of_run[m.run_id] = m.sample_index
+    def _track(self, _topic, raw):
+        k, run_id = controller_state_index(raw)
+        self._last_k_of_run[run_id] = k
 
     def spin_until(self, pred, timeout_s=60.0, what='the graph did not answer in time'):
         t0 = time.monotonic()
@@ -150,7 +148,6 @@ class GraphClient:
         if os.path.exists(bag):
             shutil.rmtree(bag)
         self.rec.start(bag)
-        seen0 = self._seen
         self._last_k_of_run.clear()
         t0 = time.monotonic()
         resp = self.call(self.start_cli, StartTrajectory.Request(**traj))
@@ -162,9 +159,6 @@ class GraphClient:
         last_k = resp.start_sample_index + n - 1
         self.spin_until(lambda: self._last_k_of_run.get(resp.run_id, -1) >= last_k,
                         600.0 + 3.0 * n / rate, f'{name}: controller_state stopped arriving')
-        # the raw subscription receives the same messages: wait until it has them all
-        self.spin_until(lambda: self.rec.counts['controller_state'] >= self._seen - seen0,
-                        10.0, f'{name}: the recorder fell behind')
         self.wall_in_loop += time.monotonic() - t0
         counts = self.rec.stop()
         self.total_steps += n

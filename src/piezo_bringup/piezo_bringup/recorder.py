@@ -15,9 +15,11 @@ from piezo_compensation.bag_io import typestore
 class BagRecorder:
     """Records chosen topics of a node's graph into one bag directory at a time."""
 
-    def __init__(self, node, topics, qos):
-        """topics: [(topic name, msg class, 'pkg/msg/Type')]"""
+    def __init__(self, node, topics, qos, peek=None):
+        """topics: [(topic name, msg class, 'pkg/msg/Type')]; ``peek(topic, raw)`` is called
+        with every message received, recording or not."""
         self.node = node
+        self.peek = peek
         self.store = typestore()
         self.writer = None
         self.counts = {}
@@ -28,6 +30,8 @@ class BagRecorder:
 
     def _callback(self, topic, type_name):
         def cb(raw):
+            if self.peek is not None:
+                self.peek(topic, raw)
             if self.writer is not None:
                 self.writer.write(self._conns[topic], time.time_ns(), raw)
                 self.counts[topic] += 1
@@ -50,3 +54,19 @@ class BagRecorder:
             self.writer.close()
             self.writer = None
         return dict(self.counts)
+
+
+def controller_state_index(raw):
+    """(sample_index, run_id) of a serialised ControllerState, without deserialising it.
+
+    Waiting for the end of a run needs these two fields of every message at up to 20 kHz;
+    rclpy's deserialisation of the whole message costs more than the control loop itself
+    (the main job ran ~50 % longer with a decoded subscription). CDR (little-endian
+    encapsulation, 4 bytes): header.stamp sec, nanosec (2 x 4 bytes), header.frame_id
+    (uint32 length with the NUL, then the bytes), then sample_index (uint64, aligned to 8)
+    and run_id (uint32). tests/test_bringup.py checks it against rclpy's serialisation.
+    """
+    n = int.from_bytes(raw[12:16], 'little')
+    o = (8 + 4 + n + 7) & ~7
+    return (int.from_bytes(raw[4 + o:12 + o], 'little'),
+            int.from_bytes(raw[12 + o:16 + o], 'little'))
