@@ -2,9 +2,12 @@
 # rate_hz 1000: the highest rate at which driver + compensation in one process kept < 1 %
 # missed samples in every run on the 2-core development machine
 # (benchmarks/bench_hardware_rate.py: 1000 Hz 0.06-0.80 %, 2000 Hz 0.40-2.77 %, 3000 Hz
-# 0.62-2.03 % missed, depending on other load). Re-run the benchmark on your machine. Below 4.2 kHz the 1.88 kHz resonance is beyond Nyquist: the notch cannot be
-# realised there and stays off (notch.f0_hz must still be < 0.45 rate_hz to validate, so it
-# holds a placeholder); re-run design_controller for this rate.
+# 0.62-2.03 % missed, depending on other load). Re-run the benchmark on your machine.
+# Below 4.2 kHz the 1.88 kHz resonance is beyond Nyquist: the notch cannot be realised there
+# and stays off (notch.f0_hz must still be < 0.45 rate_hz to validate, so it holds a
+# placeholder). The hysteresis and PI values below are the simulated stage's: identify yours
+# with the graph running, `ros2 run piezo_bringup identify_stage --out my_stage --load`
+# (README "Identifying your own stage"), and pass my_stage/stage.yaml as a second params_file.
 /**/driver:
   ros__parameters:
     backend: iio
