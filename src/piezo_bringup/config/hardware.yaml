@@ -7,7 +7,9 @@
 # and stays off (notch.f0_hz must still be < 0.45 rate_hz to validate, so it holds a
 # placeholder). The hysteresis and PI values below are the simulated stage's: identify yours
 # with the graph running, `ros2 run piezo_bringup identify_stage --out my_stage --load`
-# (README "Identifying your own stage"), and pass my_stage/stage.yaml as a second params_file.
+# (README "Identifying your own stage"); then start with a second
+# `run_hardware --params-file my_stage/stage.yaml` (later files override) or
+# `ros2 param load /compensation my_stage/stage.yaml`.
 /**/driver:
   ros__parameters:
     backend: iio
