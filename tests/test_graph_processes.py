@@ -24,7 +24,10 @@ def graph_processes():
     for pkg, exe in (('piezo_sim', 'sim_node'), ('piezo_compensation', 'compensation_node')):
         path = installed_executable(pkg, exe)
         assert os.access(path, os.X_OK), f'{path} is not where ros2 run looks'
-        procs.append(subprocess.Popen([path, '--ros-args', '-p', 'use_sim_time:=true'],
+        # a 2 s stream watchdog: this test is about messages, and a shared machine can stall a
+        # process for longer than the 0.2 s default (the watchdog has tests of its own)
+        procs.append(subprocess.Popen([path, '--ros-args', '-p', 'use_sim_time:=true',
+                                       '-p', 'watchdog.timeout_s:=2.0'],
                                       stdout=subprocess.PIPE, stderr=subprocess.STDOUT))
     yield procs
     for p in procs:
