@@ -50,7 +50,9 @@ def test_two_processes_exchange_all_four_messages_and_set_parameters(graph_proce
     node.create_subscription(ControllerState, 'controller_state', got['state'].append,
                              STATE_QOS)
     pub = node.create_publisher(Setpoint, 'setpoint', DATA_QOS)
-    assert spin_until(ex, lambda: len(got['state']) > 200, 30), 'graph did not start'
+    # all three subscriptions matched and receiving (discovery completes per topic)
+    assert spin_until(ex, lambda: all(len(v) > 200 for v in got.values()), 30), \
+        f'graph did not start: received {[(k, len(v)) for k, v in got.items()]}'
     # Setpoint (test -> compensation): a zero stamp is the `ros2 topic pub` default
     target = 20e-6
     t0 = time.monotonic()
