@@ -12,15 +12,15 @@ import tracemalloc
 
 import numpy as np
 
-from piezo_compensation import trajectories
-from piezo_compensation.chain import ChainConfig, CompensationChain
-from piezo_compensation.feedforward import PreviewFir, design_inverse_fir
-from piezo_compensation.hysteresis import ModifiedPrandtlIshlinskii, HysteresisParams
-from piezo_compensation.identification import fit_inverse
-from piezo_compensation.limits import OutputLimiter, VoltageLimits
-from piezo_compensation.models import paper_model
-from piezo_compensation.notch import Biquad, NotchParams, biquad_coefficients
-from piezo_compensation.pi_controller import PIController
+from piezo_compensation.core import trajectories
+from piezo_compensation.core.chain import ChainConfig, CompensationChain
+from piezo_compensation.core.feedforward import PreviewFir, design_inverse_fir
+from piezo_compensation.core.hysteresis import HysteresisParams, ModifiedPrandtlIshlinskii
+from piezo_compensation.core.identification import fit_inverse
+from piezo_compensation.core.limits import OutputLimiter, VoltageLimits
+from piezo_compensation.core.models import paper_model
+from piezo_compensation.core.notch import Biquad, NotchParams, biquad_coefficients
+from piezo_compensation.core.pi_controller import PIController
 from piezo_sim.offline import run_closed_loop
 from piezo_sim.plant import PiezoStagePlant, PlantParams
 from piezo_stage_driver.backends.fake import FakeBackend

@@ -21,7 +21,7 @@ import rclpy
 from rclpy.experimental import EventsExecutor
 from std_msgs.msg import Int64
 
-from piezo_compensation.ros_common import DATA_QOS
+from piezo_compensation.ros.qos import DATA_QOS
 
 ECHO = '--echo'
 ECHO_CONTROLLER = '--echo-controller'
@@ -126,7 +126,7 @@ def ping_pong(seconds, in_process):
 
 def graph_in_process(seconds, with_state_subscriber=False):
     from piezo_compensation.compensation_node import CompensationNode
-    from piezo_compensation.ros_common import STATE_QOS
+    from piezo_compensation.ros.qos import STATE_QOS
     from piezo_interfaces.msg import ControllerState
     from piezo_sim.sim_node import SimNode
     ctx = rclpy.context.Context()
@@ -164,7 +164,8 @@ def graph_in_process(seconds, with_state_subscriber=False):
 
 def graph_processes(seconds):
     from diagnostic_msgs.msg import DiagnosticArray
-    from piezo_compensation.ros_common import DIAG_QOS
+
+    from piezo_compensation.ros.qos import DIAG_QOS
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     exe = [os.path.join(root, 'install', p, 'lib', p, e) for p, e in
            (('piezo_sim', 'sim_node'), ('piezo_compensation', 'compensation_node'))]

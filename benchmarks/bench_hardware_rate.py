@@ -35,7 +35,7 @@ def run_at(rate_hz, seconds):
     t_warm = time.monotonic() + 1.0
     while time.monotonic() < t_warm:
         ex.spin_once(timeout_sec=0.01)
-    n0, c0 = driver.core.n.samples, comp.samples
+    n0, c0 = driver.core.n.samples, comp.loop.counters.samples
     m0 = driver._schedule.missed(time.monotonic())
     t0 = time.monotonic()
     while time.monotonic() - t0 < seconds:
@@ -45,8 +45,8 @@ def run_at(rate_hz, seconds):
     missed = driver._schedule.missed(time.monotonic()) - m0
     bursts = driver._schedule.bursts
     l50, l99, lmax = driver._schedule.lateness.percentiles()
-    stepped = comp.samples - c0
-    faults = driver.core.n.faults + comp.faults
+    stepped = comp.loop.counters.samples - c0
+    faults = driver.core.n.faults + comp.loop.counters.faults
     driver.core.safe_exit()
     for node in (driver, comp):
         ex.remove_node(node)

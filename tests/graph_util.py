@@ -6,7 +6,7 @@ import rclpy
 from rclpy.experimental import EventsExecutor
 
 from conftest import spin_until
-from piezo_compensation.ros_common import STATE_QOS
+from piezo_compensation.ros.qos import STATE_QOS
 from piezo_interfaces.msg import ControllerState
 from piezo_interfaces.srv import StartTrajectory
 

@@ -16,7 +16,7 @@ import yaml
 from rclpy.experimental import EventsExecutor
 
 from conftest import INSTALL, ROOT, installed_executable, spin_until
-from piezo_compensation.ros_common import DATA_QOS, STATE_QOS
+from piezo_compensation.ros.qos import DATA_QOS, STATE_QOS
 from piezo_interfaces.msg import ControllerState, Setpoint
 
 CONFIG = os.path.join(ROOT, 'src', 'piezo_bringup', 'config')
@@ -72,7 +72,7 @@ def test_hardware_graph_on_its_yaml_tracks_a_setpoint_on_the_fake_backend(rclpy_
         print(f'hardware graph on the fake backend: {driver.core.n.samples} samples, '
               f'measured {states[-1].measured_m * 1e6:.4f} um for {target * 1e6:g} um, '
               f'{fake.log[-1][1] * 15:.3f} V')
-        assert driver.core.n.faults == 0 and comp.faults == 0
+        assert driver.core.n.faults == 0 and comp.loop.counters.faults == 0
     finally:
         driver.core.safe_exit()
         assert fake.log[-1][2] == 0

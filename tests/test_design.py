@@ -4,9 +4,9 @@ import control
 import numpy as np
 import pytest
 
-from piezo_compensation import design
-from piezo_compensation.models import paper_model
-from piezo_compensation.notch import notch_from_model
+from piezo_compensation.core import design
+from piezo_compensation.core.models import paper_model
+from piezo_compensation.core.notch import notch_from_model
 
 
 @pytest.mark.parametrize('rate_hz', [None, 20000.0])
@@ -49,7 +49,7 @@ def test_no_design_trusts_a_band_that_ends_before_the_phase_crossover():
     at the band edge must still be GM below 0 dB, which rules the kp 1.375 design out."""
     import dataclasses
 
-    from piezo_compensation.models import VibrationModel
+    from piezo_compensation.core.models import VibrationModel
     z, p, k = [-547.5 + 12510j, -547.5 - 12510j], [-502.5 + 11792j, -502.5 - 11792j], 1.0
     m = dataclasses.replace(VibrationModel(tuple(z), tuple(p), k), valid_max_hz=300.0)
     risky = design.loop_figures(m, 1.375, 562.0, None, 20000.0)
@@ -61,9 +61,13 @@ def test_no_design_trusts_a_band_that_ends_before_the_phase_crossover():
 
 
 def test_stage_yaml_keeps_the_notch_off_where_the_loop_cannot_use_it(tmp_path):
-    from piezo_bringup.stage_identification import controller_values, default_order, \
-        fit_band_hz, noise_band_hz
-    from piezo_compensation.parameters import write_parameter_file
+    from piezo_bringup.stage_identification import (
+        controller_values,
+        default_order,
+        fit_band_hz,
+        noise_band_hz,
+    )
+    from piezo_compensation.tools.param_files import write_parameter_file
     path = tmp_path / 'design.yaml'
     write_parameter_file(path, {'two_dof.fir_taps': [0.25, 0.5, 0.25]}, 'test')
     rep = {'notch': {'f0_hz': 1878.0, 'zeta1': 0.04, 'zeta2': 1.0}, 'notch_unusable': None,

@@ -8,7 +8,7 @@ import math
 import pytest
 
 from driver_util import check_invariants, make_iio_tree, read_code
-from piezo_compensation.limits import VoltageLimits
+from piezo_compensation.core.limits import VoltageLimits
 from piezo_stage_driver.backends import BackendError
 from piezo_stage_driver.backends.fake import FakeBackend
 from piezo_stage_driver.backends.iio import IioBackend

@@ -6,10 +6,14 @@ import dataclasses
 import numpy as np
 import pytest
 
-from piezo_compensation import feedforward as ffm
-from piezo_compensation.chain import CompensationChain
-from piezo_compensation.models import paper_model
-from piezo_compensation.parameters import config_from_values, default_values
+from piezo_compensation.core import feedforward as ffm
+from piezo_compensation.core.control_loop import ControlLoop
+from piezo_compensation.core.models import paper_model
+from piezo_compensation.core.parameters import (
+    config_from_values,
+    default_values,
+    settings_from_values,
+)
 from piezo_sim.offline import run_closed_loop
 from piezo_sim.plant import PiezoStagePlant, PlantParams
 
@@ -63,9 +67,9 @@ def _erms_pct(fir, f_hz, two_dof, plant_params):
                    'notch.zeta1': 0.0426})
     n = int(RATE * max(2.0 / f_hz, 0.06))
     ref = 37.5e-6 + 30e-6 * np.sin(2 * np.pi * f_hz * np.arange(n) / RATE)
-    ff = ffm.apply(fir.taps, ref) if two_dof else None
-    rec = run_closed_loop(PiezoStagePlant(plant_params), CompensationChain(
-        config_from_values(values)), references_m=ref, feedforward_m=ff)
+    values.update({'two_dof.enabled': two_dof, 'two_dof.fir_taps': list(fir.taps)})
+    rec = run_closed_loop(PiezoStagePlant(plant_params), ControlLoop(
+        settings_from_values(values)), references_m=ref)
     e = (rec.reference_m - rec.measured_m)[n // 2:]
     return 100 * np.sqrt(np.mean(e ** 2)) / 60e-6, rec.voltage_v
 

@@ -6,11 +6,16 @@ import numpy as np
 import pytest
 from scipy import signal
 
-from piezo_compensation.limits import OutputLimiter, VoltageLimits
-from piezo_compensation.models import paper_model
-from piezo_compensation.notch import (Biquad, NotchParams, biquad_coefficients,
-                                      notch_discrete, notch_from_model)
-from piezo_compensation.pi_controller import PIController
+from piezo_compensation.core.limits import OutputLimiter, VoltageLimits
+from piezo_compensation.core.models import paper_model
+from piezo_compensation.core.notch import (
+    Biquad,
+    NotchParams,
+    biquad_coefficients,
+    notch_discrete,
+    notch_from_model,
+)
+from piezo_compensation.core.pi_controller import PIController
 
 
 def test_notch_from_eq8_gives_eq9():

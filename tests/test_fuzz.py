@@ -15,8 +15,8 @@ from rcl_interfaces.srv import GetParameters, SetParametersAtomically
 from rclpy.parameter import Parameter
 
 from graph_util import check_voltages
-from piezo_compensation.parameters import SPECS, config_from_values
-from piezo_compensation.ros_common import DATA_QOS
+from piezo_compensation.core.parameters import SPECS, config_from_values
+from piezo_compensation.ros.qos import DATA_QOS
 from piezo_interfaces.msg import Setpoint
 
 RATE = 20000.0
@@ -54,7 +54,7 @@ def _still_answers(g):
 def test_a6_fuzzed_setpoints_keep_the_invariants(graph):
     g = graph
     n = {'cb': 0, 'topic': 0}
-    before = (g.comp.rejected_setpoints, len(g.states))
+    before = (g.comp.loop.counters.rejected_setpoints, len(g.states))
 
     @fuzz(N_SETPOINTS)
     @given(positions, stamps)
@@ -62,7 +62,7 @@ def test_a6_fuzzed_setpoints_keep_the_invariants(graph):
         g.comp._on_setpoint(_setpoint(y, stamp))
         n['cb'] += 1
         g.ex.spin_once(timeout_sec=0.0)
-        s = g.comp._setpoint_m
+        s = g.comp.loop.setpoint_m
         assert math.isfinite(s) and abs(s) <= 1.0
 
     via_callback()
@@ -81,7 +81,7 @@ def test_a6_fuzzed_setpoints_keep_the_invariants(graph):
     assert g.spin_until(lambda: g.states[-1].sample_index > k + 1000, 20)
     _still_answers(g)
     checked = check_voltages(g.states)
-    rejected = g.comp.rejected_setpoints - before[0]
+    rejected = g.comp.loop.counters.rejected_setpoints - before[0]
     print(f'A6: {n["cb"]} setpoints into the callback + {n["topic"]} through the topic; '
           f'{rejected} rejected; {checked} voltages checked, all legal; '
           f'{len(g.states) - before[1]} samples ran during the fuzz')
@@ -145,5 +145,5 @@ def test_c2_fuzzed_parameter_sets_are_validated_and_the_node_keeps_answering(gra
                              max(hist['slew']), RATE)
     print(f'C2 fuzz: {counts["sets"]} parameter sets, {counts["accepted"]} accepted, '
           f'{counts["sets"] - counts["accepted"]} refused with a reason; faults latched '
-          f'{g.comp.faults}; {checked} voltages checked, all legal')
+          f'{g.comp.loop.counters.faults}; {checked} voltages checked, all legal')
     assert counts['sets'] >= 1_000

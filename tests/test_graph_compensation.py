@@ -6,7 +6,7 @@ import pytest
 from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
 from rcl_interfaces.srv import GetParameters, SetParametersAtomically
 
-from piezo_compensation.ros_common import DATA_QOS
+from piezo_compensation.ros.qos import DATA_QOS
 from piezo_interfaces.msg import Setpoint
 
 
@@ -60,14 +60,14 @@ def test_bad_updates_are_rejected_with_a_reason_and_old_values_kept(graph, param
     assert not res.successful
     assert reason in res.reason, res.reason
     assert _get(graph, 'pi.kp', 'pi.ki', 'notch.f0_hz') == before   # atomic: kp not taken
-    assert graph.comp.chain.config.kp == 0.1
+    assert graph.comp.loop.chain.config.kp == 0.1
 
 
 def test_good_update_is_taken_at_a_sample_boundary(graph):
     assert _set(graph, _param('pi.kp', 0.2), _param('pi.ki', 300.0)).successful
     k = graph.states[-1].sample_index
     assert graph.spin_until(lambda: graph.states[-1].sample_index > k + 2, 5)
-    assert (graph.comp.chain.config.kp, graph.comp.chain.config.ki) == (0.2, 300.0)
+    assert (graph.comp.loop.chain.config.kp, graph.comp.loop.chain.config.ki) == (0.2, 300.0)
     assert _get(graph, 'pi.kp', 'pi.ki') == [0.2, 300.0]
 
 
@@ -76,22 +76,23 @@ def test_nan_setpoints_never_change_the_output(graph):
     graph.spin_until(lambda: graph.probe.count_subscribers('setpoint') > 0, 5)
     pub.publish(Setpoint(position_m=10e-6))
     assert graph.spin_until(lambda: graph.states[-1].reference_m == 10e-6, 10)
-    n = graph.comp.rejected_setpoints
+    n = graph.comp.loop.counters.rejected_setpoints
     for i, bad in enumerate((math.nan, math.inf, -math.inf, 1e308, -1e308)):
         # one at a time: the setpoint reader keeps only the latest message (depth 1)
         pub.publish(Setpoint(position_m=bad))
-        assert graph.spin_until(lambda i=i: graph.comp.rejected_setpoints >= n + i + 1, 10)
+        assert graph.spin_until(
+            lambda i=i: graph.comp.loop.counters.rejected_setpoints >= n + i + 1, 10)
     k = graph.states[-1].sample_index
     graph.spin_until(lambda: graph.states[-1].sample_index > k + 500, 10)
     assert all(s.reference_m == 10e-6 for s in graph.states[-500:])
     assert all(math.isfinite(s.voltage_v) and 0 <= s.voltage_v <= 150 for s in graph.states)
-    assert graph.comp.rejected_setpoints == n + 5
+    assert graph.comp.loop.counters.rejected_setpoints == n + 5
 
 
 def test_stopped_displacement_stream_latches_the_safe_state(graph):
     graph.ex.remove_node(graph.sim)           # the stage stops publishing
     sim, graph.sim = graph.sim, None
-    assert graph.spin_until(lambda: graph.comp.chain.fault, 2.0)
+    assert graph.spin_until(lambda: graph.comp.loop.chain.fault, 2.0)
     sim.destroy_node()                        # after the events queued for it drained
-    assert 'displacement stream stopped' in graph.comp.chain.fault_reason
-    assert graph.comp.chain.pi.frozen
+    assert 'displacement stream stopped' in graph.comp.loop.chain.fault_reason
+    assert graph.comp.loop.chain.pi.frozen

@@ -1,43 +1,79 @@
-"""Lockstep sim + compensation through the graph equals the offline core + plant run."""
+"""Lockstep sim + compensation through the graph equals the offline ControlLoop + plant run.
+
+Both cases go through the same ``ControlLoop``; what the graph adds is transport (messages,
+parameter services, /clock), which must not change a single number beyond 1e-9.
+"""
 
 import numpy as np
 import pytest
+from rclpy.parameter import Parameter
 
 from graph_util import Graph
-from piezo_compensation.chain import CompensationChain
-from piezo_compensation.parameters import config_from_values, default_values
-from piezo_compensation.trajectories import generate
-from piezo_sim.offline import run_closed_loop
+from piezo_compensation.core.control_loop import ControlLoop, TrajectorySpec
+from piezo_compensation.core.identification import fit_inverse
+from piezo_compensation.core.parameters import (
+    default_values,
+    hysteresis_values,
+    settings_from_values,
+)
+from piezo_compensation.core.trajectories import generate
+from piezo_sim.offline import OfflineStage, run_closed_loop
 from piezo_sim.plant import PiezoStagePlant, PlantParams
 
 N = 10_000
+RATE = 20000.0
 
 
-@pytest.fixture
-def graph(rclpy_context):
-    g = Graph(rclpy_context, sim=False)
-    yield g
-    g.close()
+def identified_values():
+    """Inverse P-I identified offline from open-loop triangles (non-identity weights), the
+    notch on at the plant's resonance and the designed PI gains."""
+    unit = generate('triangle', RATE, 0.05, 0.5, 0.5, 20.0)       # 0 -> 1 -> 0
+    volts = np.concatenate([peak * unit for peak in (130.0, 90.0)])
+    loop = ControlLoop(settings_from_values(default_values()))
+    rec = run_closed_loop(PiezoStagePlant(PlantParams()), loop, voltages_v=volts)
+    fit = fit_inverse(rec.measured_m[1:], rec.voltage_v[:-1], 'lsq')
+    values = hysteresis_values(fit.params)
+    values.update({'notch.enabled': True, 'notch.f0_hz': 1878.0, 'notch.zeta1': 0.0426,
+                   'notch.zeta2': 0.5, 'pi.kp': 0.2, 'pi.ki': 1000.0})
+    return values
 
 
-def test_graph_equals_offline_over_10000_samples(graph):
-    ref = generate('multi_amplitude', 20000.0, N / 20000.0, 20e-6, 30e-6, 10.0)
-    # the run is queued before the sim exists, so it starts at sample 0 exactly
-    resp = graph.start_trajectory(kind='table', samples=ref.tolist())
-    assert resp.success and resp.start_sample_index == 0, resp.message
-    graph.start_sim()
-    assert graph.spin_until(lambda: len(graph.states) >= N, 120), len(graph.states)
-    got = graph.states[:N]
+@pytest.mark.parametrize('case', ['defaults', 'identified_with_notch'])
+def test_graph_equals_offline_over_10000_samples(rclpy_context, case):
+    """10 000 samples of a multi-amplitude run: every index once, in order, and position,
+    voltage and reference equal to the offline loop's to 1e-9 (reference exactly)."""
+    overrides = identified_values() if case != 'defaults' else {}
+    if overrides:
+        assert max(abs(w) for w in overrides['hysteresis.weights']) > 1e-3, \
+            'the identified inverse must not be the identity'
+    graph = Graph(rclpy_context, sim=False)
+    try:
+        if overrides:
+            results = graph.comp.set_parameters(
+                [Parameter(k, value=v) for k, v in overrides.items()])
+            assert all(r.successful for r in results), [r.reason for r in results]
+        ref = generate('multi_amplitude', RATE, N / RATE, 20e-6, 30e-6, 10.0)
+        # the run is queued before the sim exists, so it starts at sample 0 exactly
+        resp = graph.start_trajectory(kind='table', samples=ref.tolist())
+        assert resp.success and resp.start_sample_index == 0, resp.message
+        graph.start_sim()
+        assert graph.spin_until(lambda: len(graph.states) >= N, 120), len(graph.states)
+        got = graph.states[:N]
+        sim = graph.sim
+    finally:
+        graph.close()
     ks = np.array([s.sample_index for s in got])
     assert np.array_equal(ks, np.arange(N)), 'a sample was lost, doubled or reordered'
-    chain = CompensationChain(config_from_values(default_values()))
-    off = run_closed_loop(PiezoStagePlant(PlantParams()), chain, references_m=ref)
+    values = default_values()
+    values.update(overrides)
+    loop = ControlLoop(settings_from_values(values))
+    off = OfflineStage(PiezoStagePlant(PlantParams()), loop).run_trajectory(
+        TrajectorySpec('table', samples=tuple(float(x) for x in ref)))
     meas = np.array([s.measured_m for s in got])
     volt = np.array([s.voltage_v for s in got])
     refs = np.array([s.reference_m for s in got])
-    print(f'max |graph - offline|: position {np.max(np.abs(meas - off.measured_m)):.3g} m, '
-          f'voltage {np.max(np.abs(volt - off.voltage_v)):.3g} V')
     assert np.max(np.abs(meas - off.measured_m)) <= 1e-9 * 1e-6   # 1e-9 of a micrometre
     assert np.max(np.abs(volt - off.voltage_v)) <= 1e-9
     assert np.max(np.abs(refs - off.reference_m)) == 0.0
-    assert graph.sim.missed_commands == 0 and graph.sim.stale_commands == 0
+    assert np.ptp(volt) > 50.0, 'the run must move the stage'
+    assert sim.missed_commands == 0 and sim.stale_commands == 0

@@ -14,7 +14,7 @@ from rclpy.experimental import EventsExecutor
 
 from conftest import installed_executable, spin_until
 from graph_util import stop_process
-from piezo_compensation.ros_common import DATA_QOS, STATE_QOS
+from piezo_compensation.ros.qos import DATA_QOS, STATE_QOS
 from piezo_interfaces.msg import CommandVoltage, ControllerState, Displacement, Setpoint
 
 

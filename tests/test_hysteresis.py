@@ -3,8 +3,12 @@
 import numpy as np
 import pytest
 
-from piezo_compensation.hysteresis import (HysteresisParams, ModifiedPrandtlIshlinskii,
-                                           default_thresholds, play_operators_batch)
+from piezo_compensation.core.hysteresis import (
+    HysteresisParams,
+    ModifiedPrandtlIshlinskii,
+    default_thresholds,
+    play_operators_batch,
+)
 
 
 def test_thresholds_follow_eq3():

@@ -2,10 +2,10 @@
 
 import numpy as np
 
-from piezo_compensation import metrics
-from piezo_compensation.hysteresis import HysteresisParams, ModifiedPrandtlIshlinskii
-from piezo_compensation.identification import fit_inverse
-from piezo_compensation.trajectories import generate
+from piezo_compensation.core import metrics
+from piezo_compensation.core.hysteresis import HysteresisParams, ModifiedPrandtlIshlinskii
+from piezo_compensation.core.identification import fit_inverse
+from piezo_compensation.core.trajectories import generate
 
 
 def _data(noise_v=0.05):

@@ -16,7 +16,7 @@ from conftest import installed_executable, spin_until
 from graph_util import stop_process
 from piezo_bringup.graph_client import python_value
 from piezo_bringup.identify_stage import TOUCHED
-from piezo_compensation.parameters import read_parameter_file
+from piezo_compensation.tools.param_files import read_parameter_file
 
 RATE = 2000.0
 NS = '/x'

@@ -9,7 +9,7 @@ import sys
 
 import pytest
 
-from piezo_compensation.bag_io import read_controller_state, topic_counts
+from piezo_compensation.tools.bag_io import read_controller_state, topic_counts
 
 KEYS = {
     'identification': {'hysteresis': ['method', 'n_operators', 'sigma_h_pct', 'e_maxh_pct',

@@ -9,7 +9,7 @@ from rclpy.experimental import EventsExecutor
 
 from conftest import ROOT, spin_until
 from piezo_bringup.run_graph import make_stages
-from piezo_compensation.ros_common import DATA_QOS, STATE_QOS
+from piezo_compensation.ros.qos import DATA_QOS, STATE_QOS
 from piezo_interfaces.msg import ControllerState, Setpoint
 
 SIM_YAML = os.path.join(ROOT, 'src', 'piezo_bringup', 'config', 'sim.yaml')
@@ -46,7 +46,7 @@ def test_three_stages_track_independently_and_a_fault_stays_local(rclpy_context)
             return all(states[ns] and abs(states[ns][-1].measured_m - TARGETS[ns])
                        < 0.01 * TARGETS[ns] for ns in names)
         assert spin_until(ex, lambda: tracking(TARGETS), 30)
-        assert comps['/y'].chain.config.kp == 0.12 and comps['/x'].chain.config.kp == 0.1
+        assert comps['/y'].loop.chain.config.kp == 0.12 and comps['/x'].loop.chain.config.kp == 0.1
         # own clocks: each compensation node follows its own sim's time
         for ns in TARGETS:
             assert comps[ns].get_clock().now().nanoseconds > 0
@@ -54,16 +54,16 @@ def test_three_stages_track_independently_and_a_fault_stays_local(rclpy_context)
         ex.remove_node(sims['/y'])
         nodes.remove(sims['/y'])
         # destroyed only after the events already queued for it have drained
-        assert spin_until(ex, lambda: comps['/y'].chain.fault, 5)
+        assert spin_until(ex, lambda: comps['/y'].loop.chain.fault, 5)
         sims['/y'].destroy_node()
         n = {ns: len(states[ns]) for ns in ('/x', '/z')}
         assert spin_until(ex, lambda: all(len(states[ns]) > n[ns] + 4000
                                           for ns in ('/x', '/z')), 30)
         for ns in ('/x', '/z'):
-            assert not comps[ns].chain.fault
+            assert not comps[ns].loop.chain.fault
             tail = [s.measured_m for s in states[ns][-1000:]]
             assert max(abs(y - TARGETS[ns]) for y in tail) < 0.01 * TARGETS[ns]
-        print('multi-stage: /y faulted (' + comps['/y'].chain.fault_reason + '); /x and /z '
+        print('multi-stage: /y faulted (' + comps['/y'].loop.chain.fault_reason + '); /x and /z '
               f'kept tracking: {states["/x"][-1].measured_m * 1e6:.3f} um, '
               f'{states["/z"][-1].measured_m * 1e6:.3f} um')
     finally:

@@ -2,9 +2,9 @@
 
 import numpy as np
 
-from piezo_compensation import metrics
-from piezo_compensation.trajectories import generate
-from piezo_compensation.vibration_id import identify_vibration
+from piezo_compensation.core import metrics
+from piezo_compensation.core.trajectories import generate
+from piezo_compensation.core.vibration_id import identify_vibration
 from piezo_sim.plant import PiezoStagePlant, PlantParams
 
 RATE = 20000.0

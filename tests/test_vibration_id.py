@@ -4,9 +4,9 @@ import control
 import numpy as np
 from scipy import signal
 
-from piezo_compensation.models import paper_model
-from piezo_compensation.trajectories import generate
-from piezo_compensation.vibration_id import identify_vibration
+from piezo_compensation.core.models import paper_model
+from piezo_compensation.core.trajectories import generate
+from piezo_compensation.core.vibration_id import identify_vibration
 
 
 def test_recovers_eq8_resonances_through_zoh_and_one_sample_delay():

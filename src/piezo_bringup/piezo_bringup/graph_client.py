@@ -19,8 +19,8 @@ from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
 from rcl_interfaces.srv import GetParameters, SetParametersAtomically
 from rclpy.experimental import EventsExecutor
 
-from piezo_compensation.bag_io import read_controller_state
-from piezo_compensation.ros_common import STATE_QOS
+from piezo_compensation.ros.qos import STATE_QOS
+from piezo_compensation.tools.bag_io import read_controller_state
 from piezo_interfaces.msg import ControllerState
 from piezo_interfaces.srv import StartTrajectory
 

@@ -29,8 +29,8 @@ import numpy as np
 import rclpy
 from rclpy.utilities import remove_ros_args
 
-from piezo_compensation import metrics
-from piezo_compensation.parameters import write_parameter_file
+from piezo_compensation.core import metrics
+from piezo_compensation.tools.param_files import write_parameter_file
 from piezo_interfaces.srv import StopTrajectory
 
 from . import stage_identification as sid

@@ -18,10 +18,10 @@ import time
 import numpy as np
 import rclpy
 
-from piezo_compensation import metrics
-from piezo_compensation.bag_io import topic_counts
 from piezo_compensation.compensation_node import CompensationNode
-from piezo_compensation.parameters import read_parameter_file
+from piezo_compensation.core import metrics
+from piezo_compensation.tools.bag_io import topic_counts
+from piezo_compensation.tools.param_files import read_parameter_file
 from piezo_sim.sim_node import SimNode
 
 from . import report, stage_identification
@@ -184,7 +184,7 @@ def main(argv=None):
                                                                       w['reference_m'])
         R['loop'] = {'steps': e.total_steps, 'wall_s': e.wall_in_loop,
                      'steps_per_s': e.total_steps / e.wall_in_loop,
-                     'missed_steps': int(sim.missed_commands + comp.missed_samples)}
+                     'missed_steps': int(sim.missed_commands + comp.loop.counters.missed_samples)}
         R['experiments'] = e.experiments
         for x in e.experiments.values():
             x['bag_topics'] = topic_counts(os.path.join(a.out, x['bag']))

@@ -12,7 +12,7 @@ import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.experimental import EventsExecutor
 
-from piezo_compensation.ros_common import STATE_QOS
+from piezo_compensation.ros.qos import STATE_QOS
 from piezo_interfaces import msg as pm
 
 from .recorder import BagRecorder

@@ -9,7 +9,7 @@ import time
 
 from rosbags.rosbag2 import StoragePlugin, Writer
 
-from piezo_compensation.bag_io import typestore
+from piezo_compensation.tools.bag_io import typestore
 
 
 class BagRecorder:

@@ -12,8 +12,8 @@ import numpy as np
 matplotlib.use('Agg')
 import matplotlib.pyplot as plt  # noqa: E402
 
-from piezo_compensation.hysteresis import HysteresisParams, ModifiedPrandtlIshlinskii  # noqa
-from piezo_compensation.vibration_id import frequency_response  # noqa: E402
+from piezo_compensation.core.hysteresis import HysteresisParams, ModifiedPrandtlIshlinskii  # noqa
+from piezo_compensation.core.vibration_id import frequency_response  # noqa: E402
 
 PAPER_SINE = {'1': (0.23, 0.0071), '10': (2.34, 0.040), '50': (10.07, 0.32),
               '100': (14.57, 0.93)}
@@ -116,9 +116,9 @@ def _loop(out, name, title, d, window):
 def _fig12(out, R):
     """Open loop C*G and closed loop T with and without the notch, designed gains, on the
     identified model, discrete at the loop rate (as the node runs it)."""
-    from piezo_compensation import design
-    from piezo_compensation.models import load_model
-    from piezo_compensation.notch import NotchParams
+    from piezo_compensation.core import design
+    from piezo_compensation.core.models import load_model
+    from piezo_compensation.core.notch import NotchParams
     model = load_model(os.path.join(out, 'params', 'vibration_model.yaml'))
     rate = R['sample_rate_hz']
     f = design.model_grid_hz(model, rate, n=2000)
@@ -188,8 +188,8 @@ def write_all(out, R, raw, hparams):
     m = (f > 10) & (f < 5000)
     fig, ax = plt.subplots(figsize=(8, 4))
     ax.semilogx(f[m], 20 * np.log10(np.abs(h[m])), label='measured (H1, through the graph)')
-    from piezo_compensation import design
-    from piezo_compensation.models import load_model, paper_model
+    from piezo_compensation.core import design
+    from piezo_compensation.core.models import load_model, paper_model
     for model, lab, st in ((load_model(os.path.join(out, 'params', 'vibration_model.yaml')),
                             'identified 5th-order model', '--'),
                            (paper_model(), "paper's eq. 8 (unity DC gain)", ':')):

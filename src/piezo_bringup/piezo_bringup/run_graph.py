@@ -13,11 +13,8 @@ through the middleware, so every topic can be echoed and recorded from outside.
 import argparse
 import os
 
-import rclpy
-
 from piezo_compensation.compensation_node import CompensationNode
-from piezo_compensation.ros_common import exit_on_invalid_parameters, init_with_stop_signals, \
-    spin_events
+from piezo_compensation.ros.runner import run_nodes
 from piezo_sim.sim_node import SimNode
 
 
@@ -53,25 +50,15 @@ def make_stages(namespaces, params_files=(), context=None):
     return nodes
 
 
-def main(argv=None):
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('--params-file', action='append', default=[])
     parser.add_argument('--namespace', action='append', default=[],
                         help='stage namespace, e.g. /x; repeat for several stages')
     args, rest = parser.parse_known_args(argv)
     default_discovery()
-    stopped = init_with_stop_signals(rest)
-    try:
-        nodes = make_stages(args.namespace, args.params_file)
-    except ValueError as exc:
-        exit_on_invalid_parameters('run_graph', exc)
-    try:
-        spin_events(nodes, until=stopped)
-    finally:
-        for n in nodes:
-            n.destroy_node()
-        if rclpy.ok():
-            rclpy.shutdown()
+    run_nodes(lambda: make_stages(args.namespace, args.params_file), 'run_graph',
+              ['run_graph', *rest])
 
 
 if __name__ == '__main__':

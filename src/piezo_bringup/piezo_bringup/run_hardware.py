@@ -12,16 +12,11 @@ one command per ADC sample and no beat between two timers.
 """
 
 import argparse
-import signal
 import time
 
-import rclpy
-from rclpy.experimental import EventsExecutor
-from rclpy.signals import SignalHandlerOptions
-
 from piezo_compensation.compensation_node import CompensationNode
-from piezo_compensation.ros_common import exit_on_invalid_parameters
-from piezo_stage_driver.driver_node import DriverNode
+from piezo_compensation.ros.runner import run_nodes
+from piezo_stage_driver.driver_node import DriverNode, write_safe_voltage_at_exit
 
 from .run_graph import default_discovery, ros_args
 
@@ -42,7 +37,7 @@ def activate(driver):
         raise RuntimeError('driver activate failed (see the log above)')
 
 
-def main(argv=None):
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('--params-file', action='append', default=[])
     parser.add_argument('--namespace', default=None)
@@ -51,39 +46,18 @@ def main(argv=None):
                         help='extra parameter name:=value for every node (as ros2 run -p)')
     args = parser.parse_args(argv)
     default_discovery()
-    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
-    stop = []
-    for s in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(s, lambda signum, _f: stop.append(signum))
     extra = []
     for p in args.params:
         extra += ['-p', p]
-    try:
-        driver, comp = make_hardware_nodes(ros_args(args.params_file, args.namespace,
-                                                    use_sim_time=False, extra=extra))
-    except ValueError as exc:
-        exit_on_invalid_parameters('run_hardware', exc)
-    ex = EventsExecutor()
-    ex.add_node(driver)
-    ex.add_node(comp)
+    node_args = ros_args(args.params_file, args.namespace, use_sim_time=False, extra=extra)
     t_end = time.monotonic() + args.duration_s if args.duration_s > 0 else float('inf')
-    try:
-        activate(driver)
-        while rclpy.ok() and not stop and time.monotonic() < t_end:
-            ex.spin_once(timeout_sec=0.05)
-    finally:
-        if driver.core is not None:
-            driver.core.safe_exit()
-            driver.get_logger().info(f'safe voltage {driver.core.voltage_v:.3f} V written, '
-                                     f'{driver.core.n.samples} samples, '
-                                     f'{driver.core.n.faults} faults')
-        ex.remove_node(driver)
-        ex.remove_node(comp)
-        ex.shutdown()
-        driver.destroy_node()
-        comp.destroy_node()
-        if rclpy.ok():
-            rclpy.shutdown()
+    # rclpy.init gets no command line of ours: `-p backend:=fake` outside --ros-args would
+    # be read by rcl as a (deprecated) global remap rule.
+    run_nodes(lambda: list(make_hardware_nodes(node_args)), 'run_hardware', ['run_hardware'],
+              start=lambda nodes: activate(nodes[0]),
+              until=lambda: time.monotonic() >= t_end,
+              on_exit=lambda nodes, stopped: write_safe_voltage_at_exit(nodes[0],
+                                                                       stopped.signals))
 
 
 if __name__ == '__main__':

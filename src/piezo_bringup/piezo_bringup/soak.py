@@ -25,7 +25,7 @@ from rclpy.parameter import Parameter
 from std_srvs.srv import Trigger
 
 from piezo_compensation.compensation_node import CompensationNode
-from piezo_compensation.ros_common import DATA_QOS, STATE_QOS
+from piezo_compensation.ros.qos import DATA_QOS, STATE_QOS
 from piezo_interfaces.msg import ControllerState, Setpoint
 from piezo_sim.sim_node import SimNode
 from piezo_stage_driver.backends.fake import FakeBackend
@@ -139,16 +139,16 @@ class Soak:
         # later command one message late.)
         sim = self.sim
         sim.pub_disp.publish = lambda msg: None
-        ok = self.spin(2.0, lambda: self.comp.chain.fault)
+        ok = self.spin(2.0, lambda: self.comp.loop.chain.fault)
         del sim.pub_disp.publish
         return ok
 
     def f_nan_burst(self):
-        n0 = self.comp.rejected_setpoints
+        n0 = self.comp.loop.counters.rejected_setpoints
         for _ in range(20):
             self.pubs[''].publish(Setpoint(position_m=math.nan))
             self.spin(0.005)
-        return self.spin(2.0, lambda: self.comp.rejected_setpoints > n0)
+        return self.spin(2.0, lambda: self.comp.loop.counters.rejected_setpoints > n0)
 
     def f_param_storm(self):
         refused = 0
@@ -176,7 +176,7 @@ class Soak:
             plant.step = original
             return out
         plant.step = pinned
-        ok = self.spin(2.0, lambda: 'ADC pinned' in self.comp.chain.fault_reason)
+        ok = self.spin(2.0, lambda: 'ADC pinned' in self.comp.loop.chain.fault_reason)
         self.spin(2.0, lambda: plant.step is original)     # the pinned spell is over
         return ok
 
@@ -186,7 +186,7 @@ class Soak:
         self.sim.destroy_node()
         self.sim = SimNode(cli_args=self.sim_args)
         self.ex.add_node(self.sim)
-        return self.spin(3.0, lambda: self.comp.chain.fault and self.sim.k > 100)
+        return self.spin(3.0, lambda: self.comp.loop.chain.fault and self.sim.k > 100)
 
     def f_driver_watchdog(self):
         self.ex.remove_node(self.hw_comp)
@@ -204,7 +204,7 @@ class Soak:
             self.detected += 1
         else:
             self.failures.append(f'{name}: not detected (faults latched: '
-                                 f'{self.comp.chain.fault_reason!r}, '
+                                 f'{self.comp.loop.chain.fault_reason!r}, '
                                  f'{self.driver.core.fault_reason!r}; sim missed commands '
                                  f'{self.sim.missed_commands}, stale {self.sim.stale_commands})')
         self.reset_all()

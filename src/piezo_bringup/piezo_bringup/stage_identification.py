@@ -11,7 +11,7 @@ import os
 
 import numpy as np
 
-from piezo_compensation.parameters import read_parameter_file
+from piezo_compensation.tools.param_files import read_parameter_file
 
 # Bands of the excitation and the fit: 5 kHz and 3.5 kHz (the main job's, where the paper's
 # modes lie), but never beyond 0.45 and 0.4 of the loop rate: a slow loop needs its model up

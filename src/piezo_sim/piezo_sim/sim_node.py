@@ -19,8 +19,10 @@ from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 
-from piezo_compensation.ros_common import CLOCK_QOS, DATA_QOS, DIAG_QOS, QosWatch, declare, \
-    diagnostic_array, run_node
+from piezo_compensation.ros.diagnostics import QosWatch, RateMeter, diagnostic_array
+from piezo_compensation.ros.params import declare
+from piezo_compensation.ros.qos import CLOCK_QOS, DATA_QOS, DIAG_QOS
+from piezo_compensation.ros.runner import run_node
 from piezo_interfaces.msg import CommandVoltage, Displacement
 
 from .plant import PiezoStagePlant, PlantParams
@@ -104,8 +106,7 @@ class SimNode(Node):
         self._waiting_since = None
         self._msg = Displacement()
         self._clock_msg = Clock()
-        self._t0 = time.monotonic()
-        self._k0 = 0
+        self._rate = RateMeter(time.monotonic())
         steady = rclpy.clock.Clock(clock_type=rclpy.clock.ClockType.STEADY_TIME)
         if self.lockstep:
             self.create_timer(0.05, self._on_lockstep_supervisor, clock=steady)
@@ -182,9 +183,7 @@ class SimNode(Node):
         self._advance()
 
     def _publish_diagnostics(self):
-        now = time.monotonic()
-        rate = (self.k - self._k0) / max(now - self._t0, 1e-9)
-        self._t0, self._k0 = now, self.k
+        rate = self._rate.rate(time.monotonic(), self.k)
         ok = self.missed_commands == 0
         self.pub_diag.publish(diagnostic_array(
             self, 'simulated stage', ok, 'lockstep' if self.lockstep else 'free-running',

@@ -14,7 +14,7 @@ import math
 import time
 from dataclasses import dataclass, field
 
-from piezo_compensation.limits import OutputLimiter, VoltageLimits
+from piezo_compensation.core.limits import OutputLimiter, VoltageLimits
 
 from .backends import BackendError
 from .calibration import NonFiniteVoltageError

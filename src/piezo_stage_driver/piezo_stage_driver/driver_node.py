@@ -16,20 +16,20 @@ Transitions (ros2/demos lifecycle talker pattern) map onto :class:`DriverCore`:
 Parameters are read at configure; change them while unconfigured (cleanup, set, configure).
 """
 
-import signal
 import time
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
-from rclpy.signals import SignalHandlerOptions
 from std_srvs.srv import Trigger
 
-from piezo_compensation.limits import VoltageLimits
-from piezo_compensation.ros_common import DATA_QOS, DIAG_QOS, QosWatch, declare, \
-    diagnostic_array, exit_on_invalid_parameters
-from piezo_compensation.timing_stats import PeriodicSchedule
+from piezo_compensation.core.limits import VoltageLimits
+from piezo_compensation.core.timing import PeriodicSchedule
+from piezo_compensation.ros.diagnostics import QosWatch, RateMeter, diagnostic_array
+from piezo_compensation.ros.params import declare
+from piezo_compensation.ros.qos import DATA_QOS, DIAG_QOS
+from piezo_compensation.ros.runner import run_nodes
 from piezo_interfaces.msg import CommandVoltage, Displacement
 
 from . import backends
@@ -98,8 +98,7 @@ class DriverNode(LifecycleNode):
         self.create_subscription(CommandVoltage, 'command_voltage', self._on_command, DATA_QOS,
                                  event_callbacks=self.qos_watch.callbacks('command_voltage'))
         self.create_service(Trigger, '~/reset_fault', self._on_reset)
-        self._diag_t0 = time.monotonic()
-        self._diag_samples0 = 0
+        self._rate = RateMeter(time.monotonic())
         self.create_timer(1.0, self._publish_diagnostics, clock=self._steady)
         self.get_logger().info('driver unconfigured; configure to open the device')
 
@@ -219,10 +218,9 @@ class DriverNode(LifecycleNode):
                   'incompatible_qos_events': self.qos_watch.events}
         if core is not None:
             n = core.n
-            rate = (n.samples - self._diag_samples0) / max(now - self._diag_t0, 1e-9)
-            self._diag_samples0 = n.samples
             values.update(vars(n))
-            values.update(achieved_rate_hz=rate, voltage_v=core.voltage_v,
+            values.update(achieved_rate_hz=self._rate.rate(now, n.samples),
+                          voltage_v=core.voltage_v,
                           fault_latched=core.fault, fault_reason=core.fault_reason)
             if self._schedule is not None:
                 l50, l99, lmax = self._schedule.lateness.percentiles()
@@ -230,51 +228,26 @@ class DriverNode(LifecycleNode):
                               burst_ticks_skipped=self._schedule.bursts,
                               lateness_p50_us=l50 * 1e6,
                               lateness_p99_us=l99 * 1e6, lateness_max_us=lmax * 1e6)
-        self._diag_t0 = now
         ok = core is None or not core.fault
         msg = (core.fault_reason if core is not None and core.fault else values['state'])
         self._pub_diag.publish(diagnostic_array(self, 'driver', ok, msg, values))
 
 
-def run(node, should_stop):
-    """Spin on EventsExecutor with a finite timeout so signal flags are seen promptly."""
-    from rclpy.experimental import EventsExecutor
-    ex = EventsExecutor()
-    ex.add_node(node)
-    try:
-        while rclpy.ok() and not should_stop():
-            ex.spin_once(timeout_sec=0.05)
-    finally:
-        ex.remove_node(node)
-        ex.shutdown()
+def write_safe_voltage_at_exit(driver: DriverNode, signals: list[int]) -> None:
+    """At exit (signal, error, end of run): ramp to the safe voltage by direct backend
+    calls, not by a publish (the middleware may already be gone), and say so."""
+    if driver.core is not None:
+        driver.core.safe_exit()
+        why = f'signal {signals[0]}' if signals else 'end of run'
+        driver.get_logger().info(
+            f'exit ({why}): safe voltage {driver.core.voltage_v:.3f} V written directly to '
+            f'the device, {driver.core.n.samples} samples, {driver.core.n.faults} faults')
 
 
-def main(args=None):
-    # Our own signal handlers: rclpy's would shut the context down before the last safe
-    # write could run (ROS_SETUP pitfall 5).
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    stop = {'signal': None}
-
-    def on_signal(signum, _frame):
-        stop['signal'] = signum
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
-    try:
-        node = DriverNode()
-    except ValueError as exc:
-        exit_on_invalid_parameters('driver', exc)
-    try:
-        run(node, lambda: stop['signal'] is not None)
-    finally:
-        if node.core is not None:
-            node.core.safe_exit()
-            node.get_logger().info(
-                f'exit on signal {stop["signal"]}: safe voltage {node.core.voltage_v:.3f} V '
-                'written directly to the device')
-        node.destroy_node()
-        if rclpy.ok():
-            rclpy.shutdown()
+def main(args: list[str] | None = None) -> None:
+    run_nodes(lambda: [DriverNode()], 'driver', args,
+              on_exit=lambda nodes, stopped: write_safe_voltage_at_exit(
+                  nodes[0], stopped.signals))
 
 
 if __name__ == '__main__':

@@ -15,10 +15,10 @@ import argparse
 import json
 import sys
 
-from .. import design, feedforward
-from ..models import load_model
-from ..notch import notch_from_model
-from ..parameters import write_parameter_file
+from ..core import design, feedforward
+from ..core.models import load_model
+from ..core.notch import notch_from_model
+from .param_files import write_parameter_file
 
 PAPER = {'plant_gm_db': 5.4, 'plant_notch_gm_db': 21.7,
          'without_notch': {'kp': 0.1, 'ki': 100.0, 'gain_margin_db': 7.34,
@@ -96,26 +96,37 @@ def main(argv=None):
         sys.exit(f'design_controller: {exc}')
     d = out['discrete']['with_notch' if notch is not None else 'without_notch']
     if a.out:
-        values = {'pi.kp': d['kp'], 'pi.ki': d['ki'], 'two_dof.fir_taps': list(fir.taps)}
-        if notch is not None:
-            values = {'notch.enabled': True, 'notch.f0_hz': notch.f0_hz,
-                      'notch.zeta1': notch.zeta1, 'notch.zeta2': notch.zeta2, **values}
-            what = 'Notch (eq. 7) and PI (eq. 11)'
-        else:
-            values = {'notch.enabled': False, **values}
-            what = f'PI (eq. 11) without a notch ({out["notch_unusable"]})'
-        write_parameter_file(
-            a.out, values,
-            f'{what} designed by design_controller from {a.model}\n'
-            f"for the discrete loop at {a.rate_hz:g} Hz: GM {d['gain_margin_db']:.2f} dB, "
-            f"PM {d['phase_margin_deg']:.1f} deg, bandwidth {d['bandwidth_hz']:.0f} Hz, "
-            f"|S(1 Hz)| <= {d['s_at_1hz_max']:g}.\n"
-            f'two_dof.fir_taps: stable inverse, preview {fir.preview_samples} samples, '
-            f'full gain to {fir.cutoff_hz:g} Hz, zero from {fir.stop_hz:g} Hz, '
-            f'max |F| {fir.max_gain:.3f}.')
+        _write_parameters(a, notch, out, fir, d)
     if a.json:
         print(json.dumps(out))
         return
+    _print_summary(a, notch, out)
+    if a.out:
+        print(f'wrote {a.out}')
+
+
+def _write_parameters(a, notch, out, fir, d):
+    """The design as a ROS parameter file, with where it came from in its header."""
+    values = {'pi.kp': d['kp'], 'pi.ki': d['ki'], 'two_dof.fir_taps': list(fir.taps)}
+    if notch is not None:
+        values = {'notch.enabled': True, 'notch.f0_hz': notch.f0_hz,
+                  'notch.zeta1': notch.zeta1, 'notch.zeta2': notch.zeta2, **values}
+        what = 'Notch (eq. 7) and PI (eq. 11)'
+    else:
+        values = {'notch.enabled': False, **values}
+        what = f'PI (eq. 11) without a notch ({out["notch_unusable"]})'
+    write_parameter_file(
+        a.out, values,
+        f'{what} designed by design_controller from {a.model}\n'
+        f"for the discrete loop at {a.rate_hz:g} Hz: GM {d['gain_margin_db']:.2f} dB, "
+        f"PM {d['phase_margin_deg']:.1f} deg, bandwidth {d['bandwidth_hz']:.0f} Hz, "
+        f"|S(1 Hz)| <= {d['s_at_1hz_max']:g}.\n"
+        f'two_dof.fir_taps: stable inverse, preview {fir.preview_samples} samples, '
+        f'full gain to {fir.cutoff_hz:g} Hz, zero from {fir.stop_hz:g} Hz, '
+        f'max |F| {fir.max_gain:.3f}.')
+
+
+def _print_summary(a, notch, out):
     if notch is not None:
         print(f'notch: f0 {notch.f0_hz:.1f} Hz, zeta1 {notch.zeta1:.4f}, '
               f'zeta2 {notch.zeta2:.2f}')
@@ -149,8 +160,6 @@ def main(argv=None):
           f"({t['preview_samples'] / a.rate_hz * 1e3:.1f} ms), full gain to {t['cutoff_hz']:g} "
           f"Hz, zero from {t['stop_hz']:g} Hz, max |F| {t['max_gain']:.3f}, "
           f"max |G F - W| {t['in_band_error']:.4f}")
-    if a.out:
-        print(f'wrote {a.out}')
 
 
 if __name__ == '__main__':

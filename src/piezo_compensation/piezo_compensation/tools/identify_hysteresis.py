@@ -13,9 +13,10 @@ import sys
 
 import numpy as np
 
-from ..bag_io import read_controller_state
-from ..identification import fit_inverse
-from ..parameters import hysteresis_values, write_parameter_file
+from ..core.identification import fit_inverse
+from ..core.parameters import hysteresis_values
+from .bag_io import read_controller_state
+from .param_files import write_parameter_file
 
 
 def main(argv=None):

@@ -15,8 +15,8 @@ import sys
 import numpy as np
 import yaml
 
-from ..bag_io import read_controller_state
-from ..vibration_id import identify_vibration
+from ..core.vibration_id import identify_vibration
+from .bag_io import read_controller_state
 
 
 def main(argv=None):

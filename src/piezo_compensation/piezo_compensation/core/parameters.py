@@ -8,11 +8,11 @@ parameter YAML the design and identification tools write.
 """
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 
-import yaml
-
 from .chain import ChainConfig
+from .control_loop import LoopSettings
 from .feedforward import validate_taps
 from .hysteresis import HysteresisParams
 from .limits import VoltageLimits
@@ -174,38 +174,12 @@ def hysteresis_values(params):
             'hysteresis.voltage_scale_v': params.voltage_scale_v}
 
 
-def write_parameter_file(path, values, comment, node_name='compensation'):
-    """A ROS 2 parameter file (``ros2 param load`` / ``--params-file``), with a header."""
-    doc = {node_name: {'ros__parameters': {k: _plain(v) for k, v in values.items()}}}
-    with open(path, 'w') as f:
-        for line in comment.strip().splitlines():
-            f.write(f'# {line}\n')
-        yaml.safe_dump(doc, f, sort_keys=False, default_flow_style=None)
-
-
-def read_parameter_file(path, node_name=None):
-    """Flat name -> value of the first (or named) node in a ROS 2 parameter file."""
-    with open(path) as f:
-        doc = yaml.safe_load(f) or {}
-    for name, body in doc.items():
-        if node_name in (None, name, name.lstrip('/')) or name in ('/**', '**'):
-            return dict(_flatten(body.get('ros__parameters', {})))
-    raise ValueError(f'{path}: no parameters for node {node_name!r}')
-
-
-def _flatten(d, prefix=''):
-    for k, v in d.items():
-        if isinstance(v, dict):
-            yield from _flatten(v, f'{prefix}{k}.')
-        else:
-            yield f'{prefix}{k}', v
-
-
-def _plain(v):
-    if isinstance(v, (list, tuple)):
-        return [_plain(x) for x in v]
-    if isinstance(v, bool):
-        return v
-    if isinstance(v, (int, float)):
-        return float(v)     # every numeric parameter is a double: 100 must load as 100.0
-    return v
+def settings_from_values(values: Mapping[str, object]) -> LoopSettings:
+    """Full mapping of parameter values -> validated LoopSettings (ValueError on any fault)."""
+    chain = config_from_values(values)
+    return LoopSettings(
+        chain=chain, supervision=supervisor_limits_from_values(values),
+        two_dof_enabled=bool(values['two_dof.enabled']),
+        two_dof_taps=tuple(float(t) for t in values['two_dof.fir_taps']),
+        stream_preview=bool(values['two_dof.stream_preview']),
+        setpoint_max_age_s=_number(values, 'setpoint.max_age_s'))

@@ -1,0 +1,338 @@
+"""The controller of one stage, driven one sample at a time, without ROS.
+
+:class:`ControlLoop` is everything the compensation node does per sample: it picks the
+reference (the latest setpoint, a built-in trajectory run with its exact 2-DOF preview, or a
+streamed setpoint through the preview FIR), takes a pending parameter set at the sample
+boundary, runs :class:`~.chain.CompensationChain` once, supervises the result
+(:class:`~.supervision.LoopSupervisor`) and counts what happened. It returns one
+:class:`StepRecord` per sample, the same preallocated object every time (valid until the
+next step), so the per-sample path allocates nothing.
+
+Who drives it: the compensation node (lockstep on ``displacement`` or a wall-clock timer),
+the offline experiment (``piezo_sim.offline``), the fuzz and reliability tests, the soak
+and the benchmarks. So the graph and the offline loop run the same code, and graph =
+offline to 1e-9 is a property of the transport only.
+
+Faults: any detector, ``latch_fault()`` from outside (the node's stream watchdog), or an
+exception inside the step latches the chain's safe state (integrator frozen, output ramped
+to the safe voltage) until ``reset_fault()``. The record's ``new_fault`` says that this step
+latched one, so the caller can log it once.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import feedforward, trajectories
+from .chain import ChainConfig, CompensationChain
+from .supervision import LoopSupervisor, SupervisorLimits
+
+SETPOINT_MAX_ABS_M = 1.0        # a finite number beyond 1 m is no position of a piezo stage
+
+
+@dataclass(frozen=True)
+class LoopSettings:
+    """One validated parameter set of the loop (``parameters.settings_from_values``)."""
+
+    chain: ChainConfig
+    supervision: SupervisorLimits
+    two_dof_enabled: bool = False
+    two_dof_taps: tuple[float, ...] = (1.0,)
+    stream_preview: bool = False
+    setpoint_max_age_s: float = 1.0
+
+    @property
+    def preview_active(self) -> bool:
+        """Streamed setpoints go through the preview FIR (they are delayed by P samples)."""
+        return self.two_dof_enabled and self.stream_preview and len(self.two_dof_taps) > 1
+
+
+@dataclass(frozen=True)
+class TrajectorySpec:
+    """The definition of a built-in trajectory run (the fields of ``StartTrajectory``).
+
+    Frozen and hashable: it names the run's waveform exactly.
+    """
+
+    kind: str
+    duration_s: float = 1.0
+    amplitude: float = 0.0
+    offset: float = 0.0
+    frequency_hz: float = 1.0
+    step_period_s: float = 0.01
+    levels: tuple[float, ...] = ()
+    samples: tuple[float, ...] = ()
+    seed: int = 0
+    open_loop_voltage: bool = False
+
+    def generate(self, rate_hz: float) -> np.ndarray:
+        """The whole waveform at ``rate_hz`` (metres, or volts for an open-loop run)."""
+        return trajectories.generate(self.kind, rate_hz, self.duration_s, self.amplitude,
+                                     self.offset, self.frequency_hz, self.step_period_s,
+                                     list(self.levels), list(self.samples), self.seed)
+
+
+class TrajectoryRun:
+    """A trajectory being played: its samples, start index and 2-DOF feedforward."""
+
+    __slots__ = ('run_id', 'spec', 'values', 'start_k', 'ff')
+
+    def __init__(self, run_id: int, spec: TrajectorySpec, values: list[float], start_k: int,
+                 ff: list[float] | None) -> None:
+        self.run_id, self.spec, self.values, self.start_k = run_id, spec, values, start_k
+        self.ff = ff                  # 2-DOF feedforward per sample [m], or None
+
+    @property
+    def open_loop(self) -> bool:
+        return self.spec.open_loop_voltage
+
+    @property
+    def n_samples(self) -> int:
+        return len(self.values)
+
+
+class StepRecord:
+    """What one step did (the fields of ``ControllerState``); reused every sample."""
+
+    __slots__ = ('sample_index', 'run_id', 'reference_m', 'measured_m', 'error_m',
+                 'pi_output_m', 'notch_output_m', 'voltage_v', 'open_loop',
+                 'voltage_saturated', 'slew_limited', 'position_limited', 'fault',
+                 'fault_reason', 'new_fault')
+
+    def __init__(self) -> None:
+        self.sample_index = self.run_id = 0
+        self.reference_m = self.measured_m = self.error_m = 0.0
+        self.pi_output_m = self.notch_output_m = self.voltage_v = 0.0
+        self.open_loop = self.voltage_saturated = self.slew_limited = False
+        self.position_limited = self.fault = self.new_fault = False
+        self.fault_reason = ''
+
+
+class LoopCounters:
+    """Counters for ``/diagnostics``; plain ints, O(1) per sample."""
+
+    __slots__ = ('samples', 'missed_samples', 'duplicate_samples', 'rejected_setpoints',
+                 'rejected_samples', 'saturated_samples', 'slew_limited_samples',
+                 'position_limited_samples', 'faults')
+
+    def __init__(self) -> None:
+        for name in self.__slots__:
+            setattr(self, name, 0)
+
+    def as_dict(self) -> dict[str, int]:
+        return {name: getattr(self, name) for name in self.__slots__}
+
+
+class ControlLoop:
+    """The compensation node's controller without ROS (see the module docstring).
+
+    ``lockstep`` True: a repeated sample index is a duplicate and is not stepped again (the
+    simulator re-sent it); False (wall clock): the latest sample is stepped on every tick.
+    """
+
+    def __init__(self, settings: LoopSettings, lockstep: bool = True) -> None:
+        self.settings = settings
+        self.lockstep = lockstep
+        self.rate_hz = settings.chain.rate_hz
+        self.ts = 1.0 / self.rate_hz
+        self.chain = CompensationChain(settings.chain)
+        self.supervisor = LoopSupervisor(settings.supervision, self.ts)
+        self.counters = LoopCounters()
+        self.record = StepRecord()
+        self.setpoint_m = 0.0
+        self.run: TrajectoryRun | None = None
+        self._pending_run: TrajectoryRun | None = None
+        self._pending: LoopSettings | None = None
+        self._next_run_id = 1
+        self.last_k = -1
+        self._last_y = 0.0
+        self._preview = self._make_preview(settings)
+
+    # ------------------------------------------------------------ outside the hot path
+    def _make_preview(self, s: LoopSettings) -> feedforward.PreviewFir | None:
+        return feedforward.PreviewFir(s.two_dof_taps, self.setpoint_m) \
+            if s.preview_active else None
+
+    def request(self, settings: LoopSettings) -> None:
+        """Take ``settings`` (validated) at the next sample boundary, all at once."""
+        if settings.chain.rate_hz != self.rate_hz:
+            raise ValueError('rate_hz is read-only')
+        self._pending = settings
+
+    def set_setpoint(self, position_m: float, age_s: float = 0.0) -> str:
+        """The reference when no trajectory runs. Returns '' or why it was refused (the
+        last valid setpoint is kept): not finite, beyond 1 m, or stamped more than
+        ``setpoint_max_age_s`` away from now (``age_s``; 0 for an unstamped message)."""
+        if not (position_m == position_m and abs(position_m) <= SETPOINT_MAX_ABS_M):
+            self.counters.rejected_setpoints += 1
+            return (f'setpoint {position_m!r} rejected (not a finite position in m); '
+                    f'last valid {self.setpoint_m:g} m kept')
+        max_age = self.settings.setpoint_max_age_s
+        if not -max_age <= age_s <= max_age:
+            self.counters.rejected_setpoints += 1
+            return f'setpoint rejected: stamp {age_s:+.3f} s from now (limit {max_age:g} s)'
+        self.setpoint_m = position_m
+        return ''
+
+    def start_trajectory(self, spec: TrajectorySpec) -> TrajectoryRun:
+        """Queue a run that starts at the next sample; raises ValueError on a bad spec.
+
+        The waveform (and its 2-DOF feedforward, by one convolution of the whole run: exact
+        preview) is computed here, never in the per-sample path.
+        """
+        values = spec.generate(self.rate_hz)
+        ff = None
+        s = self._pending or self.settings
+        if s.two_dof_enabled and not spec.open_loop_voltage:
+            c = s.chain
+            clamped = values.clip(c.position_min_m, c.position_max_m)
+            ff = feedforward.apply(s.two_dof_taps, clamped,
+                                   before_m=self.chain.reference_m).tolist()
+        run = TrajectoryRun(self._next_run_id, spec, values.tolist(), self.last_k + 1, ff)
+        self._next_run_id += 1
+        self._pending_run = run
+        return run
+
+    def stop_trajectory(self) -> None:
+        """Back to the setpoint reference at the next sample."""
+        self.run = self._pending_run = None
+
+    def latch_fault(self, reason: str) -> bool:
+        """Safe state until ``reset_fault``; True if this latched a new fault."""
+        new = not self.chain.fault
+        if new:
+            self.counters.faults += 1
+        self.chain.latch_fault(reason)
+        return new
+
+    def reset_fault(self) -> str:
+        """Clear a latched fault; returns the reason it had ('' if none)."""
+        reason = self.chain.fault_reason
+        self.chain.reset_fault()
+        self.supervisor.reset()
+        return reason
+
+    @property
+    def fault(self) -> bool:
+        return self.chain.fault
+
+    @property
+    def fault_reason(self) -> str:
+        return self.chain.fault_reason
+
+    # ------------------------------------------------------------ the hot path
+    def step(self, k: int, measured_m: float, adc_saturated: bool = False) -> StepRecord | None:
+        """One sample: measurement ``measured_m`` [m] of sample ``k`` in, the record out
+        (``record.voltage_v`` for the DAC: finite, within limits and slew). None for a
+        duplicate sample in lockstep (already stepped)."""
+        rec = self.record
+        rec.new_fault = False
+        rec.sample_index = k
+        rec.measured_m = measured_m
+        try:
+            if not self._step(k, measured_m, adc_saturated):
+                return None
+        except Exception as exc:  # noqa: BLE001 - the boundary: never let the loop die
+            self._fault(f'exception in the control step: {exc!r}')
+            self._fill(self.chain.step(0.0, 0.0), None)
+        return rec
+
+    def _fault(self, reason: str) -> None:
+        if self.latch_fault(reason):
+            self.record.new_fault = True
+
+    def _step(self, k: int, measured_m: float, adc_saturated: bool) -> bool:
+        c = self.counters
+        last = self.last_k
+        if k == last and self.lockstep:
+            c.duplicate_samples += 1
+            return False
+        if last >= 0 and k > last + 1:
+            c.missed_samples += k - last - 1
+        self.last_k = k
+        c.samples += 1
+        if self._pending is not None:
+            self._take_pending()
+        y = self._measure(measured_m, adc_saturated)
+        run = self._current_run(k)
+        v = self._control(run, k, y)
+        self._count_and_supervise(run)
+        self._fill(v, run)
+        return True
+
+    def _take_pending(self) -> None:
+        s = self._pending
+        self._pending = None
+        self.chain.apply(s.chain)
+        self.supervisor.set_limits(s.supervision)
+        self.settings = s
+        self._preview = self._make_preview(s)
+
+    def _measure(self, measured_m: float, adc_saturated: bool) -> float:
+        finite = measured_m - measured_m == 0.0         # False for NaN and +-inf
+        if finite:
+            self._last_y = measured_m
+        else:
+            self.counters.rejected_samples += 1
+        reason = self.supervisor.measurement(finite, adc_saturated)
+        if reason:
+            self._fault(reason)
+        return self._last_y
+
+    def _current_run(self, k: int) -> TrajectoryRun | None:
+        pending = self._pending_run
+        if pending is not None and k >= pending.start_k:
+            self.run, self._pending_run = pending, None
+        run = self.run
+        if run is not None and k - run.start_k >= len(run.values):
+            if not run.open_loop:
+                self.setpoint_m = run.values[-1]       # the run's end is the new setpoint
+            self.run = run = None
+            if self._preview is not None:
+                self._preview.reset(self.setpoint_m)
+        return run
+
+    def _control(self, run: TrajectoryRun | None, k: int, y: float) -> float:
+        chain = self.chain
+        if run is not None:
+            i = k - run.start_k
+            if run.open_loop:
+                return chain.step_voltage(run.values[i], y)
+            return chain.step(run.values[i], y, run.ff[i] if run.ff is not None else None)
+        if self._preview is not None:
+            ref, ff = self._preview.step(self.setpoint_m)
+            return chain.step(ref, y, ff)
+        return chain.step(self.setpoint_m, y)
+
+    def _count_and_supervise(self, run: TrajectoryRun | None) -> None:
+        chain = self.chain
+        lim = chain.limiter
+        if (run is None or not run.open_loop) and chain.config.feedback_enabled \
+                and not chain.fault:
+            reason = self.supervisor.loop(chain.error_m, lim.slew_limited)
+            if reason:
+                self._fault(reason)
+        c = self.counters
+        if lim.saturated_high or lim.saturated_low:
+            c.saturated_samples += 1
+        if lim.slew_limited:
+            c.slew_limited_samples += 1
+        if chain.position_limited:
+            c.position_limited_samples += 1
+
+    def _fill(self, v: float, run: TrajectoryRun | None) -> None:
+        chain = self.chain
+        lim = chain.limiter
+        rec = self.record
+        rec.run_id = run.run_id if run is not None else 0
+        rec.reference_m = chain.reference_m
+        rec.error_m = chain.error_m
+        rec.pi_output_m = chain.pi_output_m
+        rec.notch_output_m = chain.notch_output_m
+        rec.voltage_v = v
+        rec.open_loop = run is not None and run.open_loop
+        rec.voltage_saturated = lim.saturated_high or lim.saturated_low
+        rec.slew_limited = lim.slew_limited
+        rec.position_limited = chain.position_limited
+        rec.fault = chain.fault
+        rec.fault_reason = chain.fault_reason

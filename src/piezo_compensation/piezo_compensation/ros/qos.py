@@ -1,0 +1,26 @@
+"""The one QoS factory of the stage graph (README "Topics and QoS").
+
+Every topic is reliable, volatile and keep-last: reliable so that lockstep never loses a
+sample; volatile and keep-last so that ``ros2 topic echo`` and ``ros2 bag record`` with
+default settings match, and a slow subscriber cannot stall the loop. Only the depth differs
+by what the topic is for.
+"""
+
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+
+def reliable(depth: int) -> QoSProfile:
+    """Reliable, volatile, keep-last ``depth``."""
+    return QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.VOLATILE, history=HistoryPolicy.KEEP_LAST)
+
+
+# displacement, command_voltage: one message per sample, consumed at once.
+DATA_QOS = reliable(100)
+# controller_state may be recorded at the full loop rate: a deeper queue absorbs bursts.
+STATE_QOS = reliable(1000)
+# setpoint: the latest value wins, so the reader keeps one. A flood of setpoints then
+# overwrites in the middleware instead of queueing callbacks in front of the loop.
+SETPOINT_QOS = reliable(1)
+CLOCK_QOS = reliable(10)
+DIAG_QOS = reliable(10)
