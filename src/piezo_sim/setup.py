@@ -14,7 +14,7 @@ setup(
     zip_safe=True,
     maintainer='Piezo stage maintainers',
     maintainer_email='maintainers@piezo-stage.org',
-    description=open('package.xml').read().split('<description>')[1].split('</description>')[0],
+    description='Simulated piezo nanopositioning stage node.',
     license='Apache-2.0',
     entry_points={
         'console_scripts': [

@@ -1,0 +1,99 @@
+"""The package layers hold: what each package imports, from where, and that it says so.
+
+Layers, lowest first: piezo_interfaces < piezo_compensation (core < ros, tools, node) <
+piezo_sim, piezo_stage_driver < piezo_bringup. No import runs upwards; the numerical core
+never imports rclpy; starting the safety-critical driver never loads scipy or
+python-control; and every package.xml declares each dependency its code imports.
+"""
+
+import ast
+import os
+import subprocess
+import sys
+import xml.etree.ElementTree as ET
+
+import pytest
+
+from conftest import ROOT
+
+SRC = os.path.join(ROOT, 'src')
+PACKAGES = ('piezo_compensation', 'piezo_sim', 'piezo_stage_driver', 'piezo_bringup')
+# Imported module -> the package.xml key that provides it (rosdep names for Python ones).
+ROSDEP = {'numpy': 'python3-numpy', 'scipy': 'python3-scipy', 'control': 'python3-control',
+          'yaml': 'python3-yaml', 'rosbags': 'python3-rosbags',
+          'matplotlib': 'python3-matplotlib'}
+HIGHER = {'piezo_compensation': {'piezo_sim', 'piezo_stage_driver', 'piezo_bringup'},
+          'piezo_sim': {'piezo_bringup'}, 'piezo_stage_driver': {'piezo_bringup'},
+          'piezo_bringup': set()}
+
+
+def _python_files(pkg, sub=''):
+    top = os.path.join(SRC, pkg, pkg, sub)
+    for d, _, files in os.walk(top):
+        for f in files:
+            if f.endswith('.py'):
+                yield os.path.join(d, f)
+
+
+def _launch_files(pkg):
+    d = os.path.join(SRC, pkg, 'launch')
+    return [os.path.join(d, f) for f in os.listdir(d)] if os.path.isdir(d) else []
+
+
+def _imports(path):
+    """Top-level module names imported by a file (absolute imports only)."""
+    found = set()
+    for node in ast.walk(ast.parse(open(path).read())):
+        if isinstance(node, ast.Import):
+            found |= {a.name.split('.')[0] for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.level == 0:
+            found.add(node.module.split('.')[0])
+    return found
+
+
+def _declared(pkg):
+    root = ET.parse(os.path.join(SRC, pkg, 'package.xml')).getroot()
+    return {e.text for e in root if e.tag in ('depend', 'exec_depend', 'build_depend')}
+
+
+STDLIB = set(sys.stdlib_module_names)
+
+
+@pytest.mark.parametrize('pkg', PACKAGES)
+def test_package_xml_declares_every_dependency_its_code_imports(pkg):
+    files = list(_python_files(pkg)) + _launch_files(pkg)
+    imported = set().union(*(_imports(f) for f in files)) - STDLIB - {pkg, 'setuptools'}
+    needed = {ROSDEP.get(m, m) for m in imported}
+    missing = needed - _declared(pkg)
+    assert not missing, f'{pkg}/package.xml does not declare {sorted(missing)}'
+
+
+@pytest.mark.parametrize('pkg', PACKAGES)
+def test_no_import_runs_from_a_lower_package_to_a_higher_one(pkg):
+    for f in _python_files(pkg):
+        upward = _imports(f) & HIGHER[pkg]
+        assert not upward, f'{os.path.relpath(f, SRC)} imports {sorted(upward)}'
+
+
+def test_the_numerical_core_never_imports_rclpy_or_the_ros_layer():
+    ros = {'rclpy', 'rcl_interfaces', 'piezo_interfaces', 'diagnostic_msgs', 'std_msgs'}
+    for f in _python_files('piezo_compensation', 'core'):
+        tree = ast.parse(open(f).read())
+        assert not _imports(f) & ros, f
+        relative_up = [n.module for n in ast.walk(tree)
+                       if isinstance(n, ast.ImportFrom) and n.level >= 2]
+        assert not relative_up, f'{f} imports {relative_up} from outside the core'
+
+
+@pytest.mark.parametrize('module', ['piezo_stage_driver.driver_node',
+                                    'piezo_stage_driver.backends'])
+def test_starting_the_driver_never_loads_scipy_or_python_control(module):
+    code = (f'import sys, {module}\n'
+            "heavy = sorted({m.split('.')[0] for m in sys.modules} & "
+            "{'scipy', 'control', 'matplotlib', 'rosbags'})\n"
+            'print(",".join(heavy))')
+    out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
+                         timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == '', f'{module} loaded {out.stdout.strip()}'
+
