@@ -1,4 +1,4 @@
-"""Highest wall-clock rate the driver + compensation loop sustains (DESIGN §3 timing).
+"""Highest wall-clock rate the driver + compensation loop sustains (docs/design.md §4).
 
 Runs the hardware graph in one process (driver on the fake backend, compensation stepping once
 per displacement sample) for a few seconds at each candidate rate and prints achieved rate,

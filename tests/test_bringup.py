@@ -1,7 +1,7 @@
 """Bringup: the parameter YAML matches the nodes, the hardware graph runs on its YAML, and the
 launch files name executables and files that exist.
 
-`ros2 launch` is not installable here (ROS_SETUP.md), so the launch files are checked
+`ros2 launch` is not on PyPI (README "Set-up"), so the launch files are checked
 statically; the in-process runners start the same nodes with the same YAML.
 """
 

@@ -1,4 +1,4 @@
-"""2-DOF feedforward (issue 8): the stable inverse FIR, streaming = batch, bounded gain
+"""2-DOF feedforward: the stable inverse FIR, streaming = batch, bounded gain
 above the notch, and robustness to a wrong model on the offline plant."""
 
 import dataclasses

@@ -1,4 +1,4 @@
-"""Fuzzing the running compensation node with hypothesis (RELIABILITY A6, C2; issue 9).
+"""Fuzzing the running compensation node with hypothesis (docs/reliability.md A6, C2).
 
 >= 10 000 generated setpoint messages (NaN, inf, huge, subnormal, random stamps) go to the
 running node's setpoint callback, 1 000 of them through the topic as well, and >= 1 000

@@ -1,4 +1,4 @@
-"""Compensation node behaviours through the running graph (RELIABILITY A1, B1, C2, C4)."""
+"""Compensation node behaviours through the running graph (docs/reliability.md A1, B1, C2, C4)."""
 
 import math
 

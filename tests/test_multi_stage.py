@@ -1,4 +1,4 @@
-"""Three stages /x, /y, /z in one process (DESIGN §2 scale-out; issue 9): each tracks its own
+"""Three stages /x, /y, /z in one process (docs/design.md §2, several stages): each tracks its own
 setpoint with its own parameters; a fault on /y leaves /x and /z tracking."""
 
 import os

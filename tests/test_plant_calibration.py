@@ -1,4 +1,4 @@
-"""The simulated stage against DESIGN §4: each test prints the figure it checks."""
+"""The simulated stage against docs/design.md §6: each test prints the figure it checks."""
 
 import numpy as np
 

@@ -1,4 +1,4 @@
-# Simulated stage (DESIGN §3, §4): sim + compensation in lockstep on /clock at 20 kHz.
+# Simulated stage (docs/design.md §4, §6): sim + compensation in lockstep on /clock at 20 kHz.
 # The compensation coefficients below are the node defaults (the paper's §3.2 model scaled
 # to our stage); `make demo` identifies its own and writes them to results/params/.
 /**/sim:

@@ -1,4 +1,4 @@
-"""Simulated stage: sim_node + compensation_node in lockstep (DESIGN §3).
+"""Simulated stage: sim_node + compensation_node in lockstep (docs/design.md §4).
 
     ros2 launch piezo_bringup sim.launch.py [namespace:=/x] [params_file:=...]
 

@@ -1,4 +1,4 @@
-"""The main job (DESIGN §5): the paper end to end, only through the running graph.
+"""The main job (docs/design.md §7): the paper end to end, only through the running graph.
 
 Starts sim + compensation in this process on one EventsExecutor, and an ``experimenter``
 node that drives them by services and parameters and records ``controller_state`` of each
@@ -43,7 +43,7 @@ class Progress:
               flush=True)
 
 
-NOMINAL_STROKE_M = 75e-6        # data-sheet stroke at 150 V (DESIGN §4)
+NOMINAL_STROKE_M = 75e-6        # data-sheet stroke at 150 V (docs/design.md §6)
 
 
 def _window(d, t0):
@@ -121,7 +121,7 @@ def main(argv=None):
                   duration_s=7 / fm)
         skip = 1 / fm
         # Open loop (Fig. 8) drives the stage through its nominal linear map, 150 V <-> the
-        # 75 um stroke of the data sheet (DESIGN §4); the best straight line through the
+        # 75 um stroke of the data sheet (docs/design.md §6); the best straight line through the
         # identification loop is reported beside it.
         hd = raw['hyst_id']
         yv, vv = hd['measured_m'][1:], hd['voltage_v'][:-1]

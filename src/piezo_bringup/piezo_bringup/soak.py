@@ -1,4 +1,4 @@
-"""Soak run: the graph for a long time with a fault injected every few seconds (issue 9).
+"""Soak run: the graph for a long time with a fault injected every few seconds.
 
 One process: a simulated stage (sim + compensation, lockstep) and a hardware-like stage
 under ``/hw`` (driver on the fake backend + compensation stepping per sample, wall clock).

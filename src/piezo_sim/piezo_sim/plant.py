@@ -1,4 +1,4 @@
-"""The simulated stage of DESIGN §4, without rclpy.
+"""The simulated stage of docs/design.md §6, without rclpy.
 
 command [V] -> DAC (0-10 V, 16 bit, ZOH) -> amplifier (x15, clamp 0-150 V) -> asymmetric
 rate-independent hysteresis -> creep -> vibration (eq. 8, unity DC, exact ZOH) -> strain
@@ -12,7 +12,7 @@ operators and cubic therefore meet real model error, as on a real stack.
 Creep: three first-order lags (0.1, 1, 10 s) in parallel with the instantaneous path,
 static gain 1, so a held voltage drifts by ~2 % of the step over 10 s.
 
-Timing (DESIGN §3): ``step(v)`` is called with the command in force from t_k; it returns
+Timing (docs/design.md §4): ``step(v)`` is called with the command in force from t_k; it returns
 the sample y(t_k) (taken just after the DAC update, so the biproper eq. 8 feed-through acts
 at once) and advances every state to t_{k+1}. Streaming equals batch: ``run`` is a loop of
 ``step``.

@@ -1,4 +1,4 @@
-"""sim_node: the simulated stage in place of the hardware (DESIGN §3 timing, §4 plant).
+"""sim_node: the simulated stage in place of the hardware (docs/design.md §4 timing, §6 plant).
 
 Lockstep (default): this node owns /clock. It publishes displacement(t_k), waits for the
 command stamped with sample k, steps the plant (the command acts from t_{k+1}) and only

@@ -1,1 +1,2 @@
-"""Hardware driver package (lifecycle DAC/ADC driver): not implemented yet, see issue 6."""
+"""Lifecycle driver of the amplifier DAC and the strain-gauge ADC: ``driver_core`` (no rclpy),
+``backends`` (iio sysfs, fake), ``calibration`` (volts <-> codes) and ``driver_node``."""

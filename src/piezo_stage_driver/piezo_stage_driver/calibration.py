@@ -6,7 +6,7 @@ The IIO convention is used for both directions because it is what Linux converte
 5 V, 65535 is the largest code, 9.99985 V).
 
 A non-finite voltage never reaches ``round()``: it raises :class:`NonFiniteVoltageError`, and the
-caller goes to its fault path (RELIABILITY E7).
+caller goes to its fault path (docs/reliability.md E7).
 """
 
 import math

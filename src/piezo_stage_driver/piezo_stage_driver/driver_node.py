@@ -11,7 +11,7 @@ Transitions (ros2/demos lifecycle talker pattern) map onto :class:`DriverCore`:
 - command watchdog: armed by the first command; no command for ``watchdog.timeout_s`` ->
   fault latched, ramp to safe, until ``~/reset_fault`` (std_srvs/Trigger).
 - SIGINT / SIGTERM: the main loop leaves spinning and the safe voltage is written by direct
-  backend calls (``DriverCore.safe_exit``), not by a publish (ROS_SETUP pitfall 5).
+  backend calls (``DriverCore.safe_exit``), not by a publish (``ros.runner`` says why).
 
 Parameters are read at configure; change them while unconfigured (cleanup, set, configure).
 """

@@ -20,7 +20,7 @@ def e_rms_pct(y, y_d):
 
 
 def e_mhe_pct(y, y_d):
-    """Eq. 6 as DESIGN §5 defines it: max |y - y_d| over the range of y_d [%]."""
+    """Eq. 6 as docs/design.md §7 defines it: max |y - y_d| over the range of y_d [%]."""
     y, y_d = np.asarray(y, float), np.asarray(y_d, float)
     return 100.0 * float(np.max(np.abs(y - y_d))) / _range(y_d)
 

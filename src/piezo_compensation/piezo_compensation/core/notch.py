@@ -8,7 +8,8 @@ or zeta2 = 1 at 1839.5 Hz: a rounding or typo in the paper, we keep zeta2 = 1).
 Discretisation: Tustin pre-warped at f0 (python-control's ``sample_system``) so the notch
 centre lands exactly on f0 at any rate. The per-sample filter is a hand-written transposed
 direct-form II biquad on Python floats: ``scipy.signal.lfilter`` per sample costs ~13 us
-(ROS_SETUP.md), the biquad ~1 us. Its state is explicit (zi in, zf out), like lfilter's.
+(measured on these 2-core machines), the biquad ~1 us. Its state is explicit (zi in, zf
+out), like lfilter's.
 """
 
 import math

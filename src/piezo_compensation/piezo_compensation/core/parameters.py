@@ -1,4 +1,4 @@
-"""The compensation node's ROS parameters (DESIGN §3) as plain data, without rclpy.
+"""The compensation node's ROS parameters (docs/design.md §4) as plain data, without rclpy.
 
 ``SPECS`` lists every parameter: name, default, description with unit, read-only flag.
 ``config_from_values`` turns a full name -> value mapping into a validated ``ChainConfig``

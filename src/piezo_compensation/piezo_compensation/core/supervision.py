@@ -1,4 +1,4 @@
-"""Per-sample fault detection of the closed loop (RELIABILITY B2, B3, B4, C3), without ROS.
+"""Per-sample fault detection of the closed loop (docs/reliability.md B2, B3, B4, C3), without ROS.
 
 Each detector turns a symptom that persists into a fault reason; the node latches it and the
 chain goes to its safe state. All counters are plain ints/floats updated in O(1):

@@ -35,7 +35,7 @@ class PeriodicSchedule:
     queue behind a busy executor, so a late callback may be followed at once by the next
     one. ``tick()`` refuses a call that comes less than half a period after the previous
     one (a burst of catch-up steps would write stale commands faster than the slew limit
-    assumes, RELIABILITY D2). Lateness is the delay past the latest grid point; missed
+    assumes, docs/reliability.md D2). Lateness is the delay past the latest grid point; missed
     ticks are grid points that passed without an accepted call.
     """
 
