@@ -1,4 +1,4 @@
-"""Driver core on the fake backend and a fake IIO sysfs tree (docs/reliability.md B3, E1, E5, E7, A4).
+"""Driver core on the fake backend and a fake IIO sysfs tree (reliability cases B3 E1 E5 E7 A4).
 
 No ROS here: DriverCore is the whole safety logic of the driver node.
 """

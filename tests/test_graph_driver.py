@@ -1,4 +1,4 @@
-"""Driver node graph tests (docs/reliability.md E3, E4, E5, E6): real lifecycle services and topics.
+"""Driver node graph tests (reliability cases E3 E4 E5 E6): real lifecycle services and topics.
 
 E3/E6 run the node in this process on the fake backend, so every DAC write is in its log;
 E4/E5 run `driver_node` as a process on a fake IIO sysfs tree and read what it left there.

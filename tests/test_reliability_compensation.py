@@ -1,4 +1,4 @@
-"""docs/reliability.md cases of the compensation node not covered elsewhere: A2, A3, A5, B2, B4, C3,
+"""Reliability cases of the compensation node not covered elsewhere: A2, A3, A5, B2, B4, C3,
 C5, D1, D2, E2, F1 (docs/reliability.md maps every case to its test).
 
 Graph tests run sim + compensation in one process in lockstep; the invariants are checked on
