@@ -24,7 +24,8 @@ def read_code(root, name='out_voltage0_raw'):
 
 def check_invariants(log, gain=15.0, vmin=0.0, vmax=150.0, slew_v_per_s=2e5, rate_hz=2000.0,
                      bits=16, lsb_v=10.0 / 65536):
-    """The docs/reliability.md invariants on a write log of (t, dac_v, code). Returns the count checked.
+    """The invariants (docs/reliability.md) on a write log of (t, dac_v, code); returns the
+    count checked.
 
     The slew bound is per write (the driver's limiter steps once per write), with one LSB of
     quantisation allowed on top.

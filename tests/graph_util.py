@@ -66,8 +66,8 @@ class Graph:
 
 
 def check_voltages(states, vmin=0.0, vmax=150.0, slew_v_per_s=2e5, rate_hz=20000.0):
-    """The docs/reliability.md invariants on emitted voltages (finite, within limits, slew per sample);
-    returns how many were checked."""
+    """The invariants (docs/reliability.md) on emitted voltages: finite, within limits, slew
+    per sample; returns how many were checked."""
     prev = None
     for s in states:
         v = s.voltage_v
