@@ -9,6 +9,7 @@ import sys
 
 import pytest
 
+from piezo_bringup.experiments import TRACKING, paper_experiments
 from piezo_compensation.tools.bag_io import read_controller_state, topic_counts
 
 KEYS = {
@@ -55,8 +56,8 @@ def test_report_has_every_key_and_finite_numbers(report):
         else:
             assert all(f in r[top] for f in sub), top
     for f in ('1', '10', '50', '100'):
-        assert {'without_vc_erms_pct', 'with_vc_erms_pct', 'two_dof_erms_pct'} <= set(
-            r['sine'][f])
+        assert {f'{t}_erms_pct' for t in TRACKING} == set(r['sine'][f])
+    assert {f'{t}_erms_pct' for t in TRACKING} == set(r['triangle_50hz'])
     assert {'preview_samples', 'max_gain', 'cutoff_hz'} <= set(r['design']['two_dof'])
     assert _finite({k: v for k, v in r.items() if k != 'experiments'})
 
@@ -76,7 +77,8 @@ def test_numbers_are_plausible(report):
 
 def test_bags_read_back_with_the_reported_counts(report):
     out, r = report
-    assert len(r['experiments']) == 21   # 2 identification + 3 + step + 12 sines + 3
+    # 2 identification runs + the table: 3 multi-amplitude, step, 4 x 5 sines, 5 triangles
+    assert len(r['experiments']) == 2 + len(paper_experiments(quick=True)) == 31
     for name, x in r['experiments'].items():
         bag = os.path.join(out, x['bag'])
         counts = topic_counts(bag)

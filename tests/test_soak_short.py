@@ -1,5 +1,6 @@
 """A 20-second soak (the `make soak` script, shortened): every injected fault detected and
-recovered from, no invariant break. Keeps the soak script from rotting; the long run is
+recovered from, no invariant break on the emitted voltages or the fake DAC's write log, no
+gap in the sample indices. Keeps the soak script from rotting; the long run is
 `make soak SOAK_S=...`."""
 
 import re
@@ -12,11 +13,12 @@ def test_short_soak_detects_and_recovers_every_fault():
                           '--fault-every-s', '1.5', '--report-every-s', '10'],
                          capture_output=True, text=True, timeout=180)
     summary = out.stdout.strip().splitlines()[-1]
-    print(summary)
     m = re.search(r'faults injected (\d+) detected (\d+) recovered (\d+)\s+invariant breaks '
-                  r'(\d+)', summary)
+                  r'(\d+)\s+DAC writes checked (\d+) \(unchecked (\d+)\)\s+index gaps (\d+)',
+                  summary)
     assert m, out.stdout + out.stderr[-2000:]
-    injected, detected, recovered, breaks = map(int, m.groups())
+    injected, detected, recovered, breaks, checked, unchecked, gaps = map(int, m.groups())
     assert injected >= 6 and detected == injected and recovered == injected, out.stdout
-    assert breaks == 0
+    assert breaks == 0 and gaps == 0, summary
+    assert checked > 5000 and unchecked == 0, summary     # ~1 kHz for 20 s on the fake DAC
     assert out.returncode == 0

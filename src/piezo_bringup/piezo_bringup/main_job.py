@@ -1,10 +1,10 @@
-"""The main job (docs/design.md §7): the paper end to end, only through the running graph.
+"""The main job: the paper end to end, only through the running graph (docs/design.md §7).
 
-Starts sim + compensation in this process on one EventsExecutor, and an ``experimenter``
-node that drives them by services and parameters and records ``controller_state`` of each
-experiment to a bag. Identification and design run as the executables a user would run on
-their own bags (``identify_hysteresis``, ``identify_vibration``, ``design_controller``), and
-every figure of the report is computed from the bags.
+Starts sim + compensation in this process on one EventsExecutor, and a client node that
+drives them by services and parameters and records ``controller_state`` of each run to a
+bag. Identification and design run as the executables a user would run on their own bags
+(``identify_hysteresis``, ``identify_vibration``, ``design_controller``); the experiments are
+the table of ``experiments.py``; every figure of the report is computed from the bags.
 
     make demo              (python -m piezo_bringup.main_job --out results)
     ... --quick            shorter records, for the test suite
@@ -15,187 +15,141 @@ import json
 import os
 import time
 
-import numpy as np
 import rclpy
 
 from piezo_compensation.compensation_node import CompensationNode
-from piezo_compensation.core import metrics
 from piezo_compensation.tools.bag_io import topic_counts
 from piezo_compensation.tools.param_files import read_parameter_file
 from piezo_sim.sim_node import SimNode
 
-from . import report, stage_identification
+from . import experiments, report, stage_identification
 from .graph_client import GraphClient
 
-RATE = 20000.0
-SINE_FREQS = (1, 10, 50, 100)
+RATE_HZ = 20000.0
+HYSTERESIS_PEAKS_V = (130.0, 100.0, 70.0, 40.0)
 
 
 class Progress:
-    def __init__(self, total_steps):
+    """``[i/n] elapsed  what`` lines, so a long run shows where it is."""
+
+    def __init__(self, total_steps: int) -> None:
         self.t0 = time.monotonic()
         self.total = total_steps
         self.i = 0
 
-    def step(self, what):
+    def step(self, what: str) -> None:
         self.i += 1
         print(f'[{self.i:2d}/{self.total}] {time.monotonic() - self.t0:6.1f} s  {what}',
               flush=True)
 
 
-NOMINAL_STROKE_M = 75e-6        # data-sheet stroke at 150 V (docs/design.md §6)
+class MainJob:
+    """The steps of docs/design.md §7 on one graph client; ``run()`` returns the report."""
+
+    def __init__(self, client: GraphClient, quick: bool) -> None:
+        self.client = client
+        self.quick = quick
+        self.table = experiments.paper_experiments(quick)
+        self.progress = Progress(4 + len({x.group for x in self.table}))
+        self.report: dict = {'source': 'ros_graph', 'sample_rate_hz': RATE_HZ}
+        self.runs: dict = {}
+        self.hysteresis_params: dict = {}
+        self.model_path = ''
+
+    def identify(self) -> None:
+        """Inverse hysteresis from open-loop triangles, then the vibration model."""
+        c = self.client
+        self.progress.step('hysteresis identification: open-loop triangular voltage (§3.2)')
+        volts = stage_identification.voltage_triangles(RATE_HZ, 20.0 if self.quick else 5.0,
+                                                       HYSTERESIS_PEAKS_V)
+        self.runs['hyst_id'], hj, self.hysteresis_params = \
+            stage_identification.identify_hysteresis(c, volts)
+        self.report['identification'] = {'hysteresis': {
+            'method': 'lsq', 'n_operators': len(self.hysteresis_params['hysteresis.weights']),
+            **hj['fits']['lsq'], 'pso': hj['fits']['pso']}}
+        self.progress.step('vibration identification: band-limited white noise (§4.2)')
+        self.runs['vib_id'], vj, self.model_path = stage_identification.identify_vibration(
+            c, offset_m=30e-6, amplitude_m=1e-6, duration_s=0.5 if self.quick else 3.0)
+        self.report['identification']['vibration'] = vj
+
+    def design_and_load(self) -> dict:
+        """Notch and PI for the loop rate; loaded through the parameter services. Returns
+        the gain sets the experiments name."""
+        self.progress.step('design: notch (§4.1) and PI gains (§5.1)')
+        dj, dyaml = stage_identification.design(self.client, self.model_path)
+        dd = dj['discrete']
+        keep = ('kp', 'ki', 'gain_margin_db', 'phase_margin_deg', 'bandwidth_hz',
+                'tracking_bandwidth_hz')
+        self.report['design'] = {
+            'notch': dj['notch'], 'gain_margin_db': dd['gain_margin_db'],
+            'without_notch': {k: dd['without_notch'][k] for k in keep},
+            'with_notch': {k: dd['with_notch'][k] for k in keep},
+            'continuous': dj['continuous'], 'two_dof': dj['two_dof']}
+        self.progress.step('loading the identified and designed coefficients '
+                           '(set_parameters_atomically)')
+        self.client.set_params({f'notch.{k}': v for k, v in dj['notch'].items()})
+        self.client.set_params({'two_dof.fir_taps':
+                                read_parameter_file(dyaml)['two_dof.fir_taps']})
+        scale = {k: self.hysteresis_params[k] for k in ('hysteresis.position_scale_m',
+                                                        'hysteresis.voltage_scale_v')}
+        return experiments.gain_sets(dd, scale)
+
+    def run_experiments(self, gains: dict) -> None:
+        group = None
+        for x in self.table:
+            if x.group != group:
+                group = x.group
+                self.progress.step(f'experiments: {group} '
+                                   f'({sum(y.group == group for y in self.table)} runs)')
+            self.runs[x.name] = self.client.run(x.name, gains[x.gains], x.window_s,
+                                                **x.trajectory)
+
+    def run(self, sim: SimNode, comp: CompensationNode, out_dir: str) -> dict:
+        self.client.spin_until(lambda: sim.k > 10, 30)
+        if self.client.connect() != RATE_HZ:
+            raise RuntimeError(f'the compensation node runs at {self.client.rate_hz} Hz, '
+                               f'not {RATE_HZ}')
+        self.identify()
+        self.run_experiments(self.design_and_load())
+        self.report.update(experiments.evaluate(self.table, self.runs,
+                                                self.runs['hyst_id']).as_json())
+        c = self.client
+        self.report['loop'] = loop_figures(c, sim, comp)
+        self.report['experiments'] = c.experiments
+        for x in c.experiments.values():
+            x['bag_topics'] = topic_counts(os.path.join(out_dir, x['bag']))
+        return self.report
 
 
-def _window(d, t0):
-    m = d['t'] >= t0
-    return {k: v[m] for k, v in d.items()}
+def loop_figures(client: GraphClient, sim: SimNode, comp: CompensationNode) -> dict:
+    """Lockstep throughput of the whole job and the samples lost on either side."""
+    return {'steps': client.total_steps, 'wall_s': client.wall_in_loop,
+            'steps_per_s': client.total_steps / client.wall_in_loop,
+            'missed_steps': int(sim.missed_commands + comp.loop.counters.missed_samples)}
 
 
-def hysteresis_voltage_table(quick):
-    """Triangles of decreasing amplitude from 0 V (paper Fig. 6a), rate-independent plant."""
-    return stage_identification.voltage_triangles(RATE, 20.0 if quick else 5.0,
-                                                  (130.0, 100.0, 70.0, 40.0))
-
-
-def main(argv=None):
+def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--out', default='results')
     ap.add_argument('--quick', action='store_true', help='short records (test suite)')
     a = ap.parse_args(argv)
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
-    q = a.quick
-    rclpy.init()
+    rclpy.init(args=[])
     args = ['--ros-args', '-p', 'use_sim_time:=true']
-    e = GraphClient(a.out, local_nodes=(SimNode(cli_args=args), CompensationNode(cli_args=args)),
-                    cli_args=args)
-    sim, comp = e.local_nodes
-    prog = Progress(8)
-    R = {'source': 'ros_graph', 'sample_rate_hz': RATE}
-    raw = {}
+    sim, comp = SimNode(cli_args=args), CompensationNode(cli_args=args)
+    client = GraphClient(a.out, local_nodes=(sim, comp), cli_args=args)
     t_start = time.monotonic()
+    job = MainJob(client, a.quick)
     try:
-        e.spin_until(lambda: sim.k > 10, 30)
-        if e.connect() != RATE:
-            raise RuntimeError(f'the compensation node runs at {e.rate_hz} Hz, not {RATE}')
-        # 1. hysteresis identification, open-loop voltage triangles
-        prog.step('hysteresis identification: open-loop triangular voltage (§3.2)')
-        raw['hyst_id'], hj, hparams = stage_identification.identify_hysteresis(
-            e, hysteresis_voltage_table(q))
-        R['identification'] = {'hysteresis': {
-            'method': 'lsq', 'n_operators': len(hparams['hysteresis.weights']),
-            **hj['fits']['lsq'], 'pso': hj['fits']['pso']}}
-        # 2. vibration identification on the hysteresis-compensated plant
-        prog.step('vibration identification: band-limited white noise (§4.2)')
-        raw['vib_id'], vj, myaml = stage_identification.identify_vibration(
-            e, offset_m=30e-6, amplitude_m=1e-6, duration_s=0.5 if q else 3.0)
-        R['identification']['vibration'] = vj
-        # 3. design
-        prog.step('design: notch (§4.1) and PI gains (§5.1)')
-        dj, dyaml = stage_identification.design(e, myaml)
-        dd = dj['discrete']
-        R['design'] = {'notch': dj['notch'], 'gain_margin_db': dd['gain_margin_db'],
-                       'without_notch': {k: dd['without_notch'][k] for k in
-                                         ('kp', 'ki', 'gain_margin_db', 'phase_margin_deg',
-                                          'bandwidth_hz', 'tracking_bandwidth_hz')},
-                       'with_notch': {k: dd['with_notch'][k] for k in
-                                      ('kp', 'ki', 'gain_margin_db', 'phase_margin_deg',
-                                       'bandwidth_hz', 'tracking_bandwidth_hz')},
-                       'continuous': dj['continuous']}
-        # 4. load through the parameter services
-        prog.step('loading the identified and designed coefficients (set_parameters_atomically)')
-        notch = {f'notch.{k}': v for k, v in dj['notch'].items()}
-        e.set_params(notch)
-        e.set_params({'two_dof.fir_taps': read_parameter_file(dyaml)['two_dof.fir_taps']})
-        R['design']['two_dof'] = dj['two_dof']
-        nv = {'notch.enabled': False, 'feedback.enabled': True, 'feedforward.enabled': True,
-              'pi.kp': dd['without_notch']['kp'], 'pi.ki': dd['without_notch']['ki']}
-        vc = {'notch.enabled': True, 'feedback.enabled': True, 'feedforward.enabled': True,
-              'pi.kp': dd['with_notch']['kp'], 'pi.ki': dd['with_notch']['ki']}
-        tdof = dict(vc, **{'two_dof.enabled': True})
-        vc = dict(vc, **{'two_dof.enabled': False})
-        nv = dict(nv, **{'two_dof.enabled': False})
-        # 5. experiments
-        prog.step('Figs. 8, 7, 14: multi-amplitude open loop, feedforward, feedback')
-        fm = 20.0 if q else 5.0
-        ma = dict(kind='multi_amplitude', amplitude=25e-6, offset=30e-6, frequency_hz=fm,
-                  duration_s=7 / fm)
-        skip = 1 / fm
-        # Open loop (Fig. 8) drives the stage through its nominal linear map, 150 V <-> the
-        # 75 um stroke of the data sheet (docs/design.md §6); the best straight line through the
-        # identification loop is reported beside it.
-        hd = raw['hyst_id']
-        yv, vv = hd['measured_m'][1:], hd['voltage_v'][:-1]
-        lsq_volts_per_m = float(np.dot(vv, yv) / np.dot(yv, yv))
-        volts_per_m = 150.0 / NOMINAL_STROKE_M
-        hscale = {k: hparams[k] for k in ('hysteresis.position_scale_m',
-                                          'hysteresis.voltage_scale_v')}
-        raw['fig8'] = e.run('fig8_open_loop', {'feedforward.enabled': False,
-                                               'feedback.enabled': False,
-                                               'two_dof.enabled': False,
-                                               'hysteresis.voltage_scale_v': 150.0,
-                                               'hysteresis.position_scale_m':
-                                                   150.0 / volts_per_m}, skip, **ma)
-        raw['fig7'] = e.run('fig7_feedforward', dict(hscale, **{
-            'feedforward.enabled': True, 'feedback.enabled': False,
-            'two_dof.enabled': False}), skip, **ma)
-        raw['fig14'] = e.run('fig14_feedback', vc, skip, **ma)
-        hy = {}
-        for key, fig in (('open_loop', 'fig8'), ('feedforward', 'fig7'), ('feedback', 'fig14')):
-            w = _window(raw[fig], skip)
-            hy[f'{key}_emhe_pct'] = metrics.e_mhe_pct(w['measured_m'], w['reference_m'])
-            if key == 'feedback':
-                hy['feedback_erms_pct'] = metrics.e_rms_pct(w['measured_m'], w['reference_m'])
-        hy['open_loop_linear_map_um_per_150v'] = 150.0 / volts_per_m * 1e6
-        hy['lsq_line_um_per_150v'] = 150.0 / lsq_volts_per_m * 1e6
-        R['hysteresis'] = hy
-        prog.step('Fig. 13: step-like trajectory')
-        raw['fig13'] = e.run('fig13_step', vc, 0.0, kind='steps', levels=[10e-6, 30e-6, 50e-6,
-                                                                            30e-6, 10e-6],
-                             step_period_s=0.01, duration_s=0.05)
-        d = raw['fig13']
-        m = (d['t'] >= 0.01) & (d['t'] < 0.02)
-        tt, yy = d['t'][m] - 0.01, d['measured_m'][m]
-        R['step'] = {'rise_time_ms': 1e3 * metrics.rise_time_s(tt, yy, 10e-6, 30e-6),
-                     'settling_time_ms': 1e3 * metrics.settling_time_s(tt, yy, 10e-6, 30e-6),
-                     'steady_state_error_pct': metrics.steady_state_error_pct(
-                         yy[-40:], 30e-6, 10e-6)}
-        prog.step('Table 2 / Fig. 16: sines 1, 10, 50, 100 Hz over 60 um, without VC, with VC, '
-                  '2-DOF')
-        R['sine'] = {}
-        for f in SINE_FREQS:
-            dur = max(2.0 / f, 0.1) if not q else max(0.3 / f if f == 1 else 2.0 / f, 0.04)
-            sk = 0.2 * dur
-            row = {}
-            for tag, params in (('without_vc', nv), ('with_vc', vc), ('two_dof', tdof)):
-                name = f'sine_{f}hz_{tag}'
-                raw[name] = e.run(name, params, sk, kind='sine', amplitude=30e-6,
-                                  offset=37.5e-6, frequency_hz=float(f), duration_s=dur)
-                w = _window(raw[name], sk)
-                row[f'{tag}_erms_pct'] = metrics.e_rms_pct(w['measured_m'], w['reference_m'])
-            R['sine'][str(f)] = row
-        prog.step('Fig. 15: 50 Hz triangle without VC, with VC, 2-DOF')
-        R['triangle_50hz'] = {}
-        for tag, params in (('without_vc', nv), ('with_vc', vc), ('two_dof', tdof)):
-            raw[f'fig15_{tag}'] = e.run(f'fig15_triangle_{tag}', params, 0.02,
-                                        kind='triangle', amplitude=30e-6, offset=37.5e-6,
-                                        frequency_hz=50.0, duration_s=0.1)
-            w = _window(raw[f'fig15_{tag}'], 0.02)
-            R['triangle_50hz'][f'{tag}_erms_pct'] = metrics.e_rms_pct(w['measured_m'],
-                                                                      w['reference_m'])
-        R['loop'] = {'steps': e.total_steps, 'wall_s': e.wall_in_loop,
-                     'steps_per_s': e.total_steps / e.wall_in_loop,
-                     'missed_steps': int(sim.missed_commands + comp.loop.counters.missed_samples)}
-        R['experiments'] = e.experiments
-        for x in e.experiments.values():
-            x['bag_topics'] = topic_counts(os.path.join(a.out, x['bag']))
+        result = job.run(sim, comp, a.out)
     finally:
-        e.close()
+        client.close()
         rclpy.shutdown()
-    R['total_wall_s'] = time.monotonic() - t_start
+    result['total_wall_s'] = time.monotonic() - t_start
     with open(os.path.join(a.out, 'report.json'), 'w') as f:
-        json.dump(R, f, indent=2)
-    report.write_all(a.out, R, raw, hparams)
-    report.print_summary(R)
+        json.dump(result, f, indent=2)
+    report.write_all(a.out, result, job.runs, job.hysteresis_params, job.table)
+    report.print_summary(result)
 
 
 if __name__ == '__main__':

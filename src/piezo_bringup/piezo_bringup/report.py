@@ -1,10 +1,14 @@
 """report.md, figures and the terminal summary of the main job, from measured data only.
 
-The only numbers not computed from the graph's recordings are the paper's, in the
-"paper" column, for comparison.
+The only numbers not computed from the graph's recordings are the paper's (the "paper"
+column) and our own targets (the "target" column, with a met / missed mark). Rows that are
+calibration targets of the simulated stage say so: matching the paper there shows the
+simulator is calibrated, not that the controller works. Every sentence of "Why ours differ"
+is built from the numbers it cites.
 """
 
 import os
+from collections.abc import Mapping
 
 import matplotlib
 import numpy as np
@@ -12,80 +16,102 @@ import numpy as np
 matplotlib.use('Agg')
 import matplotlib.pyplot as plt  # noqa: E402
 
-from piezo_compensation.core.hysteresis import HysteresisParams, ModifiedPrandtlIshlinskii  # noqa
+from piezo_compensation.core import design  # noqa: E402
+from piezo_compensation.core.hysteresis import (
+    HysteresisParams,
+    ModifiedPrandtlIshlinskii,  # noqa: E402
+)
+from piezo_compensation.core.models import load_model, paper_model  # noqa: E402
+from piezo_compensation.core.notch import NotchParams  # noqa: E402
 from piezo_compensation.core.vibration_id import frequency_response  # noqa: E402
 
+from .experiments import SINE_FREQS_HZ, TRACKING, Experiment  # noqa: E402
+
+# Table 2 of the paper: e_rms [%] without / with vibration compensation.
 PAPER_SINE = {'1': (0.23, 0.0071), '10': (2.34, 0.040), '50': (10.07, 0.32),
               '100': (14.57, 0.93)}
+# Our 2-DOF targets: the paper's with-VC figure at 1 and 10 Hz, a third of it at 50/100 Hz.
+TWO_DOF_TARGET = {f: (p1 if f in ('1', '10') else p1 / 3) for f, (_, p1) in PAPER_SINE.items()}
+CALIBRATION = ' (calibration target of the simulated stage)'
+LABEL = {'without_vc': 'without VC (tuned)', 'with_vc': 'with VC (tuned)',
+         'two_dof': '2-DOF', 'paper_gains_without_vc': 'paper gains without VC',
+         'paper_gains_with_vc': 'paper gains with VC'}
+
+Row = tuple[str, object, object, object]      # name, ours, paper, target (<= value or '')
 
 
-def _rows(R):
+def _rows(R: Mapping) -> list[Row]:
     h, s, d = R['hysteresis'], R['step'], R['design']
     ih = R['identification']['hysteresis']
-    rows = [
-        ('sigma_h of the inverse fit (LSQ) [%]', ih['sigma_h_pct'], 0.55),
-        ('e_maxh of the inverse fit (LSQ) [%]', ih['e_maxh_pct'], 1.29),
-        ('sigma_h of the inverse fit (PSO) [%]', ih['pso']['sigma_h_pct'], 0.55),
-        ('e_mhe open loop (Fig. 8) [%]', h['open_loop_emhe_pct'], 13.19),
-        ('e_mhe feedforward (Fig. 7) [%]', h['feedforward_emhe_pct'], 2.46),
-        ('e_mhe feedback + notch (Fig. 14) [%]', h['feedback_emhe_pct'], 0.068),
-        ('e_rms feedback + notch (Fig. 14) [%]', h['feedback_erms_pct'], 0.0072),
+    wo, wi = d['without_notch'], d['with_notch']
+    rows: list[Row] = [
+        ('sigma_h of the inverse fit (LSQ) [%]', ih['sigma_h_pct'], 0.55, ''),
+        ('e_maxh of the inverse fit (LSQ) [%]', ih['e_maxh_pct'], 1.29, ''),
+        ('sigma_h of the inverse fit (PSO) [%]', ih['pso']['sigma_h_pct'], 0.55, ''),
+        ('e_mhe open loop (Fig. 8) [%]' + CALIBRATION, h['open_loop_emhe_pct'], 13.19, ''),
+        ('e_mhe feedforward (Fig. 7) [%]', h['feedforward_emhe_pct'], 2.46, ''),
+        ('e_mhe feedback + notch (Fig. 14) [%]', h['feedback_emhe_pct'], 0.068, ''),
+        ('e_rms feedback + notch (Fig. 14) [%]', h['feedback_erms_pct'], 0.0072, ''),
         ('plant GM without / with notch [dB]',
          f"{d['gain_margin_db']['plant']:.2f} / {d['gain_margin_db']['plant_with_notch']:.2f}",
-         '5.4 / 21.7'),
-        ('PI without notch: kp, ki', f"{d['without_notch']['kp']:.3g}, "
-         f"{d['without_notch']['ki']:.4g}", '0.1, 100'),
+         '5.4 / 21.7', ''),
+        ('PI without notch: kp, ki', f"{wo['kp']:.3g}, {wo['ki']:.4g}", '0.1, 100', ''),
         ('PI without notch: GM dB / PM deg / BW Hz',
-         f"{d['without_notch']['gain_margin_db']:.2f} / "
-         f"{d['without_notch']['phase_margin_deg']:.0f} / "
-         f"{d['without_notch']['bandwidth_hz']:.0f}", '7.34 / 115 / 67'),
-        ('PI with notch: kp, ki', f"{d['with_notch']['kp']:.3g}, {d['with_notch']['ki']:.4g}",
-         '0.1, 400'),
+         f"{wo['gain_margin_db']:.2f} / {wo['phase_margin_deg']:.0f} / "
+         f"{wo['bandwidth_hz']:.0f}", '7.34 / 115 / 67', ''),
+        ('PI with notch: kp, ki', f"{wi['kp']:.3g}, {wi['ki']:.4g}", '0.1, 400', ''),
         ('PI with notch: GM dB / PM deg / BW Hz',
-         f"{d['with_notch']['gain_margin_db']:.2f} / {d['with_notch']['phase_margin_deg']:.0f}"
-         f" / {d['with_notch']['bandwidth_hz']:.0f}", '7.02 / 54 / 605'),
-        ('step rise time 10-90 % [ms]', s['rise_time_ms'], 0.7),
-        ('step settling time 5 % [ms]', s['settling_time_ms'], 2.0),
-        ('step steady-state error [%]', s['steady_state_error_pct'], 0.0),
+         f"{wi['gain_margin_db']:.2f} / {wi['phase_margin_deg']:.0f} / "
+         f"{wi['bandwidth_hz']:.0f}", '7.02 / 54 / 605', ''),
+        ('step rise time 10-90 % [ms]', s['rise_time_ms'], 0.7, ''),
+        ('step settling time 5 % [ms]', s['settling_time_ms'], 2.0, ''),
+        ('step steady-state error [%]', s['steady_state_error_pct'], 0.0, ''),
     ]
     for f, (p0, p1) in PAPER_SINE.items():
         r = R['sine'][f]
-        rows.append((f'sine {f} Hz e_rms without VC [%]', r['without_vc_erms_pct'], p0))
-        rows.append((f'sine {f} Hz e_rms with VC [%]', r['with_vc_erms_pct'], p1))
+        rows.append((f'sine {f} Hz e_rms without VC [%]', r['without_vc_erms_pct'], p0, ''))
+        rows.append((f'sine {f} Hz e_rms with VC [%]', r['with_vc_erms_pct'], p1, ''))
         rows.append((f'sine {f} Hz e_rms 2-DOF (beyond the paper) [%]',
-                     r['two_dof_erms_pct'], f'target <= {p1 / 3:.3g}' if f in ('50', '100')
-                     else f'target <= {p1:.3g}'))
+                     r['two_dof_erms_pct'], '-', TWO_DOF_TARGET[f]))
     t = R['triangle_50hz']
     rows.append(('50 Hz triangle e_rms noVC / VC / 2-DOF [%]',
                  f"{t['without_vc_erms_pct']:.3g} / {t['with_vc_erms_pct']:.3g} / "
-                 f"{t['two_dof_erms_pct']:.3g}", '-'))
+                 f"{t['two_dof_erms_pct']:.3g}", '-', ''))
     return rows
 
 
-def _fmt(x):
+def _fmt(x: object) -> str:
     return f'{x:.4g}' if isinstance(x, float) else str(x)
 
 
-def print_summary(R):
-    print('\n' + '=' * 78)
-    print(f"{'figure':48s} {'ours':>14s} {'paper':>14s}")
-    print('-' * 78)
-    for name, ours, paper in _rows(R):
-        print(f'{name:48s} {_fmt(ours):>14s} {_fmt(paper):>14s}')
+def _mark(ours: object, target: object) -> str:
+    if not isinstance(target, float):
+        return ''
+    return 'met' if isinstance(ours, float) and ours <= target else 'missed'
+
+
+def print_summary(R: Mapping) -> None:
+    print('\n' + '=' * 96)
+    print(f"{'figure':58s} {'ours':>10s} {'paper':>12s} {'target':>8s}")
+    print('-' * 96)
+    for name, ours, paper, target in _rows(R):
+        tgt = f'<= {target:.3g} {_mark(ours, target)}' if isinstance(target, float) else ''
+        print(f'{name[:58]:58s} {_fmt(ours):>10s} {_fmt(paper):>12s} {tgt}')
     lp = R['loop']
-    print('-' * 78)
+    print('-' * 96)
     print(f"graph: {lp['steps']} lockstep samples in {lp['wall_s']:.1f} s = "
           f"{lp['steps_per_s']:.0f} samples/s, missed {lp['missed_steps']}; "
           f"total {R['total_wall_s']:.1f} s")
 
 
-def _save(fig, out, name):
+# ---------------------------------------------------------------- figures, one each
+def _save(fig: plt.Figure, out: str, name: str) -> None:
     fig.tight_layout()
     fig.savefig(os.path.join(out, 'figures', name), dpi=110)
     plt.close(fig)
 
 
-def _tracking(out, name, title, d, window):
+def _time_plot(out: str, name: str, title: str, d: Mapping, window_s: float) -> None:
     fig, ax = plt.subplots(2, 1, figsize=(8, 5.5), sharex=True)
     t = d['t'] * 1e3
     ax[0].plot(t, d['reference_m'] * 1e6, label='desired $y_d$')
@@ -94,14 +120,14 @@ def _tracking(out, name, title, d, window):
     ax[0].legend()
     ax[0].set_title(title)
     ax[1].plot(t, (d['measured_m'] - d['reference_m']) * 1e6, color='C3')
-    ax[1].axvline(window * 1e3, color='k', lw=0.8, ls=':')
+    ax[1].axvline(window_s * 1e3, color='k', lw=0.8, ls=':')
     ax[1].set_ylabel('error $y - y_d$ [µm]')
     ax[1].set_xlabel('time [ms]')
     _save(fig, out, name)
 
 
-def _loop(out, name, title, d, window):
-    m = d['t'] >= window
+def _loop_plot(out: str, name: str, title: str, d: Mapping, window_s: float) -> None:
+    m = d['t'] >= window_s
     fig, ax = plt.subplots(figsize=(5.5, 5))
     ax.plot(d['reference_m'][m] * 1e6, d['measured_m'][m] * 1e6)
     lim = [d['reference_m'][m].min() * 1e6, d['reference_m'][m].max() * 1e6]
@@ -113,47 +139,8 @@ def _loop(out, name, title, d, window):
     _save(fig, out, name)
 
 
-def _fig12(out, R):
-    """Open loop C*G and closed loop T with and without the notch, designed gains, on the
-    identified model, discrete at the loop rate (as the node runs it)."""
-    from piezo_compensation.core import design
-    from piezo_compensation.core.models import load_model
-    from piezo_compensation.core.notch import NotchParams
-    model = load_model(os.path.join(out, 'params', 'vibration_model.yaml'))
-    rate = R['sample_rate_hz']
-    f = design.model_grid_hz(model, rate, n=2000)
-    g = design.response(design.plant(model, rate), f)
-    n = R['design']['notch']
-    notch = design.response(design.notch_sys(NotchParams(n['f0_hz'], n['zeta1'], n['zeta2']),
-                                             rate), f)
-    fig, ax = plt.subplots(1, 3, figsize=(15, 4))
-    for tag, nf in (('without_notch', 1.0), ('with_notch', notch)):
-        d = R['design'][tag]
-        L = g * nf * design.response(design.pi_tf(d['kp'], d['ki'], rate), f)
-        T = L / (1 + L)
-        lab = (f"{tag.replace('_', ' ')}: kp {d['kp']:.3g}, ki {d['ki']:.4g}, "
-               f"GM {d['gain_margin_db']:.1f} dB, PM {d['phase_margin_deg']:.0f} deg")
-        ax[0].semilogx(f, 20 * np.log10(np.abs(L)), label=lab)
-        ax[1].semilogx(f, np.degrees(np.unwrap(np.angle(L))), label=tag)
-        ax[2].semilogx(f, 20 * np.log10(np.abs(T)),
-                       label=f"{tag}: -3 dB at {d['bandwidth_hz']:.0f} Hz")
-    for a, t, yl in ((ax[0], '(a) open loop |C G|', 'dB'), (ax[1], '(a) open loop phase',
-                                                           'deg'),
-                     (ax[2], '(b) closed loop |T|', 'dB')):
-        a.set_title(f'Fig. 12 {t}')
-        a.set_xlabel('frequency [Hz]')
-        a.set_ylabel(yl)
-        a.grid(True, which='both', alpha=0.3)
-        a.legend(fontsize=7)
-    ax[1].axhline(-180, color='k', lw=0.6)
-    ax[2].axhline(-3, color='k', lw=0.6, ls=':')
-    _save(fig, out, 'fig12_loop_with_without_notch.png')
-
-
-def write_all(out, R, raw, hparams):
-    os.makedirs(os.path.join(out, 'figures'), exist_ok=True)
-    _fig12(out, R)
-    # Fig. 6: inverse hysteresis, measured vs model
+def fig06_inverse_hysteresis(out: str, raw: Mapping, hparams: Mapping) -> None:
+    """Fig. 6: the open-loop identification run and the inverse model over it."""
     d = raw['hyst_id']
     p = HysteresisParams(p1=hparams['hysteresis.p1'], p2=hparams['hysteresis.p2'],
                          weights=tuple(hparams['hysteresis.weights']),
@@ -174,93 +161,207 @@ def write_all(out, R, raw, hparams):
     ax[1].set_title('Fig. 6(b) inverse hysteresis loops')
     ax[1].legend()
     _save(fig, out, 'fig06_inverse_hysteresis.png')
-    w = R['experiments']
-    for key, exp, name, title in (
-            ('fig8', 'fig8_open_loop', 'fig08_open_loop', 'Fig. 8 open loop'),
-            ('fig7', 'fig7_feedforward', 'fig07_feedforward', 'Fig. 7 feedforward (inverse P-I)'),
-            ('fig14', 'fig14_feedback', 'fig14_feedback', 'Fig. 14 PI + notch + inverse P-I')):
-        win = w[exp]['window_s'][0]
-        _tracking(out, f'{name}_time.png', title, raw[key], win)
-        _loop(out, f'{name}_loop.png', title + ': output vs input', raw[key], win)
-    # Fig. 10: frequency response of the compensated plant, measured vs model vs notch
+
+
+def fig07_08_14_multi_amplitude(out: str, raw: Mapping, by: Mapping[str, Experiment]) -> None:
+    """Figs. 8, 7, 14: open loop, feedforward, feedback + notch over time and as loops."""
+    for exp, stem, title in (
+            ('fig8_open_loop', 'fig08_open_loop', 'Fig. 8 open loop'),
+            ('fig7_feedforward', 'fig07_feedforward', 'Fig. 7 feedforward (inverse P-I)'),
+            ('fig14_feedback', 'fig14_feedback', 'Fig. 14 PI + notch + inverse P-I')):
+        win = by[exp].window_s
+        _time_plot(out, f'{stem}_time.png', title, raw[exp], win)
+        _loop_plot(out, f'{stem}_loop.png', title + ': output vs input', raw[exp], win)
+
+
+def fig10_frequency_response(out: str, R: Mapping, raw: Mapping) -> None:
+    """Fig. 10: measured response of the compensated plant, identified and paper models."""
     dv = raw['vib_id']
     f, h, _ = frequency_response(dv['notch_output_m'], dv['measured_m'], R['sample_rate_hz'])
     m = (f > 10) & (f < 5000)
     fig, ax = plt.subplots(figsize=(8, 4))
     ax.semilogx(f[m], 20 * np.log10(np.abs(h[m])), label='measured (H1, through the graph)')
-    from piezo_compensation.core import design
-    from piezo_compensation.core.models import load_model, paper_model
-    for model, lab, st in ((load_model(os.path.join(out, 'params', 'vibration_model.yaml')),
-                            'identified 5th-order model', '--'),
+    for model, lab, st in ((load_model(_model_path(out)), 'identified model', '--'),
                            (paper_model(), "paper's eq. 8 (unity DC gain)", ':')):
         g = design.response(model.tf(), f[m])
         ax.semilogx(f[m], 20 * np.log10(np.abs(g)), st, label=lab)
     ax.set_xlabel('frequency [Hz]')
     ax.set_ylabel('|y / y_h| [dB]')
-    res = R['identification']['vibration']['resonances']
-    for r in res:
+    for r in R['identification']['vibration']['resonances']:
         ax.axvline(r['f_hz'], color='k', ls=':', lw=0.8)
     ax.set_title('Fig. 10 hysteresis-compensated plant; dotted: identified resonances')
     ax.legend()
     _save(fig, out, 'fig10_frequency_response.png')
-    _tracking(out, 'fig13_step.png', 'Fig. 13 step-like trajectory (PI + notch)', raw['fig13'],
-              0.0)
-    for tag in ('without_vc', 'with_vc', 'two_dof'):
-        _tracking(out, f'fig15_triangle_50hz_{tag}.png', f'Fig. 15 50 Hz triangle, {tag}',
-                  raw[f'fig15_{tag}'], 0.02)
-    fig, axs = plt.subplots(3, 4, figsize=(16, 9))
-    for j, fq in enumerate(('1', '10', '50', '100')):
-        for i, tag in enumerate(('without_vc', 'with_vc', 'two_dof')):
+
+
+def fig12_loop_with_without_notch(out: str, R: Mapping) -> None:
+    """Fig. 12: open loop C*G and closed loop T with and without the notch, designed gains,
+    identified model, discrete at the loop rate (as the node runs it)."""
+    model = load_model(_model_path(out))
+    rate = R['sample_rate_hz']
+    f = design.model_grid_hz(model, rate, n=2000)
+    g = design.response(design.plant(model, rate), f)
+    n = R['design']['notch']
+    notch = design.response(design.notch_sys(NotchParams(n['f0_hz'], n['zeta1'], n['zeta2']),
+                                             rate), f)
+    fig, ax = plt.subplots(1, 3, figsize=(15, 4))
+    for tag, nf in (('without_notch', 1.0), ('with_notch', notch)):
+        d = R['design'][tag]
+        L = g * nf * design.response(design.pi_tf(d['kp'], d['ki'], rate), f)
+        T = L / (1 + L)
+        lab = (f"{tag.replace('_', ' ')}: kp {d['kp']:.3g}, ki {d['ki']:.4g}, "
+               f"GM {d['gain_margin_db']:.1f} dB, PM {d['phase_margin_deg']:.0f} deg")
+        ax[0].semilogx(f, 20 * np.log10(np.abs(L)), label=lab)
+        ax[1].semilogx(f, np.degrees(np.unwrap(np.angle(L))), label=tag)
+        ax[2].semilogx(f, 20 * np.log10(np.abs(T)),
+                       label=f"{tag}: -3 dB at {d['bandwidth_hz']:.0f} Hz")
+    for a, t, yl in ((ax[0], '(a) open loop |C G|', 'dB'),
+                     (ax[1], '(a) open loop phase', 'deg'), (ax[2], '(b) closed loop |T|', 'dB')):
+        a.set_title(f'Fig. 12 {t}')
+        a.set_xlabel('frequency [Hz]')
+        a.set_ylabel(yl)
+        a.grid(True, which='both', alpha=0.3)
+        a.legend(fontsize=7)
+    ax[1].axhline(-180, color='k', lw=0.6)
+    ax[2].axhline(-3, color='k', lw=0.6, ls=':')
+    _save(fig, out, 'fig12_loop_with_without_notch.png')
+
+
+def fig13_step(out: str, raw: Mapping) -> None:
+    _time_plot(out, 'fig13_step.png', 'Fig. 13 step-like trajectory (PI + notch)',
+               raw['fig13_step'], 0.0)
+
+
+def fig15_triangles(out: str, raw: Mapping, by: Mapping[str, Experiment]) -> None:
+    for tag in TRACKING:
+        name = f'fig15_triangle_{tag}'
+        _time_plot(out, f'{name}.png', f'Fig. 15 50 Hz triangle, {LABEL[tag]}', raw[name],
+                   by[name].window_s)
+
+
+def fig16_sines(out: str, R: Mapping, raw: Mapping) -> None:
+    """Fig. 16 / Table 2: every sine run, one column per frequency, one row per gain set."""
+    fig, axs = plt.subplots(len(TRACKING), len(SINE_FREQS_HZ), figsize=(16, 3 * len(TRACKING)),
+                            squeeze=False)
+    for j, fq in enumerate(str(f) for f in SINE_FREQS_HZ):
+        for i, tag in enumerate(TRACKING):
             dd = raw[f'sine_{fq}hz_{tag}']
-            axs[i, j].plot(dd['t'] * 1e3, dd['reference_m'] * 1e6, label='desired')
-            axs[i, j].plot(dd['t'] * 1e3, dd['measured_m'] * 1e6, '--', label='measured')
-            axs[i, j].set_title(f'{fq} Hz {tag}: e_rms '
-                                f"{R['sine'][fq][tag + '_erms_pct']:.3g} %")
-            axs[i, j].set_xlabel('time [ms]')
-            axs[i, j].set_ylabel('µm')
+            a = axs[i, j]
+            a.plot(dd['t'] * 1e3, dd['reference_m'] * 1e6, label='desired')
+            a.plot(dd['t'] * 1e3, dd['measured_m'] * 1e6, '--', label='measured')
+            a.set_title(f"{fq} Hz {LABEL[tag]}: e_rms {R['sine'][fq][tag + '_erms_pct']:.3g} %",
+                        fontsize=9)
+            a.set_xlabel('time [ms]')
+            a.set_ylabel('µm')
     axs[0, 0].legend()
     _save(fig, out, 'fig16_sines.png')
+
+
+def _model_path(out: str) -> str:
+    return os.path.join(out, 'params', 'vibration_model.yaml')
+
+
+def write_all(out: str, R: Mapping, raw: Mapping, hparams: Mapping,
+              table: list[Experiment]) -> None:
+    os.makedirs(os.path.join(out, 'figures'), exist_ok=True)
+    by = {x.name: x for x in table}
+    fig06_inverse_hysteresis(out, raw, hparams)
+    fig07_08_14_multi_amplitude(out, raw, by)
+    fig10_frequency_response(out, R, raw)
+    fig12_loop_with_without_notch(out, R)
+    fig13_step(out, raw)
+    fig15_triangles(out, raw, by)
+    fig16_sines(out, R, raw)
     _write_md(out, R)
 
 
-def _write_md(out, R):
+# ---------------------------------------------------------------- report.md
+def _resonance_peak(out: str, rate_hz: float) -> tuple[float, float]:
+    """(peak |G| in dB, its frequency in Hz) of the identified model, in its valid band."""
+    model = load_model(_model_path(out))
+    f = design.model_grid_hz(model, rate_hz, n=4000)
+    g = np.abs(design.response(model.tf(), f))
+    i = int(np.argmax(g))
+    return 20 * np.log10(g[i]), float(f[i])
+
+
+def why_margins(R: Mapping, peak_db: float, peak_hz: float) -> str:
+    gm = R['design']['gain_margin_db']
+    s = (f"The design uses the vibration model identified through the graph, evaluated up "
+         f"to the {R['identification']['vibration'].get('valid_max_hz', float('nan')):g} Hz "
+         f"it was fitted to. Its plant gain margin is {gm['plant']:.2f} dB without and "
+         f"{gm['plant_with_notch']:.2f} dB with the notch (paper 5.4 / 21.7 dB). ")
+    if peak_db > 0:
+        s += (f'With the unity DC gain of the compensated plant the resonance peaks at '
+              f'{peak_db:+.1f} dB ({peak_hz:.0f} Hz), so it crosses 0 dB by itself; the '
+              'printed k0 of eq. 8, which gives DC 0.0486, hides this in the paper.')
+    else:
+        s += (f'The resonance peaks at {peak_db:+.1f} dB ({peak_hz:.0f} Hz), below 0 dB.')
+    return s
+
+
+def why_gains(R: Mapping) -> str:
+    wo, wi = R['design']['without_notch'], R['design']['with_notch']
+    b0 = wo.get('tracking_bandwidth_hz', float('nan'))
+    b1 = wi.get('tracking_bandwidth_hz', float('nan'))
+    tuning = ('The automatic tuning (largest tracking bandwidth |S| < -3 dB with GM >= 7 dB, '
+              'PM >= 45 deg)')
+    if (wo['kp'], wo['ki']) == (wi['kp'], wi['ki']):
+        return (f"{tuning} picks the same gains with and without the notch (kp {wo['kp']:.3g},"
+                f" ki {wo['ki']:.4g}): the notch does not move the limit of these gains.")
+    change = 'raises' if b1 > b0 else 'lowers'
+    return (f"{tuning} gives kp {wo['kp']:.3g}, ki {wo['ki']:.4g} without and kp "
+            f"{wi['kp']:.3g}, ki {wi['ki']:.4g} with the notch, which {change} the tracking "
+            f'bandwidth from {b0:.0f} to {b1:.0f} Hz (paper: ki 100 -> 400, bandwidth 65 -> '
+            f'605 Hz).')
+
+
+def why_tracking(R: Mapping) -> str:
+    parts = []
+    for f in ('50', '100'):
+        r = R['sine'][f]
+        wo, wi, two = r['without_vc_erms_pct'], r['with_vc_erms_pct'], r['two_dof_erms_pct']
+        rel = 'better than' if wi < wo else 'no better than'
+        parts.append(f'at {f} Hz with VC is {rel} without VC ({wi:.3g} vs {wo:.3g} %; paper '
+                     f'{PAPER_SINE[f][1]} vs {PAPER_SINE[f][0]} %) and 2-DOF reaches '
+                     f'{two:.3g} % (target {TWO_DOF_TARGET[f]:.3g} %, '
+                     f'{_mark(two, TWO_DOF_TARGET[f])})')
+    pg = R['sine']['100']
+    paper = (f"With the paper's own Table 1 gains on our identified plant the 100 Hz sine "
+             f"gives {pg['paper_gains_without_vc_erms_pct']:.3g} % without and "
+             f"{pg['paper_gains_with_vc_erms_pct']:.3g} % with VC.")
+    return 'Sine tracking: ' + '; '.join(parts) + '. ' + paper
+
+
+def _write_md(out: str, R: Mapping) -> None:
     lines = ['# Results: the paper end to end through the running graph', '',
              f"Sample rate {R['sample_rate_hz']:g} Hz, lockstep simulation; every number in "
              'the "ours" column is computed from the bags in `bags/`; the "paper" column is '
-             'copied from the paper for comparison.', '',
-             '| figure | ours | paper |', '|---|---|---|']
-    for name, ours, paper in _rows(R):
-        lines.append(f'| {name} | {_fmt(ours)} | {_fmt(paper)} |')
+             "copied from the paper; the \"target\" column holds this project's own targets "
+             'beyond the paper.', '',
+             '| figure | ours | paper | target |', '|---|---|---|---|']
+    for name, ours, paper, target in _rows(R):
+        tgt = f'<= {target:.3g} ({_mark(ours, target)})' if isinstance(target, float) else ''
+        lines.append(f'| {name} | {_fmt(ours)} | {_fmt(paper)} | {tgt} |')
     lines += ['', '## Table 2: sine tracking e_rms [%] over 60 um', '',
-              '| f | without VC | with VC | 2-DOF (ours, beyond the paper) | paper without VC '
-              '| paper with VC |', '|---|---|---|---|---|---|']
+              '| f | ' + ' | '.join(LABEL[t] for t in TRACKING) +
+              ' | paper without VC | paper with VC |',
+              '|---' * (len(TRACKING) + 3) + '|']
     for f, (p0, p1) in PAPER_SINE.items():
         r = R['sine'][f]
-        lines.append(f"| {f} Hz | {_fmt(r['without_vc_erms_pct'])} | "
-                     f"{_fmt(r['with_vc_erms_pct'])} | {_fmt(r['two_dof_erms_pct'])} | "
-                     f'{p0} | {p1} |')
+        lines.append(f'| {f} Hz | ' + ' | '.join(_fmt(r[f'{t}_erms_pct']) for t in TRACKING)
+                     + f' | {p0} | {p1} |')
+    t = R['triangle_50hz']
+    lines.append('| 50 Hz triangle | ' + ' | '.join(_fmt(t[f'{x}_erms_pct']) for x in TRACKING)
+                 + ' | - | - |')
     lp = R['loop']
+    peak_db, peak_hz = _resonance_peak(out, R['sample_rate_hz'])
     lines += ['', f"Graph: {lp['steps']} samples in {lp['wall_s']:.1f} s "
               f"({lp['steps_per_s']:.0f} samples/s), missed {lp['missed_steps']}.", '',
-              '## Why ours differ', '',
-              '- The design uses the vibration model identified through the graph from our '
-              'simulated stage (eq. 8 normalised to unity DC gain), evaluated only up to the '
-              f"{R['identification']['vibration'].get('valid_max_hz', 3500):g} Hz it was "
-              'fitted to. Its plant gain margin is '
-              f"{R['design']['gain_margin_db']['plant']:.2f} dB without and "
-              f"{R['design']['gain_margin_db']['plant_with_notch']:.2f} dB with the notch "
-              '(paper 5.4 / 21.7 dB): with unity DC gain the resonance peak already crosses '
-              '0 dB, which the printed k0 hides (it gives DC 0.0486). So Table 1 gains give '
-              'a far lower bandwidth here, and the automatic tuning (largest |S| bandwidth '
-              'with GM >= 7 dB, PM >= 45 deg) picks larger gains; the notch raises the plant '
-              'margin but the tuned gains come out the same with and without it, because the '
-              'phase lag of ZOH + one-sample delay, not the resonance, limits them.',
-              '- Sine tracking with VC is limited by the non-minimum-phase zeros of eq. 8 '
-              '(the plant alone lags ~12 deg at 100 Hz): a causal feedback loop cannot reach '
-              "the paper's 0.32 % / 0.93 % at 50 / 100 Hz. The 2-DOF rows add a stable "
-              'inverse of the identified model as feedforward (feedforward.py); what is left '
-              'is mostly the inverse P-I model error, which only feedback reduces.',
-              '', '## Figures', '']
+              '## Why ours differ', '']
+    lines += [f'- {why_margins(R, peak_db, peak_hz)}', f'- {why_gains(R)}',
+              f'- {why_tracking(R)}']
+    lines += ['', '## Figures', '']
     for f in sorted(os.listdir(os.path.join(out, 'figures'))):
         lines.append(f'![{f}](figures/{f})')
     with open(os.path.join(out, 'report.md'), 'w') as fh:

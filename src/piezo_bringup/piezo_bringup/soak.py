@@ -5,15 +5,18 @@ under ``/hw`` (driver on the fake backend + compensation stepping per sample, wa
 Faults cycle through: displacement stream stopped, NaN setpoint burst, parameter storm,
 ADC pinned, sim node killed and restarted, compensation of /hw stopped (driver watchdog).
 Each must be detected (fault latched or input refused) and recovered from (reset, tracking
-within 1 % again). Every voltage either compensation node emits is checked against the
-invariants (finite, 0-150 V, slew) as it arrives.
+within 1 % again). Faults go in through the nodes' and backends' explicit test hooks
+(``SimNode.faults``, ``FakeBackend.adc_mode``) or the executor (a node removed, restarted).
+Invariants (finite, 0-150 V, slew per sample, legal codes): on every voltage the simulated
+stage's compensation node emits, and on the fake backend's DAC write log of the hardware-like
+stage (what reached the "hardware"). ``sample_index`` of the simulated stage must be
+contiguous (it restarts at 0 only when the sim node is restarted).
 
     make soak SOAK_S=600           # default 3600 s
     ros2 run piezo_bringup soak --duration-s 600 --fault-every-s 5
 """
 
 import argparse
-import dataclasses
 import math
 import os
 import time
@@ -47,13 +50,15 @@ def rss_mb():
 
 
 class InvariantMonitor:
-    """Checks each emitted voltage as it arrives; keeps counts, not messages."""
+    """Checks each emitted voltage and sample index as it arrives; keeps counts only."""
 
     def __init__(self, rate_hz):
         self.max_step = SLEW_V_PER_S / rate_hz + 1e-9
         self.prev = None
+        self.prev_k = None
         self.samples = 0
         self.breaks = 0
+        self.index_gaps = 0
         self.last = None
 
     def __call__(self, s):
@@ -63,9 +68,48 @@ class InvariantMonitor:
             ok = False
         if not ok:
             self.breaks += 1
+        k = s.sample_index
+        if self.prev_k is not None and k != self.prev_k + 1 and k != 0:
+            self.index_gaps += 1
+        self.prev_k = k
         self.prev = v if math.isfinite(v) else self.prev
         self.samples += 1
         self.last = s
+
+    def resync(self):
+        """After a fault that stops the stream on purpose, the next index starts afresh."""
+        self.prev_k = None
+
+
+class WriteLogMonitor:
+    """The invariants on the fake backend's DAC write log (what reached the device)."""
+
+    def __init__(self, fake, driver, rate_hz, gain=15.0):
+        self.fake, self.driver = fake, driver
+        lsb = 10.0 / 65536           # the fake DAC: 16 bit over 10 V
+        self.max_step_dac_v = SLEW_V_PER_S / rate_hz / gain + lsb + 1e-12
+        self.max_code = 2 ** 16 - 1
+        self.checked = self.breaks = self.unchecked = 0
+        self._writes_seen = 0
+        self._prev = None
+
+    def check(self):
+        writes = self.driver.core.n.writes if self.driver.core is not None else 0
+        new = writes - self._writes_seen
+        self._writes_seen = writes
+        if new <= 0:
+            return
+        log = list(self.fake.log)[-new:]
+        self.unchecked += new - len(log)
+        for _, dac_v, code in log:
+            v = dac_v * 15.0
+            ok = (math.isfinite(dac_v) and 0.0 <= v <= 150.0 and isinstance(code, int)
+                  and 0 <= code <= self.max_code)
+            if ok and self._prev is not None and abs(dac_v - self._prev) > self.max_step_dac_v:
+                ok = False
+            self.breaks += not ok
+            self._prev = dac_v
+            self.checked += 1
 
 
 class Soak:
@@ -81,6 +125,7 @@ class Soak:
         self.driver, self.hw_comp = make_hardware_nodes(hw_args, lambda v: self.fake)
         self.probe = rclpy.create_node('soak_probe')
         self.mon = {'': InvariantMonitor(SIM_RATE), '/hw': InvariantMonitor(1000.0)}
+        self.dac_log = WriteLogMonitor(self.fake, self.driver, 1000.0)
         self.pubs = {}
         for ns in TARGET:
             self.probe.create_subscription(ControllerState, f'{ns}/controller_state',
@@ -108,6 +153,7 @@ class Soak:
                 self._last_pub = now
                 for ns, y in TARGET.items():
                     self.pubs[ns].publish(Setpoint(position_m=y))
+            self.dac_log.check()
             if until is not None and until():
                 return True
             if now >= t_end:
@@ -137,10 +183,10 @@ class Soak:
         # sensor link drops. (Removing the node from the executor instead would lose the
         # events of messages that arrive meanwhile: EventsExecutor would then take every
         # later command one message late.)
-        sim = self.sim
-        sim.pub_disp.publish = lambda msg: None
-        ok = self.spin(2.0, lambda: self.comp.loop.chain.fault)
-        del sim.pub_disp.publish
+        self.sim.faults.drop_displacement = True
+        ok = self.spin(2.0, lambda: self.comp.loop.fault)
+        self.sim.faults.drop_displacement = False
+        self.mon[''].resync()
         return ok
 
     def f_nan_burst(self):
@@ -164,20 +210,10 @@ class Soak:
         return refused == 20
 
     def f_adc_pinned(self):
-        plant = self.sim.plant
-        original = plant.step
-        left = [400]
-
-        def pinned(v):
-            out = original(v)
-            if left[0] > 0:
-                left[0] -= 1
-                return dataclasses.replace(out, adc_saturated=True)
-            plant.step = original
-            return out
-        plant.step = pinned
-        ok = self.spin(2.0, lambda: 'ADC pinned' in self.comp.loop.chain.fault_reason)
-        self.spin(2.0, lambda: plant.step is original)     # the pinned spell is over
+        hooks = self.sim.faults
+        hooks.pin_adc_samples = 400
+        ok = self.spin(2.0, lambda: 'ADC pinned' in self.comp.loop.fault_reason)
+        self.spin(2.0, lambda: hooks.pin_adc_samples == 0)     # the pinned spell is over
         return ok
 
     def f_restart_sim(self):
@@ -186,12 +222,15 @@ class Soak:
         self.sim.destroy_node()
         self.sim = SimNode(cli_args=self.sim_args)
         self.ex.add_node(self.sim)
-        return self.spin(3.0, lambda: self.comp.loop.chain.fault and self.sim.k > 100)
+        ok = self.spin(3.0, lambda: self.comp.loop.fault and self.sim.k > 100)
+        self.mon[''].resync()
+        return ok
 
     def f_driver_watchdog(self):
         self.ex.remove_node(self.hw_comp)
         ok = self.spin(2.0, lambda: self.driver.core.fault)
         self.ex.add_node(self.hw_comp)
+        self.mon['/hw'].resync()
         return ok and 'watchdog' in self.driver.core.fault_reason
 
     FAULTS = ('stream_stop', 'nan_burst', 'param_storm', 'adc_pinned', 'restart_sim',
@@ -204,7 +243,7 @@ class Soak:
             self.detected += 1
         else:
             self.failures.append(f'{name}: not detected (faults latched: '
-                                 f'{self.comp.loop.chain.fault_reason!r}, '
+                                 f'{self.comp.loop.fault_reason!r}, '
                                  f'{self.driver.core.fault_reason!r}; sim missed commands '
                                  f'{self.sim.missed_commands}, stale {self.sim.stale_commands})')
         self.reset_all()
@@ -214,14 +253,21 @@ class Soak:
             self.failures.append(f'{name}: not recovered')
 
     # ------------------------------------------------------------ report
+    def breaks(self):
+        return self.mon[''].breaks + self.dac_log.breaks
+
+    def index_gaps(self):
+        return sum(m.index_gaps for m in self.mon.values())
+
     def line(self, elapsed, rss0):
         samples = sum(m.samples for m in self.mon.values())
-        l99 = self.driver._schedule.lateness.percentiles()[1] * 1e6
+        l99 = self.driver.lateness_percentiles_us()[1]
         return (f'{elapsed:7.0f} s  samples {samples}  rate {samples / elapsed:.0f}/s  '
                 f'lateness p99 (driver) {l99:.0f} us  faults injected {self.injected} '
                 f'detected {self.detected} recovered {self.recovered}  invariant breaks '
-                f'{sum(m.breaks for m in self.mon.values())}  RSS {rss0:.1f} -> {rss_mb():.1f} MB')
-
+                f'{self.breaks()}  DAC writes checked {self.dac_log.checked} '
+                f'(unchecked {self.dac_log.unchecked})  index gaps {self.index_gaps()}  '
+                f'RSS {rss0:.1f} -> {rss_mb():.1f} MB')
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -231,7 +277,7 @@ def main(argv=None):
     parser.add_argument('--faults', nargs='+', choices=Soak.FAULTS, default=Soak.FAULTS)
     a = parser.parse_args(argv)
     default_discovery()
-    rclpy.init()
+    rclpy.init(args=[])
     soak = Soak()
     rss0 = rss_mb()
     t0 = time.monotonic()
@@ -255,10 +301,11 @@ def main(argv=None):
         soak.driver.core.safe_exit()
     for f in soak.failures:
         print('  ' + f)
-    breaks = sum(m.breaks for m in soak.mon.values())
     print('SOAK SUMMARY ' + soak.line(time.monotonic() - t0, rss0).strip(), flush=True)
     rclpy.try_shutdown()
-    return 0 if breaks == 0 and not soak.failures else 1
+    ok = (soak.breaks() == 0 and soak.index_gaps() == 0 and not soak.failures
+          and soak.dac_log.checked > 0)
+    return 0 if ok else 1
 
 
 if __name__ == '__main__':

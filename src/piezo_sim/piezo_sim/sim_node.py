@@ -59,6 +59,19 @@ PARAMS = (
 )
 
 
+class SimFaultHooks:
+    """Faults a real stage can have, switched on from a test or the soak (never by a user
+    parameter): ``drop_displacement`` (the sensor link is down: the plant keeps stepping but
+    no ``displacement`` is sent) and ``pin_adc_samples`` (the next n samples report the ADC
+    at a rail)."""
+
+    __slots__ = ('drop_displacement', 'pin_adc_samples')
+
+    def __init__(self) -> None:
+        self.drop_displacement = False
+        self.pin_adc_samples = 0
+
+
 def plant_params_from(values):
     return PlantParams(
         rate_hz=float(values['rate_hz']), dac_bits=int(values['dac.bits']),
@@ -105,6 +118,7 @@ class SimNode(Node):
         self._started = False
         self._waiting_since = None
         self._msg = Displacement()
+        self.faults = SimFaultHooks()
         self._clock_msg = Clock()
         self._rate = RateMeter(time.monotonic())
         steady = rclpy.clock.Clock(clock_type=rclpy.clock.ClockType.STEADY_TIME)
@@ -132,7 +146,12 @@ class SimNode(Node):
         m.position_m = out.position_m
         m.sensor_voltage_v = out.sensor_voltage_v
         m.adc_saturated = out.adc_saturated
-        self.pub_disp.publish(m)
+        hooks = self.faults
+        if hooks.pin_adc_samples > 0:
+            hooks.pin_adc_samples -= 1
+            m.adc_saturated = True
+        if not hooks.drop_displacement:
+            self.pub_disp.publish(m)
         self._waiting_since = time.monotonic()
 
     def _accept(self, v):

@@ -201,6 +201,12 @@ class DriverNode(LifecycleNode):
         except Exception as exc:  # noqa: BLE001 - the callback boundary: never die (E2)
             core.latch_fault(f'exception in the sample loop: {exc!r}')
 
+    def lateness_percentiles_us(self) -> tuple[float, float, float]:
+        """p50, p99, max lateness of the sample timer [us] (NaN before activation)."""
+        if self._schedule is None:
+            return (float('nan'),) * 3
+        return tuple(x * 1e6 for x in self._schedule.lateness.percentiles())
+
     def _on_reset(self, req, resp):
         if self.core is None:
             resp.success, resp.message = False, 'driver is not configured'

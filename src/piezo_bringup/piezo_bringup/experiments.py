@@ -1,0 +1,197 @@
+"""The main job's experiments as data: what each runs, with which gains, and what it yields.
+
+One row per recorded run (name, gain set, trajectory, evaluation window); the runner loop in
+``main_job`` plays them in order through the graph, and :func:`evaluate` turns the recorded
+columns into the typed result tree that becomes ``report.json``. Paper references: Figs. 7,
+8, 13, 14 (multi-amplitude and step runs), Table 2 / Fig. 16 (sines), Fig. 15 (triangle).
+"""
+
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from piezo_compensation.core import metrics
+
+SINE_FREQS_HZ = (1, 10, 50, 100)
+SINE_AMPLITUDE_M, SINE_OFFSET_M = 30e-6, 37.5e-6        # 60 um peak to peak, mid-stroke
+NOMINAL_STROKE_M = 75e-6                                # data-sheet stroke at 150 V
+# Tracking gain sets of Table 2 and Fig. 15: ours (tuned on the identified model), 2-DOF,
+# and the paper's Table 1 gains on the same identified plant (like with like).
+TRACKING = ('without_vc', 'with_vc', 'two_dof', 'paper_gains_without_vc',
+            'paper_gains_with_vc')
+PAPER_GAINS = {'paper_gains_without_vc': (0.1, 100.0, False),
+               'paper_gains_with_vc': (0.1, 400.0, True)}
+STEP_LEVELS_M = (10e-6, 30e-6, 50e-6, 30e-6, 10e-6)
+STEP_PERIOD_S = 0.01
+
+
+@dataclass(frozen=True)
+class Experiment:
+    """One recorded run: ``gains`` names a set of :func:`gain_sets`; the metrics use the
+    samples from ``window_s`` after the run start (the transient is left out)."""
+
+    name: str
+    gains: str
+    trajectory: Mapping[str, object]
+    window_s: float
+    group: str
+
+
+def sine_duration_s(f_hz: float, quick: bool) -> float:
+    """Two periods (at least 0.1 s); the quick test run keeps a third of 1 Hz."""
+    if quick:
+        return max(0.3 / f_hz if f_hz == 1 else 2.0 / f_hz, 0.04)
+    return max(2.0 / f_hz, 0.1)
+
+
+def paper_experiments(quick: bool) -> list[Experiment]:
+    """Every run of the main job after identification, in the order they are played."""
+    fm = 20.0 if quick else 5.0
+    ma = dict(kind='multi_amplitude', amplitude=25e-6, offset=30e-6, frequency_hz=fm,
+              duration_s=7 / fm)
+    table = [Experiment('fig8_open_loop', 'open_loop_linear', ma, 1 / fm, 'hysteresis'),
+             Experiment('fig7_feedforward', 'feedforward', ma, 1 / fm, 'hysteresis'),
+             Experiment('fig14_feedback', 'with_vc', ma, 1 / fm, 'hysteresis'),
+             Experiment('fig13_step', 'with_vc',
+                        dict(kind='steps', levels=list(STEP_LEVELS_M),
+                             step_period_s=STEP_PERIOD_S,
+                             duration_s=STEP_PERIOD_S * len(STEP_LEVELS_M)), 0.0, 'step')]
+    for f in SINE_FREQS_HZ:
+        dur = sine_duration_s(f, quick)
+        for tag in TRACKING:
+            table.append(Experiment(
+                f'sine_{f}hz_{tag}', tag,
+                dict(kind='sine', amplitude=SINE_AMPLITUDE_M, offset=SINE_OFFSET_M,
+                     frequency_hz=float(f), duration_s=dur), 0.2 * dur, f'sine_{f}'))
+    for tag in TRACKING:
+        table.append(Experiment(
+            f'fig15_triangle_{tag}', tag,
+            dict(kind='triangle', amplitude=SINE_AMPLITUDE_M, offset=SINE_OFFSET_M,
+                 frequency_hz=50.0, duration_s=0.1), 0.02, 'triangle_50hz'))
+    return table
+
+
+def gain_sets(discrete_design: Mapping[str, Mapping[str, float]],
+              hysteresis_scale: Mapping[str, float]) -> dict[str, dict[str, object]]:
+    """The parameter sets the experiments name, from the design for the loop's rate.
+
+    ``open_loop_linear`` drives the stage through its nominal linear map (150 V <-> the
+    75 um stroke of the data sheet), the paper's uncompensated open loop of Fig. 8;
+    ``feedforward`` is the identified inverse P-I alone (Fig. 7).
+    """
+    def closed(kp: float, ki: float, notch: bool, two_dof: bool = False) -> dict:
+        return {'notch.enabled': notch, 'feedback.enabled': True, 'feedforward.enabled': True,
+                'pi.kp': kp, 'pi.ki': ki, 'two_dof.enabled': two_dof}
+    wo, wi = discrete_design['without_notch'], discrete_design['with_notch']
+    sets = {
+        'open_loop_linear': {'feedforward.enabled': False, 'feedback.enabled': False,
+                             'two_dof.enabled': False, 'hysteresis.voltage_scale_v': 150.0,
+                             'hysteresis.position_scale_m': NOMINAL_STROKE_M},
+        'feedforward': dict(hysteresis_scale, **{'feedforward.enabled': True,
+                                                 'feedback.enabled': False,
+                                                 'two_dof.enabled': False}),
+        'without_vc': closed(wo['kp'], wo['ki'], False),
+        'with_vc': closed(wi['kp'], wi['ki'], True),
+        'two_dof': closed(wi['kp'], wi['ki'], True, two_dof=True),
+    }
+    for tag, (kp, ki, notch) in PAPER_GAINS.items():
+        sets[tag] = closed(kp, ki, notch)
+    return sets
+
+
+# ---------------------------------------------------------------- the result tree
+@dataclass
+class HysteresisResult:
+    open_loop_emhe_pct: float
+    feedforward_emhe_pct: float
+    feedback_emhe_pct: float
+    feedback_erms_pct: float
+    open_loop_linear_map_um_per_150v: float
+    lsq_line_um_per_150v: float
+
+
+@dataclass
+class StepResult:
+    rise_time_ms: float
+    settling_time_ms: float
+    steady_state_error_pct: float
+
+
+@dataclass
+class LoopResult:
+    steps: int
+    wall_s: float
+    steps_per_s: float
+    missed_steps: int
+
+
+@dataclass
+class Results:
+    """What the experiments yield; ``as_json()`` gives the report.json sections."""
+
+    hysteresis: HysteresisResult
+    step: StepResult
+    sine: dict[str, dict[str, float]] = field(default_factory=dict)
+    triangle_50hz: dict[str, float] = field(default_factory=dict)
+
+    def as_json(self) -> dict[str, object]:
+        return asdict(self)
+
+
+def _window(run: Mapping[str, np.ndarray], t0_s: float) -> dict[str, np.ndarray]:
+    m = run['t'] >= t0_s
+    return {k: v[m] for k, v in run.items()}
+
+
+def erms_pct(run: Mapping[str, np.ndarray], window_s: float) -> float:
+    w = _window(run, window_s)
+    return metrics.e_rms_pct(w['measured_m'], w['reference_m'])
+
+
+def emhe_pct(run: Mapping[str, np.ndarray], window_s: float) -> float:
+    w = _window(run, window_s)
+    return metrics.e_mhe_pct(w['measured_m'], w['reference_m'])
+
+
+def lsq_line_um_per_150v(hysteresis_run: Mapping[str, np.ndarray]) -> float:
+    """Stroke at 150 V of the least-squares line through the identification loop (v_k acts
+    from sample k + 1)."""
+    y, v = hysteresis_run['measured_m'][1:], hysteresis_run['voltage_v'][:-1]
+    return 150.0 * float(np.dot(y, y) / np.dot(v, y)) * 1e6
+
+
+def step_result(run: Mapping[str, np.ndarray]) -> StepResult:
+    """The 10 -> 30 um step of Fig. 13 (second level of the staircase)."""
+    t, y = run['t'], run['measured_m']
+    m = (t >= STEP_PERIOD_S) & (t < 2 * STEP_PERIOD_S)
+    tt, yy = t[m] - STEP_PERIOD_S, y[m]
+    y0, y1 = STEP_LEVELS_M[0], STEP_LEVELS_M[1]
+    return StepResult(1e3 * metrics.rise_time_s(tt, yy, y0, y1),
+                      1e3 * metrics.settling_time_s(tt, yy, y0, y1),
+                      metrics.steady_state_error_pct(yy[-40:], y1, y0))
+
+
+def evaluate(table: list[Experiment], runs: Mapping[str, Mapping[str, np.ndarray]],
+             hysteresis_run: Mapping[str, np.ndarray]) -> Results:
+    """The result tree from the recorded runs of ``table``."""
+    by = {x.name: x for x in table}
+
+    def win(name: str) -> float:
+        return by[name].window_s
+    hy = HysteresisResult(
+        open_loop_emhe_pct=emhe_pct(runs['fig8_open_loop'], win('fig8_open_loop')),
+        feedforward_emhe_pct=emhe_pct(runs['fig7_feedforward'], win('fig7_feedforward')),
+        feedback_emhe_pct=emhe_pct(runs['fig14_feedback'], win('fig14_feedback')),
+        feedback_erms_pct=erms_pct(runs['fig14_feedback'], win('fig14_feedback')),
+        open_loop_linear_map_um_per_150v=NOMINAL_STROKE_M * 1e6,
+        lsq_line_um_per_150v=lsq_line_um_per_150v(hysteresis_run))
+    res = Results(hy, step_result(runs['fig13_step']))
+    for x in table:
+        if x.group.startswith('sine_'):
+            f = x.group.split('_')[1]
+            res.sine.setdefault(f, {})[f'{x.gains}_erms_pct'] = erms_pct(runs[x.name],
+                                                                        x.window_s)
+        elif x.group == 'triangle_50hz':
+            res.triangle_50hz[f'{x.gains}_erms_pct'] = erms_pct(runs[x.name], x.window_s)
+    return res
