@@ -51,8 +51,10 @@ log:
 	@mkdir -p log
 
 lint: $(STAMP)
-	@echo '[lint] ruff (ROS 2 style: 99 columns, single quotes)'
+	@echo '[lint] ruff (ROS 2 style: 99 columns, single quotes; imports, pyupgrade, C901 <= 10)'
 	@$(VENV)/bin/ruff check src tests tools benchmarks
+	@echo '[lint] mypy (core, driver core, backends: mypy.ini)'
+	@$(VENV)/bin/mypy
 
 pytest: build
 	@$(RUN) $(VPY) -m pytest tests $(PYTEST_ARGS)

@@ -26,7 +26,7 @@ class LinearConverter:
     offset: float = 0.0
 
     @classmethod
-    def from_full_scale(cls, bits, full_scale_v):
+    def from_full_scale(cls, bits: int, full_scale_v: float) -> 'LinearConverter':
         if not (isinstance(bits, int) and 1 <= bits <= 32):
             raise ValueError(f'converter bits must be an integer in 1..32, got {bits!r}')
         if not (math.isfinite(full_scale_v) and full_scale_v > 0):
@@ -35,16 +35,16 @@ class LinearConverter:
         return cls(bits, full_scale_v / 2 ** bits, 0.0)
 
     @classmethod
-    def from_iio(cls, bits, scale_mv, offset):
+    def from_iio(cls, bits: int, scale_mv: float, offset: float) -> 'LinearConverter':
         if not (math.isfinite(scale_mv) and scale_mv > 0 and math.isfinite(offset)):
             raise ValueError(f'IIO scale must be > 0 and offset finite, got {scale_mv}, {offset}')
         return cls(bits, scale_mv * 1e-3, offset)
 
     @property
-    def max_code(self):
+    def max_code(self) -> int:
         return 2 ** self.bits - 1
 
-    def code(self, volts):
+    def code(self, volts: float) -> tuple[int, bool]:
         """Nearest legal code for ``volts``; returns (code, clamped)."""
         if not math.isfinite(volts):
             raise NonFiniteVoltageError(f'non-finite voltage {volts!r} refused before conversion')
@@ -56,9 +56,9 @@ class LinearConverter:
             return top, raw > top + 0.5
         return int(round(raw)), False
 
-    def volts(self, code):
+    def volts(self, code: int) -> float:
         return (code + self.offset) * self.lsb_v
 
-    def saturated(self, code):
+    def saturated(self, code: int) -> bool:
         """True when an ADC code sits on either rail (the input may be beyond it)."""
         return code <= 0 or code >= self.max_code

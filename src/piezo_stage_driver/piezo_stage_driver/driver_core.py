@@ -12,11 +12,12 @@ included, because each of them goes through the same limiter one sample at a tim
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from piezo_compensation.core.limits import OutputLimiter, VoltageLimits
 
-from .backends import BackendError
+from .backends import Backend, BackendError
 from .calibration import NonFiniteVoltageError
 
 UNCONFIGURED, INACTIVE, ACTIVE = 'unconfigured', 'inactive', 'active'
@@ -34,7 +35,7 @@ class DriverConfig:
     max_failed_writes: int = 3               # consecutive failed samples -> fault
     max_bad_reads: int = 5                   # consecutive rejected ADC samples -> fault
 
-    def validated(self):
+    def validated(self) -> 'DriverConfig':
         self.limits.validated()
         finite = (self.rate_hz, self.amplifier_gain, self.sensor_gain_m_per_v,
                   self.safe_voltage_v, self.watchdog_timeout_s)
@@ -73,14 +74,16 @@ class Sample:
 
     __slots__ = ('position_m', 'adc_v', 'code', 'saturated')
 
-    def __init__(self):
+    def __init__(self) -> None:
         self.position_m = self.adc_v = 0.0
         self.code = 0
         self.saturated = False
 
 
 class DriverCore:
-    def __init__(self, config, backend, clock=time.monotonic, sleep=time.sleep):
+    def __init__(self, config: DriverConfig, backend: Backend,
+                 clock: Callable[[], float] = time.monotonic,
+                 sleep: Callable[[float], None] = time.sleep) -> None:
         self.cfg = config.validated()
         self.backend = backend
         self.clock, self.sleep = clock, sleep
@@ -88,24 +91,24 @@ class DriverCore:
         self.state = UNCONFIGURED
         self.fault_reason = ''
         self.n = DriverCounters()
-        self.limiter = None
-        self._command_v = None
-        self._last_command_s = None
+        self.limiter: OutputLimiter | None = None      # from configure on
+        self._command_v: float | None = None
+        self._last_command_s: float | None = None
         self._failed_in_row = 0
         self._bad_in_row = 0
         self._sample = Sample()
 
     # ------------------------------------------------------------ lifecycle
     @property
-    def voltage_v(self):
+    def voltage_v(self) -> float:
         """Piezo voltage last written (what the DAC holds), or NaN before configure."""
         return self.limiter.last_v if self.limiter is not None else math.nan
 
     @property
-    def fault(self):
+    def fault(self) -> bool:
         return bool(self.fault_reason)
 
-    def configure(self):
+    def configure(self) -> None:
         """Open the device and bring it to the safe voltage; raises BackendError on failure.
 
         The DAC may still hold a voltage from before a restart: it is read back and ramped
@@ -131,24 +134,24 @@ class DriverCore:
         self._command_v = self._last_command_s = None
         self.state = INACTIVE
 
-    def activate(self):
+    def activate(self) -> None:
         """Start accepting commands. Until the first one arrives the output holds."""
         self._command_v = self._last_command_s = None
         self.state = ACTIVE
 
-    def deactivate(self):
+    def deactivate(self) -> None:
         """Stop accepting commands and ramp to the safe voltage (blocking, within slew)."""
         self.state = INACTIVE
         self._command_v = self._last_command_s = None
         self.ramp_to_safe()
 
-    def cleanup(self):
+    def cleanup(self) -> None:
         if self.limiter is not None:
             self.ramp_to_safe()
         self.backend.close()
         self.state = UNCONFIGURED
 
-    def safe_exit(self):
+    def safe_exit(self) -> None:
         """Best effort at process exit (signals, errors): ramp to safe by direct backend
         calls, close. Never raises."""
         try:
@@ -164,12 +167,12 @@ class DriverCore:
         self.state = UNCONFIGURED
 
     # ------------------------------------------------------------ faults
-    def latch_fault(self, reason):
+    def latch_fault(self, reason: str) -> None:
         if not self.fault_reason:
             self.n.faults += 1
             self.fault_reason = reason
 
-    def reset_fault(self):
+    def reset_fault(self) -> str:
         """Clear a latched fault. The output stays where the safe ramp left it until a
         *new* command arrives: a command from before the fault is never replayed."""
         reason = self.fault_reason
@@ -179,7 +182,7 @@ class DriverCore:
         return reason
 
     # ------------------------------------------------------------ per sample (hot path)
-    def on_command(self, voltage_v, now_s):
+    def on_command(self, voltage_v: float, now_s: float) -> bool:
         if self.state != ACTIVE or self.fault_reason:
             self.n.ignored_commands += 1
             return False
@@ -190,7 +193,7 @@ class DriverCore:
         self._last_command_s = now_s
         return True
 
-    def tick(self, now_s):
+    def tick(self, now_s: float) -> Sample | None:
         """One sample while active: read the ADC, check the watchdog, write the DAC.
 
         Returns the :class:`Sample` to publish, or None when the reading was rejected or the
@@ -207,13 +210,13 @@ class DriverCore:
         if self.fault_reason:
             target = self.cfg.safe_voltage_v
         elif self._command_v is None:
-            target = self.limiter.last_v          # hold: armed by the first command
+            target = self.voltage_v               # hold: armed by the first command
         else:
             target = self._command_v
         self._write_limited(target)
         return sample
 
-    def _read(self):
+    def _read(self) -> Sample | None:
         s = self._sample
         try:
             adc_v, code = self.backend.read_voltage()
@@ -236,8 +239,9 @@ class DriverCore:
             self.n.adc_saturated += 1
         return s
 
-    def _write_limited(self, target_v):
+    def _write_limited(self, target_v: float) -> bool:
         lim = self.limiter
+        assert lim is not None, 'configure() first'
         previous = lim.last_v
         v = lim.step(target_v)
         if lim.saturated_high or lim.saturated_low:
@@ -267,11 +271,12 @@ class DriverCore:
             self.latch_fault(f'DAC write failed on {self._failed_in_row} samples in a row')
         return False
 
-    def ramp_to_safe(self):
+    def ramp_to_safe(self) -> bool:
         """Ramp to the safe voltage one slew-limited sample at a time, sleeping one period
         between writes. Gives up (fault latched) if writes keep failing."""
         safe = self.cfg.safe_voltage_v
         lim = self.limiter
+        assert lim is not None, 'configure() first'
         steps = int(abs(lim.last_v - safe) / lim.max_step) + 2
         budget = steps + (self.cfg.write_retries + 1) * self.cfg.max_failed_writes
         for _ in range(budget):

@@ -14,6 +14,7 @@ voltage within the slew limit until ``reset_fault()``.
 
 import math
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 from .hysteresis import HysteresisParams, ModifiedPrandtlIshlinskii
 from .limits import OutputLimiter, VoltageLimits
@@ -36,7 +37,7 @@ class ChainConfig:
     position_max_m: float = 75e-6
     safe_voltage_v: float = 0.0
 
-    def validated(self):
+    def validated(self) -> 'ChainConfig':
         """Return self, or raise ValueError naming the offending parameter."""
         if not (math.isfinite(self.rate_hz) and self.rate_hz > 0):
             raise ValueError('rate_hz must be > 0')
@@ -54,14 +55,14 @@ class ChainConfig:
             raise ValueError('safe_voltage_v must lie within the voltage limits')
         return self
 
-    def with_(self, **changes):
+    def with_(self, **changes: Any) -> 'ChainConfig':
         return replace(self, **changes)
 
 
 class CompensationChain:
     """Stateful per-sample controller; every block's state is explicit and resettable."""
 
-    def __init__(self, config, initial_voltage_v=None):
+    def __init__(self, config: ChainConfig, initial_voltage_v: float | None = None) -> None:
         config.validated()
         self.config = config
         self.ts = 1.0 / config.rate_hz
@@ -80,14 +81,14 @@ class CompensationChain:
         self._ff_active = False
         self._ff_last = 0.0
 
-    def _set_integral_bounds(self, c):
+    def _set_integral_bounds(self, c: ChainConfig) -> None:
         # The integrator only needs to reach the position range (plus its own size as margin
         # for model error); beyond that it would just be wind-up.
         span = c.position_max_m - c.position_min_m
         self.pi.integral_min = c.position_min_m - span
         self.pi.integral_max = c.position_max_m + span
 
-    def apply(self, config):
+    def apply(self, config: ChainConfig) -> None:
         """Take a new validated configuration at this sample boundary."""
         config.validated()
         old = self.config
@@ -109,14 +110,14 @@ class CompensationChain:
         self._set_integral_bounds(config)
         self.config = config
 
-    def latch_fault(self, reason):
+    def latch_fault(self, reason: str) -> None:
         """Safe state: integrator frozen, output ramps to the safe voltage."""
         if not self.fault:
             self.fault = True
             self.fault_reason = reason
         self.pi.frozen = True
 
-    def reset_fault(self):
+    def reset_fault(self) -> None:
         """Explicit reset: back to control from the present output, integrator cleared."""
         self.fault = False
         self.fault_reason = ''
@@ -125,7 +126,7 @@ class CompensationChain:
         self.inverse.reset()
         self.notch.reset_to(0.0)
 
-    def step_voltage(self, voltage_v, measured_m):
+    def step_voltage(self, voltage_v: float, measured_m: float) -> float:
         """Open-loop voltage sample (identification runs): only the last stage acts."""
         if self.fault:
             voltage_v = self.config.safe_voltage_v
@@ -135,7 +136,7 @@ class CompensationChain:
         self.voltage_v = self.limiter.step(voltage_v)
         return self.voltage_v
 
-    def _switch_feedforward(self, feedforward_m):
+    def _switch_feedforward(self, feedforward_m: float | None) -> None:
         # Bumpless 2-DOF switching: with the feedforward on, u = u_ff + N(PI); the PI
         # integral (and the notch state) hand over / take back the feedforward's value.
         shift = -feedforward_m if feedforward_m is not None else self._ff_last
@@ -143,7 +144,8 @@ class CompensationChain:
         self.notch.reset_to(self.pi_output_m + shift)
         self._ff_active = feedforward_m is not None
 
-    def step(self, reference_m, measured_m, feedforward_m=None):
+    def step(self, reference_m: float, measured_m: float, feedforward_m: float | None = None
+             ) -> float:
         """One sample: returns the voltage [V] for the DAC (always finite, within limits).
 
         ``feedforward_m``: the 2-DOF feedforward for this sample [m] (``feedforward.py``),

@@ -116,8 +116,9 @@ class LoopCounters:
                  'position_limited_samples', 'faults')
 
     def __init__(self) -> None:
-        for name in self.__slots__:
-            setattr(self, name, 0)
+        self.samples = self.missed_samples = self.duplicate_samples = 0
+        self.rejected_setpoints = self.rejected_samples = self.saturated_samples = 0
+        self.slew_limited_samples = self.position_limited_samples = self.faults = 0
 
     def as_dict(self) -> dict[str, int]:
         return {name: getattr(self, name) for name in self.__slots__}
@@ -252,7 +253,7 @@ class ControlLoop:
         self.last_k = k
         c.samples += 1
         if self._pending is not None:
-            self._take_pending()
+            self._take_pending(self._pending)
         y = self._measure(measured_m, adc_saturated)
         run = self._current_run(k)
         v = self._control(run, k, y)
@@ -260,8 +261,7 @@ class ControlLoop:
         self._fill(v, run)
         return True
 
-    def _take_pending(self) -> None:
-        s = self._pending
+    def _take_pending(self, s: LoopSettings) -> None:
         self._pending = None
         self.chain.apply(s.chain)
         self.supervisor.set_limits(s.supervision)

@@ -16,8 +16,11 @@ from dataclasses import dataclass
 
 import control
 import numpy as np
+from control.xferfcn import TransferFunction
+from numpy import ndarray
 
-from .notch import notch_discrete, notch_tf
+from .models import VibrationModel
+from .notch import NotchParams, notch_discrete, notch_tf
 
 
 @dataclass
@@ -32,27 +35,28 @@ class LoopFigures:
     # is unknown, so a design must keep the loop gain there below 0 dB by the GM it asks for
     edge_margin_db: float = float('inf')
 
-    def as_dict(self):
+    def as_dict(self) -> dict[str, float]:
         return {'gain_margin_db': self.gain_margin_db, 'phase_margin_deg': self.phase_margin_deg,
                 'bandwidth_hz': self.bandwidth_hz, 'peak_db': self.peak_db,
                 'tracking_bandwidth_hz': self.tracking_bandwidth_hz}
 
 
-def frequency_grid_hz(rate_hz=None, f_max_hz=None, n=4000):
+def frequency_grid_hz(rate_hz: float | None = None, f_max_hz: float | None = None, n: int = 4000
+                      ) -> ndarray:
     top = f_max_hz or (0.4999 * rate_hz if rate_hz else 2e4)
     return np.logspace(-1, math.log10(top), n)
 
 
-def model_grid_hz(model, rate_hz=None, n=4000):
+def model_grid_hz(model: VibrationModel, rate_hz: float | None = None, n: int = 4000) -> ndarray:
     """Design grid: up to Nyquist (or 20 kHz), but not beyond the band the model was fitted
     to (``valid_max_hz``): a margin read off an extrapolation would steer the design."""
     top = 0.4999 * rate_hz if rate_hz else 2e4
-    if getattr(model, 'valid_max_hz', None):
+    if model.valid_max_hz:
         top = min(top, model.valid_max_hz)
     return frequency_grid_hz(f_max_hz=top, n=n)
 
 
-def plant(model, rate_hz=None):
+def plant(model: VibrationModel, rate_hz: float | None = None) -> TransferFunction:
     """Plant as the controller sees it: continuous, or ZOH + one-sample delay at rate_hz."""
     g = model.tf()
     if rate_hz is None:
@@ -61,28 +65,28 @@ def plant(model, rate_hz=None):
     return control.sample_system(g, ts, method='zoh') * control.tf([1], [1, 0], ts)
 
 
-def pi_tf(kp, ki, rate_hz=None):
+def pi_tf(kp: float, ki: float, rate_hz: float | None = None) -> TransferFunction:
     if rate_hz is None:
         return control.tf([kp, ki], [1, 0])
     ts = 1.0 / rate_hz
     return control.tf([kp, ki * ts - kp], [1, -1], ts)
 
 
-def notch_sys(notch_params, rate_hz=None):
+def notch_sys(notch_params: NotchParams, rate_hz: float | None = None) -> TransferFunction:
     return notch_tf(notch_params) if rate_hz is None else notch_discrete(notch_params, rate_hz)
 
 
-def response(sys, f_hz):
+def response(sys: TransferFunction, f_hz: ndarray) -> ndarray:
     """Complex frequency response at f_hz (continuous or discrete system)."""
     return np.asarray(sys(np.exp(2j * np.pi * f_hz * sys.dt) if sys.isdtime() else
                           2j * np.pi * f_hz)).reshape(-1)
 
 
-def _crossings(x):
+def _crossings(x: ndarray) -> ndarray:
     return np.flatnonzero(np.sign(x[:-1]) != np.sign(x[1:]))
 
 
-def figures_from_response(L, f_hz):
+def figures_from_response(L: ndarray, f_hz: ndarray) -> LoopFigures:
     """GM, PM, -3 dB bandwidth and |T| peak from an open-loop response L(f).
 
     GM: the smallest 1/|L| where the phase crosses -180 deg (mod 360); PM: the smallest
@@ -119,7 +123,9 @@ def figures_from_response(L, f_hz):
                        edge_db)
 
 
-def loop_figures(model, kp, ki, notch_params=None, rate_hz=None, f_hz=None):
+def loop_figures(model: VibrationModel, kp: float, ki: float,
+                 notch_params: NotchParams | None = None, rate_hz: float | None = None,
+                 f_hz: ndarray | None = None) -> LoopFigures:
     """Margins and bandwidth of the loop PI [* notch] * plant."""
     f = model_grid_hz(model, rate_hz) if f_hz is None else f_hz
     L = response(plant(model, rate_hz), f) * response(pi_tf(kp, ki, rate_hz), f)
@@ -128,7 +134,8 @@ def loop_figures(model, kp, ki, notch_params=None, rate_hz=None, f_hz=None):
     return figures_from_response(L, f)
 
 
-def plant_gain_margin_db(model, notch_params=None, rate_hz=None):
+def plant_gain_margin_db(model: VibrationModel, notch_params: NotchParams | None = None,
+                         rate_hz: float | None = None) -> float:
     """GM of the plant (optionally with notch) under unit proportional feedback."""
     f = model_grid_hz(model, rate_hz)
     L = response(plant(model, rate_hz), f)
@@ -152,8 +159,10 @@ class TuningResult:
 S_AT_1HZ_STEPS = (0.01, 0.03, 0.1, 0.3)
 
 
-def autotune_pi(model, notch_params=None, rate_hz=None, gm_min_db=7.0, pm_min_deg=45.0,
-                peak_max_db=3.0, kp_grid=None, ki_grid=None, s_at_1hz_max=0.01):
+def autotune_pi(model: VibrationModel, notch_params: NotchParams | None = None,
+                rate_hz: float | None = None, gm_min_db: float = 7.0, pm_min_deg: float = 45.0,
+                peak_max_db: float = 3.0, kp_grid: ndarray | None = None,
+                ki_grid: ndarray | None = None, s_at_1hz_max: float = 0.01) -> TuningResult:
     """PI gains of largest tracking bandwidth (|S| < -3 dB) meeting GM, PM and |T| peak,
     with |L| at the top of the model's band at least GM below 0 dB (``edge_margin_db``).
 

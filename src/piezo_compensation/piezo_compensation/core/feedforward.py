@@ -21,11 +21,14 @@ reference by P samples (a documented latency) so that the same taps become causa
 """
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from numpy import ndarray
 
 from . import design
+from .models import VibrationModel
 
 
 @dataclass(frozen=True)
@@ -38,11 +41,11 @@ class InverseFir:
     model_fit_error: float   # max |G_d F - W| over the band where W > 0 (truncation error)
 
     @property
-    def preview_samples(self):
+    def preview_samples(self) -> int:
         return (len(self.taps) - 1) // 2
 
 
-def _taper(f_hz, cutoff_hz, stop_hz):
+def _taper(f_hz: ndarray, cutoff_hz: float, stop_hz: float) -> ndarray:
     w = np.ones_like(f_hz)
     band = (f_hz > cutoff_hz) & (f_hz < stop_hz)
     w[band] = 0.5 * (1 + np.cos(np.pi * (f_hz[band] - cutoff_hz) / (stop_hz - cutoff_hz)))
@@ -50,8 +53,9 @@ def _taper(f_hz, cutoff_hz, stop_hz):
     return w
 
 
-def design_inverse_fir(model, rate_hz, preview_samples=40, cutoff_hz=800.0, stop_hz=1400.0,
-                       n_fft=8192):
+def design_inverse_fir(model: VibrationModel, rate_hz: float, preview_samples: int = 40,
+                       cutoff_hz: float = 800.0, stop_hz: float = 1400.0, n_fft: int = 8192
+                       ) -> InverseFir:
     """Taps of a stable inverse of ``model`` (a VibrationModel) at ``rate_hz``."""
     if not 0 < cutoff_hz < stop_hz < 0.5 * rate_hz:
         raise ValueError('need 0 < cutoff_hz < stop_hz < rate_hz / 2')
@@ -77,7 +81,7 @@ def design_inverse_fir(model, rate_hz, preview_samples=40, cutoff_hz=800.0, stop
                       float(stop_hz), float(np.max(np.abs(resp))), fit)
 
 
-def frequency_response(taps, f_hz, rate_hz):
+def frequency_response(taps: Sequence[float] | ndarray, f_hz: ndarray, rate_hz: float) -> ndarray:
     """F(e^jw) of taps h[-P..P] (non-causal: lag m multiplies e^{-jwm})."""
     taps = np.asarray(taps, float)
     p = (len(taps) - 1) // 2
@@ -86,7 +90,8 @@ def frequency_response(taps, f_hz, rate_hz):
     return np.exp(-1j * w * m[None, :]) @ taps
 
 
-def apply(taps, reference_m, before_m=None, after_m=None):
+def apply(taps: Sequence[float], reference_m: ndarray, before_m: float | None = None,
+          after_m: float | None = None) -> ndarray:
     """u_ff for a whole reference known ahead (exact preview); the reference is taken as
     constant at ``before_m`` (default its first value) before and at its last value after."""
     r = np.asarray(reference_m, float)
@@ -98,7 +103,7 @@ def apply(taps, reference_m, before_m=None, after_m=None):
     return np.convolve(padded, t, mode='valid')
 
 
-def validate_taps(taps, max_abs_tap=50.0):
+def validate_taps(taps: list[float], max_abs_tap: float = 50.0) -> None:
     """Raise ValueError unless ``taps`` can be used: odd length, finite, bounded, DC 1."""
     n = len(taps)
     if n < 1 or n % 2 == 0 or n > 4001:
@@ -118,18 +123,18 @@ class PreviewFir:
 
     __slots__ = ('taps', 'n', 'p', 'buf', 'i')
 
-    def __init__(self, taps, initial_m=0.0):
+    def __init__(self, taps: Sequence[float], initial_m: float = 0.0) -> None:
         self.taps = [float(t) for t in taps]
         self.n = len(self.taps)
         self.p = (self.n - 1) // 2
         self.buf = [float(initial_m)] * self.n
         self.i = 0
 
-    def reset(self, value_m):
+    def reset(self, value_m: float) -> None:
         for j in range(self.n):
             self.buf[j] = value_m
 
-    def step(self, r):
+    def step(self, r: float) -> tuple[float, float]:
         buf, n, taps = self.buf, self.n, self.taps
         i = self.i
         buf[i] = r

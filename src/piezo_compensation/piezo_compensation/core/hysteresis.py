@@ -13,9 +13,10 @@ evaluation give identical numbers, and so that state can be saved and restored.
 from dataclasses import dataclass, field
 
 import numpy as np
+from numpy import float64, ndarray
 
 
-def default_thresholds(n_operators=10):
+def default_thresholds(n_operators: int = 10) -> list[float]:
     """Eq. 3 on the normalised input: r_i = i/n, i = 0 .. n-1."""
     return [i / n_operators for i in range(n_operators)]
 
@@ -31,7 +32,7 @@ class HysteresisParams:
     position_scale_m: float = 75e-6
     voltage_scale_v: float = 150.0
 
-    def validated(self):
+    def validated(self) -> 'HysteresisParams':
         """Return self, or raise ValueError saying what is wrong."""
         for name in ('p1', 'p2', 'position_scale_m', 'voltage_scale_v'):
             if not np.isfinite(getattr(self, name)):
@@ -53,7 +54,9 @@ class HysteresisParams:
         return self
 
 
-def play_operators_batch(x, thresholds, state=None):
+def play_operators_batch(x: ndarray, thresholds: list[float],
+                         state: list[float] | list[float64] | None = None
+                         ) -> tuple[ndarray, ndarray]:
     """One-sided play operators F_r[x] over a whole array (Fig. 3).
 
     ``F_r[x](k) = max(x(k) - r, min(x(k), F_r[x](k-1)))``: the output lags a rising
@@ -76,15 +79,15 @@ class ModifiedPrandtlIshlinskii:
     """Streaming evaluator of eq. 2 with caller-visible state (like lfilter's zi/zf)."""
 
     params: HysteresisParams
-    state: list = field(default=None)
+    state: list[float] = field(default_factory=list)   # empty: all operators at 0
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         self.params.validated()
         self._load(self.params)
-        if self.state is None:
+        if not self.state:
             self.state = [0.0] * len(self._r)
 
-    def _load(self, params):
+    def _load(self, params: HysteresisParams) -> None:
         # Plain Python floats: the per-sample path must not call numpy on scalars.
         self._r = [float(r) for r in params.thresholds]
         self._b = [float(b) for b in params.weights]
@@ -93,7 +96,7 @@ class ModifiedPrandtlIshlinskii:
         self._inv_pos = 1.0 / float(params.position_scale_m)
         self._vscale = float(params.voltage_scale_v)
 
-    def set_params(self, params):
+    def set_params(self, params: HysteresisParams) -> None:
         """Take new coefficients at a sample boundary; operator states are kept."""
         params.validated()
         if len(params.thresholds) != len(self._r):
@@ -101,7 +104,7 @@ class ModifiedPrandtlIshlinskii:
         self.params = params
         self._load(params)
 
-    def step(self, y_m):
+    def step(self, y_m: float) -> float:
         """One sample: desired displacement [m] -> voltage [V]."""
         x = y_m * self._inv_pos
         z = self.state
@@ -117,12 +120,13 @@ class ModifiedPrandtlIshlinskii:
             acc += self._b[i] * zi
         return self._vscale * acc
 
-    def evaluate(self, y_m, state=None):
+    def evaluate(self, y_m: ndarray, state: list[float64] | None = None
+                 ) -> tuple[ndarray, list[float64]]:
         """Whole array; returns (voltages [V], final state). Does not touch self.state."""
         x = np.asarray(y_m, dtype=float) * self._inv_pos
         ops, zf = play_operators_batch(x, self._r, self.state if state is None else state)
         v = self._vscale * (self._p1 * x ** 3 + self._p2 * x + ops @ np.asarray(self._b))
         return v, list(zf)
 
-    def reset(self):
+    def reset(self) -> None:
         self.state = [0.0] * len(self._r)

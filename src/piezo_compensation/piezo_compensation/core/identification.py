@@ -13,9 +13,12 @@ problem well posed (its effect is carried by p2).
 """
 
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
+from numpy import ndarray
 from scipy.optimize import lsq_linear
 
 from . import metrics, pso
@@ -32,14 +35,14 @@ class InverseFit:
     predicted_v: np.ndarray
 
 
-def regressors(y_m, thresholds, position_scale_m):
+def regressors(y_m: ndarray, thresholds: list[float], position_scale_m: float) -> ndarray:
     """Matrix Phi with v / voltage_scale = Phi @ theta (columns x^3, x, F_r0..F_rn-1)."""
     x = np.asarray(y_m, float) / position_scale_m
     ops, _ = play_operators_batch(x, thresholds)
     return np.column_stack([x ** 3, x, ops])
 
 
-def _bounds(n_ops, thresholds, coeff_limit):
+def _bounds(n_ops: int, thresholds: list[float], coeff_limit: float) -> tuple[ndarray, ndarray]:
     lo = np.full(n_ops + 2, -coeff_limit)
     hi = np.full(n_ops + 2, coeff_limit)
     for i, r in enumerate(thresholds):
@@ -51,7 +54,8 @@ def _bounds(n_ops, thresholds, coeff_limit):
     return lo, hi
 
 
-def _result(theta, thresholds, pos_scale, v_scale, v, phi, method, fit_s):
+def _result(theta: ndarray, thresholds: list[float], pos_scale: float, v_scale: float, v: ndarray,
+            phi: ndarray, method: str, fit_s: float) -> InverseFit:
     params = HysteresisParams(
         p1=float(theta[0]), p2=float(theta[1]),
         weights=tuple(float(b) for b in theta[2:]), thresholds=tuple(thresholds),
@@ -61,8 +65,10 @@ def _result(theta, thresholds, pos_scale, v_scale, v, phi, method, fit_s):
                       metrics.e_maxh_pct(v, v_pred), fit_s, v_pred)
 
 
-def fit_inverse(y_m, v_v, method='lsq', n_operators=10, position_scale_m=None,
-                voltage_scale_v=150.0, seed=0, coeff_limit=1.0, pso_options=None):
+def fit_inverse(y_m: ndarray, v_v: ndarray, method: str = 'lsq', n_operators: int = 10,
+                position_scale_m: float | None = None, voltage_scale_v: float = 150.0,
+                seed: int = 0, coeff_limit: float = 1.0,
+                pso_options: Mapping[str, Any] | None = None) -> InverseFit:
     """Fit eq. 2 to a record of displacement y [m] and applied voltage v [V].
 
     ``position_scale_m`` defaults to max(y) (eq. 3: ||y_h||_inf normalised to 1).
@@ -87,7 +93,7 @@ def fit_inverse(y_m, v_v, method='lsq', n_operators=10, position_scale_m=None,
         theta[free] = lsq_linear(phi[:, free], target, bounds=(lo[free], hi[free]),
                                  method='bvls').x
     elif method == 'pso':
-        def cost(particles):
+        def cost(particles: ndarray) -> ndarray:
             full = np.zeros((particles.shape[0], len(lo)))
             full[:, free] = particles
             res = phi @ full.T - target[:, None]

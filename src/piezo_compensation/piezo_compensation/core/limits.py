@@ -15,7 +15,7 @@ class VoltageLimits:
     voltage_max_v: float = 150.0
     slew_rate_v_per_s: float = 2.0e5
 
-    def validated(self):
+    def validated(self) -> 'VoltageLimits':
         vals = (self.voltage_min_v, self.voltage_max_v, self.slew_rate_v_per_s)
         if not all(math.isfinite(v) for v in vals):
             raise ValueError('voltage limits must be finite')
@@ -30,18 +30,18 @@ class OutputLimiter:
     __slots__ = ('vmin', 'vmax', 'max_step', 'last_v', 'saturated_high', 'saturated_low',
                  'slew_limited', 'rejected')
 
-    def __init__(self, limits, ts, initial_v=None):
+    def __init__(self, limits: VoltageLimits, ts: float, initial_v: float | None = None) -> None:
         self.set_limits(limits, ts)
         start = limits.voltage_min_v if initial_v is None else initial_v
         self.last_v = min(max(start, limits.voltage_min_v), limits.voltage_max_v)
         self.saturated_high = self.saturated_low = self.slew_limited = self.rejected = False
 
-    def set_limits(self, limits, ts):
+    def set_limits(self, limits: VoltageLimits, ts: float) -> None:
         limits.validated()
         self.vmin, self.vmax = float(limits.voltage_min_v), float(limits.voltage_max_v)
         self.max_step = float(limits.slew_rate_v_per_s) * ts
 
-    def step(self, v):
+    def step(self, v: float) -> float:
         """Limit one requested voltage; returns the voltage to write."""
         last = self.last_v
         if not math.isfinite(v):

@@ -17,11 +17,14 @@ belongs to a scaling the paper does not state), so we divide by G(0) and say so.
 """
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import control
 import numpy as np
 import yaml
+from control.xferfcn import TransferFunction
 
 
 @dataclass(frozen=True)
@@ -33,22 +36,22 @@ class VibrationModel:
     delay_s: float = 0.0
     # Highest frequency the model was fitted to (None: trusted everywhere). Above it an
     # identified model only extrapolates, so the design tools do not evaluate margins there.
-    valid_max_hz: float = None
+    valid_max_hz: float | None = None
 
-    def dc_gain_raw(self):
+    def dc_gain_raw(self) -> float:
         z, p = np.asarray(self.zeros), np.asarray(self.poles)
         return float(np.real(self.gain * np.prod(-z) / np.prod(-p)))
 
-    def effective_gain(self):
+    def effective_gain(self) -> float:
         return self.gain / self.dc_gain_raw() if self.normalise_dc else self.gain
 
-    def tf(self):
+    def tf(self) -> TransferFunction:
         """Continuous-time transfer function (python-control), delay excluded."""
         num = np.real(np.poly(self.zeros)) * self.effective_gain()
         den = np.real(np.poly(self.poles))
         return control.tf(num, den)
 
-    def resonances(self):
+    def resonances(self) -> list[tuple[float, float]]:
         """[(f_hz, zeta)] of the complex pole pairs, lowest frequency first."""
         out = []
         for p in self.poles:
@@ -57,7 +60,7 @@ class VibrationModel:
                 out.append((wn / (2 * math.pi), -p.real / wn))
         return sorted(out)
 
-    def to_dict(self):
+    def to_dict(self) -> dict[str, Any]:
         return {'vibration_model': {
             'zeros_rad_s': [[float(z.real), float(z.imag)] for z in self.zeros],
             'poles_rad_s': [[float(p.real), float(p.imag)] for p in self.poles],
@@ -66,7 +69,7 @@ class VibrationModel:
             **({} if self.valid_max_hz is None else {'valid_max_hz': float(self.valid_max_hz)})}}
 
     @classmethod
-    def from_dict(cls, d):
+    def from_dict(cls, d: Mapping[str, Any]) -> 'VibrationModel':
         m = d.get('vibration_model', d)
         try:
             zeros = tuple(complex(a, b) for a, b in m['zeros_rad_s'])
@@ -81,13 +84,13 @@ class VibrationModel:
         return model
 
 
-def load_model(path):
+def load_model(path: str) -> VibrationModel:
     with open(path) as f:
         doc = yaml.safe_load(f)
     return VibrationModel.from_dict(doc or {})
 
 
-def paper_model():
+def paper_model() -> VibrationModel:
     """Eq. 8 exactly as printed (normalised to unity DC gain by default)."""
     zeros = (121400 + 0j, 10555 + 4222j, 10555 - 4222j, -547.5 + 12510j, -547.5 - 12510j)
     poles = (-62080 + 0j, -8500 + 5749j, -8500 - 5749j, -502.5 + 11792j, -502.5 - 11792j)

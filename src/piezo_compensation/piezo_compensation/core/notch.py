@@ -17,6 +17,8 @@ from dataclasses import dataclass
 
 import control
 import numpy as np
+from control.xferfcn import TransferFunction
+from numpy import ndarray
 
 
 @dataclass(frozen=True)
@@ -25,7 +27,7 @@ class NotchParams:
     zeta1: float = 0.0426
     zeta2: float = 1.0
 
-    def validated(self, rate_hz):
+    def validated(self, rate_hz: float) -> 'NotchParams':
         for name in ('f0_hz', 'zeta1', 'zeta2'):
             if not math.isfinite(getattr(self, name)):
                 raise ValueError(f'notch.{name} must be finite')
@@ -39,13 +41,13 @@ class NotchParams:
         return self
 
 
-def notch_tf(params):
+def notch_tf(params: NotchParams) -> TransferFunction:
     """Continuous-time eq. 7 as a python-control transfer function."""
     w0 = 2 * math.pi * params.f0_hz
     return control.tf([1, 2 * params.zeta1 * w0, w0 ** 2], [1, 2 * params.zeta2 * w0, w0 ** 2])
 
 
-def notch_from_model(sys_ct):
+def notch_from_model(sys_ct: TransferFunction) -> NotchParams:
     """§4.1 design: centre on the least damped complex pole pair of ``sys_ct``, zeta2 = 1."""
     poles = np.asarray(control.poles(sys_ct))
     cplx = poles[np.abs(poles.imag) > 1e-9]
@@ -57,14 +59,14 @@ def notch_from_model(sys_ct):
     return NotchParams(f0_hz=float(wn[i] / (2 * math.pi)), zeta1=float(zeta[i]), zeta2=1.0)
 
 
-def notch_discrete(params, rate_hz):
+def notch_discrete(params: NotchParams, rate_hz: float) -> TransferFunction:
     """Tustin, pre-warped at f0, with the sample time carried by the system."""
     params.validated(rate_hz)
     return control.sample_system(notch_tf(params), 1.0 / rate_hz, method='tustin',
                                  prewarp_frequency=2 * math.pi * params.f0_hz)
 
 
-def biquad_coefficients(params, rate_hz):
+def biquad_coefficients(params: NotchParams, rate_hz: float) -> tuple[float, ...]:
     """(b0, b1, b2, a1, a2) of the discrete notch, a0 normalised to 1."""
     sysd = notch_discrete(params, rate_hz)
     num = np.asarray(sysd.num[0][0], float)
@@ -78,31 +80,33 @@ class Biquad:
 
     __slots__ = ('b0', 'b1', 'b2', 'a1', 'a2', 's1', 's2')
 
-    def __init__(self, coefficients, state=(0.0, 0.0)):
+    def __init__(self, coefficients: tuple[float, ...], state: tuple[float, float] = (0.0, 0.0)
+                 ) -> None:
         self.b0, self.b1, self.b2, self.a1, self.a2 = coefficients
         self.s1, self.s2 = float(state[0]), float(state[1])
 
-    def set_coefficients(self, coefficients):
+    def set_coefficients(self, coefficients: tuple[float, ...]) -> None:
         """Swap coefficients at a sample boundary; the state is kept."""
         self.b0, self.b1, self.b2, self.a1, self.a2 = coefficients
 
-    def reset_to(self, x):
+    def reset_to(self, x: float) -> None:
         """State of a filter that has seen a constant input x forever (DC gain 1 notch)."""
         y = x * (self.b0 + self.b1 + self.b2) / (1.0 + self.a1 + self.a2)
         self.s2 = self.b2 * x - self.a2 * y
         self.s1 = self.b1 * x - self.a1 * y + self.s2
 
-    def step(self, x):
+    def step(self, x: float) -> float:
         y = self.b0 * x + self.s1
         self.s1 = self.b1 * x - self.a1 * y + self.s2
         self.s2 = self.b2 * x - self.a2 * y
         return y
 
     @property
-    def state(self):
+    def state(self) -> tuple[float, float]:
         return (self.s1, self.s2)
 
-    def filter(self, x, state=None):
+    def filter(self, x: ndarray, state: tuple[float, float] | None = None
+               ) -> tuple[ndarray, tuple[float, float]]:
         """Whole array with zi in, zf out (does not touch self's state)."""
         f = Biquad((self.b0, self.b1, self.b2, self.a1, self.a2), state or self.state)
         y = np.array([f.step(float(xi)) for xi in np.asarray(x, float)])

@@ -10,6 +10,7 @@ parameter YAML the design and identification tools write.
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 from .chain import ChainConfig
 from .control_loop import LoopSettings
@@ -18,6 +19,10 @@ from .hysteresis import HysteresisParams
 from .limits import VoltageLimits
 from .notch import NotchParams
 from .supervision import SupervisorLimits
+
+# name -> value of the node's parameters (bool, float, or a list of floats; checked at run
+# time by check_types, since ROS types them per name).
+ParamValues = Mapping[str, Any]
 
 
 @dataclass(frozen=True)
@@ -90,11 +95,11 @@ _BOOL = {'feedforward.enabled', 'notch.enabled', 'feedback.enabled', 'lockstep',
 _ARRAYS = {'hysteresis.weights', 'hysteresis.thresholds', 'two_dof.fir_taps'}
 
 
-def default_values():
+def default_values() -> dict[str, Any]:
     return {s.name: s.default for s in SPECS}
 
 
-def _number(values, name):
+def _number(values: ParamValues, name: str) -> float:
     v = values[name]
     if isinstance(v, bool) or not isinstance(v, (int, float)):
         raise ValueError(f'{name} must be a number, got {type(v).__name__}')
@@ -103,7 +108,7 @@ def _number(values, name):
     return float(v)
 
 
-def check_types(values):
+def check_types(values: ParamValues) -> None:
     """Type check of every known parameter (ROS typing is per name, so is ours)."""
     for name, v in values.items():
         if name not in SPEC_BY_NAME:
@@ -122,7 +127,7 @@ def check_types(values):
             _number(values, name)
 
 
-def config_from_values(values):
+def config_from_values(values: ParamValues) -> ChainConfig:
     """Full mapping of parameter values -> validated ChainConfig (ValueError on any fault)."""
     check_types(values)
     g = ChainConfig(
@@ -152,7 +157,8 @@ def config_from_values(values):
     return g.validated()
 
 
-def supervisor_limits_from_values(values):
+def supervisor_limits_from_values(values: ParamValues
+                                  ) -> SupervisorLimits:
     for name in ('watchdog.timeout_s', 'divergence.error_max_m', 'divergence.dwell_s',
                  'adc.saturation_dwell_s', 'instability.window_s',
                  'instability.slew_fraction'):
@@ -166,7 +172,7 @@ def supervisor_limits_from_values(values):
         instability_slew_fraction=_number(values, 'instability.slew_fraction'))
 
 
-def hysteresis_values(params):
+def hysteresis_values(params: HysteresisParams) -> dict[str, float | list[float]]:
     return {'hysteresis.p1': params.p1, 'hysteresis.p2': params.p2,
             'hysteresis.weights': list(params.weights),
             'hysteresis.thresholds': list(params.thresholds),
@@ -174,7 +180,7 @@ def hysteresis_values(params):
             'hysteresis.voltage_scale_v': params.voltage_scale_v}
 
 
-def settings_from_values(values: Mapping[str, object]) -> LoopSettings:
+def settings_from_values(values: ParamValues) -> LoopSettings:
     """Full mapping of parameter values -> validated LoopSettings (ValueError on any fault)."""
     chain = config_from_values(values)
     return LoopSettings(

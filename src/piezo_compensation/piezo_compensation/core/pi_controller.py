@@ -15,23 +15,25 @@ class PIController:
     __slots__ = ('kp', 'ki', 'ts', 'integral', 'integral_min', 'integral_max', '_last_error',
                  'frozen')
 
-    def __init__(self, kp, ki, ts, integral_min=-float('inf'), integral_max=float('inf')):
+    def __init__(self, kp: float, ki: float, ts: float, integral_min: float = -float('inf'),
+                 integral_max: float = float('inf')) -> None:
         self.kp, self.ki, self.ts = float(kp), float(ki), float(ts)
         self.integral = 0.0
         self.integral_min, self.integral_max = integral_min, integral_max
         self._last_error = 0.0
         self.frozen = False
 
-    def set_gains(self, kp, ki):
+    def set_gains(self, kp: float, ki: float) -> None:
         """Bumpless: the output for the last error is the same before and after."""
         self.integral -= (kp - self.kp) * self._last_error
         self.kp, self.ki = float(kp), float(ki)
 
-    def reset(self, integral=0.0):
+    def reset(self, integral: float = 0.0) -> None:
         self.integral = integral
         self._last_error = 0.0
 
-    def step(self, error, saturated_high=False, saturated_low=False):
+    def step(self, error: float, saturated_high: bool = False, saturated_low: bool = False
+             ) -> float:
         """Output for this sample; integrates this sample's error for the next one."""
         u = self.kp * error + self.integral
         self._last_error = error

@@ -5,9 +5,11 @@ we need it only to compare honestly with the exact least-squares fit on the same
 Standard global-best PSO with constriction coefficients (Clerc & Kennedy 2002).
 """
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
+from numpy import ndarray
 
 
 @dataclass
@@ -18,8 +20,9 @@ class PsoResult:
     evaluations: int
 
 
-def minimise(cost_batch, lower, upper, n_particles=60, iterations=400, seed=0,
-             tolerance=1e-12, patience=60):
+def minimise(cost_batch: Callable[[ndarray], ndarray], lower: ndarray, upper: ndarray,
+             n_particles: int = 60, iterations: int = 400, seed: int = 0, tolerance: float = 1e-12,
+             patience: int = 60) -> PsoResult:
     """Minimise ``cost_batch(X) -> costs`` (X: [particles, dims]) within [lower, upper].
 
     Stops after ``iterations`` or when the best cost has improved by less than

@@ -38,21 +38,21 @@ class LoopSupervisor:
     __slots__ = ('ts', 'lim', 'bad_in_row', 'adc_pinned', 'diverging', 'slew_share', '_alpha',
                  '_adc_pinned_max')
 
-    def __init__(self, limits, ts):
+    def __init__(self, limits: SupervisorLimits, ts: float) -> None:
         self.ts = ts
         self.set_limits(limits)
         self.reset()
 
-    def set_limits(self, limits):
+    def set_limits(self, limits: SupervisorLimits) -> None:
         self.lim = limits
         self._alpha = min(1.0, self.ts / limits.instability_window_s)
         self._adc_pinned_max = max(MIN_PINNED_SAMPLES, limits.adc_dwell_s / self.ts)
 
-    def reset(self):
+    def reset(self) -> None:
         self.bad_in_row = self.adc_pinned = self.diverging = 0
         self.slew_share = 0.0
 
-    def measurement(self, finite, adc_saturated):
+    def measurement(self, finite: bool, adc_saturated: bool) -> str:
         """Check one measurement; returns a fault reason or ''."""
         if not finite:
             self.bad_in_row += 1
@@ -68,7 +68,7 @@ class LoopSupervisor:
             self.adc_pinned = 0
         return ''
 
-    def loop(self, error_m, slew_limited):
+    def loop(self, error_m: float, slew_limited: bool) -> str:
         """Check one closed-loop step; returns a fault reason or ''."""
         if error_m > self.lim.divergence_error_max_m or \
                 error_m < -self.lim.divergence_error_max_m:

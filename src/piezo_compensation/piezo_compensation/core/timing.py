@@ -8,18 +8,18 @@ import numpy as np
 class TimingRing:
     __slots__ = ('_buf', '_i', '_n', 'count')
 
-    def __init__(self, size=4096):
+    def __init__(self, size: int = 4096) -> None:
         self._buf = [0.0] * size      # preallocated: add() never allocates
         self._i = 0
         self._n = size
         self.count = 0
 
-    def add(self, x):
+    def add(self, x: float) -> None:
         self._buf[self._i] = x
         self._i = (self._i + 1) % self._n
         self.count += 1
 
-    def percentiles(self, qs=(50, 99, 100)):
+    def percentiles(self, qs: tuple[int, int, int] = (50, 99, 100)) -> list[float]:
         m = min(self.count, self._n)
         if m == 0:
             return [float('nan')] * len(qs)
@@ -41,7 +41,7 @@ class PeriodicSchedule:
 
     __slots__ = ('period_s', 'first_s', 'calls', 'bursts', 'last_s', 'lateness')
 
-    def __init__(self, period_s, first_tick_s, ring_size=4096):
+    def __init__(self, period_s: float, first_tick_s: float, ring_size: int = 4096) -> None:
         # rclpy keeps timer periods in integer nanoseconds: use the same period, or the
         # grid would drift against the timer by up to 1 ns per tick.
         self.period_s = round(period_s * 1e9) * 1e-9
@@ -51,7 +51,7 @@ class PeriodicSchedule:
         self.last_s = -math.inf
         self.lateness = TimingRing(ring_size)
 
-    def tick(self, now_s):
+    def tick(self, now_s: float) -> bool:
         """Record a timer call at ``now_s``; False means: a burst, skip this step."""
         if now_s - self.last_s < 0.5 * self.period_s:
             self.bursts += 1
@@ -61,7 +61,7 @@ class PeriodicSchedule:
         self.lateness.add((now_s - self.first_s) % self.period_s)
         return True
 
-    def missed(self, now_s):
+    def missed(self, now_s: float) -> int:
         """Grid points up to ``now_s`` without an accepted call."""
         expected = int((now_s - self.first_s) / self.period_s) + 1
         return max(0, expected - self.calls)

@@ -5,14 +5,18 @@ peak-to-peak of the largest cycle, in metres (or volts for open-loop voltage run
 Every waveform starts at t = 0 of its run, sampled at ``rate_hz``.
 """
 
+
+from collections.abc import Sequence
+
 import numpy as np
+from numpy import ndarray
 from scipy import signal
 
 KINDS = ('sine', 'triangle', 'multi_amplitude', 'steps', 'noise', 'table', 'hold')
 DEFAULT_MULTI_LEVELS = (1.0, 0.8, 0.6, 0.4, 0.6, 0.8, 1.0)
 
 
-def _n(duration_s, rate_hz):
+def _n(duration_s: float, rate_hz: float) -> int:
     n = int(round(duration_s * rate_hz))
     if n <= 0:
         raise ValueError('duration_s must give at least one sample')
@@ -21,20 +25,22 @@ def _n(duration_s, rate_hz):
     return n
 
 
-def triangle_unit(phase_cycles):
+def triangle_unit(phase_cycles: ndarray) -> ndarray:
     """Triangle from -1 (at phase 0) to +1 (at phase 0.5) and back."""
     f = np.mod(phase_cycles, 1.0)
     return np.where(f < 0.5, -1.0 + 4.0 * f, 3.0 - 4.0 * f)
 
 
-def _multi_amplitude(t, amplitude, offset, frequency_hz, levels):
+def _multi_amplitude(t: ndarray, amplitude: float, offset: float, frequency_hz: float,
+                     levels: Sequence[float]) -> ndarray:
     lv = np.asarray(levels if len(levels) else DEFAULT_MULTI_LEVELS, float)
     cycle = np.minimum((frequency_hz * t).astype(int), len(lv) - 1)
     shape = 0.5 * (1.0 - np.cos(2 * np.pi * frequency_hz * t))
     return offset - amplitude + 2.0 * amplitude * lv[cycle] * shape
 
 
-def _steps(t, offset, step_period_s, levels):
+def _steps(t: ndarray, offset: float, step_period_s: float, levels: Sequence[float]
+           ) -> ndarray:
     lv = np.asarray(levels, float)
     if lv.size == 0 or not step_period_s > 0:
         raise ValueError('steps needs levels and step_period_s > 0')
@@ -42,7 +48,8 @@ def _steps(t, offset, step_period_s, levels):
     return lv[idx] + offset
 
 
-def _noise(n, rate_hz, amplitude, offset, frequency_hz, seed):
+def _noise(n: int, rate_hz: float, amplitude: float, offset: float, frequency_hz: float, seed: int
+           ) -> ndarray:
     """Gaussian, 8th-order Butterworth band limit, scaled to std = amplitude."""
     if frequency_hz >= 0.5 * rate_hz:
         raise ValueError('noise band edge must be below the Nyquist frequency')
@@ -52,15 +59,17 @@ def _noise(n, rate_hz, amplitude, offset, frequency_hz, seed):
     return offset + amplitude * w / np.std(w)
 
 
-def _table(samples):
+def _table(samples: Sequence[float]) -> ndarray:
     x = np.asarray(samples, float)
     if x.size == 0 or not np.all(np.isfinite(x)):
         raise ValueError('table needs a non-empty list of finite samples')
     return x.copy()
 
 
-def generate(kind, rate_hz, duration_s=1.0, amplitude=0.0, offset=0.0, frequency_hz=1.0,
-             step_period_s=0.01, levels=(), samples=(), seed=0):
+def generate(kind: str, rate_hz: float, duration_s: float = 1.0, amplitude: float = 0.0,
+             offset: float = 0.0, frequency_hz: float = 1.0, step_period_s: float = 0.01,
+             levels: Sequence[float] = (), samples: Sequence[float] = (), seed: int = 0
+             ) -> ndarray:
     """Return the waveform as a float array of round(duration_s * rate_hz) samples."""
     if kind not in KINDS:
         raise ValueError(f"unknown trajectory kind '{kind}'; one of {', '.join(KINDS)}")

@@ -19,6 +19,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numpy import ndarray
 from scipy import signal
 
 from .models import VibrationModel
@@ -35,7 +36,8 @@ class VibrationFit:
     removed_delay_s: float
 
 
-def frequency_response(u, y, rate_hz, nperseg=4096):
+def frequency_response(u: ndarray, y: ndarray, rate_hz: float, nperseg: int = 4096
+                       ) -> tuple[ndarray, ndarray, ndarray]:
     """H1 = Pyu / Puu and coherence, Hann-windowed Welch averages."""
     u = np.asarray(u, float) - np.mean(u)
     y = np.asarray(y, float) - np.mean(y)
@@ -48,7 +50,9 @@ def frequency_response(u, y, rate_hz, nperseg=4096):
     return f, h, coh
 
 
-def fit_rational(f_hz, h, n_zeros, n_poles, weight=None, iterations=30):
+def fit_rational(f_hz: ndarray, h: ndarray, n_zeros: int, n_poles: int,
+                 weight: ndarray | None = None, iterations: int = 30
+                 ) -> tuple[ndarray, ndarray, float]:
     """Continuous-time N(s)/D(s) (D monic) fitted to h at f_hz by SK iterations."""
     s_scale = 2 * math.pi * float(np.max(f_hz))
     s = 2j * math.pi * np.asarray(f_hz) / s_scale
@@ -77,14 +81,16 @@ def fit_rational(f_hz, h, n_zeros, n_poles, weight=None, iterations=30):
     return zeros, poles, gain
 
 
-def _evaluate(zeros, poles, gain, f_hz):
+def _evaluate(zeros: tuple[complex, ...],
+              poles: tuple[complex, ...], gain: float, f_hz: ndarray
+              ) -> ndarray:
     s = 2j * math.pi * np.asarray(f_hz)
     num = np.prod([s - z for z in zeros], axis=0) if len(zeros) else np.ones_like(s)
     den = np.prod([s - p for p in poles], axis=0)
     return gain * num / den
 
 
-def _tidy(roots):
+def _tidy(roots: ndarray) -> tuple[complex, ...]:
     """Make conjugate pairs exact and real roots real, so the model prints cleanly."""
     out = []
     for r in roots:
@@ -95,8 +101,9 @@ def _tidy(roots):
     return tuple(out)
 
 
-def identify_vibration(u, y, rate_hz, n_zeros=5, n_poles=5, f_max_hz=3500.0, f_min_hz=20.0,
-                       delay_samples=1.5, nperseg=4096):
+def identify_vibration(u: ndarray, y: ndarray, rate_hz: float, n_zeros: int = 5, n_poles: int = 5,
+                       f_max_hz: float = 3500.0, f_min_hz: float = 20.0,
+                       delay_samples: float = 1.5, nperseg: int = 4096) -> VibrationFit:
     """Fit a continuous model u -> y (both in metres) of the chosen order."""
     u, y = np.asarray(u, float), np.asarray(y, float)
     if u.shape != y.shape or len(u) < 4 * 256:
@@ -109,8 +116,8 @@ def identify_vibration(u, y, rate_hz, n_zeros=5, n_poles=5, f_max_hz=3500.0, f_m
         raise ValueError('too few frequency points in the fit band; record longer')
     delay_s = delay_samples / rate_hz
     hb = h[band] * np.exp(2j * math.pi * f[band] * delay_s)
-    zeros, poles, gain = fit_rational(f[band], hb, n_zeros, n_poles, weight=coh[band])
-    zeros, poles = _tidy(zeros), _tidy(poles)
+    z_raw, p_raw, gain = fit_rational(f[band], hb, n_zeros, n_poles, weight=coh[band])
+    zeros, poles = _tidy(z_raw), _tidy(p_raw)
     model_h = _evaluate(zeros, poles, gain, f[band])
     err = 100.0 * float(np.linalg.norm(hb - model_h) / np.linalg.norm(hb))
     model = VibrationModel(zeros, poles, gain, normalise_dc=False, delay_s=0.0)

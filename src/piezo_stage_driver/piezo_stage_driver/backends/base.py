@@ -11,8 +11,13 @@ implement the five methods, and register a factory with :func:`register`; the dr
 """
 
 import abc
+from collections.abc import Callable, Mapping
+from typing import Any
 
-_REGISTRY = {}
+from ..calibration import LinearConverter
+
+BackendFactory = Callable[[Mapping[str, Any]], 'Backend']
+_REGISTRY: dict[str, BackendFactory] = {}
 
 
 class BackendError(RuntimeError):
@@ -20,40 +25,40 @@ class BackendError(RuntimeError):
 
 
 class Backend(abc.ABC):
-    dac = None      # LinearConverter of the output channel, set by open()
-    adc = None      # LinearConverter of the input channel, set by open()
+    dac: LinearConverter      # of the output channel, set by open()
+    adc: LinearConverter      # of the input channel, set by open()
 
     @abc.abstractmethod
-    def open(self):
+    def open(self) -> None:
         """Open the device; fill ``self.dac`` and ``self.adc``."""
 
     @abc.abstractmethod
-    def write_voltage(self, dac_v):
+    def write_voltage(self, dac_v: float) -> tuple[int, bool]:
         """Write ``dac_v`` (converter volts) as the nearest legal code; return (code, clamped)."""
 
     @abc.abstractmethod
-    def read_voltage(self):
+    def read_voltage(self) -> tuple[float, int]:
         """Read the sensor channel once; return (adc_v, code)."""
 
     @abc.abstractmethod
-    def read_back_voltage(self):
+    def read_back_voltage(self) -> float | None:
         """The DAC voltage the hardware holds now, or None if the device cannot tell."""
 
     @abc.abstractmethod
-    def close(self):
+    def close(self) -> None:
         """Release the device. The DAC keeps its last value: write the safe voltage first."""
 
 
-def register(name, factory):
+def register(name: str, factory: BackendFactory) -> None:
     """Make ``factory(params: dict) -> Backend`` available as ``backend: <name>``."""
     _REGISTRY[name] = factory
 
 
-def create(name, params):
+def create(name: str, params: Mapping[str, Any]) -> Backend:
     if name not in _REGISTRY:
         raise ValueError(f'unknown backend {name!r}; available: {", ".join(sorted(_REGISTRY))}')
     return _REGISTRY[name](params)
 
 
-def names():
+def names() -> list[str]:
     return sorted(_REGISTRY)

@@ -10,34 +10,41 @@ on by setting attributes: ``write_failures`` (next n writes raise), ``adc_mode``
 import collections
 import math
 import time
+from collections.abc import Mapping
+from typing import Any
 
 from ..calibration import LinearConverter
 from .base import Backend, BackendError, register
 
+LogEntry = tuple[float, float, int]      # (monotonic s, dac_v, code) of one write
+
 
 class FakeBackend(Backend):
-    def __init__(self, dac_bits=16, dac_full_scale_v=10.0, adc_bits=16, adc_full_scale_v=10.0,
-                 amplifier_gain=15.0, sensor_gain_m_per_v=7.5e-6, loopback_m_per_v=0.5e-6,
-                 initial_dac_v=0.0, sensor_offset_v=0.1, log_limit=None):
+    def __init__(self, dac_bits: int = 16, dac_full_scale_v: float = 10.0, adc_bits: int = 16,
+                 adc_full_scale_v: float = 10.0, amplifier_gain: float = 15.0,
+                 sensor_gain_m_per_v: float = 7.5e-6, loopback_m_per_v: float = 0.5e-6,
+                 initial_dac_v: float = 0.0, sensor_offset_v: float = 0.1,
+                 log_limit: int | None = None) -> None:
         self._cfg = (dac_bits, dac_full_scale_v, adc_bits, adc_full_scale_v)
         self._adc_v_per_dac_v = amplifier_gain * loopback_m_per_v / sensor_gain_m_per_v
         self.sensor_offset_v = sensor_offset_v
         self.held_dac_v = initial_dac_v     # survives close(): a real DAC holds its value
         # (monotonic s, dac_v, code) per successful write; a list (tests slice it), or the
         # last log_limit writes for long dry runs so memory stays flat
-        self.log = [] if log_limit is None else collections.deque(maxlen=log_limit)
+        self.log: list[LogEntry] | collections.deque[LogEntry] = (
+            [] if log_limit is None else collections.deque(maxlen=log_limit))
         self.write_failures = 0
         self.adc_mode = 'normal'
-        self._frozen = None
+        self._frozen: tuple[float, int] | None = None
         self.is_open = False
 
-    def open(self):
+    def open(self) -> None:
         db, dfs, ab, afs = self._cfg
         self.dac = LinearConverter.from_full_scale(db, dfs)
         self.adc = LinearConverter.from_full_scale(ab, afs)
         self.is_open = True
 
-    def write_voltage(self, dac_v):
+    def write_voltage(self, dac_v: float) -> tuple[int, bool]:
         if not self.is_open:
             raise BackendError('write on a closed device')
         code, clamped = self.dac.code(dac_v)
@@ -48,7 +55,7 @@ class FakeBackend(Backend):
         self.log.append((time.monotonic(), self.held_dac_v, code))
         return code, clamped
 
-    def read_voltage(self):
+    def read_voltage(self) -> tuple[float, int]:
         mode = self.adc_mode
         if mode == 'error':
             raise BackendError('injected ADC read failure')
@@ -61,17 +68,18 @@ class FakeBackend(Backend):
         if mode == 'frozen' and self._frozen is not None:
             return self._frozen
         code, _ = self.adc.code(self.sensor_offset_v + self.held_dac_v * self._adc_v_per_dac_v)
-        self._frozen = (self.adc.volts(code), code)
-        return self._frozen
+        reading = (self.adc.volts(code), code)
+        self._frozen = reading
+        return reading
 
-    def read_back_voltage(self):
+    def read_back_voltage(self) -> float:
         return self.held_dac_v
 
-    def close(self):
+    def close(self) -> None:
         self.is_open = False
 
 
-def _factory(p):
+def _factory(p: Mapping[str, Any]) -> FakeBackend:
     return FakeBackend(p['dac.bits'], p['dac.full_scale_v'], p['adc.bits'], p['adc.full_scale_v'],
                        p['amplifier.gain'], p['sensor.gain_m_per_v'], p['fake.loopback_m_per_v'],
                        log_limit=10000)

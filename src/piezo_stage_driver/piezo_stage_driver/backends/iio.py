@@ -13,28 +13,32 @@ followed by a truncate, since a regular file would otherwise keep the tail of a 
 """
 
 import os
+from collections.abc import Mapping
+from typing import Any
 
 from ..calibration import LinearConverter
 from .base import Backend, BackendError, register
 
 
-def _read_number(path):
+def _read_number(path: str) -> float:
     with open(path) as f:
         return float(f.read().strip())
 
 
 class IioBackend(Backend):
-    def __init__(self, device_path, dac_channel, adc_channel, dac_bits, dac_full_scale_v,
-                 adc_bits, adc_full_scale_v):
+    def __init__(self, device_path: str, dac_channel: int, adc_channel: int, dac_bits: int,
+                 dac_full_scale_v: float, adc_bits: int, adc_full_scale_v: float) -> None:
         self.device_path = device_path
         self.dac_channel, self.adc_channel = int(dac_channel), int(adc_channel)
         self._dac_default = (int(dac_bits), float(dac_full_scale_v))
         self._adc_default = (int(adc_bits), float(adc_full_scale_v))
-        self._out_fd = self._in_fd = None
+        self._out_fd: int | None = None
+        self._in_fd: int | None = None
         self._truncate = not os.path.realpath(device_path).startswith('/sys/')
 
-    def _converter(self, direction, channel, bits, full_scale_v):
-        def attr(name):
+    def _converter(self, direction: str, channel: int, bits: int, full_scale_v: float
+                   ) -> LinearConverter:
+        def attr(name: str) -> float | None:
             for p in (f'{direction}_voltage{channel}_{name}', f'{direction}_voltage_{name}'):
                 path = os.path.join(self.device_path, p)
                 if os.path.exists(path):
@@ -45,7 +49,7 @@ class IioBackend(Backend):
             return LinearConverter.from_full_scale(bits, full_scale_v)
         return LinearConverter.from_iio(bits, scale, offset or 0.0)
 
-    def open(self):
+    def open(self) -> None:
         if not os.path.isdir(self.device_path):
             raise BackendError(f'IIO device {self.device_path!r} does not exist')
         out = os.path.join(self.device_path, f'out_voltage{self.dac_channel}_raw')
@@ -62,31 +66,36 @@ class IioBackend(Backend):
             self.close()
             raise BackendError(f'cannot open IIO device {self.device_path!r}: {exc}') from exc
 
-    def write_voltage(self, dac_v):
+    def write_voltage(self, dac_v: float) -> tuple[int, bool]:
         code, clamped = self.dac.code(dac_v)
         data = b'%d\n' % code
+        fd = self._out_fd
+        if fd is None:
+            raise BackendError('DAC write on a closed device')
         try:
-            os.pwrite(self._out_fd, data, 0)
+            os.pwrite(fd, data, 0)
             if self._truncate:
-                os.ftruncate(self._out_fd, len(data))
-        except (OSError, TypeError) as exc:
+                os.ftruncate(fd, len(data))
+        except OSError as exc:
             raise BackendError(f'DAC write failed: {exc}') from exc
         return code, clamped
 
-    def _read_code(self, fd):
+    def _read_code(self, fd: int | None) -> int:
+        if fd is None:
+            raise BackendError('IIO read on a closed device')
         try:
             return int(os.pread(fd, 32, 0))
         except (OSError, TypeError, ValueError) as exc:
             raise BackendError(f'IIO read failed: {exc}') from exc
 
-    def read_voltage(self):
+    def read_voltage(self) -> tuple[float, int]:
         code = self._read_code(self._in_fd)
         return self.adc.volts(code), code
 
-    def read_back_voltage(self):
+    def read_back_voltage(self) -> float:
         return self.dac.volts(self._read_code(self._out_fd))
 
-    def close(self):
+    def close(self) -> None:
         for fd in (self._out_fd, self._in_fd):
             if fd is not None:
                 try:
@@ -96,7 +105,7 @@ class IioBackend(Backend):
         self._out_fd = self._in_fd = None
 
 
-def _factory(p):
+def _factory(p: Mapping[str, Any]) -> IioBackend:
     return IioBackend(p['iio.device_path'], p['iio.dac_channel'], p['iio.adc_channel'],
                       p['dac.bits'], p['dac.full_scale_v'], p['adc.bits'], p['adc.full_scale_v'])
 
