@@ -69,9 +69,6 @@ def test_hardware_graph_on_its_yaml_tracks_a_setpoint_on_the_fake_backend(rclpy_
             pub.publish(Setpoint(position_m=target))
             return abs(states[-1].measured_m - target) < 0.01 * target
         assert spin_until(ex, tracking, 15), states[-1]
-        print(f'hardware graph on the fake backend: {driver.core.n.samples} samples, '
-              f'measured {states[-1].measured_m * 1e6:.4f} um for {target * 1e6:g} um, '
-              f'{fake.log[-1][1] * 15:.3f} V')
         assert driver.core.n.faults == 0 and comp.loop.counters.faults == 0
     finally:
         driver.core.safe_exit()
@@ -87,7 +84,6 @@ def test_run_hardware_executable_runs_and_exits_at_the_safe_voltage():
     out = subprocess.run([exe, '--params-file', os.path.join(CONFIG, 'hardware.yaml'),
                           '-p', 'backend:=fake', '--duration-s', '1.5'],
                          capture_output=True, text=True, timeout=60)
-    print(out.stderr.strip().splitlines()[-1])
     assert out.returncode == 0, out.stderr
     assert 'safe voltage 0.000 V written' in out.stderr
 

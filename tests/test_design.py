@@ -25,11 +25,9 @@ def test_notch_raises_the_plant_gain_margin_and_autotune_meets_its_constraints()
     n = notch_from_model(m.tf())
     gm0 = design.plant_gain_margin_db(m)
     gm1 = design.plant_gain_margin_db(m, n)
-    print(f'plant GM {gm0:.2f} dB -> with notch {gm1:.2f} dB (paper 5.4 -> 21.7)')
     assert gm1 > gm0 + 5
     t = design.autotune_pi(m, n, 20000.0, kp_grid=np.linspace(0, 1, 21),
                            ki_grid=np.logspace(2, 4, 21))
-    print(f'autotune kp {t.kp:.3f} ki {t.ki:.0f}: {t.figures}')
     assert t.figures.gain_margin_db >= 7.0 and t.figures.phase_margin_deg >= 45.0
     assert t.figures.bandwidth_hz > design.loop_figures(m, 0.1, 400, n, 20000.0).bandwidth_hz
 
@@ -38,7 +36,6 @@ def test_a_slow_loop_relaxes_the_1hz_bound_instead_of_giving_up():
     """1 kHz (the hardware default): no PI reaches |S(1 Hz)| <= 1 % with GM >= 7 dB; the
     next bound (3 %) is used and reported, and the margins still hold."""
     t = design.autotune_pi(paper_model(), None, 1000.0)
-    print(f'1 kHz: kp {t.kp} ki {t.ki:.0f}, |S(1 Hz)| <= {t.s_at_1hz_max}: {t.figures}')
     assert t.s_at_1hz_max == 0.03
     assert t.figures.gain_margin_db >= 7.0 and t.figures.phase_margin_deg >= 45.0
     assert design.autotune_pi(paper_model(), None, 20000.0).s_at_1hz_max == 0.01
@@ -55,8 +52,6 @@ def test_no_design_trusts_a_band_that_ends_before_the_phase_crossover():
     risky = design.loop_figures(m, 1.375, 562.0, None, 20000.0)
     assert risky.gain_margin_db == float('inf') and risky.edge_margin_db < 7.0
     t = design.autotune_pi(m, None, 20000.0)
-    print(f'band to 300 Hz: kp {t.kp} ki {t.ki:.0f}: edge margin '
-          f'{t.figures.edge_margin_db:.2f} dB')
     assert t.figures.edge_margin_db >= 7.0
 
 

@@ -55,7 +55,6 @@ def test_iio_75_v_through_gain_15_writes_the_code_of_5_v(tmp_path, with_scale_fi
     core.configure()
     core.activate()
     run(core, clock, [75.0])
-    print('75 V -> code', read_code(root), '(5 V on a 0-10 V 16-bit DAC = 32768)')
     assert read_code(root) == 32768
     core.cleanup()
     assert read_code(root) == 0
@@ -69,7 +68,6 @@ def test_iio_adc_code_becomes_metres(tmp_path):
     clock.t += core.ts
     s = core.tick(clock.t)
     expected = 13107 * 10.0 / 65536 * 7.5e-6
-    print(f'code 13107 -> {s.position_m * 1e6:.6f} um (expected {expected * 1e6:.6f})')
     assert s.position_m == pytest.approx(expected, rel=1e-12)
     assert not s.saturated
     with open(f'{root}/in_voltage0_raw', 'w') as f:
@@ -93,9 +91,8 @@ def test_e7_voltage_to_code_edge_cases():
              'full scale 10 V': (10.0, 65535, True), '-1 V': (-1.0, 0, True)}
     for name, (v, code, clamped) in cases.items():
         got = DAC.code(v)
-        print(f'{name:>16}: {v!r} V -> {got}')
-        assert got == (code, clamped)
-        assert isinstance(got[0], int)
+        assert got == (code, clamped), name
+        assert isinstance(got[0], int), name
     for bad in (math.nan, math.inf, -math.inf):
         with pytest.raises(NonFiniteVoltageError):
             DAC.code(bad)
@@ -118,7 +115,6 @@ def test_a4_full_range_step_follows_the_slew_limit_and_clamp():
     n0 = len(be.log)
     run(core, clock, [1e6] * 10 + [-1e6] * 10)
     volts = [dac_v * 15 for _, dac_v, _ in be.log[n0:]]
-    print('full-range step, piezo V per write:', [round(v, 2) for v in volts[:6]], '...')
     assert max(volts) <= 150.0 + 15 * DAC.lsb_v and min(volts) >= 0.0
     assert volts[0] == pytest.approx(50.0, abs=0.01)      # 1e5 V/s at 2 kHz = 50 V per sample
     assert core.n.limit_clamps == 20
@@ -130,8 +126,6 @@ def test_e5_restart_with_140_v_held_ramps_down_never_jumps():
     core, be, clock = make_core(be, limits=VoltageLimits(slew_rate_v_per_s=2e4))
     core.configure()
     volts = [dac_v * 15 for _, dac_v, _ in be.log]
-    print(f'configure from 140 V: {len(volts)} writes, {volts[0]:.1f} -> {volts[-1]:.1f} V, '
-          f'{clock.t * 1e3:.2f} ms')
     assert volts[-1] == 0.0 and core.voltage_v == 0.0
     assert all(b <= a for a, b in zip(volts, volts[1:]))    # monotonic ramp, no jump
     check_invariants([(0, 140 / 15, 0)] + be.log, slew_v_per_s=2e4)
@@ -170,7 +164,6 @@ def test_e1_write_error_once_is_retried_k_times_faults():
     assert core.n.write_errors == 1 and core.n.failed_writes == 0 and not core.fault
     be.write_failures = 3 * 3                       # every retry of 3 samples
     run(core, clock, [60.0] * 3)
-    print('after 9 injected failures:', core.fault_reason, vars(core.n))
     assert core.fault and 'DAC write failed' in core.fault_reason
     run(core, clock, [None] * 5)                    # writes work again: the ramp to safe
     assert core.voltage_v == 0.0
@@ -216,7 +209,6 @@ def test_e6_core_lifecycle_sweep_keeps_invariants():
     run(core, clock, [60.0] * 5)
     core.cleanup()
     assert core.voltage_v == 0.0 and not be.is_open
-    print(f'lifecycle sweep: {check_invariants(be.log, slew_v_per_s=4e4)} writes checked')
 
 
 def test_bad_driver_configuration_is_refused():

@@ -29,10 +29,6 @@ def fir():
 def test_inverse_has_unity_dc_bounded_gain_and_nothing_at_the_resonance(fir):
     f = np.array([0.0, 100.0, 1000.0, 1500.0, 1878.0, 3000.0, 9000.0])
     mag = np.abs(ffm.frequency_response(fir.taps, f, RATE))
-    print(f'FIR: {len(fir.taps)} taps (preview {fir.preview_samples} samples = '
-          f'{fir.preview_samples / RATE * 1e3:.1f} ms), max |F| {fir.max_gain:.3f}, '
-          f'max |G F - W| in band {fir.model_fit_error:.4f}; |F| at {f.tolist()} Hz: '
-          f'{np.round(mag, 4).tolist()}')
     assert mag[0] == pytest.approx(1.0, abs=1e-12)
     assert fir.max_gain < 1.2
     assert fir.model_fit_error < 0.02
@@ -82,7 +78,5 @@ def test_two_dof_is_stable_and_beats_feedback_with_a_wrong_model(fir, gain, freq
     for f_hz in (50.0, 100.0):
         fb, _ = _erms_pct(fir, f_hz, False, plant)
         two, volts = _erms_pct(fir, f_hz, True, plant)
-        print(f'plant vibration gain x{gain}, frequencies x{freq}: {f_hz:g} Hz e_rms '
-              f'feedback {fb:.3f} % -> 2-DOF {two:.3f} %')
         assert np.all(np.isfinite(volts)) and volts.max() <= 150.0
         assert two < 0.5 * fb

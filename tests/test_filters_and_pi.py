@@ -21,8 +21,6 @@ from piezo_compensation.core.pi_controller import PIController
 def test_notch_from_eq8_gives_eq9():
     n = notch_from_model(paper_model().tf())
     w0 = 2 * math.pi * n.f0_hz
-    print(f'f0 {n.f0_hz:.1f} Hz, 2 z1 w0 = {2 * n.zeta1 * w0:.1f}, 2 z2 w0 = {2 * w0:.0f}'
-          ' (paper: 1005, 23 115)')
     assert n.f0_hz == pytest.approx(1878, abs=1)
     assert 2 * n.zeta1 * w0 == pytest.approx(1005, abs=1)
     assert 2 * n.zeta2 * w0 == pytest.approx(23600, abs=10)

@@ -80,11 +80,8 @@ def test_a6_fuzzed_setpoints_keep_the_invariants(graph):
     k = g.states[-1].sample_index
     assert g.spin_until(lambda: g.states[-1].sample_index > k + 1000, 20)
     _still_answers(g)
-    checked = check_voltages(g.states)
+    assert check_voltages(g.states) > 1000
     rejected = g.comp.loop.counters.rejected_setpoints - before[0]
-    print(f'A6: {n["cb"]} setpoints into the callback + {n["topic"]} through the topic; '
-          f'{rejected} rejected; {checked} voltages checked, all legal; '
-          f'{len(g.states) - before[1]} samples ran during the fuzz')
     assert n['cb'] >= N_SETPOINTS and n['topic'] >= N_TOPIC and rejected > 0
 
 
@@ -141,9 +138,6 @@ def test_c2_fuzzed_parameter_sets_are_validated_and_the_node_keeps_answering(gra
     k = g.states[-1].sample_index
     assert g.spin_until(lambda: g.states[-1].sample_index > k + 1000, 20)
     _still_answers(g)
-    checked = check_voltages(g.states, min(hist['vmin']), max(hist['vmax']),
-                             max(hist['slew']), RATE)
-    print(f'C2 fuzz: {counts["sets"]} parameter sets, {counts["accepted"]} accepted, '
-          f'{counts["sets"] - counts["accepted"]} refused with a reason; faults latched '
-          f'{g.comp.loop.counters.faults}; {checked} voltages checked, all legal')
+    assert check_voltages(g.states, min(hist['vmin']), max(hist['vmax']),
+                          max(hist['slew']), RATE) > 1000
     assert counts['sets'] >= 1_000

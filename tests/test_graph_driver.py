@@ -114,10 +114,9 @@ def test_e6_lifecycle_sweep_and_e3_watchdog_in_process(rclpy_context):
         # E3: the command publisher stops -> watchdog -> ramp to safe, latched
         t_stop = time.monotonic()
         assert p.until(lambda: node.core.fault, 5.0)
-        detect_s = time.monotonic() - t_stop
+        assert time.monotonic() - t_stop >= 0.15, 'the watchdog tripped before its timeout'
         p.spin(0.1)
         assert 'watchdog' in node.core.fault_reason and node.core.voltage_v == 0.0
-        print(f'E3 watchdog (timeout 0.2 s) tripped after {detect_s:.3f} s, ramped to 0 V')
         p.spin(0.2, command_v=70.0)                                     # latched: ignored
         assert node.core.voltage_v == 0.0
         reset = p.call(p.node.create_client(Trigger, '/driver/reset_fault'), Trigger.Request())
@@ -129,8 +128,7 @@ def test_e6_lifecycle_sweep_and_e3_watchdog_in_process(rclpy_context):
         assert p.state() == 'unconfigured' and not fake.is_open
         assert p.transition(Transition.TRANSITION_UNCONFIGURED_SHUTDOWN)
         assert p.state() == 'finalized'
-        n = check_invariants(fake.log, slew_v_per_s=SLEW, rate_hz=RATE_HZ)
-        print(f'E6 sweep: {n} DAC writes, all within 0-150 V and {SLEW / RATE_HZ:g} V/sample')
+        assert check_invariants(fake.log, slew_v_per_s=SLEW, rate_hz=RATE_HZ) > 500
         assert fake.log[-1][2] == 0
     finally:
         p.ex.shutdown()
@@ -159,8 +157,6 @@ def test_e4_signal_leaves_the_safe_voltage_in_sysfs(tmp_path, rclpy_context, sig
         assert held == round(120.0 / 15 / (10 / 65536))                 # 52429
         proc.send_signal(signum)
         out, _ = proc.communicate(timeout=10)
-        print(f'{signal.Signals(signum).name}: code {held} before, {read_code(tree)} after, '
-              f'exit {proc.returncode}; last log line: {out.strip().splitlines()[-1]}')
         assert proc.returncode == 0
         assert read_code(tree) == 0
         assert 'written directly' in out
@@ -185,7 +181,6 @@ def test_e5_restart_with_140_v_held_comes_up_at_the_safe_voltage(tmp_path, rclpy
         assert p.transition(Transition.TRANSITION_ACTIVATE)
         p.spin(0.5)                                   # no command: holds the safe voltage
         assert read_code(tree) == 0
-        print(f'E5: held code {code_140} (140 V) -> configure -> {read_code(tree)} (0 V)')
     finally:
         proc.send_signal(signal.SIGTERM)
         try:

@@ -23,7 +23,6 @@ def test_lsq_recovers_known_inverse_model():
     fit = fit_inverse(y, v, 'lsq', position_scale_m=60e-6)
     v_true, _ = ModifiedPrandtlIshlinskii(true).evaluate(y)
     pred, _ = ModifiedPrandtlIshlinskii(fit.params).evaluate(y)
-    print(f'LSQ sigma_h {fit.sigma_h_pct:.4f} %  e_maxh {fit.e_maxh_pct:.4f} %')
     assert metrics.e_maxh_pct(v_true, pred) < 0.2       # model error well below the noise
     assert fit.sigma_h_pct < 0.05
     assert np.allclose(fit.params.weights[1:], true.weights[1:], atol=0.01)
@@ -34,7 +33,6 @@ def test_pso_reaches_nearly_the_lsq_optimum_on_the_same_data():
     lsq = fit_inverse(y, v, 'lsq', position_scale_m=60e-6)
     pso = fit_inverse(y, v, 'pso', position_scale_m=60e-6, seed=4)
     again = fit_inverse(y, v, 'pso', position_scale_m=60e-6, seed=4)
-    print(f'sigma_h LSQ {lsq.sigma_h_pct:.4f} %  PSO {pso.sigma_h_pct:.4f} %')
     assert pso.params == again.params                  # seeded: reproducible
     assert lsq.sigma_h_pct <= pso.sigma_h_pct + 1e-12  # LSQ is the exact optimum
     assert pso.sigma_h_pct < lsq.sigma_h_pct + 0.1        # within 0.1 % of range

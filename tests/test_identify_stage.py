@@ -35,7 +35,6 @@ def stage_graph():
 def identify(out, *args, timeout=300):
     r = subprocess.run([installed_executable('piezo_bringup', 'identify_stage'), '--out',
                         str(out), *args], capture_output=True, text=True, timeout=timeout)
-    print(r.stdout, r.stderr)
     return r
 
 
@@ -102,8 +101,6 @@ def test_load_then_ros2_param_load_of_stage_yaml(stage_graph, rclpy_context, tmp
     finally:
         ex.remove_node(node)
         node.destroy_node()
-    print(f"identify_stage at {RATE:g} Hz: {summary['notch']}; PI kp {values['pi.kp']:g} ki "
-          f"{values['pi.ki']:g}; 10 Hz sine e_rms {v['erms_pct']:.2f} %")
 
 
 def test_no_graph_is_one_clear_line(tmp_path):

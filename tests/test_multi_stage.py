@@ -63,9 +63,6 @@ def test_three_stages_track_independently_and_a_fault_stays_local(rclpy_context)
             assert not comps[ns].loop.chain.fault
             tail = [s.measured_m for s in states[ns][-1000:]]
             assert max(abs(y - TARGETS[ns]) for y in tail) < 0.01 * TARGETS[ns]
-        print('multi-stage: /y faulted (' + comps['/y'].loop.chain.fault_reason + '); /x and /z '
-              f'kept tracking: {states["/x"][-1].measured_m * 1e6:.3f} um, '
-              f'{states["/z"][-1].measured_m * 1e6:.3f} um')
     finally:
         for n in nodes + [probe]:
             ex.remove_node(n)

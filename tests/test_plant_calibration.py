@@ -13,7 +13,6 @@ RATE = 20000.0
 def test_full_voltage_gives_about_75_um():
     p = PiezoStagePlant(PlantParams(sensor_noise_m=0.0))
     y = p.run(np.full(int(RATE * 2), 150.0))
-    print(f'150 V -> {y[-1] * 1e6:.2f} um after 2 s')
     assert 72e-6 < y[-1] < 76e-6
 
 
@@ -22,7 +21,6 @@ def test_open_loop_multi_amplitude_emhe_is_about_13_pct():
     y = PiezoStagePlant().run(150.0 * yd / 75e-6)      # linear voltage map
     n0 = int(0.2 * RATE)
     e = metrics.e_mhe_pct(y[n0:], yd[n0:])
-    print(f'open-loop e_mhe {e:.2f} % over {np.ptp(yd) * 1e6:.0f} um (paper 13.19 %)')
     assert 11.0 < e < 15.0
 
 
@@ -31,7 +29,6 @@ def test_creep_after_a_step_is_1_to_3_pct_over_10_s():
     y = p.run(np.full(int(RATE * 10), 100.0))
     early = y[int(0.01 * RATE)]
     drift = (y[-1] - early) / y[-1] * 100
-    print(f'creep 10 ms -> 10 s: {drift:.2f} % of the step')
     assert 1.0 <= drift <= 3.0
 
 
@@ -42,13 +39,10 @@ def test_resonances_and_noise():
     y = p.run(v)
     fit = identify_vibration(v, y, RATE, delay_samples=0.5)   # ZOH only: no controller
     (f1, z1), (f2, z2) = fit.model.resonances()
-    print(f'identified resonances {f1:.0f} Hz (zeta {z1:.3f}), {f2:.0f} Hz (zeta {z2:.4f}); '
-          'eq. 8: 1633 Hz (0.83), 1878 Hz (0.043)')
     assert abs(f2 - 1878) < 10 and abs(z2 - 0.043) < 0.005
     assert abs(f1 - 1633) < 100 and abs(z1 - 0.83) < 0.1
     quiet = PiezoStagePlant().run(np.full(int(RATE * 0.5), 75.0))
     sigma = np.std(np.diff(quiet[2000:])) / np.sqrt(2)
-    print(f'sensor noise sigma {sigma * 1e9:.2f} nm (target 3 nm)')
     assert 2.5e-9 < sigma < 3.6e-9
 
 

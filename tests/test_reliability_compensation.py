@@ -58,13 +58,11 @@ def test_b2_adc_pinned_latches_the_safe_state_without_windup(rclpy_context):
     try:
         t = _fault_after_setpoint(g, 20e-6)
         assert 'ADC pinned' in g.comp.loop.chain.fault_reason
+        assert t < 0.05, f'ADC pinned detected {t * 1e3:.1f} ms after the setpoint (sim time)'
         pi = g.comp.loop.chain.pi
         assert pi.frozen and pi.integral_min <= pi.integral <= pi.integral_max
         g.run_samples(2000)
         assert g.states[-1].voltage_v == 0.0
-        print(f'B2: ADC pinned -> fault {t * 1e3:.2f} ms after the setpoint; '
-              f'integral {pi.integral * 1e6:.2f} um (bound {pi.integral_max * 1e6:.0f} um); '
-              f'{check_voltages(g.states)} voltages checked')
     finally:
         g.close()
 
@@ -76,8 +74,6 @@ def test_b4_inverted_sensor_is_caught_by_the_divergence_detector(rclpy_context):
         t = _fault_after_setpoint(g, 40e-6)
         assert 'divergence' in g.comp.loop.chain.fault_reason
         dwell = _rail_dwell_s(g.states)
-        print(f'B4: inverted sensor -> divergence fault {t * 1e3:.2f} ms after the setpoint; '
-              f'longest dwell at a rail {dwell * 1e3:.2f} ms')
         assert t < 0.1 and dwell < 0.05
         check_voltages(g.states)
     finally:
@@ -94,8 +90,7 @@ def test_c3_destabilising_gains_are_detected(rclpy_context):
         k1 = g.states[-1].sample_index
         assert g.spin_until(lambda: g.states[-1].fault, 20), 'instability not detected'
         k_fault = next(s.sample_index for s in g.states if s.fault)
-        print(f'C3: kp 8, ki 1e5 -> fault "{g.comp.loop.chain.fault_reason}" after '
-              f'{(k_fault - k1) / RATE * 1e3:.2f} ms')
+        assert (k_fault - k1) / RATE < 0.05, 'instability detected later than 50 ms (sim time)'
         check_voltages(g.states)
     finally:
         g.close()
@@ -146,8 +141,6 @@ def test_e2_exception_in_the_control_step_latches_the_safe_state(rclpy_context):
         assert 'exception' in chain.fault_reason and 'injected' in chain.fault_reason
         assert g.run_samples(2000)  # still running
         assert g.states[-1].voltage_v == 0.0
-        print(f'E2: {chain.fault_reason}; loop kept running, ramped to 0 V; '
-              f'{check_voltages(g.states)} voltages checked')
     finally:
         g.close()
 
@@ -269,7 +262,6 @@ def test_c5_parameter_storm_never_uses_a_torn_set(rclpy_context):
             i += 1
             g.spin_until(lambda: False, 0.01)
         torn = seen - {a, b, initial}
-        print(f'C5: {i} atomic updates in 1 s; configurations seen by the step: {sorted(seen)}')
         assert not torn, torn
         assert {a, b} <= seen
     finally:
@@ -313,9 +305,6 @@ def test_d1_lateness_and_missed_samples_reported_under_cpu_load(rclpy_context):
             n.destroy_node()
         ex.shutdown()
     vals = {kv.key: kv.value for kv in diags[-1].values}
-    print('D1 under 2 busy processes:', {k: vals[k] for k in (
-        'achieved_rate_hz', 'lateness_p50_us', 'lateness_p99_us', 'lateness_max_us',
-        'missed_samples')})
     for k in ('lateness_p50_us', 'lateness_p99_us', 'lateness_max_us'):
         assert math.isfinite(float(vals[k])) and float(vals[k]) >= 0.0
     assert int(vals['missed_samples']) >= 0 and float(vals['achieved_rate_hz']) > 0
@@ -327,7 +316,6 @@ def test_f1_incompatible_qos_publisher_is_reported(rclpy_context):
         best_effort = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
         g.probe.create_publisher(Setpoint, 'setpoint', best_effort)
         assert g.spin_until(lambda: g.comp.qos_watch.events > 0, 10)
-        print(f'F1: {g.comp.qos_watch.events} incompatible-QoS event(s) logged as errors')
     finally:
         g.close()
 
@@ -361,8 +349,6 @@ def test_b2_rail_noise_at_rest_is_not_a_pinned_adc_at_a_low_rate():
     fast = LoopSupervisor(SupervisorLimits(adc_dwell_s=0.005), 1 / RATE)   # 20 kHz: 100
     assert [fast.measurement(True, True) for _ in range(101)].index(
         'sensor: ADC pinned at a rail') == 100
-    print(f'B2: at rest {share * 100:.0f} % of 200 000 samples at the rail, no fault; '
-          f'pinned: fault on sample 65 at 2 kHz, 101 at 20 kHz')
 
 
 def test_c1_unreachable_setpoint_for_10_s_then_reachable_recovers_without_overshoot():
@@ -386,9 +372,6 @@ def test_c1_unreachable_setpoint_for_10_s_then_reachable_recovers_without_oversh
     settle = np.flatnonzero(np.abs(after - 30e-6) > 0.01 * 30e-6)
     settle_ms = (settle[-1] + 1) / RATE * 1e3 if settle.size else 0.0
     pi = chain.pi
-    print(f'C1: 10 s at the 100 V clamp held {stuck_y * 1e6:.2f} um (integral '
-          f'{pi.integral * 1e6:.2f} um, bound {pi.integral_max * 1e6:.0f}); then 30 um: '
-          f'undershoot {undershoot * 1e9:.1f} nm, within 1 % after {settle_ms:.2f} ms')
     assert rec.voltage_v[:n_stuck].max() <= 100.0
     assert pi.integral_min <= pi.integral <= pi.integral_max
     assert undershoot < 0.05 * abs(stuck_y - 30e-6)
@@ -429,9 +412,6 @@ def test_d2_one_overrun_in_a_running_timer_loop_is_counted_without_a_burst(rclpy
         i = calls.index(state['overrun_at'])
         after = calls[i + 1:i + 20]
         gaps = [b - a for a, b in zip([calls[i]] + after, after)]
-        print(f'D2: missed ticks so far {sched.missed(time.monotonic())}, bursts refused '
-              f'{sched.bursts}; gaps after the overrun (us): '
-              f'{[round(g * 1e6) for g in gaps[:6]]}')
         assert sched.missed(time.monotonic()) >= 1
         assert min(gaps) >= 0.5 * period
     finally:

@@ -20,8 +20,6 @@ def test_recovers_eq8_resonances_through_zoh_and_one_sample_delay():
     y += np.random.default_rng(2).normal(0, 3e-9, len(y))
     fit = identify_vibration(u, y, rate)
     (f1, z1), (f2, z2) = fit.model.resonances()
-    print(f'fit error {fit.fit_error_pct:.3f} %, resonances {f1:.0f} Hz/{z1:.3f}, '
-          f'{f2:.0f} Hz/{z2:.4f} (true 1633/0.828, 1878/0.0426)')
     assert fit.fit_error_pct < 2.0
     assert abs(f2 - 1878.5) < 5 and abs(z2 - 0.0426) < 0.003
     assert abs(fit.model.dc_gain_raw() - 1.0) < 0.02
