@@ -14,12 +14,14 @@ import numpy as np
 
 from piezo_compensation.core import trajectories
 from piezo_compensation.core.chain import ChainConfig, CompensationChain
+from piezo_compensation.core.control_loop import ControlLoop, TrajectorySpec
 from piezo_compensation.core.feedforward import PreviewFir, design_inverse_fir
 from piezo_compensation.core.hysteresis import HysteresisParams, ModifiedPrandtlIshlinskii
 from piezo_compensation.core.identification import fit_inverse
 from piezo_compensation.core.limits import OutputLimiter, VoltageLimits
 from piezo_compensation.core.models import paper_model
 from piezo_compensation.core.notch import Biquad, NotchParams, biquad_coefficients
+from piezo_compensation.core.parameters import default_values, settings_from_values
 from piezo_compensation.core.pi_controller import PIController
 from piezo_sim.offline import run_closed_loop
 from piezo_sim.plant import PiezoStagePlant, PlantParams
@@ -37,6 +39,19 @@ def per_call_us(fn, args_seq):
     return (time.perf_counter() - t0) / len(args_seq) * 1e6
 
 
+def _loop(two_dof):
+    """A control loop with the notch on (and the paper model's 2-DOF inverse if asked)."""
+    values = default_values()
+    values.update({'notch.enabled': True, 'notch.f0_hz': 1878.0, 'pi.kp': 0.2, 'pi.ki': 1e3})
+    if two_dof:
+        values.update({'two_dof.enabled': True,
+                       'two_dof.fir_taps': list(design_inverse_fir(paper_model(), RATE,
+                                                                   80).taps)})
+    loop = ControlLoop(settings_from_values(values))
+    loop.set_setpoint(30e-6)
+    return loop
+
+
 def main():
     rng = np.random.default_rng(0)
     ref = list(map(float, 30e-6 + 20e-6 * np.sin(np.arange(N) * 2 * np.pi * 50 / RATE)))
@@ -48,6 +63,12 @@ def main():
     chain = CompensationChain(full)
     rows.append(('chain.step (inverse P-I + notch + PI + limiter)', per_call_us(chain.step,
                                                                                pairs)))
+    rows.append(('ControlLoop.step on the setpoint (chain + supervision + counters)',
+                 per_call_us(_loop(False).step, [(k, m) for k, (_, m) in enumerate(pairs)])))
+    loop = _loop(True)
+    loop.start_trajectory(TrajectorySpec('table', samples=tuple(ref)))
+    rows.append(('ControlLoop.step on a 2-DOF trajectory run (exact preview)',
+                 per_call_us(loop.step, [(k, m) for k, (_, m) in enumerate(pairs)])))
     ff = CompensationChain(full.with_(notch_enabled=False, feedback_enabled=False))
     rows.append(('chain.step feedforward only', per_call_us(ff.step, pairs)))
     chain2 = CompensationChain(full)
@@ -75,7 +96,7 @@ def main():
 
     print(f'per-sample cost at {RATE:g} Hz (budget 50 us), {N} calls each:')
     for name, us in rows:
-        print(f'  {name:<50} {us:7.2f} us  ({us / 50 * 100:5.1f} % of 50 us)')
+        print(f'  {name:<64} {us:7.2f} us  ({us / 50 * 100:5.1f} % of 50 us)')
 
     chain = CompensationChain(full)
     for r, m in pairs[:1000]:
@@ -88,13 +109,22 @@ def main():
     tracemalloc.stop()
     print(f'chain.step memory over 10 000 steps: net {cur - base} B, peak {peak - base} B '
           '(Python floats are objects; no container grows)')
+    loop = _loop(False)
+    for k in range(1000):
+        loop.step(k, meas[k])
+    tracemalloc.start()
+    base = tracemalloc.get_traced_memory()[0]
+    for k in range(1000, 11000):
+        loop.step(k, meas[k])
+    cur, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    print(f'ControlLoop.step memory over 10 000 steps: net {cur - base} B, peak {peak - base} B')
 
     # identification: open-loop triangle on the simulated stage, 10^4 samples
     plant = PiezoStagePlant(PlantParams())
     v = trajectories.generate('multi_amplitude', RATE, duration_s=0.5, amplitude=70.0,
                               offset=75.0, frequency_hz=14.0)
-    rec = run_closed_loop(plant, CompensationChain(full.with_(feedback_enabled=False)),
-                          voltages_v=v)
+    rec = run_closed_loop(plant, _loop(False), voltages_v=v)
     y, vv = rec.measured_m, rec.voltage_v
     print(f'identification on {len(y)} samples (open-loop multi-amplitude voltage record):')
     fits = {m: fit_inverse(y, vv, method=m, seed=1) for m in ('lsq', 'pso')}
