@@ -22,6 +22,7 @@ from rclpy.experimental import EventsExecutor
 from std_msgs.msg import Int64
 
 from piezo_compensation.ros.qos import DATA_QOS
+from piezo_compensation.ros.runner import spin_for, spin_until
 
 ECHO = '--echo'
 ECHO_CONTROLLER = '--echo-controller'
@@ -55,12 +56,9 @@ def sim_with_echo(seconds, in_process):
         ex.add_node(echo)
     else:
         child = subprocess.Popen([sys.executable, __file__, ECHO_CONTROLLER])
-    t_end = time.monotonic() + 20
-    while sim.k < 100 and time.monotonic() < t_end:
-        ex.spin_once(timeout_sec=0.05)
+    spin_until(ex, lambda: sim.k >= 100, 20)
     k0, t0 = sim.k, time.monotonic()
-    while time.monotonic() - t0 < seconds:
-        ex.spin_once(timeout_sec=0.05)
+    spin_for(ex, seconds)
     rate = (sim.k - k0) / (time.monotonic() - t0)
     if child:
         child.terminate()
@@ -113,8 +111,7 @@ def ping_pong(seconds, in_process):
         if count[0] == 0:
             pub.publish(msg)
     c0, t0 = count[0], time.monotonic()
-    while time.monotonic() - t0 < seconds:
-        ex.spin_once(timeout_sec=0.1)
+    spin_for(ex, seconds, 0.1)
     rate = (count[0] - c0) / (time.monotonic() - t0)
     if child:
         child.terminate()
@@ -146,12 +143,9 @@ def graph_in_process(seconds, with_state_subscriber=False):
                                   STATE_QOS)
         ex.add_node(probe)
         nodes.append(probe)
-    t_end = time.monotonic() + 2.0
-    while time.monotonic() < t_end:
-        ex.spin_once(timeout_sec=0.05)
+    spin_for(ex, 2.0)
     k0, t0 = sim.k, time.monotonic()
-    while time.monotonic() - t0 < seconds:
-        ex.spin_once(timeout_sec=0.05)
+    spin_for(ex, seconds)
     rate = (sim.k - k0) / (time.monotonic() - t0)
     missed = sim.missed_commands
     for n in nodes:
@@ -185,9 +179,7 @@ def graph_processes(seconds):
     node.create_subscription(DiagnosticArray, '/diagnostics', on_diag, DIAG_QOS)
     ex = EventsExecutor(context=ctx)
     ex.add_node(node)
-    t_end = time.monotonic() + seconds + 4
-    while time.monotonic() < t_end:
-        ex.spin_once(timeout_sec=0.1)
+    spin_for(ex, seconds + 4, 0.1)
     for p in procs:
         p.terminate()
         p.wait()

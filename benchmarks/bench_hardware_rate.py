@@ -16,6 +16,7 @@ from rclpy.experimental import EventsExecutor
 
 from piezo_bringup.run_graph import default_discovery, ros_args
 from piezo_bringup.run_hardware import activate, make_hardware_nodes
+from piezo_compensation.ros.runner import spin_for
 from piezo_stage_driver.backends.fake import FakeBackend
 
 
@@ -32,17 +33,14 @@ def run_at(rate_hz, seconds):
     ex.add_node(driver)
     ex.add_node(comp)
     activate(driver)
-    t_warm = time.monotonic() + 1.0
-    while time.monotonic() < t_warm:
-        ex.spin_once(timeout_sec=0.01)
+    spin_for(ex, 1.0, 0.01)
     n0, c0 = driver.core.n.samples, comp.loop.counters.samples
-    m0 = driver._schedule.missed(time.monotonic())
+    m0 = driver.missed_ticks(time.monotonic())
     t0 = time.monotonic()
-    while time.monotonic() - t0 < seconds:
-        ex.spin_once(timeout_sec=0.01)
+    spin_for(ex, seconds, 0.01)
     dt = time.monotonic() - t0
     n = driver.core.n.samples - n0
-    missed = driver._schedule.missed(time.monotonic()) - m0
+    missed = driver.missed_ticks(time.monotonic()) - m0
     bursts = driver._schedule.bursts
     l50, l99, lmax = driver._schedule.lateness.percentiles()
     stepped = comp.loop.counters.samples - c0

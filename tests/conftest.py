@@ -3,7 +3,6 @@
 import os
 import random
 import sys
-import time
 
 import pytest
 
@@ -43,12 +42,8 @@ def graph(rclpy_context):
 
 
 def spin_until(executor, predicate, timeout_s=20.0):
-    t0 = time.monotonic()
-    while not predicate():
-        if time.monotonic() - t0 > timeout_s:
-            return False
-        executor.spin_once(timeout_sec=0.05)
-    return True
+    from piezo_compensation.ros.runner import spin_until as _spin_until
+    return _spin_until(executor, predicate, timeout_s)
 
 
 sys.path.insert(0, os.path.dirname(__file__))

@@ -20,6 +20,7 @@ from rcl_interfaces.srv import GetParameters, SetParametersAtomically
 from rclpy.experimental import EventsExecutor
 
 from piezo_compensation.ros.qos import STATE_QOS
+from piezo_compensation.ros.runner import spin_until
 from piezo_compensation.tools.bag_io import read_controller_state
 from piezo_interfaces.msg import ControllerState
 from piezo_interfaces.srv import StartTrajectory
@@ -97,11 +98,8 @@ class GraphClient:
         self._last_k_of_run[run_id] = k
 
     def spin_until(self, pred, timeout_s=60.0, what='the graph did not answer in time'):
-        t0 = time.monotonic()
-        while not pred():
-            if time.monotonic() - t0 > timeout_s:
-                raise TimeoutError(what)
-            self.ex.spin_once(timeout_sec=0.05)
+        if not spin_until(self.ex, pred, timeout_s):
+            raise TimeoutError(what)
 
     def call(self, cli, req):
         self.spin_until(cli.service_is_ready, self.service_timeout_s,

@@ -201,6 +201,10 @@ class DriverNode(LifecycleNode):
         except Exception as exc:  # noqa: BLE001 - the callback boundary: never die (E2)
             core.latch_fault(f'exception in the sample loop: {exc!r}')
 
+    def missed_ticks(self, now_s: float) -> int:
+        """Sample-timer grid points without a tick since activation (0 before)."""
+        return self._schedule.missed(now_s) if self._schedule is not None else 0
+
     def lateness_percentiles_us(self) -> tuple[float, float, float]:
         """p50, p99, max lateness of the sample timer [us] (NaN before activation)."""
         if self._schedule is None:

@@ -12,11 +12,12 @@ timeout works (timers fire, idle CPU ~2 %).
 """
 
 import signal
+import time
 from collections.abc import Callable, Iterable, Sequence
 from typing import NoReturn, TypeVar
 
 import rclpy
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import Executor, ExternalShutdownException
 from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
@@ -42,6 +43,22 @@ def init_with_stop_signals(args: Sequence[str] | None = None) -> Callable[[], bo
         return bool(got)
     stopped.signals = got  # type: ignore[attr-defined]
     return stopped
+
+
+def spin_until(executor: Executor, predicate: Callable[[], bool], timeout_s: float,
+               step_s: float = 0.05) -> bool:
+    """Spin ``executor`` until ``predicate()`` (True) or ``timeout_s`` passes (False)."""
+    t_end = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() >= t_end:
+            return False
+        executor.spin_once(timeout_sec=step_s)
+    return True
+
+
+def spin_for(executor: Executor, seconds: float, step_s: float = 0.05) -> None:
+    """Spin ``executor`` for ``seconds`` of wall clock."""
+    spin_until(executor, lambda: False, seconds, step_s)
 
 
 def spin(nodes: Iterable[Node], until: Callable[[], bool] | None = None,
