@@ -25,7 +25,7 @@ from .core.control_loop import ControlLoop, StepRecord, TrajectorySpec
 from .core.parameters import SPECS, settings_from_values
 from .core.timing import PeriodicSchedule, TimingRing
 from .ros.diagnostics import QosWatch, RateMeter, diagnostic_array
-from .ros.params import declare
+from .ros.params import accept_numbers_given_as_text, declare
 from .ros.qos import DATA_QOS, DIAG_QOS, SETPOINT_QOS, STATE_QOS
 from .ros.runner import run_node
 
@@ -48,6 +48,7 @@ class CompensationNode(Node):
         lockstep = self._values['lockstep']
         self.loop = ControlLoop(settings_from_values(self._values), lockstep=lockstep)
         self.add_on_set_parameters_callback(self._on_set_parameters)
+        accept_numbers_given_as_text(self)
 
         self.pub_cmd = self.create_publisher(CommandVoltage, 'command_voltage', DATA_QOS)
         self.pub_state = self.create_publisher(ControllerState, 'controller_state', STATE_QOS)

@@ -20,7 +20,7 @@ from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 
 from piezo_compensation.ros.diagnostics import QosWatch, RateMeter, diagnostic_array
-from piezo_compensation.ros.params import declare
+from piezo_compensation.ros.params import accept_numbers_given_as_text, declare
 from piezo_compensation.ros.qos import CLOCK_QOS, DATA_QOS, DIAG_QOS
 from piezo_compensation.ros.runner import run_node
 from piezo_interfaces.msg import CommandVoltage, Displacement
@@ -95,6 +95,7 @@ class SimNode(Node):
         super().__init__('sim', **kwargs)
         self.values = {n: declare(self, n, d, desc, read_only=True) for n, d, desc in PARAMS}
         self.plant = PiezoStagePlant(plant_params_from(self.values))
+        accept_numbers_given_as_text(self)
         self.rate_hz = self.values['rate_hz']
         self._clock_every = max(1, int(self.values['clock.publish_every_samples']))
         if self.get_parameter('use_sim_time').value:

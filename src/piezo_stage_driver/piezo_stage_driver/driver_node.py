@@ -27,7 +27,7 @@ from std_srvs.srv import Trigger
 from piezo_compensation.core.limits import VoltageLimits
 from piezo_compensation.core.timing import PeriodicSchedule
 from piezo_compensation.ros.diagnostics import QosWatch, RateMeter, diagnostic_array
-from piezo_compensation.ros.params import declare
+from piezo_compensation.ros.params import accept_numbers_given_as_text, declare
 from piezo_compensation.ros.qos import DATA_QOS, DIAG_QOS
 from piezo_compensation.ros.runner import run_nodes
 from piezo_interfaces.msg import CommandVoltage, Displacement
@@ -82,6 +82,7 @@ class DriverNode(LifecycleNode):
         for name, default, desc in PARAMS:
             declare(self, name, default, desc)
         self.add_on_set_parameters_callback(self._on_set_parameters)
+        accept_numbers_given_as_text(self)
         # tests inject a backend instance; otherwise the `backend` parameter picks one
         self._backend_factory = backend_factory
         self.core = None

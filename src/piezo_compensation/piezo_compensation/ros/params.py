@@ -5,6 +5,7 @@ from collections.abc import Sequence
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, ParameterType
 from rclpy.exceptions import InvalidParameterTypeException
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 
 ParamValue = bool | int | float | str | Sequence[float]
 
@@ -57,3 +58,50 @@ def declare(node: Node, name: str, default: ParamValue, description: str,
     node.undeclare_parameter(name)
     value = _as_declared_type(name, default, given)
     return node.declare_parameter(name, value, desc, ignore_override=True).value
+
+
+def _as_float(text: str) -> float | None:
+    try:
+        return float(text)
+    except ValueError:
+        return None
+
+
+def _numbers_from_text(text: str) -> list[float] | None:
+    """'[3e-05, 1.0]' -> [3e-05, 1.0]; None if it is not a list of numbers."""
+    t = text.strip()
+    if not (t.startswith('[') and t.endswith(']')):
+        return None
+    items = [s for s in t[1:-1].split(',') if s.strip()]
+    values = [_as_float(s) for s in items]
+    return None if any(v is None for v in values) else values  # type: ignore[return-value]
+
+
+def numbers_given_as_text(node: Node, params: list[Parameter]) -> list[Parameter]:
+    """Pre-set callback: a double (or double array) parameter given as the text of a number
+    becomes that number.
+
+    Why: ``ros2 param load`` (rclpy's ``parameter_dict_from_yaml_file``) turns each value
+    back into text and guesses its type with YAML 1.1, where ``3e-05`` (no dot in the
+    mantissa) is a string, so a dumped and reloaded ``3e-05`` arrives as the string '3e-05'
+    and rclpy would refuse it for a double. Any other text is left for the usual refusal.
+    """
+    out = []
+    for p in params:
+        if p.type_ == Parameter.Type.STRING and node.has_parameter(p.name):
+            declared = node.describe_parameter(p.name).type
+            if declared == ParameterType.PARAMETER_DOUBLE:
+                x = _as_float(p.value)
+                if x is not None:
+                    p = Parameter(p.name, Parameter.Type.DOUBLE, x)
+            elif declared == ParameterType.PARAMETER_DOUBLE_ARRAY:
+                xs = _numbers_from_text(p.value)
+                if xs is not None:
+                    p = Parameter(p.name, Parameter.Type.DOUBLE_ARRAY, xs)
+        out.append(p)
+    return out
+
+
+def accept_numbers_given_as_text(node: Node) -> None:
+    """Install :func:`numbers_given_as_text` on ``node`` (every node of the stage does)."""
+    node.add_pre_set_parameters_callback(lambda params: numbers_given_as_text(node, params))
