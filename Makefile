@@ -13,7 +13,8 @@ BUILD_STAMP := install/.built
 # The venv is the ROS underlay (README "Set-up"): ament and CMake find the Jazzy wheels' share/ there.
 ROS_ENV := PATH="$(CURDIR)/$(VENV)/bin:$$PATH" AMENT_PREFIX_PATH="$(CURDIR)/$(VENV)" \
 	CMAKE_PREFIX_PATH="$(CURDIR)/$(VENV)" PYTHONWARNINGS=ignore::DeprecationWarning:setuptools
-RUN := $(ROS_ENV) bash -c 'source install/setup.bash && exec "$$@"' run
+# What a user sources in a shell (README): the venv underlay + install/setup.bash.
+RUN := bash -c 'source tools/ros_env.bash && exec "$$@"' run
 PKG_SOURCES := $(shell find src -type f -not -name '*.pyc' -not -path '*/__pycache__/*' -not -path '*.egg-info*' 2>/dev/null)
 
 .PHONY: help venv build test lint pytest demo bench soak clean distclean

@@ -142,3 +142,18 @@ def test_controller_state_index_reads_rclpy_serialisation(frame_id):
         m.header.frame_id = frame_id
         m.header.stamp.sec, m.header.stamp.nanosec = 12, 345
         assert controller_state_index(serialize_message(m)) == (k, run_id)
+
+
+def test_ros_env_script_puts_the_jazzy_underlay_beside_the_workspace():
+    """`source tools/ros_env.bash` in a clean shell finds std_msgs (from the venv) and our
+    Setpoint.msg (from install/) by package, as `ros2 interface show` looks them up."""
+    code = ('from ament_index_python.packages import get_package_share_directory as share\n'
+            'import os\n'
+            "print(os.path.isfile(os.path.join(share('std_msgs'), 'msg', 'Header.msg')),\n"
+            "      os.path.isfile(os.path.join(share('piezo_interfaces'), 'msg', "
+            "'Setpoint.msg')))")
+    env = {'HOME': os.environ.get('HOME', '/root'), 'PATH': '/usr/bin:/bin'}
+    out = subprocess.run(['bash', '-c', f'source {ROOT}/tools/ros_env.bash && python -c "$0"',
+                          code], capture_output=True, text=True, env=env, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ['True', 'True'], out.stdout + out.stderr
