@@ -117,6 +117,9 @@ def test_launch_files_start_installed_executables_with_installed_yaml(name, expe
     assert os.path.exists(os.path.join(INSTALL, 'piezo_bringup', 'share', 'piezo_bringup',
                                        'config', yaml_name))
     assert "'LOCALHOST'" in open(path).read()
+    if name == 'hardware.launch.py':     # the stage file goes on top of the hardware file
+        text = open(path).read()
+        assert "DeclareLaunchArgument('stage_file'" in text and 'files.append(stage)' in text
 
 
 def test_multi_stage_launch_includes_the_sim_launch_for_x_y_z():

@@ -190,3 +190,60 @@ def test_e5_restart_with_140_v_held_comes_up_at_the_safe_voltage(tmp_path, rclpy
         p.ex.shutdown()
         p.node.destroy_node()
     assert proc.returncode == 0 and os.path.exists(tree)
+
+
+def test_driver_refuses_to_activate_beside_a_compensation_node_at_another_rate(rclpy_context):
+    """Driver at 1 kHz, compensation node at 2 kHz: configure works, activate is refused with
+    both rates in the reason, and nothing but the configure writes reaches the DAC."""
+    from piezo_compensation.compensation_node import CompensationNode
+    from piezo_stage_driver.driver_node import DriverNode
+    fake = FakeBackend()
+    node = DriverNode(backend_factory=lambda values: fake, context=rclpy_context,
+                      cli_args=_args(backend='fake'))
+    comp = CompensationNode(context=rclpy_context, cli_args=[
+        '--ros-args', '-p', 'rate_hz:=2000.0', '-p', 'notch.f0_hz:=800.0'])
+    p = Probe(rclpy_context, node, comp)
+    try:
+        assert p.transition(Transition.TRANSITION_CONFIGURE)
+        assert p.until(lambda: node.rate_check.rate_hz == 2000.0, 10), 'rate never read'
+        n_configured = len(fake.log)
+        assert not p.transition(Transition.TRANSITION_ACTIVATE)
+        assert p.state() == 'inactive'
+        why = node.rate_check.mismatch(node.core.cfg.rate_hz)
+        assert '1000 Hz' in why and '2000 Hz' in why
+        p.spin(0.2, command_v=50.0)
+        assert len(fake.log) == n_configured
+    finally:
+        for n in (node, comp):
+            p.ex.remove_node(n)
+            n.destroy_node()
+        p.ex.remove_node(p.node)
+        p.node.destroy_node()
+        p.ex.shutdown()
+
+
+def test_a_rate_mismatch_learnt_after_activation_latches_a_fault(rclpy_context):
+    """With the check off at activation (``controller_node:=''``), a controller rate that
+    arrives later and differs latches the safe state."""
+    from piezo_stage_driver.driver_node import DriverNode
+    fake = FakeBackend()
+    node = DriverNode(backend_factory=lambda values: fake, context=rclpy_context,
+                      cli_args=_args(backend='fake', controller_node="''"))
+    p = Probe(rclpy_context, node)
+    try:
+        assert p.transition(Transition.TRANSITION_CONFIGURE)
+        assert p.transition(Transition.TRANSITION_ACTIVATE)
+        p.spin(0.2, command_v=30.0)
+        assert not node.core.fault
+        node.rate_check.rate_hz = 4000.0
+        node.on_controller_rate(4000.0)
+        assert node.core.fault and 'rate mismatch' in node.core.fault_reason
+        p.spin(0.3, command_v=30.0)
+        assert node.core.voltage_v == 0.0                 # ramped to the safe voltage
+        check_invariants(fake.log, slew_v_per_s=SLEW, rate_hz=RATE_HZ)
+    finally:
+        p.ex.remove_node(node)
+        node.destroy_node()
+        p.ex.remove_node(p.node)
+        p.node.destroy_node()
+        p.ex.shutdown()

@@ -7,9 +7,11 @@
 # and stays off (notch.f0_hz must still be < 0.45 rate_hz to validate, so it holds a
 # placeholder). The hysteresis and PI values below are the simulated stage's: identify yours
 # with the graph running, `ros2 run piezo_bringup identify_stage --out my_stage --load`
-# (README "Identifying your own stage"); then start with a second
-# `run_hardware --params-file my_stage/stage.yaml` (later files override) or
-# `ros2 param load /compensation my_stage/stage.yaml`.
+# (README "Identifying your own stage"); then start with
+# `ros2 launch piezo_bringup hardware.launch.py stage_file:=my_stage/stage.yaml`, or a second
+# `run_hardware --params-file my_stage/stage.yaml` (later files override), or load it into a
+# running node with `ros2 param load /compensation my_stage/stage.yaml`. The driver refuses to
+# activate when its rate_hz and the compensation node's differ.
 /**/driver:
   ros__parameters:
     backend: iio

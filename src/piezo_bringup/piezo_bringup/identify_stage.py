@@ -10,7 +10,7 @@ it runs at, and does the paper's steps only through its services and parameters:
                                                    -> identify_vibration -> vibration model
   3. notch and PI design for that rate (§4.1, §5.1) -> design_controller
   4. writes <out>/stage.yaml: hysteresis.*, notch.*, pi.*, two_dof.fir_taps, a parameter file
-     for ``ros2 param load`` and for the launch files' ``params_file`` (any namespace);
+     for ``ros2 param load``, ``hardware.launch.py stage_file:=`` and ``--params-file`` (any ns);
      with --load, loads it and runs a closed-loop sine to show the tracking error.
 Without --load (and on any error or Ctrl-C) the parameters it changed are put back.
 Bags of every run are kept under <out>/bags/, the tools' outputs under <out>/params/.

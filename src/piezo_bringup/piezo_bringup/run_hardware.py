@@ -14,8 +14,10 @@ one command per ADC sample and no beat between two timers.
 import argparse
 import time
 
+from rclpy.experimental import EventsExecutor
+
 from piezo_compensation.compensation_node import CompensationNode
-from piezo_compensation.ros.runner import run_nodes
+from piezo_compensation.ros.runner import run_nodes, spin_until
 from piezo_stage_driver.driver_node import DriverNode, write_safe_voltage_at_exit
 
 from .run_graph import default_discovery, ros_args
@@ -28,11 +30,24 @@ def make_hardware_nodes(args, backend_factory=None, context=None):
     return driver, comp
 
 
-def activate(driver):
-    """configure -> activate, as the launch file's lifecycle events do; raises on failure."""
+def activate(driver, comp=None, wait_s=5.0):
+    """configure -> activate, as the launch file's lifecycle events do; raises on failure.
+
+    With ``comp`` (nodes not yet spun by an executor) the two are spun until the driver has
+    read the compensation node's rate_hz, so a rate mismatch refuses the activation.
+    """
     from rclpy.lifecycle import TransitionCallbackReturn
     if driver.trigger_configure() != TransitionCallbackReturn.SUCCESS:
         raise RuntimeError('driver configure failed (see the log above)')
+    if comp is not None:
+        ex = EventsExecutor()
+        for n in (driver, comp):
+            ex.add_node(n)
+        spin_until(ex, lambda: driver.rate_check.rate_hz is not None,
+                   wait_s, 0.01)
+        for n in (driver, comp):
+            ex.remove_node(n)
+        ex.shutdown()
     if driver.trigger_activate() != TransitionCallbackReturn.SUCCESS:
         raise RuntimeError('driver activate failed (see the log above)')
 
@@ -53,11 +68,14 @@ def main(argv: list[str] | None = None) -> None:
     t_end = time.monotonic() + args.duration_s if args.duration_s > 0 else float('inf')
     # rclpy.init gets no command line of ours: `-p backend:=fake` outside --ros-args would
     # be read by rcl as a (deprecated) global remap rule.
-    run_nodes(lambda: list(make_hardware_nodes(node_args)), 'run_hardware', ['run_hardware'],
-              start=lambda nodes: activate(nodes[0]),
-              until=lambda: time.monotonic() >= t_end,
-              on_exit=lambda nodes, stopped: write_safe_voltage_at_exit(nodes[0],
-                                                                       stopped.signals))
+    try:
+        run_nodes(lambda: list(make_hardware_nodes(node_args)), 'run_hardware', ['run_hardware'],
+                  start=lambda nodes: activate(nodes[0], nodes[1]),
+                  until=lambda: time.monotonic() >= t_end,
+                  on_exit=lambda nodes, stopped: write_safe_voltage_at_exit(nodes[0],
+                                                                           stopped.signals))
+    except RuntimeError as exc:       # configure or activate refused: the log says why
+        raise SystemExit(f'run_hardware: {exc}') from None
 
 
 if __name__ == '__main__':

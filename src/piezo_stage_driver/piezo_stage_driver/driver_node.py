@@ -20,8 +20,9 @@ import time
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
-from rcl_interfaces.msg import SetParametersResult
+from rcl_interfaces.msg import ParameterType, SetParametersResult
 from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
+from rclpy.parameter_client import AsyncParameterClient
 from std_srvs.srv import Trigger
 
 from piezo_compensation.core.limits import VoltageLimits
@@ -59,7 +60,45 @@ PARAMS = (
     ('max_failed_writes', _D.max_failed_writes, 'failed samples in a row before a fault'),
     ('max_bad_reads', _D.max_bad_reads, 'rejected ADC samples in a row before a fault'),
     ('fake.loopback_m_per_v', 0.5e-6, 'fake backend only: metres per piezo volt'),
+    ('controller_node', 'compensation', 'the compensation node whose rate_hz must equal ours '
+     '(name relative to our namespace; empty: no check)'),
 )
+
+
+class ControllerRateCheck:
+    """Asks the compensation node for its ``rate_hz`` (without blocking a callback).
+
+    A driver sampling at another rate than the controller designs for would run the notch
+    and PI at the wrong frequencies: activation is refused when the rates are known to
+    differ, and a mismatch learnt after activation latches a fault.
+    """
+
+    def __init__(self, node: 'DriverNode', controller: str) -> None:
+        self.node = node
+        self.controller = controller
+        self.rate_hz: float | None = None
+        self._client = AsyncParameterClient(node, controller) if controller else None
+        self._pending = False
+
+    def ask(self) -> None:
+        if self._client is None or self._pending or not self._client.services_are_ready():
+            return
+        self._pending = True
+        self._client.get_parameters(['rate_hz']).add_done_callback(self._answer)
+
+    def _answer(self, fut) -> None:
+        self._pending = False
+        values = fut.result().values if fut.result() is not None else []
+        if values and values[0].type == ParameterType.PARAMETER_DOUBLE:
+            self.rate_hz = values[0].double_value
+            self.node.on_controller_rate(self.rate_hz)
+
+    def mismatch(self, own_rate_hz: float) -> str:
+        """Why the rates differ, or '' (also while the controller's rate is unknown)."""
+        if self.rate_hz is None or abs(self.rate_hz - own_rate_hz) <= 1e-9 * own_rate_hz:
+            return ''
+        return (f'rate mismatch: driver rate_hz {own_rate_hz:g} Hz, {self.controller} '
+                f'rate_hz {self.rate_hz:g} Hz (set both to the same value)')
 
 
 def config_from(values):
@@ -100,7 +139,9 @@ class DriverNode(LifecycleNode):
                                  event_callbacks=self.qos_watch.callbacks('command_voltage'))
         self.create_service(Trigger, '~/reset_fault', self._on_reset)
         self._rate = RateMeter(time.monotonic())
+        self.rate_check = ControllerRateCheck(self, self.get_parameter('controller_node').value)
         self.create_timer(1.0, self._publish_diagnostics, clock=self._steady)
+        self.create_timer(1.0, self.rate_check.ask, clock=self._steady)
         self.get_logger().info('driver unconfigured; configure to open the device')
 
     def _values(self):
@@ -115,6 +156,7 @@ class DriverNode(LifecycleNode):
     # ------------------------------------------------------------ transitions
     def on_configure(self, state):
         values = self._values()
+        self.rate_check.ask()
         try:
             self.backend = (self._backend_factory(values) if self._backend_factory
                             else backends.create(values['backend'], values))
@@ -132,11 +174,24 @@ class DriverNode(LifecycleNode):
         return super().on_configure(state)
 
     def on_activate(self, state):
+        self.rate_check.ask()
+        why = self.rate_check.mismatch(self.core.cfg.rate_hz)
+        if why:
+            self.get_logger().error(f'activate refused: {why}')
+            return TransitionCallbackReturn.FAILURE
         self.core.activate()
         self._schedule = PeriodicSchedule(self.core.ts, time.monotonic() + self.core.ts)
         self._timer = self.create_timer(self.core.ts, self._on_tick, clock=self._steady)
         self.get_logger().info('active: sampling and accepting command_voltage')
         return super().on_activate(state)
+
+    def on_controller_rate(self, rate_hz: float) -> None:
+        """The controller's rate arrived: a mismatch while active is a fault."""
+        if self.core is not None and self.core.state == ACTIVE:
+            why = self.rate_check.mismatch(self.core.cfg.rate_hz)
+            if why and not self.core.fault:
+                self.core.latch_fault(why)
+                self.get_logger().error(f'fault latched: {why}; ramping to the safe voltage')
 
     def on_deactivate(self, state):
         self._stop_timer()
