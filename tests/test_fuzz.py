@@ -65,7 +65,9 @@ def test_a6_fuzzed_setpoints_keep_the_invariants(graph):
         s = g.comp.loop.setpoint_m
         assert math.isfinite(s) and abs(s) <= 1.0
 
+    k_start = g.states[-1].sample_index
     via_callback()
+    assert g.states[-1].sample_index - k_start > 1000, 'the loop did not run while fuzzed'
     pub = g.probe.create_publisher(Setpoint, 'setpoint', DATA_QOS)
     g.spin_until(lambda: g.probe.count_subscribers('setpoint') > 0, 5)
 
@@ -81,6 +83,7 @@ def test_a6_fuzzed_setpoints_keep_the_invariants(graph):
     assert g.spin_until(lambda: g.states[-1].sample_index > k + 1000, 20)
     _still_answers(g)
     assert check_voltages(g.states) > 1000
+    assert max(s.voltage_v for s in g.states) > 10.0, 'the fuzzed setpoints never moved it'
     rejected = g.comp.loop.counters.rejected_setpoints - before[0]
     assert n['cb'] >= N_SETPOINTS and n['topic'] >= N_TOPIC and rejected > 0
 
@@ -108,10 +111,45 @@ param_sets = st.lists(
     min_size=1, max_size=4, unique_by=lambda pair: pair[0])
 
 
+# Samples between accepting a set and the node stepping with it, as seen by the probe:
+# the probe's last received sample lags the node's by what is in flight.
+IN_FLIGHT = 300
+
+
+def _limits(vals):
+    return (vals['limits.voltage_min_v'], vals['limits.voltage_max_v'],
+            vals['limits.slew_rate_v_per_s'])
+
+
+def _check_against_limits_in_force(states, switches):
+    """Each voltage within the limits of a set that can have been in force at its sample:
+    set j (accepted when the probe had seen sample k_j) acts from k_j + 1 at the earliest
+    and until k_{j+1} + 1 + IN_FLIGHT at the latest."""
+    checked, prev = 0, None
+    for s in states:
+        i, v = s.sample_index, s.voltage_v
+        cands = [lim for j, (k, lim) in enumerate(switches)
+                 if k + 1 <= i and (j + 1 == len(switches)
+                                    or switches[j + 1][0] + 1 + IN_FLIGHT > i)]
+        assert cands, i
+        assert math.isfinite(v) and any(lo <= v <= hi for lo, hi, _ in cands), (i, v, cands)
+        if prev is not None:
+            assert abs(v - prev) <= max(sl for _, _, sl in cands) / RATE + 1e-9, (i, prev, v)
+        prev = v
+        checked += 1
+    return checked
+
+
 def test_c2_fuzzed_parameter_sets_are_validated_and_the_node_keeps_answering(graph):
+    """1 200 fuzzed sets through set_parameters_atomically while the stage tracks a
+    setpoint: refused ones say why, the node keeps answering, and every voltage keeps the
+    limits in force at its sample (not just the loosest ever accepted)."""
     g = graph
     counts = {'sets': 0, 'accepted': 0}
-    hist = {'vmin': [0.0], 'vmax': [150.0], 'slew': [2e5]}
+    switches = [(-1, _limits(g.comp._values))]
+    g.probe.create_publisher(Setpoint, 'setpoint', DATA_QOS).publish(Setpoint(position_m=30e-6))
+    assert g.spin_until(lambda: g.states[-1].reference_m == 30e-6, 10)
+    first = len(g.states)
     cli = g.probe.create_client(SetParametersAtomically,
                                 '/compensation/set_parameters_atomically')
     assert cli.wait_for_service(timeout_sec=10)
@@ -127,10 +165,7 @@ def test_c2_fuzzed_parameter_sets_are_validated_and_the_node_keeps_answering(gra
         res = fut.result().result
         if res.successful:
             counts['accepted'] += 1
-            vals = g.comp._values
-            hist['vmin'].append(vals['limits.voltage_min_v'])
-            hist['vmax'].append(vals['limits.voltage_max_v'])
-            hist['slew'].append(vals['limits.slew_rate_v_per_s'])
+            switches.append((g.states[-1].sample_index, _limits(g.comp._values)))
         else:
             assert res.reason
 
@@ -138,6 +173,6 @@ def test_c2_fuzzed_parameter_sets_are_validated_and_the_node_keeps_answering(gra
     k = g.states[-1].sample_index
     assert g.spin_until(lambda: g.states[-1].sample_index > k + 1000, 20)
     _still_answers(g)
-    assert check_voltages(g.states, min(hist['vmin']), max(hist['vmax']),
-                          max(hist['slew']), RATE) > 1000
-    assert counts['sets'] >= 1_000
+    assert _check_against_limits_in_force(g.states[first:], switches) > 1000
+    assert max(s.voltage_v for s in g.states[first:]) > 10.0
+    assert counts['sets'] >= 1_000 and 0 < counts['accepted'] < counts['sets']

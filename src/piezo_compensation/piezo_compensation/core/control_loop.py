@@ -155,9 +155,21 @@ class ControlLoop:
             if s.preview_active else None
 
     def request(self, settings: LoopSettings) -> None:
-        """Take ``settings`` (validated) at the next sample boundary, all at once."""
+        """Take ``settings`` (validated) at the next sample boundary, all at once.
+
+        Refused (ValueError) if its voltage limits exclude the present output: the clamp
+        would then move the output by more than the slew limit in one sample. Such limits
+        are reached by moving the stage (or the limits) step by step.
+        """
         if settings.chain.rate_hz != self.rate_hz:
             raise ValueError('rate_hz is read-only')
+        lim = settings.chain.limits
+        v = self.chain.limiter.last_v
+        if not lim.voltage_min_v <= v <= lim.voltage_max_v:
+            raise ValueError(f'limits.voltage_min_v..voltage_max_v = {lim.voltage_min_v:g}..'
+                             f'{lim.voltage_max_v:g} V exclude the present output {v:.3f} V '
+                             '(the output would jump past the slew limit); move the stage '
+                             'inside the new range first')
         self._pending = settings
 
     def set_setpoint(self, position_m: float, age_s: float = 0.0) -> str:
@@ -235,8 +247,19 @@ class ControlLoop:
                 return None
         except Exception as exc:  # noqa: BLE001 - the boundary: never let the loop die
             self._fault(f'exception in the control step: {exc!r}')
-            self._fill(self.chain.step(0.0, 0.0), None)
+            self._fill(self._safe_output(), None)
         return rec
+
+    def _safe_output(self) -> float:
+        """After an exception: one slew-limited step towards the safe voltage through the
+        last stage alone (the chain itself may be what failed); hold if even that fails."""
+        lim = self.chain.limiter
+        try:
+            v = lim.step(self.chain.config.safe_voltage_v)
+        except Exception:  # noqa: BLE001 - nothing left to try: the DAC keeps its value
+            v = lim.last_v
+        self.chain.voltage_v = v
+        return v
 
     def _fault(self, reason: str) -> None:
         if self.latch_fault(reason):
