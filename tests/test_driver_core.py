@@ -212,7 +212,9 @@ def test_e6_core_lifecycle_sweep_keeps_invariants():
 
 
 def test_bad_driver_configuration_is_refused():
-    for kw in (dict(rate_hz=0.0), dict(amplifier_gain=math.nan), dict(safe_voltage_v=200.0),
-               dict(sensor_gain_m_per_v=0.0), dict(max_bad_reads=0)):
-        with pytest.raises(ValueError):
+    for kw, why in ((dict(rate_hz=0.0), 'rate_hz'), (dict(amplifier_gain=math.nan), 'finite'),
+                    (dict(safe_voltage_v=200.0), 'safe_voltage_v'),
+                    (dict(sensor_gain_m_per_v=0.0), 'sensor.gain_m_per_v'),
+                    (dict(max_bad_reads=0), 'max_bad_reads')):
+        with pytest.raises(ValueError, match=why):
             DriverConfig(**kw).validated()

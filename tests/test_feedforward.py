@@ -53,7 +53,7 @@ def test_bad_taps_are_refused():
             ffm.validate_taps(bad)
     v = default_values()
     v['two_dof.fir_taps'] = [0.5, 0.5]
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match='odd number of taps'):
         config_from_values(v)
 
 

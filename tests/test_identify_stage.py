@@ -82,7 +82,13 @@ def test_load_then_ros2_param_load_of_stage_yaml(stage_graph, rclpy_context, tmp
     assert 40e-6 < hi - lo < 80e-6                       # 0-130 V on the 75 um stage
     assert summary['hysteresis']['lsq']['sigma_h_pct'] < 2.0
     v = summary['verify']
-    assert v['frequency_hz'] == 10.0 and 0.0 < v['erms_pct'] < 50.0
+    # 2 kHz on the simulator: 13.9-15.3 % measured; a stage that never moves gives ~35 %,
+    # one that only follows the DC offset ~70 %
+    assert v['frequency_hz'] == 10.0 and 5.0 < v['erms_pct'] < 20.0, v
+    # the 1.88 kHz resonance aliases to ~120 Hz at 2 kHz (no anti-alias filter in the sim)
+    modes = [r['f_hz'] for r in summary['vibration']['resonances']]
+    assert any(80.0 < f < 160.0 for f in modes), modes
+    assert summary['design']['s_at_1hz_max'] <= 0.1, summary['design']
     # --load put stage.yaml into the running node
     now = get_params(rclpy_context, list(values))
     for k, want in values.items():

@@ -5,7 +5,6 @@ Graph tests run sim + compensation in one process in lockstep; the invariants ar
 the voltages the compensation node emitted (controller_state = what the sim received).
 """
 
-import math
 import subprocess
 import sys
 import time
@@ -60,9 +59,11 @@ def test_b2_adc_pinned_latches_the_safe_state_without_windup(rclpy_context):
         assert 'ADC pinned' in g.comp.loop.chain.fault_reason
         assert t < 0.05, f'ADC pinned detected {t * 1e3:.1f} ms after the setpoint (sim time)'
         pi = g.comp.loop.chain.pi
-        assert pi.frozen and pi.integral_min <= pi.integral <= pi.integral_max
+        integral_at_fault = pi.integral
+        assert pi.frozen and abs(integral_at_fault) < 20e-6     # no wind-up before the fault
         g.run_samples(2000)
         assert g.states[-1].voltage_v == 0.0
+        assert pi.integral == integral_at_fault                 # frozen in the safe state
     finally:
         g.close()
 
@@ -295,7 +296,7 @@ def test_d1_lateness_and_missed_samples_reported_under_cpu_load(rclpy_context):
         ex.add_node(n)
     burners = [subprocess.Popen([sys.executable, '-c', 'while True: pass']) for _ in range(2)]
     try:
-        assert spin_until(ex, lambda: len(diags) >= 3, 15)
+        assert spin_until(ex, lambda: len(diags) >= 5, 20)
     finally:
         for b in burners:
             b.kill()
@@ -304,10 +305,17 @@ def test_d1_lateness_and_missed_samples_reported_under_cpu_load(rclpy_context):
             ex.remove_node(n)
             n.destroy_node()
         ex.shutdown()
-    vals = {kv.key: kv.value for kv in diags[-1].values}
-    for k in ('lateness_p50_us', 'lateness_p99_us', 'lateness_max_us'):
-        assert math.isfinite(float(vals[k])) and float(vals[k]) >= 0.0
-    assert int(vals['missed_samples']) >= 0 and float(vals['achieved_rate_hz']) > 0
+    series = [{kv.key: kv.value for kv in d.values} for d in diags]
+    vals = series[-1]
+    p50, p99, pmax = (float(vals[k]) for k in ('lateness_p50_us', 'lateness_p99_us',
+                                                'lateness_max_us'))
+    assert 0.0 <= p50 <= p99 <= pmax and pmax > 0.0, (p50, p99, pmax)
+    # Every grid point of the 2 kHz timer is either a step or a missed sample: what the
+    # load takes from the achieved rate must show up as missed (per 1 s diagnostics period).
+    for a, b in zip(series[1:-1], series[2:]):
+        stepped = int(b['samples']) - int(a['samples'])
+        missed = int(b['missed_samples']) - int(a['missed_samples'])
+        assert stepped > 0 and stepped + missed >= 0.9 * 2000.0, (stepped, missed)
 
 
 def test_f1_incompatible_qos_publisher_is_reported(rclpy_context):
@@ -352,30 +360,34 @@ def test_b2_rail_noise_at_rest_is_not_a_pinned_adc_at_a_low_rate():
 
 
 def test_c1_unreachable_setpoint_for_10_s_then_reachable_recovers_without_overshoot():
-    """U: offline loop, voltage capped at 100 V (~50 um) while 70 um is asked for 10 s."""
+    """U: offline loop, voltage capped at 100 V (~45 um) while 70 um is asked for 10 s, then
+    30 um for 0.3 s. Anti-windup holds the integrator near what the cap needs (47.6 um
+    here; without the saturation flags it winds up to its 150 um bound), so the stage is
+    back within 1 % after 43 ms (113 ms without the flags)."""
     import numpy as np
 
-    from piezo_compensation.core.control_loop import ControlLoop
+    from piezo_compensation.core.control_loop import ControlLoop, TrajectorySpec
     from piezo_compensation.core.parameters import default_values, settings_from_values
-    from piezo_sim.offline import run_closed_loop
+    from piezo_sim.offline import OfflineStage
     from piezo_sim.plant import PiezoStagePlant, PlantParams
     values = default_values()
     values['limits.voltage_max_v'] = 100.0
     loop = ControlLoop(settings_from_values(values))
-    chain = loop.chain
-    n_stuck, n_after = int(10 * RATE), int(0.05 * RATE)
+    n_stuck, n_after = int(10 * RATE), int(0.3 * RATE)
     ref = np.concatenate([np.full(n_stuck, 70e-6), np.full(n_after, 30e-6)])
-    rec = run_closed_loop(PiezoStagePlant(PlantParams()), loop, references_m=ref)
-    stuck_y = rec.measured_m[n_stuck - 1]
-    after = rec.measured_m[n_stuck:]
+    stage = OfflineStage(PiezoStagePlant(PlantParams()), loop)
+    loop.start_trajectory(TrajectorySpec('table', samples=tuple(ref)))
+    stuck = stage.run(n_stuck)
+    integral_stuck = loop.chain.pi.integral
+    after = stage.run(n_after).measured_m
+    stuck_y = stuck.measured_m[-1]
     undershoot = max(0.0, 30e-6 - after.min())
     settle = np.flatnonzero(np.abs(after - 30e-6) > 0.01 * 30e-6)
     settle_ms = (settle[-1] + 1) / RATE * 1e3 if settle.size else 0.0
-    pi = chain.pi
-    assert rec.voltage_v[:n_stuck].max() <= 100.0
-    assert pi.integral_min <= pi.integral <= pi.integral_max
+    assert stuck.voltage_v.max() <= 100.0
+    assert integral_stuck < 0.5 * loop.chain.pi.integral_max, integral_stuck
     assert undershoot < 0.05 * abs(stuck_y - 30e-6)
-    assert settle_ms < 100.0           # default gains (ki 100 /s); the designed ones are faster
+    assert settle_ms < 60.0, settle_ms          # window 300 ms: a wound-up loop is seen
 
 
 def test_d2_one_overrun_in_a_running_timer_loop_is_counted_without_a_burst(rclpy_context):
