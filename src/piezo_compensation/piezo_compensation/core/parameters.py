@@ -64,9 +64,10 @@ SPECS = (
     ParamSpec('limits.position_min_m', _D.position_min_m, 'lowest reference [m]'),
     ParamSpec('limits.position_max_m', _D.position_max_m, 'highest reference [m]'),
     ParamSpec('safe_voltage_v', _D.safe_voltage_v, 'voltage of the safe state [V]'),
-    ParamSpec('watchdog.timeout_s', 0.2,
-              'displacement older than this (wall clock) -> safe state [s]; 0.2 s tolerates '
-              'discovery stalls of a simulated graph on a busy machine, hardware.yaml uses '
+    ParamSpec('watchdog.timeout_s', 1.0,
+              'displacement older than this (wall clock) -> safe state [s]. 1 s: when a new '
+              'reader of displacement is matched (a viewer starting), Fast DDS stalls the '
+              'writer ~0.33 s, which a lockstep simulation survives; hardware.yaml uses '
               '0.05 s'),
     ParamSpec('divergence.error_max_m', 30e-6,
               'tracking error above this for divergence.dwell_s -> safe state [m]'),
