@@ -32,6 +32,9 @@ def test_duplicates_are_not_stepped_and_gaps_are_counted_as_missed():
     assert loop.step(5, 0.0).sample_index == 5          # 1..4 never came
     c = loop.counters
     assert (c.samples, c.duplicate_samples, c.missed_samples) == (2, 1, 4)
+    assert not loop.fault
+    rec = loop.step(0, 0.0)                             # the source restarted from 0
+    assert rec.fault and rec.new_fault and 'restarted' in rec.fault_reason
 
 
 def test_a_trajectory_starts_at_the_next_sample_and_its_end_becomes_the_setpoint():
@@ -86,9 +89,11 @@ limit_sets = st.tuples(st.floats(30.0, 150.0), st.floats(1e5, 4e5), st.floats(0.
 @given(st.lists(limit_sets, min_size=5, max_size=25))
 def test_fuzzed_limit_sets_hold_exactly_at_every_sample_on_the_plant(sets):
     """Random voltage ceilings, slew rates and gains requested at random sample boundaries
-    while the stage tracks a 10 Hz sine: every voltage is within the limits and the slew of
-    the set in force at its sample (a request is taken at the next step); a ceiling below
-    the present output is refused instead of clamping the output down in one jump."""
+    while the stage tracks a 10 Hz sine of 10-30 um (up to ~60 V: some ceilings cut below
+    the output, and the error stays inside the divergence bound). Every voltage is within
+    the limits and the slew of the set in force at its sample (a request is taken at the
+    next step); a ceiling below the present output is refused instead of clamping the
+    output down in one jump."""
     loop = _loop(**{'pi.kp': 0.1, 'pi.ki': 300.0})
     plant = PiezoStagePlant(PlantParams())
     y = plant.step(0.0).position_m
@@ -106,7 +111,7 @@ def test_fuzzed_limit_sets_hold_exactly_at_every_sample_on_the_plant(sets):
             assert not lim.voltage_min_v <= prev <= vmax
             pending = None                                   # refused: old limits stay
         for i in range(n):
-            loop.set_setpoint(37.5e-6 + 30e-6 * math.sin(2 * math.pi * 10 * k / RATE))
+            loop.set_setpoint(20e-6 + 10e-6 * math.sin(2 * math.pi * 10 * k / RATE))
             rec = loop.step(k, y)
             if i == 0 and pending is not None:
                 lim = pending

@@ -273,6 +273,10 @@ class ControlLoop:
             return False
         if last >= 0 and k > last + 1:
             c.missed_samples += k - last - 1
+        elif k < last:
+            # The source started counting again (a restarted sim or driver): the plant's
+            # state no longer matches the controller's, so stop until reset.
+            self._fault(f'displacement stream restarted (sample {k} after {last})')
         self.last_k = k
         c.samples += 1
         if self._pending is not None:
