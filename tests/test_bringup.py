@@ -160,3 +160,31 @@ def test_ros_env_script_puts_the_jazzy_underlay_beside_the_workspace():
                           code], capture_output=True, text=True, env=env, timeout=60)
     assert out.returncode == 0, out.stderr
     assert out.stdout.split() == ['True', 'True'], out.stdout + out.stderr
+
+
+def test_record_bag_closes_a_readable_bag_on_sigterm(tmp_path):
+    """record_bag beside a running graph, stopped by SIGTERM (as a service manager stops
+    it): the MCAP bag is closed whole, reads back with rosbags and holds what it counted."""
+    import signal
+    import time
+
+    from graph_util import stop_process
+    from piezo_compensation.tools.bag_io import read_controller_state, topic_counts
+    graph = subprocess.Popen([installed_executable('piezo_bringup', 'run_graph')],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    bag = tmp_path / 'bag'
+    try:
+        rec = subprocess.Popen([installed_executable('piezo_bringup', 'record_bag'), '--out',
+                                str(bag), 'controller_state', 'displacement'],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        time.sleep(6.0)
+        rec.send_signal(signal.SIGTERM)
+        out, err = rec.communicate(timeout=30)
+    finally:
+        stop_process(graph)
+    assert rec.returncode == 0, err
+    assert out.startswith(f'wrote {bag}: '), out + err
+    counts = topic_counts(bag)
+    assert counts['/controller_state'] > 100 and counts['/displacement'] > 100, counts
+    s = read_controller_state(bag)
+    assert len(s['sample_index']) == counts['/controller_state']

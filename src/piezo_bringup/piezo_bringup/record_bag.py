@@ -9,10 +9,9 @@ import argparse
 import time
 
 import rclpy
-from rclpy.executors import ExternalShutdownException
-from rclpy.experimental import EventsExecutor
 
 from piezo_compensation.ros.qos import STATE_QOS
+from piezo_compensation.ros.runner import run_nodes
 from piezo_interfaces import msg as pm
 
 from .recorder import BagRecorder
@@ -23,30 +22,30 @@ KNOWN = {'setpoint': (pm.Setpoint, 'piezo_interfaces/msg/Setpoint'),
          'controller_state': (pm.ControllerState, 'piezo_interfaces/msg/ControllerState')}
 
 
-def main(argv=None):
+def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--out', required=True, help='bag directory to create')
     ap.add_argument('--duration-s', type=float, default=0.0, help='0: until Ctrl-C')
     ap.add_argument('topics', nargs='+', choices=sorted(KNOWN))
     a, rest = ap.parse_known_args(argv)
-    rclpy.init(args=rest)
-    node = rclpy.create_node('record_bag')
-    rec = BagRecorder(node, [(t, *KNOWN[t]) for t in a.topics], STATE_QOS)
-    rec.start(a.out)
-    ex = EventsExecutor()
-    ex.add_node(node)
-    t0 = time.monotonic()
-    try:
-        while rclpy.ok() and (a.duration_s <= 0 or time.monotonic() - t0 < a.duration_s):
-            ex.spin_once(timeout_sec=0.1)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        counts = rec.stop()
-        print(f'wrote {a.out}: ' + ', '.join(f'{t} {n}' for t, n in counts.items()))
-        node.destroy_node()
-        if rclpy.ok():
-            rclpy.shutdown()
+    recorder = []
+
+    def make() -> list:
+        node = rclpy.create_node('record_bag')
+        recorder.append(BagRecorder(node, [(t, *KNOWN[t]) for t in a.topics], STATE_QOS))
+        recorder[0].start(a.out)
+        return [node]
+
+    def close(_nodes: list, _stopped: object) -> None:
+        # SIGINT and SIGTERM alike end here, so the MCAP file is always closed whole.
+        if recorder:
+            counts = recorder[0].stop()
+            print(f'wrote {a.out}: ' + ', '.join(f'{t} {n}' for t, n in counts.items()),
+                  flush=True)
+
+    t_end = time.monotonic() + a.duration_s if a.duration_s > 0 else float('inf')
+    run_nodes(make, 'record_bag', ['record_bag', *rest],
+              until=lambda: time.monotonic() >= t_end, on_exit=close)
 
 
 if __name__ == '__main__':
