@@ -114,14 +114,14 @@ class MainJob:
         self.report.update(experiments.evaluate(self.table, self.runs,
                                                 self.runs['hyst_id']).as_json())
         c = self.client
-        self.report['loop'] = loop_figures(c, sim, comp)
+        self.report['loop'] = loop_throughput(c, sim, comp)
         self.report['experiments'] = c.experiments
         for x in c.experiments.values():
             x['bag_topics'] = topic_counts(os.path.join(out_dir, x['bag']))
         return self.report
 
 
-def loop_figures(client: GraphClient, sim: SimNode, comp: CompensationNode) -> dict:
+def loop_throughput(client: GraphClient, sim: SimNode, comp: CompensationNode) -> dict:
     """Lockstep throughput of the whole job and the samples lost on either side."""
     return {'steps': client.total_steps, 'wall_s': client.wall_in_loop,
             'steps_per_s': client.total_steps / client.wall_in_loop,

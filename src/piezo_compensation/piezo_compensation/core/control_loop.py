@@ -75,16 +75,14 @@ class TrajectorySpec:
 class TrajectoryRun:
     """A trajectory being played: its samples, start index and 2-DOF feedforward."""
 
-    __slots__ = ('run_id', 'spec', 'values', 'start_k', 'ff')
+    __slots__ = ('run_id', 'spec', 'values', 'start_k', 'ff', 'open_loop')
 
     def __init__(self, run_id: int, spec: TrajectorySpec, values: list[float], start_k: int,
                  ff: list[float] | None) -> None:
         self.run_id, self.spec, self.values, self.start_k = run_id, spec, values, start_k
         self.ff = ff                  # 2-DOF feedforward per sample [m], or None
-
-    @property
-    def open_loop(self) -> bool:
-        return self.spec.open_loop_voltage
+        # read four times per sample: a plain slot, not a property through ``spec``
+        self.open_loop = spec.open_loop_voltage
 
     @property
     def n_samples(self) -> int:
