@@ -52,3 +52,27 @@ def test_streaming_equals_batch_and_state_restores():
 def test_invalid_parameters_are_refused_with_a_reason(bad, reason):
     with pytest.raises(ValueError, match=reason):
         HysteresisParams(**bad).validated()
+
+
+def test_the_inverse_is_increasing_up_to_its_monotonic_limit_and_the_chain_stays_inside():
+    """A fitted cubic with p1 < 0 and negative weights folds over; past the fold more
+    command gives less voltage, which once wound the PI up to 0 V. The chain clamps the
+    inverse's input at 95 % of the fold and stops integrating that way."""
+    from piezo_compensation.core.chain import ChainConfig, CompensationChain
+    from piezo_compensation.core.hysteresis import monotonic_input_limit_m
+    p = HysteresisParams(p1=-0.11, p2=1.16, weights=(0.0, -0.1, -0.06, 0.05, 0.0, -0.24),
+                         thresholds=(0.0, 0.1, 0.2, 0.3, 0.4, 0.5), position_scale_m=61e-6)
+    lim = monotonic_input_limit_m(p)
+    assert 61e-6 < lim < 200e-6
+    x = np.linspace(0.0, 2.0 * lim, 4001)
+    v, _ = ModifiedPrandtlIshlinskii(p).evaluate(x)           # the major rising branch
+    dv = np.diff(v)
+    assert np.all(dv[x[1:] < lim] > 0.0) and np.any(dv[x[1:] > 1.05 * lim] < 0.0)
+    assert monotonic_input_limit_m(HysteresisParams()) == float('inf')
+    chain = CompensationChain(ChainConfig(hysteresis=p, kp=0.2, ki=1000.0,
+                                          position_max_m=400e-6))
+    for _ in range(20000):                   # 1 s of a reference the stage cannot reach
+        chain.step(300e-6, 50e-6)
+    assert chain.inverse_clamped == 1
+    assert chain.pi.integral < lim             # no wind-up past the clamp
+    assert chain.voltage_v > 100.0             # the output stays high, not folded to 0 V

@@ -16,7 +16,7 @@ import math
 from dataclasses import dataclass, field, replace
 from typing import Any
 
-from .hysteresis import HysteresisParams, ModifiedPrandtlIshlinskii
+from .hysteresis import HysteresisParams, ModifiedPrandtlIshlinskii, monotonic_input_limit_m
 from .limits import OutputLimiter, VoltageLimits
 from .notch import Biquad, NotchParams, biquad_coefficients
 from .pi_controller import PIController
@@ -80,6 +80,14 @@ class CompensationChain:
         self.input_rejected = False
         self._ff_active = False
         self._ff_last = 0.0
+        self._inverse_limit_m = self._inverse_input_limit(config)
+        self.inverse_clamped = 0           # +1 / -1: the inverse's input was clamped high / low
+
+    @staticmethod
+    def _inverse_input_limit(c: ChainConfig) -> float:
+        # 95 % of the fold of the cubic: inside it the inverse P-I is increasing, so more
+        # command always means more voltage (see hysteresis.monotonic_input_limit_m)
+        return 0.95 * monotonic_input_limit_m(c.hysteresis)
 
     def _set_integral_bounds(self, c: ChainConfig) -> None:
         # The integrator only needs to reach the position range (plus its own size as margin
@@ -96,6 +104,7 @@ class CompensationChain:
             raise ValueError('rate_hz is read-only')
         if config.hysteresis != old.hysteresis:
             self.inverse.set_params(config.hysteresis)
+            self._inverse_limit_m = self._inverse_input_limit(config)
         if config.notch != old.notch:
             self.notch.set_coefficients(biquad_coefficients(config.notch, config.rate_hz))
         if (config.kp, config.ki) != (old.kp, old.ki):
@@ -126,6 +135,18 @@ class CompensationChain:
         self.inverse.reset()
         self.notch.reset_to(0.0)
 
+    def _inverse_step(self, u: float) -> float:
+        """The inverse P-I on ``u`` clamped inside its increasing range (noted for the
+        PI's anti-windup at the next sample)."""
+        top = self._inverse_limit_m
+        if u > top:
+            u, self.inverse_clamped = top, 1
+        elif u < -top:
+            u, self.inverse_clamped = -top, -1
+        else:
+            self.inverse_clamped = 0
+        return self.inverse.step(u)
+
     def step_voltage(self, voltage_v: float, measured_m: float) -> float:
         """Open-loop voltage sample (identification runs): only the last stage acts."""
         if self.fault:
@@ -144,12 +165,15 @@ class CompensationChain:
         self.notch.reset_to(self.pi_output_m + shift)
         self._ff_active = feedforward_m is not None
 
-    def step(self, reference_m: float, measured_m: float, feedforward_m: float | None = None
-             ) -> float:
+    def step(self, reference_m: float, measured_m: float, feedforward_m: float | None = None,
+             correction_m: float = 0.0) -> float:
         """One sample: returns the voltage [V] for the DAC (always finite, within limits).
 
         ``feedforward_m``: the 2-DOF feedforward for this sample [m] (``feedforward.py``),
         added after the notch, before the inverse P-I; None = one degree of freedom.
+        ``correction_m``: a learned correction (``learning.py``, bounded there) added to the
+        reference after the position clamp: the limits apply to the user's reference, the
+        correction may reach past them (the voltage clamp and slew limit still hold).
         """
         c = self.config
         lim = self.limiter
@@ -169,6 +193,7 @@ class CompensationChain:
             r = c.position_max_m
         elif r < c.position_min_m:
             r = c.position_min_m
+        r += correction_m
         self.reference_m = r
         ff = feedforward_m
         if (ff is not None) != self._ff_active and c.feedback_enabled:
@@ -176,8 +201,11 @@ class CompensationChain:
         if c.feedback_enabled:
             e = r - measured_m
             self.error_m = e
-            u = self.pi.step(e, lim.saturated_high or (lim.slew_limited and e > 0.0),
-                             lim.saturated_low or (lim.slew_limited and e < 0.0))
+            clamped = self.inverse_clamped
+            u = self.pi.step(e, lim.saturated_high or clamped > 0
+                             or (lim.slew_limited and e > 0.0),
+                             lim.saturated_low or clamped < 0
+                             or (lim.slew_limited and e < 0.0))
         else:
             self.error_m = r - measured_m
             u = r
@@ -189,7 +217,7 @@ class CompensationChain:
             self._ff_last = ff
             u = ff + u if c.feedback_enabled else ff
         if c.feedforward_enabled:
-            v = self.inverse.step(u)
+            v = self._inverse_step(u)
         else:
             h = c.hysteresis
             v = h.voltage_scale_v * u / h.position_scale_m

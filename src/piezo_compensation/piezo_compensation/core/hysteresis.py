@@ -54,6 +54,27 @@ class HysteresisParams:
         return self
 
 
+def monotonic_input_limit_m(params: HysteresisParams) -> float:
+    """Largest |y| [m] up to which eq. 2 is increasing in y on every branch.
+
+    Why: with p1 < 0 the cubic folds over (an identified model has p1 = -0.11, p2 = 1.16:
+    at x = 1.87, 114 um for a 61 um scale); an input past the fold gives *less* voltage
+    for more input, a positive feedback that winds the PI up until the output sits at
+    0 V. On any branch the operators that move are those of the lowest thresholds (a play
+    operator follows once the input has moved its threshold away from a reversal), so the
+    slowest slope is 3 p1 x^2 + p2 + (the smallest sum of the first k weights, k = 0..n);
+    the limit is where it reaches zero (inf if it never does).
+    """
+    order = np.argsort(params.thresholds)
+    prefix = np.concatenate([[0.0], np.cumsum(np.asarray(params.weights, float)[order])])
+    slope0 = params.p2 + float(prefix.min())
+    if params.p1 >= 0.0:
+        return float('inf') if slope0 > 0.0 else 0.0
+    if slope0 <= 0.0:
+        return 0.0
+    return float(np.sqrt(slope0 / (-3.0 * params.p1))) * params.position_scale_m
+
+
 def play_operators_batch(x: ndarray, thresholds: list[float],
                          state: list[float] | list[float64] | None = None
                          ) -> tuple[ndarray, ndarray]:
