@@ -82,3 +82,31 @@ def test_stage_yaml_keeps_the_notch_off_where_the_loop_cannot_use_it(tmp_path):
         (5000.0, 3500.0, 5)
     assert (noise_band_hz(2000.0), fit_band_hz(2000.0), default_order(2000.0)) == \
         (900.0, 800.0, 3)
+
+
+def test_the_vc_sweeps_retune_the_pi_for_each_width_and_delay():
+    """Notch width sweep: every row meets the margins with its own PI and is >= 6 dB deep;
+    the joint design picks the widest bandwidth. Delay sweep: one sample is today's loop,
+    and less delay never gives less bandwidth."""
+    from piezo_compensation.tools.design_controller import joint_notch
+    model = paper_model()
+    rate = 20000.0
+    notch = notch_from_model(model.tf())
+    rows = design.notch_width_sweep(model, notch, rate)
+    ok = [r for r in rows if r['feasible']]
+    assert len(ok) >= 3
+    for r in ok:
+        assert r['depth_db'] >= 6.0 and r['gain_margin_db'] >= 7.0 - 1e-6
+        assert r['phase_margin_deg'] >= 45.0 - 1e-6
+    chosen, _ = joint_notch(model, notch, rate, 7.0, 45.0)
+    best = max(ok, key=lambda r: r['tracking_bandwidth_hz'])
+    assert chosen.zeta2 == best['zeta2'] and chosen.f0_hz == notch.f0_hz
+    d = design.delay_sweep(model, chosen, rate, delays=(0, 1, 2))
+    one = design.autotune_pi(model, None, rate)
+    assert d[1]['without_notch_tracking_bandwidth_hz'] == pytest.approx(
+        one.figures.tracking_bandwidth_hz)
+    for tag in ('without_notch', 'with_notch'):
+        bw = [r[f'{tag}_tracking_bandwidth_hz'] for r in d]
+        assert bw[0] >= bw[1] >= bw[2]
+    assert design.rhp_zeros_hz(model) == pytest.approx(
+        sorted(abs(z) / (2 * np.pi) for z in model.tf().zeros() if z.real > 0))

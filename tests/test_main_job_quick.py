@@ -9,7 +9,8 @@ import sys
 
 import pytest
 
-from piezo_bringup.experiments import TRACKING, paper_experiments
+from piezo_bringup.experiments import QUICK_LEARNED_PERIODS, TRACKING, paper_experiments
+from piezo_compensation.core.metrics import e_rms_pct
 from piezo_compensation.tools.bag_io import read_controller_state, topic_counts
 
 KEYS = {
@@ -55,9 +56,15 @@ def test_report_has_every_key_and_finite_numbers(report):
                 assert all(f in r[top][k] for f in fields), (top, k)
         else:
             assert all(f in r[top] for f in sub), top
+    learned = {'learned_erms_pct', 'learned_periods'}
     for f in ('1', '10', '50', '100'):
-        assert {f'{t}_erms_pct' for t in TRACKING} == set(r['sine'][f])
-    assert {f'{t}_erms_pct' for t in TRACKING} == set(r['triangle_50hz'])
+        assert {f'{t}_erms_pct' for t in TRACKING} | learned == set(r['sine'][f])
+        assert r['sine'][f]['learned_periods'] == QUICK_LEARNED_PERIODS
+    assert {f'{t}_erms_pct' for t in TRACKING} | learned == set(r['triangle_50hz'])
+    assert set(r['learning']) == {'sine_1hz_learned', 'sine_10hz_learned', 'sine_50hz_learned',
+                                  'sine_100hz_learned', 'fig15_triangle_learned'}
+    for name, x in r['learning'].items():
+        assert len(x['erms_pct_per_period']) == QUICK_LEARNED_PERIODS, name
     assert {'preview_samples', 'max_gain', 'cutoff_hz'} <= set(r['design']['two_dof'])
     assert _finite({k: v for k, v in r.items() if k != 'experiments'})
 
@@ -77,13 +84,25 @@ def test_numbers_are_plausible(report):
 
 def test_bags_read_back_with_the_reported_counts(report):
     out, r = report
-    # 2 identification runs + the table: 3 multi-amplitude, step, 4 x 5 sines, 5 triangles
-    assert len(r['experiments']) == 2 + len(paper_experiments(quick=True)) == 31
+    # 2 identification runs + the table: 3 multi-amplitude, step, 4 x 6 sines, 6 triangles
+    assert len(r['experiments']) == 2 + len(paper_experiments(quick=True)) == 36
     for name, x in r['experiments'].items():
         bag = os.path.join(out, x['bag'])
         counts = topic_counts(bag)
         assert counts == {'/controller_state': x['messages']['controller_state']}, name
         s = read_controller_state(bag)
         assert (s['run_id'] == x['run_id']).sum() == x['samples_in_run'] > 0
+    # a learned run's figure is its last period, recomputed here from its bag
+    x = r['experiments']['sine_50hz_learned']
+    s = read_controller_state(os.path.join(out, x['bag']))
+    sel = s['run_id'] == x['run_id']
+    t0, t1 = x['window_s']
+    n_last = int(round((t1 - t0) * r['sample_rate_hz']))
+    assert n_last == 400
+    last = {k: v[sel][-n_last:] for k, v in s.items()}
+    assert e_rms_pct(last['measured_m'], last['reference_m']) == pytest.approx(
+        r['sine']['50']['learned_erms_pct'], rel=1e-9)
+    assert r['learning']['sine_50hz_learned']['erms_pct_per_period'][-1] == pytest.approx(
+        r['sine']['50']['learned_erms_pct'], rel=1e-9)
     assert os.path.getsize(out / 'report.md') > 1000
     assert len(os.listdir(out / 'figures')) >= 10

@@ -10,8 +10,10 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/CommandVoltage.msg"
   "msg/Displacement.msg"
   "msg/ControllerState.msg"
+  "msg/LearningPeriod.msg"
   "srv/StartTrajectory.srv"
   "srv/StopTrajectory.srv"
+  "srv/LearningTables.srv"
   DEPENDENCIES std_msgs
 )
 

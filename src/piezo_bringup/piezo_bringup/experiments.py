@@ -22,6 +22,10 @@ TRACKING = ('without_vc', 'with_vc', 'two_dof', 'paper_gains_without_vc',
             'paper_gains_with_vc')
 PAPER_GAINS = {'paper_gains_without_vc': (0.1, 100.0, False),
                'paper_gains_with_vc': (0.1, 400.0, True)}
+# Learning runs (iterative learning control on the 2-DOF loop): periods per run. 1 Hz needs
+# fewer (its error is small from the start) and each of its periods is 20 000 samples.
+LEARNED_PERIODS = {1: 8, 10: 20, 50: 20, 100: 20, 'triangle': 20}
+QUICK_LEARNED_PERIODS = 3
 STEP_LEVELS_M = (10e-6, 30e-6, 50e-6, 30e-6, 10e-6)
 STEP_PERIOD_S = 0.01
 
@@ -36,6 +40,11 @@ class Experiment:
     trajectory: Mapping[str, object]
     window_s: float
     group: str
+
+    @property
+    def learned_periods(self) -> int:
+        """Periods of a learning run (0: not one)."""
+        return int(self.trajectory.get('periods', 0)) if self.trajectory.get('learn') else 0
 
 
 def sine_duration_s(f_hz: float, quick: bool) -> float:
@@ -59,17 +68,32 @@ def paper_experiments(quick: bool) -> list[Experiment]:
                              duration_s=STEP_PERIOD_S * len(STEP_LEVELS_M)), 0.0, 'step')]
     for f in SINE_FREQS_HZ:
         dur = sine_duration_s(f, quick)
+        sine = dict(kind='sine', amplitude=SINE_AMPLITUDE_M, offset=SINE_OFFSET_M,
+                    frequency_hz=float(f))
         for tag in TRACKING:
-            table.append(Experiment(
-                f'sine_{f}hz_{tag}', tag,
-                dict(kind='sine', amplitude=SINE_AMPLITUDE_M, offset=SINE_OFFSET_M,
-                     frequency_hz=float(f), duration_s=dur), 0.2 * dur, f'sine_{f}'))
+            table.append(Experiment(f'sine_{f}hz_{tag}', tag, dict(sine, duration_s=dur),
+                                    0.2 * dur, f'sine_{f}'))
+        table.append(learned(f'sine_{f}hz_learned', sine, LEARNED_PERIODS[f], quick,
+                             f'sine_{f}'))
+    tri = dict(kind='triangle', amplitude=SINE_AMPLITUDE_M, offset=SINE_OFFSET_M,
+               frequency_hz=50.0)
     for tag in TRACKING:
-        table.append(Experiment(
-            f'fig15_triangle_{tag}', tag,
-            dict(kind='triangle', amplitude=SINE_AMPLITUDE_M, offset=SINE_OFFSET_M,
-                 frequency_hz=50.0, duration_s=0.1), 0.02, 'triangle_50hz'))
+        table.append(Experiment(f'fig15_triangle_{tag}', tag, dict(tri, duration_s=0.1), 0.02,
+                                'triangle_50hz'))
+    table.append(learned('fig15_triangle_learned', tri, LEARNED_PERIODS['triangle'], quick,
+                         'triangle_50hz'))
     return table
+
+
+def learned(name: str, trajectory: Mapping[str, object], periods: int, quick: bool,
+            group: str) -> Experiment:
+    """A learning run of ``periods`` periods on the 2-DOF gains; its window is the last
+    period (the learned figure is the period the learning ended with)."""
+    p = QUICK_LEARNED_PERIODS if quick else periods
+    period_s = 1.0 / float(trajectory['frequency_hz'])   # type: ignore[arg-type]
+    return Experiment(name, 'learned', dict(trajectory, learn=True, periods=p,
+                                            duration_s=p * period_s),
+                      (p - 1) * period_s, group)
 
 
 def gain_sets(discrete_design: Mapping[str, Mapping[str, float]],
@@ -94,6 +118,8 @@ def gain_sets(discrete_design: Mapping[str, Mapping[str, float]],
         'without_vc': closed(wo['kp'], wo['ki'], False),
         'with_vc': closed(wi['kp'], wi['ki'], True),
         'two_dof': closed(wi['kp'], wi['ki'], True, two_dof=True),
+        'learned': dict(closed(wi['kp'], wi['ki'], True, two_dof=True),
+                        **{'learning.enabled': True}),
     }
     for tag, (kp, ki, notch) in PAPER_GAINS.items():
         sets[tag] = closed(kp, ki, notch)
@@ -134,6 +160,7 @@ class Results:
     step: StepResult
     sine: dict[str, dict[str, float]] = field(default_factory=dict)
     triangle_50hz: dict[str, float] = field(default_factory=dict)
+    learning: dict[str, dict[str, list[float]]] = field(default_factory=dict)
 
     def as_json(self) -> dict[str, object]:
         return asdict(self)
@@ -159,6 +186,13 @@ def lsq_line_um_per_150v(hysteresis_run: Mapping[str, np.ndarray]) -> float:
     from sample k + 1)."""
     y, v = hysteresis_run['measured_m'][1:], hysteresis_run['voltage_v'][:-1]
     return 150.0 * float(np.dot(y, y) / np.dot(v, y)) * 1e6
+
+
+def erms_pct_per_period(run: Mapping[str, np.ndarray], periods: int) -> list[float]:
+    """e_rms (eq. 12) of each period of a learning run, from its recorded columns."""
+    n = len(run['t']) // periods
+    return [metrics.e_rms_pct(run['measured_m'][j * n:(j + 1) * n],
+                              run['reference_m'][j * n:(j + 1) * n]) for j in range(periods)]
 
 
 def step_result(run: Mapping[str, np.ndarray]) -> StepResult:
@@ -189,9 +223,14 @@ def evaluate(table: list[Experiment], runs: Mapping[str, Mapping[str, np.ndarray
     res = Results(hy, step_result(runs['fig13_step']))
     for x in table:
         if x.group.startswith('sine_'):
-            f = x.group.split('_')[1]
-            res.sine.setdefault(f, {})[f'{x.gains}_erms_pct'] = erms_pct(runs[x.name],
-                                                                        x.window_s)
+            into = res.sine.setdefault(x.group.split('_')[1], {})
         elif x.group == 'triangle_50hz':
-            res.triangle_50hz[f'{x.gains}_erms_pct'] = erms_pct(runs[x.name], x.window_s)
+            into = res.triangle_50hz
+        else:
+            continue
+        into[f'{x.gains}_erms_pct'] = erms_pct(runs[x.name], x.window_s)
+        if x.learned_periods:
+            into['learned_periods'] = x.learned_periods
+            res.learning[x.name] = {'erms_pct_per_period': erms_pct_per_period(
+                runs[x.name], x.learned_periods)}
     return res

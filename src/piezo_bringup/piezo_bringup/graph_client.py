@@ -152,8 +152,7 @@ class GraphClient:
         if not resp.success:
             self.rec.stop()
             raise RuntimeError(f'{name}: {resp.message}')
-        n = int(round(traj['duration_s'] * rate)) if traj.get('kind') != 'table' \
-            else len(traj['samples'])
+        n = int(resp.n_samples)
         last_k = resp.start_sample_index + n - 1
         self.spin_until(lambda: self._last_k_of_run.get(resp.run_id, -1) >= last_k,
                         600.0 + 3.0 * n / rate, f'{name}: controller_state stopped arriving')

@@ -27,6 +27,8 @@ from .graph_client import GraphClient
 
 RATE_HZ = 20000.0
 HYSTERESIS_PEAKS_V = (130.0, 100.0, 70.0, 40.0)
+OPERATOR_COUNTS = (10, 15, 20, 30)      # the paper's 10 first
+POSITION_MAX_M = 75e-6                  # limits.position_max_m of the compensation node
 
 
 class Progress:
@@ -67,10 +69,30 @@ class MainJob:
         self.report['identification'] = {'hysteresis': {
             'method': 'lsq', 'n_operators': len(self.hysteresis_params['hysteresis.weights']),
             **hj['fits']['lsq'], 'pso': hj['fits']['pso']}}
+        self.choose_operator_count(hj)
         self.progress.step('vibration identification: band-limited white noise (§4.2)')
         self.runs['vib_id'], vj, self.model_path = stage_identification.identify_vibration(
             c, offset_m=30e-6, amplitude_m=1e-6, duration_s=0.5 if self.quick else 3.0)
         self.report['identification']['vibration'] = vj
+
+    def choose_operator_count(self, first: dict) -> None:
+        """σ_h and e_maxh for each operator count; the best inverse that stays increasing
+        over the stroke is loaded for everything after (the n = 10 row stays the paper's)."""
+        ih = self.report['identification']['hysteresis']
+        sweep = stage_identification.operator_sweep(self.client, OPERATOR_COUNTS[1:])
+        lim = first['monotonic_limit_m']
+        sweep = {OPERATOR_COUNTS[0]: {'sigma_h_pct': ih['sigma_h_pct'],
+                                      'e_maxh_pct': ih['e_maxh_pct'],
+                                      'monotonic_limit_um': None if lim is None else lim * 1e6,
+                                      'path': ''}, **sweep}
+        best = stage_identification.best_operator_count(sweep, POSITION_MAX_M) \
+            or OPERATOR_COUNTS[0]
+        ih['by_operators'] = {str(n): {k: v for k, v in r.items() if k != 'path'}
+                              for n, r in sweep.items()}
+        ih['tracking_operators'] = best
+        if best != OPERATOR_COUNTS[0]:
+            self.hysteresis_params = read_parameter_file(sweep[best]['path'])
+            self.client.set_params(self.hysteresis_params)
 
     def design_and_load(self) -> dict:
         """Notch and PI for the loop rate; loaded through the parameter services. Returns
@@ -84,12 +106,14 @@ class MainJob:
             'notch': dj['notch'], 'gain_margin_db': dd['gain_margin_db'],
             'without_notch': {k: dd['without_notch'][k] for k in keep},
             'with_notch': {k: dd['with_notch'][k] for k in keep},
-            'continuous': dj['continuous'], 'two_dof': dj['two_dof']}
+            'continuous': dj['continuous'], 'two_dof': dj['two_dof'],
+            'vc_sweep': dj['vc_sweep']}
         self.progress.step('loading the identified and designed coefficients '
                            '(set_parameters_atomically)')
         self.client.set_params({f'notch.{k}': v for k, v in dj['notch'].items()})
-        self.client.set_params({'two_dof.fir_taps':
-                                read_parameter_file(dyaml)['two_dof.fir_taps']})
+        designed = read_parameter_file(dyaml)
+        self.client.set_params({k: designed[k] for k in ('two_dof.fir_taps',
+                                                         'learning.cutoff_hz')})
         scale = {k: self.hysteresis_params[k] for k in ('hysteresis.position_scale_m',
                                                         'hysteresis.voltage_scale_v')}
         return experiments.gain_sets(dd, scale)

@@ -30,12 +30,17 @@ from .experiments import SINE_FREQS_HZ, TRACKING, Experiment  # noqa: E402
 # Table 2 of the paper: e_rms [%] without / with vibration compensation.
 PAPER_SINE = {'1': (0.23, 0.0071), '10': (2.34, 0.040), '50': (10.07, 0.32),
               '100': (14.57, 0.93)}
-# Our 2-DOF targets: the paper's with-VC figure at 1 and 10 Hz, a third of it at 50/100 Hz.
-TWO_DOF_TARGET = {f: (p1 if f in ('1', '10') else p1 / 3) for f, (_, p1) in PAPER_SINE.items()}
+# Our targets beyond the paper. 2-DOF on a trajectory seen once: the paper's with-VC figure.
+# Learned (a trajectory repeated): the paper's with-VC figure at 1 and 10 Hz, a third of it
+# at 50 and 100 Hz; the 50 Hz triangle 0.3 %.
+TWO_DOF_TARGET = {f: p1 for f, (_, p1) in PAPER_SINE.items()}
+LEARNED_TARGET = {f: (p1 if f in ('1', '10') else p1 / 3) for f, (_, p1) in PAPER_SINE.items()}
+LEARNED_TRIANGLE_TARGET = 0.3
 CALIBRATION = ' (calibration target of the simulated stage)'
 LABEL = {'without_vc': 'without VC (tuned)', 'with_vc': 'with VC (tuned)',
          'two_dof': '2-DOF', 'paper_gains_without_vc': 'paper gains without VC',
-         'paper_gains_with_vc': 'paper gains with VC'}
+         'paper_gains_with_vc': 'paper gains with VC', 'learned': 'learned (ILC, 2-DOF)'}
+COLUMNS = (*TRACKING, 'learned')      # Table 2 and Fig. 16, one column / row per gain set
 
 Row = tuple[str, object, object, object]      # name, ours, paper, target (<= value or '')
 
@@ -48,6 +53,11 @@ def _rows(R: Mapping) -> list[Row]:
         ('sigma_h of the inverse fit (LSQ) [%]', ih['sigma_h_pct'], 0.55, ''),
         ('e_maxh of the inverse fit (LSQ) [%]', ih['e_maxh_pct'], 1.29, ''),
         ('sigma_h of the inverse fit (PSO) [%]', ih['pso']['sigma_h_pct'], 0.55, ''),
+        ('sigma_h (LSQ) with ' + ' / '.join(ih['by_operators']) + ' operators [%]',
+         ' / '.join(f"{r['sigma_h_pct']:.3g}" for r in ih['by_operators'].values()), 0.55, ''),
+        ('e_maxh (LSQ) with ' + ' / '.join(ih['by_operators']) + ' operators [%]',
+         ' / '.join(f"{r['e_maxh_pct']:.3g}" for r in ih['by_operators'].values()), 1.29, ''),
+        ('operators of the inverse used for tracking', str(ih['tracking_operators']), '10', ''),
         ('e_mhe open loop (Fig. 8) [%]' + CALIBRATION, h['open_loop_emhe_pct'], 13.19, ''),
         ('e_mhe feedforward (Fig. 7) [%]', h['feedforward_emhe_pct'], 2.46, ''),
         ('e_mhe feedback + notch (Fig. 14) [%]', h['feedback_emhe_pct'], 0.068, ''),
@@ -63,6 +73,10 @@ def _rows(R: Mapping) -> list[Row]:
         ('PI with notch: GM dB / PM deg / BW Hz',
          f"{wi['gain_margin_db']:.2f} / {wi['phase_margin_deg']:.0f} / "
          f"{wi['bandwidth_hz']:.0f}", '7.02 / 54 / 605', ''),
+        ('tracking bandwidth |S| < -3 dB without / with notch [Hz]',
+         f"{wo['tracking_bandwidth_hz']:.0f} / {wi['tracking_bandwidth_hz']:.0f}", '-', ''),
+        ('tracking bandwidth with / without notch (target >= 2)',
+         wi['tracking_bandwidth_hz'] / wo['tracking_bandwidth_hz'], '-', 'x2'),
         ('step rise time 10-90 % [ms]', s['rise_time_ms'], 0.7, ''),
         ('step settling time 5 % [ms]', s['settling_time_ms'], 2.0, ''),
         ('step steady-state error [%]', s['steady_state_error_pct'], 0.0, ''),
@@ -73,10 +87,14 @@ def _rows(R: Mapping) -> list[Row]:
         rows.append((f'sine {f} Hz e_rms with VC [%]', r['with_vc_erms_pct'], p1, ''))
         rows.append((f'sine {f} Hz e_rms 2-DOF (beyond the paper) [%]',
                      r['two_dof_erms_pct'], '-', TWO_DOF_TARGET[f]))
+        rows.append((f"sine {f} Hz e_rms learned, period {r['learned_periods']} [%]",
+                     r['learned_erms_pct'], '-', LEARNED_TARGET[f]))
     t = R['triangle_50hz']
     rows.append(('50 Hz triangle e_rms noVC / VC / 2-DOF [%]',
                  f"{t['without_vc_erms_pct']:.3g} / {t['with_vc_erms_pct']:.3g} / "
                  f"{t['two_dof_erms_pct']:.3g}", '-', ''))
+    rows.append((f"50 Hz triangle e_rms learned, period {t['learned_periods']} [%]",
+                 t['learned_erms_pct'], '-', LEARNED_TRIANGLE_TARGET))
     return rows
 
 
@@ -85,9 +103,17 @@ def _fmt(x: object) -> str:
 
 
 def _mark(ours: object, target: object) -> str:
+    if target == 'x2':                       # a ratio that must reach 2
+        return 'met' if isinstance(ours, float) and ours >= 2.0 else 'missed'
     if not isinstance(target, float):
         return ''
     return 'met' if isinstance(ours, float) and ours <= target else 'missed'
+
+
+def _target(target: object) -> str:
+    if target == 'x2':
+        return '>= 2'
+    return f'<= {target:.3g}' if isinstance(target, float) else ''
 
 
 def print_summary(R: Mapping) -> None:
@@ -95,7 +121,7 @@ def print_summary(R: Mapping) -> None:
     print(f"{'figure':58s} {'ours':>10s} {'paper':>12s} {'target':>8s}")
     print('-' * 96)
     for name, ours, paper, target in _rows(R):
-        tgt = f'<= {target:.3g} {_mark(ours, target)}' if isinstance(target, float) else ''
+        tgt = f'{_target(target)} {_mark(ours, target)}'.strip()
         print(f'{name[:58]:58s} {_fmt(ours):>10s} {_fmt(paper):>12s} {tgt}')
     lp = R['loop']
     print('-' * 96)
@@ -233,7 +259,7 @@ def fig13_step(out: str, raw: Mapping) -> None:
 
 
 def fig15_triangles(out: str, raw: Mapping, by: Mapping[str, Experiment]) -> None:
-    for tag in TRACKING:
+    for tag in COLUMNS:
         name = f'fig15_triangle_{tag}'
         _time_plot(out, f'{name}.png', f'Fig. 15 50 Hz triangle, {LABEL[tag]}', raw[name],
                    by[name].window_s)
@@ -241,11 +267,14 @@ def fig15_triangles(out: str, raw: Mapping, by: Mapping[str, Experiment]) -> Non
 
 def fig16_sines(out: str, R: Mapping, raw: Mapping) -> None:
     """Fig. 16 / Table 2: every sine run, one column per frequency, one row per gain set."""
-    fig, axs = plt.subplots(len(TRACKING), len(SINE_FREQS_HZ), figsize=(16, 3 * len(TRACKING)),
+    fig, axs = plt.subplots(len(COLUMNS), len(SINE_FREQS_HZ), figsize=(16, 3 * len(COLUMNS)),
                             squeeze=False)
     for j, fq in enumerate(str(f) for f in SINE_FREQS_HZ):
-        for i, tag in enumerate(TRACKING):
+        for i, tag in enumerate(COLUMNS):
             dd = raw[f'sine_{fq}hz_{tag}']
+            if tag == 'learned':      # its last two periods (a run holds up to 20)
+                t_last = dd['t'][-1] - 2.0 / float(fq)
+                dd = {k: v[dd['t'] > t_last] for k, v in dd.items()}
             a = axs[i, j]
             a.plot(dd['t'] * 1e3, dd['reference_m'] * 1e6, label='desired')
             a.plot(dd['t'] * 1e3, dd['measured_m'] * 1e6, '--', label='measured')
@@ -255,6 +284,53 @@ def fig16_sines(out: str, R: Mapping, raw: Mapping) -> None:
             a.set_ylabel('µm')
     axs[0, 0].legend()
     _save(fig, out, 'fig16_sines.png')
+
+
+def fig_learning_convergence(out: str, R: Mapping) -> None:
+    """e_rms of every period of each learning run (log scale), with the paper's with-VC
+    figures of the same frequencies as dotted lines."""
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    for i, (name, d) in enumerate(sorted(R['learning'].items())):
+        e = d['erms_pct_per_period']
+        ax.semilogy(range(len(e)), e, 'o-', ms=3, color=f'C{i}', label=name)
+        f = name.split('_')[1].removesuffix('hz')
+        if f in PAPER_SINE:
+            ax.axhline(PAPER_SINE[f][1], color=f'C{i}', ls=':', lw=0.8)
+    ax.set_xlabel('period')
+    ax.set_ylabel('e_rms [%] (eq. 12)')
+    ax.set_title("Learning: e_rms per period; dotted: the paper's with-VC figure")
+    ax.grid(True, which='both', alpha=0.3)
+    ax.legend(fontsize=8)
+    _save(fig, out, 'learning_convergence.png')
+
+
+def fig_vc_sweep(out: str, R: Mapping) -> None:
+    """What the notch can give: tracking bandwidth against notch width (PI retuned for
+    each) and against the loop's computation delay, without and with the notch."""
+    sw = R['design'].get('vc_sweep')
+    if not sw:
+        return
+    wo = R['design']['without_notch']['tracking_bandwidth_hz']
+    fig, ax = plt.subplots(1, 2, figsize=(11, 4))
+    rows = [r for r in sw['notch_width'] if r['feasible']]
+    ax[0].plot([r['zeta2'] for r in rows], [r['tracking_bandwidth_hz'] for r in rows], 'o-',
+               label='with notch, PI retuned')
+    ax[0].axhline(wo, color='k', ls=':', label='without notch')
+    ax[0].axhline(2 * wo, color='C3', ls='--', label='target: 2 x without')
+    ax[0].set_xlabel('notch width zeta2 (depth zeta1 / zeta2)')
+    ax[0].set_ylabel('tracking bandwidth |S| < -3 dB [Hz]')
+    ax[0].set_title('against notch width (GM >= 7 dB, PM >= 45 deg)')
+    d = sw['delay']
+    for tag in ('without_notch', 'with_notch'):
+        ax[1].plot([r['delay_us'] for r in d], [r[f'{tag}_tracking_bandwidth_hz'] for r in d],
+                   'o-', label=tag.replace('_', ' '))
+    ax[1].axvline(1e6 / R['sample_rate_hz'], color='k', ls=':', lw=0.8, label='this loop')
+    ax[1].set_xlabel('computation delay [us]')
+    ax[1].set_title('against loop delay (ZOH always)')
+    for a in ax:
+        a.grid(True, alpha=0.3)
+        a.legend(fontsize=8)
+    _save(fig, out, 'vc_sweep.png')
 
 
 def _model_path(out: str) -> str:
@@ -272,6 +348,8 @@ def write_all(out: str, R: Mapping, raw: Mapping, hparams: Mapping,
     fig13_step(out, raw)
     fig15_triangles(out, raw, by)
     fig16_sines(out, R, raw)
+    fig_learning_convergence(out, R)
+    fig_vc_sweep(out, R)
     _write_md(out, R)
 
 
@@ -283,6 +361,21 @@ def _resonance_peak(out: str, rate_hz: float) -> tuple[float, float]:
     g = np.abs(design.response(model.tf(), f))
     i = int(np.argmax(g))
     return 20 * np.log10(g[i]), float(f[i])
+
+
+def why_operators(R: Mapping) -> str:
+    """Which operator count the tracking uses, and why the others were left."""
+    ih = R['identification']['hysteresis']
+    parts = []
+    for n, r in ih['by_operators'].items():
+        lim = r['monotonic_limit_um']
+        fold = 'increasing everywhere' if lim is None else f'increasing up to {lim:.0f} um'
+        parts.append(f"n = {n}: sigma_h {r['sigma_h_pct']:.3g} %, {fold}")
+    return (f"Hysteresis model order: {'; '.join(parts)}. Tracking uses n = "
+            f"{ih['tracking_operators']}, the lowest sigma_h among the fits that stay "
+            "increasing over the 75 um position range with the 5 % margin of the chain's "
+            'clamp: a fitted cubic with p1 < 0 and negative weights folds over, and past the '
+            'fold more command gives less voltage.')
 
 
 def why_margins(R: Mapping, peak_db: float, peak_hz: float) -> str:
@@ -310,10 +403,37 @@ def why_gains(R: Mapping) -> str:
         return (f"{tuning} picks the same gains with and without the notch (kp {wo['kp']:.3g},"
                 f" ki {wo['ki']:.4g}): the notch does not move the limit of these gains.")
     change = 'raises' if b1 > b0 else 'lowers'
-    return (f"{tuning} gives kp {wo['kp']:.3g}, ki {wo['ki']:.4g} without and kp "
+    return why_vc(R, f"{tuning} gives kp {wo['kp']:.3g}, ki {wo['ki']:.4g} without and kp "
             f"{wi['kp']:.3g}, ki {wi['ki']:.4g} with the notch, which {change} the tracking "
             f'bandwidth from {b0:.0f} to {b1:.0f} Hz (paper: ki 100 -> 400, bandwidth 65 -> '
             f'605 Hz).')
+
+
+def why_vc(R: Mapping, gains: str) -> str:
+    """The gains sentence, and what the notch-width and delay sweeps say limits them."""
+    sw = R['design'].get('vc_sweep')
+    if not sw:
+        return gains
+    rows = [r for r in sw['notch_width'] if r['feasible']]
+    d = {r['delay_samples']: r for r in sw['delay']}
+    zeros = ', '.join(f'{z:.0f}' for z in sw['rhp_zeros_hz']) or 'none'
+    span = (f"{min(r['tracking_bandwidth_hz'] for r in rows):.0f}-"
+            f"{max(r['tracking_bandwidth_hz'] for r in rows):.0f} Hz") if rows else 'n/a'
+    nd = d.get(0.0, {})
+    nd_wo = nd.get('without_notch_tracking_bandwidth_hz', float('nan'))
+    nd_wi = nd.get('with_notch_tracking_bandwidth_hz', float('nan'))
+    wo = R['design']['without_notch']['tracking_bandwidth_hz']
+    best = max((r['tracking_bandwidth_hz'] for r in rows), default=float('nan'))
+    text = (f"{gains} The notch width is tuned jointly with the PI (zeta2 "
+            f"{R['design']['notch']['zeta2']:g}, of {len(rows)} widths >= 6 dB deep, each "
+            f'with its PI retuned: {span}). Without any computation delay the loop would '
+            f'reach {nd_wo:.0f} Hz without and {nd_wi:.0f} Hz with the notch; the identified '
+            f'model has right-half-plane zeros at {zeros} Hz.')
+    if best < 2 * wo:
+        text += (' No notch width reaches twice the bandwidth without one: the gain margin '
+                 'is set at a phase crossover below the resonance (phase lag of those zeros, '
+                 'the hold and the delay), where a notch only adds lag (vc_sweep.png).')
+    return text
 
 
 def why_tracking(R: Mapping) -> str:
@@ -330,7 +450,21 @@ def why_tracking(R: Mapping) -> str:
     paper = (f"With the paper's own Table 1 gains on our identified plant the 100 Hz sine "
              f"gives {pg['paper_gains_without_vc_erms_pct']:.3g} % without and "
              f"{pg['paper_gains_with_vc_erms_pct']:.3g} % with VC.")
-    return 'Sine tracking: ' + '; '.join(parts) + '. ' + paper
+    return 'Sine tracking: ' + '; '.join(parts) + '. ' + paper + ' ' + why_learned(R)
+
+
+def why_learned(R: Mapping) -> str:
+    """What learning reached, and what is left: read off the runs' own period figures."""
+    parts = []
+    for f in PAPER_SINE:
+        r = R['sine'][f]
+        e = R['learning'][f'sine_{f}hz_learned']['erms_pct_per_period']
+        parts.append(f"{f} Hz {e[0]:.3g} -> {r['learned_erms_pct']:.3g} % in "
+                     f"{r['learned_periods']} periods (target {LEARNED_TARGET[f]:.3g} %, "
+                     f'{_mark(r["learned_erms_pct"], LEARNED_TARGET[f])})')
+    return ('Learning on the 2-DOF loop (the same trajectory period after period): '
+            + '; '.join(parts) + '. What it cannot learn is above learning.cutoff_hz, where '
+            'the stable inverse the learning relies on ends (below the resonance).')
 
 
 def _write_md(out: str, R: Mapping) -> None:
@@ -341,26 +475,26 @@ def _write_md(out: str, R: Mapping) -> None:
              'beyond the paper.', '',
              '| figure | ours | paper | target |', '|---|---|---|---|']
     for name, ours, paper, target in _rows(R):
-        tgt = f'<= {target:.3g} ({_mark(ours, target)})' if isinstance(target, float) else ''
+        tgt = f'{_target(target)} ({_mark(ours, target)})' if _target(target) else ''
         lines.append(f'| {name} | {_fmt(ours)} | {_fmt(paper)} | {tgt} |')
     lines += ['', '## Table 2: sine tracking e_rms [%] over 60 um', '',
-              '| f | ' + ' | '.join(LABEL[t] for t in TRACKING) +
+              '| f | ' + ' | '.join(LABEL[t] for t in COLUMNS) +
               ' | paper without VC | paper with VC |',
-              '|---' * (len(TRACKING) + 3) + '|']
+              '|---' * (len(COLUMNS) + 3) + '|']
     for f, (p0, p1) in PAPER_SINE.items():
         r = R['sine'][f]
-        lines.append(f'| {f} Hz | ' + ' | '.join(_fmt(r[f'{t}_erms_pct']) for t in TRACKING)
+        lines.append(f'| {f} Hz | ' + ' | '.join(_fmt(r[f'{t}_erms_pct']) for t in COLUMNS)
                      + f' | {p0} | {p1} |')
     t = R['triangle_50hz']
-    lines.append('| 50 Hz triangle | ' + ' | '.join(_fmt(t[f'{x}_erms_pct']) for x in TRACKING)
+    lines.append('| 50 Hz triangle | ' + ' | '.join(_fmt(t[f'{x}_erms_pct']) for x in COLUMNS)
                  + ' | - | - |')
     lp = R['loop']
     peak_db, peak_hz = _resonance_peak(out, R['sample_rate_hz'])
     lines += ['', f"Graph: {lp['steps']} samples in {lp['wall_s']:.1f} s "
               f"({lp['steps_per_s']:.0f} samples/s), missed {lp['missed_steps']}.", '',
               '## Why ours differ', '']
-    lines += [f'- {why_margins(R, peak_db, peak_hz)}', f'- {why_gains(R)}',
-              f'- {why_tracking(R)}']
+    lines += [f'- {why_operators(R)}', f'- {why_margins(R, peak_db, peak_hz)}',
+              f'- {why_gains(R)}', f'- {why_tracking(R)}']
     lines += ['', '## Figures', '']
     for f in sorted(os.listdir(os.path.join(out, 'figures'))):
         lines.append(f'![{f}](figures/{f})')

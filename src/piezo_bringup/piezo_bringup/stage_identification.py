@@ -62,6 +62,33 @@ def identify_hysteresis(client, volts, method='lsq', skip_samples=0):
     return raw, report, params
 
 
+def operator_sweep(client, counts, method='lsq', skip_samples=0):
+    """``identify_hysteresis --operators n`` on the identification bag, for each n.
+
+    Returns n -> {sigma_h_pct, e_maxh_pct, monotonic_limit_um, path}; the parameter files
+    are written to params/hysteresis_n<n>.yaml, nothing is loaded.
+    """
+    out = {}
+    for n in counts:
+        path = os.path.join(client.out, 'params', f'hysteresis_n{n}.yaml')
+        r = client.tool('identify_hysteresis', '--bag', _bag(client, 'hysteresis_identification'),
+                        '--out', path, '--method', method, '--operators', str(n),
+                        '--skip-samples', str(skip_samples), '--no-comparison')
+        lim = r['monotonic_limit_m']
+        out[n] = {'sigma_h_pct': r['fits'][method]['sigma_h_pct'],
+                  'e_maxh_pct': r['fits'][method]['e_maxh_pct'],
+                  'monotonic_limit_um': None if lim is None else lim * 1e6, 'path': path}
+    return out
+
+
+def best_operator_count(sweep, position_max_m):
+    """The count of lowest sigma_h whose inverse is increasing over the whole position
+    range with the chain's 5 % margin (else its clamp would cut the stroke short)."""
+    ok = [n for n, r in sweep.items() if r['monotonic_limit_um'] is None
+          or 0.95 * r['monotonic_limit_um'] * 1e-6 >= position_max_m]
+    return min(ok, key=lambda n: sweep[n]['sigma_h_pct']) if ok else None
+
+
 def identify_vibration(client, offset_m, amplitude_m, duration_s, order=None, seed=7):
     """§4.2: band-limited white noise on the hysteresis-compensated plant (no feedback, no
     notch), then ``identify_vibration``. Returns (run columns, tool JSON, model YAML path)."""
@@ -110,8 +137,11 @@ def controller_values(design_report, design_path, rate_hz, fit_band_hz):
                f'{min(NOTCH_MAX_PER_RATE * rate_hz, fit_band_hz):.0f} Hz '
                f'(fit band {fit_band_hz:.0f} Hz, rate {rate_hz:g} Hz)')
     d = design_report['discrete']['with_notch' if usable else 'without_notch']
+    designed = read_parameter_file(design_path)
     values = {'notch.enabled': usable, 'pi.kp': d['kp'], 'pi.ki': d['ki'],
-              'two_dof.fir_taps': read_parameter_file(design_path)['two_dof.fir_taps']}
+              'two_dof.fir_taps': designed['two_dof.fir_taps']}
+    if 'learning.cutoff_hz' in designed:        # design files older than learning lack it
+        values['learning.cutoff_hz'] = designed['learning.cutoff_hz']
     if usable:
         values.update({f'notch.{k}': v for k, v in notch.items()})
     return values, d, why

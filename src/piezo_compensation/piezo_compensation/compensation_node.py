@@ -18,10 +18,17 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from std_srvs.srv import Trigger
 
-from piezo_interfaces.msg import CommandVoltage, ControllerState, Displacement, Setpoint
-from piezo_interfaces.srv import StartTrajectory, StopTrajectory
+from piezo_interfaces.msg import (
+    CommandVoltage,
+    ControllerState,
+    Displacement,
+    LearningPeriod,
+    Setpoint,
+)
+from piezo_interfaces.srv import LearningTables, StartTrajectory, StopTrajectory
 
 from .core.control_loop import ControlLoop, StepRecord, TrajectorySpec
+from .core.learning import PeriodReport
 from .core.parameters import SPECS, settings_from_values
 from .core.timing import PeriodicSchedule, TimingRing
 from .ros.diagnostics import QosWatch, RateMeter, diagnostic_array
@@ -53,6 +60,7 @@ class CompensationNode(Node):
         self.pub_cmd = self.create_publisher(CommandVoltage, 'command_voltage', DATA_QOS)
         self.pub_state = self.create_publisher(ControllerState, 'controller_state', STATE_QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', DIAG_QOS)
+        self.pub_learning = self.create_publisher(LearningPeriod, '~/learning', STATE_QOS)
         self.qos_watch = QosWatch(self)
         self.create_subscription(Displacement, 'displacement', self._on_displacement, DATA_QOS,
                                  event_callbacks=self.qos_watch.callbacks('displacement'))
@@ -61,6 +69,8 @@ class CompensationNode(Node):
         self.create_service(StartTrajectory, '~/start_trajectory', self._on_start)
         self.create_service(StopTrajectory, '~/stop_trajectory', self._on_stop)
         self.create_service(Trigger, '~/reset_fault', self._on_reset)
+        self.create_service(LearningTables, '~/save_learning_tables', self._on_save_tables)
+        self.create_service(LearningTables, '~/load_learning_tables', self._on_load_tables)
 
         self._latest: Displacement | None = None       # latest displacement (timer mode)
         self._compute = TimingRing()
@@ -113,13 +123,39 @@ class CompensationNode(Node):
                   resp: StartTrajectory.Response) -> StartTrajectory.Response:
         self._refresh_state_wanted()
         try:
-            run = self.loop.start_trajectory(trajectory_spec(req))
+            run = self.loop.start_trajectory(trajectory_spec(req), req.learn, req.periods)
         except ValueError as exc:
             resp.success, resp.message = False, str(exc)
             return resp
         resp.success, resp.run_id, resp.start_sample_index = True, run.run_id, run.start_k
+        resp.n_samples = run.n_samples
         resp.message = f'{req.kind} run {run.run_id}: {run.n_samples} samples from ' \
                        f'k={run.start_k}'
+        lr = run.learner
+        if lr is not None:
+            resp.message += (f', learning over {run.n_samples // lr.n} periods of {lr.n} '
+                             'samples' + (f' from a table learned over {lr.stored_periods} '
+                                          'periods' if lr.stored_periods else ''))
+        return resp
+
+    def _on_save_tables(self, req: LearningTables.Request,
+                        resp: LearningTables.Response) -> LearningTables.Response:
+        try:
+            resp.tables = self.loop.learning_store.save(req.path)
+        except OSError as exc:
+            resp.success, resp.message = False, f'cannot write {req.path}: {exc}'
+            return resp
+        resp.success, resp.message = True, f'{resp.tables} learned tables saved to {req.path}'
+        return resp
+
+    def _on_load_tables(self, req: LearningTables.Request,
+                        resp: LearningTables.Response) -> LearningTables.Response:
+        try:
+            resp.tables = self.loop.learning_store.load(req.path, self.loop.rate_hz)
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            resp.success, resp.message = False, f'cannot load {req.path}: {exc!r}'
+            return resp
+        resp.success, resp.message = True, f'{resp.tables} learned tables loaded from {req.path}'
         return resp
 
     def _on_stop(self, req: StopTrajectory.Request,
@@ -156,6 +192,17 @@ class CompensationNode(Node):
             if rec.new_fault:
                 self._log_fault(rec.fault_reason)
         self._compute.add(time.perf_counter() - t0)
+        report = self.loop.service_learning()       # between samples; cheap unless due
+        if report is not None:
+            self._publish_learning(msg, report)
+
+    def _publish_learning(self, msg: Displacement, r: PeriodReport) -> None:
+        m = LearningPeriod(run_id=r.run_id, period=r.period, erms_m=r.erms_m,
+                           erms_pct=r.erms_pct, updated=r.updated, state=r.state)
+        m.header.stamp = msg.header.stamp
+        self.pub_learning.publish(m)
+        self.get_logger().info(f'learning run {r.run_id} period {r.period}: e_rms '
+                               f'{r.erms_m * 1e9:.1f} nm ({r.erms_pct:.4f} %), {r.state}')
 
     def _log_fault(self, reason: str) -> None:
         self.get_logger().error(f'fault latched: {reason}; ramping to the safe voltage, '
@@ -177,6 +224,7 @@ class CompensationNode(Node):
         s.reference_m = rec.reference_m
         s.measured_m = rec.measured_m
         s.error_m = rec.error_m
+        s.learned_m = rec.learned_m
         s.pi_output_m = rec.pi_output_m
         s.notch_output_m = rec.notch_output_m
         s.voltage_v = rec.voltage_v

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from piezo_compensation.core.control_loop import ControlLoop, TrajectorySpec
+from piezo_compensation.core.learning import PeriodReport
 
 from .plant import PiezoStagePlant
 
@@ -34,6 +35,7 @@ class OfflineStage:
         self.plant, self.loop = plant, loop
         self.k = 0
         self._y = plant.step(initial_v)
+        self.learning_reports: list[PeriodReport] = []   # one per learning period finished
 
     def run(self, n: int) -> OfflineRecord:
         """Step ``n`` samples; the columns of what the loop published."""
@@ -50,12 +52,19 @@ class OfflineStage:
             true[i] = plant.true_position_m
             self._y = plant.step(rec.voltage_v)
             self.k += 1
+            report = loop.service_learning()       # between samples, as the node does
+            if report is not None:
+                self.learning_reports.append(report)
         return OfflineRecord(idx.astype(np.int64), ref, meas, volt, true, fault)
 
-    def run_trajectory(self, spec: TrajectorySpec) -> OfflineRecord:
-        """Start ``spec`` at the next sample and run exactly its samples."""
-        run = self.loop.start_trajectory(spec)
-        return self.run(run.n_samples)
+    def run_trajectory(self, spec: TrajectorySpec, learn: bool = False, periods: int = 0
+                       ) -> OfflineRecord:
+        """Start ``spec`` at the next sample and run exactly its samples (``learn``:
+        ``periods`` learning periods, see ``ControlLoop.start_trajectory``)."""
+        run = self.loop.start_trajectory(spec, learn, periods)
+        rec = self.run(run.n_samples)
+        self.loop.service_learning()             # the run's end: its table is stored
+        return rec
 
 
 def run_closed_loop(plant: PiezoStagePlant, loop: ControlLoop, references_m=None,

@@ -19,12 +19,13 @@ to the safe voltage) until ``reset_fault()``. The record's ``new_fault`` says th
 latched one, so the caller can log it once.
 """
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from . import feedforward, trajectories
+from . import feedforward, learning, trajectories
 from .chain import ChainConfig, CompensationChain
+from .learning import LearningSettings, LearningStore, PeriodicLearner, PeriodReport
 from .supervision import LoopSupervisor, SupervisorLimits
 
 SETPOINT_MAX_ABS_M = 1.0        # a finite number beyond 1 m is no position of a piezo stage
@@ -40,6 +41,7 @@ class LoopSettings:
     two_dof_taps: tuple[float, ...] = (1.0,)
     stream_preview: bool = False
     setpoint_max_age_s: float = 1.0
+    learning: LearningSettings = field(default_factory=LearningSettings)
 
     @property
     def preview_active(self) -> bool:
@@ -65,6 +67,11 @@ class TrajectorySpec:
     seed: int = 0
     open_loop_voltage: bool = False
 
+    def period_key(self, rate_hz: float) -> str:
+        """The key of this trajectory's period in the learning store."""
+        return learning.period_key(self.kind, self.amplitude, self.offset, self.frequency_hz,
+                                   self.samples, rate_hz)
+
     def generate(self, rate_hz: float) -> np.ndarray:
         """The whole waveform at ``rate_hz`` (metres, or volts for an open-loop run)."""
         return trajectories.generate(self.kind, rate_hz, self.duration_s, self.amplitude,
@@ -73,20 +80,24 @@ class TrajectorySpec:
 
 
 class TrajectoryRun:
-    """A trajectory being played: its samples, start index and 2-DOF feedforward."""
+    """A trajectory being played: its samples, start index and 2-DOF feedforward.
 
-    __slots__ = ('run_id', 'spec', 'values', 'start_k', 'ff', 'open_loop')
+    A learning run (``learner`` set) holds one period in ``values`` and repeats it for
+    ``n_samples``; its references come from the learner's tables.
+    """
+
+    __slots__ = ('run_id', 'spec', 'values', 'start_k', 'ff', 'open_loop', 'n_samples',
+                 'learner')
 
     def __init__(self, run_id: int, spec: TrajectorySpec, values: list[float], start_k: int,
-                 ff: list[float] | None) -> None:
+                 ff: list[float] | None, n_samples: int | None = None,
+                 learner: PeriodicLearner | None = None) -> None:
         self.run_id, self.spec, self.values, self.start_k = run_id, spec, values, start_k
         self.ff = ff                  # 2-DOF feedforward per sample [m], or None
         # read four times per sample: a plain slot, not a property through ``spec``
         self.open_loop = spec.open_loop_voltage
-
-    @property
-    def n_samples(self) -> int:
-        return len(self.values)
+        self.n_samples = len(values) if n_samples is None else n_samples
+        self.learner = learner
 
 
 class StepRecord:
@@ -95,12 +106,12 @@ class StepRecord:
     __slots__ = ('sample_index', 'run_id', 'reference_m', 'measured_m', 'error_m',
                  'pi_output_m', 'notch_output_m', 'voltage_v', 'open_loop',
                  'voltage_saturated', 'slew_limited', 'position_limited', 'fault',
-                 'fault_reason', 'new_fault')
+                 'fault_reason', 'new_fault', 'learned_m')
 
     def __init__(self) -> None:
         self.sample_index = self.run_id = 0
         self.reference_m = self.measured_m = self.error_m = 0.0
-        self.pi_output_m = self.notch_output_m = self.voltage_v = 0.0
+        self.pi_output_m = self.notch_output_m = self.voltage_v = self.learned_m = 0.0
         self.open_loop = self.voltage_saturated = self.slew_limited = False
         self.position_limited = self.fault = self.new_fault = False
         self.fault_reason = ''
@@ -146,6 +157,8 @@ class ControlLoop:
         self.last_k = -1
         self._last_y = 0.0
         self._preview = self._make_preview(settings)
+        self.learning_store = LearningStore()
+        self._ended_learner: PeriodicLearner | None = None
 
     # ------------------------------------------------------------ outside the hot path
     def _make_preview(self, s: LoopSettings) -> feedforward.PreviewFir | None:
@@ -161,6 +174,7 @@ class ControlLoop:
         """
         if settings.chain.rate_hz != self.rate_hz:
             raise ValueError('rate_hz is read-only')
+        settings.learning.validated(self.rate_hz)
         lim = settings.chain.limits
         v = self.chain.limiter.last_v
         if not lim.voltage_min_v <= v <= lim.voltage_max_v:
@@ -183,14 +197,23 @@ class ControlLoop:
             self.counters.rejected_setpoints += 1
             return f'setpoint rejected: stamp {age_s:+.3f} s from now (limit {max_age:g} s)'
         self.setpoint_m = position_m
+        run = self.run
+        if run is not None and run.learner is not None:
+            run.learner.taint('a setpoint message arrived')
         return ''
 
-    def start_trajectory(self, spec: TrajectorySpec) -> TrajectoryRun:
+    def start_trajectory(self, spec: TrajectorySpec, learn: bool = False, periods: int = 0
+                         ) -> TrajectoryRun:
         """Queue a run that starts at the next sample; raises ValueError on a bad spec.
 
         The waveform (and its 2-DOF feedforward, by one convolution of the whole run: exact
-        preview) is computed here, never in the per-sample path.
+        preview) is computed here, never in the per-sample path. ``learn``: ``periods``
+        periods (0: ``learning.max_periods``) with iterative learning (``learning.py``),
+        starting from the table stored for this trajectory, if any; ``duration_s`` is then
+        not used.
         """
+        if learn:
+            return self._queue(self._learning_run(spec, periods))
         values = spec.generate(self.rate_hz)
         ff = None
         s = self._pending or self.settings
@@ -199,14 +222,74 @@ class ControlLoop:
             clamped = values.clip(c.position_min_m, c.position_max_m)
             ff = feedforward.apply(s.two_dof_taps, clamped,
                                    before_m=self.chain.reference_m).tolist()
-        run = TrajectoryRun(self._next_run_id, spec, values.tolist(), self.last_k + 1, ff)
+        return self._queue(TrajectoryRun(self._next_run_id, spec, values.tolist(),
+                                          self.last_k + 1, ff))
+
+    def _queue(self, run: TrajectoryRun) -> TrajectoryRun:
         self._next_run_id += 1
         self._pending_run = run
         return run
 
+    def _learning_run(self, spec: TrajectorySpec, periods: int) -> TrajectoryRun:
+        s = self._pending or self.settings
+        if spec.open_loop_voltage:
+            raise ValueError('learning needs a closed-loop trajectory, not open-loop volts')
+        if not 0 <= periods <= 100_000:
+            raise ValueError('periods must be in 0..100000')
+        rate = self.rate_hz
+        n = learning.period_samples(spec.kind, rate, spec.frequency_hz, len(spec.samples))
+        one = replace(spec, duration_s=n / rate).generate(rate)
+        key = spec.period_key(rate)
+        stored = self.learning_store.get(key)
+        initial = np.asarray(stored.correction_m) if stored is not None \
+            and len(stored.correction_m) == n else None
+        c = s.chain
+        taps = s.two_dof_taps if s.two_dof_enabled else None
+        first_ff = None
+        if taps is not None:
+            # period 0 from the present reference (exact preview); periodic afterwards
+            r0 = one.clip(c.position_min_m, c.position_max_m)
+            if initial is not None:
+                r0 = r0 + initial.clip(-s.learning.max_correction_m, s.learning.max_correction_m)
+            first_ff = feedforward.apply(taps, np.concatenate([r0, r0]),
+                                         before_m=self.chain.reference_m)[:n].tolist()
+        ql = learning.learning_filter(c, s.two_dof_taps, taps is not None, n,
+                                      s.learning.cutoff_hz)
+        learner = PeriodicLearner(self._next_run_id, key, one, ql, s.learning, initial, taps,
+                                  first_ff, (c.position_min_m, c.position_max_m))
+        learner.stored_periods = stored.periods if stored is not None else 0
+        total = (periods or s.learning.max_periods) * n
+        return TrajectoryRun(self._next_run_id, spec, one.tolist(), self.last_k + 1, None,
+                             n_samples=total, learner=learner)
+
     def stop_trajectory(self) -> None:
         """Back to the setpoint reference at the next sample."""
+        if self.run is not None and self.run.learner is not None:
+            self._ended_learner = self.run.learner
         self.run = self._pending_run = None
+
+    def service_learning(self) -> PeriodReport | None:
+        """The learning work between samples: call after every ``step`` (cheap unless a
+        period just ended). Returns the report of a finished period, or None. A learning
+        run that ended leaves its best table in ``learning_store``."""
+        report = None
+        run = self.run
+        lr = run.learner if run is not None else self._ended_learner
+        if lr is not None and lr.due:
+            report = lr.finish_period()
+        if run is not None and lr is not None \
+                and self.last_k >= run.start_k + run.n_samples - 1:
+            self._store(lr)                          # its last sample has been stepped
+        ended = self._ended_learner
+        if ended is not None:
+            self._ended_learner = None
+            self._store(ended)
+        return report
+
+    def _store(self, lr: PeriodicLearner) -> None:
+        if lr.history and not lr.stored and lr.best_erms < float('inf'):   # learned
+            lr.stored = True
+            self.learning_store.put(lr.best_table(self.rate_hz, lr.stored_periods))
 
     def latch_fault(self, reason: str) -> bool:
         """Safe state until ``reset_fault``; True if this latched a new fault."""
@@ -279,6 +362,8 @@ class ControlLoop:
         c.samples += 1
         if self._pending is not None:
             self._take_pending(self._pending)
+            if self.run is not None and self.run.learner is not None:
+                self.run.learner.taint('the parameters changed')
         y = self._measure(measured_m, adc_saturated)
         run = self._current_run(k)
         v = self._control(run, k, y)
@@ -309,9 +394,11 @@ class ControlLoop:
         if pending is not None and k >= pending.start_k:
             self.run, self._pending_run = pending, None
         run = self.run
-        if run is not None and k - run.start_k >= len(run.values):
+        if run is not None and k - run.start_k >= run.n_samples:
             if not run.open_loop:
                 self.setpoint_m = run.values[-1]       # the run's end is the new setpoint
+            if run.learner is not None:
+                self._ended_learner = run.learner
             self.run = run = None
             if self._preview is not None:
                 self._preview.reset(self.setpoint_m)
@@ -323,6 +410,10 @@ class ControlLoop:
             i = k - run.start_k
             if run.open_loop:
                 return chain.step_voltage(run.values[i], y)
+            lr = run.learner
+            if lr is not None:
+                ff = lr.step(y)
+                return chain.step(lr.desired_m, y, ff, lr.correction_m)
             return chain.step(run.values[i], y, run.ff[i] if run.ff is not None else None)
         if self._preview is not None:
             ref, ff = self._preview.step(self.setpoint_m)
@@ -338,6 +429,10 @@ class ControlLoop:
             if reason:
                 self._fault(reason)
         c = self.counters
+        if run is not None and run.learner is not None and not run.learner.tainted and (
+                chain.fault or lim.saturated_high or lim.saturated_low or lim.slew_limited
+                or chain.position_limited):
+            run.learner.taint(_limit_hit(chain))
         if lim.saturated_high or lim.saturated_low:
             c.saturated_samples += 1
         if lim.slew_limited:
@@ -350,8 +445,15 @@ class ControlLoop:
         lim = chain.limiter
         rec = self.record
         rec.run_id = run.run_id if run is not None else 0
-        rec.reference_m = chain.reference_m
-        rec.error_m = chain.error_m
+        lr = run.learner if run is not None else None
+        if lr is None:
+            rec.reference_m = chain.reference_m
+            rec.error_m = chain.error_m
+            rec.learned_m = 0.0
+        else:   # the user's reference; the correction the learning added to it apart
+            rec.reference_m = lr.desired_m
+            rec.error_m = lr.desired_m - self._last_y
+            rec.learned_m = lr.correction_m
         rec.pi_output_m = chain.pi_output_m
         rec.notch_output_m = chain.notch_output_m
         rec.voltage_v = v
@@ -361,3 +463,15 @@ class ControlLoop:
         rec.position_limited = chain.position_limited
         rec.fault = chain.fault
         rec.fault_reason = chain.fault_reason
+
+
+def _limit_hit(chain: CompensationChain) -> str:
+    """Why a learning period is discarded (called once a period at most: the first hit)."""
+    lim = chain.limiter
+    if chain.fault:
+        return f'fault: {chain.fault_reason}'
+    if lim.saturated_high or lim.saturated_low:
+        return 'the voltage limit was hit'
+    if lim.slew_limited:
+        return 'the slew limit was hit'
+    return 'the reference was clamped to the position limits'

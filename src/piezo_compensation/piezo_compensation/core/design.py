@@ -56,13 +56,17 @@ def model_grid_hz(model: VibrationModel, rate_hz: float | None = None, n: int = 
     return frequency_grid_hz(f_max_hz=top, n=n)
 
 
-def plant(model: VibrationModel, rate_hz: float | None = None) -> TransferFunction:
-    """Plant as the controller sees it: continuous, or ZOH + one-sample delay at rate_hz."""
+def plant(model: VibrationModel, rate_hz: float | None = None, delay_samples: int = 1
+          ) -> TransferFunction:
+    """Plant as the controller sees it: continuous, or ZOH + ``delay_samples`` of
+    computation delay at rate_hz (the loop has one: the command of sample k acts from
+    k + 1; other values are for the delay sweep)."""
     g = model.tf()
     if rate_hz is None:
         return g
     ts = 1.0 / rate_hz
-    return control.sample_system(g, ts, method='zoh') * control.tf([1], [1, 0], ts)
+    d = control.tf([1], [1, 0], ts) ** delay_samples if delay_samples else 1
+    return control.sample_system(g, ts, method='zoh') * d
 
 
 def pi_tf(kp: float, ki: float, rate_hz: float | None = None) -> TransferFunction:
@@ -162,7 +166,8 @@ S_AT_1HZ_STEPS = (0.01, 0.03, 0.1, 0.3)
 def autotune_pi(model: VibrationModel, notch_params: NotchParams | None = None,
                 rate_hz: float | None = None, gm_min_db: float = 7.0, pm_min_deg: float = 45.0,
                 peak_max_db: float = 3.0, kp_grid: ndarray | None = None,
-                ki_grid: ndarray | None = None, s_at_1hz_max: float = 0.01) -> TuningResult:
+                ki_grid: ndarray | None = None, s_at_1hz_max: float = 0.01,
+                delay_samples: int = 1) -> TuningResult:
     """PI gains of largest tracking bandwidth (|S| < -3 dB) meeting GM, PM and |T| peak,
     with |L| at the top of the model's band at least GM below 0 dB (``edge_margin_db``).
 
@@ -173,7 +178,7 @@ def autotune_pi(model: VibrationModel, notch_params: NotchParams | None = None,
     gains meet it, the looser bounds of ``S_AT_1HZ_STEPS`` are tried in turn.
     """
     f = model_grid_hz(model, rate_hz, n=1500)
-    base = response(plant(model, rate_hz), f)
+    base = response(plant(model, rate_hz, delay_samples), f)
     if notch_params is not None:
         base = base * response(notch_sys(notch_params, rate_hz), f)
     kp_grid = np.linspace(0.0, 1.5, 61) if kp_grid is None else kp_grid
@@ -200,6 +205,62 @@ def autotune_pi(model: VibrationModel, notch_params: NotchParams | None = None,
                 best = (key, fig)
         if best is not None:
             (kp, ki), _ = best
-            return TuningResult(kp, ki, loop_figures(model, kp, ki, notch_params, rate_hz),
-                                len(s_1hz), bound)
+            figs = loop_figures(model, kp, ki, notch_params, rate_hz) if delay_samples == 1 \
+                else best[1]
+            return TuningResult(kp, ki, figs, len(s_1hz), bound)
     raise ValueError('no PI gains on the grid meet the margins; relax them or check the model')
+
+
+# ---------------------------------------------------------------- what the notch can give
+NOTCH_WIDTHS = (0.1, 0.2, 0.35, 0.5, 0.7, 1.0)   # zeta2 tried (zeta1 stays the model's)
+MIN_NOTCH_DEPTH_DB = 6.0                          # shallower is no vibration compensation
+
+
+def notch_width_sweep(model: VibrationModel, notch_params: NotchParams, rate_hz: float,
+                      zeta2_values: tuple[float, ...] = NOTCH_WIDTHS, gm_min_db: float = 7.0,
+                      pm_min_deg: float = 45.0) -> list[dict[str, float | bool]]:
+    """The PI tuned (``autotune_pi``, same margins) for each notch width zeta2: the joint
+    notch + PI design is the row of largest tracking bandwidth. Notches shallower than
+    ``MIN_NOTCH_DEPTH_DB`` at f0 are left out."""
+    rows: list[dict[str, float | bool]] = []
+    for z2 in zeta2_values:
+        depth_db = -20 * math.log10(notch_params.zeta1 / z2)
+        if depth_db < MIN_NOTCH_DEPTH_DB:
+            continue
+        n = NotchParams(notch_params.f0_hz, notch_params.zeta1, z2)
+        try:
+            r = autotune_pi(model, n, rate_hz, gm_min_db, pm_min_deg)
+        except ValueError:
+            rows.append({'zeta2': z2, 'depth_db': depth_db, 'feasible': False})
+            continue
+        rows.append({'zeta2': z2, 'depth_db': depth_db, 'feasible': True, 'kp': r.kp,
+                     'ki': r.ki, 'tracking_bandwidth_hz': r.figures.tracking_bandwidth_hz,
+                     'gain_margin_db': r.figures.gain_margin_db,
+                     'phase_margin_deg': r.figures.phase_margin_deg})
+    return rows
+
+
+def delay_sweep(model: VibrationModel, notch_params: NotchParams | None, rate_hz: float,
+                delays: tuple[int, ...] = (0, 1, 2, 3), gm_min_db: float = 7.0,
+                pm_min_deg: float = 45.0) -> list[dict[str, float]]:
+    """Tracking bandwidth of the tuned PI without and with the notch if the loop had
+    ``delay`` samples of computation delay (ours has 1): where the bandwidth grows as the
+    delay falls, phase lag, not the resonance, is what limits the gains."""
+    rows = []
+    for d in delays:
+        row = {'delay_samples': float(d), 'delay_us': 1e6 * d / rate_hz}
+        for tag, n in (('without_notch', None), ('with_notch', notch_params)):
+            try:
+                r = autotune_pi(model, n, rate_hz, gm_min_db, pm_min_deg, delay_samples=d)
+                row[f'{tag}_tracking_bandwidth_hz'] = r.figures.tracking_bandwidth_hz
+            except ValueError:
+                row[f'{tag}_tracking_bandwidth_hz'] = float('nan')
+        rows.append(row)
+    return rows
+
+
+def rhp_zeros_hz(model: VibrationModel) -> list[float]:
+    """|z| / 2 pi of the model's right-half-plane zeros: each bounds the bandwidth any
+    feedback can reach (roughly to |z| / 2) whatever the notch does."""
+    return sorted(float(abs(z)) / (2 * math.pi) for z in np.atleast_1d(model.tf().zeros())
+                  if z.real > 0)

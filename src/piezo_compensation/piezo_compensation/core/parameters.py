@@ -16,6 +16,7 @@ from .chain import ChainConfig
 from .control_loop import LoopSettings
 from .feedforward import validate_taps
 from .hysteresis import HysteresisParams
+from .learning import LearningSettings
 from .limits import VoltageLimits
 from .notch import NotchParams
 from .supervision import SupervisorLimits
@@ -34,6 +35,7 @@ class ParamSpec:
 
 
 _D = ChainConfig()
+_L = LearningSettings()
 SPECS = (
     ParamSpec('rate_hz', _D.rate_hz, 'control rate [Hz]; fixed at start-up', True),
     ParamSpec('lockstep', True, 'step once per displacement sample (true) or on a wall-clock '
@@ -89,10 +91,24 @@ SPECS = (
               'ADC pinned at a rail for longer than this (and >= 64 samples) -> safe state [s]'),
     ParamSpec('setpoint.max_age_s', 1.0,
               'setpoints stamped older than this (vs the node clock) are rejected [s]'),
+    ParamSpec('learning.enabled', _L.enabled,
+              'learning runs update their table after each period (false: they replay the '
+              'stored table unchanged)'),
+    ParamSpec('learning.gain', _L.gain, 'learning gain, in (0, 2) [-]'),
+    ParamSpec('learning.cutoff_hz', _L.cutoff_hz,
+              'harmonics above this (and above 0.45 rate_hz) are not learned; keep it '
+              'inside the band of two_dof.fir_taps (the model the learning inverts) [Hz]'),
+    ParamSpec('learning.max_periods', _L.max_periods,
+              'periods of a learning run that asks for 0 [-]'),
+    ParamSpec('learning.max_correction_m', _L.max_correction_m,
+              'bound on the learned correction of the reference [m]'),
+    ParamSpec('learning.monitor_periods', _L.monitor_periods,
+              'period e_rms growing this many times in a row freezes learning on the best '
+              'table [-]'),
 )
 SPEC_BY_NAME = {s.name: s for s in SPECS}
 _BOOL = {'feedforward.enabled', 'notch.enabled', 'feedback.enabled', 'lockstep',
-         'two_dof.enabled', 'two_dof.stream_preview'}
+         'two_dof.enabled', 'two_dof.stream_preview', 'learning.enabled'}
 _ARRAYS = {'hysteresis.weights', 'hysteresis.thresholds', 'two_dof.fir_taps'}
 
 
@@ -189,4 +205,21 @@ def settings_from_values(values: ParamValues) -> LoopSettings:
         two_dof_enabled=bool(values['two_dof.enabled']),
         two_dof_taps=tuple(float(t) for t in values['two_dof.fir_taps']),
         stream_preview=bool(values['two_dof.stream_preview']),
-        setpoint_max_age_s=_number(values, 'setpoint.max_age_s'))
+        setpoint_max_age_s=_number(values, 'setpoint.max_age_s'),
+        learning=learning_settings_from_values(values, chain.rate_hz))
+
+
+def _whole(values: ParamValues, name: str) -> int:
+    v = _number(values, name)
+    if v != int(v):
+        raise ValueError(f'{name} must be a whole number, got {v!r}')
+    return int(v)
+
+
+def learning_settings_from_values(values: ParamValues, rate_hz: float) -> LearningSettings:
+    return LearningSettings(
+        enabled=bool(values['learning.enabled']), gain=_number(values, 'learning.gain'),
+        cutoff_hz=_number(values, 'learning.cutoff_hz'),
+        max_periods=_whole(values, 'learning.max_periods'),
+        max_correction_m=_number(values, 'learning.max_correction_m'),
+        monitor_periods=_whole(values, 'learning.monitor_periods')).validated(rate_hz)

@@ -12,7 +12,8 @@ import numpy as np
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
-OUR_MESSAGES = ('Setpoint', 'CommandVoltage', 'Displacement', 'ControllerState')
+OUR_MESSAGES = ('Setpoint', 'CommandVoltage', 'Displacement', 'ControllerState',
+                'LearningPeriod')
 
 
 def _msg_dir():
@@ -57,7 +58,7 @@ def topic_counts(bag_dir):
 
 
 STATE_FIELDS = ('sample_index', 'run_id', 'reference_m', 'measured_m', 'error_m',
-                'pi_output_m', 'notch_output_m', 'voltage_v', 'open_loop', 'fault')
+                'learned_m', 'pi_output_m', 'notch_output_m', 'voltage_v', 'open_loop', 'fault')
 
 
 def read_controller_state(bag_dir):

@@ -17,7 +17,7 @@ import sys
 
 from ..core import design, feedforward
 from ..core.models import load_model
-from ..core.notch import notch_from_model
+from ..core.notch import NotchParams, notch_from_model
 from .param_files import write_parameter_file
 
 PAPER = {'plant_gm_db': 5.4, 'plant_notch_gm_db': 21.7,
@@ -42,12 +42,44 @@ def _tuning(model, notch, rate, gm_min_db, pm_min_deg):
             's_at_1hz_max': auto.s_at_1hz_max}
 
 
-def run_design(model, rate_hz, gm_min_db=7.0, pm_min_deg=45.0):
-    """Margins and PI tunings without and (where a notch is usable) with the notch."""
+def joint_notch(model, notch, rate_hz, gm_min_db, pm_min_deg):
+    """The notch width tuned jointly with the PI: of the widths of ``design.NOTCH_WIDTHS``
+    (at least 6 dB deep), the one whose tuned PI gives the largest tracking bandwidth on the
+    discrete loop. Returns (notch, the sweep's rows)."""
+    rows = design.notch_width_sweep(model, notch, rate_hz, gm_min_db=gm_min_db,
+                                    pm_min_deg=pm_min_deg)
+    ok = [r for r in rows if r['feasible']]
+    if not ok:
+        return notch, rows
+    best = max(ok, key=lambda r: r['tracking_bandwidth_hz'])
+    return NotchParams(notch.f0_hz, notch.zeta1, best['zeta2']), rows
+
+
+def vc_sweep(model, notch, rate_hz, width_rows, gm_min_db, pm_min_deg):
+    """What the notch can give this plant: bandwidth against notch width and loop delay,
+    and the right-half-plane zeros that bound any feedback."""
+    return {'notch_width': width_rows,
+            'delay': design.delay_sweep(model, notch, rate_hz, gm_min_db=gm_min_db,
+                                        pm_min_deg=pm_min_deg),
+            'rhp_zeros_hz': design.rhp_zeros_hz(model)}
+
+
+def run_design(model, rate_hz, gm_min_db=7.0, pm_min_deg=45.0, notch_width='auto'):
+    """Margins and PI tunings without and (where a notch is usable) with the notch.
+
+    ``notch_width`` 'auto': zeta2 tuned jointly with the PI (``joint_notch``); a number:
+    that zeta2; None: the model's notch as it comes (zeta2 = 1).
+    """
     notch, why_not = usable_notch(model, rate_hz)
+    sweep = None
+    if notch is not None and notch_width == 'auto':
+        notch, rows = joint_notch(model, notch, rate_hz, gm_min_db, pm_min_deg)
+        sweep = vc_sweep(model, notch, rate_hz, rows, gm_min_db, pm_min_deg)
+    elif notch is not None and notch_width is not None:
+        notch = NotchParams(notch.f0_hz, notch.zeta1, float(notch_width)).validated(rate_hz)
     out = {'notch': None if notch is None else {'f0_hz': notch.f0_hz, 'zeta1': notch.zeta1,
                                                 'zeta2': notch.zeta2},
-           'notch_unusable': why_not, 'rate_hz': rate_hz}
+           'notch_unusable': why_not, 'rate_hz': rate_hz, 'vc_sweep': sweep}
     for label, rate in (('continuous', None), ('discrete', rate_hz)):
         d = {'gain_margin_db': {
             'plant': design.plant_gain_margin_db(model, None, rate),
@@ -69,7 +101,16 @@ def run_two_dof(model, rate_hz, preview_samples, cutoff_hz, stop_hz):
     fir = feedforward.design_inverse_fir(model, rate_hz, preview_samples, cutoff_hz, stop_hz)
     return fir, {'preview_samples': fir.preview_samples, 'cutoff_hz': fir.cutoff_hz,
                  'stop_hz': fir.stop_hz, 'max_gain': fir.max_gain,
-                 'in_band_error': fir.model_fit_error, 'taps': len(fir.taps)}
+                 'in_band_error': fir.model_fit_error, 'taps': len(fir.taps),
+                 'learning_cutoff_hz': learning_cutoff_hz(fir)}
+
+
+def learning_cutoff_hz(fir):
+    """Where learning stops: inside the inverse's taper, at 80 % of the way from its
+    full-gain edge to its zero. Learning assumes G = 1/F; where F tapers, the true loop
+    gain is that taper (< 1), which slows learning there but keeps it convergent; from the
+    zero on, nothing of the model is left to learn with."""
+    return fir.cutoff_hz + 0.8 * (fir.stop_hz - fir.cutoff_hz)
 
 
 def main(argv=None):
@@ -85,11 +126,16 @@ def main(argv=None):
                     help='2-DOF inverse: full gain up to here')
     ap.add_argument('--ff-stop-hz', type=float, default=1500.0,
                     help='2-DOF inverse: zero gain from here (keep it below the notch)')
+    ap.add_argument('--notch-width', default='auto',
+                    help="notch zeta2: 'auto' (tuned jointly with the PI, default), a number, "
+                         "or 'model' (zeta2 = 1 as the model's notch comes)")
     ap.add_argument('--json', action='store_true', help='one JSON document on stdout')
     a = ap.parse_args(argv)
     try:
         model = load_model(a.model)
-        notch, out = run_design(model, a.rate_hz, a.gm_min_db, a.pm_min_deg)
+        width = None if a.notch_width == 'model' else (
+            a.notch_width if a.notch_width == 'auto' else float(a.notch_width))
+        notch, out = run_design(model, a.rate_hz, a.gm_min_db, a.pm_min_deg, width)
         fir, out['two_dof'] = run_two_dof(model, a.rate_hz, a.preview_samples,
                                           a.ff_cutoff_hz, a.ff_stop_hz)
     except (ValueError, OSError) as exc:
@@ -107,7 +153,8 @@ def main(argv=None):
 
 def _write_parameters(a, notch, out, fir, d):
     """The design as a ROS parameter file, with where it came from in its header."""
-    values = {'pi.kp': d['kp'], 'pi.ki': d['ki'], 'two_dof.fir_taps': list(fir.taps)}
+    values = {'pi.kp': d['kp'], 'pi.ki': d['ki'], 'two_dof.fir_taps': list(fir.taps),
+              'learning.cutoff_hz': learning_cutoff_hz(fir)}
     if notch is not None:
         values = {'notch.enabled': True, 'notch.f0_hz': notch.f0_hz,
                   'notch.zeta1': notch.zeta1, 'notch.zeta2': notch.zeta2, **values}
@@ -123,7 +170,8 @@ def _write_parameters(a, notch, out, fir, d):
         f"|S(1 Hz)| <= {d['s_at_1hz_max']:g}.\n"
         f'two_dof.fir_taps: stable inverse, preview {fir.preview_samples} samples, '
         f'full gain to {fir.cutoff_hz:g} Hz, zero from {fir.stop_hz:g} Hz, '
-        f'max |F| {fir.max_gain:.3f}.')
+        f'max |F| {fir.max_gain:.3f}.\n'
+        f"learning.cutoff_hz: {learning_cutoff_hz(fir):g} Hz, inside the inverse's band.")
 
 
 def _print_summary(a, notch, out):

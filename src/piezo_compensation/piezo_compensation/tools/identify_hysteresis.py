@@ -13,6 +13,7 @@ import sys
 
 import numpy as np
 
+from ..core.hysteresis import monotonic_input_limit_m
 from ..core.identification import fit_inverse
 from ..core.parameters import hysteresis_values
 from .bag_io import read_controller_state
@@ -26,6 +27,9 @@ def main(argv=None):
     ap.add_argument('--method', choices=('lsq', 'pso'), default='lsq',
                     help='which fit goes into the YAML (both are computed and printed)')
     ap.add_argument('--operators', type=int, default=10)
+    ap.add_argument('--no-comparison', action='store_true',
+                    help='fit only --method (by default the other method is fitted too, '
+                         'for comparison)')
     ap.add_argument('--voltage-scale-v', type=float, default=150.0)
     ap.add_argument('--seed', type=int, default=0, help='PSO seed')
     ap.add_argument('--skip-samples', type=int, default=0,
@@ -51,8 +55,9 @@ def main(argv=None):
                  'need at least 100')
     v = s['voltage_v'][idx]
     y = s['measured_m'][idx + 1]
+    methods = (a.method,) if a.no_comparison else ('lsq', 'pso')
     fits = {m: fit_inverse(y, v, m, a.operators, voltage_scale_v=a.voltage_scale_v,
-                           seed=a.seed) for m in ('lsq', 'pso')}
+                           seed=a.seed) for m in methods}
     chosen = fits[a.method]
     summary = {m: {'sigma_h_pct': f.sigma_h_pct, 'e_maxh_pct': f.e_maxh_pct,
                    'fit_s': f.fit_s} for m, f in fits.items()}
@@ -63,12 +68,19 @@ def main(argv=None):
     write_parameter_file(a.out, hysteresis_values(chosen.params), comment)
     if a.json:
         print(json.dumps({'method': a.method, 'n_samples': int(len(v)), 'fits': summary,
+                          # null: increasing everywhere
+                          'monotonic_limit_m': _finite_or_none(
+                              monotonic_input_limit_m(chosen.params)),
                           'params': hysteresis_values(chosen.params)}))
     else:
         for m, f in summary.items():
             print(f"{m}: sigma_h {f['sigma_h_pct']:.3f} %  e_maxh {f['e_maxh_pct']:.3f} %  "
                   f"fit {f['fit_s']:.3f} s")
         print(f'wrote {a.out}')
+
+
+def _finite_or_none(x):
+    return x if np.isfinite(x) else None
 
 
 if __name__ == '__main__':

@@ -1,0 +1,248 @@
+"""Iterative learning control: the update formula, convergence and robustness on the offline
+plant, the monitor, discarded periods, the bound, the store and its file, validation."""
+
+import dataclasses
+import json
+import tracemalloc
+
+import numpy as np
+import pytest
+
+from piezo_compensation.core import design
+from piezo_compensation.core import feedforward as ffm
+from piezo_compensation.core import learning as lrn
+from piezo_compensation.core.control_loop import ControlLoop, TrajectorySpec
+from piezo_compensation.core.models import paper_model
+from piezo_compensation.core.notch import NotchParams
+from piezo_compensation.core.parameters import default_values, settings_from_values
+from piezo_sim.offline import OfflineStage
+from piezo_sim.plant import PiezoStagePlant, PlantParams
+
+RATE = 20000.0
+SINE_50 = TrajectorySpec('sine', amplitude=20e-6, offset=37.5e-6, frequency_hz=50.0)
+
+
+@pytest.fixture(scope='module')
+def taps():
+    return ffm.design_inverse_fir(paper_model(), RATE, preview_samples=80, cutoff_hz=1000.0,
+                                  stop_hz=1500.0).taps
+
+
+def _values(taps, **extra):
+    v = default_values()
+    v.update({'pi.kp': 0.175, 'pi.ki': 1000.0, 'notch.enabled': True, 'notch.zeta1': 0.0426,
+              'two_dof.enabled': True, 'two_dof.fir_taps': list(taps),
+              'learning.cutoff_hz': 1400.0})
+    v.update(extra)
+    return v
+
+
+def _stage(taps, plant=None, **extra):
+    st = OfflineStage(PiezoStagePlant(plant or PlantParams()), ControlLoop(settings_from_values(
+        _values(taps, **extra))))
+    st.run(200)
+    return st
+
+
+def _erms(st):
+    return [r.erms_pct for r in st.learning_reports]
+
+
+# ---------------------------------------------------------------- the formula
+def test_loop_model_is_one_with_two_dof_and_the_closed_loop_without(taps):
+    s = settings_from_values(_values(taps))
+    f = np.array([1.0, 50.0, 300.0, 900.0])
+    assert np.allclose(lrn.loop_response(s.chain, taps, True, f), 1.0)
+    # without 2-DOF: T = G C / (1 + G C) with G = 1/F, C = PI * notch (python-control)
+    c = design.response(design.pi_tf(0.175, 1000.0, RATE), f) * design.response(
+        design.notch_sys(NotchParams(s.chain.notch.f0_hz, 0.0426, s.chain.notch.zeta2),
+                         RATE), f)
+    g = 1.0 / ffm.frequency_response(taps, f, RATE)
+    np.testing.assert_allclose(lrn.loop_response(s.chain, taps, False, f),
+                               g * c / (1 + g * c), rtol=1e-9)
+
+
+def test_one_update_is_q_times_u_plus_gain_l_e():
+    """U_{j+1} = Q (U_j + gain L E_j) on the harmonics, by hand, for period 1."""
+    n = 64
+    rng = np.random.default_rng(1)
+    ql = np.zeros(n // 2 + 1, complex)
+    ql[:10] = rng.normal(size=10) + 1j * rng.normal(size=10)
+    ql[0] = 1.0
+    settings = lrn.LearningSettings(gain=0.7, cutoff_hz=1000.0, max_correction_m=1.0)
+    u0 = 1e-7 * rng.normal(size=n)
+    lr = lrn.PeriodicLearner(1, 'k', np.zeros(n), ql, settings, u0, None, None, (-1.0, 1.0))
+    for _period in range(2):               # period 0 is the start transient: not learned
+        y = 1e-7 * rng.normal(size=n)
+        for i in range(n):
+            lr.step(y[i])
+        rep = lr.finish_period()
+    e = -y
+    expect = np.fft.irfft(np.where(ql != 0, np.fft.rfft(u0) + 0.7 * ql * np.fft.rfft(e), 0), n)
+    assert rep.updated and rep.period == 1
+    np.testing.assert_allclose(lr.u, expect, atol=1e-20)
+    assert rep.erms_m == pytest.approx(np.sqrt(np.mean(e ** 2)))
+
+
+def test_period_samples_must_be_whole_and_periodic():
+    assert lrn.period_samples('sine', RATE, 50.0, 0) == 400
+    assert lrn.period_samples('table', RATE, 1.0, 123) == 123
+    with pytest.raises(ValueError, match='whole number of samples'):
+        lrn.period_samples('sine', RATE, 7.0, 0)
+    with pytest.raises(ValueError, match='periodic trajectory'):
+        lrn.period_samples('noise', RATE, 50.0, 0)
+
+
+# ---------------------------------------------------------------- on the offline plant
+def test_learning_cuts_the_error_of_2dof_tenfold_within_15_periods(taps):
+    st = _stage(taps)
+    rec = st.run_trajectory(SINE_50, learn=True, periods=15)
+    e = _erms(st)
+    assert len(e) == 15
+    assert e[-1] < 0.1 * e[1]                 # period 1 = 2-DOF alone (period 0 not learned)
+    assert e[-1] < 0.05
+    assert not rec.fault.any()
+    # the table of the run is stored, keyed by the trajectory, with its best period
+    stored = st.loop.learning_store.get(SINE_50.period_key(RATE))
+    assert stored is not None and len(stored.correction_m) == 400
+    assert stored.erms_m == pytest.approx(min(r.erms_m for r in st.learning_reports[1:]))
+
+
+@pytest.mark.parametrize('gain, freq', [(1.1, 1.0), (0.9, 1.0), (1.0, 1.03), (1.0, 0.97)])
+def test_learning_converges_with_a_wrong_model(taps, gain, freq):
+    plant = dataclasses.replace(PlantParams(), vibration_gain_scale=gain,
+                                vibration_frequency_scale=freq)
+    st = _stage(taps, plant)
+    rec = st.run_trajectory(SINE_50, learn=True, periods=15)
+    e = _erms(st)
+    assert e[-1] < 0.15 * e[1], e
+    assert all(r.state == 'learning' for r in st.learning_reports[1:]), e
+    assert not rec.fault.any()
+
+
+def test_a_diverging_learning_is_frozen_on_its_best_table_and_stays_in_limits(taps):
+    plant = dataclasses.replace(PlantParams(), vibration_gain_scale=1.1)
+    st = _stage(taps, plant, **{'learning.gain': 1.99})
+    rec = st.run_trajectory(SINE_50, learn=True, periods=15)
+    states = [r.state for r in st.learning_reports]
+    frozen = [i for i, s in enumerate(states) if s.startswith('frozen')]
+    assert frozen, states
+    best = min(r.erms_m for r in st.learning_reports[1:frozen[0]])
+    after = st.learning_reports[frozen[0] + 1:]
+    assert after and all(not r.updated for r in after)
+    # the best table plays on: its period error is back near the best one
+    assert after[-1].erms_m < 1.5 * best
+    assert 0.0 <= rec.voltage_v.min() and rec.voltage_v.max() <= 150.0
+    assert not rec.fault.any()
+
+
+def test_a_setpoint_or_a_parameter_change_discards_the_period(taps):
+    st = _stage(taps)
+    loop = st.loop
+    loop.start_trajectory(SINE_50, learn=True, periods=4)
+    st.run(400 + 400 + 100)                  # periods 0, 1 and into 2
+    loop.set_setpoint(30e-6)
+    st.run(300)
+    loop.request(settings_from_values(_values(taps, **{'pi.ki': 900.0})))
+    st.run(400)
+    states = [r.state for r in st.learning_reports]
+    assert states[1] == 'learning'
+    assert states[2] == 'discarded: a setpoint message arrived'
+    assert states[3] == 'discarded: the parameters changed'
+    assert [r.updated for r in st.learning_reports] == [False, True, False, False]
+
+
+def test_the_correction_is_bounded(taps):
+    st = _stage(taps, **{'learning.max_correction_m': 0.2e-6})
+    loop = st.loop
+    run = loop.start_trajectory(SINE_50, learn=True, periods=6)
+    seen = []
+    for _ in range(run.n_samples + 1):
+        st.run(1)
+        seen.append(loop.record.learned_m)
+    assert max(abs(x) for x in seen) <= 0.2e-6
+    assert max(abs(x) for x in seen) == pytest.approx(0.2e-6)   # it is reached: a real bound
+
+
+def test_the_next_run_starts_from_the_stored_table_and_replay_keeps_it(taps, tmp_path):
+    st = _stage(taps)
+    st.run_trajectory(SINE_50, learn=True, periods=10)
+    first = _erms(st)
+    key = SINE_50.period_key(RATE)
+    table = st.loop.learning_store.get(key)
+    path = str(tmp_path / 'learned.json')
+    assert st.loop.learning_store.save(path) == 1
+    # a new loop (a restarted node) loads the file; learning off: it replays the table
+    st2 = _stage(taps, **{'learning.enabled': False})
+    assert st2.loop.learning_store.load(path, RATE) == 1
+    run = st2.loop.start_trajectory(SINE_50, learn=True, periods=3)
+    assert run.learner.stored_periods == 10
+    st2.run(run.n_samples)
+    st2.loop.service_learning()
+    replay = _erms(st2)
+    assert [r.state for r in st2.learning_reports] == ['replay'] * 3
+    assert replay[1] < 0.3 * first[1]          # far better than 2-DOF alone at once
+    assert st2.loop.learning_store.get(key) == table        # replay changes nothing
+
+
+def test_table_files_are_checked(tmp_path):
+    store = lrn.LearningStore()
+    store.put(lrn.LearnedTable('k', RATE, (0.0, 1e-9), 1e-9, 3))
+    good = tmp_path / 'ok.json'
+    store.save(str(good))
+    with pytest.raises(ValueError, match='the loop runs at 10000'):
+        lrn.LearningStore().load(str(good), 10000.0)
+    doc = json.loads(good.read_text())
+    doc['tables'][0]['correction_m'][0] = float('nan')
+    bad = tmp_path / 'nan.json'
+    bad.write_text(json.dumps(doc))
+    with pytest.raises(ValueError, match='non-finite'):
+        lrn.LearningStore().load(str(bad), RATE)
+    other = tmp_path / 'other.json'
+    other.write_text('{"a": 1}')
+    with pytest.raises(ValueError, match='not a learning table file'):
+        lrn.LearningStore().load(str(other), RATE)
+
+
+# ---------------------------------------------------------------- validation and cost
+@pytest.mark.parametrize('name, value, why', [
+    ('learning.gain', 0.0, 'learning.gain'), ('learning.gain', 2.0, 'learning.gain'),
+    ('learning.cutoff_hz', 0.0, 'learning.cutoff_hz'),
+    ('learning.max_periods', 0, 'learning.max_periods'),
+    ('learning.max_periods', 1.5, 'whole number'),
+    ('learning.max_correction_m', -1e-6, 'learning.max_correction_m')])
+def test_bad_learning_parameters_are_refused(name, value, why):
+    v = default_values()
+    v[name] = value
+    with pytest.raises(ValueError, match=why):
+        settings_from_values(v)
+
+
+def test_learning_runs_refuse_what_cannot_be_learned(taps):
+    loop = ControlLoop(settings_from_values(_values(taps)))
+    for spec, why in ((TrajectorySpec('noise', amplitude=1e-6, offset=30e-6,
+                                      frequency_hz=100.0), 'periodic'),
+                      (TrajectorySpec('sine', amplitude=1.0, frequency_hz=50.0,
+                                      open_loop_voltage=True), 'open-loop'),
+                      (TrajectorySpec('sine', amplitude=1e-6, offset=30e-6,
+                                      frequency_hz=7.0), 'whole number')):
+        with pytest.raises(ValueError, match=why):
+            loop.start_trajectory(spec, learn=True)
+
+
+def test_the_learning_step_allocates_nothing(taps):
+    st = _stage(taps)
+    run = st.loop.start_trajectory(SINE_50, learn=True, periods=100)
+    st.run(10)
+    lr = run.learner
+    for _ in range(lr.n):           # every slot of the error buffer holds its own float
+        lr.step(37.5e-6)
+    tracemalloc.start()
+    before = tracemalloc.take_snapshot()
+    for i in range(4000):
+        lr.step(37.5e-6 + 1e-9 * (i % 7))
+        lr.due = False
+    after = tracemalloc.take_snapshot()
+    tracemalloc.stop()
+    grown = sum(s.size_diff for s in after.compare_to(before, 'filename'))
+    assert grown < 2000
