@@ -101,3 +101,26 @@ def test_two_processes_exchange_all_four_messages_and_set_parameters(graph_proce
     assert ki.double_value == 150.0 and kp.double_value == 0.1
     ex.remove_node(node)
     node.destroy_node()
+
+
+def test_learn_scan_runs_a_learning_scan_on_the_process_graph_and_keeps_its_table(
+        graph_processes, tmp_path):
+    """learn_scan (installed, a third process) asks for a learning run, prints every period
+    the node reports on ~/learning, saves the table; a second scan loads and starts from it."""
+    exe = installed_executable('piezo_bringup', 'learn_scan')
+    tables = tmp_path / 'learned.json'
+    cmd = [exe, '--frequency-hz', '100', '--amplitude-m', '10e-6', '--periods', '4',
+           '--tables', str(tables)]
+    first = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert first.returncode == 0, first.stdout + first.stderr
+    lines = [x for x in first.stdout.splitlines() if x.startswith('period')]
+    assert [int(x.split()[1]) for x in lines] == [0, 1, 2, 3], first.stdout
+    assert 'learning' in lines[-1] and tables.exists()
+    assert '1 learned tables saved' in first.stdout
+    second = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert second.returncode == 0, second.stdout + second.stderr
+    assert '1 learned tables loaded' in second.stdout
+    assert 'from a table learned over 4 periods' in second.stdout
+    bad = subprocess.run([exe, '--frequency-hz', '7', '--periods', '2'], capture_output=True,
+                         text=True, timeout=60)
+    assert bad.returncode == 1 and 'whole number of samples' in bad.stdout

@@ -29,6 +29,7 @@ setup(
             'record_bag = piezo_bringup.record_bag:main',
             'paper_demo = piezo_bringup.main_job:main',
             'identify_stage = piezo_bringup.identify_stage:main',
+            'learn_scan = piezo_bringup.learn_scan:main',
         ],
     },
 )

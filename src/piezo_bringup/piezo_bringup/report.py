@@ -424,11 +424,11 @@ def why_vc(R: Mapping, gains: str) -> str:
     nd_wi = nd.get('with_notch_tracking_bandwidth_hz', float('nan'))
     wo = R['design']['without_notch']['tracking_bandwidth_hz']
     best = max((r['tracking_bandwidth_hz'] for r in rows), default=float('nan'))
-    text = (f"{gains} The notch width is tuned jointly with the PI (zeta2 "
-            f"{R['design']['notch']['zeta2']:g}, of {len(rows)} widths >= 6 dB deep, each "
-            f'with its PI retuned: {span}). Without any computation delay the loop would '
-            f'reach {nd_wo:.0f} Hz without and {nd_wi:.0f} Hz with the notch; the identified '
-            f'model has right-half-plane zeros at {zeros} Hz.')
+    text = (f"{gains} Notch widths tuned jointly with the PI ({len(rows)} widths >= 6 dB "
+            f'deep, each with its PI retuned) give {span} (this design: zeta2 '
+            f"{R['design']['notch']['zeta2']:g}). Without any computation delay the loop "
+            f'would reach {nd_wo:.0f} Hz without and {nd_wi:.0f} Hz with the notch; the '
+            f'identified model has right-half-plane zeros at {zeros} Hz.')
     if best < 2 * wo:
         text += (' No notch width reaches twice the bandwidth without one: the gain margin '
                  'is set at a phase crossover below the resonance (phase lag of those zeros, '

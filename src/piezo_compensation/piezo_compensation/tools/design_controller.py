@@ -64,19 +64,24 @@ def vc_sweep(model, notch, rate_hz, width_rows, gm_min_db, pm_min_deg):
             'rhp_zeros_hz': design.rhp_zeros_hz(model)}
 
 
-def run_design(model, rate_hz, gm_min_db=7.0, pm_min_deg=45.0, notch_width='auto'):
-    """Margins and PI tunings without and (where a notch is usable) with the notch.
+def run_design(model, rate_hz, gm_min_db=7.0, pm_min_deg=45.0, notch_width=None):
+    """Margins and PI tunings without and (where a notch is usable) with the notch, and
+    the sweeps of what the notch can give (``vc_sweep``).
 
-    ``notch_width`` 'auto': zeta2 tuned jointly with the PI (``joint_notch``); a number:
-    that zeta2; None: the model's notch as it comes (zeta2 = 1).
+    ``notch_width`` None: the model's notch as it comes (zeta2 = 1, the default: on the
+    demo's stage the joint design gains 131 vs 122 Hz of tracking bandwidth with a 7 dB
+    notch that leaves the learned errors 25-35 % higher); 'auto': zeta2 tuned jointly with
+    the PI (``joint_notch``); a number: that zeta2.
     """
     notch, why_not = usable_notch(model, rate_hz)
     sweep = None
-    if notch is not None and notch_width == 'auto':
-        notch, rows = joint_notch(model, notch, rate_hz, gm_min_db, pm_min_deg)
+    if notch is not None:
+        tuned, rows = joint_notch(model, notch, rate_hz, gm_min_db, pm_min_deg)
+        if notch_width == 'auto':
+            notch = tuned
+        elif notch_width is not None:
+            notch = NotchParams(notch.f0_hz, notch.zeta1, float(notch_width)).validated(rate_hz)
         sweep = vc_sweep(model, notch, rate_hz, rows, gm_min_db, pm_min_deg)
-    elif notch is not None and notch_width is not None:
-        notch = NotchParams(notch.f0_hz, notch.zeta1, float(notch_width)).validated(rate_hz)
     out = {'notch': None if notch is None else {'f0_hz': notch.f0_hz, 'zeta1': notch.zeta1,
                                                 'zeta2': notch.zeta2},
            'notch_unusable': why_not, 'rate_hz': rate_hz, 'vc_sweep': sweep}
@@ -126,9 +131,9 @@ def main(argv=None):
                     help='2-DOF inverse: full gain up to here')
     ap.add_argument('--ff-stop-hz', type=float, default=1500.0,
                     help='2-DOF inverse: zero gain from here (keep it below the notch)')
-    ap.add_argument('--notch-width', default='auto',
-                    help="notch zeta2: 'auto' (tuned jointly with the PI, default), a number, "
-                         "or 'model' (zeta2 = 1 as the model's notch comes)")
+    ap.add_argument('--notch-width', default='model',
+                    help="notch zeta2: 'model' (zeta2 = 1 as the model's notch comes, the "
+                         "default), 'auto' (tuned jointly with the PI) or a number")
     ap.add_argument('--json', action='store_true', help='one JSON document on stdout')
     a = ap.parse_args(argv)
     try:

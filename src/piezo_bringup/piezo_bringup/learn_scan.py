@@ -1,0 +1,150 @@
+"""learn_scan: run a periodic scan with iterative learning on a running stage, period by period.
+
+    ros2 run piezo_bringup learn_scan --frequency-hz 50 --amplitude-m 30e-6 --offset-m 37.5e-6
+    ros2 run piezo_bringup learn_scan --kind triangle --frequency-hz 20 --periods 40 \\
+        --tables my_stage/learned.json          # start from the file, save back to it
+
+Asks the compensation node (``<namespace>/compensation``) for a learning run of
+``--periods`` periods and prints every period's e_rms as the node reports it on
+``~/learning``. With ``--tables``, the node loads that file first (if it exists) and saves
+its tables to it at the end, so the next scan of the same trajectory starts learned. The
+learning parameters (``learning.*``) are the node's; set them as any parameter.
+"""
+
+import argparse
+import os
+import sys
+from collections.abc import Callable
+
+import rclpy
+from rcl_interfaces.srv import GetParameters
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.utilities import remove_ros_args
+
+from piezo_compensation.ros.qos import STATE_QOS
+from piezo_compensation.ros.runner import init_with_stop_signals, spin_until
+from piezo_interfaces.msg import LearningPeriod
+from piezo_interfaces.srv import LearningTables, StartTrajectory, StopTrajectory
+
+from .run_graph import default_discovery
+
+SERVICE_TIMEOUT_S = 10.0
+
+
+def parse_args(argv: list[str]) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument('--namespace', default='', help='namespace of the stage (e.g. /x)')
+    ap.add_argument('--kind', choices=('sine', 'triangle'), default='sine')
+    ap.add_argument('--frequency-hz', type=float, required=True)
+    ap.add_argument('--amplitude-m', type=float, default=20e-6, help='half peak-to-peak [m]')
+    ap.add_argument('--offset-m', type=float, default=37.5e-6, help='centre [m]')
+    ap.add_argument('--periods', type=int, default=0,
+                    help='periods to run (0: the node parameter learning.max_periods)')
+    ap.add_argument('--tables', default='', help='learned-table file to load and save')
+    a = ap.parse_args(argv)
+    if not (a.frequency_hz > 0 and a.amplitude_m > 0 and a.periods >= 0):
+        ap.error('--frequency-hz and --amplitude-m must be > 0, --periods >= 0')
+    return a
+
+
+class Scan:
+    """The client side of one learning run."""
+
+    def __init__(self, node: Node, namespace: str, stopped: Callable[[], bool]) -> None:
+        self.node = node
+        self.stopped = stopped
+        self.ex = SingleThreadedExecutor()
+        self.ex.add_node(node)
+        comp = f"{namespace.rstrip('/')}/compensation"
+        self.start_cli = node.create_client(StartTrajectory, f'{comp}/start_trajectory')
+        self.stop_cli = node.create_client(StopTrajectory, f'{comp}/stop_trajectory')
+        self.save_cli = node.create_client(LearningTables, f'{comp}/save_learning_tables')
+        self.load_cli = node.create_client(LearningTables, f'{comp}/load_learning_tables')
+        self.param_cli = node.create_client(GetParameters, f'{comp}/get_parameters')
+        self.reports: list[LearningPeriod] = []
+        node.create_subscription(LearningPeriod, f'{comp}/learning', self._on_period,
+                                 STATE_QOS)
+        self.run_id = -1
+
+    def _on_period(self, m: LearningPeriod) -> None:
+        if m.run_id != self.run_id:
+            return
+        self.reports.append(m)
+        print(f'period {m.period:4d}  e_rms {m.erms_m * 1e9:9.2f} nm  {m.erms_pct:9.5f} %  '
+              f'{m.state}', flush=True)
+
+    def call(self, cli, req):
+        if not cli.wait_for_service(timeout_sec=SERVICE_TIMEOUT_S):
+            raise RuntimeError(f'{cli.srv_name} not available: is the compensation node '
+                               'running (and under this --namespace)?')
+        fut = cli.call_async(req)
+        if not spin_until(self.ex, fut.done, SERVICE_TIMEOUT_S):
+            raise RuntimeError(f'no answer from {cli.srv_name}')
+        return fut.result()
+
+    def rate_hz(self) -> float:
+        res = self.call(self.param_cli, GetParameters.Request(names=['rate_hz']))
+        return float(res.values[0].double_value)
+
+    def tables(self, cli, path: str) -> bool:
+        r = self.call(cli, LearningTables.Request(path=os.path.abspath(path)))
+        print(r.message, flush=True)
+        return bool(r.success)
+
+
+def run(scan: Scan, a: argparse.Namespace) -> int:
+    """Load, learn (printing each period), save; Ctrl-C stops the run and still saves."""
+    if a.tables and os.path.exists(a.tables) and not scan.tables(scan.load_cli, a.tables):
+        return 1
+    rate = scan.rate_hz()
+    req = StartTrajectory.Request(kind=a.kind, amplitude=a.amplitude_m, offset=a.offset_m,
+                                  frequency_hz=a.frequency_hz, learn=True, periods=a.periods)
+    resp = scan.call(scan.start_cli, req)
+    print(resp.message, flush=True)
+    if not resp.success:
+        return 1
+    scan.run_id = resp.run_id
+    n_periods = int(resp.n_samples) // int(round(rate / a.frequency_hz))
+    budget_s = 30.0 + 3.0 * n_periods / a.frequency_hz
+    done = spin_until(scan.ex, lambda: len(scan.reports) >= n_periods or scan.stopped(),
+                      budget_s)
+    code = 0
+    if scan.stopped():
+        scan.call(scan.stop_cli, StopTrajectory.Request())
+        print('stopped: the node keeps the best table so far', flush=True)
+    elif not done:
+        print(f'learn_scan: {len(scan.reports)} of {n_periods} periods reported in '
+              f'{budget_s:.0f} s', file=sys.stderr)
+        code = 1
+    if scan.reports:
+        best = min(scan.reports, key=lambda m: m.erms_m)
+        print(f'e_rms first {scan.reports[0].erms_pct:.5f} %, last '
+              f'{scan.reports[-1].erms_pct:.5f} %, best {best.erms_pct:.5f} % '
+              f'(period {best.period})', flush=True)
+    if a.tables:
+        spin_until(scan.ex, lambda: False, 0.2)     # the node stores the run's table
+        if not scan.tables(scan.save_cli, a.tables):
+            code = 1
+    return code
+
+
+def main(argv: list[str] | None = None) -> None:
+    argv = sys.argv[1:] if argv is None else argv
+    a = parse_args(remove_ros_args(['learn_scan', *argv])[1:])
+    default_discovery()
+    stopped = init_with_stop_signals(argv)
+    node = rclpy.create_node('learn_scan')
+    try:
+        code = run(Scan(node, a.namespace, stopped), a)
+    except RuntimeError as exc:
+        print(f'learn_scan: {exc}', file=sys.stderr)
+        code = 1
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    sys.exit(code)
+
+
+if __name__ == '__main__':
+    main()
