@@ -202,6 +202,19 @@ class DriverCore:
         if self.state != ACTIVE:
             return None
         sample = self._read()
+        self.write_command(now_s)
+        return sample
+
+    def read_sample(self) -> Sample | None:
+        """The ADC half of ``tick`` (the fast loop runs read -> control -> write in one
+        tick): the sample, or None if it was rejected or the driver is not active."""
+        return self._read() if self.state == ACTIVE else None
+
+    def write_command(self, now_s: float) -> None:
+        """The DAC half of ``tick``: watchdog, then the latest command (or hold, or the
+        safe ramp) through the limiter."""
+        if self.state != ACTIVE:
+            return
         if (self._last_command_s is not None and not self.fault_reason
                 and now_s - self._last_command_s > self.cfg.watchdog_timeout_s):
             self.n.watchdog_trips += 1
@@ -214,7 +227,6 @@ class DriverCore:
         else:
             target = self._command_v
         self._write_limited(target)
-        return sample
 
     def _read(self) -> Sample | None:
         s = self._sample

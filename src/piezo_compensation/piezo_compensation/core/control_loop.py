@@ -19,6 +19,7 @@ to the safe voltage) until ``reset_fault()``. The record's ``new_fault`` says th
 latched one, so the caller can log it once.
 """
 
+from collections import deque
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -152,7 +153,10 @@ class ControlLoop:
         self.setpoint_m = 0.0
         self.run: TrajectoryRun | None = None
         self._pending_run: TrajectoryRun | None = None
-        self._pending: LoopSettings | None = None
+        # Settings requested for the next sample boundary: a one-slot mailbox (deque
+        # append and popleft are atomic), so a request from the executor thread while the
+        # fast loop's thread steps is never lost or half taken.
+        self._mailbox: deque[LoopSettings] = deque(maxlen=1)
         self._next_run_id = 1
         self.last_k = -1
         self._last_y = 0.0
@@ -182,7 +186,7 @@ class ControlLoop:
                              f'{lim.voltage_max_v:g} V exclude the present output {v:.3f} V '
                              '(the output would jump past the slew limit); move the stage '
                              'inside the new range first')
-        self._pending = settings
+        self._mailbox.append(settings)
 
     def set_setpoint(self, position_m: float, age_s: float = 0.0) -> str:
         """The reference when no trajectory runs. Returns '' or why it was refused (the
@@ -216,7 +220,7 @@ class ControlLoop:
             return self._queue(self._learning_run(spec, periods))
         values = spec.generate(self.rate_hz)
         ff = None
-        s = self._pending or self.settings
+        s = self._latest_settings
         if s.two_dof_enabled and not spec.open_loop_voltage:
             c = s.chain
             clamped = values.clip(c.position_min_m, c.position_max_m)
@@ -231,7 +235,7 @@ class ControlLoop:
         return run
 
     def _learning_run(self, spec: TrajectorySpec, periods: int) -> TrajectoryRun:
-        s = self._pending or self.settings
+        s = self._latest_settings
         if spec.open_loop_voltage:
             raise ValueError('learning needs a closed-loop trajectory, not open-loop volts')
         if not 0 <= periods <= 100_000:
@@ -360,8 +364,8 @@ class ControlLoop:
             self._fault(f'displacement stream restarted (sample {k} after {last})')
         self.last_k = k
         c.samples += 1
-        if self._pending is not None:
-            self._take_pending(self._pending)
+        if self._mailbox:
+            self._take_pending(self._mailbox.popleft())
             if self.run is not None and self.run.learner is not None:
                 self.run.learner.taint('the parameters changed')
         y = self._measure(measured_m, adc_saturated)
@@ -371,8 +375,15 @@ class ControlLoop:
         self._fill(v, run)
         return True
 
+    @property
+    def _latest_settings(self) -> LoopSettings:
+        """The settings the next sample will run with (a pending request, or the present)."""
+        try:
+            return self._mailbox[0]
+        except IndexError:               # none pending (or taken by the loop just now)
+            return self.settings
+
     def _take_pending(self, s: LoopSettings) -> None:
-        self._pending = None
         self.chain.apply(s.chain)
         self.supervisor.set_limits(s.supervision)
         self.settings = s

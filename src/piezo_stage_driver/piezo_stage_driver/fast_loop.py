@@ -1,0 +1,235 @@
+"""The fast sample loop: read the ADC, run the controller, write the DAC, in one thread.
+
+Why: through topics every sample crosses the middleware twice (driver -> ``displacement`` ->
+compensation -> ``command_voltage`` -> driver); on the 2-core development machine that
+round trip caps the wall-clock rate near 1 kHz, below the 4.2 kHz the notch needs. Real
+controllers close the loop in one place and keep the middleware at the edges; so does this.
+
+:class:`FastLoop` owns a thread that waits to each deadline of a fixed grid (sleep, then a
+short spin on the monotonic clock), then does read -> ``controller.step`` -> write and puts
+the sample into a :class:`SampleRing`. Nothing in the tick allocates or logs: messages are
+built from the ring by the node, outside the loop, in batches. A tick that comes late is
+counted (``PeriodicSchedule``: lateness, missed grid points) and the loop goes on from the
+next grid point: never a burst of catch-up samples. Exceptions in a tick latch the driver's
+fault (ramp to the safe voltage on the next ticks) and the loop keeps running.
+
+Real time, where the system allows: SCHED_FIFO for the thread, locked memory, 1 ns timer
+slack (precise sleeps), and a short GIL switch interval so the executor thread gives the
+GIL back within tens of microseconds. What was and was not granted is reported
+(``realtime_report``), never silently assumed. A SCHED_FIFO thread that never sleeps is
+throttled by the kernel (stalls of ~50 ms a second), which is why the loop sleeps most of
+each period and spins only the last ``spin_s``.
+
+No rclpy here: the driver node starts and stops it, and publishes what the ring holds.
+"""
+
+import ctypes
+import ctypes.util
+import math
+import os
+import sys
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from typing import Any, Protocol
+
+from piezo_compensation.core.timing import PeriodicSchedule
+
+from .driver_core import DriverCore
+
+RING_FIELDS = ('t_s', 'position_m', 'adc_v', 'adc_saturated', 'voltage_v', 'reference_m',
+               'error_m', 'learned_m', 'pi_output_m', 'notch_output_m', 'run_id', 'fault',
+               'open_loop', 'voltage_saturated', 'slew_limited', 'position_limited')
+
+
+class Controller(Protocol):
+    """What the fast loop needs of a controller (``ControlLoop`` is one)."""
+
+    def step(self, k: int, measured_m: float, adc_saturated: bool = False) -> Any: ...
+
+    def service_learning(self) -> Any: ...
+
+
+class SampleRing:
+    """Fixed-size ring of per-sample columns: one writer (the loop), one reader (the node).
+
+    Lock-free under the GIL: the writer stores every column of sample n, then publishes
+    ``written = n + 1``; the reader takes ``written`` first and reads only below it. A reader
+    that falls more than ``size`` behind loses the oldest samples, and is told how many.
+    """
+
+    def __init__(self, size: int = 1 << 16) -> None:
+        self.size = size
+        self.cols: dict[str, list[Any]] = {f: [0.0] * size for f in RING_FIELDS}
+        self.written = 0
+
+    def read(self, start: int, max_count: int) -> tuple[int, int, dict[str, list[Any]]]:
+        """Columns of samples [first, first + n) with first >= start; returns (first, lost,
+        columns): ``lost`` samples between ``start`` and ``first`` were overwritten."""
+        end = min(self.written, start + max_count)
+        first = max(start, self.written - self.size + 1)
+        if end <= first:
+            return first, first - start, {f: [] for f in RING_FIELDS}
+        out = {}
+        size = self.size
+        a, b = first % size, end % size
+        for f, col in self.cols.items():
+            out[f] = col[a:b] if a < b else col[a:] + col[:b]
+        # the writer may have lapped us while we copied: drop what it overwrote
+        overrun = self.written - size + 1 - first
+        if overrun > 0:
+            out = {f: v[overrun:] for f, v in out.items()}
+            first += overrun
+        return first, first - start, out
+
+
+def _libc() -> ctypes.CDLL | None:
+    name = ctypes.util.find_library('c')
+    try:
+        return ctypes.CDLL(name, use_errno=True) if name else None
+    except OSError:
+        return None
+
+
+def request_realtime(priority: int, lock_memory: bool) -> list[str]:
+    """Ask for SCHED_FIFO (this thread), 1 ns timer slack and locked memory; return one
+    line per item saying what the system granted."""
+    report = []
+    libc = _libc()
+    if libc is not None and libc.prctl(29, 1, 0, 0, 0) == 0:     # PR_SET_TIMERSLACK, 1 ns
+        report.append('timer slack 1 ns')
+    else:
+        report.append('timer slack: default (prctl failed)')
+    if priority > 0:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            report.append(f'SCHED_FIFO priority {priority}')
+        except (PermissionError, OSError) as exc:
+            report.append(f'SCHED_FIFO refused ({exc.strerror or exc}): running as '
+                          'SCHED_OTHER; give the process CAP_SYS_NICE or an rtprio limit')
+    else:
+        report.append('SCHED_OTHER (fast_loop.priority 0)')
+    if lock_memory:
+        ok = libc is not None and libc.mlockall(3) == 0                 # MCL_CURRENT|FUTURE
+        report.append('memory locked' if ok else
+                      f'mlockall refused (errno {ctypes.get_errno()}): memory may page out')
+    return report
+
+
+class FastLoop:
+    """read -> control -> write at ``rate_hz`` in a thread of its own (module docstring)."""
+
+    def __init__(self, core: DriverCore, controller: Controller, rate_hz: float,
+                 ring: SampleRing | None = None, spin_s: float = 30e-6, priority: int = 0,
+                 lock_memory: bool = False, gil_switch_interval_s: float = 20e-6,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.core, self.controller = core, controller
+        self.period_s = 1.0 / rate_hz
+        self.ring = ring or SampleRing()
+        self.spin_s = spin_s
+        self.priority, self.lock_memory = priority, lock_memory
+        self.gil_switch_interval_s = gil_switch_interval_s
+        self.clock = clock
+        self.schedule: PeriodicSchedule | None = None
+        self.learning_reports: deque[Any] = deque(maxlen=1000)
+        self.realtime_report: list[str] = []
+        self.exceptions = 0
+        self.k = 0
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._old_switch = sys.getswitchinterval()
+
+    # ------------------------------------------------------------ control from the node
+    def start(self) -> None:
+        if self._thread is not None:
+            raise RuntimeError('the fast loop is already running')
+        self._stop.clear()
+        sys.setswitchinterval(self.gil_switch_interval_s)
+        ready = threading.Event()
+        self._thread = threading.Thread(target=self._run, args=(ready,),
+                                        name='piezo-fast-loop', daemon=True)
+        self._thread.start()
+        ready.wait(2.0)
+
+    def stop(self, timeout_s: float = 2.0) -> None:
+        """Stop after the tick in progress; the caller ramps the DAC afterwards."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+            self._thread = None
+        sys.setswitchinterval(self._old_switch)
+
+    @property
+    def running(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    def missed(self, now_s: float) -> int:
+        return self.schedule.missed(now_s) if self.schedule is not None else 0
+
+    # ------------------------------------------------------------ the thread
+    def _run(self, ready: threading.Event) -> None:
+        self.realtime_report = request_realtime(self.priority, self.lock_memory)
+        period = self.period_s
+        clock, sleep = self.clock, time.sleep
+        spin = self.spin_s
+        stop = self._stop.is_set
+        first = clock() + period
+        self.schedule = sched = PeriodicSchedule(period, first)
+        period = sched.period_s
+        deadline = first
+        ready.set()
+        while not stop():
+            wait = deadline - clock() - spin
+            if wait > 0.0:
+                sleep(wait)
+            while clock() < deadline:
+                pass
+            now = clock()
+            sched.tick(now)
+            try:
+                self._tick(now)
+            except Exception as exc:  # noqa: BLE001 - the loop's boundary: never die
+                self.exceptions += 1
+                self.core.latch_fault(f'exception in the fast loop: {exc!r}')
+            # the next grid point after now: a late tick skips, it never bursts
+            deadline = first + (math.floor((clock() - first) / period) + 1) * period
+
+    def _tick(self, now: float) -> None:
+        core = self.core
+        k = self.k
+        s = core.read_sample()
+        if s is not None:
+            rec = self.controller.step(k, s.position_m, s.saturated)
+            y, adc_v, sat = s.position_m, s.adc_v, s.saturated
+        else:                                     # rejected reading: the loop holds y
+            rec = self.controller.step(k, math.nan, False)
+            y, adc_v, sat = math.nan, math.nan, False
+        if rec is not None:
+            core.on_command(rec.voltage_v, now)
+        core.write_command(now)
+        ring = self.ring
+        i = ring.written % ring.size
+        c = ring.cols
+        c['t_s'][i] = now
+        c['position_m'][i] = y
+        c['adc_v'][i] = adc_v
+        c['adc_saturated'][i] = sat
+        c['voltage_v'][i] = core.voltage_v
+        if rec is not None:
+            c['reference_m'][i] = rec.reference_m
+            c['error_m'][i] = rec.error_m
+            c['learned_m'][i] = rec.learned_m
+            c['pi_output_m'][i] = rec.pi_output_m
+            c['notch_output_m'][i] = rec.notch_output_m
+            c['run_id'][i] = rec.run_id
+            c['fault'][i] = rec.fault or core.fault
+            c['open_loop'][i] = rec.open_loop
+            c['voltage_saturated'][i] = rec.voltage_saturated
+            c['slew_limited'][i] = rec.slew_limited
+            c['position_limited'][i] = rec.position_limited
+        ring.written += 1
+        self.k = k + 1
+        report = self.controller.service_learning()
+        if report is not None:
+            self.learning_reports.append(report)
