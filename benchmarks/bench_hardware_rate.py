@@ -1,39 +1,102 @@
-"""Highest wall-clock rate the driver + compensation loop sustains (docs/design.md §4).
+"""Wall-clock rate of the hardware path: driver + compensation in one process (docs/design.md §4).
 
-Runs the hardware graph in one process (driver on the fake backend, compensation stepping once
-per displacement sample) for a few seconds at each candidate rate and prints achieved rate,
-missed ticks, lateness and the share of samples that got their command back in time. The
-hardware launch file's default rate is the highest one here with < 1 % missed samples.
+For each rate: the driver's fast loop (read -> ControlLoop.step -> write in one thread) on the
+chosen backend, with ``record_bag`` in another process recording the three batch topics;
+``--topic-loop`` measures the slow path instead (the compensation node stepping on each
+``displacement`` message). One JSON object per rate and line with ``--json``:
 
-    .venv/bin/python benchmarks/bench_hardware_rate.py [--seconds 5] [--rates 1000 2000 ...]
+    backend rate_hz achieved_hz missed_pct lateness_p50_us lateness_p99_us lateness_max_us
+    commands_per_sample faults bursts recorded_samples_lost [io_us_per_sample (iio)]
+
+``recorded_samples_lost``: samples missing from the recorded batch topics between the first
+and the last recorded one, plus those the ring overwrote before they were published.
+``iio`` runs against a fake sysfs tree on tmpfs (/dev/shm); ``io_us_per_sample`` is the cost
+of one ADC read + one DAC write there.
+
+    .venv/bin/python benchmarks/bench_hardware_rate.py --backend fake --rates 5000 10000 20000 \\
+        --seconds 10 --json
 """
 
 import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
 import time
 
+import numpy as np
 import rclpy
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.experimental import EventsExecutor
 
 from piezo_bringup.run_graph import default_discovery, ros_args
 from piezo_bringup.run_hardware import activate, make_hardware_nodes
 from piezo_compensation.ros.runner import spin_for
-from piezo_stage_driver.backends.fake import FakeBackend
+from piezo_compensation.tools.bag_io import read_batches, topic_counts
+
+EXECUTOR = SingleThreadedExecutor if os.environ.get('BENCH_EXECUTOR') == 'single' \
+    else EventsExecutor
+BATCH_TOPICS = ('displacement_batch', 'command_voltage_batch', 'controller_state_batch')
+INDEX_FIELD = {'displacement_batch': 'position_m', 'command_voltage_batch': 'voltage_v',
+               'controller_state_batch': 'voltage_v'}
 
 
-def run_at(rate_hz, seconds):
+def fake_iio_tree(root):
+    """A 16-bit 0-10 V DAC/ADC pair in sysfs form (the iio backend's files)."""
+    os.makedirs(root, exist_ok=True)
+    for name, text in (('out_voltage0_raw', '0\n'), ('in_voltage0_raw', '1000\n'),
+                       ('out_voltage0_scale', f'{10000 / 65536!r}\n'),
+                       ('in_voltage_scale', f'{10000 / 65536!r}\n')):
+        with open(os.path.join(root, name), 'w') as f:
+            f.write(text)
+    return root
+
+
+def io_cost_us(backend, n=2000):
+    t0 = time.perf_counter()
+    for i in range(n):
+        backend.read_voltage()
+        backend.write_voltage(0.001 * (i % 100))
+    return (time.perf_counter() - t0) / n * 1e6
+
+
+def start_recorder(out_dir):
+    exe = [sys.executable, '-m', 'piezo_bringup.record_bag', '--out', out_dir, *BATCH_TOPICS]
+    return subprocess.Popen(exe, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def recorded_lost(bag, total_samples):
+    """Of the loop's samples 0 .. total_samples - 1, how many the recording of the worst
+    batch topic lacks (the recorder runs from before the loop starts to after it stops)."""
+    worst = 0
+    for t in BATCH_TOPICS:
+        cols = read_batches(bag, t, ('sample_index', INDEX_FIELD[t]))
+        k = np.unique(cols['sample_index'])
+        worst = max(worst, total_samples - int(np.count_nonzero(k < total_samples)))
+    return worst
+
+
+def run_at(backend, rate_hz, seconds, topic_loop, tmp, record=True, extra=()):
     ctx = rclpy.context.Context()
     rclpy.init(context=ctx)
-    params = ['-p', f'rate_hz:={float(rate_hz)!r}', '-p', 'backend:=fake',
+    params = ['-p', f'rate_hz:={float(rate_hz)!r}', '-p', f'backend:={backend}',
               '-p', 'notch.enabled:=false', '-p', f'notch.f0_hz:={0.4 * rate_hz!r}',
-              '-p', 'watchdog.timeout_s:=0.5']
-    fake = FakeBackend(log_limit=10000)
-    driver, comp = make_hardware_nodes(ros_args(use_sim_time=False, extra=params),
-                                       backend_factory=lambda v: fake, context=ctx)
-    ex = EventsExecutor(context=ctx)
+              '-p', 'watchdog.timeout_s:=0.5',
+              '-p', f'fast_loop.enabled:={"false" if topic_loop else "true"}']
+    if backend == 'iio':
+        params += ['-p', f'iio.device_path:={fake_iio_tree(os.path.join(tmp, "iio"))}']
+    for p in extra:
+        params += ['-p', p]
+    driver, comp = make_hardware_nodes(ros_args(use_sim_time=False, extra=params), context=ctx)
+    ex = EXECUTOR(context=ctx)
     ex.add_node(driver)
     ex.add_node(comp)
+    bag = os.path.join(tmp, f'bag_{backend}_{int(rate_hz)}')
+    rec = start_recorder(bag) if record and not topic_loop else None
     activate(driver)
-    spin_for(ex, 1.0, 0.01)
+    spin_for(ex, 2.0, 0.01)                       # the recorder matches, the loop settles
     n0, c0 = driver.core.n.samples, comp.loop.counters.samples
     m0 = driver.missed_ticks(time.monotonic())
     t0 = time.monotonic()
@@ -41,42 +104,66 @@ def run_at(rate_hz, seconds):
     dt = time.monotonic() - t0
     n = driver.core.n.samples - n0
     missed = driver.missed_ticks(time.monotonic()) - m0
-    bursts = driver._schedule.bursts
-    l50, l99, lmax = driver._schedule.lateness.percentiles()
+    sched = driver.schedule
+    bursts = sched.bursts
+    l50, l99, lmax = sched.lateness.percentiles()
     stepped = comp.loop.counters.samples - c0
+    writes = driver.core.n.writes
     faults = driver.core.n.faults + comp.loop.counters.faults
+    io_us = io_cost_us(driver.core.backend) if backend == 'iio' else None
+    total = driver.fast.k if driver.fast is not None else 0
+    driver.stop_fast_loop()
+    spin_for(ex, 1.0, 0.01)                       # the last batches reach the recorder
     driver.core.safe_exit()
     for node in (driver, comp):
         ex.remove_node(node)
         node.destroy_node()
     ex.shutdown()
     rclpy.shutdown(context=ctx)
-    expected = rate_hz * dt
-    return dict(rate_hz=rate_hz, achieved_hz=n / dt, missed_pct=100 * missed / expected,
-                lateness_p50_us=l50 * 1e6,
-                lateness_p99_us=l99 * 1e6, lateness_max_us=lmax * 1e6,
-                commands_per_sample=stepped / max(n, 1), faults=faults, bursts=bursts)
+    out = dict(backend=backend, rate_hz=rate_hz, achieved_hz=n / dt,
+               missed_pct=100 * missed / (rate_hz * dt), lateness_p50_us=l50 * 1e6,
+               lateness_p99_us=l99 * 1e6, lateness_max_us=lmax * 1e6,
+               commands_per_sample=stepped / max(n, 1), faults=faults, bursts=bursts,
+               recorded_samples_lost=None, loop='topic' if topic_loop else 'fast')
+    if rec is not None:
+        rec.send_signal(signal.SIGINT)
+        rec.wait(30)
+        counts = topic_counts(bag)
+        out['recorded_samples_lost'] = recorded_lost(bag, total)
+        out['loop_samples'] = total
+        out['recorded_messages'] = sum(counts.values())
+    if io_us is not None:
+        out['io_us_per_sample'] = io_us
+    out['dac_writes'] = writes
+    return out
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument('--seconds', type=float, default=5.0)
-    parser.add_argument('--rates', type=float, nargs='+',
-                        default=[1000, 2000, 3000, 4000, 5000, 6000])
-    a = parser.parse_args()
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument('--backend', choices=('fake', 'sim', 'iio'), default='fake')
+    ap.add_argument('--rates', type=float, nargs='+', default=[5000, 10000, 20000])
+    ap.add_argument('--seconds', type=float, default=10.0)
+    ap.add_argument('--topic-loop', action='store_true',
+                    help='the slow path: compensation stepping on each displacement message')
+    ap.add_argument('--no-record', action='store_true', help='no recorder process')
+    ap.add_argument('-p', dest='params', action='append', default=[],
+                    help='extra node parameter name:=value (e.g. fast_loop.priority:=0)')
+    ap.add_argument('--json', action='store_true', help='one JSON object per rate and line')
+    a = ap.parse_args()
     default_discovery()
-    print(f'{"rate Hz":>8} {"achieved":>9} {"missed %":>9} {"late p50 us":>12} '
-          f'{"p99 us":>9} {"max us":>9} {"cmd/sample":>10} {"faults":>6} {"bursts":>6}')
-    best = None
-    for r in a.rates:
-        x = run_at(r, a.seconds)
-        print(f'{r:8.0f} {x["achieved_hz"]:9.1f} {x["missed_pct"]:9.2f} '
-              f'{x["lateness_p50_us"]:12.1f} {x["lateness_p99_us"]:9.1f} '
-              f'{x["lateness_max_us"]:9.1f} {x["commands_per_sample"]:10.3f} {x["faults"]:6d} '
-              f'{x["bursts"]:6d}')
-        if x['missed_pct'] < 1.0 and x['faults'] == 0 and x['commands_per_sample'] > 0.99:
-            best = r
-    print(f'highest rate with < 1 % missed samples, no fault, every sample commanded: {best} Hz')
+    with tempfile.TemporaryDirectory(dir='/dev/shm' if os.path.isdir('/dev/shm') else None) \
+            as tmp:
+        for r in a.rates:
+            x = run_at(a.backend, r, a.seconds, a.topic_loop, tmp, not a.no_record, a.params)
+            if a.json:
+                print(json.dumps(x), flush=True)
+            else:
+                print(f"{x['backend']:5s} {x['loop']:5s} {r:8.0f} Hz: achieved "
+                      f"{x['achieved_hz']:9.1f}, missed {x['missed_pct']:6.3f} %, late p50/p99/"
+                      f"max {x['lateness_p50_us']:.1f}/{x['lateness_p99_us']:.1f}/"
+                      f"{x['lateness_max_us']:.1f} us, cmd/sample "
+                      f"{x['commands_per_sample']:.4f}, faults {x['faults']}, bursts "
+                      f"{x['bursts']}, recorded lost {x['recorded_samples_lost']}", flush=True)
 
 
 if __name__ == '__main__':

@@ -14,6 +14,7 @@
   <exec_depend>diagnostic_msgs</exec_depend>
   <exec_depend>piezo_interfaces</exec_depend>
   <exec_depend>piezo_compensation</exec_depend>
+  <exec_depend>piezo_sim</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
 

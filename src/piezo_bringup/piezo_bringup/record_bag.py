@@ -19,7 +19,13 @@ from .recorder import BagRecorder
 KNOWN = {'setpoint': (pm.Setpoint, 'piezo_interfaces/msg/Setpoint'),
          'command_voltage': (pm.CommandVoltage, 'piezo_interfaces/msg/CommandVoltage'),
          'displacement': (pm.Displacement, 'piezo_interfaces/msg/Displacement'),
-         'controller_state': (pm.ControllerState, 'piezo_interfaces/msg/ControllerState')}
+         'controller_state': (pm.ControllerState, 'piezo_interfaces/msg/ControllerState'),
+         # the fast loop's batches: every sample, a few hundred messages a second
+         'displacement_batch': (pm.DisplacementBatch, 'piezo_interfaces/msg/DisplacementBatch'),
+         'command_voltage_batch': (pm.CommandVoltageBatch,
+                                   'piezo_interfaces/msg/CommandVoltageBatch'),
+         'controller_state_batch': (pm.ControllerStateBatch,
+                                    'piezo_interfaces/msg/ControllerStateBatch')}
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -2,13 +2,17 @@
 
 The same graph as ``launch/hardware.launch.py`` for machines without ``ros2 launch``: reads the
 parameter YAML, brings the driver through configure -> activate, spins until SIGINT/SIGTERM or
-``--duration-s``, then writes the safe voltage by a direct backend call and exits. The
-compensation node steps once per displacement sample (the driver is the clock), so there is
-one command per ADC sample and no beat between two timers.
+``--duration-s``, then writes the safe voltage by a direct backend call and exits.
+With ``fast_loop.enabled`` (``hardware.yaml``) the driver's fast loop reads the ADC, steps the
+compensation node's control loop and writes the DAC in one thread, and publishes batches;
+without it the compensation node steps once per ``displacement`` message (the topic loop,
+the slow path: ~1 kHz here).
 
     ros2 run piezo_bringup run_hardware --params-file config/hardware.yaml
     ros2 run piezo_bringup run_hardware --params-file config/hardware.yaml \\
         -p backend:=fake --duration-s 10      # dry run without hardware
+    ros2 run piezo_bringup run_hardware --params-file config/hardware.yaml \
+        -p backend:=sim                       # the simulated stage on the wall clock
 """
 
 import argparse
@@ -24,9 +28,16 @@ from .run_graph import default_discovery, ros_args
 
 
 def make_hardware_nodes(args, backend_factory=None, context=None):
+    """Driver + compensation; with ``fast_loop.enabled`` (both nodes) the driver's fast loop
+    steps the compensation node's control loop directly, in this process."""
     kw = {} if context is None else {'context': context}
     driver = DriverNode(backend_factory=backend_factory, cli_args=args, **kw)
     comp = CompensationNode(cli_args=args, **kw)
+    if driver.fast_mode != comp.external:
+        raise RuntimeError('set fast_loop.enabled the same for the driver and the compensation '
+                           f'node (driver {driver.fast_mode}, compensation {comp.external})')
+    if driver.fast_mode:
+        driver.attach_controller(comp.loop, comp.publish_learning_report)
     return driver, comp
 
 

@@ -52,7 +52,9 @@ class CompensationNode(Node):
         super().__init__('compensation', **kwargs)
         self._values = {s.name: declare(self, s.name, s.default, s.description, s.read_only)
                         for s in SPECS}
-        lockstep = self._values['lockstep']
+        # external: the driver's fast loop in this process steps self.loop (run_hardware)
+        self.external = bool(self._values['fast_loop.enabled'])
+        lockstep = self._values['lockstep'] and not self.external
         self.loop = ControlLoop(settings_from_values(self._values), lockstep=lockstep)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         accept_numbers_given_as_text(self)
@@ -88,12 +90,13 @@ class CompensationNode(Node):
         self.create_timer(self._wd_period, self._on_watchdog, clock=steady)
         self.create_timer(1.0, self._publish_diagnostics, clock=steady)
         self._schedule = None
-        if not lockstep:
+        self._wd_samples = 0
+        if not lockstep and not self.external:
             self._schedule = PeriodicSchedule(self.loop.ts, time.monotonic() + self.loop.ts)
             self.create_timer(self.loop.ts, self._on_timer, clock=steady)
-        self.get_logger().info(
-            f"compensation at {self._values['rate_hz']:g} Hz, "
-            f"{'lockstep on displacement' if lockstep else 'wall-clock timer'}")
+        mode = ("stepped by the driver's fast loop" if self.external else
+                'lockstep on displacement' if lockstep else 'wall-clock timer')
+        self.get_logger().info(f"compensation at {self._values['rate_hz']:g} Hz, {mode}")
 
     # ---------------------------------------------------------------- parameters
     def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
@@ -172,6 +175,8 @@ class CompensationNode(Node):
 
     # ---------------------------------------------------------------- the loop
     def _on_displacement(self, msg: Displacement) -> None:
+        if self.external:                  # decimated copies of what the fast loop stepped
+            return
         if self.loop.lockstep:
             self._control(msg)
         else:
@@ -196,10 +201,15 @@ class CompensationNode(Node):
         if report is not None:
             self._publish_learning(msg, report)
 
-    def _publish_learning(self, msg: Displacement, r: PeriodReport) -> None:
+    def publish_learning_report(self, r: PeriodReport) -> None:
+        """A period reported by the fast loop (run_hardware wires the driver to this)."""
+        self._publish_learning(None, r)
+
+    def _publish_learning(self, msg: Displacement | None, r: PeriodReport) -> None:
         m = LearningPeriod(run_id=r.run_id, period=r.period, erms_m=r.erms_m,
                            erms_pct=r.erms_pct, updated=r.updated, state=r.state)
-        m.header.stamp = msg.header.stamp
+        m.header.stamp = msg.header.stamp if msg is not None else \
+            self.get_clock().now().to_msg()
         self.pub_learning.publish(m)
         self.get_logger().info(f'learning run {r.run_id} period {r.period}: e_rms '
                                f'{r.erms_m * 1e9:.1f} nm ({r.erms_pct:.4f} %), {r.state}')
@@ -246,6 +256,13 @@ class CompensationNode(Node):
     def _on_watchdog(self) -> None:
         self._refresh_state_wanted()
         now = time.monotonic()
+        if self.external:
+            # stepped in another thread: samples counted since the last check are the sign
+            # of life (the driver's fast loop has its own fault handling for the stream)
+            n = self.loop.counters.samples
+            if n != self._wd_samples:
+                self._last_sample_wall = now
+                self._wd_samples = n
         timeout = self._values['watchdog.timeout_s']
         if now - self._wd_last_tick > 2 * self._wd_period + timeout:
             # This process itself was not running (paused, swapped, blocked by a caller):

@@ -34,7 +34,9 @@ from piezo_compensation.ros.runner import run_nodes
 from piezo_interfaces.msg import CommandVoltage, Displacement
 
 from . import backends
+from .batch_publisher import BatchPublisher
 from .driver_core import ACTIVE, DriverConfig, DriverCore
+from .fast_loop import FastLoop
 
 _D = DriverConfig()
 _L = VoltageLimits()
@@ -62,6 +64,19 @@ PARAMS = (
     ('fake.loopback_m_per_v', 0.5e-6, 'fake backend only: metres per piezo volt'),
     ('controller_node', 'compensation', 'the compensation node whose rate_hz must equal ours '
      '(name relative to our namespace; empty: no check)'),
+    ('fast_loop.enabled', False, 'read -> control -> write in one thread of this process, '
+     "the compensation node's loop attached (run_hardware); false: commands by topic"),
+    ('fast_loop.priority', 80, 'SCHED_FIFO priority of the fast loop thread (0: SCHED_OTHER); '
+     'refused without CAP_SYS_NICE / an rtprio limit, which the log says'),
+    ('fast_loop.lock_memory', True, 'mlockall for the fast loop (refused without a memlock '
+     'limit, which the log says)'),
+    ('fast_loop.spin_us', 30.0, 'the loop sleeps to this much before each deadline, then '
+     'spins [us]'),
+    ('fast_loop.gil_switch_interval_us', 20.0, 'Python GIL switch interval while the fast '
+     'loop runs: how long another thread may keep the GIL from it [us]'),
+    ('batch.rate_hz', 100.0, 'batch topics published this often (fast loop) [Hz]'),
+    ('batch.per_sample_rate_hz', 100.0, 'per-sample topics decimated to about this rate '
+     '(fast loop; each message costs the loop GIL time) [Hz]'),
 )
 
 
@@ -128,6 +143,11 @@ class DriverNode(LifecycleNode):
         self.backend = None
         self._timer = None
         self._schedule = None
+        self._controller = None          # the fast loop's controller (attach_controller)
+        self._on_learning_report = None
+        self.fast: FastLoop | None = None
+        self._batch: BatchPublisher | None = None
+        self._batch_timer = None
         self._k = 0
         self._msg = Displacement()
         self._msg.header.frame_id = 'stage'
@@ -144,6 +164,17 @@ class DriverNode(LifecycleNode):
         self.create_timer(1.0, self.rate_check.ask, clock=self._steady)
         self.get_logger().info('driver unconfigured; configure to open the device')
 
+    def attach_controller(self, controller, on_learning_report=None) -> None:
+        """The controller the fast loop steps (``ControlLoop`` of the compensation node in
+        this process); ``on_learning_report(report)`` is called on the executor for every
+        finished learning period."""
+        self._controller = controller
+        self._on_learning_report = on_learning_report
+
+    @property
+    def fast_mode(self) -> bool:
+        return bool(self.get_parameter('fast_loop.enabled').value)
+
     def _values(self):
         return {name: self.get_parameter(name).value for name, _, _ in PARAMS}
 
@@ -156,6 +187,11 @@ class DriverNode(LifecycleNode):
     # ------------------------------------------------------------ transitions
     def on_configure(self, state):
         values = self._values()
+        if values['fast_loop.enabled'] and self._controller is None:
+            self.get_logger().error('configure failed: fast_loop.enabled needs the compensation '
+                                    "node's loop in this process (run_hardware, or "
+                                    'attach_controller)')
+            return TransitionCallbackReturn.FAILURE
         self.rate_check.ask()
         try:
             self.backend = (self._backend_factory(values) if self._backend_factory
@@ -180,10 +216,62 @@ class DriverNode(LifecycleNode):
             self.get_logger().error(f'activate refused: {why}')
             return TransitionCallbackReturn.FAILURE
         self.core.activate()
-        self._schedule = PeriodicSchedule(self.core.ts, time.monotonic() + self.core.ts)
-        self._timer = self.create_timer(self.core.ts, self._on_tick, clock=self._steady)
-        self.get_logger().info('active: sampling and accepting command_voltage')
+        if self.fast_mode:
+            self._start_fast()
+        else:
+            self._schedule = PeriodicSchedule(self.core.ts, time.monotonic() + self.core.ts)
+            self._timer = self.create_timer(self.core.ts, self._on_tick, clock=self._steady)
+            self.get_logger().info('active: sampling and accepting command_voltage')
         return super().on_activate(state)
+
+    def _start_fast(self) -> None:
+        v = self._values()
+        self.fast = FastLoop(self.core, self._controller, self.core.cfg.rate_hz,
+                             spin_s=float(v['fast_loop.spin_us']) * 1e-6,
+                             priority=int(v['fast_loop.priority']),
+                             lock_memory=bool(v['fast_loop.lock_memory']),
+                             gil_switch_interval_s=float(v['fast_loop.gil_switch_interval_us'])
+                             * 1e-6)
+        every = max(1, round(self.core.cfg.rate_hz / float(v['batch.per_sample_rate_hz'])))
+        fast = self.fast
+        # a publish holds the GIL ~20 us: only where the loop has that much before its tick
+        quiet_s = min(40e-6, 0.4 * self.core.ts)
+        self._batch = BatchPublisher(self, fast.ring, self.core.ts, every, self._pub_disp,
+                                     before_publish=lambda: fast.wait_quiet(quiet_s))
+        self.fast.start()
+        self._batch_timer = self.create_timer(1.0 / float(v['batch.rate_hz']),
+                                              self._publish_batches, clock=self._steady)
+        log = self.get_logger()
+        log.info(f'active: fast loop at {self.core.cfg.rate_hz:g} Hz in one thread '
+                 f"(read -> control -> write), batches at {v['batch.rate_hz']:g} Hz; "
+                 + '; '.join(self.fast.realtime_report))
+        if any('refused' in x for x in self.fast.realtime_report):
+            log.warn('the fast loop runs without real-time scheduling or locked memory: '
+                     'expect more lateness under load (see the line above)')
+
+    def _publish_batches(self) -> None:
+        if self._batch is not None:
+            self._batch.publish()
+        fast = self.fast
+        while fast is not None and fast.learning_reports:
+            report = fast.learning_reports.popleft()
+            if self._on_learning_report is not None:
+                self._on_learning_report(report)
+
+    def stop_fast_loop(self) -> None:
+        """Stop the fast loop's thread (before any ramp: one writer at a time), then
+        publish what it recorded last."""
+        if self.fast is not None:
+            self.fast.stop()
+            self._publish_batches()
+            self.get_logger().info(
+                f'fast loop stopped: {self.fast.k} samples, {self._batch.published} '
+                f'published in batches, {self._batch.lost} lost')
+            self._batch.destroy()
+            self.fast = self._batch = None
+        if self._batch_timer is not None:
+            self.destroy_timer(self._batch_timer)
+            self._batch_timer = None
 
     def on_controller_rate(self, rate_hz: float) -> None:
         """The controller's rate arrived: a mismatch while active is a fault."""
@@ -220,6 +308,7 @@ class DriverNode(LifecycleNode):
         return TransitionCallbackReturn.SUCCESS
 
     def _stop_timer(self):
+        self.stop_fast_loop()
         if self._timer is not None:
             self.destroy_timer(self._timer)
             self._timer = None
@@ -227,7 +316,7 @@ class DriverNode(LifecycleNode):
     # ------------------------------------------------------------ per sample
     def _on_command(self, msg):
         core = self.core
-        if core is None:
+        if core is None or self.fast is not None:    # the fast loop commands in-process
             return
         if not core.on_command(msg.voltage_v, time.monotonic()) and core.state == ACTIVE \
                 and core.fault:
@@ -257,15 +346,22 @@ class DriverNode(LifecycleNode):
         except Exception as exc:  # noqa: BLE001 - the callback boundary: never die (E2)
             core.latch_fault(f'exception in the sample loop: {exc!r}')
 
+    @property
+    def schedule(self) -> PeriodicSchedule | None:
+        """The tick grid in use: the fast loop's, or the sample timer's."""
+        return self.fast.schedule if self.fast is not None else self._schedule
+
     def missed_ticks(self, now_s: float) -> int:
-        """Sample-timer grid points without a tick since activation (0 before)."""
-        return self._schedule.missed(now_s) if self._schedule is not None else 0
+        """Sample grid points without a tick since activation (0 before)."""
+        sched = self.schedule
+        return sched.missed(now_s) if sched is not None else 0
 
     def lateness_percentiles_us(self) -> tuple[float, float, float]:
-        """p50, p99, max lateness of the sample timer [us] (NaN before activation)."""
-        if self._schedule is None:
+        """p50, p99, max lateness of the sample ticks [us] (NaN before activation)."""
+        sched = self.schedule
+        if sched is None:
             return (float('nan'),) * 3
-        return tuple(x * 1e6 for x in self._schedule.lateness.percentiles())
+        return tuple(x * 1e6 for x in sched.lateness.percentiles())
 
     def _on_reset(self, req, resp):
         if self.core is None:
@@ -288,12 +384,19 @@ class DriverNode(LifecycleNode):
             values.update(achieved_rate_hz=self._rate.rate(now, n.samples),
                           voltage_v=core.voltage_v,
                           fault_latched=core.fault, fault_reason=core.fault_reason)
-            if self._schedule is not None:
-                l50, l99, lmax = self._schedule.lateness.percentiles()
-                values.update(missed_ticks=self._schedule.missed(now),
-                              burst_ticks_skipped=self._schedule.bursts,
+            sched = self.schedule
+            if sched is not None:
+                l50, l99, lmax = sched.lateness.percentiles()
+                values.update(missed_ticks=sched.missed(now),
+                              burst_ticks_skipped=sched.bursts,
                               lateness_p50_us=l50 * 1e6,
                               lateness_p99_us=l99 * 1e6, lateness_max_us=lmax * 1e6)
+            if self.fast is not None:
+                values.update(fast_loop=True, fast_loop_exceptions=self.fast.exceptions,
+                              realtime='; '.join(self.fast.realtime_report))
+            if self._batch is not None:
+                values.update(batch_samples_published=self._batch.published,
+                              batch_samples_lost=self._batch.lost)
         ok = core is None or not core.fault
         msg = (core.fault_reason if core is not None and core.fault else values['state'])
         self._pub_diag.publish(diagnostic_array(self, 'driver', ok, msg, values))
@@ -302,6 +405,7 @@ class DriverNode(LifecycleNode):
 def write_safe_voltage_at_exit(driver: DriverNode, signals: list[int]) -> None:
     """At exit (signal, error, end of run): ramp to the safe voltage by direct backend
     calls, not by a publish (the middleware may already be gone), and say so."""
+    driver.stop_fast_loop()
     if driver.core is not None:
         driver.core.safe_exit()
         why = f'signal {signals[0]}' if signals else 'end of run'

@@ -30,6 +30,7 @@ import os
 import sys
 import threading
 import time
+from array import array
 from collections import deque
 from collections.abc import Callable
 from typing import Any, Protocol
@@ -38,9 +39,13 @@ from piezo_compensation.core.timing import PeriodicSchedule
 
 from .driver_core import DriverCore
 
-RING_FIELDS = ('t_s', 'position_m', 'adc_v', 'adc_saturated', 'voltage_v', 'reference_m',
-               'error_m', 'learned_m', 'pi_output_m', 'notch_output_m', 'run_id', 'fault',
-               'open_loop', 'voltage_saturated', 'slew_limited', 'position_limited')
+# Column -> array typecode. Typed arrays: a slice goes into a message's array field without
+# rclpy checking it element by element (what a list costs, GIL held, per batch).
+RING_FIELDS = {'t_s': 'd', 'position_m': 'd', 'adc_v': 'd', 'adc_saturated': 'B',
+               'voltage_v': 'd', 'reference_m': 'd', 'error_m': 'd', 'learned_m': 'd',
+               'pi_output_m': 'd', 'notch_output_m': 'd', 'run_id': 'I', 'flags': 'B'}
+# ControllerStateBatch.flags bits
+OPEN_LOOP, VOLTAGE_SATURATED, SLEW_LIMITED, POSITION_LIMITED, FAULT = 1, 2, 4, 8, 16
 
 
 class Controller(Protocol):
@@ -61,16 +66,16 @@ class SampleRing:
 
     def __init__(self, size: int = 1 << 16) -> None:
         self.size = size
-        self.cols: dict[str, list[Any]] = {f: [0.0] * size for f in RING_FIELDS}
+        self.cols: dict[str, array] = {f: array(t, [0]) * size for f, t in RING_FIELDS.items()}
         self.written = 0
 
-    def read(self, start: int, max_count: int) -> tuple[int, int, dict[str, list[Any]]]:
+    def read(self, start: int, max_count: int) -> tuple[int, int, dict[str, array]]:
         """Columns of samples [first, first + n) with first >= start; returns (first, lost,
         columns): ``lost`` samples between ``start`` and ``first`` were overwritten."""
         end = min(self.written, start + max_count)
         first = max(start, self.written - self.size + 1)
         if end <= first:
-            return first, first - start, {f: [] for f in RING_FIELDS}
+            return first, first - start, {f: array(t) for f, t in RING_FIELDS.items()}
         out = {}
         size = self.size
         a, b = first % size, end % size
@@ -136,6 +141,7 @@ class FastLoop:
         self.realtime_report: list[str] = []
         self.exceptions = 0
         self.k = 0
+        self.deadline = math.inf         # monotonic time of the next tick
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._old_switch = sys.getswitchinterval()
@@ -167,6 +173,17 @@ class FastLoop:
     def missed(self, now_s: float) -> int:
         return self.schedule.missed(now_s) if self.schedule is not None else 0
 
+    def wait_quiet(self, budget_s: float) -> None:
+        """Return when the loop has at least ``budget_s`` before its next tick (at once if
+        it is not running). Why: rclpy's publish is C code that holds the GIL for 15-20 us;
+        called right after a tick it cannot delay the next one."""
+        if not self.running:
+            return
+        clock = self.clock
+        t_end = clock() + 4 * self.period_s       # never wait for long
+        while self.deadline - clock() < budget_s and clock() < t_end:
+            time.sleep(0)                         # give the GIL to the loop's thread
+
     # ------------------------------------------------------------ the thread
     def _run(self, ready: threading.Event) -> None:
         self.realtime_report = request_realtime(self.priority, self.lock_memory)
@@ -177,7 +194,7 @@ class FastLoop:
         first = clock() + period
         self.schedule = sched = PeriodicSchedule(period, first)
         period = sched.period_s
-        deadline = first
+        deadline = self.deadline = first
         ready.set()
         while not stop():
             wait = deadline - clock() - spin
@@ -186,18 +203,35 @@ class FastLoop:
             while clock() < deadline:
                 pass
             now = clock()
-            sched.tick(now)
-            try:
-                self._tick(now)
-            except Exception as exc:  # noqa: BLE001 - the loop's boundary: never die
-                self.exceptions += 1
-                self.core.latch_fault(f'exception in the fast loop: {exc!r}')
-            # the next grid point after now: a late tick skips, it never bursts
-            deadline = first + (math.floor((clock() - first) / period) + 1) * period
+            if sched.tick(now):           # False: less than half a period after the last
+                try:
+                    self._tick(now)
+                except Exception as exc:  # noqa: BLE001 - the loop's boundary: never die
+                    self._after_exception(exc, now)
+            # the next grid point at least half a period after this tick: a late tick
+            # skips grid points (counted as missed), it never bursts
+            deadline = first + (math.floor((now - first) / period + 0.5) + 1) * period
+            self.deadline = deadline
+
+    def _after_exception(self, exc: Exception, now: float) -> None:
+        """Fault latched (the driver ramps to the safe voltage), this tick's DAC write
+        still done: the ramp must not wait for a tick that works. The sample is recorded
+        (NaN, fault flag) so the ring's index stays the controller's sample index."""
+        self.exceptions += 1
+        core = self.core
+        if not core.fault:
+            core.latch_fault(f'exception in the fast loop: {exc!r}')
+        try:
+            core.write_command(now)
+        except Exception:  # noqa: BLE001 - the DAC itself failed: its own counters say so
+            pass
+        if self.ring.written < self.k:
+            self._record(now, math.nan, math.nan, False, None)
 
     def _tick(self, now: float) -> None:
         core = self.core
         k = self.k
+        self.k = k + 1                            # a failing step does not stall the index
         s = core.read_sample()
         if s is not None:
             rec = self.controller.step(k, s.position_m, s.saturated)
@@ -208,13 +242,20 @@ class FastLoop:
         if rec is not None:
             core.on_command(rec.voltage_v, now)
         core.write_command(now)
+        self._record(now, y, adc_v, sat, rec)
+        report = self.controller.service_learning()
+        if report is not None:
+            self.learning_reports.append(report)
+
+    def _record(self, now: float, y: float, adc_v: float, sat: bool, rec: Any) -> None:
+        core = self.core
         ring = self.ring
         i = ring.written % ring.size
         c = ring.cols
         c['t_s'][i] = now
         c['position_m'][i] = y
         c['adc_v'][i] = adc_v
-        c['adc_saturated'][i] = sat
+        c['adc_saturated'][i] = 1 if sat else 0
         c['voltage_v'][i] = core.voltage_v
         if rec is not None:
             c['reference_m'][i] = rec.reference_m
@@ -223,13 +264,13 @@ class FastLoop:
             c['pi_output_m'][i] = rec.pi_output_m
             c['notch_output_m'][i] = rec.notch_output_m
             c['run_id'][i] = rec.run_id
-            c['fault'][i] = rec.fault or core.fault
-            c['open_loop'][i] = rec.open_loop
-            c['voltage_saturated'][i] = rec.voltage_saturated
-            c['slew_limited'][i] = rec.slew_limited
-            c['position_limited'][i] = rec.position_limited
+            c['flags'][i] = ((OPEN_LOOP if rec.open_loop else 0)
+                             | (VOLTAGE_SATURATED if rec.voltage_saturated else 0)
+                             | (SLEW_LIMITED if rec.slew_limited else 0)
+                             | (POSITION_LIMITED if rec.position_limited else 0)
+                             | (FAULT if rec.fault or core.fault else 0))
+        else:
+            for f in ('reference_m', 'error_m', 'learned_m', 'pi_output_m', 'notch_output_m'):
+                c[f][i] = math.nan
+            c['flags'][i] = FAULT if core.fault else 0
         ring.written += 1
-        self.k = k + 1
-        report = self.controller.service_learning()
-        if report is not None:
-            self.learning_reports.append(report)

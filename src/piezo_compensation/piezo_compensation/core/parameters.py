@@ -40,6 +40,8 @@ SPECS = (
     ParamSpec('rate_hz', _D.rate_hz, 'control rate [Hz]; fixed at start-up', True),
     ParamSpec('lockstep', True, 'step once per displacement sample (true) or on a wall-clock '
               'timer at rate_hz (false)', True),
+    ParamSpec('fast_loop.enabled', False, "stepped by the driver's fast loop in this "
+              'process (run_hardware): no stepping on displacement or a timer here', True),
     ParamSpec('feedforward.enabled', _D.feedforward_enabled,
               'inverse P-I hysteresis compensation on (off: linear volts per metre)'),
     ParamSpec('notch.enabled', _D.notch_enabled, 'notch filter (eq. 7) on'),
@@ -108,6 +110,7 @@ SPECS = (
 )
 SPEC_BY_NAME = {s.name: s for s in SPECS}
 _BOOL = {'feedforward.enabled', 'notch.enabled', 'feedback.enabled', 'lockstep',
+         'fast_loop.enabled',
          'two_dof.enabled', 'two_dof.stream_preview', 'learning.enabled'}
 _ARRAYS = {'hysteresis.weights', 'hysteresis.thresholds', 'two_dof.fir_taps'}
 

@@ -13,7 +13,8 @@ from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 OUR_MESSAGES = ('Setpoint', 'CommandVoltage', 'Displacement', 'ControllerState',
-                'LearningPeriod')
+                'LearningPeriod', 'DisplacementBatch', 'CommandVoltageBatch',
+                'ControllerStateBatch')
 
 
 def _msg_dir():
@@ -61,5 +62,39 @@ STATE_FIELDS = ('sample_index', 'run_id', 'reference_m', 'measured_m', 'error_m'
                 'learned_m', 'pi_output_m', 'notch_output_m', 'voltage_v', 'open_loop', 'fault')
 
 
+# ControllerStateBatch.flags: the per-sample booleans of ControllerState, one bit each
+FLAG_BITS = {'open_loop': 1, 'voltage_saturated': 2, 'slew_limited': 4, 'position_limited': 8,
+             'fault': 16}
+
+
+def read_batches(bag_dir, topic_suffix, fields):
+    """Per-sample columns of a batch topic (``<Type>Batch``: arrays of consecutive samples
+    from ``first_sample_index``), with ``sample_index`` rebuilt, in recording order."""
+    cols = {f: [] for f in fields}
+    with AnyReader([Path(bag_dir)], default_typestore=typestore()) as reader:
+        conns = [c for c in reader.connections if c.topic.endswith(topic_suffix)]
+        if not conns:
+            raise ValueError(f'{bag_dir}: no topic ending in {topic_suffix!r}')
+        for conn, _, raw in reader.messages(connections=conns):
+            msg = reader.deserialize(raw, conn.msgtype)
+            n = len(msg.voltage_v if hasattr(msg, 'voltage_v') else msg.position_m)
+            for f in fields:
+                if f == 'sample_index':
+                    cols[f].append(msg.first_sample_index + np.arange(n, dtype=np.int64))
+                elif f in FLAG_BITS and hasattr(msg, 'flags'):
+                    cols[f].append((np.asarray(msg.flags) & FLAG_BITS[f]) != 0)
+                else:
+                    cols[f].append(np.asarray(getattr(msg, f)))
+    return {f: np.concatenate(v) if v else np.array([]) for f, v in cols.items()}
+
+
+def has_topic(bag_dir, topic_suffix):
+    return any(t.endswith(topic_suffix) for t in topic_counts(bag_dir))
+
+
 def read_controller_state(bag_dir):
+    """controller_state columns; from ``controller_state_batch`` when the bag has it (the
+    fast loop: every sample), else from the per-sample topic."""
+    if has_topic(bag_dir, 'controller_state_batch'):
+        return read_batches(bag_dir, 'controller_state_batch', STATE_FIELDS)
     return read_topic(bag_dir, 'controller_state', STATE_FIELDS)

@@ -1,0 +1,140 @@
+"""Publishes what the fast loop recorded: batch topics with every sample, per-sample topics
+decimated. Runs on the node's executor (a timer), never in the loop's thread.
+
+At 10-20 kHz a message per sample per topic is more than rclpy can publish; a batch of the
+samples since the last call (a few hundred messages a second) is not. The per-sample topics
+(``displacement``, ``command_voltage``, ``controller_state``) keep their types and names so
+``ros2 topic echo`` and the tools work as with the topic loop, at every
+``per_sample_every``-th sample. Samples the ring overwrote before they were published are
+counted (``lost``), never hidden.
+"""
+
+import time
+
+from rclpy.node import Node
+
+from piezo_compensation.ros.qos import DATA_QOS, STATE_QOS, reliable
+from piezo_interfaces.msg import (
+    CommandVoltage,
+    CommandVoltageBatch,
+    ControllerState,
+    ControllerStateBatch,
+    Displacement,
+    DisplacementBatch,
+)
+
+from .fast_loop import (
+    FAULT,
+    OPEN_LOOP,
+    POSITION_LIMITED,
+    SLEW_LIMITED,
+    VOLTAGE_SATURATED,
+    SampleRing,
+)
+
+MAX_BATCH = 4096          # samples per message at most (a late timer catches up in several)
+MAX_CALL = 4 * MAX_BATCH  # samples per call at most
+BATCH_QOS = reliable(1000)   # 10 s of batches at 100 Hz for a reader that falls behind
+
+
+class BatchPublisher:
+    def __init__(self, node: Node, ring: SampleRing, period_s: float, per_sample_every: int,
+                 pub_displacement=None, frame_id: str = 'stage',
+                 before_publish=None) -> None:
+        self.node, self.ring = node, ring
+        self.period_s = period_s
+        self.every = max(1, per_sample_every)
+        self.frame_id = frame_id
+        # called before every publish (FastLoop.wait_quiet: publish between two ticks)
+        self.before_publish = before_publish or (lambda: None)
+        self.next = 0              # first sample index not yet published
+        self.lost = 0
+        self.published = 0
+        self.pub_disp_b = node.create_publisher(DisplacementBatch, 'displacement_batch',
+                                                BATCH_QOS)
+        self.pub_cmd_b = node.create_publisher(CommandVoltageBatch, 'command_voltage_batch',
+                                               BATCH_QOS)
+        self.pub_state_b = node.create_publisher(ControllerStateBatch, 'controller_state_batch',
+                                                 BATCH_QOS)
+        # the driver's own (lifecycle) displacement publisher, where it has one
+        self._own_disp = pub_displacement is None
+        self.pub_disp = pub_displacement or node.create_publisher(Displacement, 'displacement',
+                                                                  DATA_QOS)
+        self.pub_cmd = node.create_publisher(CommandVoltage, 'command_voltage', DATA_QOS)
+        self._disp, self._cmd, self._state = Displacement(), CommandVoltage(), ControllerState()
+        self._disp.header.frame_id = frame_id
+        self.pub_state = node.create_publisher(ControllerState, 'controller_state', STATE_QOS)
+
+    def destroy(self) -> None:
+        pubs = [self.pub_disp_b, self.pub_cmd_b, self.pub_state_b, self.pub_cmd, self.pub_state]
+        if self._own_disp:
+            pubs.append(self.pub_disp)
+        for p in pubs:
+            self.node.destroy_publisher(p)
+
+    def publish(self) -> int:
+        """What was recorded since the last call, up to ``MAX_CALL`` samples (a callback
+        that cannot keep up returns anyway; the ring then overwrites, and ``lost`` says
+        how many); returns the samples published."""
+        total = 0
+        while total < MAX_CALL:
+            first, lost, c = self.ring.read(self.next, MAX_BATCH)
+            self.lost += lost
+            n = len(c['t_s'])
+            if n == 0:
+                self.next = first
+                return total
+            # ring times are monotonic: stamp them on the node's clock
+            offset_ns = self.node.get_clock().now().nanoseconds - time.monotonic_ns()
+            self._batches(first, c, offset_ns)
+            self._per_sample(first, c, offset_ns)
+            self.next = first + n
+            self.published += n
+            total += n
+        return total
+
+    def _header(self, msg, t_s: float, offset_ns: int) -> None:
+        ns = int(t_s * 1e9) + offset_ns
+        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(ns, 1_000_000_000)
+
+    def _batches(self, first: int, c: dict, offset_ns: int) -> None:
+        # typed arrays straight into the array fields (no per-element check)
+        d = DisplacementBatch()
+        d.position_m, d.sensor_voltage_v = c['position_m'], c['adc_v']
+        d.adc_saturated = c['adc_saturated']
+        v = CommandVoltageBatch()
+        v.voltage_v = c['voltage_v']
+        s = ControllerStateBatch()
+        s.run_id, s.reference_m, s.measured_m = c['run_id'], c['reference_m'], c['position_m']
+        s.error_m, s.learned_m, s.pi_output_m = c['error_m'], c['learned_m'], c['pi_output_m']
+        s.notch_output_m, s.voltage_v, s.flags = c['notch_output_m'], c['voltage_v'], c['flags']
+        for m, pub in ((d, self.pub_disp_b), (v, self.pub_cmd_b), (s, self.pub_state_b)):
+            m.first_sample_index = first
+            m.period_s = self.period_s
+            m.header.frame_id = self.frame_id
+            self._header(m, c['t_s'][0], offset_ns)
+            self.before_publish()
+            pub.publish(m)
+
+    def _per_sample(self, first: int, c: dict, offset_ns: int) -> None:
+        every = self.every
+        d, v, s = self._disp, self._cmd, self._state      # reused: fields set, no allocation
+        for j in range(-first % every, len(c['t_s']), every):
+            k = first + j
+            f = c['flags'][j]
+            d.sample_index = v.sample_index = s.sample_index = k
+            d.position_m = s.measured_m = c['position_m'][j]
+            d.sensor_voltage_v = c['adc_v'][j]
+            d.adc_saturated = bool(c['adc_saturated'][j])
+            v.voltage_v = s.voltage_v = c['voltage_v'][j]
+            s.run_id = c['run_id'][j]
+            s.reference_m, s.error_m = c['reference_m'][j], c['error_m'][j]
+            s.learned_m, s.pi_output_m = c['learned_m'][j], c['pi_output_m'][j]
+            s.notch_output_m = c['notch_output_m'][j]
+            s.open_loop, s.fault = bool(f & OPEN_LOOP), bool(f & FAULT)
+            s.voltage_saturated = bool(f & VOLTAGE_SATURATED)
+            s.slew_limited, s.position_limited = bool(f & SLEW_LIMITED), bool(f & POSITION_LIMITED)
+            for m, pub in ((d, self.pub_disp), (v, self.pub_cmd), (s, self.pub_state)):
+                self._header(m, c['t_s'][j], offset_ns)
+                self.before_publish()
+                pub.publish(m)

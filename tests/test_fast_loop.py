@@ -1,0 +1,171 @@
+"""The fast loop: read -> control -> write in one thread, every sample in the ring, batches
+on the topics, the sim backend, and the safe voltage on SIGTERM (no timing asserted here:
+rates and lateness are measured by benchmarks/bench_hardware_rate.py)."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from conftest import installed_executable
+from driver_util import make_iio_tree, read_code
+from piezo_compensation.core.control_loop import ControlLoop
+from piezo_compensation.core.parameters import default_values, settings_from_values
+from piezo_stage_driver.backends.fake import FakeBackend
+from piezo_stage_driver.backends.sim import SimBackend
+from piezo_stage_driver.driver_core import DriverConfig, DriverCore
+from piezo_stage_driver.fast_loop import FAULT, FastLoop, SampleRing
+
+RATE = 5000.0
+HW_YAML = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), 'src',
+                       'piezo_bringup', 'config', 'hardware.yaml')
+
+
+def _loop(setpoint_m=20e-6):
+    v = default_values()
+    v.update({'rate_hz': RATE, 'notch.f0_hz': 0.4 * RATE, 'lockstep': False})
+    loop = ControlLoop(settings_from_values(v), lockstep=False)
+    loop.set_setpoint(setpoint_m)
+    return loop
+
+
+class RecordingLoop:
+    """A ControlLoop whose every step is kept (to check what the DAC got against it)."""
+
+    def __init__(self, loop):
+        self.loop = loop
+        self.steps = []
+
+    def step(self, k, y, sat=False):
+        rec = self.loop.step(k, y, sat)
+        self.steps.append((k, y, rec.voltage_v))
+        return rec
+
+    def service_learning(self):
+        return self.loop.service_learning()
+
+
+def test_every_tick_reads_steps_and_writes_and_the_ring_holds_every_sample():
+    backend = FakeBackend(log_limit=None)
+    core = DriverCore(DriverConfig(rate_hz=RATE), backend)
+    core.configure()
+    core.activate()
+    ctl = RecordingLoop(_loop())
+    fl = FastLoop(core, ctl, RATE, ring=SampleRing(1 << 14), priority=0)
+    writes_before = len(backend.log)
+    fl.start()
+    time.sleep(0.5)
+    fl.stop()
+    n = fl.k
+    assert n > 500 and not fl.running and fl.exceptions == 0
+    ks = [s[0] for s in ctl.steps]
+    assert ks == list(range(n)), 'one controller step per tick, indices in order'
+    # each tick wrote exactly once, the voltage the controller computed (within the limiter,
+    # which only slews here: the controller's own last stage has the same limits)
+    log = list(backend.log)[writes_before:]
+    assert len(log) == n
+    np.testing.assert_allclose([w[1] * 15.0 for w in log], [s[2] for s in ctl.steps],
+                               atol=15.0 * 10.0 / 65535)
+    first, lost, cols = fl.ring.read(0, n)
+    assert (first, lost) == (0, 0) and len(cols['t_s']) == n
+    np.testing.assert_array_equal(cols['position_m'], [s[1] for s in ctl.steps])
+    assert np.all(np.diff(cols['t_s']) > 0)
+    assert not any(f & FAULT for f in cols['flags'])
+    # the stage moved to the setpoint through the fake loopback
+    assert cols['position_m'][-1] == pytest.approx(20e-6, rel=0.05)
+
+
+def test_a_reader_that_falls_behind_is_told_how_many_samples_it_lost():
+    ring = SampleRing(16)
+    for k in range(40):
+        ring.cols['voltage_v'][k % 16] = float(k)
+        ring.written += 1
+    first, lost, cols = ring.read(0, 100)
+    assert first == 40 - 16 + 1 and lost == first
+    assert list(cols['voltage_v']) == [float(k) for k in range(first, 40)]
+    first, lost, cols = ring.read(40, 100)
+    assert (first, lost, len(cols['voltage_v'])) == (40, 0, 0)
+
+
+def test_an_exception_in_a_tick_latches_the_fault_and_the_loop_ramps_to_safe():
+    core = DriverCore(DriverConfig(rate_hz=RATE), FakeBackend(log_limit=None))
+    core.configure()
+    core.activate()
+    loop = _loop(50e-6)
+
+    class Failing(RecordingLoop):
+        def step(self, k, y, sat=False):
+            if k == 300:
+                raise RuntimeError('boom')
+            return super().step(k, y, sat)
+
+    fl = FastLoop(core, Failing(loop), RATE, priority=0)
+    fl.start()
+    time.sleep(0.6)
+    fl.stop()
+    assert fl.exceptions == 1 and 'boom' in core.fault_reason     # k 300 only
+    assert fl.k > 1000, 'the loop kept running after the exception'
+    assert fl.ring.written == fl.k, 'the ring index stays the sample index'
+    _, _, cols = fl.ring.read(0, fl.k)
+    assert cols['flags'][300] & FAULT and np.isnan(cols['reference_m'][300])
+    assert core.voltage_v == 0.0, 'ramped to the safe voltage'
+
+
+def test_the_sim_backend_is_the_plant_in_the_loop():
+    """Sim backend at the driver's rate: a closed loop on it settles on the setpoint."""
+    backend = SimBackend(RATE)
+    core = DriverCore(DriverConfig(rate_hz=RATE), backend)
+    core.configure()
+    core.activate()
+    loop = _loop(30e-6)
+    for k in range(int(RATE)):                      # 1 s, stepped by hand (no timing)
+        s = core.read_sample()
+        rec = loop.step(k, s.position_m, s.saturated)
+        core.on_command(rec.voltage_v, k / RATE)
+        core.write_command(k / RATE)
+    assert backend.plant.true_position_m == pytest.approx(30e-6, abs=0.3e-6)
+    assert 0.0 < core.voltage_v < 150.0
+
+
+@pytest.mark.parametrize('backend', ['iio', 'sim'])
+def test_run_hardware_fast_records_contiguous_batches_and_sigterm_leaves_it_safe(
+        tmp_path, backend):
+    """run_hardware on hardware.yaml with the fast loop (iio backend on a fake sysfs tree,
+    or the sim backend), record_bag recording the batch topics in another process: every
+    sample index once, in order; SIGTERM leaves the DAC at the safe voltage."""
+    from piezo_compensation.tools.bag_io import read_batches
+    tree = make_iio_tree(str(tmp_path / 'iio:device0'), adc_code=2000)
+    exe = installed_executable('piezo_bringup', 'run_hardware')
+    args = [exe, '--params-file', HW_YAML, '-p', 'fast_loop.enabled:=true',
+            '-p', 'rate_hz:=5000.0', '-p', 'watchdog.timeout_s:=1.0']
+    # iio: hardware.yaml's backend on a fake sysfs tree (the file is the DAC)
+    args += ['-p', f'iio.device_path:={tree}'] if backend == 'iio' else ['-p', 'backend:=sim']
+    bag = str(tmp_path / 'bag')
+    rec = subprocess.Popen([sys.executable, '-m', 'piezo_bringup.record_bag', '--out', bag,
+                            'controller_state_batch', 'displacement_batch'],
+                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    time.sleep(1.0)
+    hw = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        time.sleep(4.0)
+        hw.send_signal(signal.SIGTERM)
+        out, _ = hw.communicate(timeout=20)
+    finally:
+        if hw.poll() is None:
+            hw.kill()
+        time.sleep(0.5)
+        rec.send_signal(signal.SIGINT)
+        rec.communicate(timeout=20)
+    assert hw.returncode == 0, out
+    assert 'fast loop at 5000 Hz' in out and 'written directly' in out, out
+    if backend == 'iio':
+        assert read_code(tree) == 0, 'the DAC file holds the safe voltage (0 V) after SIGTERM'
+    for topic in ('controller_state_batch', 'displacement_batch'):
+        k = read_batches(bag, topic, ('sample_index', 'measured_m' if 'state' in topic
+                                      else 'position_m'))['sample_index']
+        assert len(k) > 5000, (topic, len(k))
+        assert np.array_equal(k, np.arange(k[0], k[0] + len(k))), f'{topic}: a gap'
