@@ -68,13 +68,16 @@ def start_recorder(out_dir):
 
 
 def recorded_lost(bag, total_samples):
-    """Of the loop's samples 0 .. total_samples - 1, how many the recording of the worst
-    batch topic lacks (the recorder runs from before the loop starts to after it stops)."""
+    """Samples the recording of the worst batch topic lacks, from the first one it holds to
+    the loop's last (samples published before the recorder's subscription matched cannot
+    reach it: the topics are volatile, as every topic here)."""
     worst = 0
     for t in BATCH_TOPICS:
         cols = read_batches(bag, t, ('sample_index', INDEX_FIELD[t]))
         k = np.unique(cols['sample_index'])
-        worst = max(worst, total_samples - int(np.count_nonzero(k < total_samples)))
+        if len(k) == 0:
+            return total_samples
+        worst = max(worst, total_samples - int(k[0]) - int(np.count_nonzero(k < total_samples)))
     return worst
 
 

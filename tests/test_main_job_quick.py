@@ -89,7 +89,9 @@ def test_bags_read_back_with_the_reported_counts(report):
     for name, x in r['experiments'].items():
         bag = os.path.join(out, x['bag'])
         counts = topic_counts(bag)
-        assert counts == {'/controller_state': x['messages']['controller_state']}, name
+        assert {t: n for t, n in counts.items() if n} == \
+            {f'/{t}': n for t, n in x['messages'].items()} == \
+            {'/controller_state': x['messages']['controller_state']}, name
         s = read_controller_state(bag)
         assert (s['run_id'] == x['run_id']).sum() == x['samples_in_run'] > 0
     # a learned run's figure is its last period, recomputed here from its bag

@@ -18,11 +18,12 @@ import rclpy
 from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
 from rcl_interfaces.srv import GetParameters, SetParametersAtomically
 from rclpy.experimental import EventsExecutor
+from rclpy.serialization import deserialize_message
 
 from piezo_compensation.ros.qos import STATE_QOS
 from piezo_compensation.ros.runner import spin_until
 from piezo_compensation.tools.bag_io import read_controller_state
-from piezo_interfaces.msg import ControllerState
+from piezo_interfaces.msg import ControllerState, ControllerStateBatch
 from piezo_interfaces.srv import StartTrajectory
 
 from .recorder import BagRecorder, controller_state_index
@@ -80,9 +81,13 @@ class GraphClient:
         # (a count alone cannot: on another process the answer of start_trajectory can arrive
         # after hundreds of the run's samples).
         self._last_k_of_run = {}
-        self.rec = BagRecorder(self.node, [('controller_state', ControllerState,
-                                            'piezo_interfaces/msg/ControllerState')], STATE_QOS,
-                               peek=self._track)
+        # controller_state per sample (the topic loop), and its batches (the fast loop of a
+        # driver, where the per-sample topic is decimated); the bag reader takes the batches
+        # when there are any
+        self.rec = BagRecorder(self.node, [
+            ('controller_state', ControllerState, 'piezo_interfaces/msg/ControllerState'),
+            ('controller_state_batch', ControllerStateBatch,
+             'piezo_interfaces/msg/ControllerStateBatch')], STATE_QOS, peek=self._track)
         comp = f'{ns}/compensation'
         self.start_cli = self.node.create_client(StartTrajectory, f'{comp}/start_trajectory')
         self.param_cli = self.node.create_client(SetParametersAtomically,
@@ -93,9 +98,15 @@ class GraphClient:
         self.wall_in_loop = 0.0
         self.rate_hz = None
 
-    def _track(self, _topic, raw):
-        k, run_id = controller_state_index(raw)
-        self._last_k_of_run[run_id] = k
+    def _track(self, topic, raw):
+        if topic == 'controller_state':
+            k, run_id = controller_state_index(raw)
+            self._last_k_of_run[run_id] = k
+            return
+        b = deserialize_message(raw, ControllerStateBatch)     # ~100 a second: affordable
+        last = self._last_k_of_run
+        for j, run_id in enumerate(b.run_id):
+            last[run_id] = b.first_sample_index + j
 
     def spin_until(self, pred, timeout_s=60.0, what='the graph did not answer in time'):
         if not spin_until(self.ex, pred, timeout_s):
@@ -168,7 +179,7 @@ class GraphClient:
         data['t'] = (data['sample_index'] - resp.start_sample_index) / rate
         self.experiments[name] = {'bag': f'bags/{name}', 'window_s': [n_skip_s, n / rate],
                                   'run_id': int(resp.run_id),
-                                  'messages': {'controller_state': counts['controller_state']},
+                                  'messages': {t: n for t, n in counts.items() if n},
                                   'samples_in_run': int(sel.sum())}
         return data
 

@@ -89,7 +89,8 @@ def read_batches(bag_dir, topic_suffix, fields):
 
 
 def has_topic(bag_dir, topic_suffix):
-    return any(t.endswith(topic_suffix) for t in topic_counts(bag_dir))
+    """The bag holds messages (not just a connection) on a topic ending in the suffix."""
+    return any(t.endswith(topic_suffix) and n > 0 for t, n in topic_counts(bag_dir).items())
 
 
 def read_controller_state(bag_dir):
