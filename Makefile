@@ -71,8 +71,12 @@ bench: build
 	@$(RUN) $(VPY) benchmarks/bench_core.py
 	@echo '[bench] graph throughput vs bare rclpy ping-pong'
 	@$(RUN) $(VPY) benchmarks/bench_graph.py 2>&1 | grep -v '^\[INFO\]'
-	@echo '[bench] wall-clock rate of driver + compensation'
-	@$(RUN) $(VPY) benchmarks/bench_hardware_rate.py 2>&1 | grep -v '^\[INFO\]'
+	@echo '[bench] wall-clock rate of driver + compensation: topic loop, then the fast loop per backend'
+	@$(RUN) $(VPY) benchmarks/bench_hardware_rate.py --topic-loop --rates 1000 2000 2>&1 \
+		| grep -v '^\[\(INFO\|WARN\|ERROR\)\]'
+	@for b in fake sim iio; do $(RUN) $(VPY) benchmarks/bench_hardware_rate.py --backend $$b \
+		--rates 1000 5000 10000 20000 --seconds 10 --json 2>&1 \
+		| grep -v '^\[\(INFO\|WARN\|ERROR\)\]'; done
 
 SOAK_S ?= 3600
 # Not part of `make test`: the graph for SOAK_S seconds with a fault every 5 s.
