@@ -69,6 +69,17 @@ def main():
     loop.start_trajectory(TrajectorySpec('table', samples=tuple(ref)))
     rows.append(('ControlLoop.step on a 2-DOF trajectory run (exact preview)',
                  per_call_us(loop.step, [(k, m) for k, (_, m) in enumerate(pairs)])))
+    loop = _loop(True)
+    run = loop.start_trajectory(TrajectorySpec('sine', amplitude=20e-6, offset=30e-6,
+                                               frequency_hz=50.0), learn=True, periods=1000)
+
+    def learning_step(k, m):          # what the node does per sample on a learning run
+        rec = loop.step(k, m)
+        loop.service_learning()
+        return rec
+    rows.append(('ControlLoop.step + service_learning, learning run (incl. updates)',
+                 per_call_us(learning_step, [(k, m) for k, (_, m) in enumerate(pairs)])))
+    assert run.learner is not None and run.learner.period > 1
     ff = CompensationChain(full.with_(notch_enabled=False, feedback_enabled=False))
     rows.append(('chain.step feedforward only', per_call_us(ff.step, pairs)))
     chain2 = CompensationChain(full)
