@@ -28,7 +28,6 @@ import time
 
 import numpy as np
 import rclpy
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.experimental import EventsExecutor
 
 from piezo_bringup.run_graph import default_discovery, ros_args
@@ -36,8 +35,6 @@ from piezo_bringup.run_hardware import activate, make_hardware_nodes
 from piezo_compensation.ros.runner import spin_for
 from piezo_compensation.tools.bag_io import read_batches, topic_counts
 
-EXECUTOR = SingleThreadedExecutor if os.environ.get('BENCH_EXECUTOR') == 'single' \
-    else EventsExecutor
 BATCH_TOPICS = ('displacement_batch', 'command_voltage_batch', 'controller_state_batch')
 INDEX_FIELD = {'displacement_batch': 'position_m', 'command_voltage_batch': 'voltage_v',
                'controller_state_batch': 'voltage_v'}
@@ -93,7 +90,7 @@ def run_at(backend, rate_hz, seconds, topic_loop, tmp, record=True, extra=()):
     for p in extra:
         params += ['-p', p]
     driver, comp = make_hardware_nodes(ros_args(use_sim_time=False, extra=params), context=ctx)
-    ex = EXECUTOR(context=ctx)
+    ex = EventsExecutor(context=ctx)
     ex.add_node(driver)
     ex.add_node(comp)
     bag = os.path.join(tmp, f'bag_{backend}_{int(rate_hz)}')

@@ -10,6 +10,7 @@ owns what needs a clock: the stream watchdog and ``/diagnostics``.
 """
 
 import time
+from collections.abc import Callable
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
@@ -143,23 +144,12 @@ class CompensationNode(Node):
 
     def _on_save_tables(self, req: LearningTables.Request,
                         resp: LearningTables.Response) -> LearningTables.Response:
-        try:
-            resp.tables = self.loop.learning_store.save(req.path)
-        except OSError as exc:
-            resp.success, resp.message = False, f'cannot write {req.path}: {exc}'
-            return resp
-        resp.success, resp.message = True, f'{resp.tables} learned tables saved to {req.path}'
-        return resp
+        return _tables_service(req, resp, 'saved to', self.loop.learning_store.save)
 
     def _on_load_tables(self, req: LearningTables.Request,
                         resp: LearningTables.Response) -> LearningTables.Response:
-        try:
-            resp.tables = self.loop.learning_store.load(req.path, self.loop.rate_hz)
-        except (OSError, ValueError, KeyError, TypeError) as exc:
-            resp.success, resp.message = False, f'cannot load {req.path}: {exc!r}'
-            return resp
-        resp.success, resp.message = True, f'{resp.tables} learned tables loaded from {req.path}'
-        return resp
+        store, rate = self.loop.learning_store, self.loop.rate_hz
+        return _tables_service(req, resp, 'loaded from', lambda path: store.load(path, rate))
 
     def _on_stop(self, req: StopTrajectory.Request,
                  resp: StopTrajectory.Response) -> StopTrajectory.Response:
@@ -293,6 +283,18 @@ class CompensationNode(Node):
                           lateness_max_us=lmax * 1e6)
         self.pub_diag.publish(diagnostic_array(self, 'controller', not loop.fault,
                                                loop.fault_reason or 'running', values))
+
+
+def _tables_service(req: LearningTables.Request, resp: LearningTables.Response, done: str,
+                    action: Callable[[str], int]) -> LearningTables.Response:
+    """Save or load the learned tables at ``req.path``; the reason on failure."""
+    try:
+        resp.tables = action(req.path)
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        resp.success, resp.message = False, f'{req.path}: {exc!r}'
+        return resp
+    resp.success, resp.message = True, f'{resp.tables} learned tables {done} {req.path}'
+    return resp
 
 
 def main(args: list[str] | None = None) -> None:

@@ -260,8 +260,8 @@ class ControlLoop:
         ql = learning.learning_filter(c, s.two_dof_taps, taps is not None, n,
                                       s.learning.cutoff_hz)
         learner = PeriodicLearner(self._next_run_id, key, one, ql, s.learning, initial, taps,
-                                  first_ff, (c.position_min_m, c.position_max_m))
-        learner.stored_periods = stored.periods if stored is not None else 0
+                                  first_ff, (c.position_min_m, c.position_max_m),
+                                  stored.periods if stored is not None else 0)
         total = (periods or s.learning.max_periods) * n
         return TrajectoryRun(self._next_run_id, spec, one.tolist(), self.last_k + 1, None,
                              n_samples=total, learner=learner)
@@ -293,7 +293,7 @@ class ControlLoop:
     def _store(self, lr: PeriodicLearner) -> None:
         if lr.history and not lr.stored and lr.best_erms < float('inf'):   # learned
             lr.stored = True
-            self.learning_store.put(lr.best_table(self.rate_hz, lr.stored_periods))
+            self.learning_store.put(lr.best_table(self.rate_hz))
 
     def latch_fault(self, reason: str) -> bool:
         """Safe state until ``reset_fault``; True if this latched a new fault."""

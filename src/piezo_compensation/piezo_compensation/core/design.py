@@ -129,10 +129,10 @@ def figures_from_response(L: ndarray, f_hz: ndarray) -> LoopFigures:
 
 def loop_figures(model: VibrationModel, kp: float, ki: float,
                  notch_params: NotchParams | None = None, rate_hz: float | None = None,
-                 f_hz: ndarray | None = None) -> LoopFigures:
+                 f_hz: ndarray | None = None, delay_samples: int = 1) -> LoopFigures:
     """Margins and bandwidth of the loop PI [* notch] * plant."""
     f = model_grid_hz(model, rate_hz) if f_hz is None else f_hz
-    L = response(plant(model, rate_hz), f) * response(pi_tf(kp, ki, rate_hz), f)
+    L = response(plant(model, rate_hz, delay_samples), f) * response(pi_tf(kp, ki, rate_hz), f)
     if notch_params is not None:
         L = L * response(notch_sys(notch_params, rate_hz), f)
     return figures_from_response(L, f)
@@ -205,9 +205,9 @@ def autotune_pi(model: VibrationModel, notch_params: NotchParams | None = None,
                 best = (key, fig)
         if best is not None:
             (kp, ki), _ = best
-            figs = loop_figures(model, kp, ki, notch_params, rate_hz) if delay_samples == 1 \
-                else best[1]
-            return TuningResult(kp, ki, figs, len(s_1hz), bound)
+            return TuningResult(kp, ki, loop_figures(model, kp, ki, notch_params, rate_hz,
+                                                     delay_samples=delay_samples),
+                                len(s_1hz), bound)
     raise ValueError('no PI gains on the grid meet the margins; relax them or check the model')
 
 

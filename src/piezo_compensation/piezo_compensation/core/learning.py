@@ -209,7 +209,7 @@ class PeriodicLearner:
     def __init__(self, run_id: int, key: str, reference_m: ndarray, learning_filter: ndarray,
                  settings: LearningSettings, initial_m: ndarray | None,
                  ff_taps: tuple[float, ...] | None, first_ff_m: list[float] | None,
-                 position_range_m: tuple[float, float]) -> None:
+                 position_range_m: tuple[float, float], stored_periods: int = 0) -> None:
         self.run_id, self.key = run_id, key
         self.n = len(reference_m)
         self.r = np.asarray(reference_m, float)
@@ -218,10 +218,10 @@ class PeriodicLearner:
         self.settings = settings
         self.u = np.zeros(self.n) if initial_m is None else np.asarray(initial_m, float)
         self._taps_f = None if ff_taps is None else \
-            feedforward.frequency_response(ff_taps, np.fft.rfftfreq(self.n, 1.0 / 1.0), 1.0)
+            feedforward.frequency_response(ff_taps, np.fft.rfftfreq(self.n), 1.0)
         self.range_m = float(self.r.max() - self.r.min()) or 1.0
         self.lo, self.hi = position_range_m
-        self.stored_periods = 0        # periods the initial table had been learned over
+        self.stored_periods = stored_periods   # periods the initial table was learned over
         self.stored = False            # the best table went to the store
         # per-sample state
         self.i = 0
@@ -322,7 +322,7 @@ class PeriodicLearner:
             return self.frozen, False
         return 'learning', True
 
-    def best_table(self, rate_hz: float, previous_periods: int) -> LearnedTable:
+    def best_table(self, rate_hz: float) -> LearnedTable:
         """The best table of this run, for the store."""
         return LearnedTable(self.key, rate_hz, tuple(self.best_u.tolist()), self.best_erms,
-                            previous_periods + len(self.history))
+                            self.stored_periods + len(self.history))

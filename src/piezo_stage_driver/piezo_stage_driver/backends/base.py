@@ -49,6 +49,30 @@ class Backend(abc.ABC):
         """Release the device. The DAC keeps its last value: write the safe voltage first."""
 
 
+class FullScaleBackend(Backend):
+    """A backend whose converters are given by resolution and full scale (the fake and the
+    simulated stage): ``open()`` builds them; ``_code(dac_v)`` is the checked DAC code."""
+
+    def __init__(self, dac_bits: int, dac_full_scale_v: float, adc_bits: int,
+                 adc_full_scale_v: float) -> None:
+        self._cfg = (dac_bits, dac_full_scale_v, adc_bits, adc_full_scale_v)
+        self.is_open = False
+
+    def open(self) -> None:
+        db, dfs, ab, afs = self._cfg
+        self.dac = LinearConverter.from_full_scale(db, dfs)
+        self.adc = LinearConverter.from_full_scale(ab, afs)
+        self.is_open = True
+
+    def close(self) -> None:
+        self.is_open = False
+
+    def _code(self, dac_v: float) -> tuple[int, bool]:
+        if not self.is_open:
+            raise BackendError('write on a closed device')
+        return self.dac.code(dac_v)
+
+
 def register(name: str, factory: BackendFactory) -> None:
     """Make ``factory(params: dict) -> Backend`` available as ``backend: <name>``."""
     _REGISTRY[name] = factory

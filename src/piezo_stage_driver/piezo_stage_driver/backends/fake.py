@@ -13,19 +13,18 @@ import time
 from collections.abc import Mapping
 from typing import Any
 
-from ..calibration import LinearConverter
-from .base import Backend, BackendError, register
+from .base import BackendError, FullScaleBackend, register
 
 LogEntry = tuple[float, float, int]      # (monotonic s, dac_v, code) of one write
 
 
-class FakeBackend(Backend):
+class FakeBackend(FullScaleBackend):
     def __init__(self, dac_bits: int = 16, dac_full_scale_v: float = 10.0, adc_bits: int = 16,
                  adc_full_scale_v: float = 10.0, amplifier_gain: float = 15.0,
                  sensor_gain_m_per_v: float = 7.5e-6, loopback_m_per_v: float = 0.5e-6,
                  initial_dac_v: float = 0.0, sensor_offset_v: float = 0.1,
                  log_limit: int | None = None) -> None:
-        self._cfg = (dac_bits, dac_full_scale_v, adc_bits, adc_full_scale_v)
+        super().__init__(dac_bits, dac_full_scale_v, adc_bits, adc_full_scale_v)
         self._adc_v_per_dac_v = amplifier_gain * loopback_m_per_v / sensor_gain_m_per_v
         self.sensor_offset_v = sensor_offset_v
         self.held_dac_v = initial_dac_v     # survives close(): a real DAC holds its value
@@ -36,18 +35,9 @@ class FakeBackend(Backend):
         self.write_failures = 0
         self.adc_mode = 'normal'
         self._frozen: tuple[float, int] | None = None
-        self.is_open = False
-
-    def open(self) -> None:
-        db, dfs, ab, afs = self._cfg
-        self.dac = LinearConverter.from_full_scale(db, dfs)
-        self.adc = LinearConverter.from_full_scale(ab, afs)
-        self.is_open = True
 
     def write_voltage(self, dac_v: float) -> tuple[int, bool]:
-        if not self.is_open:
-            raise BackendError('write on a closed device')
-        code, clamped = self.dac.code(dac_v)
+        code, clamped = self._code(dac_v)
         if self.write_failures > 0:
             self.write_failures -= 1
             raise BackendError('injected DAC write failure')
@@ -74,9 +64,6 @@ class FakeBackend(Backend):
 
     def read_back_voltage(self) -> float:
         return self.held_dac_v
-
-    def close(self) -> None:
-        self.is_open = False
 
 
 def _factory(p: Mapping[str, Any]) -> FakeBackend:

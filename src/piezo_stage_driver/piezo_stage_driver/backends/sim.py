@@ -11,11 +11,10 @@ when this backend is created, so starting the driver on real hardware never load
 from collections.abc import Mapping
 from typing import Any
 
-from ..calibration import LinearConverter
-from .base import Backend, BackendError, register
+from .base import FullScaleBackend, register
 
 
-class SimBackend(Backend):
+class SimBackend(FullScaleBackend):
     def __init__(self, rate_hz: float, dac_bits: int = 16, dac_full_scale_v: float = 10.0,
                  adc_bits: int = 16, adc_full_scale_v: float = 10.0,
                  amplifier_gain: float = 15.0, sensor_gain_m_per_v: float = 7.5e-6,
@@ -26,22 +25,13 @@ class SimBackend(Backend):
             adc_bits=adc_bits, adc_full_scale_v=adc_full_scale_v,
             amplifier_gain=amplifier_gain, sensor_gain_m_per_v=sensor_gain_m_per_v,
             seed=seed))
-        self._cfg = (dac_bits, dac_full_scale_v, adc_bits, adc_full_scale_v)
+        super().__init__(dac_bits, dac_full_scale_v, adc_bits, adc_full_scale_v)
         self._gain = amplifier_gain
         self.held_dac_v = 0.0
         self._out = self.plant.step(0.0)
-        self.is_open = False
-
-    def open(self) -> None:
-        db, dfs, ab, afs = self._cfg
-        self.dac = LinearConverter.from_full_scale(db, dfs)
-        self.adc = LinearConverter.from_full_scale(ab, afs)
-        self.is_open = True
 
     def write_voltage(self, dac_v: float) -> tuple[int, bool]:
-        if not self.is_open:
-            raise BackendError('write on a closed device')
-        code, clamped = self.dac.code(dac_v)
+        code, clamped = self._code(dac_v)
         self.held_dac_v = self.dac.volts(code)
         self._out = self.plant.step(self.held_dac_v * self._gain)
         return code, clamped
@@ -53,9 +43,6 @@ class SimBackend(Backend):
 
     def read_back_voltage(self) -> float:
         return self.held_dac_v
-
-    def close(self) -> None:
-        self.is_open = False
 
 
 def _factory(p: Mapping[str, Any]) -> SimBackend:
