@@ -110,9 +110,9 @@ def run_at(backend, rate_hz, seconds, topic_loop, tmp, record=True, extra=()):
     stepped = comp.loop.counters.samples - c0
     writes = driver.core.n.writes
     faults = driver.core.n.faults + comp.loop.counters.faults
-    io_us = io_cost_us(driver.core.backend) if backend == 'iio' else None
     total = driver.fast.k if driver.fast is not None else 0
-    driver.stop_fast_loop()
+    driver.stop_fast_loop()                       # the core is back in this process
+    io_us = io_cost_us(driver.core.backend) if backend == 'iio' else None
     spin_for(ex, 1.0, 0.01)                       # the last batches reach the recorder
     driver.core.safe_exit()
     for node in (driver, comp):

@@ -150,10 +150,17 @@ def test_run_hardware_fast_records_contiguous_batches_and_sigterm_leaves_it_safe
                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     time.sleep(1.0)
     hw = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines = []
     try:
-        time.sleep(4.0)
+        # until the loop runs (the loop process takes a second or two to start), then 2 s
+        for line in hw.stdout:
+            lines.append(line)
+            if 'fast loop at' in line or 'failed' in line:
+                break
+        time.sleep(2.0)
         hw.send_signal(signal.SIGTERM)
         out, _ = hw.communicate(timeout=20)
+        out = ''.join(lines) + out
     finally:
         if hw.poll() is None:
             hw.kill()
@@ -161,7 +168,7 @@ def test_run_hardware_fast_records_contiguous_batches_and_sigterm_leaves_it_safe
         rec.send_signal(signal.SIGINT)
         rec.communicate(timeout=20)
     assert hw.returncode == 0, out
-    assert 'fast loop at 5000 Hz' in out and 'written directly' in out, out
+    assert 'fast loop at 5000 Hz in process' in out and 'written directly' in out, out
     if backend == 'iio':
         assert read_code(tree) == 0, 'the DAC file holds the safe voltage (0 V) after SIGTERM'
     for topic in ('controller_state_batch', 'displacement_batch'):

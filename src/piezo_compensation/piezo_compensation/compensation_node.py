@@ -191,6 +191,12 @@ class CompensationNode(Node):
         if report is not None:
             self._publish_learning(msg, report)
 
+    def use_loop(self, loop: ControlLoop) -> None:
+        """The loop object this node talks to: the driver's loop process hands over a
+        stand-in while it owns the control loop, and the control loop back when it stops
+        (run_hardware wires the driver to this)."""
+        self.loop = loop
+
     def publish_learning_report(self, r: PeriodReport) -> None:
         """A period reported by the fast loop (run_hardware wires the driver to this)."""
         self._publish_learning(None, r)

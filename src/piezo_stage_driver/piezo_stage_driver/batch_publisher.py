@@ -77,12 +77,15 @@ class BatchPublisher:
         that cannot keep up returns anyway; the ring then overwrites, and ``lost`` says
         how many); returns the samples published."""
         total = 0
-        while total < MAX_CALL:
-            first, lost, c = self.ring.read(self.next, MAX_BATCH)
+        # up to what was written when the call began: chasing the writer would publish a
+        # stream of batches of a few samples each (the loop writes while we publish)
+        end = self.ring.written
+        while total < MAX_CALL and self.next < end:
+            first, lost, c = self.ring.read(self.next, min(MAX_BATCH, end - self.next))
             self.lost += lost
             n = len(c['t_s'])
             if n == 0:
-                self.next = first
+                self.next = max(self.next, first)
                 return total
             # ring times are monotonic: stamp them on the node's clock
             offset_ns = self.node.get_clock().now().nanoseconds - time.monotonic_ns()

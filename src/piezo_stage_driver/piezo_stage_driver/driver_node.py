@@ -37,6 +37,7 @@ from . import backends
 from .batch_publisher import BatchPublisher
 from .driver_core import ACTIVE, DriverConfig, DriverCore
 from .fast_loop import FastLoop
+from .loop_process import LoopOptions, LoopProcess, RemoteControlLoop, RemoteDriverCore
 
 _D = DriverConfig()
 _L = VoltageLimits()
@@ -66,14 +67,17 @@ PARAMS = (
      '(name relative to our namespace; empty: no check)'),
     ('fast_loop.enabled', False, 'read -> control -> write in one thread of this process, '
      "the compensation node's loop attached (run_hardware); false: commands by topic"),
+    ('fast_loop.process', True, 'run the fast loop in a process of its own (its own GIL, no '
+     'rclpy: the executor cannot delay a tick); false: a thread of this process'),
     ('fast_loop.priority', 80, 'SCHED_FIFO priority of the fast loop thread (0: SCHED_OTHER); '
      'refused without CAP_SYS_NICE / an rtprio limit, which the log says'),
     ('fast_loop.lock_memory', True, 'mlockall for the fast loop (refused without a memlock '
      'limit, which the log says)'),
-    ('fast_loop.spin_us', 30.0, 'the loop sleeps to this much before each deadline, then '
-     'spins [us]'),
+    ('fast_loop.spin_us', 10.0, 'the loop sleeps to this much before each deadline, then '
+     'spins [us] (more spin: less lateness, but a SCHED_FIFO loop busy > 95 % of the time is '
+     'throttled by the kernel: 30 us missed 3 % of the ticks at 20 kHz, 10 us 0.08 %)'),
     ('fast_loop.gil_switch_interval_us', 20.0, 'Python GIL switch interval while the fast '
-     'loop runs: how long another thread may keep the GIL from it [us]'),
+     'loop runs as a thread: how long another thread may keep the GIL from it [us]'),
     ('batch.rate_hz', 100.0, 'batch topics published this often (fast loop) [Hz]'),
     ('batch.per_sample_rate_hz', 100.0, 'per-sample topics decimated to about this rate '
      '(fast loop; each message costs the loop GIL time) [Hz]'),
@@ -145,7 +149,9 @@ class DriverNode(LifecycleNode):
         self._schedule = None
         self._controller = None          # the fast loop's controller (attach_controller)
         self._on_learning_report = None
-        self.fast: FastLoop | None = None
+        self._on_handover = None
+        self._local_core = None          # the core handed to the loop process
+        self.fast: FastLoop | LoopProcess | None = None
         self._batch: BatchPublisher | None = None
         self._batch_timer = None
         self._k = 0
@@ -164,12 +170,16 @@ class DriverNode(LifecycleNode):
         self.create_timer(1.0, self.rate_check.ask, clock=self._steady)
         self.get_logger().info('driver unconfigured; configure to open the device')
 
-    def attach_controller(self, controller, on_learning_report=None) -> None:
+    def attach_controller(self, controller, on_learning_report=None, on_handover=None) -> None:
         """The controller the fast loop steps (``ControlLoop`` of the compensation node in
         this process); ``on_learning_report(report)`` is called on the executor for every
-        finished learning period."""
+        finished learning period. With ``fast_loop.process`` the loop process owns the
+        controller while it runs: ``on_handover(obj)`` gives its owner the stand-in
+        (``RemoteControlLoop``) at activation and the controller back, in the state it
+        reached, when the loop stops."""
         self._controller = controller
         self._on_learning_report = on_learning_report
+        self._on_handover = on_handover or (lambda obj: None)
 
     @property
     def fast_mode(self) -> bool:
@@ -217,52 +227,109 @@ class DriverNode(LifecycleNode):
             return TransitionCallbackReturn.FAILURE
         self.core.activate()
         if self.fast_mode:
-            self._start_fast()
+            if not self._start_fast():
+                self.core.deactivate()
+                return TransitionCallbackReturn.FAILURE
         else:
             self._schedule = PeriodicSchedule(self.core.ts, time.monotonic() + self.core.ts)
             self._timer = self.create_timer(self.core.ts, self._on_tick, clock=self._steady)
             self.get_logger().info('active: sampling and accepting command_voltage')
         return super().on_activate(state)
 
-    def _start_fast(self) -> None:
+    def _start_fast(self) -> bool:
         v = self._values()
-        self.fast = FastLoop(self.core, self._controller, self.core.cfg.rate_hz,
-                             spin_s=float(v['fast_loop.spin_us']) * 1e-6,
-                             priority=int(v['fast_loop.priority']),
-                             lock_memory=bool(v['fast_loop.lock_memory']),
-                             gil_switch_interval_s=float(v['fast_loop.gil_switch_interval_us'])
-                             * 1e-6)
-        every = max(1, round(self.core.cfg.rate_hz / float(v['batch.per_sample_rate_hz'])))
+        rate = self.core.cfg.rate_hz
+        spin_s = float(v['fast_loop.spin_us']) * 1e-6
+        log = self.get_logger()
+        if v['fast_loop.process']:
+            local = self.core
+            try:
+                self.fast = LoopProcess(local, self._controller, LoopOptions(
+                    rate, spin_s, int(v['fast_loop.priority']), bool(v['fast_loop.lock_memory'])))
+            except RuntimeError as exc:
+                log.error(f'activate failed: {exc}')
+                local.backend.open()                  # back to this process, unchanged
+                return False
+            self._local_core = local
+            self.core = RemoteDriverCore(self.fast, local)
+            self._on_handover(RemoteControlLoop(self.fast, self._controller))
+            where = f'in process {self.fast.proc.pid}'
+        else:
+            self.fast = FastLoop(self.core, self._controller, rate, spin_s=spin_s,
+                                 priority=int(v['fast_loop.priority']),
+                                 lock_memory=bool(v['fast_loop.lock_memory']),
+                                 gil_switch_interval_s=float(
+                                     v['fast_loop.gil_switch_interval_us']) * 1e-6)
+            self.fast.start()
+            where = 'in a thread of this process'
+        every = max(1, round(rate / float(v['batch.per_sample_rate_hz'])))
         fast = self.fast
-        # a publish holds the GIL ~20 us: only where the loop has that much before its tick
+        # a publish holds the GIL ~20 us: only where a thread loop has that much before its
+        # tick (a loop process has a GIL of its own: no wait)
         quiet_s = min(40e-6, 0.4 * self.core.ts)
         self._batch = BatchPublisher(self, fast.ring, self.core.ts, every, self._pub_disp,
                                      before_publish=lambda: fast.wait_quiet(quiet_s))
-        self.fast.start()
         self._batch_timer = self.create_timer(1.0 / float(v['batch.rate_hz']),
                                               self._publish_batches, clock=self._steady)
-        log = self.get_logger()
-        log.info(f'active: fast loop at {self.core.cfg.rate_hz:g} Hz in one thread '
-                 f"(read -> control -> write), batches at {v['batch.rate_hz']:g} Hz; "
-                 + '; '.join(self.fast.realtime_report))
-        if any('refused' in x for x in self.fast.realtime_report):
+        log.info(f'active: fast loop at {rate:g} Hz {where} (read -> control -> write), '
+                 f"batches at {v['batch.rate_hz']:g} Hz; " + '; '.join(fast.realtime_report))
+        if any('refused' in x for x in fast.realtime_report):
             log.warn('the fast loop runs without real-time scheduling or locked memory: '
                      'expect more lateness under load (see the line above)')
+        return True
 
     def _publish_batches(self) -> None:
+        fast = self.fast
+        if isinstance(fast, LoopProcess):
+            self._log_events(fast.poll_events())
         if self._batch is not None:
             self._batch.publish()
-        fast = self.fast
         while fast is not None and fast.learning_reports:
             report = fast.learning_reports.popleft()
             if self._on_learning_report is not None:
                 self._on_learning_report(report)
 
+    def _log_events(self, events) -> None:
+        log = self.get_logger()
+        for ev in events:
+            if ev[0] == 'fault':
+                log.error(f'fault latched ({ev[1]}, in the loop process): {ev[2]}; ramping to '
+                          'the safe voltage, call ~/reset_fault to resume')
+            else:
+                log.warn(f'loop process: {ev[1]}', throttle_duration_sec=1.0)
+
+    def _take_back(self, proc: LoopProcess) -> None:
+        """The core and the controller, back from the loop process (which ramped to the
+        safe voltage); if it died without handing them back, our own copies, the DAC read
+        back, and a fault latched."""
+        if proc.returned is not None:
+            core, loop = proc.returned
+        else:
+            core, loop = self._local_core, self._controller
+            why = f'the loop process ended without handing back (exit {proc.proc.returncode})'
+            core.latch_fault(why)
+            loop.latch_fault(why)
+            self.get_logger().error(f'fault latched: {why}')
+        try:
+            core.backend.open()
+            if proc.returned is None:
+                held = core.backend.read_back_voltage()
+                if held is not None and held == held:
+                    core.limiter.last_v = held * core.cfg.amplifier_gain
+        except (backends.BackendError, OSError) as exc:
+            core.latch_fault(f'device not reopened after the loop process: {exc}')
+            self.get_logger().error(core.fault_reason)
+        self.core, self._controller, self._local_core = core, loop, None
+        self._on_handover(loop)
+
     def stop_fast_loop(self) -> None:
-        """Stop the fast loop's thread (before any ramp: one writer at a time), then
-        publish what it recorded last."""
+        """Stop the fast loop (before any ramp: one writer at a time), take the core and
+        the controller back from a loop process, then publish what it recorded last."""
         if self.fast is not None:
             self.fast.stop()
+            if isinstance(self.fast, LoopProcess):
+                self._log_events(self.fast.poll_events())
+                self._take_back(self.fast)
             self._publish_batches()
             self.get_logger().info(
                 f'fast loop stopped: {self.fast.k} samples, {self._batch.published} '
@@ -393,7 +460,8 @@ class DriverNode(LifecycleNode):
                               lateness_p99_us=l99 * 1e6, lateness_max_us=lmax * 1e6)
             if self.fast is not None:
                 values.update(fast_loop=True, fast_loop_exceptions=self.fast.exceptions,
-                              realtime='; '.join(self.fast.realtime_report))
+                              realtime='; '.join(self.fast.realtime_report),
+                              fast_loop_process=isinstance(self.fast, LoopProcess))
             if self._batch is not None:
                 values.update(batch_samples_published=self._batch.published,
                               batch_samples_lost=self._batch.lost)

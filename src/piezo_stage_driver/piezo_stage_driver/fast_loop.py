@@ -44,6 +44,7 @@ from .driver_core import DriverCore
 RING_FIELDS = {'t_s': 'd', 'position_m': 'd', 'adc_v': 'd', 'adc_saturated': 'B',
                'voltage_v': 'd', 'reference_m': 'd', 'error_m': 'd', 'learned_m': 'd',
                'pi_output_m': 'd', 'notch_output_m': 'd', 'run_id': 'I', 'flags': 'B'}
+LATENESS_BIN_S = 0.1e-6           # the lateness histogram's resolution (``lateness_hist``)
 # ControllerStateBatch.flags bits
 OPEN_LOOP, VOLTAGE_SATURATED, SLEW_LIMITED, POSITION_LIMITED, FAULT = 1, 2, 4, 8, 16
 
@@ -59,28 +60,58 @@ class Controller(Protocol):
 class SampleRing:
     """Fixed-size ring of per-sample columns: one writer (the loop), one reader (the node).
 
-    Lock-free under the GIL: the writer stores every column of sample n, then publishes
-    ``written = n + 1``; the reader takes ``written`` first and reads only below it. A reader
-    that falls more than ``size`` behind loses the oldest samples, and is told how many.
+    The columns and the ``written`` count live in one flat buffer (``nbytes(size)`` bytes),
+    so the same ring works in one process (a private buffer) and across two (a shared
+    mapping: ``loop_process``). Lock-free with one writer: the writer stores every column of
+    sample n, then publishes ``written = n + 1``; the reader takes ``written`` first and
+    reads only below it (x86-64 keeps stores in program order, which this relies on across
+    processes). A reader that falls more than ``size`` behind loses the oldest samples, and
+    is told how many.
     """
 
-    def __init__(self, size: int = 1 << 16) -> None:
+    def __init__(self, size: int = 1 << 16, buffer: Any = None) -> None:
         self.size = size
-        self.cols: dict[str, array] = {f: array(t, [0]) * size for f, t in RING_FIELDS.items()}
-        self.written = 0
+        buf = memoryview(bytearray(self.nbytes(size)) if buffer is None else buffer)
+        self._written = buf[:8].cast('q')
+        self.cols: dict[str, Any] = {}      # typed memoryviews, one per column
+        offset = 8
+        for f, t in RING_FIELDS.items():
+            width = size * array(t).itemsize
+            self.cols[f] = buf[offset:offset + width].cast(t)  # type: ignore[call-overload]
+            offset += width
+
+    @staticmethod
+    def nbytes(size: int) -> int:
+        return 8 + sum(size * array(t).itemsize for t in RING_FIELDS.values())
+
+    @property
+    def written(self) -> int:
+        return self._written[0]
+
+    @written.setter
+    def written(self, n: int) -> None:
+        self._written[0] = n
 
     def read(self, start: int, max_count: int) -> tuple[int, int, dict[str, array]]:
-        """Columns of samples [first, first + n) with first >= start; returns (first, lost,
-        columns): ``lost`` samples between ``start`` and ``first`` were overwritten."""
-        end = min(self.written, start + max_count)
-        first = max(start, self.written - self.size + 1)
+        """Columns of samples [first, first + n) with first >= start, as typed arrays (a
+        copy); returns (first, lost, columns): ``lost`` samples between ``start`` and
+        ``first`` were overwritten."""
+        written = self.written
+        end = min(written, start + max_count)
+        first = max(start, written - self.size + 1)
         if end <= first:
             return first, first - start, {f: array(t) for f, t in RING_FIELDS.items()}
         out = {}
         size = self.size
         a, b = first % size, end % size
         for f, col in self.cols.items():
-            out[f] = col[a:b] if a < b else col[a:] + col[:b]
+            arr = array(RING_FIELDS[f])
+            if a < b:
+                arr.frombytes(col[a:b].cast('B'))
+            else:
+                arr.frombytes(col[a:].cast('B'))
+                arr.frombytes(col[:b].cast('B'))
+            out[f] = arr
         # the writer may have lapped us while we copied: drop what it overwrote
         overrun = self.written - size + 1 - first
         if overrun > 0:
@@ -126,7 +157,7 @@ class FastLoop:
     """read -> control -> write at ``rate_hz`` in a thread of its own (module docstring)."""
 
     def __init__(self, core: DriverCore, controller: Controller, rate_hz: float,
-                 ring: SampleRing | None = None, spin_s: float = 30e-6, priority: int = 0,
+                 ring: SampleRing | None = None, spin_s: float = 10e-6, priority: int = 0,
                  lock_memory: bool = False, gil_switch_interval_s: float = 20e-6,
                  clock: Callable[[], float] = time.monotonic) -> None:
         self.core, self.controller = core, controller
@@ -140,6 +171,7 @@ class FastLoop:
         self.learning_reports: deque[Any] = deque(maxlen=1000)
         self.realtime_report: list[str] = []
         self.exceptions = 0
+        self.lateness_max_s = 0.0        # with a lateness histogram only (run_here)
         self.k = 0
         self.deadline = math.inf         # monotonic time of the next tick
         self._stop = threading.Event()
@@ -187,6 +219,20 @@ class FastLoop:
     # ------------------------------------------------------------ the thread
     def _run(self, ready: threading.Event) -> None:
         self.realtime_report = request_realtime(self.priority, self.lock_memory)
+        self.run_here(ready.set)
+
+    def request_stop(self) -> None:
+        """End ``run_here`` after the tick in progress (safe from a signal handler)."""
+        self._stop.set()
+
+    def run_here(self, on_ready: Callable[[], None] = lambda: None,
+                 on_idle: Callable[[float], None] | None = None,
+                 lateness_hist: Any = None) -> None:
+        """The loop, in the calling thread, until ``request_stop``. ``on_idle(budget_s)`` is
+        called after every tick with the time left before the next deadline (the loop
+        process answers its node there; it must return well within ``budget_s``).
+        ``lateness_hist``: integer bins of ``LATENESS_BIN_S`` (the last one: beyond), one
+        count per tick: percentiles over the whole run at O(1) per tick."""
         period = self.period_s
         clock, sleep = self.clock, time.sleep
         spin = self.spin_s
@@ -195,7 +241,9 @@ class FastLoop:
         self.schedule = sched = PeriodicSchedule(period, first)
         period = sched.period_s
         deadline = self.deadline = first
-        ready.set()
+        hist = lateness_hist
+        last_bin = len(hist) - 1 if hist is not None else 0
+        on_ready()
         while not stop():
             wait = deadline - clock() - spin
             if wait > 0.0:
@@ -204,6 +252,12 @@ class FastLoop:
                 pass
             now = clock()
             if sched.tick(now):           # False: less than half a period after the last
+                if hist is not None:
+                    late = now - deadline
+                    b = int(late / LATENESS_BIN_S)
+                    hist[b if b < last_bin else last_bin] += 1
+                    if late > self.lateness_max_s:
+                        self.lateness_max_s = late
                 try:
                     self._tick(now)
                 except Exception as exc:  # noqa: BLE001 - the loop's boundary: never die
@@ -212,6 +266,8 @@ class FastLoop:
             # skips grid points (counted as missed), it never bursts
             deadline = first + (math.floor((now - first) / period + 0.5) + 1) * period
             self.deadline = deadline
+            if on_idle is not None:
+                on_idle(deadline - clock())
 
     def _after_exception(self, exc: Exception, now: float) -> None:
         """Fault latched (the driver ramps to the safe voltage), this tick's DAC write

@@ -1,0 +1,549 @@
+"""The fast loop in a process of its own: its own GIL, no rclpy, the nodes at arm's length.
+
+Why: in the driver's process the loop's thread shares the GIL with the executor; every
+publish, callback and timer of the nodes then delays a tick (measured: 2-7 % of the ticks
+missed at 10 kHz with a recorder running, against 0.05 % for the same loop alone in a
+SCHED_FIFO process beside the same load). Here the loop owns a process: the driver node
+hands it the configured :class:`DriverCore` (device closed, reopened there) and the
+compensation node's control loop, by pickling, and gets both back, in the state they
+reached, when the loop stops. While it runs the nodes talk to it through:
+
+- a shared memory mapping (``memfd``): the :class:`SampleRing` every sample goes into,
+  a status block the loop refreshes every ``STATUS_EVERY`` ticks (counters, voltage,
+  faults), and a doorbell count the node raises for every request it sends;
+- a socket pair carrying pickled requests (``call``: a method of the core or the loop,
+  answered at a tick boundary when the loop has ``REQUEST_BUDGET_S`` to spare), one-way
+  casts (setpoints), and events from the loop (faults latched, learning periods, warnings).
+
+The loop process ignores SIGINT (Ctrl-C reaches the whole process group; the node stops it),
+stops on SIGTERM and when its parent dies (``PR_SET_PDEATHSIG``), and in every case ramps
+the DAC to the safe voltage before it closes the device and hands the state back.
+"""
+
+import math
+import mmap
+import os
+import pickle
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+from multiprocessing.connection import Connection
+from typing import Any
+
+import numpy as np
+
+from .driver_core import ACTIVE, DriverCore, DriverCounters
+from .fast_loop import LATENESS_BIN_S, FastLoop, SampleRing, _libc, request_realtime
+
+STATUS_EVERY = 32                 # ticks between status refreshes
+REQUEST_BUDGET_S = 25e-6          # a request is answered only with this much left in a period
+REQUEST_MAX_WAIT_TICKS = 64       # ... or once it has waited this long (a loop with no slack)
+LOOP_COUNTERS = ('samples', 'missed_samples', 'duplicate_samples', 'rejected_setpoints',
+                 'rejected_samples', 'saturated_samples', 'slew_limited_samples',
+                 'position_limited_samples', 'faults')
+DRIVER_COUNTERS = tuple(DriverCounters.__dataclass_fields__)
+LATENESS_BINS = 10_000            # of LATENESS_BIN_S: 0..1 ms, the last bin is "beyond"
+STATUS = ('k', 'missed', 'bursts', 'exceptions', 'voltage_v', 'driver_fault', 'loop_fault',
+          'lateness_max_s',
+          *(f'driver.{f}' for f in DRIVER_COUNTERS), *(f'loop.{f}' for f in LOOP_COUNTERS))
+_SLOT = {name: i for i, name in enumerate(STATUS)}
+PR_SET_PDEATHSIG = 1
+
+
+@dataclass(frozen=True)
+class LoopOptions:
+    rate_hz: float
+    spin_s: float = 10e-6
+    priority: int = 0
+    lock_memory: bool = False
+    ring_size: int = 1 << 16
+
+
+@dataclass(frozen=True)
+class LearnerSummary:
+    n: int                           # samples per period
+    stored_periods: int              # periods the starting table was learned over
+
+
+@dataclass(frozen=True)
+class RunSummary:
+    """What the node needs to know of a trajectory run the loop process queued (the
+    fields of ``TrajectoryRun`` it reads)."""
+    run_id: int
+    start_k: int
+    n_samples: int
+    learner: LearnerSummary | None = None
+
+
+class LoopProcessError(ValueError):
+    """The loop process did not answer (gone, or busy beyond the timeout). A ValueError:
+    the nodes refuse the request that met it, as they refuse a bad value."""
+
+
+class _Shared:
+    """The mapping's layout: doorbell (node -> loop), status and the lateness histogram
+    (loop -> node), the ring."""
+
+    def __init__(self, buf: Any, ring_size: int) -> None:
+        view = memoryview(buf)
+        self.doorbell = view[:8].cast('q')
+        a = 8 + 8 * len(STATUS)
+        self.status = view[8:a].cast('d')
+        b = a + 8 * LATENESS_BINS
+        self.lateness_hist = view[a:b].cast('q')
+        self.ring = SampleRing(ring_size, view[b:b + SampleRing.nbytes(ring_size)])
+
+    @staticmethod
+    def nbytes(ring_size: int) -> int:
+        return 8 + 8 * len(STATUS) + 8 * LATENESS_BINS + SampleRing.nbytes(ring_size)
+
+
+# ================================================================== the loop process side
+class _Server:
+    """Runs in the loop process: the status block, requests between ticks, events out."""
+
+    def __init__(self, conn: Connection, shared: _Shared, core: DriverCore, loop: Any,
+                 fast: FastLoop) -> None:
+        self.conn, self.shared, self.core, self.loop, self.fast = conn, shared, core, loop, fast
+        self.handled = 0
+        self.ticks = 0
+        self._pending_since = -1          # tick at which the oldest request was seen
+        self._faults = (False, False)
+
+    def idle(self, budget_s: float) -> None:
+        self.ticks += 1
+        if self.ticks % STATUS_EVERY == 0:
+            self.write_status()
+        if self.shared.doorbell[0] > self.handled:
+            if self._pending_since < 0:
+                self._pending_since = self.ticks
+            if budget_s > REQUEST_BUDGET_S or \
+                    self.ticks - self._pending_since > REQUEST_MAX_WAIT_TICKS:
+                self.handled += 1
+                self._pending_since = -1
+                self.handle(self.conn.recv())
+
+    def write_status(self) -> None:
+        st, core, loop, fast = self.shared.status, self.core, self.loop, self.fast
+        st[0] = fast.k
+        st[1] = fast.missed(fast.clock())
+        st[2] = fast.schedule.bursts if fast.schedule is not None else 0
+        st[3] = fast.exceptions
+        st[4] = core.voltage_v
+        st[5] = 1.0 if core.fault else 0.0
+        st[6] = 1.0 if loop.fault else 0.0
+        st[7] = fast.lateness_max_s
+        i = 8
+        n = core.n
+        for f in DRIVER_COUNTERS:
+            st[i] = getattr(n, f)
+            i += 1
+        c = loop.counters
+        for f in LOOP_COUNTERS:
+            st[i] = getattr(c, f)
+            i += 1
+        faults = (core.fault, loop.fault)
+        if faults != self._faults:
+            for source, was, now, reason in (('driver', self._faults[0], faults[0],
+                                              core.fault_reason),
+                                             ('compensation', self._faults[1], faults[1],
+                                              loop.fault_reason)):
+                if now and not was:
+                    self.event('fault', source, reason)
+            self._faults = faults
+        while fast.learning_reports:
+            self.event('learning', fast.learning_reports.popleft())
+
+    def event(self, *payload: Any) -> None:
+        try:
+            self.conn.send(('event', *payload))
+        except OSError:
+            pass                               # the node is gone: the loop stops anyway
+
+    def handle(self, msg: tuple) -> None:
+        kind = msg[0]
+        if kind == 'stop':
+            self.fast.request_stop()
+            return
+        target = self.core if msg[2] == 'driver' else self.loop
+        try:
+            value = _resolve(target, msg[3])
+            if callable(value):
+                value = value(*msg[4])
+            if hasattr(value, 'start_k') and hasattr(value, 'learner'):   # a TrajectoryRun
+                lr = value.learner
+                value = RunSummary(value.run_id, value.start_k, value.n_samples,
+                                   None if lr is None else
+                                   LearnerSummary(lr.n, lr.stored_periods))
+            ok = True
+        except Exception as exc:  # noqa: BLE001 - the caller gets it, re-raised
+            value, ok = exc, False
+        if kind == 'cast':
+            if not ok or value:
+                self.event('warn', str(value))
+            return
+        try:
+            self.conn.send(('reply', msg[1], ok, value))
+        except OSError:
+            pass
+
+
+def _resolve(obj: Any, path: str) -> Any:
+    for name in path.split('.'):
+        obj = getattr(obj, name)
+    return obj
+
+
+def _child_main(sock_fd: int, mem_fd: int, parent_pid: int) -> None:
+    """Entry of the loop process (``python -m piezo_stage_driver.loop_process``)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C: the node stops us, in order
+    libc = _libc()
+    if libc is not None:
+        libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+    conn = Connection(sock_fd)
+    core, loop, opts = conn.recv()
+    size = _Shared.nbytes(opts.ring_size)
+    mem = mmap.mmap(mem_fd, size)
+    shared = _Shared(mem, opts.ring_size)
+    fast = FastLoop(core, loop, opts.rate_hz, ring=shared.ring, spin_s=opts.spin_s)
+    server = _Server(conn, shared, core, loop, fast)
+    signal.signal(signal.SIGTERM, lambda *_: fast.request_stop())
+    if os.getppid() != parent_pid:                 # the parent died before the prctl
+        fast.request_stop()
+    try:
+        core.backend.open()
+        fast.realtime_report = request_realtime(opts.priority, opts.lock_memory)
+    except Exception as exc:  # noqa: BLE001 - reported to the node, which refuses to activate
+        conn.send(('failed', f'the loop process could not start: {exc!r}'))
+        return
+    conn.send(('ready', fast.realtime_report))
+    try:
+        fast.run_here(on_idle=server.idle, lateness_hist=shared.lateness_hist)
+    finally:
+        _hand_back(conn, server, core, loop)     # the mapping goes with the process
+
+
+def _hand_back(conn: Connection, server: _Server, core: DriverCore, loop: Any) -> None:
+    """Safe voltage first (whatever stopped us), then the device closed and the state sent
+    back; if the node is gone, the safe voltage is all that matters."""
+    try:
+        if core.state == ACTIVE and core.limiter is not None:
+            core.ramp_to_safe()
+    finally:
+        server.write_status()
+        core.backend.close()
+        try:
+            conn.send(('stopped', core, loop))
+        except (OSError, pickle.PicklingError):
+            pass
+
+
+# ================================================================== the node side
+class _Lateness:
+    """``schedule.lateness`` of the loop process: p50, p99 and max of every tick's delay
+    past its deadline since the start, from the shared histogram (p50 and p99 to the upper
+    edge of their bin, ``LATENESS_BIN_S``; the max exact)."""
+
+    def __init__(self, owner: 'LoopProcess') -> None:
+        self._owner = owner
+
+    def percentiles(self) -> list[float]:
+        counts = np.frombuffer(self._owner._shared.lateness_hist, dtype=np.int64).copy()
+        total = int(counts.sum())
+        if total == 0:
+            return [math.nan] * 3
+        cum = np.cumsum(counts)
+        edges = [(int(np.searchsorted(cum, q * total)) + 1) * LATENESS_BIN_S
+                 for q in (0.5, 0.99)]
+        return [*edges, self._owner.status('lateness_max_s')]
+
+
+class _Schedule:
+    """``FastLoop.schedule``'s read side for the loop process (missed, bursts, lateness)."""
+
+    def __init__(self, owner: 'LoopProcess') -> None:
+        self._owner = owner
+        self.lateness = _Lateness(owner)
+
+    def missed(self, now_s: float) -> int:
+        return int(self._owner.status('missed'))
+
+    @property
+    def bursts(self) -> int:
+        return int(self._owner.status('bursts'))
+
+
+class LoopProcess:
+    """The node's handle on the loop process; what the driver node uses of a
+    :class:`FastLoop` (``ring``, ``schedule``, ``k``, ``exceptions``, ``realtime_report``,
+    ``learning_reports``, ``stop``) plus ``call`` / ``cast`` into the core and the loop."""
+
+    def __init__(self, core: DriverCore, loop: Any, opts: LoopOptions,
+                 start_timeout_s: float = 30.0) -> None:
+        self.opts = opts
+        self.period_s = 1.0 / opts.rate_hz
+        self.learning_reports: deque[Any] = deque(maxlen=1000)
+        self.events: deque[tuple] = deque(maxlen=1000)   # ('fault'|'warn', ...) for the node
+        self.returned: tuple[DriverCore, Any] | None = None
+        self._stopped = False
+        self._lock = threading.Lock()
+        self._seq = 0
+        size = _Shared.nbytes(opts.ring_size)
+        mem_fd = os.memfd_create('piezo-fast-loop')
+        os.ftruncate(mem_fd, size)
+        self._mem = mmap.mmap(mem_fd, size)
+        self._shared = _Shared(self._mem, opts.ring_size)
+        self.ring = self._shared.ring
+        self.schedule = _Schedule(self)
+        ours, theirs = socket.socketpair()
+        self._conn = Connection(ours.detach())
+        core.backend.close()                         # handed over: the loop process opens it
+        self.proc = subprocess.Popen(
+            [sys.executable, '-m', 'piezo_stage_driver.loop_process', str(theirs.fileno()),
+             str(mem_fd), str(os.getpid())], pass_fds=(theirs.fileno(), mem_fd))
+        theirs.close()
+        os.close(mem_fd)
+        try:
+            self._conn.send((core, loop, opts))
+            reply = self._wait(lambda m: m[0] in ('ready', 'failed'), start_timeout_s)
+        except (OSError, EOFError, TimeoutError) as exc:
+            self._abandon()
+            raise RuntimeError(f'the loop process did not start: {exc!r}') from None
+        if reply[0] == 'failed':
+            self._abandon()
+            raise RuntimeError(reply[1])
+        self.realtime_report: list[str] = list(reply[1])
+
+    # ------------------------------------------------------------ reading
+    def status(self, name: str) -> float:
+        return self._shared.status[_SLOT[name]]
+
+    @property
+    def k(self) -> int:
+        return int(self.status('k'))
+
+    @property
+    def exceptions(self) -> int:
+        return int(self.status('exceptions'))
+
+    @property
+    def running(self) -> bool:
+        return not self._stopped and self.proc.poll() is None
+
+    def missed(self, now_s: float) -> int:
+        return self.schedule.missed(now_s)
+
+    def wait_quiet(self, budget_s: float) -> None:
+        """Nothing to wait for: the loop has a GIL of its own."""
+
+    def poll_events(self) -> list[tuple]:
+        """Events the loop process sent since the last call (learning reports go to
+        ``learning_reports``); never blocks."""
+        with self._lock:
+            try:
+                while self._conn.poll(0):
+                    self._dispatch(self._conn.recv())
+            except (OSError, EOFError):
+                pass
+        out = list(self.events)
+        self.events.clear()
+        return out
+
+    # ------------------------------------------------------------ requests
+    def call(self, target: str, method: str, *args: Any, timeout_s: float = 2.0) -> Any:
+        """``target`` ('driver' or 'loop').``method``(*args) in the loop process, at a tick
+        boundary; its exception is raised here. A plain attribute is returned as it is."""
+        with self._lock:
+            self._seq += 1
+            seq = self._seq
+            try:
+                self._send(('call', seq, target, method, args))
+                reply = self._wait(lambda m: m[0] == 'reply' and m[1] == seq, timeout_s)
+            except (OSError, EOFError, TimeoutError) as exc:
+                raise LoopProcessError(f'{method}: {exc}') from None
+        if not reply[2]:
+            raise reply[3]
+        return reply[3]
+
+    def cast(self, target: str, method: str, *args: Any) -> None:
+        """As ``call``, without waiting: a non-empty return or an exception comes back as a
+        ``warn`` event."""
+        with self._lock:
+            try:
+                self._send(('cast', 0, target, method, args))
+            except OSError as exc:
+                self.events.append(('warn', f'{method} not delivered: {exc}'))
+
+    def stop(self, timeout_s: float = 10.0) -> tuple[DriverCore, Any] | None:
+        """Stop the loop (it ramps to the safe voltage), wait for the state it hands back
+        (core with the device closed, control loop); None if the process died without."""
+        if self._stopped:
+            return self.returned
+        with self._lock:
+            try:
+                self._send(('stop',))
+            except OSError:
+                pass                  # it ended already (SIGTERM): what it sent is buffered
+            try:
+                if self.returned is None:      # not already read by poll_events
+                    msg = self._wait(lambda m: m[0] == 'stopped', timeout_s)
+                    self.returned = (msg[1], msg[2])
+            except (OSError, EOFError, TimeoutError):
+                self.returned = None
+            self._stopped = True
+            self._abandon(timeout_s)
+        return self.returned
+
+    # ------------------------------------------------------------ plumbing
+    def _send(self, msg: tuple) -> None:
+        self._conn.send(msg)
+        self._shared.doorbell[0] += 1
+
+    def _wait(self, match: Any, timeout_s: float) -> tuple:
+        t_end = time.monotonic() + timeout_s
+        while True:
+            left = t_end - time.monotonic()
+            if left <= 0 or not self._conn.poll(left):
+                if self.proc.poll() is not None:
+                    raise EOFError(f'the loop process exited ({self.proc.returncode})')
+                raise TimeoutError(f'no answer from the loop process in {timeout_s:g} s')
+            msg = self._conn.recv()
+            if match(msg):
+                return msg
+            self._dispatch(msg)
+
+    def _dispatch(self, msg: tuple) -> None:
+        if msg[0] == 'event' and msg[1] == 'learning':
+            self.learning_reports.append(msg[2])
+        elif msg[0] == 'event':
+            self.events.append(msg[1:])
+        elif msg[0] == 'stopped':
+            self.returned = (msg[1], msg[2])
+
+    def _abandon(self, timeout_s: float = 5.0) -> None:
+        try:
+            self.proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+        self._conn.close()
+
+
+# ================================================================== what the nodes hold
+class _Remote:
+    """Calls whose callers (node callbacks) must not raise: an unanswered call returns
+    ``default`` and says why in the node's events."""
+
+    def __init__(self, proc: LoopProcess) -> None:
+        self._proc = proc
+
+    def _quiet(self, default: Any, target: str, method: str, *args: Any) -> Any:
+        try:
+            return self._proc.call(target, method, *args)
+        except LoopProcessError as exc:
+            self._proc.events.append(('warn', str(exc)))
+            return default
+
+
+class RemoteDriverCore(_Remote):
+    """The driver node's ``core`` while the loop process owns the real one: counters and
+    state from the status block, fault reset / latch as requests."""
+
+    def __init__(self, proc: LoopProcess, local: DriverCore) -> None:
+        super().__init__(proc)
+        self.cfg, self.ts = local.cfg, local.ts
+        self.state = ACTIVE
+
+    @property
+    def n(self) -> DriverCounters:
+        st = self._proc.status
+        return DriverCounters(**{f: int(st(f'driver.{f}')) for f in DRIVER_COUNTERS})
+
+    @property
+    def voltage_v(self) -> float:
+        return self._proc.status('voltage_v')
+
+    @property
+    def fault(self) -> bool:
+        return self._proc.status('driver_fault') > 0.0
+
+    @property
+    def fault_reason(self) -> str:
+        return self._quiet('(no answer)', 'driver', 'fault_reason') if self.fault else ''
+
+    def reset_fault(self) -> str:
+        return self._quiet('', 'driver', 'reset_fault')
+
+    def latch_fault(self, reason: str) -> None:
+        self._quiet(None, 'driver', 'latch_fault', reason)
+
+    def on_command(self, voltage_v: float, now_s: float) -> bool:
+        return False                  # the loop process commands itself
+
+
+class RemoteLearningStore:
+    def __init__(self, proc: LoopProcess) -> None:
+        self._proc = proc
+
+    def save(self, path: str) -> int:
+        return self._proc.call('loop', 'learning_store.save', path, timeout_s=10.0)
+
+    def load(self, path: str, rate_hz: float) -> int:
+        return self._proc.call('loop', 'learning_store.load', path, rate_hz, timeout_s=10.0)
+
+
+class RemoteControlLoop(_Remote):
+    """The compensation node's ``loop`` while the loop process steps the real one: the same
+    calls, each carried out there at a sample boundary (setpoints one-way)."""
+
+    def __init__(self, proc: LoopProcess, local: Any) -> None:
+        super().__init__(proc)
+        self.rate_hz, self.ts, self.lockstep = local.rate_hz, local.ts, local.lockstep
+        self._counters_type = type(local.counters)
+        self.learning_store = RemoteLearningStore(proc)
+
+    @property
+    def counters(self) -> Any:
+        c = self._counters_type()
+        for f in LOOP_COUNTERS:
+            setattr(c, f, int(self._proc.status(f'loop.{f}')))
+        return c
+
+    @property
+    def fault(self) -> bool:
+        return self._proc.status('loop_fault') > 0.0
+
+    @property
+    def fault_reason(self) -> str:
+        return self._quiet('(no answer)', 'loop', 'fault_reason') if self.fault else ''
+
+    def request(self, settings: Any) -> None:
+        self._proc.call('loop', 'request', settings)
+
+    def set_setpoint(self, position_m: float, age_s: float = 0.0) -> str:
+        self._proc.cast('loop', 'set_setpoint', position_m, age_s)
+        return ''                     # a refusal comes back as a 'warn' event
+
+    def start_trajectory(self, spec: Any, learn: bool = False, periods: int = 0) -> RunSummary:
+        return self._proc.call('loop', 'start_trajectory', spec, learn, periods,
+                               timeout_s=10.0)
+
+    def stop_trajectory(self) -> None:
+        self._quiet(None, 'loop', 'stop_trajectory')
+
+    def reset_fault(self) -> str:
+        return self._quiet('', 'loop', 'reset_fault')
+
+    def latch_fault(self, reason: str) -> bool:
+        return bool(self._quiet(False, 'loop', 'latch_fault', reason))
+
+
+if __name__ == '__main__':
+    # through the package, not as __main__: what it pickles must unpickle in the node
+    from piezo_stage_driver import loop_process
+    loop_process._child_main(int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]))

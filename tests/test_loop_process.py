@@ -1,0 +1,185 @@
+"""The fast loop in a process of its own (``loop_process``), without ROS: the state handed
+over and back, requests and refusals across the process boundary, events, and the safe
+voltage whatever ends the loop process (stop, SIGTERM, its parent killed). No timing is
+asserted: benchmarks/bench_hardware_rate.py measures it."""
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import numpy as np
+import pytest
+
+from driver_util import check_invariants, make_iio_tree, read_code
+from piezo_compensation.core.control_loop import ControlLoop, TrajectorySpec
+from piezo_compensation.core.parameters import default_values, settings_from_values
+from piezo_stage_driver.backends.fake import FakeBackend
+from piezo_stage_driver.backends.iio import IioBackend
+from piezo_stage_driver.driver_core import DriverConfig, DriverCore
+from piezo_stage_driver.loop_process import (
+    LoopOptions,
+    LoopProcess,
+    RemoteControlLoop,
+    RemoteDriverCore,
+)
+
+RATE = 5000.0
+
+
+def _values(**extra):
+    v = default_values()
+    v.update({'rate_hz': RATE, 'notch.f0_hz': 0.4 * RATE, 'lockstep': False})
+    v.update(extra)
+    return v
+
+
+def _start(backend=None, **extra):
+    core = DriverCore(DriverConfig(rate_hz=RATE, watchdog_timeout_s=1.0),
+                      backend or FakeBackend(log_limit=None))
+    core.configure()
+    core.activate()
+    loop = ControlLoop(settings_from_values(_values(**extra)), lockstep=False)
+    proc = LoopProcess(core, loop, LoopOptions(RATE, priority=0, ring_size=1 << 15))
+    return proc, RemoteDriverCore(proc, core), RemoteControlLoop(proc, loop)
+
+
+def _wait(pred, timeout_s=5.0):
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        if pred():
+            return True
+        time.sleep(0.02)
+    return False
+
+
+def _ended(pid):
+    """Gone, or a zombie nobody reaps (PID 1 of a container may not)."""
+    try:
+        with open(f'/proc/{pid}/stat') as f:
+            return f.read().rsplit(')', 1)[1].split()[0] == 'Z'
+    except FileNotFoundError:
+        return True
+
+
+def test_the_state_goes_over_and_comes_back_with_every_sample_and_write():
+    proc, core, loop = _start()
+    try:
+        loop.set_setpoint(20e-6)
+        assert _wait(lambda: core.n.samples > 2000)
+        ki = proc.call('loop', 'settings').chain.ki
+        loop.request(settings_from_values(_values(**{'pi.ki': 2 * ki})))
+        assert _wait(lambda: loop.counters.samples > 4000)
+        assert core.voltage_v > 1.0 and not core.fault and not loop.fault
+    finally:
+        back = proc.stop()
+    assert back is not None, 'the loop process handed its state back'
+    real_core, real_loop = back
+    assert real_loop.settings.chain.ki == pytest.approx(2 * ki), 'the request was taken'
+    assert real_loop.setpoint_m == 20e-6
+    n = real_loop.counters.samples
+    assert n == real_core.n.samples > 4000 and real_loop.last_k == n - 1
+    # every sample in the ring, in order, the stage at the setpoint through the loopback
+    first, lost, cols = proc.ring.read(max(0, proc.ring.written - 30000), 30000)
+    assert lost == 0 and len(cols['t_s']) == proc.ring.written - first
+    assert np.all(np.diff(cols['t_s']) > 0)
+    assert cols['position_m'][-200] == pytest.approx(20e-6, rel=0.05)
+    # the device ramped to the safe voltage before it was closed and handed back
+    fake = real_core.backend
+    assert not fake.is_open and fake.held_dac_v == 0.0 and real_core.voltage_v == 0.0
+    # every write the loop process made, within limits and slew
+    assert check_invariants(fake.log, rate_hz=RATE) == real_core.n.writes
+
+
+def test_refusals_and_answers_cross_the_process_boundary():
+    proc, core, loop = _start()
+    try:
+        loop.set_setpoint(40e-6)
+        assert _wait(lambda: core.voltage_v > 30.0)
+        # limits that exclude the present output: refused there, raised here, with why
+        with pytest.raises(ValueError, match='exclude the present output'):
+            loop.request(settings_from_values(_values(**{'limits.voltage_max_v': 5.0})))
+        loop.set_setpoint(float('nan'))           # one-way: the refusal comes as an event
+        assert _wait(lambda: any('rejected' in e[1] for e in proc.poll_events()
+                                 if e[0] == 'warn'))
+        run = loop.start_trajectory(TrajectorySpec(kind='sine', duration_s=0.2,
+                                                   amplitude=5e-6, offset=30e-6,
+                                                   frequency_hz=10.0))
+        assert run.run_id >= 1 and run.n_samples == int(0.2 * RATE) and run.learner is None
+        assert run.start_k > 0
+        assert loop.latch_fault('test fault') is True
+        assert _wait(lambda: core.voltage_v == 0.0 and loop.fault)
+        assert loop.fault_reason == 'test fault'
+        assert ('fault', 'compensation', 'test fault') in proc.poll_events()
+        assert loop.reset_fault() == 'test fault'
+        assert _wait(lambda: not loop.fault), 'the status block follows within a few ticks'
+    finally:
+        proc.stop()
+
+
+def test_a_learning_run_reports_its_periods_from_the_loop_process():
+    proc, core, loop = _start(**{'learning.cutoff_hz': 250.0})
+    try:
+        loop.set_setpoint(30e-6)
+        assert _wait(lambda: core.n.samples > 2000)
+        run = loop.start_trajectory(TrajectorySpec(kind='sine', amplitude=10e-6, offset=30e-6,
+                                                   frequency_hz=50.0), True, 5)
+        assert run.learner is not None and run.learner.n == int(RATE / 50.0)
+        assert run.n_samples == 5 * run.learner.n
+        # the reports arrive as events (read by poll_events, as the node's timer does)
+        assert _wait(lambda: proc.poll_events() is not None and len(proc.learning_reports) >= 5)
+        assert _wait(lambda: loop.counters.samples > run.start_k + run.n_samples)
+    finally:
+        back = proc.stop()
+    assert [r.period for r in proc.learning_reports][:5] == [0, 1, 2, 3, 4]
+    assert all(r.run_id == run.run_id for r in proc.learning_reports)
+    # the table learned there comes back with the control loop
+    spec = TrajectorySpec(kind='sine', amplitude=10e-6, offset=30e-6, frequency_hz=50.0)
+    table = back[1].learning_store.get(spec.period_key(RATE))
+    assert table is not None and len(table.correction_m) == run.learner.n
+
+
+def test_sigint_is_ignored_and_sigterm_ends_it_at_the_safe_voltage(tmp_path):
+    tree = make_iio_tree(str(tmp_path / 'iio:device0'), adc_code=2000)
+    backend = IioBackend(tree, 0, 0, 16, 10.0, 16, 10.0)
+    proc, core, loop = _start(backend)
+    loop.set_setpoint(30e-6)
+    assert _wait(lambda: read_code(tree) > 1000), 'the loop process drives the DAC file'
+    os.kill(proc.proc.pid, signal.SIGINT)          # Ctrl-C reaches the whole group
+    time.sleep(0.3)
+    assert proc.running and read_code(tree) > 1000, 'SIGINT is for the node, not the loop'
+    os.kill(proc.proc.pid, signal.SIGTERM)
+    assert proc.proc.wait(10) == 0
+    assert read_code(tree) == 0, 'SIGTERM: ramped to the safe voltage'
+    back = proc.stop()
+    assert back is not None and back[0].voltage_v == 0.0
+
+
+def test_a_killed_parent_leaves_the_dac_at_the_safe_voltage(tmp_path):
+    """The node's process dies (SIGKILL: no handler runs); the loop process notices
+    (PR_SET_PDEATHSIG) and ramps the DAC to the safe voltage by itself."""
+    tree = make_iio_tree(str(tmp_path / 'iio:device0'), adc_code=2000)
+    script = textwrap.dedent(f'''
+        import sys, time
+        sys.path.insert(0, {os.path.dirname(__file__)!r})
+        from test_loop_process import _start
+        from piezo_stage_driver.backends.iio import IioBackend
+        proc, core, loop = _start(IioBackend({tree!r}, 0, 0, 16, 10.0, 16, 10.0))
+        loop.set_setpoint(30e-6)
+        print(proc.proc.pid, flush=True)
+        time.sleep(60)
+    ''')
+    parent = subprocess.Popen([sys.executable, '-c', script], stdout=subprocess.PIPE,
+                              text=True)
+    try:
+        child_pid = int(parent.stdout.readline())
+        assert _wait(lambda: read_code(tree) > 1000, 10.0)
+        parent.kill()
+        parent.wait(10)
+        assert _wait(lambda: _ended(child_pid), 10.0), 'the loop process ended with its parent'
+        assert read_code(tree) == 0, 'ramped to the safe voltage'
+    finally:
+        if parent.poll() is None:
+            parent.kill()
