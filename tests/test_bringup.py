@@ -30,7 +30,7 @@ def _node_classes():
     return {'sim': SimNode, 'compensation': CompensationNode, 'driver': DriverNode}
 
 
-@pytest.mark.parametrize('name', ['sim.yaml', 'hardware.yaml'])
+@pytest.mark.parametrize('name', ['sim.yaml', 'hardware.yaml', 'hardware_topic_loop.yaml'])
 def test_every_yaml_parameter_is_declared_by_its_node(name, rclpy_context):
     with open(os.path.join(CONFIG, name)) as f:
         doc = yaml.safe_load(f)
@@ -44,15 +44,17 @@ def test_every_yaml_parameter_is_declared_by_its_node(name, rclpy_context):
         assert not unknown, f'{name}: {node_name} does not declare {sorted(unknown)}'
 
 
-def test_hardware_graph_on_its_yaml_tracks_a_setpoint_on_the_fake_backend(rclpy_context):
+@pytest.mark.parametrize('name', ['hardware.yaml', 'hardware_topic_loop.yaml'])
+def test_hardware_graph_on_its_yaml_tracks_a_setpoint_on_the_fake_backend(name, rclpy_context):
+    """hardware.yaml: the fast loop in its process, 10 kHz, notch on; the topic-loop file:
+    the compensation node stepping on displacement messages (here in one process)."""
     from piezo_bringup.run_graph import ros_args
     from piezo_bringup.run_hardware import activate, make_hardware_nodes
-    from piezo_stage_driver.backends.fake import FakeBackend
-    fake = FakeBackend()
-    args = ros_args([os.path.join(CONFIG, 'hardware.yaml')], use_sim_time=False,
+    from piezo_stage_driver.driver_node import write_safe_voltage_at_exit
+    args = ros_args([os.path.join(CONFIG, name)], use_sim_time=False,
                     extra=['-p', 'backend:=fake'])
-    driver, comp = make_hardware_nodes(args, backend_factory=lambda v: fake,
-                                       context=rclpy_context)
+    driver, comp = make_hardware_nodes(args, context=rclpy_context)
+    assert driver.fast_mode == (name == 'hardware.yaml')
     probe = rclpy.create_node('probe', context=rclpy_context)
     states = []
     probe.create_subscription(ControllerState, 'controller_state', states.append, STATE_QOS)
@@ -62,7 +64,7 @@ def test_hardware_graph_on_its_yaml_tracks_a_setpoint_on_the_fake_backend(rclpy_
         ex.add_node(n)
     try:
         activate(driver)
-        assert spin_until(ex, lambda: len(states) > 100, 10)
+        assert spin_until(ex, lambda: len(states) > 50, 10)
         target = 10e-6
 
         def tracking():
@@ -71,8 +73,9 @@ def test_hardware_graph_on_its_yaml_tracks_a_setpoint_on_the_fake_backend(rclpy_
         assert spin_until(ex, tracking, 15), states[-1]
         assert driver.core.n.faults == 0 and comp.loop.counters.faults == 0
     finally:
-        driver.core.safe_exit()
-        assert fake.log[-1][2] == 0
+        write_safe_voltage_at_exit(driver, [])
+        # the fake backend the driver holds (the loop process's, handed back) at 0 V
+        assert driver.core.backend.log[-1][2] == 0
         for n in (driver, comp, probe):
             ex.remove_node(n)
             n.destroy_node()
@@ -103,7 +106,8 @@ def _launch_nodes(path):
 
 @pytest.mark.parametrize('name, expected', [
     ('sim.launch.py', {('piezo_sim', 'sim_node'), ('piezo_compensation', 'compensation_node')}),
-    ('hardware.launch.py', {('piezo_stage_driver', 'driver_node'),
+    ('hardware.launch.py', {('piezo_bringup', 'run_hardware'),
+                            ('piezo_stage_driver', 'driver_node'),
                             ('piezo_compensation', 'compensation_node')})])
 def test_launch_files_start_installed_executables_with_installed_yaml(name, expected):
     path = os.path.join(INSTALL, 'piezo_bringup', 'share', 'piezo_bringup', 'launch', name)
@@ -120,6 +124,11 @@ def test_launch_files_start_installed_executables_with_installed_yaml(name, expe
     if name == 'hardware.launch.py':     # the stage file goes on top of the hardware file
         text = open(path).read()
         assert "DeclareLaunchArgument('stage_file'" in text and 'files.append(stage)' in text
+        # run_hardware (one process, the fast loop) by default; two processes on topics with
+        # topic_loop:=true, on their own file
+        assert "DeclareLaunchArgument('topic_loop', default_value='false'" in text
+        assert os.path.exists(os.path.join(INSTALL, 'piezo_bringup', 'share', 'piezo_bringup',
+                                           'config', 'hardware_topic_loop.yaml'))
 
 
 def test_multi_stage_launch_includes_the_sim_launch_for_x_y_z():

@@ -1,12 +1,14 @@
-# Real stage: lifecycle driver on a Linux IIO DAC/ADC + compensation on the wall clock.
-# rate_hz 1000: the highest rate at which driver + compensation in one process kept < 1 %
-# missed samples in every run on the 2-core development machine
-# (benchmarks/bench_hardware_rate.py: 1000 Hz 0.06-0.80 %, 2000 Hz 0.40-2.77 %, 3000 Hz
-# 0.62-2.03 % missed, depending on other load). Re-run the benchmark on your machine.
-# Below 4.2 kHz the 1.88 kHz resonance is beyond Nyquist: the notch cannot be realised there
-# and stays off (notch.f0_hz must still be < 0.45 rate_hz to validate, so it holds a
-# placeholder). The hysteresis and PI values below are the simulated stage's: identify yours
-# with the graph running, `ros2 run piezo_bringup identify_stage --out my_stage --load`
+# Real stage: lifecycle driver on a Linux IIO DAC/ADC + compensation on the wall clock, the
+# fast loop (read ADC -> control -> write DAC) in a process of its own under SCHED_FIFO, the
+# nodes publishing every sample in batches (README "The fast loop").
+# rate_hz 10000: the highest rate at which `make bench` (benchmarks/bench_hardware_rate.py,
+# batch topics recorded by another process) kept < 0.1 % missed samples on the 2-core
+# development machine: 60 s at 10 kHz, fake backend 0.029 %, sim 0.077-0.12 %, iio on tmpfs
+# 0.046 % (20 s); at 20 kHz fake 0.23 %, iio 0.11 %, sim 6.7 % (its plant costs 13 us a sample).
+# Re-run the benchmark on your machine. The notch (the 1.88 kHz resonance) is on: at 10 kHz
+# it lies below 0.45 rate_hz. The hysteresis and PI values are the node defaults (the
+# simulated stage's): identify yours with the graph running,
+# `ros2 run piezo_bringup identify_stage --out my_stage --load`
 # (README "Identifying your own stage"); then start with
 # `ros2 launch piezo_bringup hardware.launch.py stage_file:=my_stage/stage.yaml`, or a second
 # `run_hardware --params-file my_stage/stage.yaml` (later files override), or load it into a
@@ -18,7 +20,9 @@
     iio.device_path: /sys/bus/iio/devices/iio:device0
     iio.dac_channel: 0
     iio.adc_channel: 0
-    rate_hz: 1000.0
+    rate_hz: 10000.0
+    fast_loop.enabled: true      # read -> control -> write in one loop, no middleware inside
+    fast_loop.process: true      # ... in a process of its own (its own GIL)
     dac.bits: 16
     dac.full_scale_v: 10.0
     amplifier.gain: 15.0
@@ -33,12 +37,11 @@
 /**/compensation:
   ros__parameters:
     use_sim_time: false
-    rate_hz: 1000.0
-    lockstep: true               # one step per displacement sample: the driver is the clock
+    rate_hz: 10000.0
+    fast_loop.enabled: true      # stepped by the driver's fast loop (run_hardware, launch)
     watchdog.timeout_s: 0.05
     feedforward.enabled: true
-    notch.enabled: false
-    notch.f0_hz: 400.0           # placeholder, unused while notch.enabled is false
+    notch.enabled: true
     feedback.enabled: true
     limits.voltage_min_v: 0.0
     limits.voltage_max_v: 150.0

@@ -1,18 +1,22 @@
-"""Real stage: lifecycle driver_node + compensation_node, driver brought to active.
+"""Real stage: the lifecycle driver and the compensation node, driver brought to active.
 
     ros2 launch piezo_bringup hardware.launch.py [stage_file:=my_stage/stage.yaml] \
-        [params_file:=my_hardware.yaml] [namespace:=/x]
+        [params_file:=my_hardware.yaml] [namespace:=/x] [topic_loop:=true]
 
-``params_file`` is the hardware file (device, channels, scales, rate, limits; default
-``config/hardware.yaml``); ``stage_file`` adds the identified coefficients of your stage
+Default: both nodes in one process (``run_hardware``), the fast loop (read ADC -> control ->
+write DAC) in a process of its own, at ``config/hardware.yaml``'s 10 kHz with the notch on;
+run_hardware brings the driver through configure -> activate. ``topic_loop:=true``: the slow
+path, two processes meeting on topics (``config/hardware_topic_loop.yaml``, 1 kHz, notch
+off), the driver configured and activated by lifecycle events as in ros2/demos' lifecycle
+launch example.
+
+``params_file`` is the hardware file (device, channels, scales, rate, limits; default by
+mode, above); ``stage_file`` adds the identified coefficients of your stage
 (``identify_stage``'s ``stage.yaml``) on top of it, so the driver keeps its hardware
 settings. The driver refuses to activate when its ``rate_hz`` and the compensation node's
-differ.
-
-The driver is configured as soon as it starts and activated once configure succeeded
-(lifecycle events, as in ros2/demos' lifecycle launch example); a failed configure leaves it
-unconfigured at whatever the DAC held before (nothing was written) and logs why. Ctrl-C
-writes the safe voltage through the backend before the driver exits.
+differ. A failed configure leaves the driver unconfigured at whatever the DAC held before
+(nothing was written) and logs why. Ctrl-C writes the safe voltage through the backend
+before the driver exits.
 """
 
 import os
@@ -34,12 +38,31 @@ from launch_ros.events.lifecycle import ChangeState
 from lifecycle_msgs.msg import Transition
 
 
-def _stage(context):
-    """The driver and compensation nodes on the hardware file plus the optional stage file."""
-    files = [LaunchConfiguration('params_file').perform(context)]
+def _files(context, default_name):
+    """The hardware file (given, or the mode's default) plus the optional stage file."""
+    given = LaunchConfiguration('params_file').perform(context)
+    files = [given or os.path.join(get_package_share_directory('piezo_bringup'), 'config',
+                                   default_name)]
     stage = LaunchConfiguration('stage_file').perform(context)
     if stage:
         files.append(stage)          # later files override: the stage's coefficients win
+    return files
+
+
+def _stage(context):
+    if LaunchConfiguration('topic_loop').perform(context).lower() in ('true', '1'):
+        return _two_processes(context)
+    files = _files(context, 'hardware.yaml')
+    args = [a for f in files for a in ('--params-file', f)]
+    ns = LaunchConfiguration('namespace').perform(context)
+    if ns:
+        args += ['--namespace', ns]
+    return [Node(package='piezo_bringup', executable='run_hardware', arguments=args,
+                 output='screen')]
+
+
+def _two_processes(context):
+    files = _files(context, 'hardware_topic_loop.yaml')
     ns = LaunchConfiguration('namespace')
     driver = LifecycleNode(package='piezo_stage_driver', executable='driver_node',
                            name='driver', namespace=ns, parameters=files, output='screen')
@@ -57,15 +80,18 @@ def _stage(context):
 
 
 def generate_launch_description():
-    share = get_package_share_directory('piezo_bringup')
     return LaunchDescription([
-        DeclareLaunchArgument('params_file', default_value=os.path.join(share, 'config',
-                                                                        'hardware.yaml'),
-                              description='hardware parameter file'),
+        DeclareLaunchArgument('params_file', default_value='',
+                              description='hardware parameter file; empty: '
+                                          'config/hardware.yaml (fast loop) or '
+                                          'config/hardware_topic_loop.yaml (topic_loop:=true)'),
         DeclareLaunchArgument('stage_file', default_value='',
                               description="identified coefficients on top (identify_stage's "
                                           'stage.yaml); empty: none'),
         DeclareLaunchArgument('namespace', default_value=''),
+        DeclareLaunchArgument('topic_loop', default_value='false',
+                              description='true: driver and compensation as two processes '
+                                          'on topics (the slow path, 1 kHz)'),
         SetEnvironmentVariable('ROS_AUTOMATIC_DISCOVERY_RANGE', EnvironmentVariable(
             'ROS_AUTOMATIC_DISCOVERY_RANGE', default_value='LOCALHOST')),
         OpaqueFunction(function=_stage),

@@ -1,12 +1,13 @@
-"""In-process runner for hardware: driver + compensation on one EventsExecutor.
+"""Hardware runner: driver + compensation in one process, on one EventsExecutor.
 
-The same graph as ``launch/hardware.launch.py`` for machines without ``ros2 launch``: reads the
-parameter YAML, brings the driver through configure -> activate, spins until SIGINT/SIGTERM or
-``--duration-s``, then writes the safe voltage by a direct backend call and exits.
-With ``fast_loop.enabled`` (``hardware.yaml``) the driver's fast loop reads the ADC, steps the
-compensation node's control loop and writes the DAC in one thread, and publishes batches;
-without it the compensation node steps once per ``displacement`` message (the topic loop,
-the slow path: ~1 kHz here).
+What ``launch/hardware.launch.py`` starts (and what to run without ``ros2 launch``): reads
+the parameter YAML, brings the driver through configure -> activate, spins until
+SIGINT/SIGTERM or ``--duration-s``, then writes the safe voltage by a direct backend call and
+exits. With ``fast_loop.enabled`` (``hardware.yaml``) the driver's fast loop reads the ADC,
+steps the compensation node's control loop and writes the DAC, in a process of its own
+(``fast_loop.process``), and the driver publishes every sample in batches; without it the
+compensation node steps once per ``displacement`` message (the topic loop, the slow path:
+~1 kHz here).
 
     ros2 run piezo_bringup run_hardware --params-file config/hardware.yaml
     ros2 run piezo_bringup run_hardware --params-file config/hardware.yaml \\
@@ -16,6 +17,7 @@ the slow path: ~1 kHz here).
 """
 
 import argparse
+import sys
 import time
 
 from rclpy.experimental import EventsExecutor
@@ -70,9 +72,13 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument('--duration-s', type=float, default=0.0, help='0: until a signal')
     parser.add_argument('-p', dest='params', action='append', default=[],
                         help='extra parameter name:=value for every node (as ros2 run -p)')
-    args = parser.parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    # what a launch file's Node action appends (--ros-args -r __node:=... etc.) goes to the
+    # nodes as it is
+    cut = argv.index('--ros-args') if '--ros-args' in argv else len(argv)
+    args = parser.parse_args(argv[:cut])
     default_discovery()
-    extra = []
+    extra = argv[cut:]
     for p in args.params:
         extra += ['-p', p]
     node_args = ros_args(args.params_file, args.namespace, use_sim_time=False, extra=extra)

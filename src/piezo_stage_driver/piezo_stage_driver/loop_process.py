@@ -20,6 +20,7 @@ stops on SIGTERM and when its parent dies (``PR_SET_PDEATHSIG``), and in every c
 the DAC to the safe voltage before it closes the device and hands the state back.
 """
 
+import gc
 import math
 import mmap
 import os
@@ -221,6 +222,10 @@ def _child_main(sock_fd: int, mem_fd: int, parent_pid: int) -> None:
     except Exception as exc:  # noqa: BLE001 - reported to the node, which refuses to activate
         conn.send(('failed', f'the loop process could not start: {exc!r}'))
         return
+    # What exists now (the loop, the plant, trajectories) never becomes garbage: out of the
+    # collector's sight, so a full collection does not walk it between two ticks
+    gc.collect()
+    gc.freeze()
     conn.send(('ready', fast.realtime_report))
     try:
         fast.run_here(on_idle=server.idle, lateness_hist=shared.lateness_hist)
