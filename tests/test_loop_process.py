@@ -119,6 +119,21 @@ def test_refusals_and_answers_cross_the_process_boundary():
         proc.stop()
 
 
+def test_a_request_larger_than_the_socket_buffer_is_answered():
+    """A sampled trajectory of 400 000 points (3.2 MB pickled; identify_stage sends such
+    waveforms) once blocked the node in send() while the loop waited for the doorbell."""
+    proc, core, loop = _start()
+    try:
+        volts = tuple(float(v) for v in 10.0 + 5.0 * np.sin(np.arange(400_000) * 1e-3))
+        run = loop.start_trajectory(TrajectorySpec(kind='table', samples=volts,
+                                                   duration_s=len(volts) / RATE,
+                                                   open_loop_voltage=True))
+        assert run.n_samples == len(volts)
+        assert _wait(lambda: core.voltage_v > 9.0), 'the open-loop run drives the output'
+    finally:
+        assert proc.stop() is not None
+
+
 def test_a_learning_run_reports_its_periods_from_the_loop_process():
     proc, core, loop = _start(**{'learning.cutoff_hz': 250.0})
     try:

@@ -44,6 +44,7 @@ from .fast_loop import LATENESS_BIN_S, FastLoop, SampleRing, _libc, request_real
 STATUS_EVERY = 32                 # ticks between status refreshes
 REQUEST_BUDGET_S = 25e-6          # a request is answered only with this much left in a period
 REQUEST_MAX_WAIT_TICKS = 64       # ... or once it has waited this long (a loop with no slack)
+SOCKET_BUFFER_BYTES = 4 << 20
 LOOP_COUNTERS = ('samples', 'missed_samples', 'duplicate_samples', 'rejected_setpoints',
                  'rejected_samples', 'saturated_samples', 'slew_limited_samples',
                  'position_limited_samples', 'faults')
@@ -306,6 +307,9 @@ class LoopProcess:
         self.ring = self._shared.ring
         self.schedule = _Schedule(self)
         ours, theirs = socket.socketpair()
+        for sock in (ours, theirs):   # room for large requests and bursts of events
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SOCKET_BUFFER_BYTES)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, SOCKET_BUFFER_BYTES)
         self._conn = Connection(ours.detach())
         core.backend.close()                         # handed over: the loop process opens it
         self.proc = subprocess.Popen(
@@ -406,8 +410,10 @@ class LoopProcess:
 
     # ------------------------------------------------------------ plumbing
     def _send(self, msg: tuple) -> None:
-        self._conn.send(msg)
+        # the doorbell first: a message larger than the socket buffer (a trajectory of
+        # samples) is only sent while the loop process reads it
         self._shared.doorbell[0] += 1
+        self._conn.send(msg)
 
     def _wait(self, match: Any, timeout_s: float) -> tuple:
         t_end = time.monotonic() + timeout_s
