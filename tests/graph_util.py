@@ -6,8 +6,8 @@ import rclpy
 from rclpy.experimental import EventsExecutor
 
 from conftest import spin_until
-from piezo_compensation.ros.qos import STATE_QOS
-from piezo_interfaces.msg import ControllerState
+from piezo_compensation.ros.qos import BATCH_QOS, STATE_QOS
+from piezo_interfaces.msg import ControllerState, ControllerStateBatch
 from piezo_interfaces.srv import StartTrajectory
 
 
@@ -27,6 +27,9 @@ class Graph:
         self.states = []
         self.probe.create_subscription(ControllerState, 'controller_state',
                                        self.states.append, STATE_QOS)
+        self.batches = []
+        self.probe.create_subscription(ControllerStateBatch, 'controller_state_batch',
+                                       self.batches.append, BATCH_QOS)
         for n in (self.comp, self.probe):
             self.ex.add_node(n)
         self.sim = None

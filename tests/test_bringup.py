@@ -51,8 +51,12 @@ def test_hardware_graph_on_its_yaml_tracks_a_setpoint_on_the_fake_backend(name, 
     from piezo_bringup.run_graph import ros_args
     from piezo_bringup.run_hardware import activate, make_hardware_nodes
     from piezo_stage_driver.driver_node import write_safe_voltage_at_exit
-    args = ros_args([os.path.join(CONFIG, name)], use_sim_time=False,
-                    extra=['-p', 'backend:=fake'])
+    extra = ['-p', 'backend:=fake']
+    if name == 'hardware_topic_loop.yaml':
+        # its 0.05 s watchdogs fault when this process stalls that long (a loaded machine);
+        # that path's known limit (README), not what this test is about
+        extra += ['-p', 'watchdog.timeout_s:=0.5']
+    args = ros_args([os.path.join(CONFIG, name)], use_sim_time=False, extra=extra)
     driver, comp = make_hardware_nodes(args, context=rclpy_context)
     assert driver.fast_mode == (name == 'hardware.yaml')
     probe = rclpy.create_node('probe', context=rclpy_context)
@@ -141,19 +145,6 @@ def test_multi_stage_launch_includes_the_sim_launch_for_x_y_z():
 
 if __name__ == '__main__':
     sys.exit(pytest.main([__file__, '-q']))
-
-
-@pytest.mark.parametrize('frame_id', ['', 's', 'st', 'stage', 'stage_x_1', 'a' * 13])
-def test_controller_state_index_reads_rclpy_serialisation(frame_id):
-    from rclpy.serialization import serialize_message
-
-    from piezo_bringup.recorder import controller_state_index
-    from piezo_interfaces.msg import ControllerState
-    for k, run_id in ((0, 0), (1, 7), (2**40 + 3, 2**32 - 1)):
-        m = ControllerState(sample_index=k, run_id=run_id, reference_m=1.5e-5)
-        m.header.frame_id = frame_id
-        m.header.stamp.sec, m.header.stamp.nanosec = 12, 345
-        assert controller_state_index(serialize_message(m)) == (k, run_id)
 
 
 def test_ros_env_script_puts_the_jazzy_underlay_beside_the_workspace():

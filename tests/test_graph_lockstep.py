@@ -59,11 +59,18 @@ def test_graph_equals_offline_over_10000_samples(rclpy_context, case):
         graph.start_sim()
         assert graph.spin_until(lambda: len(graph.states) >= N, 120), len(graph.states)
         got = graph.states[:N]
+        batches = list(graph.batches)
         sim = graph.sim
     finally:
         graph.close()
     ks = np.array([s.sample_index for s in got])
     assert np.array_equal(ks, np.arange(N)), 'a sample was lost, doubled or reordered'
+    # the node's own batches: the same samples, consecutive, 1 message per 200 samples
+    bk = np.concatenate([b.first_sample_index + np.arange(len(b.run_id)) for b in batches])
+    assert np.array_equal(bk[:N], np.arange(N)) and len(batches[0].run_id) == 200
+    for f in ('measured_m', 'voltage_v', 'reference_m', 'error_m'):
+        col = np.concatenate([np.asarray(getattr(b, f)) for b in batches])[:N]
+        assert np.array_equal(col, [getattr(s, f) for s in got]), f
     values = default_values()
     values.update(overrides)
     loop = ControlLoop(settings_from_values(values))

@@ -91,7 +91,7 @@ def test_bags_read_back_with_the_reported_counts(report):
         counts = topic_counts(bag)
         assert {t: n for t, n in counts.items() if n} == \
             {f'/{t}': n for t, n in x['messages'].items()} == \
-            {'/controller_state': x['messages']['controller_state']}, name
+            {'/controller_state_batch': x['messages']['controller_state_batch']}, name
         s = read_controller_state(bag)
         assert (s['run_id'] == x['run_id']).sum() == x['samples_in_run'] > 0
     # a learned run's figure is its last period, recomputed here from its bag

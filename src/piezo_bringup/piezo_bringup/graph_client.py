@@ -20,13 +20,13 @@ from rcl_interfaces.srv import GetParameters, SetParametersAtomically
 from rclpy.experimental import EventsExecutor
 from rclpy.serialization import deserialize_message
 
-from piezo_compensation.ros.qos import STATE_QOS
+from piezo_compensation.ros.qos import BATCH_QOS
 from piezo_compensation.ros.runner import spin_until
 from piezo_compensation.tools.bag_io import read_controller_state
-from piezo_interfaces.msg import ControllerState, ControllerStateBatch
+from piezo_interfaces.msg import ControllerStateBatch
 from piezo_interfaces.srv import StartTrajectory
 
-from .recorder import BagRecorder, controller_state_index
+from .recorder import BagRecorder
 
 
 def parameter_value(v):
@@ -81,13 +81,13 @@ class GraphClient:
         # (a count alone cannot: on another process the answer of start_trajectory can arrive
         # after hundreds of the run's samples).
         self._last_k_of_run = {}
-        # controller_state per sample (the topic loop), and its batches (the fast loop of a
-        # driver, where the per-sample topic is decimated); the bag reader takes the batches
-        # when there are any
+        # controller_state in batches: every sample, ~100 messages a second whether the
+        # compensation node steps on messages (it publishes them) or a driver's fast loop
+        # steps it (the driver does). The per-sample topic's 1000-sample history lost samples
+        # to a recorder descheduled for 50 ms; 1000 batches last 10 s.
         self.rec = BagRecorder(self.node, [
-            ('controller_state', ControllerState, 'piezo_interfaces/msg/ControllerState'),
             ('controller_state_batch', ControllerStateBatch,
-             'piezo_interfaces/msg/ControllerStateBatch')], STATE_QOS, peek=self._track)
+             'piezo_interfaces/msg/ControllerStateBatch')], BATCH_QOS, peek=self._track)
         comp = f'{ns}/compensation'
         self.start_cli = self.node.create_client(StartTrajectory, f'{comp}/start_trajectory')
         self.param_cli = self.node.create_client(SetParametersAtomically,
@@ -99,10 +99,6 @@ class GraphClient:
         self.rate_hz = None
 
     def _track(self, topic, raw):
-        if topic == 'controller_state':
-            k, run_id = controller_state_index(raw)
-            self._last_k_of_run[run_id] = k
-            return
         b = deserialize_message(raw, ControllerStateBatch)     # ~100 a second: affordable
         last = self._last_k_of_run
         for j, run_id in enumerate(b.run_id):
@@ -145,7 +141,8 @@ class GraphClient:
     def run(self, name, params, n_skip_s=0.0, **traj):
         """Run one trajectory with ``params`` set, recording it to bags/<name>.
 
-        Returns the run's columns of ``controller_state`` with ``t`` [s] from the run start.
+        Returns the run's columns of ``controller_state`` with ``t`` [s] from the run start
+        (from its batches).
         Raises if the bag holds fewer samples of the run than it has (nothing lost silently).
         """
         if self.rate_hz is None:

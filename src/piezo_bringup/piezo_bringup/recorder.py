@@ -55,18 +55,3 @@ class BagRecorder:
             self.writer = None
         return dict(self.counts)
 
-
-def controller_state_index(raw):
-    """(sample_index, run_id) of a serialised ControllerState, without deserialising it.
-
-    Waiting for the end of a run needs these two fields of every message at up to 20 kHz;
-    rclpy's deserialisation of the whole message costs more than the control loop itself
-    (the main job ran ~50 % longer with a decoded subscription). CDR (little-endian
-    encapsulation, 4 bytes): header.stamp sec, nanosec (2 x 4 bytes), header.frame_id
-    (uint32 length with the NUL, then the bytes), then sample_index (uint64, aligned to 8)
-    and run_id (uint32). tests/test_bringup.py checks it against rclpy's serialisation.
-    """
-    n = int.from_bytes(raw[12:16], 'little')
-    o = (8 + 4 + n + 7) & ~7
-    return (int.from_bytes(raw[4 + o:12 + o], 'little'),
-            int.from_bytes(raw[12 + o:16 + o], 'little'))

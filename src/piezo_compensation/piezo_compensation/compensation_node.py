@@ -36,6 +36,7 @@ from .ros.diagnostics import QosWatch, RateMeter, diagnostic_array
 from .ros.params import accept_numbers_given_as_text, declare
 from .ros.qos import DATA_QOS, DIAG_QOS, SETPOINT_QOS, STATE_QOS
 from .ros.runner import run_node
+from .ros.state_batch import StateBatcher
 
 
 def trajectory_spec(req: StartTrajectory.Request) -> TrajectorySpec:
@@ -83,6 +84,10 @@ class CompensationNode(Node):
         self._cmd = CommandVoltage()
         self._state = ControllerState()
         self._state_wanted = True
+        # every sample in batches of ~10 ms of stage time (a stepping driver publishes its own)
+        self._batcher = None if self.external else \
+            StateBatcher(self, self.loop.ts, round(self.loop.rate_hz / 100.0))
+        self._batch_wanted = True
 
         wd = self._values['watchdog.timeout_s']
         self._wd_period = wd / 4.0
@@ -221,6 +226,8 @@ class CompensationNode(Node):
         cmd.sample_index = msg.sample_index
         cmd.voltage_v = rec.voltage_v
         self.pub_cmd.publish(cmd)
+        if self._batch_wanted:
+            self._batcher.add(msg.sample_index, msg.header.stamp, rec)
         if not self._state_wanted:
             return
         s = self._state
@@ -248,6 +255,12 @@ class CompensationNode(Node):
         # diagnostic stream, one per sample) is only filled and published while someone
         # subscribes. Checked every watchdog period and when a trajectory starts.
         self._state_wanted = self.pub_state.get_subscription_count() > 0
+        b = self._batcher
+        if b is not None:
+            wanted = b.wanted
+            if self._batch_wanted and not wanted:
+                b.flush()
+            self._batch_wanted = wanted
 
     def _on_watchdog(self) -> None:
         self._refresh_state_wanted()

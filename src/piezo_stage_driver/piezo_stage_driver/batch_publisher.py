@@ -13,7 +13,7 @@ import time
 
 from rclpy.node import Node
 
-from piezo_compensation.ros.qos import DATA_QOS, STATE_QOS, reliable
+from piezo_compensation.ros.qos import BATCH_QOS, DATA_QOS, STATE_QOS
 from piezo_interfaces.msg import (
     CommandVoltage,
     CommandVoltageBatch,
@@ -34,7 +34,6 @@ from .fast_loop import (
 
 MAX_BATCH = 4096          # samples per message at most (a late timer catches up in several)
 MAX_CALL = 4 * MAX_BATCH  # samples per call at most
-BATCH_QOS = reliable(1000)   # 10 s of batches at 100 Hz for a reader that falls behind
 
 
 class BatchPublisher:

@@ -22,5 +22,9 @@ STATE_QOS = reliable(1000)
 # setpoint: the latest value wins, so the reader keeps one. A flood of setpoints then
 # overwrites in the middleware instead of queueing callbacks in front of the loop.
 SETPOINT_QOS = reliable(1)
+# *_batch: every sample, ~100 messages a second: 10 s of them for a reader that falls behind
+# (a recorder descheduled under load loses nothing that it would have with the per-sample
+# topic's 1000 samples: 50 ms at 20 kHz).
+BATCH_QOS = reliable(1000)
 CLOCK_QOS = reliable(10)
 DIAG_QOS = reliable(10)
