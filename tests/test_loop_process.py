@@ -119,6 +119,24 @@ def test_refusals_and_answers_cross_the_process_boundary():
         proc.stop()
 
 
+def test_a_setpoint_flood_costs_the_loop_nothing_and_the_latest_wins():
+    """100 000 setpoints as fast as the node can write them (far above the loop's rate):
+    written to shared memory, not sent, so nothing queues; the last one is the reference."""
+    proc, core, loop = _start()
+    try:
+        assert _wait(lambda: core.n.samples > 1000)
+        k0 = proc.k
+        for i in range(100_000):
+            loop.set_setpoint(10e-6 + 20e-6 * (i % 2))
+        loop.set_setpoint(35e-6)
+        assert _wait(lambda: proc.ring.read(proc.ring.written - 1, 1)[2]['reference_m'][0]
+                     == 35e-6)
+        assert loop.counters.rejected_setpoints == 0 and proc.k > k0
+    finally:
+        back = proc.stop()
+    assert back[1].setpoint_m == 35e-6
+
+
 def test_a_request_larger_than_the_socket_buffer_is_answered():
     """A sampled trajectory of 400 000 points (3.2 MB pickled; identify_stage sends such
     waveforms) once blocked the node in send() while the loop waited for the doorbell."""

@@ -11,9 +11,10 @@ reached, when the loop stops. While it runs the nodes talk to it through:
 - a shared memory mapping (``memfd``): the :class:`SampleRing` every sample goes into,
   a status block the loop refreshes every ``STATUS_EVERY`` ticks (counters, voltage,
   faults), and a doorbell count the node raises for every request it sends;
+- the latest setpoint in shared memory (a flood of setpoints: the latest wins);
 - a socket pair carrying pickled requests (``call``: a method of the core or the loop,
   answered at a tick boundary when the loop has ``REQUEST_BUDGET_S`` to spare), one-way
-  casts (setpoints), and events from the loop (faults latched, learning periods, warnings).
+  casts, and events from the loop (faults latched, learning periods, warnings).
 
 The loop process ignores SIGINT (Ctrl-C reaches the whole process group; the node stops it),
 stops on SIGTERM and when its parent dies (``PR_SET_PDEATHSIG``), and in every case ramps
@@ -45,6 +46,7 @@ STATUS_EVERY = 32                 # ticks between status refreshes
 REQUEST_BUDGET_S = 25e-6          # a request is answered only with this much left in a period
 REQUEST_MAX_WAIT_TICKS = 64       # ... or once it has waited this long (a loop with no slack)
 SOCKET_BUFFER_BYTES = 4 << 20
+WARN_EVERY_TICKS = 1000           # a refused setpoint is reported at most this often
 LOOP_COUNTERS = ('samples', 'missed_samples', 'duplicate_samples', 'rejected_setpoints',
                  'rejected_samples', 'saturated_samples', 'slew_limited_samples',
                  'position_limited_samples', 'faults')
@@ -88,21 +90,23 @@ class LoopProcessError(ValueError):
 
 
 class _Shared:
-    """The mapping's layout: doorbell (node -> loop), status and the lateness histogram
-    (loop -> node), the ring."""
+    """The mapping's layout: doorbell and latest setpoint (node -> loop), status and the
+    lateness histogram (loop -> node), the ring."""
 
     def __init__(self, buf: Any, ring_size: int) -> None:
         view = memoryview(buf)
         self.doorbell = view[:8].cast('q')
-        a = 8 + 8 * len(STATUS)
-        self.status = view[8:a].cast('d')
+        # the latest setpoint: (count, position_m, age_s), the count written last
+        self.setpoint = view[8:32].cast('d')
+        a = 32 + 8 * len(STATUS)
+        self.status = view[32:a].cast('d')
         b = a + 8 * LATENESS_BINS
         self.lateness_hist = view[a:b].cast('q')
         self.ring = SampleRing(ring_size, view[b:b + SampleRing.nbytes(ring_size)])
 
     @staticmethod
     def nbytes(ring_size: int) -> int:
-        return 8 + 8 * len(STATUS) + 8 * LATENESS_BINS + SampleRing.nbytes(ring_size)
+        return 32 + 8 * len(STATUS) + 8 * LATENESS_BINS + SampleRing.nbytes(ring_size)
 
 
 # ================================================================== the loop process side
@@ -116,9 +120,18 @@ class _Server:
         self.ticks = 0
         self._pending_since = -1          # tick at which the oldest request was seen
         self._faults = (False, False)
+        self._setpoints = 0.0             # setpoint count taken
+        self._warned_tick = -(1 << 30)
 
     def idle(self, budget_s: float) -> None:
         self.ticks += 1
+        sp = self.shared.setpoint
+        if sp[0] != self._setpoints:      # the latest wins, as the setpoint topic's depth 1
+            self._setpoints = sp[0]
+            why = self.loop.set_setpoint(sp[1], sp[2])
+            if why and self.ticks - self._warned_tick > WARN_EVERY_TICKS:
+                self._warned_tick = self.ticks
+                self.event('warn', why)
         if self.ticks % STATUS_EVERY == 0:
             self.write_status()
         if self.shared.doorbell[0] > self.handled:
@@ -379,6 +392,13 @@ class LoopProcess:
             raise reply[3]
         return reply[3]
 
+    def set_setpoint(self, position_m: float, age_s: float) -> None:
+        """The latest setpoint for the loop's next tick: a write to shared memory, never a
+        message, so a flood of setpoints costs the loop one check a tick (latest wins)."""
+        sp = self._shared.setpoint
+        sp[1], sp[2] = position_m, age_s
+        sp[0] = sp[0] + 1.0               # last: the loop reads the pair once it changes
+
     def cast(self, target: str, method: str, *args: Any) -> None:
         """As ``call``, without waiting: a non-empty return or an exception comes back as a
         ``warn`` event."""
@@ -537,7 +557,7 @@ class RemoteControlLoop(_Remote):
         self._proc.call('loop', 'request', settings)
 
     def set_setpoint(self, position_m: float, age_s: float = 0.0) -> str:
-        self._proc.cast('loop', 'set_setpoint', position_m, age_s)
+        self._proc.set_setpoint(position_m, age_s)
         return ''                     # a refusal comes back as a 'warn' event
 
     def start_trajectory(self, spec: Any, learn: bool = False, periods: int = 0) -> RunSummary:
