@@ -1,6 +1,7 @@
 """Wall-clock rate of the hardware path: driver + compensation in one process (docs/design.md §4).
 
-For each rate: the driver's fast loop (read -> ControlLoop.step -> write in one thread) on the
+For each rate: the driver's fast loop (read -> ControlLoop.step -> write in the loop process,
+or in a thread with ``-p fast_loop.process:=false``) on the
 chosen backend, with ``record_bag`` in another process recording the three batch topics;
 ``--topic-loop`` measures the slow path instead (the compensation node stepping on each
 ``displacement`` message). One JSON object per rate and line with ``--json``:

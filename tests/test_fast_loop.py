@@ -176,3 +176,49 @@ def test_run_hardware_fast_records_contiguous_batches_and_sigterm_leaves_it_safe
                                       else 'position_m'))['sample_index']
         assert len(k) > 5000, (topic, len(k))
         assert np.array_equal(k, np.arange(k[0], k[0] + len(k))), f'{topic}: a gap'
+
+
+def test_a_loop_process_that_dies_leaves_a_fault_and_the_driver_ramps_from_what_the_dac_holds(
+        tmp_path, rclpy_context):
+    """The loop process is SIGKILLed while it drives the DAC (no hand-back): the driver
+    takes its own copies back, reads back the voltage the DAC holds, latches a fault on both
+    nodes and ramps from there to the safe voltage at deactivate."""
+    from rclpy.experimental import EventsExecutor
+
+    from conftest import spin_until
+    from piezo_bringup.run_graph import ros_args
+    from piezo_bringup.run_hardware import activate, make_hardware_nodes
+    from piezo_stage_driver.loop_process import LoopProcess
+    tree = make_iio_tree(str(tmp_path / 'iio:device0'), adc_code=2000)
+    slow = tmp_path / 'driver_slew.yaml'          # the driver's ramps: 4 V a sample
+    slow.write_text('/**/driver:\n  ros__parameters:\n    limits.slew_rate_v_per_s: 20000.0\n')
+    args = ros_args([HW_YAML, str(slow)], use_sim_time=False,
+                    extra=['-p', f'iio.device_path:={tree}', '-p', 'rate_hz:=5000.0',
+                           '-p', 'watchdog.timeout_s:=1.0'])
+    driver, comp = make_hardware_nodes(args, context=rclpy_context)
+    ex = EventsExecutor(context=rclpy_context)
+    for n in (driver, comp):
+        ex.add_node(n)
+    try:
+        activate(driver)
+        assert isinstance(driver.fast, LoopProcess)
+        # the fake sysfs ADC reads a fixed code below the setpoint: the integrator winds
+        # the output up
+        comp.loop.set_setpoint(40e-6)
+        assert spin_until(ex, lambda: read_code(tree) > 20000, 10), \
+            (read_code(tree), comp.loop.fault_reason, driver.core.fault_reason)   # > 45 V
+        os.kill(driver.fast.proc.pid, signal.SIGKILL)
+        driver.fast.proc.wait(10)
+        held = read_code(tree)
+        assert held > 20000, 'killed: nothing ramped the DAC'
+        driver.trigger_deactivate()
+        assert 'ended without handing back' in driver.core.fault_reason
+        assert comp.loop.fault and 'ended without handing back' in comp.loop.fault_reason
+        assert read_code(tree) == 0, 'ramped from what the DAC held to the safe voltage'
+        # the ramp started at the read-back voltage (> 45 V): >= 11 slew-limited writes
+        assert driver.core.n.slew_limited >= 11
+    finally:
+        for n in (driver, comp):
+            ex.remove_node(n)
+            n.destroy_node()
+        ex.shutdown()

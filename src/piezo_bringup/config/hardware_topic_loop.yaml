@@ -7,9 +7,11 @@
 # 0.06-0.80 %, 2000 Hz 0.40-2.77 % missed, depending on other load). Below 4.2 kHz the
 # 1.88 kHz resonance is beyond Nyquist: the notch cannot be realised and stays off
 # (notch.f0_hz must still be < 0.45 rate_hz to validate, so it holds a placeholder).
-# Viewers that come and go can stall a reader's delivery for ~0.3 s inside the middleware;
-# with 0.05 s watchdogs that is a fault on this path (README "Reliability"), never on the
-# fast loop's.
+# watchdog.timeout_s 0.5 (hardware.yaml: 0.05): a viewer that starts can stall a reader's
+# delivery for ~0.3 s inside the middleware (measured 334-335 ms, with shared memory and with
+# UDP alike); a watchdog shorter than that turns someone looking at a topic into a fault.
+# A dead compensation node is caught within 0.5 s; meanwhile the DAC holds its last
+# (limited) value.
 /**/driver:
   ros__parameters:
     backend: iio
@@ -24,7 +26,7 @@
     adc.full_scale_v: 10.0
     sensor.gain_m_per_v: 7.5e-06
     safe_voltage_v: 0.0
-    watchdog.timeout_s: 0.05
+    watchdog.timeout_s: 0.5
     limits.voltage_min_v: 0.0
     limits.voltage_max_v: 150.0
     limits.slew_rate_v_per_s: 200000.0
@@ -33,7 +35,7 @@
     use_sim_time: false
     rate_hz: 1000.0
     lockstep: true               # one step per displacement sample: the driver is the clock
-    watchdog.timeout_s: 0.05
+    watchdog.timeout_s: 0.5
     feedforward.enabled: true
     notch.enabled: false
     notch.f0_hz: 400.0           # placeholder, unused while notch.enabled is false

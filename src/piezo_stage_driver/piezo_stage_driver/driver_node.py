@@ -65,7 +65,7 @@ PARAMS = (
     ('fake.loopback_m_per_v', 0.5e-6, 'fake backend only: metres per piezo volt'),
     ('controller_node', 'compensation', 'the compensation node whose rate_hz must equal ours '
      '(name relative to our namespace; empty: no check)'),
-    ('fast_loop.enabled', False, 'read -> control -> write in one thread of this process, '
+    ('fast_loop.enabled', False, 'read -> control -> write in one loop, no message inside, '
      "the compensation node's loop attached (run_hardware); false: commands by topic"),
     ('fast_loop.process', True, 'run the fast loop in a process of its own (its own GIL, no '
      'rclpy: the executor cannot delay a tick); false: a thread of this process'),

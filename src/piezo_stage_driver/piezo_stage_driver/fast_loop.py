@@ -1,4 +1,5 @@
-"""The fast sample loop: read the ADC, run the controller, write the DAC, in one thread.
+"""The fast sample loop: read the ADC, run the controller, write the DAC, in one thread
+(of the driver's process, or of the loop process: ``loop_process``).
 
 Why: through topics every sample crosses the middleware twice (driver -> ``displacement`` ->
 compensation -> ``command_voltage`` -> driver); on the 2-core development machine that
