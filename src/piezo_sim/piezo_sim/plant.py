@@ -75,7 +75,10 @@ class PlantOutput:
 class PiezoStagePlant:
     """Stateful plant; ``step`` is the per-sample path (plain floats, no numpy scalars)."""
 
-    NOISE_BLOCK = 4096
+    # Sensor noise is drawn a block at a time (a numpy call per sample costs more than the
+    # plant). 256, not 4096: inside the driver's 10 kHz loop (backend sim) drawing 4096 took
+    # ~150 us, a missed tick every 0.4 s; the generator's stream is the same either way.
+    NOISE_BLOCK = 256
 
     def __init__(self, params=PlantParams()):
         self.p = params
