@@ -3,8 +3,9 @@
 # nodes publishing every sample in batches (README "The fast loop").
 # rate_hz 10000: the highest rate at which `make bench` (benchmarks/bench_hardware_rate.py,
 # batch topics recorded by another process) kept < 0.1 % missed samples on the 2-core
-# development machine: 60 s at 10 kHz, fake backend 0.029 %, sim 0.077-0.12 %, iio on tmpfs
-# 0.046 % (20 s); at 20 kHz fake 0.23 %, iio 0.11 %, sim 6.7 % (its plant costs 13 us a sample).
+# development machine: 10 kHz, fake backend 0.029-0.067 % (60 s), iio on tmpfs 0.046-0.064 %
+# (10-20 s), sim 0.077-0.10 % (10-30 s) but 0.115-0.165 % over 60 s (its plant costs 15 us a
+# sample); at 20 kHz fake 0.17-0.33 %, iio 0.11-0.13 %, sim 4.4-6.7 %.
 # Re-run the benchmark on your machine. The notch (the 1.88 kHz resonance) is on: at 10 kHz
 # it lies below 0.45 rate_hz. The hysteresis and PI values are the node defaults (the
 # simulated stage's): identify yours with the graph running,
