@@ -325,11 +325,16 @@ class LoopProcess:
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, SOCKET_BUFFER_BYTES)
         self._conn = Connection(ours.detach())
         core.backend.close()                         # handed over: the loop process opens it
-        self.proc = subprocess.Popen(
-            [sys.executable, '-m', 'piezo_stage_driver.loop_process', str(theirs.fileno()),
-             str(mem_fd), str(os.getpid())], pass_fds=(theirs.fileno(), mem_fd))
-        theirs.close()
-        os.close(mem_fd)
+        try:
+            self.proc = subprocess.Popen(
+                [sys.executable, '-m', 'piezo_stage_driver.loop_process', str(theirs.fileno()),
+                 str(mem_fd), str(os.getpid())], pass_fds=(theirs.fileno(), mem_fd))
+        except OSError as exc:
+            self._conn.close()
+            raise RuntimeError(f'the loop process could not be started: {exc}') from None
+        finally:
+            theirs.close()
+            os.close(mem_fd)
         try:
             self._conn.send((core, loop, opts))
             reply = self._wait(lambda m: m[0] in ('ready', 'failed'), start_timeout_s)
