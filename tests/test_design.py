@@ -110,3 +110,26 @@ def test_the_vc_sweeps_retune_the_pi_for_each_width_and_delay():
         assert bw[0] >= bw[1] >= bw[2]
     assert design.rhp_zeros_hz(model) == pytest.approx(
         sorted(abs(z) / (2 * np.pi) for z in model.tf().zeros() if z.real > 0))
+
+
+def test_learning_goes_into_the_inverse_taper_only_beyond_the_feedback_bandwidth():
+    """The measured rule (design_controller.learning_cutoff_hz's docstring): 20 kHz-like
+    (feedback 611 Hz below the inverse's 1000 Hz edge) 80 % into the taper; 10 kHz-like
+    (565 Hz above the 500 Hz edge, where 700 Hz froze) the edge. Through the tool: the
+    paper model at 10 kHz writes the edge."""
+    from types import SimpleNamespace
+
+    from piezo_compensation.tools.design_controller import (
+        learning_cutoff_hz,
+        run_design,
+        run_two_dof,
+    )
+    assert learning_cutoff_hz(SimpleNamespace(cutoff_hz=1000.0, stop_hz=1500.0), 611.0) \
+        == pytest.approx(1400.0)
+    assert learning_cutoff_hz(SimpleNamespace(cutoff_hz=500.0, stop_hz=750.0), 565.0) == 500.0
+    model = paper_model()
+    notch, out = run_design(model, 10000.0, 7.0, 45.0, None)
+    d = out['discrete']['with_notch' if notch is not None else 'without_notch']
+    fir, two_dof = run_two_dof(model, 10000.0, 40, 500.0, 750.0, d['bandwidth_hz'])
+    assert d['bandwidth_hz'] > 500.0           # 628 Hz: the taper lies inside it
+    assert two_dof['learning_cutoff_hz'] == 500.0

@@ -102,20 +102,28 @@ def run_design(model, rate_hz, gm_min_db=7.0, pm_min_deg=45.0, notch_width=None)
     return notch, out
 
 
-def run_two_dof(model, rate_hz, preview_samples, cutoff_hz, stop_hz):
+def run_two_dof(model, rate_hz, preview_samples, cutoff_hz, stop_hz, feedback_bandwidth_hz):
     fir = feedforward.design_inverse_fir(model, rate_hz, preview_samples, cutoff_hz, stop_hz)
     return fir, {'preview_samples': fir.preview_samples, 'cutoff_hz': fir.cutoff_hz,
                  'stop_hz': fir.stop_hz, 'max_gain': fir.max_gain,
                  'in_band_error': fir.model_fit_error, 'taps': len(fir.taps),
-                 'learning_cutoff_hz': learning_cutoff_hz(fir)}
+                 'learning_cutoff_hz': learning_cutoff_hz(fir, feedback_bandwidth_hz)}
 
 
-def learning_cutoff_hz(fir):
-    """Where learning stops: inside the inverse's taper, at 80 % of the way from its
-    full-gain edge to its zero. Learning assumes G = 1/F; where F tapers, the true loop
-    gain is that taper (< 1), which slows learning there but keeps it convergent; from the
-    zero on, nothing of the model is left to learn with."""
-    return fir.cutoff_hz + 0.8 * (fir.stop_hz - fir.cutoff_hz)
+def learning_cutoff_hz(fir, feedback_bandwidth_hz):
+    """Where learning stops. Learning takes the loop's response as 1 (the 2-DOF inverse
+    G = 1/F); inside the inverse's taper the feedforward fades and what responds there is
+    the feedback's own closed loop. Where that loop is already past its bandwidth (its
+    gain small), the response is about the taper (< 1, real): learning slows but converges,
+    so it goes 80 % into the taper. Where the taper lies inside the feedback's bandwidth,
+    the feedback's phase lag there makes the update diverge, so it stops at the full-gain
+    edge. Measured on the simulated stage, 50 Hz scans, 20 periods: 20 kHz (edge 1000 Hz,
+    feedback 611 Hz) 1400 Hz -> 0.019 %, 1000 Hz -> 0.032 %; 10 kHz (edge 500 Hz,
+    feedback 565 Hz) 700 Hz froze at 0.73 %, 500 Hz -> 0.060 %; 5 kHz: 350 Hz froze,
+    250 Hz (the edge) converged."""
+    if feedback_bandwidth_hz < fir.cutoff_hz:
+        return fir.cutoff_hz + 0.8 * (fir.stop_hz - fir.cutoff_hz)
+    return fir.cutoff_hz
 
 
 def main(argv=None):
@@ -141,11 +149,11 @@ def main(argv=None):
         width = None if a.notch_width == 'model' else (
             a.notch_width if a.notch_width == 'auto' else float(a.notch_width))
         notch, out = run_design(model, a.rate_hz, a.gm_min_db, a.pm_min_deg, width)
+        d = out['discrete']['with_notch' if notch is not None else 'without_notch']
         fir, out['two_dof'] = run_two_dof(model, a.rate_hz, a.preview_samples,
-                                          a.ff_cutoff_hz, a.ff_stop_hz)
+                                          a.ff_cutoff_hz, a.ff_stop_hz, d['bandwidth_hz'])
     except (ValueError, OSError) as exc:
         sys.exit(f'design_controller: {exc}')
-    d = out['discrete']['with_notch' if notch is not None else 'without_notch']
     if a.out:
         _write_parameters(a, notch, out, fir, d)
     if a.json:
@@ -159,7 +167,7 @@ def main(argv=None):
 def _write_parameters(a, notch, out, fir, d):
     """The design as a ROS parameter file, with where it came from in its header."""
     values = {'pi.kp': d['kp'], 'pi.ki': d['ki'], 'two_dof.fir_taps': list(fir.taps),
-              'learning.cutoff_hz': learning_cutoff_hz(fir)}
+              'learning.cutoff_hz': out['two_dof']['learning_cutoff_hz']}
     if notch is not None:
         values = {'notch.enabled': True, 'notch.f0_hz': notch.f0_hz,
                   'notch.zeta1': notch.zeta1, 'notch.zeta2': notch.zeta2, **values}
@@ -176,7 +184,8 @@ def _write_parameters(a, notch, out, fir, d):
         f'two_dof.fir_taps: stable inverse, preview {fir.preview_samples} samples, '
         f'full gain to {fir.cutoff_hz:g} Hz, zero from {fir.stop_hz:g} Hz, '
         f'max |F| {fir.max_gain:.3f}.\n'
-        f"learning.cutoff_hz: {learning_cutoff_hz(fir):g} Hz, inside the inverse's band.")
+        f"learning.cutoff_hz: {out['two_dof']['learning_cutoff_hz']:g} Hz, inside the "
+        "inverse's band.")
 
 
 def _print_summary(a, notch, out):
