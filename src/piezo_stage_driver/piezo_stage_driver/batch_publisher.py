@@ -13,6 +13,13 @@ import time
 
 from rclpy.node import Node
 
+from piezo_compensation.core.control_loop import (
+    FAULT,
+    OPEN_LOOP,
+    POSITION_LIMITED,
+    SLEW_LIMITED,
+    VOLTAGE_SATURATED,
+)
 from piezo_compensation.ros.qos import BATCH_QOS, DATA_QOS, STATE_QOS
 from piezo_interfaces.msg import (
     CommandVoltage,
@@ -23,14 +30,7 @@ from piezo_interfaces.msg import (
     DisplacementBatch,
 )
 
-from .fast_loop import (
-    FAULT,
-    OPEN_LOOP,
-    POSITION_LIMITED,
-    SLEW_LIMITED,
-    VOLTAGE_SATURATED,
-    SampleRing,
-)
+from .fast_loop import SampleRing
 
 MAX_BATCH = 4096          # samples per message at most (a late timer catches up in several)
 MAX_CALL = 4 * MAX_BATCH  # samples per call at most

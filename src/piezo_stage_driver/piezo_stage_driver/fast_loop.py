@@ -36,6 +36,7 @@ from collections import deque
 from collections.abc import Callable
 from typing import Any, Protocol
 
+from piezo_compensation.core.control_loop import FAULT
 from piezo_compensation.core.timing import PeriodicSchedule
 
 from .driver_core import DriverCore
@@ -46,8 +47,6 @@ RING_FIELDS = {'t_s': 'd', 'position_m': 'd', 'adc_v': 'd', 'adc_saturated': 'B'
                'voltage_v': 'd', 'reference_m': 'd', 'error_m': 'd', 'learned_m': 'd',
                'pi_output_m': 'd', 'notch_output_m': 'd', 'run_id': 'I', 'flags': 'B'}
 LATENESS_BIN_S = 0.1e-6           # the lateness histogram's resolution (``lateness_hist``)
-# ControllerStateBatch.flags bits
-OPEN_LOOP, VOLTAGE_SATURATED, SLEW_LIMITED, POSITION_LIMITED, FAULT = 1, 2, 4, 8, 16
 
 
 class Controller(Protocol):
@@ -321,11 +320,7 @@ class FastLoop:
             c['pi_output_m'][i] = rec.pi_output_m
             c['notch_output_m'][i] = rec.notch_output_m
             c['run_id'][i] = rec.run_id
-            c['flags'][i] = ((OPEN_LOOP if rec.open_loop else 0)
-                             | (VOLTAGE_SATURATED if rec.voltage_saturated else 0)
-                             | (SLEW_LIMITED if rec.slew_limited else 0)
-                             | (POSITION_LIMITED if rec.position_limited else 0)
-                             | (FAULT if rec.fault or core.fault else 0))
+            c['flags'][i] = rec.flags() | (FAULT if core.fault else 0)
         else:
             for f in ('reference_m', 'error_m', 'learned_m', 'pi_output_m', 'notch_output_m'):
                 c[f][i] = math.nan

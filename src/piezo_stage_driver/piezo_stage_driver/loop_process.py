@@ -13,8 +13,8 @@ reached, when the loop stops. While it runs the nodes talk to it through:
   faults), and a doorbell count the node raises for every request it sends;
 - the latest setpoint in shared memory (a flood of setpoints: the latest wins);
 - a socket pair carrying pickled requests (``call``: a method of the core or the loop,
-  answered at a tick boundary when the loop has ``REQUEST_BUDGET_S`` to spare), one-way
-  casts, and events from the loop (faults latched, learning periods, warnings).
+  answered at a tick boundary when the loop has ``REQUEST_BUDGET_S`` to spare) and events
+  from the loop (faults latched, learning periods, warnings).
 
 The loop process ignores SIGINT (Ctrl-C reaches the whole process group; the node stops it),
 stops on SIGTERM and when its parent dies (``PR_SET_PDEATHSIG``), and in every case ramps
@@ -198,10 +198,6 @@ class _Server:
             ok = True
         except Exception as exc:  # noqa: BLE001 - the caller gets it, re-raised
             value, ok = exc, False
-        if kind == 'cast':
-            if not ok or value:
-                self.event('warn', str(value))
-            return
         try:
             self.conn.send(('reply', msg[1], ok, value))
         except OSError:
@@ -300,7 +296,8 @@ class _Schedule:
 class LoopProcess:
     """The node's handle on the loop process; what the driver node uses of a
     :class:`FastLoop` (``ring``, ``schedule``, ``k``, ``exceptions``, ``realtime_report``,
-    ``learning_reports``, ``stop``) plus ``call`` / ``cast`` into the core and the loop."""
+    ``learning_reports``, ``stop``) plus ``call`` into the core and the loop and
+    ``set_setpoint``."""
 
     def __init__(self, core: DriverCore, loop: Any, opts: LoopOptions,
                  start_timeout_s: float = 30.0) -> None:
@@ -404,15 +401,6 @@ class LoopProcess:
         sp[1], sp[2] = position_m, age_s
         sp[0] = sp[0] + 1.0               # last: the loop reads the pair once it changes
 
-    def cast(self, target: str, method: str, *args: Any) -> None:
-        """As ``call``, without waiting: a non-empty return or an exception comes back as a
-        ``warn`` event."""
-        with self._lock:
-            try:
-                self._send(('cast', 0, target, method, args))
-            except OSError as exc:
-                self.events.append(('warn', f'{method} not delivered: {exc}'))
-
     def stop(self, timeout_s: float = 10.0) -> tuple[DriverCore, Any] | None:
         """Stop the loop (it ramps to the safe voltage), wait for the state it hands back
         (core with the device closed, control loop); None if the process died without."""
@@ -472,18 +460,33 @@ class LoopProcess:
 
 # ================================================================== what the nodes hold
 class _Remote:
-    """Calls whose callers (node callbacks) must not raise: an unanswered call returns
-    ``default`` and says why in the node's events."""
+    """What both stand-ins share: the fault of their object in the loop process (flag from the
+    status block, the rest as requests) and calls whose callers (node callbacks) must not
+    raise: an unanswered call returns ``default`` and says why in the node's events."""
 
-    def __init__(self, proc: LoopProcess) -> None:
-        self._proc = proc
+    def __init__(self, proc: LoopProcess, target: str) -> None:
+        self._proc, self._target = proc, target
 
-    def _quiet(self, default: Any, target: str, method: str, *args: Any) -> Any:
+    def _quiet(self, default: Any, method: str, *args: Any) -> Any:
         try:
-            return self._proc.call(target, method, *args)
+            return self._proc.call(self._target, method, *args)
         except LoopProcessError as exc:
             self._proc.events.append(('warn', str(exc)))
             return default
+
+    @property
+    def fault(self) -> bool:
+        return self._proc.status(f'{self._target}_fault') > 0.0
+
+    @property
+    def fault_reason(self) -> str:
+        return self._quiet('(no answer)', 'fault_reason') if self.fault else ''
+
+    def reset_fault(self) -> str:
+        return self._quiet('', 'reset_fault')
+
+    def latch_fault(self, reason: str) -> bool:
+        return bool(self._quiet(False, 'latch_fault', reason))
 
 
 class RemoteDriverCore(_Remote):
@@ -491,7 +494,7 @@ class RemoteDriverCore(_Remote):
     state from the status block, fault reset / latch as requests."""
 
     def __init__(self, proc: LoopProcess, local: DriverCore) -> None:
-        super().__init__(proc)
+        super().__init__(proc, 'driver')
         self.cfg, self.ts = local.cfg, local.ts
         self.state = ACTIVE
 
@@ -503,23 +506,6 @@ class RemoteDriverCore(_Remote):
     @property
     def voltage_v(self) -> float:
         return self._proc.status('voltage_v')
-
-    @property
-    def fault(self) -> bool:
-        return self._proc.status('driver_fault') > 0.0
-
-    @property
-    def fault_reason(self) -> str:
-        return self._quiet('(no answer)', 'driver', 'fault_reason') if self.fault else ''
-
-    def reset_fault(self) -> str:
-        return self._quiet('', 'driver', 'reset_fault')
-
-    def latch_fault(self, reason: str) -> None:
-        self._quiet(None, 'driver', 'latch_fault', reason)
-
-    def on_command(self, voltage_v: float, now_s: float) -> bool:
-        return False                  # the loop process commands itself
 
 
 class RemoteLearningStore:
@@ -535,10 +521,10 @@ class RemoteLearningStore:
 
 class RemoteControlLoop(_Remote):
     """The compensation node's ``loop`` while the loop process steps the real one: the same
-    calls, each carried out there at a sample boundary (setpoints one-way)."""
+    calls, each carried out there at a sample boundary (setpoints through shared memory)."""
 
     def __init__(self, proc: LoopProcess, local: Any) -> None:
-        super().__init__(proc)
+        super().__init__(proc, 'loop')
         self.rate_hz, self.ts, self.lockstep = local.rate_hz, local.ts, local.lockstep
         self._counters_type = type(local.counters)
         self.learning_store = RemoteLearningStore(proc)
@@ -549,14 +535,6 @@ class RemoteControlLoop(_Remote):
         for f in LOOP_COUNTERS:
             setattr(c, f, int(self._proc.status(f'loop.{f}')))
         return c
-
-    @property
-    def fault(self) -> bool:
-        return self._proc.status('loop_fault') > 0.0
-
-    @property
-    def fault_reason(self) -> str:
-        return self._quiet('(no answer)', 'loop', 'fault_reason') if self.fault else ''
 
     def request(self, settings: Any) -> None:
         self._proc.call('loop', 'request', settings)
@@ -570,13 +548,7 @@ class RemoteControlLoop(_Remote):
                                timeout_s=10.0)
 
     def stop_trajectory(self) -> None:
-        self._quiet(None, 'loop', 'stop_trajectory')
-
-    def reset_fault(self) -> str:
-        return self._quiet('', 'loop', 'reset_fault')
-
-    def latch_fault(self, reason: str) -> bool:
-        return bool(self._quiet(False, 'loop', 'latch_fault', reason))
+        self._quiet(None, 'stop_trajectory')
 
 
 if __name__ == '__main__':

@@ -101,6 +101,13 @@ class TrajectoryRun:
         self.learner = learner
 
 
+# The booleans of a StepRecord as bits: ControllerStateBatch.flags (its constants say the same)
+OPEN_LOOP, VOLTAGE_SATURATED, SLEW_LIMITED, POSITION_LIMITED, FAULT = 1, 2, 4, 8, 16
+FLAG_BITS = {'open_loop': OPEN_LOOP, 'voltage_saturated': VOLTAGE_SATURATED,
+             'slew_limited': SLEW_LIMITED, 'position_limited': POSITION_LIMITED,
+             'fault': FAULT}
+
+
 class StepRecord:
     """What one step did (the fields of ``ControllerState``); reused every sample."""
 
@@ -116,6 +123,14 @@ class StepRecord:
         self.open_loop = self.voltage_saturated = self.slew_limited = False
         self.position_limited = self.fault = self.new_fault = False
         self.fault_reason = ''
+
+    def flags(self) -> int:
+        """The booleans as ``FLAG_BITS`` (what a batch message carries per sample)."""
+        return ((OPEN_LOOP if self.open_loop else 0)
+                | (VOLTAGE_SATURATED if self.voltage_saturated else 0)
+                | (SLEW_LIMITED if self.slew_limited else 0)
+                | (POSITION_LIMITED if self.position_limited else 0)
+                | (FAULT if self.fault else 0))
 
 
 class LoopCounters:

@@ -20,7 +20,6 @@ from piezo_interfaces.msg import ControllerStateBatch
 from ..core.control_loop import StepRecord
 from .qos import BATCH_QOS
 
-_F = ControllerStateBatch
 _FLOAT_FIELDS = ('reference_m', 'measured_m', 'error_m', 'learned_m', 'pi_output_m',
                  'notch_output_m', 'voltage_v')
 
@@ -59,11 +58,7 @@ class StateBatcher:
         c['notch_output_m'][i] = rec.notch_output_m
         c['voltage_v'][i] = rec.voltage_v
         self.run_id[i] = rec.run_id
-        self.flags[i] = ((_F.OPEN_LOOP if rec.open_loop else 0)
-                         | (_F.VOLTAGE_SATURATED if rec.voltage_saturated else 0)
-                         | (_F.SLEW_LIMITED if rec.slew_limited else 0)
-                         | (_F.POSITION_LIMITED if rec.position_limited else 0)
-                         | (_F.FAULT if rec.fault else 0))
+        self.flags[i] = rec.flags()
         self.count = i + 1
         if self.count == self.n:
             self.flush()

@@ -12,6 +12,8 @@ import numpy as np
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
+from ..core.control_loop import FLAG_BITS  # ControllerStateBatch.flags, one bit a boolean
+
 OUR_MESSAGES = ('Setpoint', 'CommandVoltage', 'Displacement', 'ControllerState',
                 'LearningPeriod', 'DisplacementBatch', 'CommandVoltageBatch',
                 'ControllerStateBatch')
@@ -62,9 +64,6 @@ STATE_FIELDS = ('sample_index', 'run_id', 'reference_m', 'measured_m', 'error_m'
                 'learned_m', 'pi_output_m', 'notch_output_m', 'voltage_v', 'open_loop', 'fault')
 
 
-# ControllerStateBatch.flags: the per-sample booleans of ControllerState, one bit each
-FLAG_BITS = {'open_loop': 1, 'voltage_saturated': 2, 'slew_limited': 4, 'position_limited': 8,
-             'fault': 16}
 
 
 def read_batches(bag_dir, topic_suffix, fields):
