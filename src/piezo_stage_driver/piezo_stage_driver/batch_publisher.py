@@ -13,7 +13,7 @@ import time
 
 from rclpy.node import Node
 
-from piezo_compensation.core.control_loop import (
+from piezo_compensation.core.flags import (
     FAULT,
     OPEN_LOOP,
     POSITION_LIMITED,

@@ -36,7 +36,7 @@ from collections import deque
 from collections.abc import Callable
 from typing import Any, Protocol
 
-from piezo_compensation.core.control_loop import FAULT
+from piezo_compensation.core.flags import FAULT
 from piezo_compensation.core.timing import PeriodicSchedule
 
 from .driver_core import DriverCore

@@ -26,6 +26,7 @@ import numpy as np
 
 from . import feedforward, learning, trajectories
 from .chain import ChainConfig, CompensationChain
+from .flags import FAULT, OPEN_LOOP, POSITION_LIMITED, SLEW_LIMITED, VOLTAGE_SATURATED
 from .learning import LearningSettings, LearningStore, PeriodicLearner, PeriodReport
 from .supervision import LoopSupervisor, SupervisorLimits
 
@@ -99,13 +100,6 @@ class TrajectoryRun:
         self.open_loop = spec.open_loop_voltage
         self.n_samples = len(values) if n_samples is None else n_samples
         self.learner = learner
-
-
-# The booleans of a StepRecord as bits: ControllerStateBatch.flags (its constants say the same)
-OPEN_LOOP, VOLTAGE_SATURATED, SLEW_LIMITED, POSITION_LIMITED, FAULT = 1, 2, 4, 8, 16
-FLAG_BITS = {'open_loop': OPEN_LOOP, 'voltage_saturated': VOLTAGE_SATURATED,
-             'slew_limited': SLEW_LIMITED, 'position_limited': POSITION_LIMITED,
-             'fault': FAULT}
 
 
 class StepRecord:

@@ -12,7 +12,7 @@ import numpy as np
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
-from ..core.control_loop import FLAG_BITS  # ControllerStateBatch.flags, one bit a boolean
+from ..core.flags import FLAG_BITS  # ControllerStateBatch.flags, one bit a boolean
 
 OUR_MESSAGES = ('Setpoint', 'CommandVoltage', 'Displacement', 'ControllerState',
                 'LearningPeriod', 'DisplacementBatch', 'CommandVoltageBatch',
