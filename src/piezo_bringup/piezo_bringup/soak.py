@@ -250,9 +250,21 @@ class Soak:
         if self.spin(5.0, lambda: self.tracking('') and self.tracking('/hw')):
             self.recovered += 1
         else:
-            self.failures.append(f'{name}: not recovered')
+            self.failures.append(f'{name}: not recovered within 5 s of the resets ('
+                                 f'{self.state_line()})')
 
     # ------------------------------------------------------------ report
+    def state_line(self):
+        """What each stage shows now: fault reasons and the last sample seen."""
+        parts = [f'/compensation fault {self.comp.loop.fault_reason!r}',
+                 f'/hw/compensation fault {self.hw_comp.loop.fault_reason!r}',
+                 f'/hw/driver fault {self.driver.core.fault_reason!r}']
+        for ns, mon in self.mon.items():
+            s = mon.last
+            parts.append(f'{ns or "/"} last measured {s.measured_m * 1e6:.3f} um of '
+                         f'{TARGET[ns] * 1e6:g} um' if s is not None else f'{ns}: no sample')
+        return '; '.join(parts)
+
     def breaks(self):
         return self.mon[''].breaks + self.dac_log.breaks
 

@@ -31,6 +31,7 @@ from piezo_interfaces.srv import LearningTables, StartTrajectory, StopTrajectory
 from .core.control_loop import ControlLoop, StepRecord, TrajectorySpec
 from .core.learning import PeriodReport
 from .core.parameters import SPECS, settings_from_values
+from .core.supervision import StreamWatchdog
 from .core.timing import PeriodicSchedule, TimingRing
 from .ros.diagnostics import QosWatch, RateMeter, diagnostic_array
 from .ros.params import accept_numbers_given_as_text, declare
@@ -78,7 +79,6 @@ class CompensationNode(Node):
 
         self._latest: Displacement | None = None       # latest displacement (timer mode)
         self._compute = TimingRing()
-        self._last_sample_wall: float | None = None
         self._rate = RateMeter(time.monotonic())
         # Messages reused every sample: the hot path fills fields, it does not allocate.
         self._cmd = CommandVoltage()
@@ -91,7 +91,7 @@ class CompensationNode(Node):
 
         wd = self._values['watchdog.timeout_s']
         self._wd_period = wd / 4.0
-        self._wd_last_tick = time.monotonic()
+        self._stream = StreamWatchdog(wd, self._wd_period, time.monotonic())
         steady = rclpy.clock.Clock(clock_type=rclpy.clock.ClockType.STEADY_TIME)
         self.create_timer(self._wd_period, self._on_watchdog, clock=steady)
         self.create_timer(1.0, self._publish_diagnostics, clock=steady)
@@ -187,7 +187,7 @@ class CompensationNode(Node):
         t0 = time.perf_counter()
         rec = self.loop.step(msg.sample_index, msg.position_m, msg.adc_saturated)
         if rec is not None:
-            self._last_sample_wall = time.monotonic()
+            self._stream.sample(time.monotonic())
             self._publish(msg, rec)
             if rec.new_fault:
                 self._log_fault(rec.fault_reason)
@@ -266,23 +266,16 @@ class CompensationNode(Node):
         self._refresh_state_wanted()
         now = time.monotonic()
         if self.external:
-            # stepped in another thread: samples counted since the last check are the sign
-            # of life (the driver's fast loop has its own fault handling for the stream)
+            # stepped in another thread or process: samples counted since the last check
+            # are the sign of life
             n = self.loop.counters.samples
             if n != self._wd_samples:
-                self._last_sample_wall = now
+                self._stream.sample(now)
                 self._wd_samples = n
-        timeout = self._values['watchdog.timeout_s']
-        if now - self._wd_last_tick > 2 * self._wd_period + timeout:
-            # This process itself was not running (paused, swapped, blocked by a caller):
-            # that is no evidence against the sensor stream, so restart the measurement.
-            self._last_sample_wall = now if self._last_sample_wall is not None else None
-        elif self._last_sample_wall is not None and now - self._last_sample_wall > timeout:
+        if self._stream.check(now):
             if self.loop.latch_fault('displacement stream stopped (watchdog.timeout_s '
                                      'exceeded)'):
                 self._log_fault(self.loop.fault_reason)
-            self._last_sample_wall = None
-        self._wd_last_tick = now
 
     def _publish_diagnostics(self) -> None:
         now = time.monotonic()

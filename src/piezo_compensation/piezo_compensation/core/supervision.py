@@ -83,3 +83,49 @@ class LoopSupervisor:
             return (f'instability: slew-limited on {self.slew_share * 100:.0f} % of the last '
                     f'{self.lim.instability_window_s * 1e3:g} ms (oscillating loop)')
         return ''
+
+
+class StreamWatchdog:
+    """Loss of the sample stream, judged by a check that runs every ``check_period_s`` on
+    the wall clock (the node's timer), without ROS.
+
+    ``sample(now_s)`` records a sign of life; ``check(now_s)`` says whether the stream has
+    been silent for longer than ``timeout_s`` while this checker itself ran on time. A
+    check that comes more than two periods after the previous one means the process was not
+    running (paused, starved of CPU, blocked by a caller): the samples that arrived
+    meanwhile still wait in its queue, so that gap is no evidence against the stream and
+    the measurement starts again. ``hold()`` stops judging (a planned stop of the stream,
+    such as a deactivated driver); the next ``sample`` arms it again.
+    """
+
+    __slots__ = ('timeout_s', 'check_period_s', 'last_sample_s', '_last_check_s')
+
+    def __init__(self, timeout_s: float, check_period_s: float, now_s: float) -> None:
+        self.timeout_s = timeout_s
+        self.check_period_s = check_period_s
+        self.last_sample_s: float | None = None       # None: not armed
+        self._last_check_s = now_s
+
+    def sample(self, now_s: float) -> None:
+        self.last_sample_s = now_s
+
+    def hold(self) -> None:
+        self.last_sample_s = None
+
+    @property
+    def armed(self) -> bool:
+        return self.last_sample_s is not None
+
+    def check(self, now_s: float) -> bool:
+        """True once when the stream stopped (it disarms until the next sample)."""
+        late = now_s - self._last_check_s > 2.0 * self.check_period_s
+        self._last_check_s = now_s
+        if self.last_sample_s is None:
+            return False
+        if late:
+            self.last_sample_s = now_s
+            return False
+        if now_s - self.last_sample_s > self.timeout_s:
+            self.last_sample_s = None
+            return True
+        return False
