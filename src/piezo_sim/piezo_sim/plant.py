@@ -20,6 +20,7 @@ at once) and advances every state to t_{k+1}. Streaming equals batch: ``run`` is
 
 import math
 from dataclasses import dataclass
+from operator import mul
 
 import numpy as np
 from scipy import signal
@@ -30,6 +31,23 @@ def paper_vibration_zpk():
     zeros = [121400.0, 10555 + 4222j, 10555 - 4222j, -547.5 + 12510j, -547.5 - 12510j]
     poles = [-62080.0, -8500 + 5749j, -8500 - 5749j, -502.5 + 11792j, -502.5 - 11792j]
     return zeros, poles, -0.017996
+
+
+def state_update(a, b):
+    """x[k+1] = A x[k] + B w[k] as a function of (x, w) with A and B written into its code.
+
+    Why generated: the 5-state update costs 5 us a sample as loops over lists here and 2 us
+    as one expression over locals and constants, and the plant runs inside the driver's
+    20 kHz loop (backend ``sim``). The sum runs in the same order as
+    ``sum(A[i][j] * x[j] for j) + B[i] * w`` (left to right), so the numbers are the same.
+    ``repr`` of a float reads back as the same float.
+    """
+    n = len(b)
+    rows = [' + '.join([f'{a[i][j]!r} * x[{j}]' for j in range(n)] + [f'{b[i]!r} * w'])
+            for i in range(n)]
+    namespace = {}
+    exec(f"def advance(x, w):\n    return [{', '.join(rows)}]\n", namespace)  # noqa: S102
+    return namespace['advance']
 
 
 @dataclass(frozen=True)
@@ -64,7 +82,7 @@ class PlantParams:
     seed: int = 0
 
 
-@dataclass
+@dataclass(slots=True)
 class PlantOutput:
     position_m: float
     sensor_voltage_v: float
@@ -95,6 +113,11 @@ class PiezoStagePlant:
         self._w = [(1.0 - p.hysteresis_width) if j == 0 else p.hysteresis_width * d / (s - 1.0)
                    for j, d in enumerate(dens)]
         self._hyst_norm = self._hysteresis_major_top()
+        # the per-sample path reads these as attributes, not through the frozen params
+        self._vmax, self._q, self._stroke = p.amplifier_max_v, p.hysteresis_quadratic, p.stroke_m
+        self._sign, self._noise_m = p.sensor_sign, p.sensor_noise_m
+        self._sensor_gain = p.sensor_gain_m_per_v
+        self._amp_gain = p.amplifier_gain
         ts = 1.0 / p.rate_hz
         self._creep_a = [math.exp(-ts / tau) for tau in p.creep_time_constants_s]
         self._creep_g = [float(g) for g in p.creep_gains]
@@ -116,6 +139,7 @@ class PiezoStagePlant:
             self._D = float(d[0, 0])
         else:
             self._A, self._B, self._C, self._D = [], [], [], 1.0
+        self._advance = state_update(self._A, self._B)
 
     def _hysteresis_major_top(self):
         # Output of the hysteresis core at full input after a monotonic rise from 0.
@@ -134,67 +158,81 @@ class PiezoStagePlant:
         self._noise_i = 0
         self.k = 0
 
-    def _next_noise(self):
-        if self._noise_i >= len(self._noise):
-            self._noise = self._rng.standard_normal(self.NOISE_BLOCK).tolist()
-            self._noise_i = 0
-        v = self._noise[self._noise_i]
-        self._noise_i += 1
-        return v
-
     def piezo_voltage(self, command_v):
         """DAC quantisation of command/gain, then the amplifier's gain and clamp."""
-        p = self.p
-        dac_v = command_v / p.amplifier_gain
-        code = round(dac_v / self._dac_lsb) if math.isfinite(dac_v) else 0
-        code = min(max(code, 0), self._dac_max_code)
-        v = code * self._dac_lsb * p.amplifier_gain
-        return min(max(v, 0.0), p.amplifier_max_v)
+        gain = self._amp_gain
+        dac_v = command_v / gain
+        lsb = self._dac_lsb
+        code = round(dac_v / lsb) if dac_v - dac_v == 0.0 else 0    # 0 for NaN and +-inf
+        top = self._dac_max_code
+        code = 0 if code < 0 else top if code > top else code
+        v = code * lsb * gain
+        vmax = self._vmax
+        return 0.0 if v < 0.0 else vmax if v > vmax else v
 
     def hysteresis(self, piezo_v):
-        """Static (rate-independent) part: piezo voltage -> displacement [m]."""
-        u = piezo_v / self.p.amplifier_max_v
-        s = 0.0
+        """Static (rate-independent) part: piezo voltage -> displacement [m].
+
+        The play operators' states z_j form a curve over the sorted thresholds r_j whose
+        slope is at most 1 (|z_j - z_(j+1)| <= r_(j+1) - r_j: true from rest and kept by
+        every update). So when operator j does not move, no wider one can: the update stops
+        there. Most samples move a few operators, not 48 (the plant cost 39 us a sample in
+        the driver's loop; the numbers are the same: tests/test_plant_speed.py).
+        """
+        u = piezo_v / self._vmax
         play = self._play
-        for j, r in enumerate(self._r):
+        j = 0
+        for r in self._r:
             z = play[j]
-            if z < u - r:
-                z = u - r
-            elif z > u + r:
-                z = u + r
-            play[j] = z
-            s += self._w[j] * z
-        return self.p.stroke_m * self._shape(s) / self._hyst_norm
+            lo = u - r
+            if z < lo:
+                play[j] = lo
+            else:
+                hi = u + r
+                if z > hi:
+                    play[j] = hi
+                elif j:                   # r_0 = 0 always follows u; past it: unchanged
+                    break
+            j += 1
+        s = sum(map(mul, self._w, play))   # the same order as a loop from 0.0
+        q = self._q
+        return self._stroke * ((1.0 - q) * s + q * s * s) / self._hyst_norm
 
     def step(self, command_v):
-        """Command in force from t_k -> measured sample at t_k; advance to t_{k+1}."""
-        p = self.p
+        """Command in force from t_k -> measured sample at t_k; advance to t_{k+1}.
+
+        The per-sample path of the driver's loop (backend ``sim``) at up to 20 kHz: plain
+        floats and locals, the arithmetic in the order of the straightforward formulation
+        (``tests/test_plant_speed.py`` checks the numbers against it)."""
         v = self.piezo_voltage(command_v)
         h = self.hysteresis(v)
         creep = self._creep
         acc = h
-        for i, g in enumerate(self._creep_g):
-            acc += g * creep[i]
+        for g, c in zip(self._creep_g, creep):
+            acc += g * c
         w = acc * self._creep_norm
         x = self._x
         y = self._D * w
-        for i, ci in enumerate(self._C):
-            y += ci * x[i]
-        if x:
-            A = self._A
-            self._x = [sum(A[i][j] * x[j] for j in range(len(x))) + self._B[i] * w
-                       for i in range(len(x))]
+        for c, xi in zip(self._C, x):
+            y += c * xi
+        self._x = self._advance(x, w)
         for i, a in enumerate(self._creep_a):
             creep[i] = a * creep[i] + (1.0 - a) * h
         self.true_position_m = y
-        sensor_v = p.sensor_sign * (y + p.sensor_noise_m * self._next_noise()) \
-            / p.sensor_gain_m_per_v
-        code = round(sensor_v / self._adc_lsb)
-        saturated = code <= 0 or code >= self._adc_max_code
-        code = min(max(code, 0), self._adc_max_code)
-        meas_v = code * self._adc_lsb
+        i = self._noise_i
+        if i >= len(self._noise):
+            self._noise = self._rng.standard_normal(self.NOISE_BLOCK).tolist()
+            i = 0
+        self._noise_i = i + 1
+        sensor_v = self._sign * (y + self._noise_m * self._noise[i]) / self._sensor_gain
+        lsb = self._adc_lsb
+        code = round(sensor_v / lsb)
+        top = self._adc_max_code
+        saturated = code <= 0 or code >= top
+        code = 0 if code < 0 else top if code > top else code
+        meas_v = code * lsb
         self.k += 1
-        return PlantOutput(meas_v * p.sensor_gain_m_per_v, meas_v, saturated, v)
+        return PlantOutput(meas_v * self._sensor_gain, meas_v, saturated, v)
 
     def run(self, commands_v):
         """Batch: measured positions [m] for a whole command array (a loop of step)."""
