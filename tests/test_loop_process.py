@@ -190,6 +190,20 @@ def test_sigint_is_ignored_and_sigterm_ends_it_at_the_safe_voltage(tmp_path):
     assert back is not None and back[0].voltage_v == 0.0
 
 
+def test_a_burst_of_sigterms_still_ends_it_at_the_safe_voltage(tmp_path):
+    """Signals close together (a service manager's TERM beside the parent-death TERM): the
+    handler takes no lock, so a second signal inside the first cannot hang the loop process
+    with the DAC at its last value (it did with a threading.Event as the stop flag)."""
+    tree = make_iio_tree(str(tmp_path / 'iio:device0'), adc_code=2000)
+    proc, core, loop = _start(IioBackend(tree, 0, 0, 16, 10.0, 16, 10.0))
+    loop.set_setpoint(30e-6)
+    assert _wait(lambda: read_code(tree) > 1000), 'the loop process drives the DAC file'
+    for _ in range(200):
+        os.kill(proc.proc.pid, signal.SIGTERM)
+    assert proc.proc.wait(10) == 0, 'the loop process ended'
+    assert read_code(tree) == 0, 'ramped to the safe voltage'
+
+
 def test_a_killed_parent_leaves_the_dac_at_the_safe_voltage(tmp_path):
     """The node's process dies (SIGKILL: no handler runs); the loop process notices
     (PR_SET_PDEATHSIG) and ramps the DAC to the safe voltage by itself."""

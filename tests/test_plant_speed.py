@@ -90,3 +90,14 @@ def test_fast_step_equals_the_plain_formulation(rate_hz):
     # a code boundary (never seen in these 4 s)
     assert codes_differ == 0, codes_differ
     assert fast._play == pytest.approx(ref._play, abs=1e-15)
+
+
+def test_a_pickled_plant_goes_on_with_the_same_samples():
+    """The driver hands the sim backend to its loop process by pickling."""
+    import pickle
+    a = PiezoStagePlant(PlantParams(rate_hz=10000.0))
+    for c in _commands(10000.0)[:5000]:
+        a.step(c)
+    b = pickle.loads(pickle.dumps(a))
+    for c in _commands(10000.0)[5000:8000]:
+        assert a.step(c) == b.step(c)

@@ -141,6 +141,17 @@ class PiezoStagePlant:
             self._A, self._B, self._C, self._D = [], [], [], 1.0
         self._advance = state_update(self._A, self._B)
 
+    def __getstate__(self):
+        # the generated update is code, not data: rebuilt from A and B on unpickling (the
+        # driver hands the sim backend to its loop process by pickling)
+        state = self.__dict__.copy()
+        del state['_advance']
+        return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._advance = state_update(self._A, self._B)
+
     def _hysteresis_major_top(self):
         # Output of the hysteresis core at full input after a monotonic rise from 0.
         return self._shape(sum(w * max(1.0 - r, 0.0) for w, r in zip(self._w, self._r)))

@@ -260,7 +260,12 @@ class DriverNode(LifecycleNode):
                                  lock_memory=bool(v['fast_loop.lock_memory']),
                                  gil_switch_interval_s=float(
                                      v['fast_loop.gil_switch_interval_us']) * 1e-6)
-            self.fast.start()
+            try:
+                self.fast.start()
+            except RuntimeError as exc:            # the rate does not fit (loop_load)
+                log.error(f'activate failed: {exc}')
+                self.fast = None
+                return False
             where = 'in a thread of this process'
         every = max(1, round(rate / float(v['batch.per_sample_rate_hz'])))
         fast = self.fast
@@ -459,6 +464,7 @@ class DriverNode(LifecycleNode):
                               lateness_p50_us=l50 * 1e6,
                               lateness_p99_us=l99 * 1e6, lateness_max_us=lmax * 1e6)
             if self.fast is not None:
+                values.update(self.fast.load_figures())
                 values.update(fast_loop=True, fast_loop_exceptions=self.fast.exceptions,
                               realtime='; '.join(self.fast.realtime_report),
                               fast_loop_process=isinstance(self.fast, LoopProcess))

@@ -40,6 +40,7 @@ from piezo_compensation.core.flags import FAULT
 from piezo_compensation.core.timing import PeriodicSchedule
 
 from .driver_core import DriverCore
+from .loop_load import LoopLoad, load_figures
 
 # Column -> array typecode. Typed arrays: a slice goes into a message's array field without
 # rclpy checking it element by element (what a list costs, GIL held, per batch).
@@ -174,7 +175,14 @@ class FastLoop:
         self.lateness_max_s = 0.0        # with a lateness histogram only (run_here)
         self.k = 0
         self.deadline = math.inf         # monotonic time of the next tick
-        self._stop = threading.Event()
+        self.load: LoopLoad | None = None    # the loop's CPU share (run_here)
+        self.refusal = ''                    # why the rate did not fit ('' : it fits)
+        self.calibrated = threading.Event()  # the first CPU-share window has closed
+        # A plain flag, not a threading.Event: the loop process sets it from its SIGTERM
+        # handler, and Event.set takes a lock that a second signal arriving inside the
+        # first handler's set() then waits for forever (seen: a loop process hung with the
+        # DAC at its last value after its parent died, instead of ramping to safe).
+        self._stop_requested = False
         self._thread: threading.Thread | None = None
         self._old_switch = sys.getswitchinterval()
 
@@ -182,17 +190,21 @@ class FastLoop:
     def start(self) -> None:
         if self._thread is not None:
             raise RuntimeError('the fast loop is already running')
-        self._stop.clear()
+        self._stop_requested = False
         sys.setswitchinterval(self.gil_switch_interval_s)
         ready = threading.Event()
         self._thread = threading.Thread(target=self._run, args=(ready,),
                                         name='piezo-fast-loop', daemon=True)
         self._thread.start()
         ready.wait(2.0)
+        self.calibrated.wait(2.0)
+        if self.refusal:
+            self.stop()
+            raise RuntimeError(self.refusal)
 
     def stop(self, timeout_s: float = 2.0) -> None:
         """Stop after the tick in progress; the caller ramps the DAC afterwards."""
-        self._stop.set()
+        self._stop_requested = True
         if self._thread is not None:
             self._thread.join(timeout_s)
             self._thread = None
@@ -204,6 +216,11 @@ class FastLoop:
 
     def missed(self, now_s: float) -> int:
         return self.schedule.missed(now_s) if self.schedule is not None else 0
+
+    def load_figures(self) -> dict[str, float]:
+        """The loop's CPU share and tick cost over its last window (``/diagnostics``)."""
+        return load_figures(self.load.share, self.load.share_max, self.load.tick_cost_mean_s,
+                            self.load.tick_cost_max_s) if self.load is not None else {}
 
     def wait_quiet(self, budget_s: float) -> None:
         """Return when the loop has at least ``budget_s`` before its next tick (at once if
@@ -222,29 +239,35 @@ class FastLoop:
         self.run_here(ready.set)
 
     def request_stop(self) -> None:
-        """End ``run_here`` after the tick in progress (safe from a signal handler)."""
-        self._stop.set()
+        """End ``run_here`` after the tick in progress (safe from a signal handler: one
+        assignment, no lock)."""
+        self._stop_requested = True
 
     def run_here(self, on_ready: Callable[[], None] = lambda: None,
                  on_idle: Callable[[float], None] | None = None,
-                 lateness_hist: Any = None) -> None:
+                 lateness_hist: Any = None,
+                 on_calibrated: Callable[[str], None] | None = None) -> None:
         """The loop, in the calling thread, until ``request_stop``. ``on_idle(budget_s)`` is
         called after every tick with the time left before the next deadline (the loop
         process answers its node there; it must return well within ``budget_s``).
         ``lateness_hist``: integer bins of ``LATENESS_BIN_S`` (the last one: beyond), one
-        count per tick: percentiles over the whole run at O(1) per tick."""
+        count per tick: percentiles over the whole run at O(1) per tick.
+        ``on_calibrated(refusal)``: once, after the first ``loop_load.CALIBRATION_S``, with
+        '' if the rate fits (the loop goes on) or why not (the loop stops)."""
         period = self.period_s
         clock, sleep = self.clock, time.sleep
         spin = self.spin_s
-        stop = self._stop.is_set
         first = clock() + period
         self.schedule = sched = PeriodicSchedule(period, first)
         period = sched.period_s
         deadline = self.deadline = first
         hist = lateness_hist
         last_bin = len(hist) - 1 if hist is not None else 0
+        load = self.load = LoopLoad(period, spin, clock)
+        ticks = 0
+        cost_sum = cost_max = 0.0
         on_ready()
-        while not stop():
+        while not self._stop_requested:
             wait = deadline - clock() - spin
             if wait > 0.0:
                 sleep(wait)
@@ -266,8 +289,32 @@ class FastLoop:
             # skips grid points (counted as missed), it never bursts
             deadline = first + (math.floor((now - first) / period + 0.5) + 1) * period
             self.deadline = deadline
+            done = clock()
+            cost = done - now
+            cost_sum += cost
+            if cost > cost_max:
+                cost_max = cost
+            ticks += 1
+            if ticks & 31 == 0 and load.update(done, ticks, cost_sum, cost_max):
+                cost_max = 0.0
+                self._judge_load(load, on_calibrated)
             if on_idle is not None:
                 on_idle(deadline - clock())
+
+    def _judge_load(self, load: LoopLoad, on_calibrated: Callable[[str], None] | None) -> None:
+        """A window of the loop's CPU share closed: the first one accepts or refuses the
+        rate, later ones latch an overload fault (the ramp to safe runs on the next ticks)."""
+        if load.windows == 1:
+            self.refusal = load.start_refusal()
+            if self.refusal:
+                self._stop_requested = True
+            if on_calibrated is not None:
+                on_calibrated(self.refusal)
+            self.calibrated.set()
+            return
+        why = load.overload()
+        if why and not self.core.fault:
+            self.core.latch_fault(why)
 
     def _after_exception(self, exc: Exception, now: float) -> None:
         """Fault latched (the driver ramps to the safe voltage), this tick's DAC write

@@ -41,6 +41,7 @@ import numpy as np
 
 from .driver_core import ACTIVE, DriverCore, DriverCounters
 from .fast_loop import LATENESS_BIN_S, FastLoop, SampleRing, _libc, request_realtime
+from .loop_load import load_figures
 
 STATUS_EVERY = 32                 # ticks between status refreshes
 REQUEST_BUDGET_S = 25e-6          # a request is answered only with this much left in a period
@@ -52,8 +53,9 @@ LOOP_COUNTERS = ('samples', 'missed_samples', 'duplicate_samples', 'rejected_set
                  'position_limited_samples', 'faults')
 DRIVER_COUNTERS = tuple(DriverCounters.__dataclass_fields__)
 LATENESS_BINS = 10_000            # of LATENESS_BIN_S: 0..1 ms, the last bin is "beyond"
+LOAD_STATUS = ('cpu_share', 'cpu_share_max', 'tick_cost_mean_s', 'tick_cost_max_s')
 STATUS = ('k', 'missed', 'bursts', 'exceptions', 'voltage_v', 'driver_fault', 'loop_fault',
-          'lateness_max_s',
+          'lateness_max_s', *LOAD_STATUS,
           *(f'driver.{f}' for f in DRIVER_COUNTERS), *(f'loop.{f}' for f in LOOP_COUNTERS))
 _SLOT = {name: i for i, name in enumerate(STATUS)}
 PR_SET_PDEATHSIG = 1
@@ -153,7 +155,12 @@ class _Server:
         st[5] = 1.0 if core.fault else 0.0
         st[6] = 1.0 if loop.fault else 0.0
         st[7] = fast.lateness_max_s
-        i = 8
+        load = fast.load
+        st[8] = load.share if load is not None else math.nan
+        st[9] = load.share_max if load is not None else math.nan
+        st[10] = load.tick_cost_mean_s if load is not None else math.nan
+        st[11] = load.tick_cost_max_s if load is not None else math.nan
+        i = 12
         n = core.n
         for f in DRIVER_COUNTERS:
             st[i] = getattr(n, f)
@@ -236,9 +243,14 @@ def _child_main(sock_fd: int, mem_fd: int, parent_pid: int) -> None:
     # collector's sight, so a full collection does not walk it between two ticks
     gc.collect()
     gc.freeze()
-    conn.send(('ready', fast.realtime_report))
+
+    def calibrated(refusal: str) -> None:
+        # the rate is accepted only once the loop has shown it fits (loop_load)
+        conn.send(('failed', refusal) if refusal else ('ready', fast.realtime_report))
+
     try:
-        fast.run_here(on_idle=server.idle, lateness_hist=shared.lateness_hist)
+        fast.run_here(on_idle=server.idle, lateness_hist=shared.lateness_hist,
+                      on_calibrated=calibrated)
     finally:
         _hand_back(conn, server, core, loop)     # the mapping goes with the process
 
@@ -335,7 +347,8 @@ class LoopProcess:
         try:
             self._conn.send((core, loop, opts))
             reply = self._wait(lambda m: m[0] in ('ready', 'failed'), start_timeout_s)
-        except (OSError, EOFError, TimeoutError) as exc:
+        except (OSError, EOFError, TimeoutError, pickle.PicklingError, AttributeError,
+                TypeError) as exc:           # the last three: a state that does not pickle
             self._abandon()
             raise RuntimeError(f'the loop process did not start: {exc!r}') from None
         if reply[0] == 'failed':
@@ -361,6 +374,9 @@ class LoopProcess:
 
     def missed(self, now_s: float) -> int:
         return self.schedule.missed(now_s)
+
+    def load_figures(self) -> dict[str, float]:
+        return load_figures(*(self.status(name) for name in LOAD_STATUS))
 
     def wait_quiet(self, budget_s: float) -> None:
         """Nothing to wait for: the loop has a GIL of its own."""
