@@ -92,3 +92,38 @@ def stop_process(p, timeout_s=10.0):
     except subprocess.TimeoutExpired:
         p.kill()
         return p.wait()
+
+
+class TopicWatch:
+    """A probe node of its own (own context) beside processes under test: waits for what a
+    user would see (a recorder subscribed, messages flowing) instead of a fixed sleep."""
+
+    def __init__(self, topics):
+        """``topics``: {name: (type, qos)}; counts the messages seen on each."""
+        self.ctx = rclpy.context.Context()
+        rclpy.init(context=self.ctx)
+        self.node = rclpy.create_node('topic_watch', context=self.ctx)
+        self.ex = EventsExecutor(context=self.ctx)
+        self.ex.add_node(self.node)
+        self.counts = {name: 0 for name in topics}
+        for name, (msg_type, qos) in topics.items():
+            self.node.create_subscription(msg_type, name, self._counter(name), qos)
+
+    def _counter(self, name):
+        def count(_msg):
+            self.counts[name] += 1
+        return count
+
+    def wait(self, predicate, what, timeout_s=60.0):
+        """Spin until ``predicate()``; fail with what was awaited and what was seen."""
+        ok = spin_until(self.ex, predicate, timeout_s)
+        assert ok, f'waited {timeout_s:g} s for {what}; saw {self.counts}'
+
+    def subscribers(self, topic):
+        return self.node.count_subscribers(topic)
+
+    def close(self):
+        self.ex.remove_node(self.node)
+        self.node.destroy_node()
+        self.ex.shutdown()
+        rclpy.shutdown(context=self.ctx)

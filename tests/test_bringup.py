@@ -166,21 +166,31 @@ def test_record_bag_closes_a_readable_bag_on_sigterm(tmp_path):
     """record_bag beside a running graph, stopped by SIGTERM (as a service manager stops
     it): the MCAP bag is closed whole, reads back with rosbags and holds what it counted."""
     import signal
-    import time
 
-    from graph_util import stop_process
+    from graph_util import TopicWatch, stop_process
+    from piezo_compensation.ros.qos import DATA_QOS, STATE_QOS
     from piezo_compensation.tools.bag_io import read_controller_state, topic_counts
+    from piezo_interfaces.msg import ControllerState, Displacement
     graph = subprocess.Popen([installed_executable('piezo_bringup', 'run_graph')],
                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    watch = TopicWatch({'controller_state': (ControllerState, STATE_QOS),
+                        'displacement': (Displacement, DATA_QOS)})
     bag = tmp_path / 'bag'
     try:
         rec = subprocess.Popen([installed_executable('piezo_bringup', 'record_bag'), '--out',
                                 str(bag), 'controller_state', 'displacement'],
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        time.sleep(6.0)
+        # the recorder has subscribed to both topics (it and this watch: 2 subscribers)...
+        watch.wait(lambda: all(watch.subscribers(t) >= 2 for t in watch.counts),
+                   'record_bag to subscribe to both topics')
+        # ... and 500 more samples of each have gone by since
+        seen = dict(watch.counts)
+        watch.wait(lambda: all(watch.counts[t] > seen[t] + 500 for t in seen),
+                   '500 samples of each topic after record_bag subscribed')
         rec.send_signal(signal.SIGTERM)
         out, err = rec.communicate(timeout=30)
     finally:
+        watch.close()
         stop_process(graph)
     assert rec.returncode == 0, err
     assert out.startswith(f'wrote {bag}: '), out + err

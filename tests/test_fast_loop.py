@@ -25,6 +25,16 @@ HW_YAML = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__)
                        'piezo_bringup', 'config', 'hardware.yaml')
 
 
+def _wait_for(predicate, timeout_s=30.0):
+    """Poll ``predicate`` until it holds or ``timeout_s`` passes; whether it held."""
+    t_end = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() > t_end:
+            return False
+        time.sleep(0.01)
+    return True
+
+
 def _loop(setpoint_m=20e-6):
     v = default_values()
     v.update({'rate_hz': RATE, 'notch.f0_hz': 0.4 * RATE, 'lockstep': False})
@@ -48,6 +58,9 @@ class RecordingLoop:
     def service_learning(self):
         return self.loop.service_learning()
 
+    def __getattr__(self, name):          # fault, fault_reason, latch_fault, reset_fault
+        return getattr(self.loop, name)
+
 
 def test_every_tick_reads_steps_and_writes_and_the_ring_holds_every_sample():
     backend = FakeBackend(log_limit=None)
@@ -58,10 +71,10 @@ def test_every_tick_reads_steps_and_writes_and_the_ring_holds_every_sample():
     fl = FastLoop(core, ctl, RATE, ring=SampleRing(1 << 14), priority=0)
     writes_before = len(backend.log)
     fl.start()
-    time.sleep(0.5)
+    assert _wait_for(lambda: fl.k > 2500), f'the loop ticked {fl.k} times in 30 s'
     fl.stop()
     n = fl.k
-    assert n > 500 and not fl.running and fl.exceptions == 0
+    assert n > 2500 and not fl.running and fl.exceptions == 0
     ks = [s[0] for s in ctl.steps]
     assert ks == list(range(n)), 'one controller step per tick, indices in order'
     # each tick wrote exactly once, the voltage the controller computed (within the limiter,
@@ -105,7 +118,8 @@ def test_an_exception_in_a_tick_latches_the_fault_and_the_loop_ramps_to_safe():
 
     fl = FastLoop(core, Failing(loop), RATE, priority=0)
     fl.start()
-    time.sleep(0.6)
+    assert _wait_for(lambda: fl.k > 1500 and core.voltage_v == 0.0), \
+        f'{fl.k} ticks, DAC at {core.voltage_v} V'
     fl.stop()
     assert fl.exceptions == 1 and 'boom' in core.fault_reason     # k 300 only
     assert fl.k > 1000, 'the loop kept running after the exception'
@@ -145,26 +159,36 @@ def test_run_hardware_fast_records_contiguous_batches_and_sigterm_leaves_it_safe
     # iio: hardware.yaml's backend on a fake sysfs tree (the file is the DAC)
     args += ['-p', f'iio.device_path:={tree}'] if backend == 'iio' else ['-p', 'backend:=sim']
     bag = str(tmp_path / 'bag')
+    from graph_util import TopicWatch
+    from piezo_compensation.ros.qos import BATCH_QOS
+    from piezo_interfaces.msg import ControllerStateBatch, DisplacementBatch
+    topics = {'controller_state_batch': (ControllerStateBatch, BATCH_QOS),
+              'displacement_batch': (DisplacementBatch, BATCH_QOS)}
+    watch = TopicWatch(topics)
     rec = subprocess.Popen([sys.executable, '-m', 'piezo_bringup.record_bag', '--out', bag,
-                            'controller_state_batch', 'displacement_batch'],
-                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    time.sleep(1.0)
-    hw = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                            *topics], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                           text=True)
+    hw = None
     lines = []
     try:
-        # until the loop runs (the loop process takes a second or two to start), then 2 s
+        watch.wait(lambda: all(watch.subscribers(t) >= 2 for t in topics),
+                   'record_bag to subscribe to the batch topics')
+        hw = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        # until the loop runs (the loop process takes a second or two to start), then 100
+        # batches (1 s of samples at 100 batches a second) on each topic
         for line in hw.stdout:
             lines.append(line)
             if 'fast loop at' in line or 'failed' in line:
                 break
-        time.sleep(2.0)
+        watch.wait(lambda: hw.poll() is not None or min(watch.counts.values()) > 100,
+                   '100 batches of each topic from run_hardware')
         hw.send_signal(signal.SIGTERM)
         out, _ = hw.communicate(timeout=20)
         out = ''.join(lines) + out
     finally:
-        if hw.poll() is None:
+        if hw is not None and hw.poll() is None:
             hw.kill()
-        time.sleep(0.5)
+        watch.close()
         rec.send_signal(signal.SIGINT)
         rec.communicate(timeout=20)
     assert hw.returncode == 0, out
@@ -222,3 +246,51 @@ def test_a_loop_process_that_dies_leaves_a_fault_and_the_driver_ramps_from_what_
             ex.remove_node(n)
             n.destroy_node()
         ex.shutdown()
+
+
+def _ticked(core, loop, n, start=0):
+    """``n`` ticks of a fast loop stepped by hand (no thread, no timing)."""
+    fl = FastLoop(core, loop, RATE, ring=SampleRing(1 << 12))
+    fl.k = start
+    for i in range(n):
+        fl._tick((start + i) / RATE)
+    return fl
+
+
+def test_a_driver_fault_latches_the_controller_and_one_reset_clears_both():
+    core = DriverCore(DriverConfig(rate_hz=RATE), FakeBackend(log_limit=None))
+    core.configure()
+    core.activate()
+    loop = _loop(30e-6)
+    fl = _ticked(core, loop, 500)
+    assert not core.fault and not loop.fault and core.voltage_v > 10.0
+    core.latch_fault('DAC write failed on 3 samples in a row')
+    fl._tick(500 / RATE)                    # the controller latches at this tick
+    integral = loop.chain.pi.integral
+    for i in range(1, 2000):
+        fl._tick((500 + i) / RATE)
+    assert loop.fault and loop.fault_reason == 'driver: DAC write failed on 3 samples in a row'
+    assert core.voltage_v == 0.0, 'the driver ramped to the safe voltage'
+    assert loop.chain.pi.integral == integral, 'integrator frozen while faulted'
+    loop.reset_fault()                      # the compensation node's ~/reset_fault alone
+    fl._tick(2500 / RATE)
+    assert not core.fault and not loop.fault, 'one reset clears the stage'
+    for i in range(3000):
+        fl._tick((2501 + i) / RATE)
+    assert core.voltage_v > 10.0, 'the stage tracks again'
+
+
+def test_a_controller_fault_latches_the_driver_and_the_driver_reset_clears_both():
+    core = DriverCore(DriverConfig(rate_hz=RATE), FakeBackend(log_limit=None))
+    core.configure()
+    core.activate()
+    loop = _loop(30e-6)
+    fl = _ticked(core, loop, 500)
+    loop.latch_fault('divergence: tracking error beyond bound')
+    for i in range(2000):
+        fl._tick((500 + i) / RATE)
+    assert core.fault_reason == 'compensation: divergence: tracking error beyond bound'
+    assert core.voltage_v == 0.0
+    core.reset_fault()                      # the driver's ~/reset_fault alone
+    fl._tick(2500 / RATE)
+    assert not core.fault and not loop.fault

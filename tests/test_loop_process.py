@@ -181,7 +181,9 @@ def test_sigint_is_ignored_and_sigterm_ends_it_at_the_safe_voltage(tmp_path):
     loop.set_setpoint(30e-6)
     assert _wait(lambda: read_code(tree) > 1000), 'the loop process drives the DAC file'
     os.kill(proc.proc.pid, signal.SIGINT)          # Ctrl-C reaches the whole group
-    time.sleep(0.3)
+    k0 = proc.k
+    # a thousand ticks after the signal the loop still runs and drives the DAC
+    assert _wait(lambda: proc.k > k0 + 1000 or not proc.running, 10.0)
     assert proc.running and read_code(tree) > 1000, 'SIGINT is for the node, not the loop'
     os.kill(proc.proc.pid, signal.SIGTERM)
     assert proc.proc.wait(10) == 0

@@ -20,6 +20,7 @@ from rcl_interfaces.srv import GetParameters, SetParametersAtomically
 from rclpy.experimental import EventsExecutor
 from rclpy.serialization import deserialize_message
 
+from piezo_compensation.core.flags import FAULT
 from piezo_compensation.ros.qos import BATCH_QOS
 from piezo_compensation.ros.runner import spin_until
 from piezo_compensation.tools.bag_io import read_controller_state
@@ -27,6 +28,7 @@ from piezo_interfaces.msg import ControllerStateBatch
 from piezo_interfaces.srv import StartTrajectory
 
 from .recorder import BagRecorder
+from .stage_health import FaultWatch
 
 
 def parameter_value(v):
@@ -81,6 +83,11 @@ class GraphClient:
         # (a count alone cannot: on another process the answer of start_trajectory can arrive
         # after hundreds of the run's samples).
         self._last_k_of_run = {}
+        # the first sample of a run that carried the fault flag (run_id -> sample index), and
+        # the flag of the latest sample seen: a tool stops at a fault, with its reason
+        self._fault_k_of_run = {}
+        self.latest_faulted = False
+        self.faults = FaultWatch(self.node, ns)
         # controller_state in batches: every sample, ~100 messages a second whether the
         # compensation node steps on messages (it publishes them) or a driver's fast loop
         # steps it (the driver does). The per-sample topic's 1000-sample history lost samples
@@ -103,6 +110,24 @@ class GraphClient:
         last = self._last_k_of_run
         for j, run_id in enumerate(b.run_id):
             last[run_id] = b.first_sample_index + j
+        flags = b.flags
+        if len(flags):
+            self.latest_faulted = bool(flags[-1] & FAULT)
+            if any(f & FAULT for f in flags):
+                for j, (run_id, f) in enumerate(zip(b.run_id, flags)):
+                    if f & FAULT:
+                        self._fault_k_of_run.setdefault(run_id, b.first_sample_index + j)
+
+    def _stage_fault(self, where):
+        """The fault as an exception, once its reason is on /diagnostics (1 Hz) or 3 s."""
+        spin_until(self.ex, lambda: self.faults.faulted, 3.0)
+        return self.faults.error(where)
+
+    def check_healthy(self):
+        """Raise StageFaultError if the stage reports a latched fault."""
+        spin_until(self.ex, lambda: self.faults.reports > 0, 1.5)
+        if self.faults.faulted:
+            raise self.faults.error()
 
     def spin_until(self, pred, timeout_s=60.0, what='the graph did not answer in time'):
         if not spin_until(self.ex, pred, timeout_s):
@@ -153,8 +178,10 @@ class GraphClient:
         bag = os.path.join(self.out, 'bags', name)
         if os.path.exists(bag):
             shutil.rmtree(bag)
+        self.check_healthy()
         self.rec.start(bag)
         self._last_k_of_run.clear()
+        self._fault_k_of_run.clear()
         t0 = time.monotonic()
         resp = self.call(self.start_cli, StartTrajectory.Request(**traj))
         if not resp.success:
@@ -162,8 +189,14 @@ class GraphClient:
             raise RuntimeError(f'{name}: {resp.message}')
         n = int(resp.n_samples)
         last_k = resp.start_sample_index + n - 1
-        self.spin_until(lambda: self._last_k_of_run.get(resp.run_id, -1) >= last_k,
+        run_id = resp.run_id
+        self.spin_until(lambda: self._last_k_of_run.get(run_id, -1) >= last_k
+                        or run_id in self._fault_k_of_run,
                         600.0 + 3.0 * n / rate, f'{name}: controller_state stopped arriving')
+        if run_id in self._fault_k_of_run:
+            self.rec.stop()
+            k = self._fault_k_of_run[run_id] - resp.start_sample_index
+            raise self._stage_fault(f'{name}: at {k / rate:.3f} s into the run, ')
         self.wall_in_loop += time.monotonic() - t0
         counts = self.rec.stop()
         self.total_steps += n

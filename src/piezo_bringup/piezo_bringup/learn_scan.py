@@ -28,6 +28,7 @@ from piezo_interfaces.msg import LearningPeriod
 from piezo_interfaces.srv import LearningTables, StartTrajectory, StopTrajectory
 
 from .run_graph import default_discovery
+from .stage_health import FaultWatch
 
 SERVICE_TIMEOUT_S = 10.0
 
@@ -63,6 +64,7 @@ class Scan:
         self.load_cli = node.create_client(LearningTables, f'{comp}/load_learning_tables')
         self.param_cli = node.create_client(GetParameters, f'{comp}/get_parameters')
         self.reports: list[LearningPeriod] = []
+        self.faults = FaultWatch(node, namespace)
         node.create_subscription(LearningPeriod, f'{comp}/learning', self._on_period,
                                  STATE_QOS)
         self.run_id = -1
@@ -73,6 +75,11 @@ class Scan:
         self.reports.append(m)
         print(f'period {m.period:4d}  e_rms {m.erms_m * 1e9:9.2f} nm  {m.erms_pct:9.5f} %  '
               f'{m.state}', flush=True)
+
+    def faulted(self) -> bool:
+        """The stage reports a fault, or the last period was discarded for one."""
+        last = self.reports[-1].state if self.reports else ''
+        return self.faults.faulted or last.startswith('discarded: fault')
 
     def call(self, cli, req):
         if not cli.wait_for_service(timeout_sec=SERVICE_TIMEOUT_S):
@@ -93,11 +100,36 @@ class Scan:
         return bool(r.success)
 
 
+def print_summary(reports: list[LearningPeriod]) -> None:
+    if reports:
+        best = min(reports, key=lambda m: m.erms_m)
+        print(f'e_rms first {reports[0].erms_pct:.5f} %, last {reports[-1].erms_pct:.5f} %, '
+              f'best {best.erms_pct:.5f} % (period {best.period})', flush=True)
+
+
+def healthy(scan: Scan) -> bool:
+    """False (and why) if the stage reports a latched fault before the run."""
+    spin_until(scan.ex, lambda: scan.faults.reports > 0, 1.5)
+    if scan.faults.faulted:
+        print(f'learn_scan: {scan.faults.error()}', file=sys.stderr)
+    return not scan.faults.faulted
+
+
+def stop_at_fault(scan: Scan) -> int:
+    """The stage faulted during the run: stop it, say why and how to reset; exit code 1."""
+    scan.call(scan.stop_cli, StopTrajectory.Request())
+    spin_until(scan.ex, lambda: scan.faults.faulted, 3.0)     # its reason (1 Hz)
+    print(f'learn_scan: {scan.faults.error()}', file=sys.stderr)
+    return 1
+
+
 def run(scan: Scan, a: argparse.Namespace) -> int:
     """Load, learn (printing each period), save; Ctrl-C stops the run and still saves."""
     if a.tables and os.path.exists(a.tables) and not scan.tables(scan.load_cli, a.tables):
         return 1
     rate = scan.rate_hz()
+    if not healthy(scan):
+        return 1
     req = StartTrajectory.Request(kind=a.kind, amplitude=a.amplitude_m, offset=a.offset_m,
                                   frequency_hz=a.frequency_hz, learn=True, periods=a.periods)
     resp = scan.call(scan.start_cli, req)
@@ -107,21 +139,19 @@ def run(scan: Scan, a: argparse.Namespace) -> int:
     scan.run_id = resp.run_id
     n_periods = int(resp.n_samples) // int(round(rate / a.frequency_hz))
     budget_s = 30.0 + 3.0 * n_periods / a.frequency_hz
-    done = spin_until(scan.ex, lambda: len(scan.reports) >= n_periods or scan.stopped(),
-                      budget_s)
+    done = spin_until(scan.ex, lambda: len(scan.reports) >= n_periods or scan.stopped()
+                      or scan.faulted(), budget_s)
     code = 0
     if scan.stopped():
         scan.call(scan.stop_cli, StopTrajectory.Request())
         print('stopped: the node keeps the best table so far', flush=True)
+    elif scan.faulted():
+        code = stop_at_fault(scan)
     elif not done:
         print(f'learn_scan: {len(scan.reports)} of {n_periods} periods reported in '
               f'{budget_s:.0f} s', file=sys.stderr)
         code = 1
-    if scan.reports:
-        best = min(scan.reports, key=lambda m: m.erms_m)
-        print(f'e_rms first {scan.reports[0].erms_pct:.5f} %, last '
-              f'{scan.reports[-1].erms_pct:.5f} %, best {best.erms_pct:.5f} % '
-              f'(period {best.period})', flush=True)
+    print_summary(scan.reports)
     if a.tables:
         spin_until(scan.ex, lambda: False, 0.2)     # the node stores the run's table
         if not scan.tables(scan.save_cli, a.tables):

@@ -273,9 +273,11 @@ class CompensationNode(Node):
                 self._stream.sample(now)
                 self._wd_samples = n
         if self._stream.check(now):
-            if self.loop.latch_fault('displacement stream stopped (watchdog.timeout_s '
-                                     'exceeded)'):
-                self._log_fault(self.loop.fault_reason)
+            why = 'displacement stream stopped (watchdog.timeout_s exceeded)'
+            if self.loop.latch_fault(why):
+                # the reason given, not read back: a loop in another process reports its
+                # fault state a few ticks later
+                self._log_fault(why)
 
     def _publish_diagnostics(self) -> None:
         now = time.monotonic()

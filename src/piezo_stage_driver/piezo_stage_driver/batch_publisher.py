@@ -39,13 +39,15 @@ MAX_CALL = 4 * MAX_BATCH  # samples per call at most
 class BatchPublisher:
     def __init__(self, node: Node, ring: SampleRing, period_s: float, per_sample_every: int,
                  pub_displacement=None, frame_id: str = 'stage',
-                 before_publish=None) -> None:
+                 before_publish=None, fault_reason=None) -> None:
         self.node, self.ring = node, ring
         self.period_s = period_s
         self.every = max(1, per_sample_every)
         self.frame_id = frame_id
         # called before every publish (FastLoop.wait_quiet: publish between two ticks)
         self.before_publish = before_publish or (lambda: None)
+        # the latched fault's reason for controller_state (asked only for a faulted sample)
+        self.fault_reason = fault_reason or (lambda: '')
         self.next = 0              # first sample index not yet published
         self.lost = 0
         self.published = 0
@@ -134,6 +136,7 @@ class BatchPublisher:
             s.learned_m, s.pi_output_m = c['learned_m'][j], c['pi_output_m'][j]
             s.notch_output_m = c['notch_output_m'][j]
             s.open_loop, s.fault = bool(f & OPEN_LOOP), bool(f & FAULT)
+            s.fault_reason = self.fault_reason() if s.fault else ''
             s.voltage_saturated = bool(f & VOLTAGE_SATURATED)
             s.slew_limited, s.position_limited = bool(f & SLEW_LIMITED), bool(f & POSITION_LIMITED)
             for m, pub in ((d, self.pub_disp), (v, self.pub_cmd), (s, self.pub_state)):

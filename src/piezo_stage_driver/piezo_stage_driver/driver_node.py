@@ -151,6 +151,7 @@ class DriverNode(LifecycleNode):
         self._on_learning_report = None
         self._on_handover = None
         self._local_core = None          # the core handed to the loop process
+        self._fault_reasons: dict[str, str] = {}   # loop process: source -> reason
         self.fast: FastLoop | LoopProcess | None = None
         self._batch: BatchPublisher | None = None
         self._batch_timer = None
@@ -273,7 +274,8 @@ class DriverNode(LifecycleNode):
         # tick (a loop process has a GIL of its own: no wait)
         quiet_s = min(40e-6, 0.4 * self.core.ts)
         self._batch = BatchPublisher(self, fast.ring, self.core.ts, every, self._pub_disp,
-                                     before_publish=lambda: fast.wait_quiet(quiet_s))
+                                     before_publish=lambda: fast.wait_quiet(quiet_s),
+                                     fault_reason=self._stage_fault_reason)
         self._batch_timer = self.create_timer(1.0 / float(v['batch.rate_hz']),
                                               self._publish_batches, clock=self._steady)
         log.info(f'active: fast loop at {rate:g} Hz {where} (read -> control -> write), '
@@ -294,10 +296,25 @@ class DriverNode(LifecycleNode):
             if self._on_learning_report is not None:
                 self._on_learning_report(report)
 
+    def _stage_fault_reason(self) -> str:
+        """Why the stage is faulted, for controller_state: the controller's reason (a
+        driver fault reaches it as 'driver: ...'), else the driver's."""
+        if isinstance(self.fast, LoopProcess):
+            r = self._fault_reasons
+            return r.get('compensation') or r.get('driver') or '(reason not yet reported)'
+        ctl = self._controller
+        return (ctl.fault_reason if ctl is not None and ctl.fault else '') or \
+            (self.core.fault_reason if self.core is not None else '')
+
     def _log_events(self, events) -> None:
         log = self.get_logger()
+        fast = self.fast
+        if isinstance(fast, LoopProcess) and fast.running and \
+                not fast.status('driver_fault') and not fast.status('loop_fault'):
+            self._fault_reasons.clear()                  # reset since the last call
         for ev in events:
             if ev[0] == 'fault':
+                self._fault_reasons[ev[1]] = ev[2]
                 log.error(f'fault latched ({ev[1]}, in the loop process): {ev[2]}; ramping to '
                           'the safe voltage, call ~/reset_fault to resume')
             else:

@@ -48,10 +48,21 @@ RING_FIELDS = {'t_s': 'd', 'position_m': 'd', 'adc_v': 'd', 'adc_saturated': 'B'
                'voltage_v': 'd', 'reference_m': 'd', 'error_m': 'd', 'learned_m': 'd',
                'pi_output_m': 'd', 'notch_output_m': 'd', 'run_id': 'I', 'flags': 'B'}
 LATENESS_BIN_S = 0.1e-6           # the lateness histogram's resolution (``lateness_hist``)
+MIN_IDLE_SHARE = 0.1              # of each period the loop sleeps at least (RT budget: 95 %)
 
 
 class Controller(Protocol):
     """What the fast loop needs of a controller (``ControlLoop`` is one)."""
+
+    @property
+    def fault(self) -> bool: ...
+
+    @property
+    def fault_reason(self) -> str: ...
+
+    def latch_fault(self, reason: str) -> bool: ...
+
+    def reset_fault(self) -> str: ...
 
     def step(self, k: int, measured_m: float, adc_saturated: bool = False) -> Any: ...
 
@@ -177,6 +188,9 @@ class FastLoop:
         self.deadline = math.inf         # monotonic time of the next tick
         self.load: LoopLoad | None = None    # the loop's CPU share (run_here)
         self.refusal = ''                    # why the rate did not fit ('' : it fits)
+        self.overloaded = ''                 # the last window's overload, or ''
+        self.overruns = 0                    # ticks after which min_idle was slept anyway
+        self._faults = (False, False)        # (driver, controller) latched at the last tick
         self.calibrated = threading.Event()  # the first CPU-share window has closed
         # A plain flag, not a threading.Event: the loop process sets it from its SIGTERM
         # handler, and Event.set takes a lock that a second signal arriving inside the
@@ -219,8 +233,11 @@ class FastLoop:
 
     def load_figures(self) -> dict[str, float]:
         """The loop's CPU share and tick cost over its last window (``/diagnostics``)."""
-        return load_figures(self.load.share, self.load.share_max, self.load.tick_cost_mean_s,
-                            self.load.tick_cost_max_s) if self.load is not None else {}
+        if self.load is None:
+            return {}
+        return dict(load_figures(self.load.share, self.load.share_max,
+                                 self.load.tick_cost_mean_s, self.load.tick_cost_max_s),
+                    overruns=self.overruns)
 
     def wait_quiet(self, budget_s: float) -> None:
         """Return when the loop has at least ``budget_s`` before its next tick (at once if
@@ -264,6 +281,7 @@ class FastLoop:
         hist = lateness_hist
         last_bin = len(hist) - 1 if hist is not None else 0
         load = self.load = LoopLoad(period, spin, clock)
+        min_idle = MIN_IDLE_SHARE * period
         ticks = 0
         cost_sum = cost_max = 0.0
         on_ready()
@@ -279,8 +297,7 @@ class FastLoop:
                     late = now - deadline
                     b = int(late / LATENESS_BIN_S)
                     hist[b if b < last_bin else last_bin] += 1
-                    if late > self.lateness_max_s:
-                        self.lateness_max_s = late
+                    self.lateness_max_s = max(self.lateness_max_s, late)
                 try:
                     self._tick(now)
                 except Exception as exc:  # noqa: BLE001 - the loop's boundary: never die
@@ -292,18 +309,36 @@ class FastLoop:
             done = clock()
             cost = done - now
             cost_sum += cost
-            if cost > cost_max:
-                cost_max = cost
+            cost_max = max(cost_max, cost)
             ticks += 1
             if ticks & 31 == 0 and load.update(done, ticks, cost_sum, cost_max):
                 cost_max = 0.0
                 self._judge_load(load, on_calibrated)
             if on_idle is not None:
                 on_idle(deadline - clock())
+            # Never busy through a whole period: a real-time thread that keeps its CPU past
+            # the kernel's budget is stopped for ~50 ms. A tick that overran (a loaded
+            # machine: the tick costs 2-3 times more here with a busy neighbour) sleeps
+            # min_idle all the same and gives up the grid points it overran (counted as
+            # missed), so the loop's CPU share stays below 1 - min_idle / period.
+            if deadline - clock() < min_idle:
+                deadline = self._overrun(min_idle, first)
+
+    def _overrun(self, min_idle_s: float, first_s: float) -> float:
+        """Sleep ``min_idle_s`` after a tick that overran; the next deadline (grid points
+        passed meanwhile are given up: missed, never a burst)."""
+        time.sleep(min_idle_s)
+        self.overruns += 1
+        after = self.clock()
+        period = self.schedule.period_s if self.schedule is not None else self.period_s
+        if after > self.deadline - self.spin_s:
+            self.deadline = first_s + (math.floor((after - first_s) / period) + 1) * period
+        return self.deadline
 
     def _judge_load(self, load: LoopLoad, on_calibrated: Callable[[str], None] | None) -> None:
         """A window of the loop's CPU share closed: the first one accepts or refuses the
-        rate, later ones latch an overload fault (the ramp to safe runs on the next ticks)."""
+        rate; later ones say whether the loop is overloaded (``overloaded``: reported, the
+        loop itself keeps its idle share and skips ticks rather than being throttled)."""
         if load.windows == 1:
             self.refusal = load.start_refusal()
             if self.refusal:
@@ -312,9 +347,7 @@ class FastLoop:
                 on_calibrated(self.refusal)
             self.calibrated.set()
             return
-        why = load.overload()
-        if why and not self.core.fault:
-            self.core.latch_fault(why)
+        self.overloaded = load.overload()
 
     def _after_exception(self, exc: Exception, now: float) -> None:
         """Fault latched (the driver ramps to the safe voltage), this tick's DAC write
@@ -335,6 +368,9 @@ class FastLoop:
         core = self.core
         k = self.k
         self.k = k + 1                            # a failing step does not stall the index
+        if (core.fault_reason != '') != self._faults[0] or \
+                self.controller.fault != self._faults[1]:
+            self._one_fault()
         s = core.read_sample()
         if s is not None:
             rec = self.controller.step(k, s.position_m, s.saturated)
@@ -349,6 +385,26 @@ class FastLoop:
         report = self.controller.service_learning()
         if report is not None:
             self.learning_reports.append(report)
+
+    def _one_fault(self) -> None:
+        """One fault for the stage (rare path: a fault latched or reset on either side).
+
+        A fault of the driver latches the controller (integrator frozen, no learning
+        update against a DAC it no longer drives) and a fault of the controller latches the
+        driver (the DAC ramps to the safe voltage); a reset of either, through its node's
+        ``~/reset_fault``, clears the other."""
+        core, ctl = self.core, self.controller
+        was_core, was_ctl = self._faults
+        now_core, now_ctl = core.fault_reason != '', ctl.fault
+        if was_core and not now_core and now_ctl:            # the driver was reset
+            ctl.reset_fault()
+        elif was_ctl and not now_ctl and now_core:           # the controller was reset
+            core.reset_fault()
+        elif now_core and not now_ctl:
+            ctl.latch_fault(f'driver: {core.fault_reason}')
+        elif now_ctl and not now_core:
+            core.latch_fault(f'compensation: {ctl.fault_reason}')
+        self._faults = (core.fault_reason != '', ctl.fault)
 
     def _record(self, now: float, y: float, adc_v: float, sat: bool, rec: Any) -> None:
         core = self.core

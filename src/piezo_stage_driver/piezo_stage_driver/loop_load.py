@@ -11,7 +11,8 @@ the figures, not discovered as a fault during an identification.
 its thread's CPU time into the CPU share over windows of ``window_s``. The loop calls
 ``update`` every few ticks (O(1), no allocation); the first window after start decides
 whether the rate is accepted (``MAX_START_SHARE``), every later one whether the loop is
-overloaded (``MAX_RUNNING_SHARE``: a fault, before the kernel throttles it).
+overloaded (``MAX_RUNNING_SHARE``: reported; the loop sleeps a share of every period
+whatever its tick cost, ``fast_loop.MIN_IDLE_SHARE``, so the kernel never stops it).
 """
 
 import math
@@ -19,7 +20,7 @@ import time
 from collections.abc import Callable
 
 MAX_START_SHARE = 0.75        # the first window: refuse the rate above this CPU share
-MAX_RUNNING_SHARE = 0.92      # later windows: a fault above this (the kernel stops at 0.95)
+MAX_RUNNING_SHARE = 0.85      # later windows: reported as an overload above this
 CALIBRATION_S = 0.3           # the first window
 WINDOW_S = 0.25               # later windows
 NICE_RATES_HZ = (20000, 16000, 12500, 10000, 8000, 6250, 5000, 4000, 2500, 2000, 1000, 500)
@@ -112,4 +113,4 @@ class LoopLoad:
         if not self.share > MAX_RUNNING_SHARE:
             return ''
         return (f'loop overload: {self.describe()}, more than {MAX_RUNNING_SHARE * 100:.0f} %'
-                ' (the kernel would stop it)')
+                ': ticks are skipped (missed) to keep the kernel from stopping the loop')

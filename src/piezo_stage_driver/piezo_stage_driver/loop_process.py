@@ -48,6 +48,7 @@ REQUEST_BUDGET_S = 25e-6          # a request is answered only with this much le
 REQUEST_MAX_WAIT_TICKS = 64       # ... or once it has waited this long (a loop with no slack)
 SOCKET_BUFFER_BYTES = 4 << 20
 WARN_EVERY_TICKS = 1000           # a refused setpoint is reported at most this often
+OVERLOAD_WARN_EVERY_TICKS = 50_000  # an overloaded loop is reported at most this often
 LOOP_COUNTERS = ('samples', 'missed_samples', 'duplicate_samples', 'rejected_setpoints',
                  'rejected_samples', 'saturated_samples', 'slew_limited_samples',
                  'position_limited_samples', 'faults')
@@ -55,7 +56,7 @@ DRIVER_COUNTERS = tuple(DriverCounters.__dataclass_fields__)
 LATENESS_BINS = 10_000            # of LATENESS_BIN_S: 0..1 ms, the last bin is "beyond"
 LOAD_STATUS = ('cpu_share', 'cpu_share_max', 'tick_cost_mean_s', 'tick_cost_max_s')
 STATUS = ('k', 'missed', 'bursts', 'exceptions', 'voltage_v', 'driver_fault', 'loop_fault',
-          'lateness_max_s', *LOAD_STATUS,
+          'lateness_max_s', *LOAD_STATUS, 'overruns',
           *(f'driver.{f}' for f in DRIVER_COUNTERS), *(f'loop.{f}' for f in LOOP_COUNTERS))
 _SLOT = {name: i for i, name in enumerate(STATUS)}
 PR_SET_PDEATHSIG = 1
@@ -124,6 +125,7 @@ class _Server:
         self._faults = (False, False)
         self._setpoints = 0.0             # setpoint count taken
         self._warned_tick = -(1 << 30)
+        self._overload_tick = -(1 << 30)
 
     def idle(self, budget_s: float) -> None:
         self.ticks += 1
@@ -160,7 +162,8 @@ class _Server:
         st[9] = load.share_max if load is not None else math.nan
         st[10] = load.tick_cost_mean_s if load is not None else math.nan
         st[11] = load.tick_cost_max_s if load is not None else math.nan
-        i = 12
+        st[12] = fast.overruns
+        i = 13
         n = core.n
         for f in DRIVER_COUNTERS:
             st[i] = getattr(n, f)
@@ -180,6 +183,9 @@ class _Server:
             self._faults = faults
         while fast.learning_reports:
             self.event('learning', fast.learning_reports.popleft())
+        if fast.overloaded and self.ticks - self._overload_tick > OVERLOAD_WARN_EVERY_TICKS:
+            self._overload_tick = self.ticks
+            self.event('warn', fast.overloaded)
 
     def event(self, *payload: Any) -> None:
         try:
@@ -376,7 +382,8 @@ class LoopProcess:
         return self.schedule.missed(now_s)
 
     def load_figures(self) -> dict[str, float]:
-        return load_figures(*(self.status(name) for name in LOAD_STATUS))
+        return dict(load_figures(*(self.status(name) for name in LOAD_STATUS)),
+                    overruns=int(self.status('overruns')))
 
     def wait_quiet(self, budget_s: float) -> None:
         """Nothing to wait for: the loop has a GIL of its own."""
