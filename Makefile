@@ -79,9 +79,12 @@ bench: build
 		| grep -v '^\[\(INFO\|WARN\|ERROR\)\]'; done
 
 SOAK_S ?= 3600
-# Not part of `make test`: the graph for SOAK_S seconds with a fault every 5 s.
+# Not part of `make test`: SOAK_S seconds each, a fault every 5 s: the lockstep graph and the
+# topic loop (soak), then the hardware default, the fast loop in its process (soak_hardware).
 soak: build
 	@$(RUN) $(VPY) -u -m piezo_bringup.soak --duration-s $(SOAK_S) 2>&1 | \
+		grep --line-buffered -v '^\[INFO\]\|^\[WARN\]\|^\[ERROR\]'
+	@$(RUN) $(VPY) -u -m piezo_bringup.soak_hardware --duration-s $(SOAK_S) 2>&1 | \
 		grep --line-buffered -v '^\[INFO\]\|^\[WARN\]\|^\[ERROR\]'
 
 clean:

@@ -20,6 +20,7 @@ of one ADC read + one DAC write there.
 
 import argparse
 import json
+import math
 import os
 import signal
 import subprocess
@@ -96,7 +97,20 @@ def run_at(backend, rate_hz, seconds, topic_loop, tmp, record=True, extra=()):
     ex.add_node(comp)
     bag = os.path.join(tmp, f'bag_{backend}_{int(rate_hz)}')
     rec = start_recorder(bag) if record and not topic_loop else None
-    activate(driver)
+    try:
+        activate(driver)
+    except RuntimeError:                          # the rate does not fit: the log said why
+        if rec is not None:
+            rec.send_signal(signal.SIGINT)
+            rec.wait(30)
+        driver.core.safe_exit()
+        for node in (driver, comp):
+            ex.remove_node(node)
+            node.destroy_node()
+        ex.shutdown()
+        rclpy.shutdown(context=ctx)
+        return dict(backend=backend, rate_hz=rate_hz, refused=True,
+                    loop='topic' if topic_loop else 'fast')
     spin_for(ex, 2.0, 0.01)                       # the recorder matches, the loop settles
     n0, c0 = driver.core.n.samples, comp.loop.counters.samples
     m0 = driver.missed_ticks(time.monotonic())
@@ -112,6 +126,7 @@ def run_at(backend, rate_hz, seconds, topic_loop, tmp, record=True, extra=()):
     writes = driver.core.n.writes
     faults = driver.core.n.faults + comp.loop.counters.faults
     total = driver.fast.k if driver.fast is not None else 0
+    load = driver.fast.load_figures() if driver.fast is not None else {}
     driver.stop_fast_loop()                       # the core is back in this process
     io_us = io_cost_us(driver.core.backend) if backend == 'iio' else None
     spin_for(ex, 1.0, 0.01)                       # the last batches reach the recorder
@@ -136,7 +151,34 @@ def run_at(backend, rate_hz, seconds, topic_loop, tmp, record=True, extra=()):
     if io_us is not None:
         out['io_us_per_sample'] = io_us
     out['dac_writes'] = writes
+    out.update(load)
     return out
+
+
+def bare_loop(rate_hz, seconds, priority, cpu):
+    """The machine's floor at this rate (benchmarks/bare_loop.py), in a process of its own."""
+    exe = [sys.executable, os.path.join(os.path.dirname(__file__), 'bare_loop.py'),
+           '--rate-hz', str(rate_hz), '--seconds', str(seconds), '--priority', str(priority),
+           '--cpu', str(cpu)]
+    return json.loads(subprocess.run(exe, capture_output=True, text=True, check=True).stdout)
+
+
+def line(x, bare):
+    if x.get('refused'):
+        return f"{x['backend']:5s} {x['rate_hz']:8.0f} Hz: refused at activation (see the log)"
+    text = (f"{x['backend']:5s} {x['loop']:5s} {x['rate_hz']:8.0f} Hz: missed "
+            f"{x['missed_pct']:6.3f} %, late p99/max {x['lateness_p99_us']:.1f}/"
+            f"{x['lateness_max_us']:.0f} us, cmd/sample {x['commands_per_sample']:.4f}, faults "
+            f"{x['faults']}, recorded lost {x['recorded_samples_lost']}")
+    if 'loop_cpu_pct' in x:
+        text += (f", CPU {x['loop_cpu_pct']:.0f} % (max {x['loop_cpu_max_pct']:.0f} %), tick "
+                 f"{x['tick_cost_mean_us']:.0f} us")
+    if bare is not None:
+        ratio = x['missed_pct'] / bare['missed_pct'] if bare['missed_pct'] > 0 else math.inf
+        text += (f" | bare loop: missed {bare['missed_pct']:.3f} %, p99 "
+                 f"{bare['lateness_p99_us']:.1f} us -> missed x{ratio:.1f}, p99 "
+                 f"+{x['lateness_p99_us'] - bare['lateness_p99_us']:.1f} us")
+    return text
 
 
 def main():
@@ -150,21 +192,21 @@ def main():
     ap.add_argument('-p', dest='params', action='append', default=[],
                     help='extra node parameter name:=value (e.g. fast_loop.priority:=0)')
     ap.add_argument('--json', action='store_true', help='one JSON object per rate and line')
+    ap.add_argument('--cpu', type=int, default=-1,
+                    help='fast_loop.cpu for the loop (and the bare loop): -1 no pinning')
+    ap.add_argument('--no-bare', action='store_true', help='skip the bare loop')
     a = ap.parse_args()
     default_discovery()
+    extra = [*a.params, f'fast_loop.cpu:={a.cpu}']
     with tempfile.TemporaryDirectory(dir='/dev/shm' if os.path.isdir('/dev/shm') else None) \
             as tmp:
         for r in a.rates:
-            x = run_at(a.backend, r, a.seconds, a.topic_loop, tmp, not a.no_record, a.params)
-            if a.json:
-                print(json.dumps(x), flush=True)
-            else:
-                print(f"{x['backend']:5s} {x['loop']:5s} {r:8.0f} Hz: achieved "
-                      f"{x['achieved_hz']:9.1f}, missed {x['missed_pct']:6.3f} %, late p50/p99/"
-                      f"max {x['lateness_p50_us']:.1f}/{x['lateness_p99_us']:.1f}/"
-                      f"{x['lateness_max_us']:.1f} us, cmd/sample "
-                      f"{x['commands_per_sample']:.4f}, faults {x['faults']}, bursts "
-                      f"{x['bursts']}, recorded lost {x['recorded_samples_lost']}", flush=True)
+            x = run_at(a.backend, r, a.seconds, a.topic_loop, tmp, not a.no_record, extra)
+            bare = None if a.topic_loop or a.no_bare else bare_loop(r, a.seconds, 80, a.cpu)
+            x['cpu'] = a.cpu
+            if bare is not None:
+                x['bare'] = bare
+            print(json.dumps(x) if a.json else line(x, bare), flush=True)
 
 
 if __name__ == '__main__':

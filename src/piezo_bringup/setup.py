@@ -26,6 +26,7 @@ setup(
             'run_graph = piezo_bringup.run_graph:main',
             'run_hardware = piezo_bringup.run_hardware:main',
             'soak = piezo_bringup.soak:main',
+            'soak_hardware = piezo_bringup.soak_hardware:main',
             'record_bag = piezo_bringup.record_bag:main',
             'paper_demo = piezo_bringup.main_job:main',
             'identify_stage = piezo_bringup.identify_stage:main',

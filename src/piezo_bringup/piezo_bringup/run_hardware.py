@@ -53,7 +53,7 @@ def activate(driver, comp=None, wait_s=5.0):
     if driver.trigger_configure() != TransitionCallbackReturn.SUCCESS:
         raise RuntimeError('driver configure failed (see the log above)')
     if comp is not None:
-        ex = EventsExecutor()
+        ex = EventsExecutor(context=driver.context)
         for n in (driver, comp):
             ex.add_node(n)
         spin_until(ex, lambda: driver.rate_check.rate_hz is not None,

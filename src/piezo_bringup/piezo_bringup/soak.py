@@ -289,6 +289,7 @@ def main(argv=None):
     parser.add_argument('--faults', nargs='+', choices=Soak.FAULTS, default=Soak.FAULTS)
     a = parser.parse_args(argv)
     default_discovery()
+    os.environ.setdefault('ROS_DOMAIN_ID', '78')   # never meet a stage graph of this machine
     rclpy.init(args=[])
     soak = Soak()
     rss0 = rss_mb()

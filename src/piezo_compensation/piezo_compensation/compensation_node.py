@@ -14,6 +14,7 @@ from collections.abc import Callable
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
+from lifecycle_msgs.msg import State, TransitionEvent
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -71,6 +72,12 @@ class CompensationNode(Node):
                                  event_callbacks=self.qos_watch.callbacks('displacement'))
         self.create_subscription(Setpoint, 'setpoint', self._on_setpoint, SETPOINT_QOS,
                                  event_callbacks=self.qos_watch.callbacks('setpoint'))
+        # The driver's lifecycle transitions: a deactivate the user asked for stops the
+        # sample stream on purpose, which is not a fault (the watchdog holds, the loop does
+        # not step); activate resumes.
+        self._driver_active = True
+        self.create_subscription(TransitionEvent, 'driver/transition_event',
+                                 self._on_driver_transition, 10)
         self.create_service(StartTrajectory, '~/start_trajectory', self._on_start)
         self.create_service(StopTrajectory, '~/stop_trajectory', self._on_stop)
         self.create_service(Trigger, '~/reset_fault', self._on_reset)
@@ -177,10 +184,21 @@ class CompensationNode(Node):
         else:
             self._latest = msg
 
+    def _on_driver_transition(self, msg: TransitionEvent) -> None:
+        active = msg.goal_state.id == State.PRIMARY_STATE_ACTIVE
+        if not active:
+            self._stream.hold()          # armed again by the next sample after activate
+            self._latest = None          # a timer must not step on a sample from before
+        if active != self._driver_active:
+            self.get_logger().info(f'driver {msg.goal_state.label}: '
+                                   + ('resuming' if active else 'holding (a planned stop of '
+                                      'the samples, not a fault)'))
+        self._driver_active = active
+
     def _on_timer(self) -> None:
         if not self._schedule.tick(time.monotonic()):
             return
-        if self._latest is not None:
+        if self._latest is not None and self._driver_active:
             self._control(self._latest)
 
     def _control(self, msg: Displacement) -> None:
@@ -199,8 +217,11 @@ class CompensationNode(Node):
     def use_loop(self, loop: ControlLoop) -> None:
         """The loop object this node talks to: the driver's loop process hands over a
         stand-in while it owns the control loop, and the control loop back when it stops
-        (run_hardware wires the driver to this)."""
+        (run_hardware wires the driver to this). A loop handed back means the fast loop
+        stopped: the samples stop on purpose (deactivate) or its fault is latched already."""
         self.loop = loop
+        self._stream.hold()
+        self._wd_samples = loop.counters.samples
 
     def publish_learning_report(self, r: PeriodReport) -> None:
         """A period reported by the fast loop (run_hardware wires the driver to this)."""

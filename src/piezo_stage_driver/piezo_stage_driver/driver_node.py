@@ -36,7 +36,7 @@ from piezo_interfaces.msg import CommandVoltage, Displacement
 from . import backends
 from .batch_publisher import BatchPublisher
 from .driver_core import ACTIVE, DriverConfig, DriverCore
-from .fast_loop import FastLoop
+from .fast_loop import FastLoop, keep_off_cpu
 from .loop_process import LoopOptions, LoopProcess, RemoteControlLoop, RemoteDriverCore
 
 _D = DriverConfig()
@@ -71,6 +71,8 @@ PARAMS = (
      'rclpy: the executor cannot delay a tick); false: a thread of this process'),
     ('fast_loop.priority', 80, 'SCHED_FIFO priority of the fast loop thread (0: SCHED_OTHER); '
      'refused without CAP_SYS_NICE / an rtprio limit, which the log says'),
+    ('fast_loop.cpu', -1, 'the CPU the loop process runs on; the node process keeps off it '
+     '(-1: no pinning; docs/design.md says when to pin)'),
     ('fast_loop.lock_memory', True, 'mlockall for the fast loop (refused without a memlock '
      'limit, which the log says)'),
     ('fast_loop.spin_us', 10.0, 'the loop sleeps to this much before each deadline, then '
@@ -245,8 +247,13 @@ class DriverNode(LifecycleNode):
         if v['fast_loop.process']:
             local = self.core
             try:
+                cpu = int(v['fast_loop.cpu'])
                 self.fast = LoopProcess(local, self._controller, LoopOptions(
-                    rate, spin_s, int(v['fast_loop.priority']), bool(v['fast_loop.lock_memory'])))
+                    rate, spin_s, int(v['fast_loop.priority']), bool(v['fast_loop.lock_memory']),
+                    cpu=cpu))
+                kept_off = keep_off_cpu(cpu)
+                if kept_off:
+                    self.fast.realtime_report.append(kept_off)
             except RuntimeError as exc:
                 log.error(f'activate failed: {exc}')
                 local.backend.open()                  # back to this process, unchanged
@@ -289,6 +296,9 @@ class DriverNode(LifecycleNode):
         fast = self.fast
         if isinstance(fast, LoopProcess):
             self._log_events(fast.poll_events())
+            if not fast.running and not fast.stopped:
+                self._loop_process_died()
+                return
         if self._batch is not None:
             self._batch.publish()
         while fast is not None and fast.learning_reports:
@@ -319,6 +329,19 @@ class DriverNode(LifecycleNode):
                           'the safe voltage, call ~/reset_fault to resume')
             else:
                 log.warn(f'loop process: {ev[1]}', throttle_duration_sec=1.0)
+
+    def _loop_process_died(self) -> None:
+        """The loop process ended by itself (killed, crashed): take the device back, latch
+        the fault on both nodes, ramp from what the DAC holds to the safe voltage now. The
+        driver stays active without a loop; deactivate -> activate starts a new one."""
+        self.get_logger().error(f'the loop process {self.fast.proc.pid} ended unexpectedly '
+                                f'(exit {self.fast.proc.returncode}): taking the device back')
+        self.stop_fast_loop()
+        core = self.core
+        if core is not None and core.limiter is not None and core.state == ACTIVE:
+            core.ramp_to_safe()
+            self.get_logger().error(f'ramped to {core.voltage_v:.3f} V; deactivate and '
+                                    'activate to start a new loop, then ~/reset_fault')
 
     def _take_back(self, proc: LoopProcess) -> None:
         """The core and the controller, back from the loop process (which ramped to the

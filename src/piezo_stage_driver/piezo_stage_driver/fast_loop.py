@@ -64,6 +64,8 @@ class Controller(Protocol):
 
     def reset_fault(self) -> str: ...
 
+    def restart_stream(self) -> None: ...
+
     def step(self, k: int, measured_m: float, adc_saturated: bool = False) -> Any: ...
 
     def service_learning(self) -> Any: ...
@@ -163,6 +165,36 @@ def request_realtime(priority: int, lock_memory: bool) -> list[str]:
         report.append('memory locked' if ok else
                       f'mlockall refused (errno {ctypes.get_errno()}): memory may page out')
     return report
+
+
+def pin_to_cpu(cpu: int) -> str:
+    """Run the calling thread on ``cpu`` only (-1: leave it); one line saying what was
+    granted."""
+    if cpu < 0:
+        return 'CPU: any (fast_loop.cpu -1)'
+    try:
+        os.sched_setaffinity(0, {cpu})
+    except (OSError, ValueError) as exc:
+        return f'CPU {cpu} refused ({exc}): running on any CPU'
+    return f'pinned to CPU {cpu}'
+
+
+def keep_off_cpu(cpu: int) -> str:
+    """Keep every thread of this process (the node's executor, rclpy's and the
+    middleware's threads) off ``cpu``, where the machine has another; what was done."""
+    if cpu < 0:
+        return ''
+    others = set(os.sched_getaffinity(0)) - {cpu}
+    if not others:
+        return f'the node shares CPU {cpu} with the loop (no other CPU allowed)'
+    moved = 0
+    for tid in os.listdir('/proc/self/task'):
+        try:
+            os.sched_setaffinity(int(tid), others)
+            moved += 1
+        except OSError:
+            pass
+    return f'{moved} node threads kept off CPU {cpu}'
 
 
 class FastLoop:
@@ -282,6 +314,7 @@ class FastLoop:
         last_bin = len(hist) - 1 if hist is not None else 0
         load = self.load = LoopLoad(period, spin, clock)
         min_idle = MIN_IDLE_SHARE * period
+        self.controller.restart_stream()      # this loop counts its samples from 0
         ticks = 0
         cost_sum = cost_max = 0.0
         on_ready()

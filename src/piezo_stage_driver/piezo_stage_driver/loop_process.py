@@ -40,7 +40,14 @@ from typing import Any
 import numpy as np
 
 from .driver_core import ACTIVE, DriverCore, DriverCounters
-from .fast_loop import LATENESS_BIN_S, FastLoop, SampleRing, _libc, request_realtime
+from .fast_loop import (
+    LATENESS_BIN_S,
+    FastLoop,
+    SampleRing,
+    _libc,
+    pin_to_cpu,
+    request_realtime,
+)
 from .loop_load import load_figures
 
 STATUS_EVERY = 32                 # ticks between status refreshes
@@ -69,6 +76,7 @@ class LoopOptions:
     priority: int = 0
     lock_memory: bool = False
     ring_size: int = 1 << 16
+    cpu: int = -1                    # the CPU the loop process runs on (-1: any)
 
 
 @dataclass(frozen=True)
@@ -241,7 +249,8 @@ def _child_main(sock_fd: int, mem_fd: int, parent_pid: int) -> None:
         fast.request_stop()
     try:
         core.backend.open()
-        fast.realtime_report = request_realtime(opts.priority, opts.lock_memory)
+        fast.realtime_report = request_realtime(opts.priority, opts.lock_memory) + \
+            [pin_to_cpu(opts.cpu)]
     except Exception as exc:  # noqa: BLE001 - reported to the node, which refuses to activate
         conn.send(('failed', f'the loop process could not start: {exc!r}'))
         return
@@ -377,6 +386,11 @@ class LoopProcess:
     @property
     def running(self) -> bool:
         return not self._stopped and self.proc.poll() is None
+
+    @property
+    def stopped(self) -> bool:
+        """``stop`` was called (the node ended it; an exit without it is unexpected)."""
+        return self._stopped
 
     def missed(self, now_s: float) -> int:
         return self.schedule.missed(now_s)

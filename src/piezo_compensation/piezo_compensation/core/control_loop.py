@@ -312,6 +312,12 @@ class ControlLoop:
         self.chain.latch_fault(reason)
         return new
 
+    def restart_stream(self) -> None:
+        """The sample source starts counting from 0 again on purpose (the driver's fast
+        loop, activated anew): not the 'stream restarted' fault of a source that restarted
+        behind the controller's back."""
+        self.last_k = -1
+
     def reset_fault(self) -> str:
         """Clear a latched fault; returns the reason it had ('' if none)."""
         reason = self.chain.fault_reason

@@ -8,10 +8,11 @@ sample k is y_k, the write of v_k gives y_{k+1}. piezo_sim (and scipy) is import
 when this backend is created, so starting the driver on real hardware never loads them.
 """
 
+import math
 from collections.abc import Mapping
 from typing import Any
 
-from .base import FullScaleBackend, register
+from .base import BackendError, FullScaleBackend, register
 
 
 class SimBackend(FullScaleBackend):
@@ -29,17 +30,56 @@ class SimBackend(FullScaleBackend):
         self._gain = amplifier_gain
         self.held_dac_v = 0.0
         self._out = self.plant.step(0.0)
+        self._write_failures = 0          # injected faults (``inject``): writes left to fail
+        self._adc_mode, self._adc_left = 'normal', 0
+
+    def inject(self, write_failures: int = 0, adc_mode: str = 'normal',
+               adc_samples: int = 0) -> str:
+        """Test hook (the soak, through the loop process): the next ``write_failures``
+        writes raise (a DAC that stops answering: many), the next ``adc_samples`` reads are
+        ``adc_mode`` ('nan', 'pinned_high', 'pinned_low', 'frozen'); what was set."""
+        if adc_mode not in ('normal', 'nan', 'pinned_high', 'pinned_low', 'frozen'):
+            raise ValueError(f'unknown adc_mode {adc_mode!r}')
+        self._write_failures = int(write_failures)
+        self._adc_mode, self._adc_left = adc_mode, int(adc_samples)
+        return f'{write_failures} write failures, {adc_samples} reads {adc_mode}'
+
+    def injected_left(self) -> tuple[int, int]:
+        """(writes, reads) of the injected faults still to come."""
+        return self._write_failures, self._adc_left
 
     def write_voltage(self, dac_v: float) -> tuple[int, bool]:
         code, clamped = self._code(dac_v)
+        if self._write_failures:
+            self._write_failures -= 1
+            raise BackendError('injected DAC write failure')
         self.held_dac_v = self.dac.volts(code)
         self._out = self.plant.step(self.held_dac_v * self._gain)
         return code, clamped
 
     def read_voltage(self) -> tuple[float, int]:
         out = self._out
+        if self._adc_left:
+            self._adc_left -= 1
+            reading = self._injected_reading()
+            if reading is not None:
+                return reading
         code, _ = self.adc.code(out.sensor_voltage_v)
-        return self.adc.volts(code), code
+        reading = self.adc.volts(code), code
+        self._last_reading = reading
+        return reading
+
+    def _injected_reading(self) -> tuple[float, int] | None:
+        mode = self._adc_mode
+        if mode == 'nan':
+            return math.nan, -1
+        if mode == 'pinned_high':
+            return self.adc.volts(self.adc.max_code), self.adc.max_code
+        if mode == 'pinned_low':
+            return self.adc.volts(0), 0
+        if mode == 'frozen':
+            return getattr(self, '_last_reading', None)
+        return None
 
     def read_back_voltage(self) -> float:
         return self.held_dac_v

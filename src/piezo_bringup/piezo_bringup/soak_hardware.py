@@ -1,0 +1,430 @@
+"""Soak of the hardware default: the fast loop in its process, faults injected while it runs.
+
+The driver and compensation nodes of ``config/hardware.yaml`` with ``backend: sim`` (the
+simulated plant inside the loop process), created here as ``run_hardware`` creates them, and
+a ``record_bag`` process recording ``controller_state_batch``. Faults cycle through:
+
+- ``loop_kill``: the loop process SIGKILLed; the driver takes the device back and ramps;
+  recovery goes through the driver's own lifecycle (deactivate -> activate starts a new
+  loop process) and one reset;
+- ``dac_errors`` (5 failed writes), ``dac_dead`` (the DAC does not answer for 0.3 s),
+  ``adc_nan``, ``adc_pinned``, ``adc_frozen``: through the sim backend's ``inject`` hook,
+  called in the loop process between two ticks;
+- ``setpoint_flood`` (20 000 setpoints as fast as they go), ``param_storm`` (60 atomic
+  sets, every third invalid), ``viewers`` (three processes subscribing to the per-sample
+  and batch topics, then killed), ``recorder_kill`` (record_bag SIGKILLed mid-bag and
+  started again), ``learning_interrupt`` (a learning scan stopped after 0.3 s).
+
+Each must be detected (the fault latched, the invalid sets refused, or for the load cases
+the loop going on without a fault) and recovered (one reset, tracking within 1 % within
+5 s). Checked on every sample of the batches this process receives: the voltage written is
+finite, within 0-150 V and within the slew limit of the previous sample; after a fault the
+voltage reaches the safe 0 V within the ramp time once the DAC answers; the sample indices
+are contiguous (a new loop process starts again at 0). The recorder's last bag is read
+back and its indices checked too.
+
+    make soak SOAK_S=900                      # both soaks
+    ros2 run piezo_bringup soak_hardware --duration-s 900 --fault-every-s 5
+"""
+
+import argparse
+import math
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+import rclpy
+from ament_index_python.packages import get_package_share_directory
+from lifecycle_msgs.msg import Transition
+from lifecycle_msgs.srv import ChangeState
+from rcl_interfaces.srv import SetParametersAtomically
+from rclpy.experimental import EventsExecutor
+from rclpy.parameter import Parameter
+from std_srvs.srv import Trigger
+
+from piezo_compensation.core.flags import FAULT
+from piezo_compensation.ros.qos import BATCH_QOS, SETPOINT_QOS
+from piezo_compensation.tools.bag_io import read_batches
+from piezo_interfaces.msg import ControllerStateBatch, Setpoint
+from piezo_interfaces.srv import StartTrajectory, StopTrajectory
+
+from .run_graph import default_discovery, ros_args
+from .run_hardware import activate, make_hardware_nodes
+from .soak import rss_mb
+
+TARGET_M = 30e-6
+SLEW_V_PER_S = 2e5
+VIEWER = '''
+import sys, rclpy
+from piezo_compensation.ros.qos import BATCH_QOS, STATE_QOS
+from piezo_interfaces.msg import ControllerState, ControllerStateBatch, DisplacementBatch
+rclpy.init()
+n = rclpy.create_node('soak_viewer')
+n.create_subscription(ControllerState, 'controller_state', lambda m: None, STATE_QOS)
+n.create_subscription(ControllerStateBatch, 'controller_state_batch', lambda m: None, BATCH_QOS)
+n.create_subscription(DisplacementBatch, 'displacement_batch', lambda m: None, BATCH_QOS)
+rclpy.spin(n)
+'''
+
+
+def pid_rss_mb(pid):
+    try:
+        with open(f'/proc/{pid}/status') as f:
+            for line in f:
+                if line.startswith('VmRSS:'):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return math.nan
+
+
+class BatchMonitor:
+    """The invariants on every sample of ``controller_state_batch`` as it arrives."""
+
+    def __init__(self, rate_hz):
+        self.ts = 1.0 / rate_hz
+        self.max_step = SLEW_V_PER_S * self.ts + 1e-9
+        self.ramp_samples = int(math.ceil(150.0 / (SLEW_V_PER_S * self.ts))) + 20
+        self.next_k = None
+        self.prev_v = None
+        self.samples = self.breaks = self.index_gaps = 0
+        self.fault_since = None          # samples faulted in a row, at a voltage above 0
+        self.slow_ramps = 0
+        self.dac_failing = False         # the soak says when writes fail on purpose
+        self.last_measured = math.nan
+        self.last_fault = False
+        self.notes = []
+
+    def __call__(self, b):
+        k0 = b.first_sample_index
+        if self.next_k is not None and k0 != self.next_k:
+            if k0 == 0:                   # a new loop process counts from 0 again
+                self.prev_v = None
+            else:
+                self.index_gaps += 1
+                self.notes.append(f'index gap: expected {self.next_k}, got {k0}')
+        self.next_k = k0 + len(b.voltage_v)
+        prev, step = self.prev_v, self.max_step
+        for v, f in zip(b.voltage_v, b.flags):
+            ok = v - v == 0.0 and 0.0 <= v <= 150.0
+            if ok and prev is not None and abs(v - prev) > step:
+                ok = False
+            if not ok:
+                self.breaks += 1
+                if len(self.notes) < 20:
+                    self.notes.append(f'invariant: {prev} -> {v} V')
+            if f & FAULT and v > 0.0 and not self.dac_failing:
+                self.fault_since = (self.fault_since or 0) + 1
+                if self.fault_since == self.ramp_samples:
+                    self.slow_ramps += 1
+            else:
+                self.fault_since = None
+            prev = v if v - v == 0.0 else prev
+            self.samples += 1
+        self.prev_v = prev
+        if len(b.measured_m):
+            self.last_measured = b.measured_m[-1]
+            self.last_fault = bool(b.flags[-1] & FAULT)
+
+
+class HardwareSoak:
+    FAULTS = ('loop_kill', 'dac_errors', 'adc_nan', 'setpoint_flood', 'adc_pinned',
+              'param_storm', 'dac_dead', 'viewers', 'adc_frozen', 'recorder_kill',
+              'learning_interrupt')
+
+    def __init__(self, out_dir, rate_hz=None):
+        hw = os.path.join(get_package_share_directory('piezo_bringup'), 'config',
+                          'hardware.yaml')
+        extra = ['-p', 'backend:=sim']
+        if rate_hz:
+            extra += ['-p', f'rate_hz:={float(rate_hz)!r}']
+        self.driver, self.comp = make_hardware_nodes(ros_args([hw], use_sim_time=False,
+                                                              extra=extra))
+        self.rate = float(self.driver.get_parameter('rate_hz').value)
+        self.probe = rclpy.create_node('soak_probe')
+        self.mon = BatchMonitor(self.rate)
+        self.probe.create_subscription(ControllerStateBatch, 'controller_state_batch',
+                                       self.mon, BATCH_QOS)
+        self.pub = self.probe.create_publisher(Setpoint, 'setpoint', SETPOINT_QOS)
+        self.clients = {
+            'reset': self.probe.create_client(Trigger, '/compensation/reset_fault'),
+            'reset_driver': self.probe.create_client(Trigger, '/driver/reset_fault'),
+            'lifecycle': self.probe.create_client(ChangeState, '/driver/change_state'),
+            'params': self.probe.create_client(SetParametersAtomically,
+                                               '/compensation/set_parameters_atomically'),
+            'start': self.probe.create_client(StartTrajectory,
+                                              '/compensation/start_trajectory'),
+            'stop': self.probe.create_client(StopTrajectory, '/compensation/stop_trajectory')}
+        self.out = out_dir
+        self.bags = 0
+        self.recorder = self._start_recorder()
+        activate(self.driver, self.comp)
+        self.ex = EventsExecutor()
+        for n in (self.driver, self.comp, self.probe):
+            self.ex.add_node(n)
+        self.injected = self.detected = self.recovered = 0
+        self.failures = []
+        self._last_pub = 0.0
+
+    # ------------------------------------------------------------ helpers
+    def _start_recorder(self):
+        self.bags += 1
+        self.bag = os.path.join(self.out, f'bag_{self.bags}')
+        return subprocess.Popen([sys.executable, '-m', 'piezo_bringup.record_bag', '--out',
+                                 self.bag, 'controller_state_batch'],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+    def spin(self, seconds=0.0, until=None):
+        t_end = time.monotonic() + seconds
+        while True:
+            now = time.monotonic()
+            if now - self._last_pub > 0.1:            # hold the setpoint, 10 Hz
+                self._last_pub = now
+                self.pub.publish(Setpoint(position_m=TARGET_M))
+            if until is not None and until():
+                return True
+            if now >= t_end:
+                return until is None
+            self.ex.spin_once(timeout_sec=0.01)
+
+    def call(self, name, req, timeout_s=5.0):
+        cli = self.clients[name]
+        if not cli.wait_for_service(timeout_sec=timeout_s):
+            return None
+        fut = cli.call_async(req)
+        self.spin(timeout_s, fut.done)
+        return fut.result()
+
+    def inject(self, **hook):
+        return self.driver.fast.call('driver', 'backend.inject', *hook.values())
+
+    def faulted(self):
+        core = self.driver.core
+        return core is not None and core.fault
+
+    def tracking(self):
+        m = self.mon
+        return (not m.last_fault and abs(m.last_measured - TARGET_M) < 0.01 * TARGET_M
+                and self.driver.fast is not None)
+
+    def loop_ticks(self):
+        return self.driver.fast.k if self.driver.fast is not None else -1
+
+    def spells_over(self):
+        """The injected backend faults have run out (the reset would re-latch before)."""
+        fast = self.driver.fast
+        return fast is None or fast.call('driver', 'backend.injected_left') == (0, 0)
+
+    def reset_all(self):
+        self.call('reset', Trigger.Request())
+        self.call('reset_driver', Trigger.Request())
+
+    # ------------------------------------------------------------ faults
+    def f_loop_kill(self):
+        os.kill(self.driver.fast.proc.pid, signal.SIGKILL)
+        ok = self.spin(3.0, lambda: self.driver.fast is None and self.faulted())
+        for t in (Transition.TRANSITION_DEACTIVATE, Transition.TRANSITION_ACTIVATE):
+            res = self.call('lifecycle', ChangeState.Request(transition=Transition(id=t)), 30.0)
+            ok = ok and res is not None and res.success
+        return ok
+
+    def _backend_fault(self, until, **hook):
+        self.inject(**hook)
+        return self.spin(3.0, until)
+
+    def f_dac_errors(self):
+        # 3 samples in a row with every retry failing (write_retries 2): 9 failures
+        return self._backend_fault(self.faulted, write_failures=12, adc_mode='normal',
+                                   adc_samples=0)
+
+    def f_dac_dead(self):
+        n = int(0.3 * self.rate)
+        self.mon.dac_failing = True
+        ok = self._backend_fault(self.faulted, write_failures=n, adc_mode='normal',
+                                 adc_samples=0)
+        self.spin(1.0)                                   # the DAC answers again
+        self.mon.dac_failing = False
+        return ok
+
+    def f_adc_nan(self):
+        return self._backend_fault(self.faulted, write_failures=0, adc_mode='nan',
+                                   adc_samples=50)
+
+    def f_adc_pinned(self):
+        return self._backend_fault(lambda: self.faulted() and 'pinned' in
+                                   self.driver._stage_fault_reason(), write_failures=0,
+                                   adc_mode='pinned_high', adc_samples=int(0.2 * self.rate))
+
+    def f_adc_frozen(self):
+        # a reading stuck at its last value for 0.2 s: no detector of its own (the loop
+        # holds the stage where the reading says); detected = no invariant break and the
+        # stage tracks again afterwards
+        k0 = self.loop_ticks()
+        breaks = self.mon.breaks
+        self.inject(write_failures=0, adc_mode='frozen', adc_samples=int(0.2 * self.rate))
+        return self.spin(2.0, lambda: self.loop_ticks() > k0 + 0.5 * self.rate) and \
+            self.mon.breaks == breaks
+
+    def f_setpoint_flood(self):
+        k0 = self.loop_ticks()
+        msg = Setpoint()
+        for i in range(20000):
+            msg.position_m = TARGET_M + (1e-6 if i % 2 else -1e-6)
+            self.pub.publish(msg)
+        self.pub.publish(Setpoint(position_m=TARGET_M))
+        return self.spin(2.0, lambda: self.loop_ticks() > k0 + 0.5 * self.rate) and \
+            not self.faulted()
+
+    def f_param_storm(self):
+        refused = 0
+        for i in range(60):
+            bad = i % 3 == 2
+            kp = -1.0 if bad else (0.2 if i % 2 else 0.21)
+            res = self.call('params', SetParametersAtomically.Request(parameters=[
+                Parameter('pi.kp', value=kp).to_parameter_msg()]))
+            if res is not None and bad and not res.result.successful:
+                refused += 1
+        self.call('params', SetParametersAtomically.Request(parameters=[
+            Parameter('pi.kp', value=self._kp).to_parameter_msg()]))
+        return refused == 20 and not self.faulted()
+
+    def f_viewers(self):
+        viewers = [subprocess.Popen([sys.executable, '-c', VIEWER],
+                                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                   for _ in range(3)]
+        # recorder, this probe, 3 viewers (a Python process with rclpy takes seconds to
+        # start on a loaded machine)
+        ok = self.spin(30.0, lambda: self.probe.count_subscribers('controller_state_batch')
+                       >= 5)
+        self.spin(1.0)
+        for v in viewers:
+            v.kill()
+            v.wait()
+        return ok and not self.faulted()
+
+    def f_recorder_kill(self):
+        self.recorder.kill()
+        self.recorder.wait()
+        self.recorder = self._start_recorder()
+        return self.spin(30.0, lambda: self.probe.count_subscribers('controller_state_batch')
+                         >= 2) and not self.faulted()
+
+    def f_learning_interrupt(self):
+        res = self.call('start', StartTrajectory.Request(
+            kind='sine', amplitude=5e-6, offset=TARGET_M, frequency_hz=50.0, learn=True,
+            periods=20))
+        if res is None or not res.success:
+            return False
+        self.spin(0.3)
+        self.call('stop', StopTrajectory.Request())
+        return not self.faulted()
+
+    def inject_fault(self, i, faults):
+        name = faults[i % len(faults)]
+        self.injected += 1
+        if getattr(self, f'f_{name}')():
+            self.detected += 1
+        else:
+            self.failures.append(f'{name}: not detected ({self.state()})')
+        self.spin(5.0, self.spells_over)
+        self.reset_all()
+        if self.spin(5.0, self.tracking):
+            self.recovered += 1
+        else:
+            self.failures.append(f'{name}: not recovered within 5 s of the reset '
+                                 f'({self.state()})')
+
+    def state(self):
+        core = self.driver.core
+        return (f'driver fault {core.fault_reason if core else "-"!r}, stage '
+                f'{self.driver._stage_fault_reason() if self.faulted() else "ok"}, last '
+                f'measured {self.mon.last_measured * 1e6:.3f} um, loop '
+                f'{"running" if self.driver.fast is not None else "stopped"}')
+
+    # ------------------------------------------------------------ report
+    def line(self, elapsed, rss0):
+        m = self.mon
+        pid = self.driver.fast.proc.pid if self.driver.fast is not None else None
+        loop_rss = pid_rss_mb(pid) if pid else math.nan
+        return (f'{elapsed:7.0f} s  samples checked {m.samples}  faults injected '
+                f'{self.injected} detected {self.detected} recovered {self.recovered}  '
+                f'invariant breaks {m.breaks}  slow ramps {m.slow_ramps}  index gaps '
+                f'{m.index_gaps}  RSS {rss0:.1f} -> {rss_mb():.1f} MB (loop process '
+                f'{loop_rss:.1f} MB)')
+
+    def close(self):
+        self.recorder.send_signal(signal.SIGINT)
+        try:
+            self.recorder.wait(30)
+        except subprocess.TimeoutExpired:
+            self.recorder.kill()
+        self.driver.stop_fast_loop()
+        if self.driver.core is not None:
+            self.driver.core.safe_exit()
+
+    def last_bag_gaps(self):
+        """Index gaps in the last recorder's bag (read back from disk)."""
+        k = read_batches(self.bag, 'controller_state_batch', ('sample_index', 'voltage_v'))
+        k = np.asarray(k['sample_index'])
+        if not len(k):
+            return -1, 0
+        # a new loop process (loop_kill) counts from 0 again: not a gap
+        return int(np.count_nonzero((np.diff(k) != 1) & (k[1:] != 0))), len(k)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument('--duration-s', type=float, default=3600.0)
+    parser.add_argument('--fault-every-s', type=float, default=5.0)
+    parser.add_argument('--report-every-s', type=float, default=60.0)
+    parser.add_argument('--rate-hz', type=float, default=0.0, help="0: hardware.yaml's")
+    parser.add_argument('--faults', nargs='+', choices=HardwareSoak.FAULTS,
+                        default=HardwareSoak.FAULTS)
+    a = parser.parse_args(argv)
+    default_discovery()
+    # a DDS domain of its own (the recorder and viewers inherit it): the soak's /driver and
+    # /compensation must not meet a stage graph running on this machine
+    os.environ.setdefault('ROS_DOMAIN_ID', '77')
+    rclpy.init(args=[])
+    with tempfile.TemporaryDirectory() as tmp:
+        soak = HardwareSoak(tmp, a.rate_hz or None)
+        soak._kp = float(soak.comp.get_parameter('pi.kp').value)
+        rss0 = rss_mb()
+        t0 = time.monotonic()
+        print(f'soak_hardware: {a.duration_s:g} s at {soak.rate:g} Hz (hardware.yaml, backend '
+              f'sim, ROS_DOMAIN_ID {os.environ["ROS_DOMAIN_ID"]}), a fault every '
+              f'{a.fault_every_s:g} s ({", ".join(a.faults)})', flush=True)
+        next_fault, next_report, i = t0 + a.fault_every_s, t0 + a.report_every_s, 0
+        try:
+            soak.spin(10.0, soak.tracking)
+            while (now := time.monotonic()) - t0 < a.duration_s:
+                if now >= next_fault:
+                    soak.inject_fault(i, a.faults)
+                    i += 1
+                    next_fault = time.monotonic() + a.fault_every_s
+                if now >= next_report:
+                    print(soak.line(now - t0, rss0), flush=True)
+                    next_report += a.report_every_s
+                soak.spin(0.05)
+        except KeyboardInterrupt:
+            pass
+        finally:
+            soak.close()
+        gaps, recorded = soak.last_bag_gaps()
+        for f in soak.failures + soak.mon.notes[:20]:
+            print('  ' + f)
+        print(f'SOAK SUMMARY (hardware) {soak.line(time.monotonic() - t0, rss0).strip()}  '
+              f'last bag: {recorded} samples, {gaps} index gaps', flush=True)
+    rclpy.try_shutdown()
+    m = soak.mon
+    ok = (m.breaks == 0 and m.index_gaps == 0 and m.slow_ramps == 0 and not soak.failures
+          and m.samples > 0 and gaps == 0)
+    return 0 if ok else 1
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
