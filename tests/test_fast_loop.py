@@ -226,9 +226,9 @@ def test_a_loop_process_that_dies_leaves_a_fault_and_the_driver_ramps_from_what_
     try:
         activate(driver)
         assert isinstance(driver.fast, LoopProcess)
-        # the fake sysfs ADC reads a fixed code below the setpoint: the integrator winds
-        # the output up
-        comp.loop.set_setpoint(40e-6)
+        # the fake sysfs ADC reads a fixed code (2.3 um) below the setpoint: the integrator
+        # winds the output up (an error under the 30 um divergence bound: no fault yet)
+        comp.loop.set_setpoint(25e-6)
         assert spin_until(ex, lambda: read_code(tree) > 20000, 10), \
             (read_code(tree), comp.loop.fault_reason, driver.core.fault_reason)   # > 45 V
         os.kill(driver.fast.proc.pid, signal.SIGKILL)
@@ -242,6 +242,9 @@ def test_a_loop_process_that_dies_leaves_a_fault_and_the_driver_ramps_from_what_
         # the ramp started at the read-back voltage (> 45 V): >= 11 slew-limited writes
         assert driver.core.n.slew_limited >= 11
     finally:
+        driver.stop_fast_loop()                   # a failed assertion leaves no loop behind
+        if driver.core is not None:
+            driver.core.safe_exit()
         for n in (driver, comp):
             ex.remove_node(n)
             n.destroy_node()

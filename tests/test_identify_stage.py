@@ -4,6 +4,7 @@ notch has to stay off or move), then ``ros2 param load`` of what it wrote."""
 
 import json
 import os
+import signal
 import subprocess
 
 import pytest
@@ -12,7 +13,7 @@ from rcl_interfaces.srv import GetParameters
 from rclpy.experimental import EventsExecutor
 from rclpy.parameter_client import AsyncParameterClient
 
-from conftest import installed_executable, spin_until
+from conftest import INSTALL, installed_executable, spin_until
 from graph_util import stop_process
 from piezo_bringup.graph_client import python_value
 from piezo_bringup.identify_stage import TOUCHED
@@ -109,6 +110,31 @@ def test_load_then_ros2_param_load_of_stage_yaml(stage_graph, rclpy_context, tmp
         node.destroy_node()
 
 
+@pytest.mark.parametrize('signum', [signal.SIGTERM, signal.SIGINT])
+@pytest.mark.parametrize('step', ['1/3 open-loop', '2/3 white noise', '3/3 notch and PI'])
+def test_a_signal_at_any_step_puts_the_parameters_back(stage_graph, rclpy_context, tmp_path,
+                                                       step, signum):
+    """SIGTERM (a service manager) or SIGINT (Ctrl-C) while a step runs: the run is stopped
+    and every parameter identify_stage changed is as it was."""
+    if signum == signal.SIGINT and step != '2/3 white noise':
+        pytest.skip('Ctrl-C once, in the middle step: the path is the same as SIGTERM')
+    before = get_params(rclpy_context, TOUCHED)
+    p = subprocess.Popen([installed_executable('piezo_bringup', 'identify_stage'), '--out',
+                          str(tmp_path), '--namespace', NS, '--load', *QUICK],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    seen = []
+    for line in p.stdout:                  # until the step has started
+        seen.append(line)
+        if step in line:
+            break
+    assert step in ''.join(seen), ''.join(seen) + p.stderr.read()
+    p.send_signal(signum)
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 130, err
+    assert 'interrupted' in err and "the node's parameters are as they were" in err, err
+    assert get_params(rclpy_context, TOUCHED) == before
+
+
 def test_no_graph_is_one_clear_line(tmp_path):
     r = identify(tmp_path, '--namespace', '/nobody', '--timeout-s', '2', timeout=60)
     assert r.returncode == 1
@@ -120,3 +146,30 @@ def test_no_graph_is_one_clear_line(tmp_path):
 def test_the_graph_survived(stage_graph):
     assert stage_graph.poll() is None, 'run_graph died during identification'
     assert os.path.exists(installed_executable('piezo_bringup', 'identify_stage'))
+
+
+def test_identify_stage_through_the_hardware_default(tmp_path, rclpy_context):
+    """The path a real stage runs on: run_hardware on hardware.yaml (the fast loop in its
+    process) with the simulated plant in the loop, identify_stage --load in another process,
+    as a user runs them; every step completes and the loaded stage tracks."""
+    hw_yaml = os.path.join(INSTALL, 'piezo_bringup', 'share', 'piezo_bringup', 'config',
+                           'hardware.yaml')
+    hw = subprocess.Popen([installed_executable('piezo_bringup', 'run_hardware'),
+                           '--params-file', hw_yaml, '--namespace', '/hw', '-p',
+                           'backend:=sim'], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                          text=True)
+    try:
+        r = identify(tmp_path / 'stage', '--namespace', '/hw', '--load', *QUICK, timeout=600)
+        log = ''
+        if r.returncode != 0:
+            stop_process(hw)
+            log = hw.stdout.read()[-3000:]
+        assert r.returncode == 0, r.stdout + r.stderr + log
+        summary = json.loads((tmp_path / 'stage' / 'identification.json').read_text())
+        assert summary['rate_hz'] == 5000.0
+        assert summary['hysteresis']['lsq']['sigma_h_pct'] < 2.0
+        modes = [m['f_hz'] for m in summary['vibration']['resonances']]
+        assert any(1700.0 < f < 2100.0 for f in modes), modes    # the 1.88 kHz resonance
+        assert 0.0 < summary['verify']['erms_pct'] < 10.0, summary['verify']
+    finally:
+        assert stop_process(hw) == 0

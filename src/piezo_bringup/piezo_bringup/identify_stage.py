@@ -22,11 +22,13 @@ limits.voltage_max_v); the driver's last-stage limits apply as always.
 import argparse
 import json
 import os
+import signal
 import sys
 import time
 
 import numpy as np
 import rclpy
+from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
 
 from piezo_compensation.core import metrics
@@ -146,7 +148,12 @@ def main(argv=None):
     full = sys.argv if argv is None else ['identify_stage', *argv]
     a = parse_args(remove_ros_args(full)[1:])
     default_discovery()
-    rclpy.init(args=full)
+    # Our own signal handling: rclpy's would shut the context down at SIGTERM, and the
+    # parameters could then no longer be put back ("rcl node's context is invalid").
+    # SIGINT raises KeyboardInterrupt (Python's default), SIGTERM the same, between two
+    # spins of at most 50 ms.
+    rclpy.init(args=full, signal_handler_options=SignalHandlerOptions.NO)
+    signal.signal(signal.SIGTERM, _interrupted)
     t0 = time.monotonic()
     c = GraphClient(a.out, a.namespace, node_name='identify_stage',
                     service_timeout_s=a.timeout_s)
@@ -175,8 +182,14 @@ def main(argv=None):
         return _finish(c, originals, loaded, 1)
     except KeyboardInterrupt:
         print('identify_stage: interrupted', file=sys.stderr)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)   # one stop is enough: clean up
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
         return _finish(c, originals, loaded, 130)
     return _finish(c, originals, loaded, 0)
+
+
+def _interrupted(signum, _frame):
+    raise KeyboardInterrupt(f'signal {signum}')
 
 
 def _finish(c, originals, loaded, code):
