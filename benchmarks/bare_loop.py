@@ -25,6 +25,8 @@ def run(rate_hz, seconds, priority, cpu, spin_s=10e-6):
             granted.append(f'SCHED_FIFO {priority}')
         except OSError as exc:
             granted.append(f'SCHED_FIFO refused ({exc})')
+    # The wait of fast_loop.FastLoop.run_here written again on purpose: this loop must not
+    # share the project's code it is the yardstick for.
     period = 1.0 / rate_hz
     clock, sleep = time.monotonic, time.sleep
     first = clock() + period

@@ -80,6 +80,15 @@ def recorded_lost(bag, total_samples):
     return worst
 
 
+def _teardown(ctx, ex, driver, comp):
+    driver.core.safe_exit()
+    for node in (driver, comp):
+        ex.remove_node(node)
+        node.destroy_node()
+    ex.shutdown()
+    rclpy.shutdown(context=ctx)
+
+
 def run_at(backend, rate_hz, seconds, topic_loop, tmp, record=True, extra=()):
     ctx = rclpy.context.Context()
     rclpy.init(context=ctx)
@@ -103,12 +112,7 @@ def run_at(backend, rate_hz, seconds, topic_loop, tmp, record=True, extra=()):
         if rec is not None:
             rec.send_signal(signal.SIGINT)
             rec.wait(30)
-        driver.core.safe_exit()
-        for node in (driver, comp):
-            ex.remove_node(node)
-            node.destroy_node()
-        ex.shutdown()
-        rclpy.shutdown(context=ctx)
+        _teardown(ctx, ex, driver, comp)
         return dict(backend=backend, rate_hz=rate_hz, refused=True,
                     loop='topic' if topic_loop else 'fast')
     spin_for(ex, 2.0, 0.01)                       # the recorder matches, the loop settles
@@ -130,12 +134,7 @@ def run_at(backend, rate_hz, seconds, topic_loop, tmp, record=True, extra=()):
     driver.stop_fast_loop()                       # the core is back in this process
     io_us = io_cost_us(driver.core.backend) if backend == 'iio' else None
     spin_for(ex, 1.0, 0.01)                       # the last batches reach the recorder
-    driver.core.safe_exit()
-    for node in (driver, comp):
-        ex.remove_node(node)
-        node.destroy_node()
-    ex.shutdown()
-    rclpy.shutdown(context=ctx)
+    _teardown(ctx, ex, driver, comp)
     out = dict(backend=backend, rate_hz=rate_hz, achieved_hz=n / dt,
                missed_pct=100 * missed / (rate_hz * dt), lateness_p50_us=l50 * 1e6,
                lateness_p99_us=l99 * 1e6, lateness_max_us=lmax * 1e6,

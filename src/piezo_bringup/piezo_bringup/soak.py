@@ -281,6 +281,30 @@ class Soak:
                 f'(unchecked {self.dac_log.unchecked})  index gaps {self.index_gaps()}  '
                 f'RSS {rss0:.1f} -> {rss_mb():.1f} MB')
 
+def run_schedule(a, inject, tracking, spin, report, close):
+    """A soak's schedule: until ``tracking()`` (10 s at most), then ``inject(i)`` every
+    ``a.fault_every_s`` and ``report(elapsed_s)`` every ``a.report_every_s`` until
+    ``a.duration_s`` or Ctrl-C; ``close()`` in any case. Returns the start time."""
+    t0 = time.monotonic()
+    next_fault, next_report, i = t0 + a.fault_every_s, t0 + a.report_every_s, 0
+    try:
+        spin(10.0, tracking)
+        while (now := time.monotonic()) - t0 < a.duration_s:
+            if now >= next_fault:
+                inject(i)
+                i += 1
+                next_fault = time.monotonic() + a.fault_every_s
+            if now >= next_report:
+                report(now - t0)
+                next_report += a.report_every_s
+            spin(0.05)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        close()
+    return t0
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('--duration-s', type=float, default=3600.0)
@@ -293,25 +317,12 @@ def main(argv=None):
     rclpy.init(args=[])
     soak = Soak()
     rss0 = rss_mb()
-    t0 = time.monotonic()
-    next_fault, next_report, i = t0 + a.fault_every_s, t0 + a.report_every_s, 0
     print(f'soak: {a.duration_s:g} s, a fault every {a.fault_every_s:g} s '
           f'({", ".join(a.faults)})', flush=True)
-    try:
-        soak.spin(10.0, lambda: soak.tracking('') and soak.tracking('/hw'))
-        while (now := time.monotonic()) - t0 < a.duration_s:
-            if now >= next_fault:
-                soak.inject(i, a.faults)
-                i += 1
-                next_fault = time.monotonic() + a.fault_every_s
-            if now >= next_report:
-                print(soak.line(now - t0, rss0), flush=True)
-                next_report += a.report_every_s
-            soak.spin(0.05)
-    except KeyboardInterrupt:
-        pass
-    finally:
-        soak.driver.core.safe_exit()
+    t0 = run_schedule(a, lambda i: soak.inject(i, a.faults),
+                      lambda: soak.tracking('') and soak.tracking('/hw'), soak.spin,
+                      lambda elapsed: print(soak.line(elapsed, rss0), flush=True),
+                      soak.driver.core.safe_exit)
     for f in soak.failures:
         print('  ' + f)
     print('SOAK SUMMARY ' + soak.line(time.monotonic() - t0, rss0).strip(), flush=True)

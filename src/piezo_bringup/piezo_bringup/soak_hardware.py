@@ -54,7 +54,7 @@ from piezo_interfaces.srv import StartTrajectory, StopTrajectory
 
 from .run_graph import default_discovery, ros_args
 from .run_hardware import activate, make_hardware_nodes
-from .soak import rss_mb
+from .soak import rss_mb, run_schedule
 
 TARGET_M = 30e-6
 SLEW_V_PER_S = 2e5
@@ -394,26 +394,12 @@ def main(argv=None):
         soak = HardwareSoak(tmp, a.rate_hz or None)
         soak._kp = float(soak.comp.get_parameter('pi.kp').value)
         rss0 = rss_mb()
-        t0 = time.monotonic()
         print(f'soak_hardware: {a.duration_s:g} s at {soak.rate:g} Hz (hardware.yaml, backend '
               f'sim, ROS_DOMAIN_ID {os.environ["ROS_DOMAIN_ID"]}), a fault every '
               f'{a.fault_every_s:g} s ({", ".join(a.faults)})', flush=True)
-        next_fault, next_report, i = t0 + a.fault_every_s, t0 + a.report_every_s, 0
-        try:
-            soak.spin(10.0, soak.tracking)
-            while (now := time.monotonic()) - t0 < a.duration_s:
-                if now >= next_fault:
-                    soak.inject_fault(i, a.faults)
-                    i += 1
-                    next_fault = time.monotonic() + a.fault_every_s
-                if now >= next_report:
-                    print(soak.line(now - t0, rss0), flush=True)
-                    next_report += a.report_every_s
-                soak.spin(0.05)
-        except KeyboardInterrupt:
-            pass
-        finally:
-            soak.close()
+        t0 = run_schedule(a, lambda i: soak.inject_fault(i, a.faults), soak.tracking,
+                          soak.spin, lambda elapsed: print(soak.line(elapsed, rss0),
+                                                           flush=True), soak.close)
         gaps, recorded = soak.last_bag_gaps()
         for f in soak.failures + soak.mon.notes[:20]:
             print('  ' + f)
