@@ -29,6 +29,7 @@ from std_srvs.srv import Trigger
 
 from piezo_compensation.compensation_node import CompensationNode
 from piezo_compensation.ros.qos import DATA_QOS, STATE_QOS
+from piezo_compensation.ros.runner import init_with_stop_signals
 from piezo_interfaces.msg import ControllerState, Setpoint
 from piezo_sim.sim_node import SimNode
 from piezo_stage_driver.backends.fake import FakeBackend
@@ -281,15 +282,16 @@ class Soak:
                 f'(unchecked {self.dac_log.unchecked})  index gaps {self.index_gaps()}  '
                 f'RSS {rss0:.1f} -> {rss_mb():.1f} MB')
 
-def run_schedule(a, inject, tracking, spin, report, close):
+def run_schedule(a, inject, tracking, spin, report, close, stopped):
     """A soak's schedule: until ``tracking()`` (10 s at most), then ``inject(i)`` every
     ``a.fault_every_s`` and ``report(elapsed_s)`` every ``a.report_every_s`` until
-    ``a.duration_s`` or Ctrl-C; ``close()`` in any case. Returns the start time."""
+    ``a.duration_s`` or ``stopped()`` (SIGINT/SIGTERM: the summary is still printed);
+    ``close()`` in any case. Returns the start time."""
     t0 = time.monotonic()
     next_fault, next_report, i = t0 + a.fault_every_s, t0 + a.report_every_s, 0
     try:
         spin(10.0, tracking)
-        while (now := time.monotonic()) - t0 < a.duration_s:
+        while (now := time.monotonic()) - t0 < a.duration_s and not stopped():
             if now >= next_fault:
                 inject(i)
                 i += 1
@@ -314,7 +316,7 @@ def main(argv=None):
     a = parser.parse_args(argv)
     default_discovery()
     os.environ.setdefault('ROS_DOMAIN_ID', '78')   # never meet a stage graph of this machine
-    rclpy.init(args=[])
+    stopped = init_with_stop_signals([])
     soak = Soak()
     rss0 = rss_mb()
     print(f'soak: {a.duration_s:g} s, a fault every {a.fault_every_s:g} s '
@@ -322,7 +324,7 @@ def main(argv=None):
     t0 = run_schedule(a, lambda i: soak.inject(i, a.faults),
                       lambda: soak.tracking('') and soak.tracking('/hw'), soak.spin,
                       lambda elapsed: print(soak.line(elapsed, rss0), flush=True),
-                      soak.driver.core.safe_exit)
+                      soak.driver.core.safe_exit, stopped)
     for f in soak.failures:
         print('  ' + f)
     print('SOAK SUMMARY ' + soak.line(time.monotonic() - t0, rss0).strip(), flush=True)

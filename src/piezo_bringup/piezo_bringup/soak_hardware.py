@@ -48,6 +48,7 @@ from std_srvs.srv import Trigger
 
 from piezo_compensation.core.flags import FAULT
 from piezo_compensation.ros.qos import BATCH_QOS, SETPOINT_QOS
+from piezo_compensation.ros.runner import init_with_stop_signals
 from piezo_compensation.tools.bag_io import read_batches
 from piezo_interfaces.msg import ControllerStateBatch, Setpoint
 from piezo_interfaces.srv import StartTrajectory, StopTrajectory
@@ -389,7 +390,7 @@ def main(argv=None):
     # a DDS domain of its own (the recorder and viewers inherit it): the soak's /driver and
     # /compensation must not meet a stage graph running on this machine
     os.environ.setdefault('ROS_DOMAIN_ID', '77')
-    rclpy.init(args=[])
+    stopped = init_with_stop_signals([])
     with tempfile.TemporaryDirectory() as tmp:
         soak = HardwareSoak(tmp, a.rate_hz or None)
         soak._kp = float(soak.comp.get_parameter('pi.kp').value)
@@ -399,7 +400,7 @@ def main(argv=None):
               f'{a.fault_every_s:g} s ({", ".join(a.faults)})', flush=True)
         t0 = run_schedule(a, lambda i: soak.inject_fault(i, a.faults), soak.tracking,
                           soak.spin, lambda elapsed: print(soak.line(elapsed, rss0),
-                                                           flush=True), soak.close)
+                                                           flush=True), soak.close, stopped)
         gaps, recorded = soak.last_bag_gaps()
         for f in soak.failures + soak.mon.notes[:20]:
             print('  ' + f)
