@@ -174,14 +174,14 @@ def test_run_hardware_fast_records_contiguous_batches_and_sigterm_leaves_it_safe
         watch.wait(lambda: all(watch.subscribers(t) >= 2 for t in topics),
                    'record_bag to subscribe to the batch topics')
         hw = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-        # until the loop runs (the loop process takes a second or two to start), then 100
-        # batches (1 s of samples at 100 batches a second) on each topic
+        # until the loop runs (the loop process takes a second or two to start), then 200
+        # batches (~2 s of samples at 100 batches a second) on each topic
         for line in hw.stdout:
             lines.append(line)
             if 'fast loop at' in line or 'failed' in line:
                 break
-        watch.wait(lambda: hw.poll() is not None or min(watch.counts.values()) > 100,
-                   '100 batches of each topic from run_hardware')
+        watch.wait(lambda: hw.poll() is not None or min(watch.counts.values()) > 200,
+                   '200 batches of each topic from run_hardware')
         hw.send_signal(signal.SIGTERM)
         out, _ = hw.communicate(timeout=20)
         out = ''.join(lines) + out

@@ -9,9 +9,12 @@ import sys
 
 
 def test_short_soak_detects_and_recovers_every_fault():
-    out = subprocess.run([sys.executable, '-u', '-m', 'piezo_bringup.soak', '--duration-s', '20',
-                          '--fault-every-s', '1.5', '--report-every-s', '10'],
-                         capture_output=True, text=True, timeout=180)
+    # six faults (one of each kind), however long this machine takes for them (a fixed 20 s
+    # gave 4 on a loaded machine); 150 s at most
+    out = subprocess.run([sys.executable, '-u', '-m', 'piezo_bringup.soak', '--duration-s',
+                          '150', '--max-faults', '6', '--fault-every-s', '1.5',
+                          '--report-every-s', '30'],
+                         capture_output=True, text=True, timeout=300)
     summary = out.stdout.strip().splitlines()[-1]
     m = re.search(r'faults injected (\d+) detected (\d+) recovered (\d+)\s+invariant breaks '
                   r'(\d+)\s+DAC writes checked (\d+) \(unchecked (\d+)\)\s+index gaps (\d+)',
@@ -20,5 +23,5 @@ def test_short_soak_detects_and_recovers_every_fault():
     injected, detected, recovered, breaks, checked, unchecked, gaps = map(int, m.groups())
     assert injected >= 6 and detected == injected and recovered == injected, out.stdout
     assert breaks == 0 and gaps == 0, summary
-    assert checked > 5000 and unchecked == 0, summary     # ~1 kHz for 20 s on the fake DAC
+    assert checked > 5000 and unchecked == 0, summary     # ~1 kHz on the fake DAC
     assert out.returncode == 0

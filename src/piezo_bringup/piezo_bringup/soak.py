@@ -285,13 +285,15 @@ class Soak:
 def run_schedule(a, inject, tracking, spin, report, close, stopped):
     """A soak's schedule: until ``tracking()`` (10 s at most), then ``inject(i)`` every
     ``a.fault_every_s`` and ``report(elapsed_s)`` every ``a.report_every_s`` until
-    ``a.duration_s`` or ``stopped()`` (SIGINT/SIGTERM: the summary is still printed);
+    ``a.duration_s``, ``a.max_faults`` injections or ``stopped()`` (SIGINT/SIGTERM: the
+    summary is still printed);
     ``close()`` in any case. Returns the start time."""
     t0 = time.monotonic()
     next_fault, next_report, i = t0 + a.fault_every_s, t0 + a.report_every_s, 0
     try:
         spin(10.0, tracking)
-        while (now := time.monotonic()) - t0 < a.duration_s and not stopped():
+        while (now := time.monotonic()) - t0 < a.duration_s and not stopped() \
+                and i < a.max_faults:
             if now >= next_fault:
                 inject(i)
                 i += 1
@@ -313,6 +315,8 @@ def main(argv=None):
     parser.add_argument('--fault-every-s', type=float, default=5.0)
     parser.add_argument('--report-every-s', type=float, default=60.0)
     parser.add_argument('--faults', nargs='+', choices=Soak.FAULTS, default=Soak.FAULTS)
+    parser.add_argument('--max-faults', type=int, default=1 << 30,
+                        help='stop after this many injected faults (or --duration-s)')
     a = parser.parse_args(argv)
     default_discovery()
     os.environ.setdefault('ROS_DOMAIN_ID', '78')   # never meet a stage graph of this machine

@@ -385,6 +385,8 @@ def main(argv=None):
     parser.add_argument('--rate-hz', type=float, default=0.0, help="0: hardware.yaml's")
     parser.add_argument('--faults', nargs='+', choices=HardwareSoak.FAULTS,
                         default=HardwareSoak.FAULTS)
+    parser.add_argument('--max-faults', type=int, default=1 << 30,
+                        help='stop after this many injected faults (or --duration-s)')
     a = parser.parse_args(argv)
     default_discovery()
     # a DDS domain of its own (the recorder and viewers inherit it): the soak's /driver and
