@@ -15,7 +15,7 @@ from rclpy.parameter_client import AsyncParameterClient
 
 from conftest import INSTALL, installed_executable, spin_until
 from graph_util import stop_process
-from piezo_bringup.graph_client import python_value
+from piezo_bringup.graph_client import GraphClient, python_value
 from piezo_bringup.identify_stage import TOUCHED
 from piezo_compensation.tools.param_files import read_parameter_file
 
@@ -133,6 +133,22 @@ def test_a_signal_at_any_step_puts_the_parameters_back(stage_graph, rclpy_contex
     assert p.returncode == 130, err
     assert 'interrupted' in err and "the node's parameters are as they were" in err, err
     assert get_params(rclpy_context, TOUCHED) == before
+
+
+def test_a_stop_flag_interrupts_the_next_wait_once(tmp_path):
+    """The signal handler only sets the flag; the client's next wait raises KeyboardInterrupt
+    from Python code (never inside rclpy's C code, where it became a TypeError), and the
+    waits of the clean-up after it run on."""
+    rclpy.init()
+    c = GraphClient(str(tmp_path), '/nobody', node_name='stop_probe', stopped=lambda: True)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            c.spin_until(lambda: False, 5.0)
+        with pytest.raises(TimeoutError):
+            c.spin_until(lambda: False, 0.2)
+    finally:
+        c.close()
+        rclpy.shutdown()
 
 
 def test_no_graph_is_one_clear_line(tmp_path):

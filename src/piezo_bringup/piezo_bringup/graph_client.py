@@ -65,8 +65,14 @@ class GraphClient:
     """
 
     def __init__(self, out_dir, namespace='', node_name='experimenter', local_nodes=(),
-                 cli_args=None, service_timeout_s=20.0):
+                 cli_args=None, service_timeout_s=20.0, stopped=None):
         self.out = out_dir
+        # ``stopped()`` (a signal flag) ends a wait with KeyboardInterrupt, once, between two
+        # spins: raised by the signal handler itself it could land inside rclpy's C code
+        # while that calls back into Python (a message's __init__ during deserialisation),
+        # which turns it into a TypeError and loses the clean stop.
+        self._stopped = stopped
+        self._interrupt_raised = False
         os.makedirs(os.path.join(out_dir, 'bags'), exist_ok=True)
         os.makedirs(os.path.join(out_dir, 'params'), exist_ok=True)
         ns = namespace.rstrip('/')
@@ -120,18 +126,27 @@ class GraphClient:
 
     def _stage_fault(self, where):
         """The fault as an exception, once its reason is on /diagnostics (1 Hz) or 3 s."""
-        spin_until(self.ex, lambda: self.faults.faulted, 3.0)
+        self._spin(lambda: self.faults.faulted, 3.0)
         return self.faults.error(where)
 
     def check_healthy(self):
         """Raise StageFaultError if the stage reports a latched fault."""
-        spin_until(self.ex, lambda: self.faults.reports > 0, 1.5)
+        self._spin(lambda: self.faults.reports > 0, 1.5)
         if self.faults.faulted:
             raise self.faults.error()
 
     def spin_until(self, pred, timeout_s=60.0, what='the graph did not answer in time'):
-        if not spin_until(self.ex, pred, timeout_s):
+        if not self._spin(pred, timeout_s):
             raise TimeoutError(what)
+
+    def _spin(self, pred, timeout_s):
+        return spin_until(self.ex, lambda: self._check_stop() or pred(), timeout_s)
+
+    def _check_stop(self):
+        if self._stopped is not None and not self._interrupt_raised and self._stopped():
+            self._interrupt_raised = True      # the clean-up after it spins on
+            raise KeyboardInterrupt('stop signal')
+        return False
 
     def call(self, cli, req):
         self.spin_until(cli.service_is_ready, self.service_timeout_s,

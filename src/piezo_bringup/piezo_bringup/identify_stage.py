@@ -22,16 +22,15 @@ limits.voltage_max_v); the driver's last-stage limits apply as always.
 import argparse
 import json
 import os
-import signal
 import sys
 import time
 
 import numpy as np
 import rclpy
-from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
 
 from piezo_compensation.core import metrics
+from piezo_compensation.ros.runner import init_with_stop_signals
 from piezo_compensation.tools.param_files import write_parameter_file
 from piezo_interfaces.srv import StopTrajectory
 
@@ -150,13 +149,12 @@ def main(argv=None):
     default_discovery()
     # Our own signal handling: rclpy's would shut the context down at SIGTERM, and the
     # parameters could then no longer be put back ("rcl node's context is invalid").
-    # SIGINT raises KeyboardInterrupt (Python's default), SIGTERM the same, between two
-    # spins of at most 50 ms.
-    rclpy.init(args=full, signal_handler_options=SignalHandlerOptions.NO)
-    signal.signal(signal.SIGTERM, _interrupted)
+    # SIGINT and SIGTERM set a flag; the client's next wait (spins of at most 50 ms) raises
+    # KeyboardInterrupt from Python code, never from inside an rclpy call.
+    stopped = init_with_stop_signals(full)
     t0 = time.monotonic()
     c = GraphClient(a.out, a.namespace, node_name='identify_stage',
-                    service_timeout_s=a.timeout_s)
+                    service_timeout_s=a.timeout_s, stopped=stopped)
     originals = None
     loaded = False
     try:
@@ -182,14 +180,8 @@ def main(argv=None):
         return _finish(c, originals, loaded, 1)
     except KeyboardInterrupt:
         print('identify_stage: interrupted', file=sys.stderr)
-        signal.signal(signal.SIGTERM, signal.SIG_IGN)   # one stop is enough: clean up
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
-        return _finish(c, originals, loaded, 130)
+        return _finish(c, originals, loaded, 130)     # further signals only set the flag
     return _finish(c, originals, loaded, 0)
-
-
-def _interrupted(signum, _frame):
-    raise KeyboardInterrupt(f'signal {signum}')
 
 
 def _finish(c, originals, loaded, code):
