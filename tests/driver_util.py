@@ -17,6 +17,18 @@ def make_iio_tree(root, dac_code=0, adc_code=0, scale=True):
     return root
 
 
+def close_hardware_nodes(ex, driver, comp):
+    """Stop a driver's fast loop (a failed assertion must leave no loop process behind),
+    ramp its backend to the safe voltage, and destroy both nodes and the executor."""
+    driver.stop_fast_loop()
+    if driver.core is not None:
+        driver.core.safe_exit()
+    for n in (driver, comp):
+        ex.remove_node(n)
+        n.destroy_node()
+    ex.shutdown()
+
+
 def read_code(root, name='out_voltage0_raw'):
     with open(os.path.join(root, name)) as f:
         return int(f.read())

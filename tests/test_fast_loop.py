@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from conftest import installed_executable
-from driver_util import make_iio_tree, read_code
+from driver_util import close_hardware_nodes, make_iio_tree, read_code
 from piezo_compensation.core.control_loop import ControlLoop
 from piezo_compensation.core.parameters import default_values, settings_from_values
 from piezo_stage_driver.backends.fake import FakeBackend
@@ -242,58 +242,50 @@ def test_a_loop_process_that_dies_leaves_a_fault_and_the_driver_ramps_from_what_
         # the ramp started at the read-back voltage (> 45 V): >= 11 slew-limited writes
         assert driver.core.n.slew_limited >= 11
     finally:
-        driver.stop_fast_loop()                   # a failed assertion leaves no loop behind
-        if driver.core is not None:
-            driver.core.safe_exit()
-        for n in (driver, comp):
-            ex.remove_node(n)
-            n.destroy_node()
-        ex.shutdown()
+        close_hardware_nodes(ex, driver, comp)
 
 
-def _ticked(core, loop, n, start=0):
-    """``n`` ticks of a fast loop stepped by hand (no thread, no timing)."""
-    fl = FastLoop(core, loop, RATE, ring=SampleRing(1 << 12))
-    fl.k = start
-    for i in range(n):
-        fl._tick((start + i) / RATE)
-    return fl
+def _tick(fl, start, n=1):
+    """Ticks ``start`` .. ``start + n - 1`` of a fast loop stepped by hand (no thread, no
+    timing)."""
+    for k in range(start, start + n):
+        fl._tick(k / RATE)
 
 
-def test_a_driver_fault_latches_the_controller_and_one_reset_clears_both():
+def _coupled_pair():
+    """A fake-backend driver and a controller in one hand-stepped fast loop, 500 ticks on."""
     core = DriverCore(DriverConfig(rate_hz=RATE), FakeBackend(log_limit=None))
     core.configure()
     core.activate()
     loop = _loop(30e-6)
-    fl = _ticked(core, loop, 500)
+    fl = FastLoop(core, loop, RATE, ring=SampleRing(1 << 12))
+    _tick(fl, 0, 500)
+    return core, loop, fl
+
+
+def test_a_driver_fault_latches_the_controller_and_one_reset_clears_both():
+    core, loop, fl = _coupled_pair()
     assert not core.fault and not loop.fault and core.voltage_v > 10.0
     core.latch_fault('DAC write failed on 3 samples in a row')
-    fl._tick(500 / RATE)                    # the controller latches at this tick
+    _tick(fl, 500)                          # the controller latches at this tick
     integral = loop.chain.pi.integral
-    for i in range(1, 2000):
-        fl._tick((500 + i) / RATE)
+    _tick(fl, 501, 1999)
     assert loop.fault and loop.fault_reason == 'driver: DAC write failed on 3 samples in a row'
     assert core.voltage_v == 0.0, 'the driver ramped to the safe voltage'
     assert loop.chain.pi.integral == integral, 'integrator frozen while faulted'
     loop.reset_fault()                      # the compensation node's ~/reset_fault alone
-    fl._tick(2500 / RATE)
+    _tick(fl, 2500)
     assert not core.fault and not loop.fault, 'one reset clears the stage'
-    for i in range(3000):
-        fl._tick((2501 + i) / RATE)
+    _tick(fl, 2501, 3000)
     assert core.voltage_v > 10.0, 'the stage tracks again'
 
 
 def test_a_controller_fault_latches_the_driver_and_the_driver_reset_clears_both():
-    core = DriverCore(DriverConfig(rate_hz=RATE), FakeBackend(log_limit=None))
-    core.configure()
-    core.activate()
-    loop = _loop(30e-6)
-    fl = _ticked(core, loop, 500)
+    core, loop, fl = _coupled_pair()
     loop.latch_fault('divergence: tracking error beyond bound')
-    for i in range(2000):
-        fl._tick((500 + i) / RATE)
+    _tick(fl, 500, 2000)
     assert core.fault_reason == 'compensation: divergence: tracking error beyond bound'
     assert core.voltage_v == 0.0
     core.reset_fault()                      # the driver's ~/reset_fault alone
-    fl._tick(2500 / RATE)
+    _tick(fl, 2500)
     assert not core.fault and not loop.fault

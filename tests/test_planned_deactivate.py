@@ -9,6 +9,7 @@ from rclpy.experimental import EventsExecutor
 from rclpy.lifecycle import TransitionCallbackReturn
 
 from conftest import spin_until
+from driver_util import close_hardware_nodes
 from piezo_bringup.run_graph import ros_args
 from piezo_bringup.run_hardware import activate, make_hardware_nodes
 
@@ -41,10 +42,4 @@ def test_deactivate_then_activate_leaves_no_fault(rclpy_context, config):
         assert not comp.loop.fault and not driver.core.fault, \
             (comp.loop.fault_reason, driver.core.fault_reason)
     finally:
-        driver.stop_fast_loop()
-        if driver.core is not None:
-            driver.core.safe_exit()
-        for n in (driver, comp):
-            ex.remove_node(n)
-            n.destroy_node()
-        ex.shutdown()
+        close_hardware_nodes(ex, driver, comp)

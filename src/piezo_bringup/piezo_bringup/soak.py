@@ -198,17 +198,7 @@ class Soak:
         return self.spin(2.0, lambda: self.comp.loop.counters.rejected_setpoints > n0)
 
     def f_param_storm(self):
-        refused = 0
-        for i in range(60):
-            bad = i % 3 == 2
-            kp = -1.0 if bad else (0.1 if i % 2 else 0.11)
-            res = self.call('params', SetParametersAtomically.Request(parameters=[
-                Parameter('pi.kp', value=kp).to_parameter_msg()]))
-            if res is not None and bad and not res.result.successful:
-                refused += 1
-        self.call('params', SetParametersAtomically.Request(parameters=[
-            Parameter('pi.kp', value=0.1).to_parameter_msg()]))
-        return refused == 20
+        return param_storm(lambda req: self.call('params', req), 0.1)
 
     def f_adc_pinned(self):
         hooks = self.sim.faults
@@ -281,6 +271,22 @@ class Soak:
                 f'{self.breaks()}  DAC writes checked {self.dac_log.checked} '
                 f'(unchecked {self.dac_log.unchecked})  index gaps {self.index_gaps()}  '
                 f'RSS {rss0:.1f} -> {rss_mb():.1f} MB')
+
+def param_storm(call, kp):
+    """60 atomic sets of ``pi.kp`` through ``call(request)``: around ``kp``, every third one
+    negative. True if the node refused all 20 bad ones; ``pi.kp`` is ``kp`` again after."""
+    refused = 0
+    for i in range(60):
+        bad = i % 3 == 2
+        value = -1.0 if bad else (kp if i % 2 else 1.1 * kp)
+        res = call(SetParametersAtomically.Request(parameters=[
+            Parameter('pi.kp', value=value).to_parameter_msg()]))
+        if res is not None and bad and not res.result.successful:
+            refused += 1
+    call(SetParametersAtomically.Request(parameters=[
+        Parameter('pi.kp', value=kp).to_parameter_msg()]))
+    return refused == 20
+
 
 def run_schedule(a, inject, tracking, spin, report, close, stopped):
     """A soak's schedule: until ``tracking()`` (10 s at most), then ``inject(i)`` every

@@ -43,7 +43,6 @@ from lifecycle_msgs.msg import Transition
 from lifecycle_msgs.srv import ChangeState
 from rcl_interfaces.srv import SetParametersAtomically
 from rclpy.experimental import EventsExecutor
-from rclpy.parameter import Parameter
 from std_srvs.srv import Trigger
 
 from piezo_compensation.core.flags import FAULT
@@ -55,7 +54,7 @@ from piezo_interfaces.srv import StartTrajectory, StopTrajectory
 
 from .run_graph import default_discovery, ros_args
 from .run_hardware import activate, make_hardware_nodes
-from .soak import rss_mb, run_schedule
+from .soak import param_storm, rss_mb, run_schedule
 
 TARGET_M = 30e-6
 SLEW_V_PER_S = 2e5
@@ -168,6 +167,7 @@ class HardwareSoak:
         for n in (self.driver, self.comp, self.probe):
             self.ex.add_node(n)
         self.injected = self.detected = self.recovered = 0
+        self._loop_rss_mb = math.nan          # the loop process's last RSS seen
         self.failures = []
         self._last_pub = 0.0
 
@@ -281,17 +281,8 @@ class HardwareSoak:
             not self.faulted()
 
     def f_param_storm(self):
-        refused = 0
-        for i in range(60):
-            bad = i % 3 == 2
-            kp = -1.0 if bad else (0.2 if i % 2 else 0.21)
-            res = self.call('params', SetParametersAtomically.Request(parameters=[
-                Parameter('pi.kp', value=kp).to_parameter_msg()]))
-            if res is not None and bad and not res.result.successful:
-                refused += 1
-        self.call('params', SetParametersAtomically.Request(parameters=[
-            Parameter('pi.kp', value=self._kp).to_parameter_msg()]))
-        return refused == 20 and not self.faulted()
+        return param_storm(lambda req: self.call('params', req), self._kp) and \
+            not self.faulted()
 
     def f_viewers(self):
         viewers = [subprocess.Popen([sys.executable, '-c', VIEWER],
@@ -349,15 +340,21 @@ class HardwareSoak:
     # ------------------------------------------------------------ report
     def line(self, elapsed, rss0):
         m = self.mon
-        pid = self.driver.fast.proc.pid if self.driver.fast is not None else None
-        loop_rss = pid_rss_mb(pid) if pid else math.nan
+        loop_rss = self._sample_loop_rss()
         return (f'{elapsed:7.0f} s  samples checked {m.samples}  faults injected '
                 f'{self.injected} detected {self.detected} recovered {self.recovered}  '
                 f'invariant breaks {m.breaks}  slow ramps {m.slow_ramps}  index gaps '
                 f'{m.index_gaps}  RSS {rss0:.1f} -> {rss_mb():.1f} MB (loop process '
                 f'{loop_rss:.1f} MB)')
 
+    def _sample_loop_rss(self):
+        """The loop process's RSS now, or the last one seen once it has stopped."""
+        if self.driver.fast is not None:
+            self._loop_rss_mb = pid_rss_mb(self.driver.fast.proc.pid)
+        return self._loop_rss_mb
+
     def close(self):
+        self._sample_loop_rss()                   # for the summary, printed after
         self.recorder.send_signal(signal.SIGINT)
         try:
             self.recorder.wait(30)
