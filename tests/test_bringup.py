@@ -1,8 +1,9 @@
 """Bringup: the parameter YAML matches the nodes, the hardware graph runs on its YAML, and the
 launch files name executables and files that exist.
 
-`ros2 launch` is not on PyPI (README "Set-up"), so the launch files are checked
-statically; the in-process runners start the same nodes with the same YAML.
+`ros2 launch` is not on PyPI, so here the launch files are checked statically (they run with
+a Jazzy `ros2 launch`, tried by hand); the in-process runners start the same nodes with the
+same YAML.
 """
 
 import ast
@@ -135,16 +136,16 @@ def test_launch_files_start_installed_executables_with_installed_yaml(name, expe
                                            'config', 'hardware_topic_loop.yaml'))
 
 
-def test_multi_stage_launch_includes_the_sim_launch_for_x_y_z():
+def test_multi_stage_launch_runs_one_run_graph_process_per_stage():
     path = os.path.join(INSTALL, 'piezo_bringup', 'share', 'piezo_bringup', 'launch',
                         'multi_stage.launch.py')
     text = open(path).read()
     compile(text, path, 'exec')
-    assert "'sim.launch.py'" in text and "('/x', '/y', '/z')" in text
-
-
-if __name__ == '__main__':
-    sys.exit(pytest.main([__file__, '-q']))
+    assert set(_launch_nodes(path)) == {('piezo_bringup', 'run_graph')}
+    assert os.access(installed_executable('piezo_bringup', 'run_graph'), os.X_OK)
+    assert "DeclareLaunchArgument('stages', default_value='/x,/y'" in text
+    # a name= on the Node would rename both nodes of the process (a global __node remap)
+    assert 'name=' not in text.split('def _stages')[1].split('def generate')[0]
 
 
 def test_ros_env_script_puts_the_jazzy_underlay_beside_the_workspace():
@@ -198,3 +199,7 @@ def test_record_bag_closes_a_readable_bag_on_sigterm(tmp_path):
     assert counts['/controller_state'] > 100 and counts['/displacement'] > 100, counts
     s = read_controller_state(bag)
     assert len(s['sample_index']) == counts['/controller_state']
+
+
+if __name__ == '__main__':
+    sys.exit(pytest.main([__file__, '-q']))

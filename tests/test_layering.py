@@ -18,9 +18,11 @@ from conftest import ROOT
 
 SRC = os.path.join(ROOT, 'src')
 PACKAGES = ('piezo_compensation', 'piezo_sim', 'piezo_stage_driver', 'piezo_bringup')
-# Imported module -> the package.xml key that provides it (rosdep names for Python ones).
-ROSDEP = {'numpy': 'python3-numpy', 'scipy': 'python3-scipy', 'control': 'python3-control',
-          'yaml': 'python3-yaml', 'rosbags': 'python3-rosbags',
+# Imported module -> the package.xml key that provides it: keys of the rosdep database for
+# Jazzy (python-control and rosbags have only pip keys there: python3-control and
+# python3-rosbags do not resolve).
+ROSDEP = {'numpy': 'python3-numpy', 'scipy': 'python3-scipy', 'control': 'python-control-pip',
+          'yaml': 'python3-yaml', 'rosbags': 'python3-rosbags-pip',
           'matplotlib': 'python3-matplotlib'}
 HIGHER = {'piezo_compensation': {'piezo_sim', 'piezo_stage_driver', 'piezo_bringup'},
           'piezo_sim': {'piezo_bringup'}, 'piezo_stage_driver': {'piezo_bringup'},

@@ -1,10 +1,11 @@
 """Real stage: the lifecycle driver and the compensation node, driver brought to active.
 
     ros2 launch piezo_bringup hardware.launch.py [stage_file:=my_stage/stage.yaml] \
-        [params_file:=my_hardware.yaml] [namespace:=/x] [topic_loop:=true]
+        [params_file:=my_hardware.yaml] [backend:=iio|fake|sim] [rate_hz:=5000] \
+        [namespace:=/x] [topic_loop:=true]
 
 Default: both nodes in one process (``run_hardware``), the fast loop (read ADC -> control ->
-write DAC) in a process of its own, at ``config/hardware.yaml``'s 10 kHz with the notch on;
+write DAC) in a process of its own, at ``config/hardware.yaml``'s 5 kHz with the notch on;
 run_hardware brings the driver through configure -> activate. ``topic_loop:=true``: the slow
 path, two processes meeting on topics (``config/hardware_topic_loop.yaml``, 1 kHz, notch
 off), the driver configured and activated by lifecycle events as in ros2/demos' lifecycle
@@ -13,10 +14,12 @@ launch example.
 ``params_file`` is the hardware file (device, channels, scales, rate, limits; default by
 mode, above); ``stage_file`` adds the identified coefficients of your stage
 (``identify_stage``'s ``stage.yaml``) on top of it, so the driver keeps its hardware
-settings. The driver refuses to activate when its ``rate_hz`` and the compensation node's
-differ. A failed configure leaves the driver unconfigured at whatever the DAC held before
-(nothing was written) and logs why. Ctrl-C writes the safe voltage through the backend
-before the driver exits.
+settings. ``backend`` and ``rate_hz`` override the files (``rate_hz`` for both nodes: the
+driver refuses to activate when its ``rate_hz`` and the compensation node's differ);
+``backend:=sim`` runs the whole hardware path on the simulated plant, ``fake`` on an
+in-memory DAC/ADC. A failed configure leaves the driver unconfigured at whatever the DAC
+held before (nothing was written) and logs why. Ctrl-C writes the safe voltage through the
+backend before the driver exits.
 """
 
 import os
@@ -49,11 +52,25 @@ def _files(context, default_name):
     return files
 
 
+def _overrides(context):
+    """``backend:=`` and ``rate_hz:=`` as parameters per node (empty: the files' values)."""
+    backend = LaunchConfiguration('backend').perform(context)
+    rate = LaunchConfiguration('rate_hz').perform(context)
+    driver, both = {}, {}
+    if backend:
+        driver['backend'] = backend
+    if rate:
+        both['rate_hz'] = float(rate)
+    return dict(driver, **both), both
+
+
 def _stage(context):
     if LaunchConfiguration('topic_loop').perform(context).lower() in ('true', '1'):
         return _two_processes(context)
     files = _files(context, 'hardware.yaml')
     args = [a for f in files for a in ('--params-file', f)]
+    driver, _ = _overrides(context)
+    args += [a for k, v in driver.items() for a in ('-p', f'{k}:={v}')]
     ns = LaunchConfiguration('namespace').perform(context)
     if ns:
         args += ['--namespace', ns]
@@ -64,8 +81,10 @@ def _stage(context):
 def _two_processes(context):
     files = _files(context, 'hardware_topic_loop.yaml')
     ns = LaunchConfiguration('namespace')
+    on_driver, on_both = _overrides(context)
     driver = LifecycleNode(package='piezo_stage_driver', executable='driver_node',
-                           name='driver', namespace=ns, parameters=files, output='screen')
+                           name='driver', namespace=ns, parameters=[*files, on_driver],
+                           output='screen')
     configure = EmitEvent(event=ChangeState(
         lifecycle_node_matcher=matches_action(driver),
         transition_id=Transition.TRANSITION_CONFIGURE))
@@ -75,7 +94,8 @@ def _two_processes(context):
             lifecycle_node_matcher=matches_action(driver),
             transition_id=Transition.TRANSITION_ACTIVATE))]))
     compensation = Node(package='piezo_compensation', executable='compensation_node',
-                        name='compensation', namespace=ns, parameters=files, output='screen')
+                        name='compensation', namespace=ns, parameters=[*files, on_both],
+                        output='screen')
     return [activate_when_inactive, compensation, driver, configure]
 
 
@@ -88,6 +108,12 @@ def generate_launch_description():
         DeclareLaunchArgument('stage_file', default_value='',
                               description="identified coefficients on top (identify_stage's "
                                           'stage.yaml); empty: none'),
+        DeclareLaunchArgument('backend', default_value='', choices=['', 'iio', 'fake', 'sim'],
+                              description="the driver's backend: iio (a Linux IIO DAC/ADC), "
+                                          'fake (in memory), sim (the simulated plant); '
+                                          "empty: the parameter file's"),
+        DeclareLaunchArgument('rate_hz', default_value='',
+                              description="loop rate of both nodes [Hz]; empty: the file's"),
         DeclareLaunchArgument('namespace', default_value=''),
         DeclareLaunchArgument('topic_loop', default_value='false',
                               description='true: driver and compensation as two processes '

@@ -145,14 +145,6 @@ class StepResult:
 
 
 @dataclass
-class LoopResult:
-    steps: int
-    wall_s: float
-    steps_per_s: float
-    missed_steps: int
-
-
-@dataclass
 class Results:
     """What the experiments yield; ``as_json()`` gives the report.json sections."""
 

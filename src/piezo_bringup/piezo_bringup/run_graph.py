@@ -29,6 +29,22 @@ def ros_args(params_files=(), namespace=None, use_sim_time=True, extra=()):
     return args + list(extra)
 
 
+def installed_config(name):
+    """``share/piezo_bringup/config/<name>`` of the installed package."""
+    from ament_index_python.packages import get_package_share_directory
+    return os.path.join(get_package_share_directory('piezo_bringup'), 'config', name)
+
+
+def existing_params_files(files):
+    """``files`` as given, or SystemExit with one line naming the missing one (rcl would say
+    only "Couldn't parse params file") and where the installed files are."""
+    for f in files:
+        if not os.path.isfile(f):
+            raise SystemExit(f'no parameter file {f!r} (from {os.getcwd()}); the installed '
+                             f'ones are in {os.path.dirname(installed_config("sim.yaml"))}')
+    return files
+
+
 def default_discovery():
     """Keep discovery on this host unless the user chose otherwise (security default)."""
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
@@ -57,6 +73,7 @@ def main(argv: list[str] | None = None) -> None:
                         help='stage namespace, e.g. /x; repeat for several stages')
     args, rest = parser.parse_known_args(argv)
     default_discovery()
+    existing_params_files(args.params_file)
     run_nodes(lambda: make_stages(args.namespace, args.params_file), 'run_graph',
               ['run_graph', *rest])
 

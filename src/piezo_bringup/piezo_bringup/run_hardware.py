@@ -9,11 +9,12 @@ steps the compensation node's control loop and writes the DAC, in a process of i
 compensation node steps once per ``displacement`` message (the topic loop, the slow path:
 ~1 kHz here).
 
-    ros2 run piezo_bringup run_hardware --params-file config/hardware.yaml
-    ros2 run piezo_bringup run_hardware --params-file config/hardware.yaml \\
-        -p backend:=fake --duration-s 10      # dry run without hardware
-    ros2 run piezo_bringup run_hardware --params-file config/hardware.yaml \
-        -p backend:=sim                       # the simulated stage on the wall clock
+Without ``--params-file`` it reads the installed ``config/hardware.yaml``; ``--stage-file``
+(``identify_stage``'s ``stage.yaml``) goes on top of the hardware file, as in the launch file.
+
+    ros2 run piezo_bringup run_hardware                           # hardware.yaml, iio
+    ros2 run piezo_bringup run_hardware -p backend:=fake --duration-s 10   # dry run
+    ros2 run piezo_bringup run_hardware -p backend:=sim   # the simulated stage, wall clock
 """
 
 import argparse
@@ -26,7 +27,7 @@ from piezo_compensation.compensation_node import CompensationNode
 from piezo_compensation.ros.runner import run_nodes, spin_until
 from piezo_stage_driver.driver_node import DriverNode, write_safe_voltage_at_exit
 
-from .run_graph import default_discovery, ros_args
+from .run_graph import default_discovery, existing_params_files, installed_config, ros_args
 
 
 def make_hardware_nodes(args, backend_factory=None, context=None):
@@ -67,7 +68,11 @@ def activate(driver, comp=None, wait_s=5.0):
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument('--params-file', action='append', default=[])
+    parser.add_argument('--params-file', action='append', default=[],
+                        help='parameter YAML (repeat: later ones override); default: the '
+                             'installed config/hardware.yaml')
+    parser.add_argument('--stage-file', default=None,
+                        help="identified coefficients on top (identify_stage's stage.yaml)")
     parser.add_argument('--namespace', default=None)
     parser.add_argument('--duration-s', type=float, default=0.0, help='0: until a signal')
     parser.add_argument('-p', dest='params', action='append', default=[],
@@ -78,10 +83,13 @@ def main(argv: list[str] | None = None) -> None:
     cut = argv.index('--ros-args') if '--ros-args' in argv else len(argv)
     args = parser.parse_args(argv[:cut])
     default_discovery()
+    files = existing_params_files((args.params_file or [installed_config('hardware.yaml')])
+                                  + ([args.stage_file] if args.stage_file else []))
+    print(f'run_hardware: parameters from {", ".join(files)}', flush=True)
     extra = argv[cut:]
     for p in args.params:
         extra += ['-p', p]
-    node_args = ros_args(args.params_file, args.namespace, use_sim_time=False, extra=extra)
+    node_args = ros_args(files, args.namespace, use_sim_time=False, extra=extra)
     t_end = time.monotonic() + args.duration_s if args.duration_s > 0 else float('inf')
     # rclpy.init gets no command line of ours: `-p backend:=fake` outside --ros-args would
     # be read by rcl as a (deprecated) global remap rule.

@@ -120,9 +120,10 @@ class Soak:
         self.sim = SimNode(cli_args=self.sim_args)
         self.comp = CompensationNode(cli_args=self.sim_args)
         self.fake = FakeBackend(log_limit=10000)
+        # the topic loop as config/hardware_topic_loop.yaml runs it (1 kHz, 0.5 s watchdogs)
         hw_args = ros_args(namespace='/hw', use_sim_time=False, extra=[
             '-p', 'rate_hz:=1000.0', '-p', 'notch.enabled:=false', '-p', 'notch.f0_hz:=400.0',
-            '-p', 'backend:=fake', '-p', 'watchdog.timeout_s:=0.1'])
+            '-p', 'backend:=fake', '-p', 'watchdog.timeout_s:=0.5'])
         self.driver, self.hw_comp = make_hardware_nodes(hw_args, lambda v: self.fake)
         self.probe = rclpy.create_node('soak_probe')
         self.mon = {'': InvariantMonitor(SIM_RATE), '/hw': InvariantMonitor(1000.0)}
@@ -213,7 +214,10 @@ class Soak:
         self.sim.destroy_node()
         self.sim = SimNode(cli_args=self.sim_args)
         self.ex.add_node(self.sim)
-        ok = self.spin(3.0, lambda: self.comp.loop.fault and self.sim.k > 100)
+        # the new sim starts its clock once it has discovered the compensation node: ~0.1 s
+        # when quiet, more than 3 s beside two busy processes (a reset before it starts
+        # would be followed by a stream-stopped fault of the new, silent stream)
+        ok = self.spin(15.0, lambda: self.comp.loop.fault and self.sim.k > 100)
         self.mon[''].resync()
         return ok
 
@@ -238,11 +242,21 @@ class Soak:
                                  f'{self.driver.core.fault_reason!r}; sim missed commands '
                                  f'{self.sim.missed_commands}, stale {self.sim.stale_commands})')
         self.reset_all()
-        if self.spin(5.0, lambda: self.tracking('') and self.tracking('/hw')):
+        # Recovered: both stages track again within 1 s of the simulation's time and 5 s of
+        # the wall clock. The lockstep simulation runs at whatever speed the machine gives it
+        # (~1400 samples/s here when quiet, ~450 beside two busy loops): wall seconds alone
+        # would judge the machine, not the stage.
+        k0, t0 = self.sim.k, time.monotonic()
+
+        def settled_or_out_of_time():
+            return self.tracking('') and self.tracking('/hw') or (
+                self.sim.k - k0 > SIM_RATE and time.monotonic() - t0 > 5.0)
+        self.spin(120.0, settled_or_out_of_time)
+        if self.tracking('') and self.tracking('/hw'):
             self.recovered += 1
         else:
-            self.failures.append(f'{name}: not recovered within 5 s of the resets ('
-                                 f'{self.state_line()})')
+            self.failures.append(f'{name}: not recovered within 1 s of simulated time and 5 s '
+                                 f'of wall clock after the resets ({self.state_line()})')
 
     # ------------------------------------------------------------ report
     def state_line(self):
@@ -271,6 +285,7 @@ class Soak:
                 f'{self.breaks()}  DAC writes checked {self.dac_log.checked} '
                 f'(unchecked {self.dac_log.unchecked})  index gaps {self.index_gaps()}  '
                 f'RSS {rss0:.1f} -> {rss_mb():.1f} MB')
+
 
 def param_storm(call, kp):
     """60 atomic sets of ``pi.kp`` through ``call(request)``: around ``kp``, every third one

@@ -77,7 +77,6 @@ class CompensationChain:
         self.reference_m = self.error_m = self.pi_output_m = self.notch_output_m = 0.0
         self.voltage_v = self.limiter.last_v
         self.position_limited = False
-        self.input_rejected = False
         self._ff_active = False
         self._ff_last = 0.0
         self._inverse_limit_m = self._inverse_input_limit(config)
@@ -153,7 +152,6 @@ class CompensationChain:
             voltage_v = self.config.safe_voltage_v
         self.reference_m = self.error_m = self.pi_output_m = self.notch_output_m = 0.0
         self.position_limited = False
-        self.input_rejected = not math.isfinite(measured_m)
         self.voltage_v = self.limiter.step(voltage_v)
         return self.voltage_v
 
@@ -180,10 +178,8 @@ class CompensationChain:
         if not (math.isfinite(reference_m) and math.isfinite(measured_m)):
             # Never integrate or filter a non-finite number: hold the output (the node
             # rejects such samples before they get here; this is the last line).
-            self.input_rejected = True
             self.voltage_v = lim.step(self.voltage_v)
             return self.voltage_v
-        self.input_rejected = False
         if self.fault:
             self.voltage_v = lim.step(c.safe_voltage_v)
             return self.voltage_v

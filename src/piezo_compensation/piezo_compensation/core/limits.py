@@ -28,13 +28,13 @@ class VoltageLimits:
 
 class OutputLimiter:
     __slots__ = ('vmin', 'vmax', 'max_step', 'last_v', 'saturated_high', 'saturated_low',
-                 'slew_limited', 'rejected')
+                 'slew_limited')
 
     def __init__(self, limits: VoltageLimits, ts: float, initial_v: float | None = None) -> None:
         self.set_limits(limits, ts)
         start = limits.voltage_min_v if initial_v is None else initial_v
         self.last_v = min(max(start, limits.voltage_min_v), limits.voltage_max_v)
-        self.saturated_high = self.saturated_low = self.slew_limited = self.rejected = False
+        self.saturated_high = self.saturated_low = self.slew_limited = False
 
     def set_limits(self, limits: VoltageLimits, ts: float) -> None:
         limits.validated()
@@ -44,11 +44,8 @@ class OutputLimiter:
     def step(self, v: float) -> float:
         """Limit one requested voltage; returns the voltage to write."""
         last = self.last_v
-        if not math.isfinite(v):
-            self.rejected = True
+        if not math.isfinite(v):          # NaN/inf never reaches the DAC: hold
             v = last
-        else:
-            self.rejected = False
         self.saturated_high = v > self.vmax
         self.saturated_low = v < self.vmin
         if self.saturated_high:

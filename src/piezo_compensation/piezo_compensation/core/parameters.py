@@ -1,10 +1,11 @@
-"""The compensation node's ROS parameters (docs/design.md §4) as plain data, without rclpy.
+"""The compensation node's ROS parameters (docs/design.md §5) as plain data, without rclpy.
 
 ``SPECS`` lists every parameter: name, default, description with unit, read-only flag.
 ``config_from_values`` turns a full name -> value mapping into a validated ``ChainConfig``
 (or raises ValueError with the reason), so the node's set-parameters callback and the
-offline tools share one validation. ``values_from_config`` goes the other way, for the
-parameter YAML the design and identification tools write.
+offline tools share one validation; ``settings_from_values`` does the same for the whole
+``ControlLoop``. ``hysteresis_values`` goes the other way, for the parameter YAML the
+identification tool writes.
 """
 
 import math
