@@ -10,6 +10,7 @@ import ast
 import os
 import subprocess
 import sys
+import threading
 
 import pytest
 import rclpy
@@ -181,20 +182,26 @@ def test_record_bag_closes_a_readable_bag_on_sigterm(tmp_path):
         rec = subprocess.Popen([installed_executable('piezo_bringup', 'record_bag'), '--out',
                                 str(bag), 'controller_state', 'displacement'],
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        # the recorder has subscribed to both topics (it and this watch: 2 subscribers)...
-        watch.wait(lambda: all(watch.subscribers(t) >= 2 for t in watch.counts),
-                   'record_bag to subscribe to both topics')
+        # the recorder says when it has the first message of each topic (a subscriber
+        # seen on the graph is not yet one the publisher sends to: a bag of 0 messages)...
+        lines = []
+        reader = threading.Thread(target=lambda: lines.extend(rec.stdout), daemon=True)
+        reader.start()
+        watch.wait(lambda: sum('first message received' in x for x in lines) == 2,
+                   'record_bag to receive the first message of both topics')
         # ... and 500 more samples of each have gone by since
         seen = dict(watch.counts)
         watch.wait(lambda: all(watch.counts[t] > seen[t] + 500 for t in seen),
                    '500 samples of each topic after record_bag subscribed')
         rec.send_signal(signal.SIGTERM)
-        out, err = rec.communicate(timeout=30)
+        rec.wait(timeout=30)
+        reader.join(10)
+        err = rec.stderr.read()
     finally:
         watch.close()
         stop_process(graph)
     assert rec.returncode == 0, err
-    assert out.startswith(f'wrote {bag}: '), out + err
+    assert lines[-1].startswith(f'wrote {bag}: '), ''.join(lines) + err
     counts = topic_counts(bag)
     assert counts['/controller_state'] > 100 and counts['/displacement'] > 100, counts
     s = read_controller_state(bag)

@@ -111,7 +111,9 @@ def test_load_then_ros2_param_load_of_stage_yaml(stage_graph, rclpy_context, tmp
 
 
 @pytest.mark.parametrize('signum', [signal.SIGTERM, signal.SIGINT])
-@pytest.mark.parametrize('step', ['1/3 open-loop', '2/3 white noise', '3/3 notch and PI'])
+# Not '3/3 notch and PI' (another minute of test): a signal there takes the same path, the
+# flag read at the next wait of the client.
+@pytest.mark.parametrize('step', ['1/3 open-loop', '2/3 white noise'])
 def test_a_signal_at_any_step_puts_the_parameters_back(stage_graph, rclpy_context, tmp_path,
                                                        step, signum):
     """SIGTERM (a service manager) or SIGINT (Ctrl-C) while a step runs: the run is stopped

@@ -150,8 +150,8 @@ class Results:
 
     hysteresis: HysteresisResult
     step: StepResult
-    sine: dict[str, dict[str, float]] = field(default_factory=dict)
-    triangle_50hz: dict[str, float] = field(default_factory=dict)
+    sine: dict[str, dict[str, float | str]] = field(default_factory=dict)
+    triangle_50hz: dict[str, float | str] = field(default_factory=dict)
     learning: dict[str, dict[str, list[float]]] = field(default_factory=dict)
 
     def as_json(self) -> dict[str, object]:
@@ -225,4 +225,18 @@ def evaluate(table: list[Experiment], runs: Mapping[str, Mapping[str, np.ndarray
             into['learned_periods'] = x.learned_periods
             res.learning[x.name] = {'erms_pct_per_period': erms_pct_per_period(
                 runs[x.name], x.learned_periods)}
+    for into in [*res.sine.values(), res.triangle_50hz]:
+        _best_first_sight(into)
     return res
+
+
+FIRST_SIGHT = ('without_vc', 'with_vc', 'two_dof')   # modes that do not learn
+
+
+def _best_first_sight(into: dict) -> None:
+    """The best of the modes run on a trajectory seen once (no learning), and which it was."""
+    seen = {g: into[f'{g}_erms_pct'] for g in FIRST_SIGHT if f'{g}_erms_pct' in into}
+    if seen:
+        mode = min(seen, key=seen.__getitem__)
+        into['best_first_sight_erms_pct'] = seen[mode]
+        into['best_first_sight_mode'] = mode

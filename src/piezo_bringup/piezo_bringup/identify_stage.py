@@ -46,12 +46,17 @@ TOUCHED = ('feedforward.enabled', 'feedback.enabled', 'notch.enabled', 'two_dof.
            'learning.cutoff_hz')
 
 
+VOLTAGE_MARGIN_V = 2.0      # the largest triangle's peak under limits.voltage_max_v
+
+
 def parse_args(argv):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--out', required=True, help='folder for stage.yaml, bags/ and params/')
     ap.add_argument('--namespace', default='', help='namespace of the stage, e.g. /x')
-    ap.add_argument('--voltage-max-v', type=float, default=130.0,
-                    help='peak of the largest open-loop triangle [V] (others 77, 54, 31 %%)')
+    ap.add_argument('--voltage-max-v', type=float, default=None,
+                    help='peak of the largest open-loop triangle [V] (others 77, 54, 31 %%); '
+                         "default: the node's limits.voltage_max_v less 2 V, so the model "
+                         'covers the whole stroke the stage will be used on')
     ap.add_argument('--triangle-hz', type=float, default=5.0,
                     help='open-loop triangle frequency [Hz]: slow, hysteresis is rate-free')
     ap.add_argument('--rest-s', type=float, default=3.0,
@@ -85,7 +90,8 @@ def _say(t0, text):
 def identify(c, a, t0):
     """Steps 1-3; returns (summary dict, values for stage.yaml, comment lines)."""
     rate = c.rate_hz
-    vmax = min(a.voltage_max_v, c.get_params(['limits.voltage_max_v'])['limits.voltage_max_v'])
+    limit = c.get_params(['limits.voltage_max_v'])['limits.voltage_max_v']
+    vmax = limit - VOLTAGE_MARGIN_V if a.voltage_max_v is None else min(a.voltage_max_v, limit)
     peaks = [vmax * f for f in (1.0, 100 / 130, 70 / 130, 40 / 130)]
     # Creep remembers where the stage was held: a rest at 0 V in the same open-loop run (the
     # node would fall back to its setpoint between two runs) lets it decay, so that the

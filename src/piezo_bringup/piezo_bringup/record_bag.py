@@ -2,7 +2,9 @@
 
     ros2 run piezo_bringup record_bag --out DIR controller_state displacement command_voltage
 
-Stops on Ctrl-C or after --duration-s seconds (wall clock); prints the message counts.
+Prints a line when the first message of each topic arrives (so a user, or a script, knows
+the recording has data), stops on Ctrl-C, SIGTERM or after --duration-s seconds (wall
+clock) and prints the message counts.
 """
 
 import argparse
@@ -35,10 +37,17 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument('topics', nargs='+', choices=sorted(KNOWN))
     a, rest = ap.parse_known_args(argv)
     recorder = []
+    first_seen: set[str] = set()
+
+    def announce_first(topic: str, _raw: bytes) -> None:
+        if topic not in first_seen:
+            first_seen.add(topic)
+            print(f'recording {topic}: first message received', flush=True)
 
     def make() -> list:
         node = rclpy.create_node('record_bag')
-        recorder.append(BagRecorder(node, [(t, *KNOWN[t]) for t in a.topics], STATE_QOS))
+        recorder.append(BagRecorder(node, [(t, *KNOWN[t]) for t in a.topics], STATE_QOS,
+                                    peek=announce_first))
         recorder[0].start(a.out)
         return [node]
 

@@ -87,6 +87,8 @@ def _rows(R: Mapping) -> list[Row]:
         rows.append((f'sine {f} Hz e_rms with VC [%]', r['with_vc_erms_pct'], p1, ''))
         rows.append((f'sine {f} Hz e_rms 2-DOF (beyond the paper) [%]',
                      r['two_dof_erms_pct'], '-', TWO_DOF_TARGET[f]))
+        rows.append((f"sine {f} Hz e_rms best first sight ({LABEL[r['best_first_sight_mode']]}; "
+                     "target: the paper's with VC) [%]", r['best_first_sight_erms_pct'], p1, p1))
         rows.append((f"sine {f} Hz e_rms learned, period {r['learned_periods']} [%]",
                      r['learned_erms_pct'], '-', LEARNED_TARGET[f]))
     t = R['triangle_50hz']
@@ -226,7 +228,7 @@ def fig12_loop_with_without_notch(out: str, R: Mapping) -> None:
     model = load_model(_model_path(out))
     rate = R['sample_rate_hz']
     f = design.model_grid_hz(model, rate, n=2000)
-    g = design.response(design.plant(model, rate), f)
+    g = design.plant_response(model, f, rate)
     n = R['design']['notch']
     notch = design.response(design.notch_sys(NotchParams(n['f0_hz'], n['zeta1'], n['zeta2']),
                                              rate), f)
@@ -479,15 +481,15 @@ def _write_md(out: str, R: Mapping) -> None:
         lines.append(f'| {name} | {_fmt(ours)} | {_fmt(paper)} | {tgt} |')
     lines += ['', '## Table 2: sine tracking e_rms [%] over 60 um', '',
               '| f | ' + ' | '.join(LABEL[t] for t in COLUMNS) +
-              ' | paper without VC | paper with VC |',
-              '|---' * (len(COLUMNS) + 3) + '|']
+              ' | best first sight | paper without VC | paper with VC |',
+              '|---' * (len(COLUMNS) + 4) + '|']
     for f, (p0, p1) in PAPER_SINE.items():
         r = R['sine'][f]
         lines.append(f'| {f} Hz | ' + ' | '.join(_fmt(r[f'{t}_erms_pct']) for t in COLUMNS)
-                     + f' | {p0} | {p1} |')
+                     + f" | {_fmt(r['best_first_sight_erms_pct'])} | {p0} | {p1} |")
     t = R['triangle_50hz']
     lines.append('| 50 Hz triangle | ' + ' | '.join(_fmt(t[f'{x}_erms_pct']) for x in COLUMNS)
-                 + ' | - | - |')
+                 + f" | {_fmt(t['best_first_sight_erms_pct'])} | - | - |")
     lp = R['loop']
     peak_db, peak_hz = _resonance_peak(out, R['sample_rate_hz'])
     lines += ['', f"Graph: {lp['steps']} samples in {lp['wall_s']:.1f} s "

@@ -69,6 +69,28 @@ def plant(model: VibrationModel, rate_hz: float | None = None, delay_samples: in
     return control.sample_system(g, ts, method='zoh') * d
 
 
+def plant_response(model: VibrationModel, f_hz: ndarray, rate_hz: float | None = None,
+                   delay_samples: int = 1) -> ndarray:
+    """The plant's frequency response as the controller sees it, at ``f_hz``.
+
+    An identified model (``delay_s`` > 0) is used exactly as it was identified: its fit
+    divided ``delay_s`` (the zero-order hold's half sample and the sample of computation)
+    out of the measured response, so G(jw) e^(-jw delay_s) is the measured loop, and
+    ``delay_samples`` other than 1 shifts it by whole samples (the delay sweep). Sampling
+    it again with a zero-order hold and adding one sample, as for a stage model alone,
+    differs from the measurement for a model with direct feed-through (about 4 % at 50 Hz,
+    8 % at 100 Hz and 50 % at 1 kHz for the simulated stage's), and every design figure
+    would inherit that. A stage model alone (``delay_s`` 0, the paper's eq. 8): ZOH plus
+    ``delay_samples`` (``plant``). Continuous (``rate_hz`` None): the model itself.
+    """
+    f_hz = np.asarray(f_hz, float)
+    if rate_hz is None or model.delay_s <= 0.0:
+        return response(plant(model, rate_hz, delay_samples), f_hz)
+    w = 2j * np.pi * f_hz
+    g = np.asarray(model.tf()(w)).reshape(-1)
+    return g * np.exp(-w * (model.delay_s + (delay_samples - 1) / rate_hz))
+
+
 def pi_tf(kp: float, ki: float, rate_hz: float | None = None) -> TransferFunction:
     if rate_hz is None:
         return control.tf([kp, ki], [1, 0])
@@ -132,7 +154,7 @@ def loop_figures(model: VibrationModel, kp: float, ki: float,
                  f_hz: ndarray | None = None, delay_samples: int = 1) -> LoopFigures:
     """Margins and bandwidth of the loop PI [* notch] * plant."""
     f = model_grid_hz(model, rate_hz) if f_hz is None else f_hz
-    L = response(plant(model, rate_hz, delay_samples), f) * response(pi_tf(kp, ki, rate_hz), f)
+    L = plant_response(model, f, rate_hz, delay_samples) * response(pi_tf(kp, ki, rate_hz), f)
     if notch_params is not None:
         L = L * response(notch_sys(notch_params, rate_hz), f)
     return figures_from_response(L, f)
@@ -142,7 +164,7 @@ def plant_gain_margin_db(model: VibrationModel, notch_params: NotchParams | None
                          rate_hz: float | None = None) -> float:
     """GM of the plant (optionally with notch) under unit proportional feedback."""
     f = model_grid_hz(model, rate_hz)
-    L = response(plant(model, rate_hz), f)
+    L = plant_response(model, f, rate_hz)
     if notch_params is not None:
         L = L * response(notch_sys(notch_params, rate_hz), f)
     return figures_from_response(L, f).gain_margin_db
@@ -178,7 +200,7 @@ def autotune_pi(model: VibrationModel, notch_params: NotchParams | None = None,
     gains meet it, the looser bounds of ``S_AT_1HZ_STEPS`` are tried in turn.
     """
     f = model_grid_hz(model, rate_hz, n=1500)
-    base = response(plant(model, rate_hz, delay_samples), f)
+    base = plant_response(model, f, rate_hz, delay_samples)
     if notch_params is not None:
         base = base * response(notch_sys(notch_params, rate_hz), f)
     kp_grid = np.linspace(0.0, 1.5, 61) if kp_grid is None else kp_grid

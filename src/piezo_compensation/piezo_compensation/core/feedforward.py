@@ -61,9 +61,8 @@ def design_inverse_fir(model: VibrationModel, rate_hz: float, preview_samples: i
         raise ValueError('need 0 < cutoff_hz < stop_hz < rate_hz / 2')
     if not 1 <= preview_samples <= n_fft // 4:
         raise ValueError('preview_samples must be in 1..n_fft/4')
-    g_d = design.plant(model, rate_hz)
     f = np.fft.rfftfreq(n_fft, 1.0 / rate_hz)
-    g = design.response(g_d, f)
+    g = design.plant_response(model, f, rate_hz)
     w = _taper(f, cutoff_hz, stop_hz)
     h_circ = np.fft.irfft(w / g, n_fft)
     p = preview_samples

@@ -7,8 +7,13 @@ Model YAML (written by ``identify_vibration``, read by ``design_controller`` and
       poles_rad_s: [[re, im], ...]     # continuous-time poles [rad/s]
       gain: k0                         # as identified (or printed)
       normalise_dc: true               # scale so that G(0) = 1
-      delay_s: 0.0                     # pure delay not in the zeros/poles [s]
+      delay_s: 7.5e-05                 # identified with this delay [s] (see below)
       valid_max_hz: 3500.0             # optional: fitted up to here; margins not beyond
+
+``delay_s``: an identified model describes the measured loop as G(jw) e^(-jw delay_s), the
+zero-order hold and the sample of computation delay included (1.5 samples); the design
+uses it that way and adds nothing. 0: a model of the stage alone (the paper's eq. 8, the
+simulated stage's), which the loop sees through a zero-order hold and one sample of delay.
 
 Why normalise: the hysteresis-compensated plant maps metres of reference to metres of
 displacement, so its DC gain is 1 by construction. The printed k0 = -0.017996 gives
@@ -33,7 +38,7 @@ class VibrationModel:
     poles: tuple          # complex [rad/s]
     gain: float
     normalise_dc: bool = True
-    delay_s: float = 0.0
+    delay_s: float = 0.0  # identified with this delay, hold included (0: a stage alone)
     # Highest frequency the model was fitted to (None: trusted everywhere). Above it an
     # identified model only extrapolates, so the design tools do not evaluate margins there.
     valid_max_hz: float | None = None

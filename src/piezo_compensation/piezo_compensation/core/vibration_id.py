@@ -120,5 +120,7 @@ def identify_vibration(u: ndarray, y: ndarray, rate_hz: float, n_zeros: int = 5,
     zeros, poles = _tidy(z_raw), _tidy(p_raw)
     model_h = _evaluate(zeros, poles, gain, f[band])
     err = 100.0 * float(np.linalg.norm(hb - model_h) / np.linalg.norm(hb))
-    model = VibrationModel(zeros, poles, gain, normalise_dc=False, delay_s=0.0)
+    # the delay goes with the model: the loop's response is G(jw) e^(-jw delay_s), which the
+    # design uses as it is (design.plant_response)
+    model = VibrationModel(zeros, poles, gain, normalise_dc=False, delay_s=delay_s)
     return VibrationFit(model, err, f[band], hb, model_h, coh[band], delay_s)

@@ -20,6 +20,13 @@ from .bag_io import read_controller_state
 from .param_files import write_parameter_file
 
 
+def _rest_samples(volts):
+    """Leading samples at the run's first voltage, less the last of them (where the run
+    leaves the rest): a rest the hysteresis fit should not see."""
+    moved = np.flatnonzero(volts != volts[0])
+    return max(int(moved[0]) - 1, 0) if len(moved) else 0
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--bag', required=True, help='rosbag2 directory with controller_state')
@@ -32,8 +39,10 @@ def main(argv=None):
                          'for comparison)')
     ap.add_argument('--voltage-scale-v', type=float, default=150.0)
     ap.add_argument('--seed', type=int, default=0, help='PSO seed')
-    ap.add_argument('--skip-samples', type=int, default=0,
-                    help='samples at the start of the run to leave out (a rest at 0 V)')
+    ap.add_argument('--skip-samples', type=int, default=None,
+                    help='samples at the start of the run to leave out; default: the rest '
+                         'at one voltage the run starts with (identify_stage begins with '
+                         '3 s at 0 V so that creep decays)')
     ap.add_argument('--json', action='store_true', help='print one JSON document on stdout')
     a = ap.parse_args(argv)
     try:
@@ -48,7 +57,8 @@ def main(argv=None):
         sys.exit('identify_hysteresis: no open-loop samples in the bag')
     in_run = ol & (s['run_id'] == np.bincount(runs).argmax())
     k = s['sample_index'].astype(np.int64)
-    first = k[in_run][0] + max(a.skip_samples, 0)
+    skip = a.skip_samples if a.skip_samples is not None else _rest_samples(s['voltage_v'][in_run])
+    first = k[in_run][0] + max(skip, 0)
     idx = np.flatnonzero(in_run[:-1] & in_run[1:] & (k[1:] == k[:-1] + 1) & (k[:-1] >= first))
     if len(idx) < 100:
         sys.exit(f'identify_hysteresis: {len(idx)} usable open-loop samples in the bag, '
