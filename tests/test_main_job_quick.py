@@ -9,7 +9,12 @@ import sys
 
 import pytest
 
-from piezo_bringup.experiments import QUICK_LEARNED_PERIODS, TRACKING, paper_experiments
+from piezo_bringup.experiments import (
+    FIRST_SIGHT,
+    QUICK_LEARNED_PERIODS,
+    TRACKING,
+    paper_experiments,
+)
 from piezo_compensation.core.metrics import e_rms_pct
 from piezo_compensation.tools.bag_io import read_controller_state, topic_counts
 
@@ -56,11 +61,15 @@ def test_report_has_every_key_and_finite_numbers(report):
                 assert all(f in r[top][k] for f in fields), (top, k)
         else:
             assert all(f in r[top] for f in sub), top
-    learned = {'learned_erms_pct', 'learned_periods'}
-    for f in ('1', '10', '50', '100'):
-        assert {f'{t}_erms_pct' for t in TRACKING} | learned == set(r['sine'][f])
-        assert r['sine'][f]['learned_periods'] == QUICK_LEARNED_PERIODS
-    assert {f'{t}_erms_pct' for t in TRACKING} | learned == set(r['triangle_50hz'])
+    learned = {'learned_erms_pct', 'learned_periods', 'best_first_sight_erms_pct',
+               'best_first_sight_mode'}
+    for row in [r['sine'][f] for f in ('1', '10', '50', '100')] + [r['triangle_50hz']]:
+        assert {f'{t}_erms_pct' for t in TRACKING} | learned == set(row)
+        assert row['learned_periods'] == QUICK_LEARNED_PERIODS
+        # the best of the modes that do not learn, and which one it was
+        first_sight = {m: row[f'{m}_erms_pct'] for m in FIRST_SIGHT}
+        assert row['best_first_sight_erms_pct'] == min(first_sight.values())
+        assert first_sight[row['best_first_sight_mode']] == row['best_first_sight_erms_pct']
     assert set(r['learning']) == {'sine_1hz_learned', 'sine_10hz_learned', 'sine_50hz_learned',
                                   'sine_100hz_learned', 'fig15_triangle_learned'}
     for name, x in r['learning'].items():
