@@ -124,3 +124,27 @@ def test_learn_scan_runs_a_learning_scan_on_the_process_graph_and_keeps_its_tabl
     bad = subprocess.run([exe, '--frequency-hz', '7', '--periods', '2'], capture_output=True,
                          text=True, timeout=60)
     assert bad.returncode == 1 and 'whole number of samples' in bad.stdout
+
+
+def test_learn_scan_learns_a_users_own_period_from_a_file(graph_processes, tmp_path):
+    """--waveform: one period of the user's trajectory (metres, one sample per loop period),
+    as text or .npy, repeated and learned; a file that is not a period is one clear line."""
+    import numpy as np
+    exe = installed_executable('piezo_bringup', 'learn_scan')
+    n = 500                                         # 40 Hz at the node's 20 kHz
+    ph = np.arange(n) / n
+    line = 37.5e-6 + 10e-6 * np.where(ph < 0.8, ph / 0.8, (1 - ph) / 0.2) - 5e-6  # a scan line
+    csv = tmp_path / 'line.csv'
+    csv.write_text(','.join(repr(float(x)) for x in line))
+    np.save(tmp_path / 'line.npy', line)
+    for path in (csv, tmp_path / 'line.npy'):
+        r = subprocess.run([exe, '--waveform', str(path), '--periods', '3'],
+                           capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0, r.stdout + r.stderr
+        periods = [x for x in r.stdout.splitlines() if x.startswith('period')]
+        assert [int(x.split()[1]) for x in periods] == [0, 1, 2], r.stdout
+        assert 'learning' in periods[-1] and 'e_rms first' in r.stdout
+    (tmp_path / 'short.csv').write_text('1e-6, 2e-6, nan')
+    bad = subprocess.run([exe, '--waveform', str(tmp_path / 'short.csv')],
+                         capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and 'at least 8' in bad.stderr, bad.stderr

@@ -47,10 +47,10 @@ def test_every_readme_command_block_runs_as_written(tmp_path):
     (bin_dir / 'ros2').chmod(0o755)
     work = tmp_path / 'work'
     work.mkdir()
-    script = 'set -eu\n' + '\n'.join(f'echo "## block {i + 1} at $SECONDS s"\n{b}'
-                                     for i, b in enumerate(readme_blocks())) + \
-        '\necho "## done at $SECONDS s"'
-
+    # a block that fails must not leave its background stage holding the output pipe open
+    steps = [f'echo "## block {i + 1} at $SECONDS s"\n{b}' for i, b in enumerate(readme_blocks())]
+    script = ("set -eu\ntrap 'kill $(jobs -p) 2>/dev/null || true' EXIT\n"
+              + '\n'.join(steps) + '\necho "## done at $SECONDS s"')
     env = dict(os.environ, PATH=f'{bin_dir}:{os.environ["PATH"]}')
     p = subprocess.Popen(['bash', '-c', script], cwd=work, env=env, text=True,
                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT,

@@ -3,19 +3,25 @@
     ros2 run piezo_bringup learn_scan --frequency-hz 50 --amplitude-m 30e-6 --offset-m 37.5e-6
     ros2 run piezo_bringup learn_scan --kind triangle --frequency-hz 20 --periods 40 \\
         --tables my_stage/learned.json          # start from the file, save back to it
+    ros2 run piezo_bringup learn_scan --waveform line.csv --periods 20   # your own period
 
 Asks the compensation node (``<namespace>/compensation``) for a learning run of
 ``--periods`` periods and prints every period's e_rms as the node reports it on
 ``~/learning``. With ``--tables``, the node loads that file first (if it exists) and saves
 its tables to it at the end, so the next scan of the same trajectory starts learned. The
 learning parameters (``learning.*``) are the node's; set them as any parameter.
+``--waveform`` takes one period of your own trajectory: positions in metres, one sample per
+loop period at the node's ``rate_hz`` (a ``.npy`` array, or text with one number per line or
+comma-separated); the scan repeats it.
 """
 
 import argparse
+import math
 import os
 import sys
 from collections.abc import Callable
 
+import numpy as np
 import rclpy
 from rcl_interfaces.srv import GetParameters
 from rclpy.executors import SingleThreadedExecutor
@@ -37,16 +43,43 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--namespace', default='', help='namespace of the stage (e.g. /x)')
     ap.add_argument('--kind', choices=('sine', 'triangle'), default='sine')
-    ap.add_argument('--frequency-hz', type=float, required=True)
+    ap.add_argument('--frequency-hz', type=float, default=0.0,
+                    help='scan frequency [Hz] (sine, triangle)')
+    ap.add_argument('--waveform', default='',
+                    help="one period of your trajectory [m] at the node's rate_hz: .npy, "
+                         'or text (one number per line, or comma-separated)')
     ap.add_argument('--amplitude-m', type=float, default=20e-6, help='half peak-to-peak [m]')
     ap.add_argument('--offset-m', type=float, default=37.5e-6, help='centre [m]')
     ap.add_argument('--periods', type=int, default=0,
                     help='periods to run (0: the node parameter learning.max_periods)')
     ap.add_argument('--tables', default='', help='learned-table file to load and save')
     a = ap.parse_args(argv)
-    if not (a.frequency_hz > 0 and a.amplitude_m > 0 and a.periods >= 0):
-        ap.error('--frequency-hz and --amplitude-m must be > 0, --periods >= 0')
+    if a.waveform:
+        try:
+            a.samples = load_waveform(a.waveform)
+        except (OSError, ValueError) as exc:
+            ap.error(f'--waveform {a.waveform}: {exc}')
+    elif not (a.frequency_hz > 0 and a.amplitude_m > 0):
+        ap.error('give --frequency-hz (> 0, with --amplitude-m > 0) or --waveform')
+    if a.periods < 0:
+        ap.error('--periods must be >= 0')
     return a
+
+
+def load_waveform(path: str) -> list[float]:
+    """One period of positions [m] from a .npy file or a text file of numbers."""
+    if path.endswith('.npy'):
+        values = np.load(path, allow_pickle=False)
+    else:
+        with open(path) as f:
+            text = f.read().replace(',', ' ')
+        values = np.array(text.split(), dtype=float)
+    values = np.asarray(values, dtype=float).reshape(-1)
+    if len(values) < 8:
+        raise ValueError(f'{len(values)} samples: a period needs at least 8')
+    if not all(math.isfinite(v) for v in values):
+        raise ValueError('holds a NaN or an infinity')
+    return [float(v) for v in values]
 
 
 class Scan:
@@ -130,8 +163,14 @@ def run(scan: Scan, a: argparse.Namespace) -> int:
     rate = scan.rate_hz()
     if not healthy(scan):
         return 1
-    req = StartTrajectory.Request(kind=a.kind, amplitude=a.amplitude_m, offset=a.offset_m,
-                                  frequency_hz=a.frequency_hz, learn=True, periods=a.periods)
+    if a.waveform:          # the node repeats the table; its period is len(samples) samples
+        a.frequency_hz = rate / len(a.samples)
+        req = StartTrajectory.Request(kind='table', samples=a.samples, learn=True,
+                                      periods=a.periods, frequency_hz=a.frequency_hz)
+    else:
+        req = StartTrajectory.Request(kind=a.kind, amplitude=a.amplitude_m, offset=a.offset_m,
+                                      frequency_hz=a.frequency_hz, learn=True,
+                                      periods=a.periods)
     resp = scan.call(scan.start_cli, req)
     print(resp.message, flush=True)
     if not resp.success:
