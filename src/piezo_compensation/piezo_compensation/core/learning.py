@@ -117,7 +117,16 @@ def learning_filter(config: ChainConfig, taps: tuple[float, ...], two_dof: bool,
     f = np.fft.rfftfreq(n, 1.0 / config.rate_hz)
     t = loop_response(config, taps, two_dof, f)
     ql = np.zeros(len(f), complex)
-    keep = (f <= min(cutoff_hz, MAX_CUTOFF_PER_RATE * config.rate_hz)) & (np.abs(t) > 1e-3)
+    cut = min(cutoff_hz, MAX_CUTOFF_PER_RATE * config.rate_hz)
+    if not two_dof:
+        # One degree of freedom: the learning inverts the feedback's closed loop T, whose
+        # gain falls beyond its bandwidth, where 1/T amplifies every error of the model. A
+        # 50 Hz scan with a 1.4 kHz cut (the 2-DOF design's) on a 164 Hz loop froze at 1.6 %
+        # after 4 periods; learn only up to where |T| first falls under -3 dB.
+        below = np.flatnonzero((f > 0) & (np.abs(t) < 1 / math.sqrt(2)))
+        if len(below):
+            cut = min(cut, float(f[below[0]]))
+    keep = (f <= cut) & (np.abs(t) > 1e-3)
     ql[keep] = 1.0 / t[keep]
     return ql
 

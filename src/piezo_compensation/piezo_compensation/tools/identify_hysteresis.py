@@ -19,12 +19,22 @@ from ..core.parameters import hysteresis_values
 from .bag_io import read_controller_state
 from .param_files import write_parameter_file
 
+REST_MIN_SAMPLES = 100
+
 
 def _rest_samples(volts):
-    """Leading samples at the run's first voltage, less the last of them (where the run
-    leaves the rest): a rest the hysteresis fit should not see."""
-    moved = np.flatnonzero(volts != volts[0])
-    return max(int(moved[0]) - 1, 0) if len(moved) else 0
+    """Samples up to the end of a rest at the start of the run (a run of at least 100
+    equal voltages that begins in its first fifth, after the slew-limited move there),
+    less its last sample, where the run leaves the rest: the fit should not see it."""
+    change = np.flatnonzero(np.diff(volts) != 0) + 1        # where a new value starts
+    starts = np.concatenate([[0], change])
+    ends = np.concatenate([change, [len(volts)]])
+    for a, b in zip(starts, ends):
+        if a > len(volts) // 5:
+            break
+        if b - a >= REST_MIN_SAMPLES:
+            return int(b) - 1
+    return 0
 
 
 def main(argv=None):
