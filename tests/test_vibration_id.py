@@ -8,16 +8,26 @@ from piezo_compensation.core.models import paper_model
 from piezo_compensation.core.trajectories import generate
 from piezo_compensation.core.vibration_id import identify_vibration
 
+RATE = 20000.0
 
-def test_recovers_eq8_resonances_through_zoh_and_one_sample_delay():
-    rate = 20000.0
-    g = control.sample_system(paper_model().tf(), 1 / rate, 'zoh') * \
-        control.tf([1], [1, 0], 1 / rate)
+
+def _eq8_through_the_loop(noise_m=0.0):
+    """White noise through eq. 8 as the loop sees it (ZOH + one sample), measured with
+    ``noise_m`` of sensor noise: (discrete plant, u, y)."""
+    g = control.sample_system(paper_model().tf(), 1 / RATE, 'zoh') * \
+        control.tf([1], [1, 0], 1 / RATE)
     num, den = np.asarray(g.num[0][0]), np.asarray(g.den[0][0])
     num = np.concatenate([np.zeros(len(den) - len(num)), num])
-    u = generate('noise', rate, 4.0, 1e-6, 30e-6, 5000.0, seed=1)
+    u = generate('noise', RATE, 4.0, 1e-6, 30e-6, 5000.0, seed=1)
     y = signal.lfilter(num, den, u - 30e-6) + 30e-6
-    y += np.random.default_rng(2).normal(0, 3e-9, len(y))
+    if noise_m:
+        y = y + np.random.default_rng(2).normal(0, noise_m, len(y))
+    return g, u, y
+
+
+def test_recovers_eq8_resonances_through_zoh_and_one_sample_delay():
+    rate = RATE
+    _, u, y = _eq8_through_the_loop(3e-9)
     fit = identify_vibration(u, y, rate)
     (f1, z1), (f2, z2) = fit.model.resonances()
     assert fit.fit_error_pct < 2.0
@@ -30,13 +40,8 @@ def test_the_design_sees_the_identified_model_with_the_delay_it_was_identified_w
     included) over the fit band; a stage model alone goes through ZOH + one sample."""
     from piezo_compensation.core import design
     from piezo_compensation.core.vibration_id import frequency_response
-    rate = 20000.0
-    g = control.sample_system(paper_model().tf(), 1 / rate, 'zoh') * \
-        control.tf([1], [1, 0], 1 / rate)
-    num, den = np.asarray(g.num[0][0]), np.asarray(g.den[0][0])
-    num = np.concatenate([np.zeros(len(den) - len(num)), num])
-    u = generate('noise', rate, 4.0, 1e-6, 30e-6, 5000.0, seed=1)
-    y = signal.lfilter(num, den, u - 30e-6) + 30e-6
+    rate = RATE
+    g, u, y = _eq8_through_the_loop()
     fit = identify_vibration(u, y, rate)
     assert fit.model.delay_s == 1.5 / rate
     f, h, _ = frequency_response(u, y, rate)
