@@ -17,8 +17,7 @@ import subprocess
 from conftest import INSTALL, ROOT
 
 ROS2_STAND_IN = f'''#!/bin/bash
-# `ros2 run`: the installed executable, as the ros2 command line runs it (exec: `kill %1`
-# reaches the executable itself)
+# `ros2 run`: the installed executable, as the ros2 command line runs it
 if [ "$1" = run ]; then
   pkg=$2 exe=$3; shift 3
   exec "{INSTALL}/$pkg/lib/$pkg/$exe" "$@"
@@ -37,7 +36,7 @@ def test_the_readme_has_runnable_blocks_and_every_one_is_a_ros2_command():
     assert len(blocks) >= 4
     for b in blocks:
         for line in b.splitlines():
-            assert line.startswith(('ros2 ', 'kill ', 'wait')), line
+            assert line.startswith(('ros2 ', 'pkill ', 'wait')), line
 
 
 def test_every_readme_command_block_runs_as_written(tmp_path):
@@ -52,7 +51,10 @@ def test_every_readme_command_block_runs_as_written(tmp_path):
     script = ("set -eu\ntrap 'kill $(jobs -p) 2>/dev/null || true' EXIT\n"
               + '\n'.join(steps) + '\necho "## done at $SECONDS s"')
     env = dict(os.environ, PATH=f'{bin_dir}:{os.environ["PATH"]}')
-    p = subprocess.Popen(['bash', '-c', script], cwd=work, env=env, text=True,
+    # from a file: with `bash -c`, the README's `pkill -f` would match this shell's own
+    # command line
+    (tmp_path / 'readme.sh').write_text(script)
+    p = subprocess.Popen(['bash', str(tmp_path / 'readme.sh')], cwd=work, env=env, text=True,
                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                          start_new_session=True)
     try:

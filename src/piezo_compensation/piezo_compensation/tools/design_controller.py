@@ -149,6 +149,8 @@ def main(argv=None):
         width = None if a.notch_width == 'model' else (
             a.notch_width if a.notch_width == 'auto' else float(a.notch_width))
         notch, out = run_design(model, a.rate_hz, a.gm_min_db, a.pm_min_deg, width)
+        out['discrete_plant'] = (f'as identified, its {model.delay_s * 1e6:.1f} us delay included'
+                                 if model.delay_s > 0 else 'ZOH + 1 sample delay')
         d = out['discrete']['with_notch' if notch is not None else 'without_notch']
         fir, out['two_dof'] = run_two_dof(model, a.rate_hz, a.preview_samples,
                                           a.ff_cutoff_hz, a.ff_stop_hz, d['bandwidth_hz'])
@@ -196,7 +198,7 @@ def _print_summary(a, notch, out):
         print(f'no notch: {out["notch_unusable"]}')
     for label in ('continuous', 'discrete'):
         o = out[label]
-        print(f'--- {label} ({a.rate_hz:g} Hz, ZOH + 1 sample delay)' if label == 'discrete'
+        print(f'--- {label} ({a.rate_hz:g} Hz, {out["discrete_plant"]})' if label == 'discrete'
               else f'--- {label} model (as in the paper)')
         gm = o['gain_margin_db']
         with_notch = 'n/a' if gm['plant_with_notch'] is None else \
