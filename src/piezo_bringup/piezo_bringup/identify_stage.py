@@ -78,7 +78,7 @@ def parse_args(argv):
     for name in ('voltage_max_v', 'triangle_hz', 'noise_amplitude_m', 'noise_s', 'verify_hz',
                  'rest_s'):
         v = getattr(a, name)
-        if v is None and name == 'voltage_max_v':       # the node's limit less the margin
+        if v is None:             # --voltage-max-v: the node's limit less the margin
             continue
         if not (np.isfinite(v) and v > 0):
             ap.error(f'--{name.replace("_", "-")} must be a positive number, not {v}')

@@ -16,7 +16,6 @@ comma-separated); the scan repeats it.
 """
 
 import argparse
-import math
 import os
 import sys
 from collections.abc import Callable
@@ -77,7 +76,7 @@ def load_waveform(path: str) -> list[float]:
     values = np.asarray(values, dtype=float).reshape(-1)
     if len(values) < 8:
         raise ValueError(f'{len(values)} samples: a period needs at least 8')
-    if not all(math.isfinite(v) for v in values):
+    if not np.all(np.isfinite(values)):
         raise ValueError('holds a NaN or an infinity')
     return [float(v) for v in values]
 
