@@ -227,12 +227,13 @@ def test_a5_setpoint_flood_latest_wins_and_the_loop_keeps_its_pace(rclpy_context
         assert g.spin_until(lambda: g.states[-1].reference_m == 33e-6, 20)
         flood.communicate(timeout=20)
         assert g.comp.loop.counters.rejected_setpoints == 0
-        # Not "unaffected" on this 2-core machine: the flood process takes one core and the
-        # middleware's receive thread in ours competes with the loop for the other (measured
-        # 7 500 -> 350-600 samples/s, before and after the control-loop refactor alike). What
-        # the node controls: no callback queue (setpoint depth 1), so the loop keeps going.
-        assert flood_rate * 1.5 > 100, f'the loop stalled: {flood_rate:.0f} samples/s'
-        assert base_rate > 0
+        # The loop takes the newest setpoint once a sample (ros/polled_reader.py): the flood
+        # costs it one take a sample and the middleware's receive thread, not a callback per
+        # message. Measured on 2 cores: ~2 480 -> ~1 920 samples/s (the flooding process takes
+        # a core); with a callback per message it fell to ~380 (33 on a loaded CI machine).
+        # The bound is loose because a shared machine's load changes between the two windows.
+        assert flood_rate > 0.3 * base_rate, \
+            f'the loop slowed under the flood: {base_rate:.0f} -> {flood_rate:.0f} samples/s'
     finally:
         g.close()
 

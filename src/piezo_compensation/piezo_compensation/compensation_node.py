@@ -36,6 +36,7 @@ from .core.supervision import StreamWatchdog
 from .core.timing import PeriodicSchedule, TimingRing
 from .ros.diagnostics import QosWatch, RateMeter, diagnostic_array
 from .ros.params import accept_numbers_given_as_text, declare
+from .ros.polled_reader import PolledReader
 from .ros.qos import DATA_QOS, DIAG_QOS, SETPOINT_QOS, STATE_QOS
 from .ros.runner import run_node
 from .ros.state_batch import StateBatcher
@@ -70,8 +71,17 @@ class CompensationNode(Node):
         self.qos_watch = QosWatch(self)
         self.create_subscription(Displacement, 'displacement', self._on_displacement, DATA_QOS,
                                  event_callbacks=self.qos_watch.callbacks('displacement'))
-        self.create_subscription(Setpoint, 'setpoint', self._on_setpoint, SETPOINT_QOS,
-                                 event_callbacks=self.qos_watch.callbacks('setpoint'))
+        # Stepped here (lockstep, timer): the loop takes the newest setpoint once a sample,
+        # so a flood of setpoints cannot queue callbacks in front of the samples
+        # (ros/polled_reader.py). Stepped by the fast loop: a callback that writes the
+        # setpoint to shared memory costs that loop nothing.
+        self._setpoints = None
+        if self.external:
+            self.create_subscription(Setpoint, 'setpoint', self._on_setpoint, SETPOINT_QOS,
+                                     event_callbacks=self.qos_watch.callbacks('setpoint'))
+        else:
+            self._setpoints = PolledReader(self, Setpoint, 'setpoint', SETPOINT_QOS,
+                                           self.qos_watch.callbacks('setpoint'))
         # The driver's lifecycle transitions: a deactivate the user asked for stops the
         # sample stream on purpose, which is not a fault (the watchdog holds, the loop does
         # not step); activate resumes.
@@ -203,6 +213,9 @@ class CompensationNode(Node):
 
     def _control(self, msg: Displacement) -> None:
         t0 = time.perf_counter()
+        setpoint = self._setpoints.take()
+        if setpoint is not None:
+            self._on_setpoint(setpoint)
         rec = self.loop.step(msg.sample_index, msg.position_m, msg.adc_saturated)
         if rec is not None:
             self._stream.sample(time.monotonic())
@@ -269,6 +282,12 @@ class CompensationNode(Node):
         s.fault = rec.fault
         s.fault_reason = rec.fault_reason
         self.pub_state.publish(s)
+
+    def destroy_node(self) -> None:
+        if self._setpoints is not None:
+            self._setpoints.destroy()
+            self._setpoints = None
+        super().destroy_node()
 
     # ---------------------------------------------------------------- supervision
     def _refresh_state_wanted(self) -> None:
