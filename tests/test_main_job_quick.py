@@ -27,7 +27,9 @@ KEYS = {
                'without_notch': ['kp', 'ki', 'gain_margin_db', 'phase_margin_deg',
                                  'bandwidth_hz'],
                'with_notch': ['kp', 'ki', 'gain_margin_db', 'phase_margin_deg',
-                              'bandwidth_hz']},
+                              'bandwidth_hz'],
+               'best': ['structure', 'kp', 'ki', 'gain_margin_db', 'phase_margin_deg',
+                        'tracking_bandwidth_hz', 'lead_enabled', 'lead', 'candidates']},
     'hysteresis': ['open_loop_emhe_pct', 'feedforward_emhe_pct', 'feedback_emhe_pct',
                    'feedback_erms_pct'],
     'step': ['rise_time_ms', 'settling_time_ms', 'steady_state_error_pct'],
@@ -89,12 +91,17 @@ def test_numbers_are_plausible(report):
     assert r['loop']['missed_steps'] == 0 and r['loop']['steps'] > 10000
     for f in ('50', '100'):                             # 2-DOF beats feedback alone
         assert r['sine'][f]['two_dof_erms_pct'] < r['sine'][f]['with_vc_erms_pct']
+    # the best feedback is the widest of the candidates, at the paper configuration's margins
+    b = r['design']['best']
+    assert b['tracking_bandwidth_hz'] == max(b['candidates'].values())
+    assert b['tracking_bandwidth_hz'] >= r['design']['with_notch']['tracking_bandwidth_hz']
+    assert b['gain_margin_db'] >= 7.0 and b['phase_margin_deg'] >= 45.0
 
 
 def test_bags_read_back_with_the_reported_counts(report):
     out, r = report
-    # 2 identification runs + the table: 3 multi-amplitude, step, 4 x 6 sines, 6 triangles
-    assert len(r['experiments']) == 2 + len(paper_experiments(quick=True)) == 36
+    # 2 identification runs + the table: 3 multi-amplitude, step, 4 x 7 sines, 7 triangles
+    assert len(r['experiments']) == 2 + len(paper_experiments(quick=True)) == 41
     for name, x in r['experiments'].items():
         bag = os.path.join(out, x['bag'])
         counts = topic_counts(bag)

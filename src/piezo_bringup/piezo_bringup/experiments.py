@@ -16,9 +16,11 @@ from piezo_compensation.core import metrics
 SINE_FREQS_HZ = (1, 10, 50, 100)
 SINE_AMPLITUDE_M, SINE_OFFSET_M = 30e-6, 37.5e-6        # 60 um peak to peak, mid-stroke
 NOMINAL_STROKE_M = 75e-6                                # data-sheet stroke at 150 V
-# Tracking gain sets of Table 2 and Fig. 15: ours (tuned on the identified model), 2-DOF,
-# and the paper's Table 1 gains on the same identified plant (like with like).
-TRACKING = ('without_vc', 'with_vc', 'two_dof', 'paper_gains_without_vc',
+# Tracking gain sets of Table 2 and Fig. 15: ours (tuned on the identified model), 2-DOF
+# with the paper's feedback (PI + notch) and with the best feedback at the same margins
+# (design_controller's 'best': PI [+ lead] [+ notch]), and the paper's Table 1 gains on the
+# same identified plant (like with like).
+TRACKING = ('without_vc', 'with_vc', 'two_dof', 'two_dof_best', 'paper_gains_without_vc',
             'paper_gains_with_vc')
 PAPER_GAINS = {'paper_gains_without_vc': (0.1, 100.0, False),
                'paper_gains_with_vc': (0.1, 400.0, True)}
@@ -104,10 +106,14 @@ def gain_sets(discrete_design: Mapping[str, Mapping[str, float]],
     75 um stroke of the data sheet), the paper's uncompensated open loop of Fig. 8;
     ``feedforward`` is the identified inverse P-I alone (Fig. 7).
     """
-    def closed(kp: float, ki: float, notch: bool, two_dof: bool = False) -> dict:
+    def closed(kp: float, ki: float, notch: bool, two_dof: bool = False,
+               lead: Mapping[str, float] | None = None) -> dict:
         return {'notch.enabled': notch, 'feedback.enabled': True, 'feedforward.enabled': True,
-                'pi.kp': kp, 'pi.ki': ki, 'two_dof.enabled': two_dof}
+                'pi.kp': kp, 'pi.ki': ki, 'two_dof.enabled': two_dof,
+                'lead.enabled': lead is not None,
+                **({} if lead is None else {f'lead.{k}': v for k, v in lead.items()})}
     wo, wi = discrete_design['without_notch'], discrete_design['with_notch']
+    best = discrete_design['best']
     sets = {
         'open_loop_linear': {'feedforward.enabled': False, 'feedback.enabled': False,
                              'two_dof.enabled': False, 'hysteresis.voltage_scale_v': 150.0,
@@ -118,6 +124,8 @@ def gain_sets(discrete_design: Mapping[str, Mapping[str, float]],
         'without_vc': closed(wo['kp'], wo['ki'], False),
         'with_vc': closed(wi['kp'], wi['ki'], True),
         'two_dof': closed(wi['kp'], wi['ki'], True, two_dof=True),
+        'two_dof_best': closed(best['kp'], best['ki'], bool(best['notch_enabled']),
+                               two_dof=True, lead=best['lead']),  # type: ignore[arg-type]
         'learned': dict(closed(wi['kp'], wi['ki'], True, two_dof=True),
                         **{'learning.enabled': True}),
     }
@@ -230,7 +238,7 @@ def evaluate(table: list[Experiment], runs: Mapping[str, Mapping[str, np.ndarray
     return res
 
 
-FIRST_SIGHT = ('without_vc', 'with_vc', 'two_dof')   # modes that do not learn
+FIRST_SIGHT = ('without_vc', 'with_vc', 'two_dof', 'two_dof_best')   # modes that do not learn
 
 
 def _best_first_sight(into: dict) -> None:

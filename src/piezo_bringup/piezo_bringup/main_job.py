@@ -109,6 +109,7 @@ class MainJob:
             'notch': dj['notch'], 'gain_margin_db': dd['gain_margin_db'],
             'without_notch': {k: dd['without_notch'][k] for k in keep},
             'with_notch': {k: dd['with_notch'][k] for k in keep},
+            'best': dd['best'],
             'continuous': dj['continuous'], 'two_dof': dj['two_dof'],
             'vc_sweep': dj['vc_sweep']}
         self.progress.step('loading the identified and designed coefficients '

@@ -38,7 +38,8 @@ LEARNED_TARGET = {f: (p1 if f in ('1', '10') else p1 / 3) for f, (_, p1) in PAPE
 LEARNED_TRIANGLE_TARGET = 0.3
 CALIBRATION = ' (calibration target of the simulated stage)'
 LABEL = {'without_vc': 'without VC (tuned)', 'with_vc': 'with VC (tuned)',
-         'two_dof': '2-DOF', 'paper_gains_without_vc': 'paper gains without VC',
+         'two_dof': '2-DOF', 'two_dof_best': '2-DOF, best feedback',
+         'paper_gains_without_vc': 'paper gains without VC',
          'paper_gains_with_vc': 'paper gains with VC', 'learned': 'learned (ILC, 2-DOF)'}
 COLUMNS = (*TRACKING, 'learned')      # Table 2 and Fig. 16, one column / row per gain set
 
@@ -77,6 +78,11 @@ def _rows(R: Mapping) -> list[Row]:
          f"{wo['tracking_bandwidth_hz']:.0f} / {wi['tracking_bandwidth_hz']:.0f}", '-', ''),
         ('tracking bandwidth with / without notch (target >= 2)',
          wi['tracking_bandwidth_hz'] / wo['tracking_bandwidth_hz'], '-', 'x2'),
+        ('best feedback at the same margins (column "2-DOF, best feedback"): '
+         'GM dB / PM deg / tracking BW Hz',
+         f"{_best_structure(d['best'])}: {d['best']['gain_margin_db']:.2f} / "
+         f"{d['best']['phase_margin_deg']:.0f} / {d['best']['tracking_bandwidth_hz']:.0f}",
+         '-', ''),
         ('step rise time 10-90 % [ms]', s['rise_time_ms'], 0.7, ''),
         ('step settling time 5 % [ms]', s['settling_time_ms'], 2.0, ''),
         ('step steady-state error [%]', s['steady_state_error_pct'], 0.0, ''),
@@ -98,6 +104,15 @@ def _rows(R: Mapping) -> list[Row]:
     rows.append((f"50 Hz triangle e_rms learned, period {t['learned_periods']} [%]",
                  t['learned_erms_pct'], '-', LEARNED_TRIANGLE_TARGET))
     return rows
+
+
+def _best_structure(b: Mapping) -> str:
+    """'PI + lead (zero 2500 Hz, pole 7500 Hz), kp 0.3, ki 1778' and the like."""
+    lead = b.get('lead')
+    sec = '' if not lead else (f" (zero {lead['zero_hz']:.0f} Hz, pole {lead['pole_hz']:.0f} Hz"
+                               + (f", low-pass {lead['lowpass_hz']:.0f} Hz"
+                                  if lead['lowpass_hz'] else '') + ')')
+    return f"{b['structure']}{sec}, kp {b['kp']:.3g}, ki {b['ki']:.4g}"
 
 
 def _fmt(x: object) -> str:

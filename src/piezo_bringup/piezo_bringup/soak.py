@@ -144,6 +144,8 @@ class Soak:
         activate(self.driver)
         self.injected = self.detected = self.recovered = 0
         self.failures = []
+        self.note = ''                 # why the fault being injected went undetected
+        self.sim_start_s = 0.0         # longest wait for a restarted sim to find its peers
         self._last_pub = 0.0
 
     # ------------------------------------------------------------ helpers
@@ -214,10 +216,22 @@ class Soak:
         self.sim.destroy_node()
         self.sim = SimNode(cli_args=self.sim_args)
         self.ex.add_node(self.sim)
-        # the new sim starts its clock once it has discovered the compensation node: ~0.1 s
-        # when quiet, more than 3 s beside two busy processes (a reset before it starts
-        # would be followed by a stream-stopped fault of the new, silent stream)
-        ok = self.spin(15.0, lambda: self.comp.loop.fault and self.sim.k > 100)
+        # Judged by what the new sim saw, not by a wall-clock budget: it starts its clock
+        # once it has discovered the compensation node (~0.1 s when quiet, more than 15 s
+        # once beside two busy processes and a CI run); from then on the compensation node
+        # must latch the restart (sample index back to 0) within its first samples. (A
+        # reset before the new sim starts would be followed by a stream-stopped fault.)
+        t0 = time.monotonic()
+        if not self.spin(120.0, lambda: self.sim.clock_started):
+            self.note = 'the new sim did not discover its peers within 120 s '
+            return False
+        self.sim_start_s = max(self.sim_start_s, time.monotonic() - t0)
+        k0 = self.sim.k
+        ok = self.spin(120.0, lambda: self.comp.loop.fault and self.sim.k > 100
+                       or self.sim.k - k0 > SIM_RATE)
+        ok = ok and self.comp.loop.fault
+        if not ok:
+            self.note = f'no fault within {self.sim.k - k0} samples of the new sim '
         self.mon[''].resync()
         return ok
 
@@ -234,10 +248,11 @@ class Soak:
     def inject(self, i, faults=FAULTS):
         name = faults[i % len(faults)]
         self.injected += 1
+        self.note = ''
         if getattr(self, f'f_{name}')():
             self.detected += 1
         else:
-            self.failures.append(f'{name}: not detected (faults latched: '
+            self.failures.append(f'{name}: not detected {self.note}(faults latched: '
                                  f'{self.comp.loop.fault_reason!r}, '
                                  f'{self.driver.core.fault_reason!r}; sim missed commands '
                                  f'{self.sim.missed_commands}, stale {self.sim.stale_commands})')
@@ -284,6 +299,7 @@ class Soak:
                 f'detected {self.detected} recovered {self.recovered}  invariant breaks '
                 f'{self.breaks()}  DAC writes checked {self.dac_log.checked} '
                 f'(unchecked {self.dac_log.unchecked})  index gaps {self.index_gaps()}  '
+                f'restarted sim found its peers within {self.sim_start_s:.1f} s  '
                 f'RSS {rss0:.1f} -> {rss_mb():.1f} MB')
 
 

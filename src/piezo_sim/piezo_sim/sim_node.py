@@ -130,6 +130,11 @@ class SimNode(Node):
             self.create_timer(1.0 / self.rate_hz, self._on_free_run, clock=steady)
         self.create_timer(1.0, self._publish_diagnostics, clock=steady)
 
+    @property
+    def clock_started(self) -> bool:
+        """Stepping: free-running, or in lockstep once its peers were discovered."""
+        return self._started
+
     def _stamp(self, k):
         ns = int(round(k * 1e9 / self.rate_hz))
         t = Time(sec=ns // 10**9, nanosec=ns % 10**9)

@@ -1,8 +1,10 @@
 """One control sample of the integrated controller (Fig. 11 of the paper).
 
-reference -> clamp to position limits -> (-measured) -> PI -> notch -> inverse P-I ->
-voltage clamp and slew limit -> voltage.  Switches: ``feedback_enabled`` off means the PI
-is bypassed (its output is the reference: open-loop); ``notch_enabled`` off bypasses the
+reference -> clamp to position limits -> (-measured) -> PI -> [lead] -> notch -> inverse
+P-I -> voltage clamp and slew limit -> voltage.  Switches: ``feedback_enabled`` off means the
+PI is bypassed (its output is the reference: open-loop); ``lead_enabled`` on puts the
+phase-lead section of ``lead.py`` after the PI (not in the paper: a feedback that buys
+bandwidth, tuned by ``design.autotune_lead``); ``notch_enabled`` off bypasses the
 notch; ``feedforward_enabled`` off replaces the inverse P-I with the linear map
 v = voltage_scale_v * y / position_scale_m (the paper's uncompensated open loop, Fig. 8).
 
@@ -17,6 +19,7 @@ from dataclasses import dataclass, field, replace
 from typing import Any
 
 from .hysteresis import HysteresisParams, ModifiedPrandtlIshlinskii, monotonic_input_limit_m
+from .lead import LeadParams, lead_biquad_coefficients
 from .limits import OutputLimiter, VoltageLimits
 from .notch import Biquad, NotchParams, biquad_coefficients
 from .pi_controller import PIController
@@ -30,6 +33,8 @@ class ChainConfig:
     feedback_enabled: bool = True
     hysteresis: HysteresisParams = field(default_factory=HysteresisParams)
     notch: NotchParams = field(default_factory=NotchParams)
+    lead_enabled: bool = False
+    lead: LeadParams = field(default_factory=LeadParams)
     kp: float = 0.1
     ki: float = 100.0
     limits: VoltageLimits = field(default_factory=VoltageLimits)
@@ -43,6 +48,8 @@ class ChainConfig:
             raise ValueError('rate_hz must be > 0')
         self.hysteresis.validated()
         self.notch.validated(self.rate_hz)
+        if self.lead_enabled:          # off, its frequencies may be anything (any rate)
+            self.lead.validated(self.rate_hz)
         self.limits.validated()
         for name in ('kp', 'ki'):
             g = getattr(self, name)
@@ -68,6 +75,7 @@ class CompensationChain:
         self.ts = 1.0 / config.rate_hz
         self.inverse = ModifiedPrandtlIshlinskii(config.hysteresis)
         self.notch = Biquad(biquad_coefficients(config.notch, config.rate_hz))
+        self.lead = Biquad(_lead_coefficients(config))
         self.pi = PIController(config.kp, config.ki, self.ts)
         self.limiter = OutputLimiter(config.limits, self.ts, initial_voltage_v)
         self._set_integral_bounds(config)
@@ -106,10 +114,14 @@ class CompensationChain:
             self._inverse_limit_m = self._inverse_input_limit(config)
         if config.notch != old.notch:
             self.notch.set_coefficients(biquad_coefficients(config.notch, config.rate_hz))
+        if (config.lead_enabled, config.lead) != (old.lead_enabled, old.lead):
+            self.lead.set_coefficients(_lead_coefficients(config))
         if (config.kp, config.ki) != (old.kp, old.ki):
             self.pi.set_gains(config.kp, config.ki)
         if config.limits != old.limits:
             self.limiter.set_limits(config.limits, self.ts)
+        if config.lead_enabled and not old.lead_enabled:
+            self.lead.reset_to(self.pi_output_m)    # engage without a transient
         if config.notch_enabled and not old.notch_enabled:
             self.notch.reset_to(self.pi_output_m)   # engage without a transient
         if config.feedback_enabled and not old.feedback_enabled:
@@ -132,6 +144,7 @@ class CompensationChain:
         self.pi.frozen = False
         self.pi.reset(0.0)
         self.inverse.reset()
+        self.lead.reset_to(0.0)
         self.notch.reset_to(0.0)
 
     def _inverse_step(self, u: float) -> float:
@@ -155,11 +168,29 @@ class CompensationChain:
         self.voltage_v = self.limiter.step(voltage_v)
         return self.voltage_v
 
+    def _feedback(self, c: ChainConfig, r: float, measured_m: float) -> float:
+        """PI on the error (anti-windup from the last stage's flags and the inverse's input
+        clamp), then the lead section when it is on."""
+        lim = self.limiter
+        e = r - measured_m
+        self.error_m = e
+        clamped = self.inverse_clamped
+        u = self.pi.step(e, lim.saturated_high or clamped > 0 or (lim.slew_limited and e > 0.0),
+                         lim.saturated_low or clamped < 0 or (lim.slew_limited and e < 0.0))
+        self.pi_output_m = u
+        return self.lead.step(u) if c.lead_enabled else u
+
+    def _open_loop(self, r: float, measured_m: float) -> float:
+        self.error_m = r - measured_m
+        self.pi_output_m = r
+        return r
+
     def _switch_feedforward(self, feedforward_m: float | None) -> None:
         # Bumpless 2-DOF switching: with the feedforward on, u = u_ff + N(PI); the PI
         # integral (and the notch state) hand over / take back the feedforward's value.
         shift = -feedforward_m if feedforward_m is not None else self._ff_last
         self.pi.integral += shift
+        self.lead.reset_to(self.pi_output_m + shift)
         self.notch.reset_to(self.pi_output_m + shift)
         self._ff_active = feedforward_m is not None
 
@@ -195,17 +226,9 @@ class CompensationChain:
         if (ff is not None) != self._ff_active and c.feedback_enabled:
             self._switch_feedforward(ff)
         if c.feedback_enabled:
-            e = r - measured_m
-            self.error_m = e
-            clamped = self.inverse_clamped
-            u = self.pi.step(e, lim.saturated_high or clamped > 0
-                             or (lim.slew_limited and e > 0.0),
-                             lim.saturated_low or clamped < 0
-                             or (lim.slew_limited and e < 0.0))
+            u = self._feedback(c, r, measured_m)
         else:
-            self.error_m = r - measured_m
-            u = r
-        self.pi_output_m = u
+            u = self._open_loop(r, measured_m)
         if c.notch_enabled:
             u = self.notch.step(u)
         self.notch_output_m = u
@@ -219,3 +242,11 @@ class CompensationChain:
             v = h.voltage_scale_v * u / h.position_scale_m
         self.voltage_v = lim.step(v)
         return self.voltage_v
+
+
+def _lead_coefficients(c: ChainConfig) -> tuple[float, ...]:
+    """The lead section's biquad; a pass-through while it is off (its frequencies may then
+    be invalid at this rate: a placeholder must not stop a configuration)."""
+    if not c.lead_enabled:
+        return (1.0, 0.0, 0.0, 0.0, 0.0)
+    return lead_biquad_coefficients(c.lead, c.rate_hz)

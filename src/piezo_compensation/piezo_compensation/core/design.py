@@ -19,6 +19,7 @@ import numpy as np
 from control.xferfcn import TransferFunction
 from numpy import ndarray
 
+from .lead import LeadParams, lead_discrete, lead_tf
 from .models import VibrationModel
 from .notch import NotchParams, notch_discrete, notch_tf
 
@@ -102,6 +103,10 @@ def notch_sys(notch_params: NotchParams, rate_hz: float | None = None) -> Transf
     return notch_tf(notch_params) if rate_hz is None else notch_discrete(notch_params, rate_hz)
 
 
+def lead_sys(lead_params: LeadParams, rate_hz: float | None = None) -> TransferFunction:
+    return lead_tf(lead_params) if rate_hz is None else lead_discrete(lead_params, rate_hz)
+
+
 def response(sys: TransferFunction, f_hz: ndarray) -> ndarray:
     """Complex frequency response at f_hz (continuous or discrete system)."""
     return np.asarray(sys(np.exp(2j * np.pi * f_hz * sys.dt) if sys.isdtime() else
@@ -149,15 +154,26 @@ def figures_from_response(L: ndarray, f_hz: ndarray) -> LoopFigures:
                        edge_db)
 
 
+def _filters_response(f: ndarray, rate_hz: float | None, notch_params: NotchParams | None,
+                      lead_params: LeadParams | None) -> ndarray:
+    """[lead] * [notch], the sections between the PI and the plant."""
+    r = np.ones(len(f), complex)
+    if notch_params is not None:
+        r = r * response(notch_sys(notch_params, rate_hz), f)
+    if lead_params is not None:
+        r = r * response(lead_sys(lead_params, rate_hz), f)
+    return r
+
+
 def loop_figures(model: VibrationModel, kp: float, ki: float,
                  notch_params: NotchParams | None = None, rate_hz: float | None = None,
-                 f_hz: ndarray | None = None, delay_samples: int = 1) -> LoopFigures:
-    """Margins and bandwidth of the loop PI [* notch] * plant."""
+                 f_hz: ndarray | None = None, delay_samples: int = 1,
+                 lead_params: LeadParams | None = None) -> LoopFigures:
+    """Margins and bandwidth of the loop PI [* lead] [* notch] * plant."""
     f = model_grid_hz(model, rate_hz) if f_hz is None else f_hz
     L = plant_response(model, f, rate_hz, delay_samples) * response(pi_tf(kp, ki, rate_hz), f)
-    if notch_params is not None:
-        L = L * response(notch_sys(notch_params, rate_hz), f)
-    return figures_from_response(L, f)
+    return figures_from_response(L * _filters_response(f, rate_hz, notch_params, lead_params),
+                                 f)
 
 
 def plant_gain_margin_db(model: VibrationModel, notch_params: NotchParams | None = None,
@@ -189,7 +205,8 @@ def autotune_pi(model: VibrationModel, notch_params: NotchParams | None = None,
                 rate_hz: float | None = None, gm_min_db: float = 7.0, pm_min_deg: float = 45.0,
                 peak_max_db: float = 3.0, kp_grid: ndarray | None = None,
                 ki_grid: ndarray | None = None, s_at_1hz_max: float = 0.01,
-                delay_samples: int = 1) -> TuningResult:
+                delay_samples: int = 1, lead_params: LeadParams | None = None
+                ) -> TuningResult:
     """PI gains of largest tracking bandwidth (|S| < -3 dB) meeting GM, PM and |T| peak,
     with |L| at the top of the model's band at least GM below 0 dB (``edge_margin_db``).
 
@@ -200,9 +217,8 @@ def autotune_pi(model: VibrationModel, notch_params: NotchParams | None = None,
     gains meet it, the looser bounds of ``S_AT_1HZ_STEPS`` are tried in turn.
     """
     f = model_grid_hz(model, rate_hz, n=1500)
-    base = plant_response(model, f, rate_hz, delay_samples)
-    if notch_params is not None:
-        base = base * response(notch_sys(notch_params, rate_hz), f)
+    base = plant_response(model, f, rate_hz, delay_samples) * \
+        _filters_response(f, rate_hz, notch_params, lead_params)
     kp_grid = np.linspace(0.0, 1.5, 61) if kp_grid is None else kp_grid
     ki_grid = np.logspace(1, 5, 81) if ki_grid is None else ki_grid
     i1 = int(np.argmin(np.abs(f - 1.0)))
@@ -210,12 +226,29 @@ def autotune_pi(model: VibrationModel, notch_params: NotchParams | None = None,
     integral = response(pi_tf(0.0, 1.0, rate_hz), f)
     s_1hz = {(float(kp), float(ki)): abs(1.0 / (1.0 + base[i1] * (kp + ki * integral[i1])))
              for kp in kp_grid for ki in ki_grid}
-    figures = {}            # margins are the costly part: each pair once, only when needed
+    # The tracking bandwidth of every pair, and two of the conditions (the |T| peak, |L| at
+    # the top of the band), vectorised a kp row at a time; the margins, the costly part, only
+    # for the pairs left, in order of falling bandwidth until one meets them: the same pick
+    # as checking every pair (ties keep the grid order), ~10x faster.
+    tbw = {}
+    s_limit, t_limit = 10 ** (-3 / 20), 10 ** (peak_max_db / 20)
+    edge_limit = 10 ** (-gm_min_db / 20)
+    ki_arr = np.asarray(ki_grid, float)
+    for kp in kp_grid:
+        L = base[None, :] * (kp + ki_arr[:, None] * integral[None, :])
+        s_mag = np.abs(1.0 / (1.0 + L))
+        above = s_mag > s_limit
+        first = np.where(above.any(axis=1), above.argmax(axis=1), len(f) - 1)
+        possible = (np.max(np.abs(L) * s_mag, axis=1) <= t_limit) & \
+            (np.abs(L[:, -1]) <= edge_limit)
+        for ki, i, ok in zip(ki_arr, first, possible):
+            if ok:
+                tbw[(float(kp), float(ki))] = float(f[i])
+    figures = {}            # each pair once, only when needed
     for bound in sorted({s_at_1hz_max, *(b for b in S_AT_1HZ_STEPS if b > s_at_1hz_max)}):
-        best = None
-        for key, s1 in s_1hz.items():
-            if s1 > bound:
-                continue
+        ranked = sorted((k for k, s1 in s_1hz.items() if s1 <= bound and k in tbw),
+                        key=lambda k: -tbw[k])
+        for key in ranked:
             if key not in figures:
                 figures[key] = figures_from_response(base * (key[0] + key[1] * integral), f)
             fig = figures[key]
@@ -223,14 +256,64 @@ def autotune_pi(model: VibrationModel, notch_params: NotchParams | None = None,
                     and fig.edge_margin_db >= gm_min_db
                     and fig.phase_margin_deg >= pm_min_deg and fig.peak_db <= peak_max_db):
                 continue
-            if best is None or fig.tracking_bandwidth_hz > best[1].tracking_bandwidth_hz:
-                best = (key, fig)
-        if best is not None:
-            (kp, ki), _ = best
+            kp, ki = key
             return TuningResult(kp, ki, loop_figures(model, kp, ki, notch_params, rate_hz,
-                                                     delay_samples=delay_samples),
+                                                     delay_samples=delay_samples,
+                                                     lead_params=lead_params),
                                 len(s_1hz), bound)
     raise ValueError('no PI gains on the grid meet the margins; relax them or check the model')
+
+
+# ---------------------------------------------------------------- PI + lead
+# Lead zeros tried, as shares of the rate (1, 1.6, 2.5 kHz at 20 kHz), the pole a multiple
+# of the zero, the low-pass off or at a quarter of the rate: 12 sections at most (fewer at
+# low rates, where poles pass 0.45 rate_hz), each with the PI tuned on the full grid (~1 s
+# each; a coarse grid first ranked the sections wrongly: its best was worse than PI alone).
+LEAD_ZEROS_PER_RATE = (0.05, 0.08, 0.125)
+LEAD_POLE_RATIOS = (3.0, 5.0)
+LEAD_LOWPASS_PER_RATE = (0.0, 0.25)
+
+
+@dataclass
+class LeadTuning:
+    lead: LeadParams
+    pi: TuningResult
+    candidates: int
+
+
+def lead_candidates(rate_hz: float) -> list[LeadParams]:
+    out = []
+    for zero in LEAD_ZEROS_PER_RATE:
+        for ratio in LEAD_POLE_RATIOS:
+            for lp in LEAD_LOWPASS_PER_RATE:
+                p = LeadParams(zero * rate_hz, zero * ratio * rate_hz, lp * rate_hz)
+                try:
+                    out.append(p.validated(rate_hz))
+                except ValueError:
+                    continue            # the pole (or low-pass) beyond 0.45 rate_hz
+    return out
+
+
+def autotune_lead(model: VibrationModel, notch_params: NotchParams | None, rate_hz: float,
+                  gm_min_db: float = 7.0, pm_min_deg: float = 45.0) -> LeadTuning:
+    """PI + lead of largest tracking bandwidth with the margins ``autotune_pi`` asks for.
+
+    The lead cannot take out delay; what it gives back is phase near crossover, and the
+    gain margin limits how much (measured on eq. 8 as identified, 20 kHz, GM 7 dB: PI
+    205 Hz, PI + lead 213 Hz). ValueError when no section admits gains."""
+    best: tuple[float, LeadParams, TuningResult] | None = None
+    candidates = lead_candidates(rate_hz)
+    for p in candidates:
+        try:
+            r = autotune_pi(model, notch_params, rate_hz, gm_min_db, pm_min_deg, lead_params=p)
+        except ValueError:
+            continue
+        bw = r.figures.tracking_bandwidth_hz
+        if best is None or bw > best[0]:
+            best = (bw, p, r)
+    if best is None:
+        raise ValueError('no lead section admits PI gains that meet the margins')
+    return LeadTuning(best[1], best[2], len(candidates))
 
 
 # ---------------------------------------------------------------- what the notch can give

@@ -41,6 +41,7 @@ from scipy import signal
 
 from . import feedforward
 from .chain import ChainConfig
+from .lead import lead_biquad_coefficients
 from .notch import biquad_coefficients
 
 TABLE_FILE_FORMAT = 'piezo_learning_tables/1'
@@ -105,8 +106,11 @@ def loop_response(config: ChainConfig, taps: tuple[float, ...], two_dof: bool, f
         _, n = signal.freqz([b0, b1, b2], [1.0, a1, a2], worN=f_hz, fs=rate)
     if not config.feedback_enabled:
         return np.ones_like(z) if two_dof else n / f_inv
+    if config.lead_enabled:
+        b0, b1, b2, a1, a2 = lead_biquad_coefficients(config.lead, rate)
+        n = n * signal.freqz([b0, b1, b2], [1.0, a1, a2], worN=f_hz, fs=rate)[1]
     with np.errstate(divide='ignore', invalid='ignore'):
-        c = (config.kp + config.ki / (rate * (z - 1.0))) * n   # PI (forward Euler) * notch
+        c = (config.kp + config.ki / (rate * (z - 1.0))) * n   # PI (fwd Euler) * lead * notch
         c[f_hz == 0] = 1e12                                   # the integrator at DC
         return (c + (f_inv if two_dof else 0.0)) / (f_inv + c)
 

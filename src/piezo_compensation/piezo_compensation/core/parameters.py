@@ -17,6 +17,7 @@ from .chain import ChainConfig
 from .control_loop import LoopSettings
 from .feedforward import validate_taps
 from .hysteresis import HysteresisParams
+from .lead import LeadParams
 from .learning import LearningSettings
 from .limits import VoltageLimits
 from .notch import NotchParams
@@ -47,6 +48,13 @@ SPECS = (
               'inverse P-I hysteresis compensation on (off: linear volts per metre)'),
     ParamSpec('notch.enabled', _D.notch_enabled, 'notch filter (eq. 7) on'),
     ParamSpec('feedback.enabled', _D.feedback_enabled, 'PI feedback on (off: open loop)'),
+    ParamSpec('lead.enabled', _D.lead_enabled,
+              'phase-lead section after the PI (not in the paper; design_controller tunes it '
+              'with the PI, "best" design)'),
+    ParamSpec('lead.zero_hz', _D.lead.zero_hz, 'lead zero [Hz], < lead.pole_hz'),
+    ParamSpec('lead.pole_hz', _D.lead.pole_hz, 'lead pole [Hz], < 0.45 rate_hz'),
+    ParamSpec('lead.lowpass_hz', _D.lead.lowpass_hz,
+              'low-pass pole after the lead [Hz], < 0.45 rate_hz; 0 = none'),
     ParamSpec('hysteresis.p1', _D.hysteresis.p1, 'cubic coefficient of g(y) (eq. 2) [-]'),
     ParamSpec('hysteresis.p2', _D.hysteresis.p2, 'linear coefficient of g(y) (eq. 2) [-]'),
     ParamSpec('hysteresis.weights', list(_D.hysteresis.weights),
@@ -110,7 +118,7 @@ SPECS = (
               'table [-]'),
 )
 SPEC_BY_NAME = {s.name: s for s in SPECS}
-_BOOL = {'feedforward.enabled', 'notch.enabled', 'feedback.enabled', 'lockstep',
+_BOOL = {'feedforward.enabled', 'notch.enabled', 'feedback.enabled', 'lead.enabled', 'lockstep',
          'fast_loop.enabled',
          'two_dof.enabled', 'two_dof.stream_preview', 'learning.enabled'}
 _ARRAYS = {'hysteresis.weights', 'hysteresis.thresholds', 'two_dof.fir_taps'}
@@ -164,6 +172,9 @@ def config_from_values(values: ParamValues) -> ChainConfig:
             voltage_scale_v=_number(values, 'hysteresis.voltage_scale_v')),
         notch=NotchParams(_number(values, 'notch.f0_hz'), _number(values, 'notch.zeta1'),
                           _number(values, 'notch.zeta2')),
+        lead_enabled=values['lead.enabled'],
+        lead=LeadParams(_number(values, 'lead.zero_hz'), _number(values, 'lead.pole_hz'),
+                        _number(values, 'lead.lowpass_hz')),
         kp=_number(values, 'pi.kp'), ki=_number(values, 'pi.ki'),
         limits=VoltageLimits(_number(values, 'limits.voltage_min_v'),
                              _number(values, 'limits.voltage_max_v'),

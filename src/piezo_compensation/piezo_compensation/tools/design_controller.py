@@ -5,10 +5,13 @@
 
 Prints plant gain margins with and without the notch, the paper's Table 1 gains and the
 automatic tuning (largest bandwidth with GM >= 7 dB, PM >= 45 deg), for the continuous
-model and for the discrete loop at --rate-hz (ZOH + one sample of computation delay).
-The YAML is a ROS parameter file with notch.* and pi.* of the with-notch design, and
-two_dof.fir_taps: the stable inverse of the model for 2-DOF tracking (feedforward.py;
-enable it with two_dof.enabled).
+model and for the discrete loop at --rate-hz (ZOH + one sample of computation delay), and
+the best feedback at the same margins on the discrete loop: of PI, PI + notch, PI + lead
+and PI + lead + notch, the one of largest tracking bandwidth (``lead.py``; not in the paper).
+The YAML is a ROS parameter file with notch.* and pi.* of the with-notch design (the
+paper's; ``--feedback best``: the best one, lead.* included), and two_dof.fir_taps: the
+stable inverse of the model for 2-DOF tracking (feedforward.py; enable it with
+two_dof.enabled).
 """
 
 import argparse
@@ -102,6 +105,32 @@ def run_design(model, rate_hz, gm_min_db=7.0, pm_min_deg=45.0, notch_width=None)
     return notch, out
 
 
+def best_feedback(model, notch, rate_hz, discrete, gm_min_db, pm_min_deg):
+    """The feedback of largest tracking bandwidth on the discrete loop at the same margins:
+    PI and PI + notch as tuned in ``discrete``, PI + lead and PI + lead + notch tuned here
+    (``design.autotune_lead``). Returns the pick with every candidate's bandwidth."""
+    options = [('PI', discrete['without_notch'], False, None)]
+    if discrete['with_notch'] is not None:
+        options.append(('PI + notch', discrete['with_notch'], True, None))
+    for n in ((None, notch) if notch is not None else (None,)):
+        try:
+            lt = design.autotune_lead(model, n, rate_hz, gm_min_db, pm_min_deg)
+        except ValueError:
+            continue
+        tuned = {'kp': lt.pi.kp, 'ki': lt.pi.ki, **lt.pi.figures.as_dict(),
+                 's_at_1hz_max': lt.pi.s_at_1hz_max}
+        lead = {'zero_hz': lt.lead.zero_hz, 'pole_hz': lt.lead.pole_hz,
+                'lowpass_hz': lt.lead.lowpass_hz}
+        options.append(('PI + lead + notch' if n is not None else 'PI + lead', tuned,
+                        n is not None, lead))
+    name, tuned, with_notch, lead = max(options, key=lambda o: o[1]['tracking_bandwidth_hz'])
+    keep = ('kp', 'ki', 'gain_margin_db', 'phase_margin_deg', 'bandwidth_hz',
+            'tracking_bandwidth_hz', 's_at_1hz_max')
+    return {'structure': name, **{k: tuned[k] for k in keep}, 'notch_enabled': with_notch,
+            'lead_enabled': lead is not None, 'lead': lead,
+            'candidates': {o[0]: o[1]['tracking_bandwidth_hz'] for o in options}}
+
+
 def run_two_dof(model, rate_hz, preview_samples, cutoff_hz, stop_hz, feedback_bandwidth_hz):
     fir = feedforward.design_inverse_fir(model, rate_hz, preview_samples, cutoff_hz, stop_hz)
     return fir, {'preview_samples': fir.preview_samples, 'cutoff_hz': fir.cutoff_hz,
@@ -142,6 +171,10 @@ def main(argv=None):
     ap.add_argument('--notch-width', default='model',
                     help="notch zeta2: 'model' (zeta2 = 1 as the model's notch comes, the "
                          "default), 'auto' (tuned jointly with the PI) or a number")
+    ap.add_argument('--feedback', choices=('paper', 'best'), default='paper',
+                    help="what --out holds: 'paper' (PI + notch, as in the paper) or 'best' "
+                         '(of PI, PI + notch, PI + lead, PI + lead + notch, the largest '
+                         'tracking bandwidth at the same margins)')
     ap.add_argument('--json', action='store_true', help='one JSON document on stdout')
     a = ap.parse_args(argv)
     try:
@@ -151,7 +184,11 @@ def main(argv=None):
         notch, out = run_design(model, a.rate_hz, a.gm_min_db, a.pm_min_deg, width)
         out['discrete_plant'] = (f'as identified, its {model.delay_s * 1e6:.1f} us delay included'
                                  if model.delay_s > 0 else 'ZOH + 1 sample delay')
+        out['discrete']['best'] = best_feedback(model, notch, a.rate_hz, out['discrete'],
+                                                a.gm_min_db, a.pm_min_deg)
         d = out['discrete']['with_notch' if notch is not None else 'without_notch']
+        if a.feedback == 'best':
+            d = out['discrete']['best']
         fir, out['two_dof'] = run_two_dof(model, a.rate_hz, a.preview_samples,
                                           a.ff_cutoff_hz, a.ff_stop_hz, d['bandwidth_hz'])
     except (ValueError, OSError) as exc:
@@ -170,10 +207,18 @@ def _write_parameters(a, notch, out, fir, d):
     """The design as a ROS parameter file, with where it came from in its header."""
     values = {'pi.kp': d['kp'], 'pi.ki': d['ki'], 'two_dof.fir_taps': list(fir.taps),
               'learning.cutoff_hz': out['two_dof']['learning_cutoff_hz']}
-    if notch is not None:
+    lead = d.get('lead') if a.feedback == 'best' else None
+    values['lead.enabled'] = lead is not None
+    if lead is not None:
+        values.update({f'lead.{k}': v for k, v in lead.items()})
+    if a.feedback == 'best' and not d['notch_enabled']:
+        values = {'notch.enabled': False, **values}
+        what = f"{d['structure']} (the best feedback at the same margins)"
+    elif notch is not None:
         values = {'notch.enabled': True, 'notch.f0_hz': notch.f0_hz,
                   'notch.zeta1': notch.zeta1, 'notch.zeta2': notch.zeta2, **values}
-        what = 'Notch (eq. 7) and PI (eq. 11)'
+        what = 'Notch (eq. 7) and PI (eq. 11)' if lead is None else \
+            f"{d['structure']} (the best feedback at the same margins)"
     else:
         values = {'notch.enabled': False, **values}
         what = f'PI (eq. 11) without a notch ({out["notch_unusable"]})'
@@ -219,6 +264,14 @@ def _print_summary(a, notch, out):
             if r['s_at_1hz_max'] > 0.01:
                 print(f'{"":34s} (no gains reach |S(1 Hz)| <= 0.01 here: tuned for '
                       f"<= {r['s_at_1hz_max']:g})")
+    b = out['discrete']['best']
+    lead = '' if b['lead'] is None else (
+        f", lead zero {b['lead']['zero_hz']:.0f} Hz, pole {b['lead']['pole_hz']:.0f} Hz"
+        + (f", low-pass {b['lead']['lowpass_hz']:.0f} Hz" if b['lead']['lowpass_hz'] else ''))
+    print(f"best feedback at the same margins: {b['structure']}: kp {b['kp']:.3f}, ki "
+          f"{b['ki']:.1f}{lead}; GM {b['gain_margin_db']:.2f} dB, PM "
+          f"{b['phase_margin_deg']:.1f} deg, |S| < -3 dB to {b['tracking_bandwidth_hz']:.1f} Hz"
+          ' (' + ', '.join(f'{k} {v:.0f} Hz' for k, v in b['candidates'].items()) + ')')
     t = out['two_dof']
     print(f"2-DOF inverse: {t['taps']} taps, preview {t['preview_samples']} samples "
           f"({t['preview_samples'] / a.rate_hz * 1e3:.1f} ms), full gain to {t['cutoff_hz']:g} "
