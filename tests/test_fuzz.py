@@ -174,5 +174,9 @@ def test_c2_fuzzed_parameter_sets_are_validated_and_the_node_keeps_answering(gra
     assert g.spin_until(lambda: g.states[-1].sample_index > k + 1000, 20)
     _still_answers(g)
     assert _check_against_limits_in_force(g.states[first:], switches) > 1000
-    assert max(s.voltage_v for s in g.states[first:]) > 10.0
+    # the stage was driven while the sets came (not a check of limits on a stage at 0 V):
+    # an early accepted set may slow the slew or make a detector trip (the fixed sequence of
+    # sets does: a slew rate near 0.5 V/ms and an instability share near 0), after which the
+    # safe state holds, so the bound is what the first milliseconds of the ramp reach
+    assert max(s.voltage_v for s in g.states[first:]) > 5.0
     assert counts['sets'] >= 1_000 and 0 < counts['accepted'] < counts['sets']

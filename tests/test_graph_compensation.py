@@ -96,3 +96,26 @@ def test_stopped_displacement_stream_latches_the_safe_state(graph):
     sim.destroy_node()                        # after the events queued for it drained
     assert 'displacement stream stopped' in graph.comp.loop.chain.fault_reason
     assert graph.comp.loop.chain.pi.frozen
+
+
+def test_a_reference_beyond_the_identified_stroke_is_flagged(graph):
+    """identify_hysteresis writes the displacement range it fitted; a run or a setpoint
+    beyond it is reported (the inverse P-I extrapolates there), one within it is not."""
+    assert not _set(graph, _param('hysteresis.identified_min_m', 50e-6),
+                    _param('hysteresis.identified_max_m', 10e-6)).successful
+    assert _set(graph, _param('hysteresis.identified_min_m', 1e-6),
+                _param('hysteresis.identified_max_m', 60e-6)).successful
+    within = graph.start_trajectory(kind='sine', amplitude=20e-6, offset=30e-6,
+                                    frequency_hz=100.0, duration_s=0.01)
+    assert within.success and 'warning' not in within.message, within.message
+    beyond = graph.start_trajectory(kind='sine', amplitude=30e-6, offset=37.5e-6,
+                                    frequency_hz=100.0, duration_s=0.01)
+    assert beyond.success
+    assert 'beyond the 1.00-60.00 um the hysteresis was identified over' in beyond.message
+    assert '7.50-67.50 um' in beyond.message
+    assert graph.comp.outside_identified_range == 1
+    pub = graph.probe.create_publisher(Setpoint, 'setpoint', DATA_QOS)
+    graph.spin_until(lambda: graph.probe.count_subscribers('setpoint') > 0, 5)
+    pub.publish(Setpoint(position_m=65e-6))
+    assert graph.spin_until(lambda: graph.comp.outside_identified_range == 2, 10)
+    assert graph.comp.loop.setpoint_m == 65e-6             # flagged, not refused

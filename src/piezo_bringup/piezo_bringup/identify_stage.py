@@ -42,6 +42,7 @@ from .run_graph import default_discovery
 TOUCHED = ('feedforward.enabled', 'feedback.enabled', 'notch.enabled', 'two_dof.enabled',
            'hysteresis.p1', 'hysteresis.p2', 'hysteresis.weights', 'hysteresis.thresholds',
            'hysteresis.position_scale_m', 'hysteresis.voltage_scale_v',
+           'hysteresis.identified_min_m', 'hysteresis.identified_max_m',
            'notch.f0_hz', 'notch.zeta1', 'notch.zeta2', 'pi.kp', 'pi.ki', 'two_dof.fir_taps',
            'learning.cutoff_hz')
 

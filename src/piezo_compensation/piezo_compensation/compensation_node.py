@@ -31,7 +31,12 @@ from piezo_interfaces.srv import LearningTables, StartTrajectory, StopTrajectory
 
 from .core.control_loop import ControlLoop, StepRecord, TrajectorySpec
 from .core.learning import PeriodReport
-from .core.parameters import SPECS, settings_from_values
+from .core.parameters import (
+    SPECS,
+    identified_range_m,
+    outside_identified_range,
+    settings_from_values,
+)
 from .core.supervision import StreamWatchdog
 from .core.timing import PeriodicSchedule, TimingRing
 from .ros.diagnostics import QosWatch, RateMeter, diagnostic_array
@@ -61,6 +66,10 @@ class CompensationNode(Node):
         self.external = bool(self._values['fast_loop.enabled'])
         lockstep = self._values['lockstep'] and not self.external
         self.loop = ControlLoop(settings_from_values(self._values), lockstep=lockstep)
+        # the displacement range the hysteresis was identified over (None: not known), and
+        # how many references (setpoints, runs) have left it
+        self._identified_m = identified_range_m(self._values)
+        self.outside_identified_range = 0
         self.add_on_set_parameters_callback(self._on_set_parameters)
         accept_numbers_given_as_text(self)
 
@@ -133,6 +142,7 @@ class CompensationNode(Node):
         except (ValueError, TypeError) as exc:
             return SetParametersResult(successful=False, reason=str(exc))
         self._values = values
+        self._identified_m = identified_range_m(values)
         return SetParametersResult(successful=True)
 
     # ---------------------------------------------------------------- inputs
@@ -144,6 +154,12 @@ class CompensationNode(Node):
         why = self.loop.set_setpoint(msg.position_m, age)
         if why:
             self.get_logger().warn(why, throttle_duration_sec=1.0)
+            return
+        rng = self._identified_m
+        if rng is not None and not rng[0] <= msg.position_m <= rng[1]:
+            self.outside_identified_range += 1
+            self.get_logger().warn(outside_identified_range((msg.position_m, msg.position_m),
+                                                            rng), throttle_duration_sec=5.0)
 
     def _on_start(self, req: StartTrajectory.Request,
                   resp: StartTrajectory.Response) -> StartTrajectory.Response:
@@ -157,6 +173,12 @@ class CompensationNode(Node):
         resp.n_samples = run.n_samples
         resp.message = f'{req.kind} run {run.run_id}: {run.n_samples} samples from ' \
                        f'k={run.start_k}'
+        beyond = '' if req.open_loop_voltage else \
+            outside_identified_range(run.span_m, self._identified_m)
+        if beyond:
+            self.outside_identified_range += 1
+            resp.message += f'; warning: {beyond}'
+            self.get_logger().warn(f'{req.kind} run {run.run_id}: {beyond}')
         lr = run.learner
         if lr is not None:
             resp.message += (f', learning over {run.n_samples // lr.n} periods of {lr.n} '
@@ -329,6 +351,7 @@ class CompensationNode(Node):
         values.update(compute_p50_us=c50 * 1e6, compute_p99_us=c99 * 1e6,
                       compute_max_us=cmax * 1e6,
                       incompatible_qos_events=self.qos_watch.events,
+                      references_outside_identified_range=self.outside_identified_range,
                       fault_latched=loop.fault, fault_reason=loop.fault_reason)
         if self._schedule is not None:
             l50, l99, lmax = self._schedule.lateness.percentiles()

@@ -93,6 +93,7 @@ class RunSummary:
     start_k: int
     n_samples: int
     learner: LearnerSummary | None = None
+    span_m: tuple[float, float] = (0.0, 0.0)
 
 
 class LoopProcessError(ValueError):
@@ -215,7 +216,7 @@ class _Server:
                 lr = value.learner
                 value = RunSummary(value.run_id, value.start_k, value.n_samples,
                                    None if lr is None else
-                                   LearnerSummary(lr.n, lr.stored_periods))
+                                   LearnerSummary(lr.n, lr.stored_periods), value.span_m)
             ok = True
         except Exception as exc:  # noqa: BLE001 - the caller gets it, re-raised
             value, ok = exc, False

@@ -89,7 +89,7 @@ class TrajectoryRun:
     """
 
     __slots__ = ('run_id', 'spec', 'values', 'start_k', 'ff', 'open_loop', 'n_samples',
-                 'learner')
+                 'learner', 'span_m')
 
     def __init__(self, run_id: int, spec: TrajectorySpec, values: list[float], start_k: int,
                  ff: list[float] | None, n_samples: int | None = None,
@@ -100,6 +100,8 @@ class TrajectoryRun:
         self.open_loop = spec.open_loop_voltage
         self.n_samples = len(values) if n_samples is None else n_samples
         self.learner = learner
+        # lowest and highest reference (or volts, open loop) asked for, before any clamp
+        self.span_m = (min(values), max(values)) if values else (0.0, 0.0)
 
 
 class StepRecord:

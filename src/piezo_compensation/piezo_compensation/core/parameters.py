@@ -65,6 +65,12 @@ SPECS = (
               'displacement that normalises to 1 [m]'),
     ParamSpec('hysteresis.voltage_scale_v', _D.hysteresis.voltage_scale_v,
               'voltage of a normalised output of 1 [V]'),
+    ParamSpec('hysteresis.identified_min_m', 0.0,
+              'lowest displacement of the record the model was fitted to [m] (written by '
+              'identify_hysteresis; equal to the max: unknown)'),
+    ParamSpec('hysteresis.identified_max_m', 0.0,
+              'highest displacement of that record [m]; a reference beyond the range is '
+              'flagged (the inverse P-I extrapolates there)'),
     ParamSpec('notch.f0_hz', _D.notch.f0_hz, 'notch centre frequency [Hz], < 0.45 rate_hz'),
     ParamSpec('notch.zeta1', _D.notch.zeta1, 'notch numerator damping [-], > 0'),
     ParamSpec('notch.zeta2', _D.notch.zeta2, 'notch denominator damping [-], > 0'),
@@ -183,10 +189,35 @@ def config_from_values(values: ParamValues) -> ChainConfig:
         position_max_m=_number(values, 'limits.position_max_m'),
         safe_voltage_v=_number(values, 'safe_voltage_v'))
     supervisor_limits_from_values(values)
+    identified_range_m(values)
     validate_taps([float(t) for t in values['two_dof.fir_taps']])
     if _number(values, 'setpoint.max_age_s') <= 0:
         raise ValueError('setpoint.max_age_s must be > 0')
     return g.validated()
+
+
+def identified_range_m(values: ParamValues) -> tuple[float, float] | None:
+    """(lowest, highest) displacement the hysteresis was identified over, or None if not
+    known (both 0, the default). ValueError if the lowest is above the highest."""
+    lo = _number(values, 'hysteresis.identified_min_m')
+    hi = _number(values, 'hysteresis.identified_max_m')
+    if lo > hi:
+        raise ValueError('hysteresis.identified_min_m must be <= hysteresis.identified_max_m')
+    return None if lo == hi else (lo, hi)
+
+
+def outside_identified_range(span_m: tuple[float, float],
+                             identified_m: tuple[float, float] | None) -> str:
+    """'' or a warning: a reference from ``span_m[0]`` to ``span_m[1]`` leaves the range
+    the hysteresis model was identified over (beyond it the inverse P-I extrapolates)."""
+    if identified_m is None:
+        return ''
+    lo, hi = identified_m
+    if span_m[0] >= lo and span_m[1] <= hi:
+        return ''
+    return (f'the reference spans {span_m[0] * 1e6:.2f}-{span_m[1] * 1e6:.2f} um, beyond the '
+            f'{lo * 1e6:.2f}-{hi * 1e6:.2f} um the hysteresis was identified over: the '
+            'inverse P-I extrapolates there (identify over more stroke)')
 
 
 def supervisor_limits_from_values(values: ParamValues

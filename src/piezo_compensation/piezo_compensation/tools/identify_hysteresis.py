@@ -85,12 +85,18 @@ def main(argv=None):
                f'{a.method} on {len(v)} open-loop samples of {a.bag}.\n'
                f'sigma_h {chosen.sigma_h_pct:.3f} %, e_maxh {chosen.e_maxh_pct:.3f} % '
                f'(eq. 4-5); written by identify_hysteresis.')
-    write_parameter_file(a.out, hysteresis_values(chosen.params), comment)
+    # the stroke the fit saw: a reference beyond it is flagged by the compensation node
+    identified = {'hysteresis.identified_min_m': float(y.min()),
+                  'hysteresis.identified_max_m': float(y.max())}
+    comment += f'\nIdentified over {y.min() * 1e6:.2f}-{y.max() * 1e6:.2f} um of displacement.'
+    write_parameter_file(a.out, {**hysteresis_values(chosen.params), **identified}, comment)
     if a.json:
         print(json.dumps({'method': a.method, 'n_samples': int(len(v)), 'fits': summary,
                           # null: increasing everywhere
                           'monotonic_limit_m': _finite_or_none(
                               monotonic_input_limit_m(chosen.params)),
+                          'identified_range_m': [identified['hysteresis.identified_min_m'],
+                                                 identified['hysteresis.identified_max_m']],
                           'params': hysteresis_values(chosen.params)}))
     else:
         for m, f in summary.items():
