@@ -49,3 +49,42 @@ def test_a_bad_start_up_parameter_ends_in_one_fatal_line_and_exit_2(pkg, exe):
     fatal = [line for line in out.stderr.splitlines() if 'FATAL' in line]
     assert len(fatal) == 1 and 'rate_hz' in fatal[0], out.stderr
     assert 'Traceback' not in out.stderr
+
+
+def test_an_executable_stops_when_the_process_that_started_it_ends(tmp_path):
+    """``ros2 run`` or ``ros2 launch`` killed must not leave the stage running as an orphan:
+    the kernel sends SIGTERM (``runner.stop_with_parent``), which stops it the ordinary way."""
+    import os
+    import signal
+    import time
+    log = tmp_path / 'run_graph.log'
+    # a stand-in for `ros2 run`: a parent that starts run_graph and waits for it
+    parent = subprocess.Popen(
+        ['bash', '-c', f'"{installed_executable("piezo_bringup", "run_graph")}" '
+         f'--namespace /orphan_check > "{log}" 2>&1 & echo $!; wait'],
+        stdout=subprocess.PIPE, text=True)
+    child = int(parent.stdout.readline())
+
+    def text():                                     # the child's shell may not have made it yet
+        return log.read_text() if log.exists() else ''
+    deadline = time.monotonic() + 60
+    while 'starting the lockstep clock' not in text() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert 'starting the lockstep clock' in text(), text()
+    parent.send_signal(signal.SIGKILL)              # the parent gone without a word
+    parent.wait(timeout=10)
+    deadline = time.monotonic() + 30
+    while os.path.exists(f'/proc/{child}') and time.monotonic() < deadline:
+        try:                                        # reap it if it is ours (it is not)
+            os.waitpid(child, os.WNOHANG)
+        except ChildProcessError:
+            pass
+        if 'Z' in open(f'/proc/{child}/stat').read().split()[2:3]:
+            break                                   # a zombie waiting for init: ended
+        time.sleep(0.1)
+    alive = os.path.exists(f'/proc/{child}') and \
+        open(f'/proc/{child}/stat').read().split()[2] != 'Z'
+    if alive:
+        os.kill(child, signal.SIGKILL)
+    assert not alive, f'run_graph (pid {child}) still ran 30 s after its parent died:\n' \
+                      + text()[-2000:]

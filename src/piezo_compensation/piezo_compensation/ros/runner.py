@@ -11,7 +11,10 @@ timer callbacks and kept a core busy, and did not stop on signals; ``spin_once``
 timeout works (timers fire, idle CPU ~2 %).
 """
 
+import ctypes
+import os
 import signal
+import sys
 import time
 from collections.abc import Callable, Iterable, Sequence
 from typing import NoReturn, TypeVar
@@ -79,6 +82,31 @@ def spin(nodes: Iterable[Node], until: Callable[[], bool] | None = None,
         ex.shutdown()
 
 
+PR_SET_PDEATHSIG = 1        # linux/prctl.h
+
+
+def stop_with_parent() -> None:
+    """Ask the kernel for a SIGTERM when the process that started this one ends.
+
+    Why: ``ros2 run`` and ``ros2 launch`` start the executable as a child. Killed themselves
+    (``kill`` on ``ros2 run``'s pid, ``ros2 launch`` ended by SIGTERM: measured, it dies at
+    once without passing anything on), they left the stage running as an orphan: a driver
+    still holding the DAC, a simulator a later run collided with. The SIGTERM goes through the
+    ordinary stop (the driver ramps to and writes its safe voltage). Linux only; elsewhere a
+    no-op.
+    """
+    if not sys.platform.startswith('linux'):
+        return
+    parent = os.getppid()
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != parent:          # it ended before the request took effect
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
 def exit_on_invalid_parameters(logger_name: str, exc: Exception) -> NoReturn:
     """One FATAL line and exit code 2 for a start-up parameter set a node refused."""
     rclpy.logging.get_logger(logger_name).fatal(f'invalid parameters: {exc}')
@@ -92,9 +120,11 @@ def run_nodes(make: Callable[[], list[Node]], name: str, args: Sequence[str] | N
               on_exit: Callable[[list[Node], Callable[[], bool]], None] | None = None) -> None:
     """``main()`` of every executable: init with stop signals, ``make()`` the nodes (an
     invalid start-up parameter set ends in one FATAL line and exit code 2, not a
-    traceback), ``start`` them, spin until a signal or ``until()``, then ``on_exit`` (the
-    driver writes its safe voltage there, by a direct hardware call) and clean up."""
+    traceback), ``start`` them, spin until a signal, the end of the process that started
+    this one (``stop_with_parent``) or ``until()``, then ``on_exit`` (the driver writes its
+    safe voltage there, by a direct hardware call) and clean up."""
     stopped = init_with_stop_signals(args)
+    stop_with_parent()
     try:
         nodes = make()
     except ValueError as exc:
