@@ -20,6 +20,8 @@ import control
 import numpy as np
 from control.xferfcn import TransferFunction
 
+from .notch import section_coefficients
+
 
 @dataclass(frozen=True)
 class LeadParams:
@@ -60,10 +62,4 @@ def lead_discrete(params: LeadParams, rate_hz: float) -> TransferFunction:
 def lead_biquad_coefficients(params: LeadParams, rate_hz: float) -> tuple[float, ...]:
     """(b0, b1, b2, a1, a2) of the discrete section, a0 normalised to 1 (first order:
     b2 = a2 = 0)."""
-    sysd = lead_discrete(params, rate_hz)
-    num = np.asarray(sysd.num[0][0], float)
-    den = np.asarray(sysd.den[0][0], float)
-    num = np.concatenate([np.zeros(len(den) - len(num)), num]) / den[0]
-    den = den / den[0]
-    num, den = np.pad(num, (0, 3 - len(num))), np.pad(den, (0, 3 - len(den)))
-    return tuple(float(c) for c in (num[0], num[1], num[2], den[1], den[2]))
+    return section_coefficients(lead_discrete(params, rate_hz))

@@ -68,10 +68,19 @@ def notch_discrete(params: NotchParams, rate_hz: float) -> TransferFunction:
 
 def biquad_coefficients(params: NotchParams, rate_hz: float) -> tuple[float, ...]:
     """(b0, b1, b2, a1, a2) of the discrete notch, a0 normalised to 1."""
-    sysd = notch_discrete(params, rate_hz)
+    return section_coefficients(notch_discrete(params, rate_hz))
+
+
+def section_coefficients(sysd: TransferFunction) -> tuple[float, ...]:
+    """(b0, b1, b2, a1, a2), a0 normalised to 1, of a discrete section of order <= 2
+    (a first-order one gets b2 = a2 = 0), for ``Biquad``."""
     num = np.asarray(sysd.num[0][0], float)
     den = np.asarray(sysd.den[0][0], float)
-    num, den = num / den[0], den / den[0]
+    if len(num) > len(den) or len(den) > 3:
+        raise ValueError('not a proper section of order <= 2')
+    num = np.concatenate([np.zeros(len(den) - len(num)), num]) / den[0]
+    den = den / den[0]
+    num, den = np.pad(num, (0, 3 - len(num))), np.pad(den, (0, 3 - len(den)))
     return tuple(float(c) for c in (num[0], num[1], num[2], den[1], den[2]))
 
 

@@ -40,9 +40,13 @@ def usable_notch(model, rate_hz):
 
 
 def _tuning(model, notch, rate, gm_min_db, pm_min_deg):
-    auto = design.autotune_pi(model, notch, rate, gm_min_db, pm_min_deg)
-    return {'kp': auto.kp, 'ki': auto.ki, **auto.figures.as_dict(),
-            's_at_1hz_max': auto.s_at_1hz_max}
+    return _tuned(design.autotune_pi(model, notch, rate, gm_min_db, pm_min_deg))
+
+
+def _tuned(result):
+    """A ``design.TuningResult`` as the JSON report's dict."""
+    return {'kp': result.kp, 'ki': result.ki, **result.figures.as_dict(),
+            's_at_1hz_max': result.s_at_1hz_max}
 
 
 def joint_notch(model, notch, rate_hz, gm_min_db, pm_min_deg):
@@ -117,8 +121,7 @@ def best_feedback(model, notch, rate_hz, discrete, gm_min_db, pm_min_deg):
             lt = design.autotune_lead(model, n, rate_hz, gm_min_db, pm_min_deg)
         except ValueError:
             continue
-        tuned = {'kp': lt.pi.kp, 'ki': lt.pi.ki, **lt.pi.figures.as_dict(),
-                 's_at_1hz_max': lt.pi.s_at_1hz_max}
+        tuned = _tuned(lt.pi)
         lead = {'zero_hz': lt.lead.zero_hz, 'pole_hz': lt.lead.pole_hz,
                 'lowpass_hz': lt.lead.lowpass_hz}
         options.append(('PI + lead + notch' if n is not None else 'PI + lead', tuned,
