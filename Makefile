@@ -71,6 +71,8 @@ bench: build
 	@$(RUN) $(VPY) benchmarks/bench_core.py
 	@echo '[bench] graph throughput vs bare rclpy ping-pong'
 	@$(RUN) $(VPY) benchmarks/bench_graph.py 2>&1 | grep -v '^\[INFO\]'
+	@echo '[bench] learning at 5, 10 and 20 kHz on the offline plant: identify, design, learn'
+	@$(RUN) $(VPY) benchmarks/bench_learning_rates.py
 	@echo '[bench] wall-clock rate of driver + compensation: topic loop, then the fast loop per backend'
 	@$(RUN) $(VPY) benchmarks/bench_hardware_rate.py --topic-loop --rates 1000 2000 2>&1 \
 		| grep -v '^\[\(INFO\|WARN\|ERROR\)\]'

@@ -1,10 +1,13 @@
 """Design figures: our margins agree with python-control; the paper's Table 1 numbers."""
 
+import dataclasses
+
 import control
 import numpy as np
 import pytest
 
 from piezo_compensation.core import design
+from piezo_compensation.core import feedforward as ffm
 from piezo_compensation.core.models import paper_model
 from piezo_compensation.core.notch import notch_from_model
 
@@ -112,24 +115,72 @@ def test_the_vc_sweeps_retune_the_pi_for_each_width_and_delay():
         sorted(abs(z) / (2 * np.pi) for z in model.tf().zeros() if z.real > 0))
 
 
-def test_learning_goes_into_the_inverse_taper_only_beyond_the_feedback_bandwidth():
-    """The measured rule (design_controller.learning_cutoff_hz's docstring): 20 kHz-like
-    (feedback 611 Hz below the inverse's 1000 Hz edge) 80 % into the taper; 10 kHz-like
-    (565 Hz above the 500 Hz edge, where 700 Hz froze) the edge. Through the tool: the
-    paper model at 10 kHz writes the edge."""
-    from types import SimpleNamespace
+def _identified_like(rate_hz):
+    """The paper's model as an identification at ``rate_hz`` returns it: with the loop's
+    1.5 samples of delay (hold and computation) attached, fitted to 0.4 of the rate."""
+    return dataclasses.replace(paper_model(), delay_s=1.5 / rate_hz,
+                               valid_max_hz=min(3500.0, 0.4 * rate_hz))
 
-    from piezo_compensation.tools.design_controller import (
-        learning_cutoff_hz,
-        run_design,
-        run_two_dof,
-    )
-    assert learning_cutoff_hz(SimpleNamespace(cutoff_hz=1000.0, stop_hz=1500.0), 611.0) \
-        == pytest.approx(1400.0)
-    assert learning_cutoff_hz(SimpleNamespace(cutoff_hz=500.0, stop_hz=750.0), 565.0) == 500.0
-    model = paper_model()
-    notch, out = run_design(model, 10000.0, 7.0, 45.0, None)
-    d = out['discrete']['with_notch' if notch is not None else 'without_notch']
-    fir, two_dof = run_two_dof(model, 10000.0, 40, 500.0, 750.0, d['bandwidth_hz'])
-    assert d['bandwidth_hz'] > 500.0           # 628 Hz: the taper lies inside it
-    assert two_dof['learning_cutoff_hz'] == 500.0
+
+@pytest.mark.parametrize('rate_hz', [5000.0, 20000.0])
+def test_plant_taps_respond_as_the_model_with_its_delay(rate_hz):
+    model = _identified_like(rate_hz)
+    taps, err = design.plant_taps(model, rate_hz)
+    assert len(taps) == 2 * round(design.PLANT_TAPS_S * rate_hz) + 1
+    f = np.linspace(0.0, 0.45 * rate_hz, 300)
+    want = design.plant_response(model, f, rate_hz)
+    got = ffm.frequency_response(taps, f, rate_hz)
+    assert np.max(np.abs(got - want)) / np.max(np.abs(want)) < 1e-3
+    assert err < 1e-3
+
+
+@pytest.mark.parametrize('rate_hz', [5000.0, 10000.0, 20000.0])
+def test_the_learning_cut_stops_where_a_shifted_mode_would_stop_the_update(rate_hz):
+    """The cut: where the update stops contracting (by 0.9 a period) for gain +-10 % / modes
+    +-3 %, else the model's fitted band. The paper's mode (zeta 0.043) passes; the same
+    mode 10 times less damped does not, and the cut stops under it moved up 3 %."""
+    model = _identified_like(rate_hz)
+    t = design.autotune_pi(model, None, rate_hz)
+    cut = design.learning_cutoff(model, t.kp, t.ki, None, None, rate_hz)
+    assert 1000.0 < cut.cutoff_hz <= model.valid_max_hz
+    assert cut.worst_contraction <= design.LEARNING_CONTRACTION_MAX
+    sharp = dataclasses.replace(model, poles=tuple(
+        complex(0.1 * p.real, p.imag) if abs(p.imag) > 1e4 else p for p in model.poles))
+    f_mode = max(f for f, _ in sharp.resonances())
+    cut = design.learning_cutoff(sharp, t.kp, t.ki, None, None, rate_hz)
+    assert 1000.0 < cut.cutoff_hz < 1.03 * f_mode
+    assert 'would contract' in cut.limited_by
+    with pytest.raises(ValueError, match='learning gain'):
+        design.learning_cutoff(model, t.kp, t.ki, None, None, rate_hz, learning_gain=2.5)
+
+
+def test_design_controller_writes_the_learning_model(tmp_path):
+    """The parameter file carries the plant taps and the designed cut, and the loop built
+    from it inverts the loop with that plant (T = G (C + F) / (1 + G C), python-control)."""
+    import yaml
+
+    from piezo_compensation.core import learning as lrn
+    from piezo_compensation.core.parameters import default_values, settings_from_values
+    from piezo_compensation.tools import design_controller
+    from piezo_compensation.tools.param_files import read_parameter_file
+
+    rate = 5000.0
+    model_path, out = tmp_path / 'model.yaml', tmp_path / 'design.yaml'
+    model_path.write_text(yaml.safe_dump(_identified_like(rate).to_dict()))
+    design_controller.main(['--model', str(model_path), '--out', str(out), '--rate-hz', '5000',
+                            '--ff-cutoff-hz', '250', '--ff-stop-hz', '375', '--feedback', 'best'])
+    values = read_parameter_file(str(out))
+    assert 1000.0 < values['learning.cutoff_hz'] <= 2000.0     # the model's fitted band
+    s = settings_from_values({**default_values(), 'rate_hz': rate, **values})
+    assert s.learning.has_plant_model
+    f = np.array([10.0, 100.0, 700.0, 1500.0])
+    g = design.plant_response(_identified_like(rate), f, rate)
+    c = design.response(design.pi_tf(s.chain.kp, s.chain.ki, rate), f)
+    if s.chain.lead_enabled:
+        c = c * design.response(design.lead_sys(s.chain.lead, rate), f)
+    if s.chain.notch_enabled:
+        c = c * design.response(design.notch_sys(s.chain.notch, rate), f)
+    fi = ffm.frequency_response(s.two_dof_taps, f, rate)
+    want = g * (c + fi) / (1 + g * c)
+    got = lrn.loop_response(s.chain, s.two_dof_taps, True, f, s.learning.plant_taps)
+    np.testing.assert_allclose(got, want, rtol=2e-3)

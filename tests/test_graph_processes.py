@@ -115,7 +115,10 @@ def test_learn_scan_runs_a_learning_scan_on_the_process_graph_and_keeps_its_tabl
     assert first.returncode == 0, first.stdout + first.stderr
     lines = [x for x in first.stdout.splitlines() if x.startswith('period')]
     assert [int(x.split()[1]) for x in lines] == [0, 1, 2, 3], first.stdout
-    assert 'learning' in lines[-1] and tables.exists()
+    # period 1 learns; the periods after an update settle where the loop's answer to a new
+    # table outlasts 2 % of the period (docs/design.md §8), as here
+    assert lines[1].endswith('learning') and tables.exists(), first.stdout
+    assert all(x.endswith('learning') or 'settling' in x for x in lines[2:]), first.stdout
     assert '1 learned tables saved' in first.stdout
     second = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert second.returncode == 0, second.stdout + second.stderr
@@ -143,7 +146,9 @@ def test_learn_scan_learns_a_users_own_period_from_a_file(graph_processes, tmp_p
         assert r.returncode == 0, r.stdout + r.stderr
         periods = [x for x in r.stdout.splitlines() if x.startswith('period')]
         assert [int(x.split()[1]) for x in periods] == [0, 1, 2], r.stdout
-        assert 'learning' in periods[-1] and 'e_rms first' in r.stdout
+        # period 1 learns, period 2 settles after that update (docs/design.md §8)
+        assert periods[1].endswith('learning') and 'e_rms first' in r.stdout, r.stdout
+        assert periods[2].endswith('learning') or 'settling' in periods[2], r.stdout
     (tmp_path / 'short.csv').write_text('1e-6, 2e-6, nan')
     bad = subprocess.run([exe, '--waveform', str(tmp_path / 'short.csv')],
                          capture_output=True, text=True, timeout=60)

@@ -246,3 +246,93 @@ def test_the_learning_step_allocates_nothing(taps):
     tracemalloc.stop()
     grown = sum(s.size_diff for s in after.compare_to(before, 'filename'))
     assert grown < 2000
+
+
+# ---------------------------------------------------------------- the loop model at any rate
+@pytest.mark.parametrize('n', [50, 161, 400, 1001])
+def test_periodic_response_is_the_filter_at_the_bins_of_a_period(n, taps):
+    """Folding the taps onto one period and one FFT = the DTFT at the period's harmonics."""
+    f = np.fft.rfftfreq(n, 1.0 / RATE)
+    np.testing.assert_allclose(ffm.periodic_response(taps, n),
+                               ffm.frequency_response(taps, f, RATE), atol=1e-12)
+
+
+@pytest.fixture(scope='module')
+def designed_5khz(tmp_path_factory):
+    """design_controller at 5 kHz (the rate of hardware.yaml) on the paper's model as an
+    identification returns it (its 1.5 samples of delay, fitted to 2 kHz): PI + lead, the
+    2-DOF inverse, learning.plant_taps and learning.cutoff_hz."""
+    import yaml
+
+    from piezo_compensation.tools import design_controller
+    from piezo_compensation.tools.param_files import read_parameter_file
+    rate = 5000.0
+    d = tmp_path_factory.mktemp('design5k')
+    model = dataclasses.replace(paper_model(), delay_s=1.5 / rate, valid_max_hz=2000.0)
+    (d / 'model.yaml').write_text(yaml.safe_dump(model.to_dict()))
+    design_controller.main(['--model', str(d / 'model.yaml'), '--out', str(d / 'design.yaml'),
+                            '--rate-hz', '5000', '--ff-cutoff-hz', '250', '--ff-stop-hz',
+                            '375', '--feedback', 'best'])
+    # the hysteresis identified over the whole stroke at this rate, as identify_stage does
+    from piezo_compensation.core.identification import fit_inverse
+    from piezo_compensation.core.parameters import hysteresis_values
+    n = int(rate / 5.0)
+    ph = np.arange(n) / n
+    volts = np.concatenate([p * np.where(ph < 0.5, 2 * ph, 2 - 2 * ph)
+                            for p in (148.0, 113.8, 79.7, 45.5)])
+    rec = OfflineStage(PiezoStagePlant(PlantParams(rate_hz=rate)), ControlLoop(
+        settings_from_values({**default_values(), 'rate_hz': rate}))).run_trajectory(
+            TrajectorySpec('table', samples=tuple(volts.tolist()), open_loop_voltage=True))
+    fit = fit_inverse(rec.measured_m[1:], rec.voltage_v[:-1], 'lsq', 10)
+    return {**default_values(), 'rate_hz': rate, 'two_dof.enabled': True,
+            **hysteresis_values(fit.params), **read_parameter_file(str(d / 'design.yaml'))}
+
+
+@pytest.mark.parametrize('f_hz, bound_pct', [(50.0, 0.03), (100.0, 0.1)])
+def test_at_5_khz_learning_reaches_the_targets_and_settles_after_each_update(
+        designed_5khz, f_hz, bound_pct):
+    st = OfflineStage(PiezoStagePlant(PlantParams(rate_hz=5000.0)),
+                      ControlLoop(settings_from_values(designed_5khz)))
+    st.run(50)
+    spec = TrajectorySpec('sine', amplitude=30e-6, offset=37.5e-6, frequency_hz=f_hz)
+    rec = st.run_trajectory(spec, learn=True, periods=20)
+    e, states = _erms(st), [r.state for r in st.learning_reports]
+    assert e[-1] < bound_pct and e[-1] < 0.05 * e[1], e
+    assert not rec.fault.any()
+    # the loop's answer to a new table lasts longer than 2 % of these short periods: each
+    # update is followed by periods that are played and not learned from
+    learned = [i for i, r in enumerate(st.learning_reports) if r.updated]
+    assert learned and all(states[i + 1].startswith('settling') for i in learned
+                           if i + 1 < len(states) and not states[i + 1].startswith('frozen'))
+
+
+@pytest.mark.parametrize('gain, freq', [(1.1, 1.0), (0.9, 1.0), (1.0, 1.03), (1.0, 0.97)])
+def test_at_5_khz_learning_converges_with_a_wrong_model(designed_5khz, gain, freq):
+    plant = dataclasses.replace(PlantParams(rate_hz=5000.0), vibration_gain_scale=gain,
+                                vibration_frequency_scale=freq)
+    st = OfflineStage(PiezoStagePlant(plant), ControlLoop(settings_from_values(designed_5khz)))
+    st.run(50)
+    # 20 um: with the gain 10 % low, 30 um needs more than 150 V at the top (limit hits)
+    spec = TrajectorySpec('sine', amplitude=20e-6, offset=37.5e-6, frequency_hz=100.0)
+    st.run_trajectory(spec, learn=True, periods=20)
+    e = _erms(st)
+    # measured: 0.149 / 0.017 / 0.018 / 0.032 % from 2.7 / 1.4 / 1.1 / 1.3 %
+    assert e[-1] < 0.1 * e[1] and e[-1] < 0.2, e
+    assert not any(r.state.startswith(('frozen', 'discarded')) for r in st.learning_reports[1:])
+
+
+def test_long_periods_learn_every_period_short_ones_settle(designed_5khz):
+    s = settings_from_values(designed_5khz)
+    one_hz = lrn.learning_design(s.chain, s.two_dof_taps, True, 5000, s.learning)
+    fifty = lrn.learning_design(s.chain, s.two_dof_taps, True, 100, s.learning)
+    assert one_hz.settle_periods == 0 and fifty.settle_periods >= 1
+    assert one_hz.transient_samples == fifty.transient_samples <= 0.02 * 5000
+    assert 1000.0 < one_hz.cutoff_hz <= s.learning.cutoff_hz
+
+
+@pytest.mark.parametrize('bad, why', [([0.1, 0.9], 'odd number'),
+                                      ([0.0, float('nan'), 1.0], 'finite'),
+                                      ([0.01, 0.0, 0.01], 'DC gain')])
+def test_plant_taps_are_checked(bad, why):
+    with pytest.raises(ValueError, match=why):
+        settings_from_values({**default_values(), 'learning.plant_taps': bad})

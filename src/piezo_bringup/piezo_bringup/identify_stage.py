@@ -9,7 +9,8 @@ it runs at, and does the paper's steps only through its services and parameters:
   2. band-limited white noise on the compensated plant, feedback off (§4.2)
                                                    -> identify_vibration -> vibration model
   3. notch and PI design for that rate (§4.1, §5.1) -> design_controller
-  4. writes <out>/stage.yaml: hysteresis.*, notch.*, pi.*, two_dof.fir_taps, a parameter file
+  4. writes <out>/stage.yaml: hysteresis.*, notch.*, pi.*, two_dof.fir_taps, learning.*, a
+     parameter file
      for ``ros2 param load``, ``hardware.launch.py stage_file:=`` and ``--params-file`` (any ns);
      with --load, loads it and runs a closed-loop sine to show the tracking error.
 Without --load (and on any error or Ctrl-C) the parameters it changed are put back.
@@ -44,7 +45,8 @@ TOUCHED = ('feedforward.enabled', 'feedback.enabled', 'notch.enabled', 'two_dof.
            'hysteresis.position_scale_m', 'hysteresis.voltage_scale_v',
            'hysteresis.identified_min_m', 'hysteresis.identified_max_m',
            'notch.f0_hz', 'notch.zeta1', 'notch.zeta2', 'pi.kp', 'pi.ki', 'two_dof.fir_taps',
-           'learning.cutoff_hz')
+           'learning.cutoff_hz', 'learning.plant_taps', 'lead.enabled', 'lead.zero_hz',
+           'lead.pole_hz', 'lead.lowpass_hz')
 
 
 VOLTAGE_MARGIN_V = 2.0      # the largest triangle's peak under limits.voltage_max_v
@@ -69,6 +71,10 @@ def parse_args(argv):
                     help='vibration model poles (= zeros); default 5 at >= 10 kHz, else 3')
     ap.add_argument('--method', choices=('lsq', 'pso'), default='lsq',
                     help='hysteresis fit to use (both are computed and printed)')
+    ap.add_argument('--feedback', choices=('paper', 'best'), default='paper',
+                    help="the feedback stage.yaml holds: 'paper' (PI + notch) or 'best' (of "
+                         'PI, PI + notch, PI + lead, PI + lead + notch, the largest tracking '
+                         'bandwidth at the same margins: design_controller --feedback best)')
     ap.add_argument('--load', action='store_true',
                     help='load stage.yaml into the running node and check tracking')
     ap.add_argument('--verify-hz', type=float, default=10.0,
@@ -116,15 +122,20 @@ def identify(c, a, t0):
     modes = ', '.join(f"{m['f_hz']:.1f} Hz zeta {m['zeta']:.3f}" for m in vj['resonances'])
     _say(t0, f'    modes: {modes}; fit error {vj["fit_error_pct"]:.2f} % '
              f'up to {vj["valid_max_hz"]:g} Hz')
-    _say(t0, f'3/3 notch and PI design for {rate:g} Hz')
-    dj, design_path = sid.design(c, model_path)
-    values, d, why = sid.controller_values(dj, design_path, rate, vj['valid_max_hz'])
+    _say(t0, f'3/3 notch and PI design for {rate:g} Hz' + (
+        ' (the best feedback)' if a.feedback == 'best' else ''))
+    dj, design_path = sid.design(c, model_path, a.feedback)
+    values, d, why = sid.controller_values(dj, design_path, rate, vj['valid_max_hz'],
+                                           a.feedback)
     gm = dj['discrete']['gain_margin_db']
     with_notch = '' if gm['plant_with_notch'] is None else \
         f' (with notch {gm["plant_with_notch"]:.2f} dB)'
     _say(t0, f'    {why}; plant GM {gm["plant"]:.2f} dB{with_notch}; PI kp {d["kp"]:g} ki '
              f'{d["ki"]:g}: GM {d["gain_margin_db"]:.2f} dB, PM {d["phase_margin_deg"]:.1f} '
-             f'deg, bandwidth {d["bandwidth_hz"]:.0f} Hz, |S(1 Hz)| <= {d["s_at_1hz_max"]:g}')
+             f'deg, bandwidth {d["bandwidth_hz"]:.0f} Hz, |S| < -3 dB to '
+             f'{d["tracking_bandwidth_hz"]:.0f} Hz, |S(1 Hz)| <= {d["s_at_1hz_max"]:g}')
+    ln = dj['learning']
+    _say(t0, f"    learning: up to {ln['cutoff_hz']:.0f} Hz ({ln['limited_by']})")
     values = dict(hparams, **values)
     summary = {'rate_hz': rate, 'namespace': c.namespace or '/',
                'stroke_m': [y_lo, y_hi], 'hysteresis': hj['fits'],

@@ -7,7 +7,11 @@ bag. Identification and design run as the executables a user would run on their 
 the table of ``experiments.py``; every figure of the report is computed from the bags.
 
     make demo              (python -m piezo_bringup.main_job --out results)
-    ... --quick            shorter records, for the test suite
+    ... --quick            shorter records, for the test suite (no wall-clock part)
+
+Then (``wall_clock.py``, unless --no-wall-clock) Table 2's sines once more on the hardware
+path as a user runs it: run_hardware with the simulated stage at the rate of
+hardware.yaml, identify_stage on it, first-sight and learned runs.
 """
 
 import argparse
@@ -22,7 +26,7 @@ from piezo_compensation.tools.bag_io import topic_counts
 from piezo_compensation.tools.param_files import read_parameter_file
 from piezo_sim.sim_node import SimNode
 
-from . import experiments, report, stage_identification
+from . import experiments, report, stage_identification, wall_clock
 from .graph_client import GraphClient
 
 RATE_HZ = 20000.0
@@ -111,13 +115,15 @@ class MainJob:
             'with_notch': {k: dd['with_notch'][k] for k in keep},
             'best': dd['best'],
             'continuous': dj['continuous'], 'two_dof': dj['two_dof'],
+            'learning': dj['learning'],
             'vc_sweep': dj['vc_sweep']}
         self.progress.step('loading the identified and designed coefficients '
                            '(set_parameters_atomically)')
         self.client.set_params({f'notch.{k}': v for k, v in dj['notch'].items()})
         designed = read_parameter_file(dyaml)
         self.client.set_params({k: designed[k] for k in ('two_dof.fir_taps',
-                                                         'learning.cutoff_hz')})
+                                                         'learning.cutoff_hz',
+                                                         'learning.plant_taps')})
         scale = {k: self.hysteresis_params[k] for k in ('hysteresis.position_scale_m',
                                                         'hysteresis.voltage_scale_v')}
         return experiments.gain_sets(dd, scale)
@@ -160,6 +166,9 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--out', default='results')
     ap.add_argument('--quick', action='store_true', help='short records (test suite)')
+    ap.add_argument('--no-wall-clock', action='store_true',
+                    help='skip Table 2 on the wall clock (run_hardware with the simulated '
+                         'stage at the rate of hardware.yaml; about 2 minutes)')
     a = ap.parse_args(argv)
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     rclpy.init(args=[])
@@ -173,6 +182,12 @@ def main(argv: list[str] | None = None) -> None:
     finally:
         client.close()
         rclpy.shutdown()
+    if not (a.quick or a.no_wall_clock):
+        print(f'[wall clock] {time.monotonic() - t_start:6.1f} s  Table 2 on the hardware path: '
+              'run_hardware (backend sim) + identify_stage --feedback best --load', flush=True)
+        result['wall_clock'] = wall_clock.run(a.out)
+        if 'error' in result['wall_clock']:
+            print(f"[wall clock] not complete: {result['wall_clock']['error']}", flush=True)
     result['total_wall_s'] = time.monotonic() - t_start
     with open(os.path.join(a.out, 'report.json'), 'w') as f:
         json.dump(result, f, indent=2)

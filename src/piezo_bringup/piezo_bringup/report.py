@@ -145,6 +145,15 @@ def print_summary(R: Mapping) -> None:
     print(f"graph: {lp['steps']} lockstep samples in {lp['wall_s']:.1f} s = "
           f"{lp['steps_per_s']:.0f} samples/s, missed {lp['missed_steps']}; "
           f"total {R['total_wall_s']:.1f} s")
+    w = R.get('wall_clock')
+    if w is not None:
+        rate = w.get('rate_hz', float('nan'))
+        cells = ', '.join(f"{f} Hz {_fmt(r.get('best_first_sight_erms_pct'))} / "
+                          f"{_fmt(r.get('learned_erms_pct'))}"
+                          for f, r in w.get('sine', {}).items())
+        print(f"wall clock ({rate:g} Hz, first sight / learned e_rms %): {cells or 'none'}"
+              + (f"; NOT COMPLETE: {w['error']}" if 'error' in w else '')
+              + f"; {w['wall_s']:.0f} s")
 
 
 # ---------------------------------------------------------------- figures, one each
@@ -484,6 +493,37 @@ def why_learned(R: Mapping) -> str:
             'the stable inverse the learning relies on ends (below the resonance).')
 
 
+def _wall_clock_md(R: Mapping) -> list[str]:
+    """Table 2's first-sight and learned columns on the wall clock beside lockstep."""
+    w = R.get('wall_clock')
+    if w is None:
+        return []
+    lines = ['', '## Table 2 on the wall clock: the hardware path with the simulated stage', '']
+    st = w.get('stage', {})
+    lines.append(f"{w['source']}; {w.get('rate_hz', st.get('rate_hz', float('nan'))):g} Hz "
+                 f"(lockstep: {R['sample_rate_hz']:g} Hz); {w['wall_s']:.0f} s; the stage's "
+                 f"fast loop: {st.get('samples', '?')} samples, {st.get('lost', '?')} lost; "
+                 f"exit code {st.get('exit_code', '?')}.")
+    if 'identification' in w:
+        i, d = w['identification'], w['identification']['design']
+        lines.append(f"Identified there: sigma_h {i['sigma_h_pct']:.3f} %, vibration fit "
+                     f"{i['vibration_fit_error_pct']:.2f} %; {i['feedback']}; kp "
+                     f"{d['kp']:.3f} ki {d['ki']:.1f}, |S| < -3 dB to "
+                     f"{d['tracking_bandwidth_hz']:.0f} Hz.")
+    if 'error' in w:
+        lines.append(f"Not complete: {w['error']}")
+    lines += ['', '| | best first sight, lockstep | best first sight, wall clock | learned, '
+              'lockstep | learned, wall clock |', '|---|---|---|---|---|']
+    rows = [(f'{f} Hz', R['sine'][f], w.get('sine', {}).get(f, {})) for f in PAPER_SINE]
+    rows.append(('50 Hz triangle', R['triangle_50hz'], w.get('triangle_50hz', {})))
+    for name, lock, wall in rows:
+        lines.append(f"| {name} | {_fmt(lock.get('best_first_sight_erms_pct'))} | "
+                     f"{_fmt(wall.get('best_first_sight_erms_pct'))} | "
+                     f"{_fmt(lock.get('learned_erms_pct'))} | "
+                     f"{_fmt(wall.get('learned_erms_pct'))} |")
+    return lines
+
+
 def _write_md(out: str, R: Mapping) -> None:
     lines = ['# Results: the paper end to end through the running graph', '',
              f"Sample rate {R['sample_rate_hz']:g} Hz, lockstep simulation; every number in "
@@ -505,6 +545,7 @@ def _write_md(out: str, R: Mapping) -> None:
     t = R['triangle_50hz']
     lines.append('| 50 Hz triangle | ' + ' | '.join(_fmt(t[f'{x}_erms_pct']) for x in COLUMNS)
                  + f" | {_fmt(t['best_first_sight_erms_pct'])} | - | - |")
+    lines += _wall_clock_md(R)
     lp = R['loop']
     peak_db, peak_hz = _resonance_peak(out, R['sample_rate_hz'])
     lines += ['', f"Graph: {lp['steps']} samples in {lp['wall_s']:.1f} s "

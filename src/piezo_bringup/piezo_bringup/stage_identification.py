@@ -106,24 +106,28 @@ def identify_vibration(client, offset_m, amplitude_m, duration_s, order=None, se
     return raw, report, path
 
 
-def design(client, model_path):
-    """§4.1 and §5.1: ``design_controller`` for the loop rate. Returns (tool JSON, YAML path)."""
+def design(client, model_path, feedback='paper'):
+    """§4.1 and §5.1: ``design_controller`` for the loop rate, its parameter file holding the
+    ``feedback`` design ('paper': PI + notch; 'best': the largest tracking bandwidth at the
+    same margins). Returns (tool JSON, YAML path)."""
     rate = client.rate_hz
     path = os.path.join(client.out, 'params', 'design.yaml')
     report = client.tool('design_controller', '--model', model_path, '--out', path,
                          '--rate-hz', repr(rate),
                          '--ff-cutoff-hz', repr(FF_CUTOFF_PER_RATE * rate),
-                         '--ff-stop-hz', repr(FF_STOP_PER_RATE * rate))
+                         '--ff-stop-hz', repr(FF_STOP_PER_RATE * rate),
+                         '--feedback', feedback)
     return report, path
 
 
-def controller_values(design_report, design_path, rate_hz, fit_band_hz):
+def controller_values(design_report, design_path, rate_hz, fit_band_hz, feedback='paper'):
     """The parameters to run with, and why the notch is on or off.
 
     The notch is used only where it can act: a resonance in the model, its centre inside the
     band the model was fitted to and below the node's limit of 0.45 * rate_hz. Otherwise (a
     loop too slow to see the resonance, e.g. 1 kHz hardware) the notch stays off and the PI
-    gains are the ones tuned without it.
+    gains are the ones tuned without it. ``feedback`` 'best' takes the design's best
+    feedback (PI + lead, with or without the notch) unless it needs a notch that cannot act.
     """
     notch = design_report['notch']
     if notch is None:
@@ -136,13 +140,24 @@ def controller_values(design_report, design_path, rate_hz, fit_band_hz):
                f'notch off: the least damped mode at {f0:.1f} Hz is beyond '
                f'{min(NOTCH_MAX_PER_RATE * rate_hz, fit_band_hz):.0f} Hz '
                f'(fit band {fit_band_hz:.0f} Hz, rate {rate_hz:g} Hz)')
-    d = design_report['discrete']['with_notch' if usable else 'without_notch']
     designed = read_parameter_file(design_path)
-    values = {'notch.enabled': usable, 'pi.kp': d['kp'], 'pi.ki': d['ki'],
-              'two_dof.fir_taps': designed['two_dof.fir_taps']}
-    if 'learning.cutoff_hz' in designed:        # design files older than learning lack it
-        values['learning.cutoff_hz'] = designed['learning.cutoff_hz']
-    if usable:
+    best = design_report['discrete'].get('best') if feedback == 'best' else None
+    if best is not None and (usable or not best['notch_enabled']):
+        d, with_notch = best, bool(best['notch_enabled'])
+        why = f"{best['structure']}, the best feedback at the same margins" + (
+            f'; {why}' if with_notch else '')
+        lead = best['lead']
+        values = {'lead.enabled': lead is not None,
+                  **({} if lead is None else {f'lead.{k}': v for k, v in lead.items()})}
+    else:
+        d = design_report['discrete']['with_notch' if usable else 'without_notch']
+        with_notch, values = usable, {'lead.enabled': False}
+    values.update({'notch.enabled': with_notch, 'pi.kp': d['kp'], 'pi.ki': d['ki'],
+                   'two_dof.fir_taps': designed['two_dof.fir_taps']})
+    for key in ('learning.cutoff_hz', 'learning.plant_taps'):   # older design files lack them
+        if key in designed:
+            values[key] = designed[key]
+    if with_notch:
         values.update({f'notch.{k}': v for k, v in notch.items()})
     return values, d, why
 

@@ -268,11 +268,11 @@ class ControlLoop:
                 r0 = r0 + initial.clip(-s.learning.max_correction_m, s.learning.max_correction_m)
             first_ff = feedforward.apply(taps, np.concatenate([r0, r0]),
                                          before_m=self.chain.reference_m)[:n].tolist()
-        ql = learning.learning_filter(c, s.two_dof_taps, taps is not None, n,
-                                      s.learning.cutoff_hz)
-        learner = PeriodicLearner(self._next_run_id, key, one, ql, s.learning, initial, taps,
-                                  first_ff, (c.position_min_m, c.position_max_m),
-                                  stored.periods if stored is not None else 0)
+        ld = learning.learning_design(c, s.two_dof_taps, taps is not None, n, s.learning)
+        learner = PeriodicLearner(self._next_run_id, key, one, ld.filter, s.learning, initial,
+                                  taps, first_ff, (c.position_min_m, c.position_max_m),
+                                  stored.periods if stored is not None else 0,
+                                  ld.settle_periods)
         total = (periods or s.learning.max_periods) * n
         return TrajectoryRun(self._next_run_id, spec, one.tolist(), self.last_k + 1, None,
                              n_samples=total, learner=learner)

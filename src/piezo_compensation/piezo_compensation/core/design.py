@@ -12,7 +12,7 @@ the tuner can scan thousands of gain pairs); a test checks them against
 """
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import control
 import numpy as np
@@ -369,3 +369,102 @@ def rhp_zeros_hz(model: VibrationModel) -> list[float]:
     feedback can reach (roughly to |z| / 2) whatever the notch does."""
     return sorted(float(abs(z)) / (2 * math.pi) for z in np.atleast_1d(model.tf().zeros())
                   if z.real > 0)
+
+
+# ------------------------------------------------------------ the learning's loop model
+PLANT_TAPS_S = 0.04       # the plant's impulse response kept: its 1.88 kHz mode (zeta ~0.04)
+                          # has decayed below 1e-5 of its peak by then
+LEARNING_GAIN_TOLERANCE = 0.10    # the plant's gain may be off by this (robustness target)
+LEARNING_MODE_TOLERANCE = 0.03    # ... and its modes by this share of their frequency
+LEARNING_CONTRACTION_MAX = 0.9    # a harmonic contracting slower than this is not learned:
+                                  # it would take 20+ periods and sum the noise of 5
+
+
+def scaled_model(model: VibrationModel, gain_scale: float, frequency_scale: float
+                 ) -> VibrationModel:
+    """``model`` with its gain times ``gain_scale`` and every pole and zero (so every mode)
+    at ``frequency_scale`` times its frequency, DC gain unchanged but for ``gain_scale``."""
+    z = tuple(frequency_scale * complex(x) for x in model.zeros)
+    p = tuple(frequency_scale * complex(x) for x in model.poles)
+    k = model.gain * frequency_scale ** (len(p) - len(z))
+    return replace(model, zeros=z, poles=p, gain=gain_scale * k)
+
+
+def _taper_above(f_hz: ndarray, start_hz: float, stop_hz: float) -> ndarray:
+    w = np.clip((f_hz - start_hz) / (stop_hz - start_hz), 0.0, 1.0)
+    return 0.5 * (1.0 + np.cos(np.pi * w))
+
+
+def plant_taps(model: VibrationModel, rate_hz: float, duration_s: float = PLANT_TAPS_S
+               ) -> tuple[tuple[float, ...], float]:
+    """The plant as the loop sees it (``plant_response``, the identified delay included) as
+    taps h[-P..P], P = duration_s * rate_hz, and the largest error of their response relative
+    to the model's peak gain. Lags below 0 carry the fractional part of an identified delay
+    (1.5 samples is not a whole shift), which no causal filter holds.
+
+    Why taps: the learning needs the plant at the harmonics of whatever period a run has,
+    and the node takes numbers, not a model file; taps evaluate at any period exactly by one
+    FFT (``feedforward.periodic_response``)."""
+    p = int(round(duration_s * rate_hz))
+    m = 1 << max(14, (8 * p).bit_length())
+    f = np.fft.rfftfreq(m, 1.0 / rate_hz)
+    # Faded to 0 from 0.45 to 0.5 of the rate (the learning stops at 0.45): a fractional
+    # delay leaves the response complex at Nyquist, a jump in the periodic spectrum whose
+    # taps would decay only as 1/lag.
+    g = plant_response(model, f, rate_hz) * _taper_above(f, 0.45 * rate_hz, 0.5 * rate_hz)
+    h = np.fft.irfft(g, m)
+    taps = np.concatenate([h[-p:], h[:p + 1]])
+    fc = f[f <= 0.45 * rate_hz][::max(1, m // 1024)]
+    lags = np.arange(-p, p + 1)
+    check = np.exp(-2j * np.pi * np.outer(fc, lags) / rate_hz) @ taps
+    err = float(np.max(np.abs(check - plant_response(model, fc, rate_hz)))
+                / np.max(np.abs(g)))
+    return tuple(float(t) for t in taps), err
+
+
+@dataclass(frozen=True)
+class LearningCutoff:
+    cutoff_hz: float
+    limited_by: str               # what set it, in words
+    worst_contraction: float      # max |1 - gain T_true / T| below the cut, over the set
+
+
+def learning_cutoff(model: VibrationModel, kp: float, ki: float, notch_params: NotchParams | None,
+                    lead_params: LeadParams | None, rate_hz: float, learning_gain: float = 0.9,
+                    max_per_rate: float = 0.45) -> LearningCutoff:
+    """The highest frequency up to which iterative learning on this loop converges for every
+    plant within the robustness set (gain +-10 %, modes +-3 %), and below the model's fitted
+    band and ``max_per_rate`` of the rate.
+
+    The learning inverts T = G (C + F) / (1 + G C). For a true plant G' = G (1 + d),
+    T'/T = (1 + d) / (1 + d T_fb) with T_fb = G C / (1 + G C), and the update contracts
+    where |1 - gain T'/T| < 1, here <= ``LEARNING_CONTRACTION_MAX`` (the 2-DOF inverse F
+    cancels from T'/T: one cut serves the loop with and without it). Feedback shrinks the
+    model error where it has gain (T_fb ~ 1); beyond, near a lightly damped mode, a 3 %
+    shift of the mode makes d large and the update diverges there: the cut lies below the
+    first such frequency."""
+    if not 0.0 < learning_gain < 2.0:
+        raise ValueError(f'the learning gain {learning_gain:g} must be in (0, 2)')
+    top = max_per_rate * rate_hz
+    why = f'{max_per_rate:g} of the rate'
+    if model.valid_max_hz is not None and model.valid_max_hz < top:
+        top, why = model.valid_max_hz, "the vibration model's fitted band"
+    f = np.arange(1.0, top + 1.0, 1.0)
+    g = plant_response(model, f, rate_hz)
+    c = response(pi_tf(kp, ki, rate_hz), f) * _filters_response(f, rate_hz, notch_params,
+                                                                 lead_params)
+    t_fb = g * c / (1.0 + g * c)
+    worst = np.zeros(len(f))
+    for gs in (1.0 - LEARNING_GAIN_TOLERANCE, 1.0 + LEARNING_GAIN_TOLERANCE):
+        for fs in (1.0 - LEARNING_MODE_TOLERANCE, 1.0, 1.0 + LEARNING_MODE_TOLERANCE):
+            d = plant_response(scaled_model(model, gs, fs), f, rate_hz) / g - 1.0
+            worst = np.maximum(worst, np.abs(1.0 - learning_gain * (1.0 + d) / (1.0 + d * t_fb)))
+    bad = np.flatnonzero(worst > LEARNING_CONTRACTION_MAX)
+    if len(bad):
+        i = int(bad[0])
+        top = float(f[i - 1]) if i > 0 else 0.0
+        why = (f'from {f[i]:.0f} Hz the update would contract by less than '
+               f'{LEARNING_CONTRACTION_MAX:g} a period (or diverge) for a plant within gain '
+               f'+-{LEARNING_GAIN_TOLERANCE:.0%} and modes +-{LEARNING_MODE_TOLERANCE:.0%}')
+    below = f <= top
+    return LearningCutoff(top, why, float(worst[below].max()) if below.any() else 0.0)

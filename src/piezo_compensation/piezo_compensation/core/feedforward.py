@@ -89,6 +89,20 @@ def frequency_response(taps: Sequence[float] | ndarray, f_hz: ndarray, rate_hz: 
     return np.exp(-1j * w * m[None, :]) @ taps
 
 
+def periodic_response(taps: Sequence[float] | ndarray, n: int) -> ndarray:
+    """F at the bins of an n-point rfft, for taps h[-P..P] acting on an n-periodic signal.
+
+    The taps are folded onto one period (lag m adds to index m mod n) and transformed: on a
+    periodic signal the filter is a circular convolution with the folded taps, so this is
+    exact, equals ``frequency_response`` at the bins, and costs one FFT of n instead of a
+    (bins x taps) matrix (for 1601 plant taps and a 20 000-sample period, 256 MB)."""
+    t = np.asarray(taps, float)
+    p = (len(t) - 1) // 2
+    folded = np.zeros(n)
+    np.add.at(folded, np.arange(-p, p + 1) % n, t)
+    return np.fft.rfft(folded)
+
+
 def apply(taps: Sequence[float], reference_m: ndarray, before_m: float | None = None,
           after_m: float | None = None) -> ndarray:
     """u_ff for a whole reference known ahead (exact preview); the reference is taken as

@@ -12,15 +12,28 @@ on the harmonics f_h = h / period of the trajectory (one real FFT of a period; t
 non-causal, zero-phase and exact for a periodic signal). The per-sample path only reads the
 tables (:meth:`PeriodicLearner.step`).
 
-L is the inverse of the loop from the reference to the measurement, T, built from what the
-loop already has: its PI and notch (C) and the stable inverse F ~ G^-1 of the identified
-vibration model (``two_dof.fir_taps``, which includes the hold and the loop's one-sample
-delay). With G = 1/F, T = (C + F_2dof) / (F + C), where F_2dof = F when the 2-DOF feedforward
-is on (it is then computed from the corrected reference, so T = 1 in F's band) and 0 when it
-is off. Q is 1 up to ``cutoff_hz`` and 0 above: beyond it the model is not trusted (the
-stable inverse ends below the resonance). Convergence needs |1 - gain T_true / T_model| < 1
-below the cut, i.e. a model error below 100 % at gain 1 (tests: vibration gain +-10 %,
-resonance +-3 %).
+L is the inverse of the loop from the reference to the measurement, T = G (C + F_2dof) /
+(1 + G C), built from what the loop already has: its PI, lead and notch (C), the stable
+inverse F ~ G^-1 (``two_dof.fir_taps``; F_2dof = F when the 2-DOF feedforward is on, which
+is then computed from the corrected reference, and 0 when it is off) and the identified
+plant G as the loop sees it, its delay included (``learning.plant_taps``, written by
+design_controller from the vibration model). Without a plant model (the default) G is
+taken as 1/F, which holds only inside F's band: there T = 1 with 2-DOF.
+
+Q is 1 up to ``cutoff_hz`` and 0 above. design_controller derives the cut-off from the same
+model at the loop's rate: the highest harmonic below which the update still contracts,
+|1 - gain T_true / T| < 1, for a plant whose gain is off by 10 % and whose modes are off by
+3 % (``design.learning_cutoff``). Harmonics where |T| < ``MIN_LOOP_GAIN`` are never learned
+(1/T would amplify the sensor noise more than tenfold). Without a plant model the old rule
+holds: the cut stays inside F's band, and without 2-DOF below the -3 dB point of T.
+
+A new table starts at a period boundary, but the loop does not answer it at once: the 2-DOF
+inverse looks ahead P samples and the closed loop rings on. The period after an update holds
+that transient, which the update formula (a steady-state one) knows nothing of; learned from,
+it made 50 and 100 Hz scans at 5 and 10 kHz oscillate and freeze. So when the loop's
+response to a change of table lasts longer than ``SETTLE_SHARE`` of a period, each update is
+followed by ``settle_periods`` periods (enough to cover it) that are played, reported
+('settling') and not learned from.
 
 The first period of a run is not learned from (its error holds the start transient, which
 does not repeat). Safety: the table is bounded (``max_correction_m``) and the last stage
@@ -30,6 +43,7 @@ setpoint message from the topic gives no update. If a period's e_rms grows
 the best table so far is played from then on.
 """
 
+import functools
 import json
 import math
 from collections.abc import Mapping
@@ -47,6 +61,10 @@ from .notch import biquad_coefficients
 TABLE_FILE_FORMAT = 'piezo_learning_tables/1'
 PERIODIC_KINDS = ('sine', 'triangle', 'table')
 MAX_CUTOFF_PER_RATE = 0.45   # learning never reaches closer to Nyquist than this
+MIN_LOOP_GAIN = 0.1          # |T| below this is not inverted: 1/|T| > 10 amplifies noise
+NO_PLANT_MODEL = (0.0,)      # learning.plant_taps default: no model, G = 1/F
+SETTLE_SHARE = 0.02          # a table-change transient longer than this share of a period
+TRANSIENT_LEVEL = 0.01       # ... counted where |impulse response| > 1 % of its peak
 RISING_FACTOR = 1.01     # 'grew': by more than the scatter of a converged period
 BLOWUP_FACTOR = 3.0      # a period this much worse than the best freezes at once
 
@@ -61,6 +79,11 @@ class LearningSettings:
     max_periods: int = 20          # periods of a learning run that asks for 0
     max_correction_m: float = 10e-6   # bound on |u| [m]
     monitor_periods: int = 3       # e_rms growing this many periods in a row -> freeze
+    plant_taps: tuple[float, ...] = NO_PLANT_MODEL   # G as the loop sees it, lags -P..P
+
+    @property
+    def has_plant_model(self) -> bool:
+        return self.plant_taps != NO_PLANT_MODEL
 
     def validated(self, rate_hz: float) -> 'LearningSettings':
         if not 0.0 < self.gain < 2.0:
@@ -73,7 +96,22 @@ class LearningSettings:
             raise ValueError('learning.max_correction_m must be in (0, 1e-3] m')
         if not 1 <= self.monitor_periods <= 1000:
             raise ValueError('learning.monitor_periods must be in 1..1000')
+        if self.has_plant_model:
+            validate_plant_taps(self.plant_taps)
         return self
+
+
+def validate_plant_taps(taps: tuple[float, ...]) -> None:
+    """ValueError unless ``taps`` can be a plant model: odd count, finite, bounded, a DC gain
+    in (0.1, 10) (the plant from the position reference to the measurement is about 1)."""
+    n = len(taps)
+    if n % 2 == 0 or n > 8001:
+        raise ValueError(f'learning.plant_taps needs an odd number of taps (1..8001), got {n}')
+    if not all(math.isfinite(t) and abs(t) <= 50.0 for t in taps):
+        raise ValueError('learning.plant_taps must be finite numbers within +-50')
+    if not 0.1 < sum(taps) < 10.0:
+        raise ValueError(f'learning.plant_taps: DC gain {sum(taps):.4g} is not in (0.1, 10) '
+                         '(not a model of this plant?)')
 
 
 def period_samples(kind: str, rate_hz: float, frequency_hz: float, table_len: int) -> int:
@@ -94,45 +132,99 @@ def period_samples(kind: str, rate_hz: float, frequency_hz: float, table_len: in
     return n
 
 
-def loop_response(config: ChainConfig, taps: tuple[float, ...], two_dof: bool, f_hz: ndarray
-                  ) -> ndarray:
-    """T(f): reference -> measurement of the loop, with G = 1/F (module docstring)."""
+def loop_response(config: ChainConfig, taps: tuple[float, ...], two_dof: bool, f_hz: ndarray,
+                  plant_taps: tuple[float, ...] | None = None) -> ndarray:
+    """T(f): reference -> measurement of the loop (module docstring); G = 1/F without
+    ``plant_taps``."""
     rate = config.rate_hz
     f_inv = feedforward.frequency_response(taps, f_hz, rate)
+    g = 1.0 / f_inv if plant_taps is None else \
+        feedforward.frequency_response(plant_taps, f_hz, rate)
+    return _closed_loop(config, f_inv, g, two_dof, np.asarray(f_hz, float))
+
+
+def _controller_response(config: ChainConfig, f_hz: ndarray) -> tuple[ndarray, ndarray]:
+    """(notch N, C = PI * lead * N) at ``f_hz``; C is 1e12 at DC (the integrator)."""
+    rate = config.rate_hz
     z = np.exp(2j * np.pi * f_hz / rate)
     n = np.ones_like(z)
     if config.notch_enabled:
         b0, b1, b2, a1, a2 = biquad_coefficients(config.notch, rate)
         _, n = signal.freqz([b0, b1, b2], [1.0, a1, a2], worN=f_hz, fs=rate)
-    if not config.feedback_enabled:
-        return np.ones_like(z) if two_dof else n / f_inv
+    c = n
     if config.lead_enabled:
         b0, b1, b2, a1, a2 = lead_biquad_coefficients(config.lead, rate)
-        n = n * signal.freqz([b0, b1, b2], [1.0, a1, a2], worN=f_hz, fs=rate)[1]
+        c = n * signal.freqz([b0, b1, b2], [1.0, a1, a2], worN=f_hz, fs=rate)[1]
     with np.errstate(divide='ignore', invalid='ignore'):
-        c = (config.kp + config.ki / (rate * (z - 1.0))) * n   # PI (fwd Euler) * lead * notch
-        c[f_hz == 0] = 1e12                                   # the integrator at DC
-        return (c + (f_inv if two_dof else 0.0)) / (f_inv + c)
+        c = (config.kp + config.ki / (rate * (z - 1.0))) * c    # PI (fwd Euler) * lead * notch
+    c[f_hz == 0] = 1e12
+    return n, c
 
 
-def learning_filter(config: ChainConfig, taps: tuple[float, ...], two_dof: bool, n: int,
-                    cutoff_hz: float) -> ndarray:
-    """Q(f_h) L(f_h) on the rfft bins of an n-sample period (0 where Q cuts)."""
-    f = np.fft.rfftfreq(n, 1.0 / config.rate_hz)
-    t = loop_response(config, taps, two_dof, f)
-    ql = np.zeros(len(f), complex)
-    cut = min(cutoff_hz, MAX_CUTOFF_PER_RATE * config.rate_hz)
-    if not two_dof:
-        # One degree of freedom: the learning inverts the feedback's closed loop T, whose
-        # gain falls beyond its bandwidth, where 1/T amplifies every error of the model. A
-        # 50 Hz scan with a 1.4 kHz cut (the 2-DOF design's) on a 164 Hz loop froze at 1.6 %
-        # after 4 periods; learn only up to where |T| first falls under -3 dB.
+def _closed_loop(config: ChainConfig, f_inv: ndarray, g: ndarray, two_dof: bool,
+                 f_hz: ndarray) -> ndarray:
+    """T = G (C + F_2dof) / (1 + G C); open loop: G F (2-DOF) or G N."""
+    n, c = _controller_response(config, f_hz)
+    if not config.feedback_enabled:
+        return g * f_inv if two_dof else g * n
+    with np.errstate(divide='ignore', invalid='ignore', over='ignore'):
+        t = g * (c + (f_inv if two_dof else 0.0)) / (1.0 + g * c)
+    t[f_hz == 0] = 1.0            # the integrator: no error at DC
+    return t
+
+
+@dataclass(frozen=True)
+class LearningDesign:
+    """What a learning run needs from the loop model for one period of ``n`` samples."""
+
+    filter: ndarray               # Q(f_h) L(f_h) on the rfft bins (0 where Q cuts)
+    cutoff_hz: float              # the highest harmonic learned [Hz] (0: none)
+    transient_samples: int        # span of the loop's response to a change of table
+    settle_periods: int           # periods played, not learned from, after each update
+
+
+def learning_design(config: ChainConfig, taps: tuple[float, ...], two_dof: bool, n: int,
+                    settings: LearningSettings) -> LearningDesign:
+    """The filter, the cut and the settling of a learning run of period ``n``."""
+    rate = config.rate_hz
+    f = np.fft.rfftfreq(n, 1.0 / rate)
+    plant = settings.plant_taps if settings.has_plant_model else None
+    f_inv = feedforward.periodic_response(taps, n)
+    g = 1.0 / f_inv if plant is None else feedforward.periodic_response(plant, n)
+    t = _closed_loop(config, f_inv, g, two_dof, f)
+    cut = min(settings.cutoff_hz, MAX_CUTOFF_PER_RATE * rate)
+    if plant is None and not two_dof:
+        # Without a plant model, one degree of freedom: T's gain falls beyond the feedback's
+        # bandwidth, where 1/T of a model G = 1/F amplifies every error of the model; learn
+        # only up to where |T| first falls under -3 dB.
         below = np.flatnonzero((f > 0) & (np.abs(t) < 1 / math.sqrt(2)))
         if len(below):
             cut = min(cut, float(f[below[0]]))
-    keep = (f <= cut) & (np.abs(t) > 1e-3)
+    keep = (f <= cut) & (np.abs(t) >= MIN_LOOP_GAIN)
+    ql = np.zeros(len(f), complex)
     ql[keep] = 1.0 / t[keep]
-    return ql
+    span = transient_samples(config, taps, two_dof, plant)
+    settle = 0 if span <= SETTLE_SHARE * n else math.ceil(span / n)
+    return LearningDesign(ql, float(f[keep].max()) if keep.any() else 0.0, span, settle)
+
+
+@functools.lru_cache(maxsize=8)
+def transient_samples(config: ChainConfig, taps: tuple[float, ...], two_dof: bool,
+                      plant_taps: tuple[float, ...] | None) -> int:
+    """Samples from the first to the last lag where the loop's impulse response (reference
+    -> measurement) exceeds ``TRANSIENT_LEVEL`` of its peak: how long a change of table
+    takes to play out (the 2-DOF preview ahead of it, the loop's ringing after). Cached: it
+    depends on the settings only, and a learning run starts between two ticks of the fast
+    loop (2-5 ms for the 16 384-point response at 20 kHz)."""
+    span = len(taps) + (0 if plant_taps is None else len(plant_taps))
+    m = 1 << max(12, int(4 * span + 2 * config.rate_hz / 10.0).bit_length())   # >= 0.2 s
+    f = np.fft.rfftfreq(m, 1.0 / config.rate_hz)
+    f_inv = feedforward.periodic_response(taps, m)
+    g = 1.0 / f_inv if plant_taps is None else feedforward.periodic_response(plant_taps, m)
+    h = np.fft.irfft(_closed_loop(config, f_inv, g, two_dof, f), m)
+    big = np.flatnonzero(np.abs(h) > TRANSIENT_LEVEL * np.abs(h).max())
+    lags = np.where(big < m // 2, big, big - m)
+    return int(lags.max() - lags.min() + 1)
 
 
 def period_key(kind: str, amplitude: float, offset: float, frequency_hz: float,
@@ -222,7 +314,8 @@ class PeriodicLearner:
     def __init__(self, run_id: int, key: str, reference_m: ndarray, learning_filter: ndarray,
                  settings: LearningSettings, initial_m: ndarray | None,
                  ff_taps: tuple[float, ...] | None, first_ff_m: list[float] | None,
-                 position_range_m: tuple[float, float], stored_periods: int = 0) -> None:
+                 position_range_m: tuple[float, float], stored_periods: int = 0,
+                 settle_periods: int = 0) -> None:
         self.run_id, self.key = run_id, key
         self.n = len(reference_m)
         self.r = np.asarray(reference_m, float)
@@ -231,7 +324,7 @@ class PeriodicLearner:
         self.settings = settings
         self.u = np.zeros(self.n) if initial_m is None else np.asarray(initial_m, float)
         self._taps_f = None if ff_taps is None else \
-            feedforward.frequency_response(ff_taps, np.fft.rfftfreq(self.n), 1.0)
+            feedforward.periodic_response(ff_taps, self.n)
         self.range_m = float(self.r.max() - self.r.min()) or 1.0
         self.lo, self.hi = position_range_m
         self.stored_periods = stored_periods   # periods the initial table was learned over
@@ -251,6 +344,9 @@ class PeriodicLearner:
         self.best_u = self.u.copy()
         self.rising = 0
         self.frozen = ''
+        self.settle_periods = settle_periods
+        self.settle_left = 0           # periods still to play before the next is learned from
+        self.last_learned_erms = math.inf
 
     def _install(self, u: ndarray, ff_m: list[float] | None = None) -> None:
         lim = self.settings.max_correction_m
@@ -293,6 +389,7 @@ class PeriodicLearner:
         state, updated = self._decide(erms)
         if updated:
             self._install(np.fft.irfft(self._update_spectrum(e), self.n))
+            self.settle_left = self.settle_periods
         elif self.period == 0 and self._taps_f is not None:
             self._install(self.u)        # from period 1 on, the periodic feedforward
         report = PeriodReport(self.run_id, self.period, erms, 100.0 * erms / self.range_m,
@@ -318,9 +415,12 @@ class PeriodicLearner:
             # the run started from rest: this period's error holds the start transient,
             # which does not repeat; learning it would put it into every later period
             return 'start transient: not learned', False
+        if self.settle_left:
+            self.settle_left -= 1
+            return "settling: the last update's transient, not learned", False
         if erms < self.best_erms:
             self.best_erms, self.best_u = erms, self.u.copy()
-        prev = self.history[-2] if len(self.history) > 1 else math.inf
+        prev, self.last_learned_erms = self.last_learned_erms, erms
         # growth beyond the period-to-period scatter of the noise floor
         self.rising = self.rising + 1 if erms > RISING_FACTOR * prev else 0
         why = ''

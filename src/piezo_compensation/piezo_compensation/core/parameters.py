@@ -113,8 +113,14 @@ SPECS = (
               'stored table unchanged)'),
     ParamSpec('learning.gain', _L.gain, 'learning gain, in (0, 2) [-]'),
     ParamSpec('learning.cutoff_hz', _L.cutoff_hz,
-              'harmonics above this (and above 0.45 rate_hz) are not learned; keep it '
-              'inside the band of two_dof.fir_taps (the model the learning inverts) [Hz]'),
+              'harmonics above this (and above 0.45 rate_hz) are not learned; '
+              'design_controller sets it where the update still converges for the plant '
+              'model with its gain +-10 % and modes +-3 % [Hz]'),
+    ParamSpec('learning.plant_taps', list(_L.plant_taps),
+              'the identified plant as the loop sees it (reference metres -> measured '
+              'metres, delay included), lags -P..P, from design_controller; the learning '
+              'inverts the loop built on it. [0.0]: no model, G = 1/two_dof.fir_taps, '
+              "valid only inside that inverse's band [-]"),
     ParamSpec('learning.max_periods', _L.max_periods,
               'periods of a learning run that asks for 0 [-]'),
     ParamSpec('learning.max_correction_m', _L.max_correction_m,
@@ -127,7 +133,8 @@ SPEC_BY_NAME = {s.name: s for s in SPECS}
 _BOOL = {'feedforward.enabled', 'notch.enabled', 'feedback.enabled', 'lead.enabled', 'lockstep',
          'fast_loop.enabled',
          'two_dof.enabled', 'two_dof.stream_preview', 'learning.enabled'}
-_ARRAYS = {'hysteresis.weights', 'hysteresis.thresholds', 'two_dof.fir_taps'}
+_ARRAYS = {'hysteresis.weights', 'hysteresis.thresholds', 'two_dof.fir_taps',
+           'learning.plant_taps'}
 
 
 def default_values() -> dict[str, Any]:
@@ -268,4 +275,5 @@ def learning_settings_from_values(values: ParamValues, rate_hz: float) -> Learni
         cutoff_hz=_number(values, 'learning.cutoff_hz'),
         max_periods=_whole(values, 'learning.max_periods'),
         max_correction_m=_number(values, 'learning.max_correction_m'),
-        monitor_periods=_whole(values, 'learning.monitor_periods')).validated(rate_hz)
+        monitor_periods=_whole(values, 'learning.monitor_periods'),
+        plant_taps=tuple(float(t) for t in values['learning.plant_taps'])).validated(rate_hz)

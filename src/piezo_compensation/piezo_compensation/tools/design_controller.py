@@ -11,7 +11,9 @@ and PI + lead + notch, the one of largest tracking bandwidth (``lead.py``; not i
 The YAML is a ROS parameter file with notch.* and pi.* of the with-notch design (the
 paper's; ``--feedback best``: the best one, lead.* included), and two_dof.fir_taps: the
 stable inverse of the model for 2-DOF tracking (feedforward.py; enable it with
-two_dof.enabled).
+two_dof.enabled), and the learning's loop model: learning.plant_taps (the model as the loop
+sees it) and learning.cutoff_hz (where the update converges for the model's gain +-10 % and
+modes +-3 %, design.learning_cutoff).
 """
 
 import argparse
@@ -19,6 +21,7 @@ import json
 import sys
 
 from ..core import design, feedforward
+from ..core.lead import LeadParams
 from ..core.models import load_model
 from ..core.notch import NotchParams, notch_from_model
 from .param_files import write_parameter_file
@@ -134,28 +137,25 @@ def best_feedback(model, notch, rate_hz, discrete, gm_min_db, pm_min_deg):
             'candidates': {o[0]: o[1]['tracking_bandwidth_hz'] for o in options}}
 
 
-def run_two_dof(model, rate_hz, preview_samples, cutoff_hz, stop_hz, feedback_bandwidth_hz):
+def run_two_dof(model, rate_hz, preview_samples, cutoff_hz, stop_hz):
     fir = feedforward.design_inverse_fir(model, rate_hz, preview_samples, cutoff_hz, stop_hz)
     return fir, {'preview_samples': fir.preview_samples, 'cutoff_hz': fir.cutoff_hz,
                  'stop_hz': fir.stop_hz, 'max_gain': fir.max_gain,
-                 'in_band_error': fir.model_fit_error, 'taps': len(fir.taps),
-                 'learning_cutoff_hz': learning_cutoff_hz(fir, feedback_bandwidth_hz)}
+                 'in_band_error': fir.model_fit_error, 'taps': len(fir.taps)}
 
 
-def learning_cutoff_hz(fir, feedback_bandwidth_hz):
-    """Where learning stops. Learning takes the loop's response as 1 (the 2-DOF inverse
-    G = 1/F); inside the inverse's taper the feedforward fades and what responds there is
-    the feedback's own closed loop. Where that loop is already past its bandwidth (its
-    gain small), the response is about the taper (< 1, real): learning slows but converges,
-    so it goes 80 % into the taper. Where the taper lies inside the feedback's bandwidth,
-    the feedback's phase lag there makes the update diverge, so it stops at the full-gain
-    edge. Measured on the simulated stage, 50 Hz scans, 20 periods: 20 kHz (edge 1000 Hz,
-    feedback 611 Hz) 1400 Hz -> 0.019 %, 1000 Hz -> 0.032 %; 10 kHz (edge 500 Hz,
-    feedback 565 Hz) 700 Hz froze at 0.73 %, 500 Hz -> 0.060 %; 5 kHz: 350 Hz froze,
-    250 Hz (the edge) converged."""
-    if feedback_bandwidth_hz < fir.cutoff_hz:
-        return fir.cutoff_hz + 0.8 * (fir.stop_hz - fir.cutoff_hz)
-    return fir.cutoff_hz
+def run_learning(model, rate_hz, d, notch, learning_gain):
+    """The learning's loop model for the feedback ``d``: the plant as taps (the identified
+    delay in them) and the cut-off where the update converges for the robustness set
+    (``design.learning_cutoff``). Returns (plant taps, report dict)."""
+    lead = d.get('lead')
+    cut = design.learning_cutoff(model, d['kp'], d['ki'], notch,
+                                 None if lead is None else LeadParams(**lead), rate_hz,
+                                 learning_gain)
+    taps, err = design.plant_taps(model, rate_hz)
+    return taps, {'cutoff_hz': cut.cutoff_hz, 'limited_by': cut.limited_by,
+                  'worst_contraction': cut.worst_contraction, 'learning_gain': learning_gain,
+                  'plant_taps': len(taps), 'plant_taps_error': err}
 
 
 def main(argv=None):
@@ -178,6 +178,8 @@ def main(argv=None):
                     help="what --out holds: 'paper' (PI + notch, as in the paper) or 'best' "
                          '(of PI, PI + notch, PI + lead, PI + lead + notch, the largest '
                          'tracking bandwidth at the same margins)')
+    ap.add_argument('--learning-gain', type=float, default=0.9,
+                    help='learning.gain the cut-off is designed for (the node default 0.9)')
     ap.add_argument('--json', action='store_true', help='one JSON document on stdout')
     a = ap.parse_args(argv)
     try:
@@ -190,14 +192,17 @@ def main(argv=None):
         out['discrete']['best'] = best_feedback(model, notch, a.rate_hz, out['discrete'],
                                                 a.gm_min_db, a.pm_min_deg)
         d = out['discrete']['with_notch' if notch is not None else 'without_notch']
+        used_notch = notch
         if a.feedback == 'best':
             d = out['discrete']['best']
+            used_notch = notch if d['notch_enabled'] else None
         fir, out['two_dof'] = run_two_dof(model, a.rate_hz, a.preview_samples,
-                                          a.ff_cutoff_hz, a.ff_stop_hz, d['bandwidth_hz'])
+                                          a.ff_cutoff_hz, a.ff_stop_hz)
+        plant, out['learning'] = run_learning(model, a.rate_hz, d, used_notch, a.learning_gain)
     except (ValueError, OSError) as exc:
         sys.exit(f'design_controller: {exc}')
     if a.out:
-        _write_parameters(a, notch, out, fir, d)
+        _write_parameters(a, notch, out, fir, d, plant)
     if a.json:
         print(json.dumps(out))
         return
@@ -206,10 +211,11 @@ def main(argv=None):
         print(f'wrote {a.out}')
 
 
-def _write_parameters(a, notch, out, fir, d):
+def _write_parameters(a, notch, out, fir, d, plant):
     """The design as a ROS parameter file, with where it came from in its header."""
     values = {'pi.kp': d['kp'], 'pi.ki': d['ki'], 'two_dof.fir_taps': list(fir.taps),
-              'learning.cutoff_hz': out['two_dof']['learning_cutoff_hz']}
+              'learning.cutoff_hz': out['learning']['cutoff_hz'],
+              'learning.plant_taps': list(plant)}
     lead = d.get('lead') if a.feedback == 'best' else None
     values['lead.enabled'] = lead is not None
     if lead is not None:
@@ -234,8 +240,10 @@ def _write_parameters(a, notch, out, fir, d):
         f'two_dof.fir_taps: stable inverse, preview {fir.preview_samples} samples, '
         f'full gain to {fir.cutoff_hz:g} Hz, zero from {fir.stop_hz:g} Hz, '
         f'max |F| {fir.max_gain:.3f}.\n'
-        f"learning.cutoff_hz: {out['two_dof']['learning_cutoff_hz']:g} Hz, inside the "
-        "inverse's band.")
+        f"learning.cutoff_hz: {out['learning']['cutoff_hz']:g} Hz "
+        f"({out['learning']['limited_by']}).\n"
+        f"learning.plant_taps: the model as the loop sees it, delay included, "
+        f"{out['learning']['plant_taps']} taps.")
 
 
 def _print_summary(a, notch, out):
@@ -280,6 +288,9 @@ def _print_summary(a, notch, out):
           f"({t['preview_samples'] / a.rate_hz * 1e3:.1f} ms), full gain to {t['cutoff_hz']:g} "
           f"Hz, zero from {t['stop_hz']:g} Hz, max |F| {t['max_gain']:.3f}, "
           f"max |G F - W| {t['in_band_error']:.4f}")
+    ln = out['learning']
+    print(f"learning: plant as {ln['plant_taps']} taps (error {ln['plant_taps_error']:.1e}), "
+          f"learned up to {ln['cutoff_hz']:.0f} Hz: {ln['limited_by']}")
 
 
 if __name__ == '__main__':
