@@ -88,10 +88,10 @@ def identify(rate_hz: float, folder: str, feedback: str) -> tuple[dict, dict]:
         yaml.safe_dump(dataclasses.replace(vib.model, valid_max_hz=band).to_dict(), f)
     out = os.path.join(folder, f'design_{rate_hz:g}.yaml')
     text = io.StringIO()
+    cut, stop = sid.ff_band_hz(rate_hz)
     with contextlib.redirect_stdout(text):
         design_controller.main(['--model', model_path, '--out', out, '--rate-hz', repr(rate_hz),
-                                '--ff-cutoff-hz', repr(sid.FF_CUTOFF_PER_RATE * rate_hz),
-                                '--ff-stop-hz', repr(sid.FF_STOP_PER_RATE * rate_hz),
+                                '--ff-cutoff-hz', repr(cut), '--ff-stop-hz', repr(stop),
                                 '--feedback', feedback, '--json'])
     v.update(read_parameter_file(out))
     v['two_dof.enabled'] = True

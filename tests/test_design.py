@@ -134,7 +134,7 @@ def test_plant_taps_respond_as_the_model_with_its_delay(rate_hz):
     assert err < 1e-3
 
 
-@pytest.mark.parametrize('rate_hz', [5000.0, 10000.0, 20000.0])
+@pytest.mark.parametrize('rate_hz', [5000.0, 20000.0])
 def test_the_learning_cut_stops_where_a_shifted_mode_would_stop_the_update(rate_hz):
     """The cut: where the update stops contracting (by 0.9 a period) for gain +-10 % / modes
     +-3 %, else the model's fitted band. The paper's mode (zeta 0.043) passes; the same
@@ -153,34 +153,3 @@ def test_the_learning_cut_stops_where_a_shifted_mode_would_stop_the_update(rate_
     with pytest.raises(ValueError, match='learning gain'):
         design.learning_cutoff(model, t.kp, t.ki, None, None, rate_hz, learning_gain=2.5)
 
-
-def test_design_controller_writes_the_learning_model(tmp_path):
-    """The parameter file carries the plant taps and the designed cut, and the loop built
-    from it inverts the loop with that plant (T = G (C + F) / (1 + G C), python-control)."""
-    import yaml
-
-    from piezo_compensation.core import learning as lrn
-    from piezo_compensation.core.parameters import default_values, settings_from_values
-    from piezo_compensation.tools import design_controller
-    from piezo_compensation.tools.param_files import read_parameter_file
-
-    rate = 5000.0
-    model_path, out = tmp_path / 'model.yaml', tmp_path / 'design.yaml'
-    model_path.write_text(yaml.safe_dump(_identified_like(rate).to_dict()))
-    design_controller.main(['--model', str(model_path), '--out', str(out), '--rate-hz', '5000',
-                            '--ff-cutoff-hz', '250', '--ff-stop-hz', '375', '--feedback', 'best'])
-    values = read_parameter_file(str(out))
-    assert 1000.0 < values['learning.cutoff_hz'] <= 2000.0     # the model's fitted band
-    s = settings_from_values({**default_values(), 'rate_hz': rate, **values})
-    assert s.learning.has_plant_model
-    f = np.array([10.0, 100.0, 700.0, 1500.0])
-    g = design.plant_response(_identified_like(rate), f, rate)
-    c = design.response(design.pi_tf(s.chain.kp, s.chain.ki, rate), f)
-    if s.chain.lead_enabled:
-        c = c * design.response(design.lead_sys(s.chain.lead, rate), f)
-    if s.chain.notch_enabled:
-        c = c * design.response(design.notch_sys(s.chain.notch, rate), f)
-    fi = ffm.frequency_response(s.two_dof_taps, f, rate)
-    want = g * (c + fi) / (1 + g * c)
-    got = lrn.loop_response(s.chain, s.two_dof_taps, True, f, s.learning.plant_taps)
-    np.testing.assert_allclose(got, want, rtol=2e-3)

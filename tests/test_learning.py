@@ -336,3 +336,24 @@ def test_long_periods_learn_every_period_short_ones_settle(designed_5khz):
 def test_plant_taps_are_checked(bad, why):
     with pytest.raises(ValueError, match=why):
         settings_from_values({**default_values(), 'learning.plant_taps': bad})
+
+
+def test_the_designed_learning_model_is_the_identified_closed_loop(designed_5khz):
+    """design_controller's file carries the plant taps and the designed cut, and the loop
+    built from it is T = G (C + F) / (1 + G C) with G the model as identified, its delay
+    included, and C the PI + lead (+ notch) it chose (python-control)."""
+    s = settings_from_values(designed_5khz)
+    rate = s.chain.rate_hz
+    assert s.learning.has_plant_model and 1000.0 < s.learning.cutoff_hz <= 2000.0
+    model = dataclasses.replace(paper_model(), delay_s=1.5 / rate, valid_max_hz=2000.0)
+    f = np.array([10.0, 100.0, 700.0, 1500.0])
+    g = design.plant_response(model, f, rate)
+    c = design.response(design.pi_tf(s.chain.kp, s.chain.ki, rate), f)
+    if s.chain.lead_enabled:
+        c = c * design.response(design.lead_sys(s.chain.lead, rate), f)
+    if s.chain.notch_enabled:
+        c = c * design.response(design.notch_sys(s.chain.notch, rate), f)
+    fi = ffm.frequency_response(s.two_dof_taps, f, rate)
+    np.testing.assert_allclose(
+        lrn.loop_response(s.chain, s.two_dof_taps, True, f, s.learning.plant_taps),
+        g * (c + fi) / (1 + g * c), rtol=2e-3)

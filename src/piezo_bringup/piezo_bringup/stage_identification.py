@@ -18,8 +18,19 @@ from piezo_compensation.tools.param_files import read_parameter_file
 # to where its own phase crosses -180 deg, so the design can see its margins.
 NOISE_BAND_HZ, NOISE_BAND_PER_RATE = 5000.0, 0.45
 FIT_BAND_HZ, FIT_BAND_PER_RATE = 3500.0, 0.4
-FF_CUTOFF_PER_RATE = 0.05       # 2-DOF inverse edges (20 kHz: 1000 and 1500 Hz)
-FF_STOP_PER_RATE = 0.075
+# 2-DOF inverse: full gain to 1 kHz, zero from 1.5 kHz (under the 1.88 kHz mode, which
+# does not move with the rate), and no higher than 0.2 / 0.3 of a slow loop's rate. It was
+# 0.05 / 0.075 of the rate (250 / 375 Hz at 5 kHz) while the learning took its loop model
+# from this inverse; with the plant taps it no longer does, and at 5 kHz the wider band
+# gave 0.373 / 0.863 % at 50 / 100 Hz first sight instead of 0.429 / 0.976 % (offline).
+FF_CUTOFF_HZ, FF_CUTOFF_PER_RATE = 1000.0, 0.2
+FF_STOP_PER_CUTOFF = 1.5
+
+
+def ff_band_hz(rate_hz):
+    """(full-gain edge, zero from) of the 2-DOF inverse at ``rate_hz``."""
+    cut = min(FF_CUTOFF_HZ, FF_CUTOFF_PER_RATE * rate_hz)
+    return cut, FF_STOP_PER_CUTOFF * cut
 NOTCH_MAX_PER_RATE = 0.45       # the compensation node's own limit on notch.f0_hz
 
 
@@ -112,10 +123,10 @@ def design(client, model_path, feedback='paper'):
     same margins). Returns (tool JSON, YAML path)."""
     rate = client.rate_hz
     path = os.path.join(client.out, 'params', 'design.yaml')
+    cut, stop = ff_band_hz(rate)
     report = client.tool('design_controller', '--model', model_path, '--out', path,
-                         '--rate-hz', repr(rate),
-                         '--ff-cutoff-hz', repr(FF_CUTOFF_PER_RATE * rate),
-                         '--ff-stop-hz', repr(FF_STOP_PER_RATE * rate),
+                         '--rate-hz', repr(rate), '--ff-cutoff-hz', repr(cut),
+                         '--ff-stop-hz', repr(stop),
                          '--feedback', feedback)
     return report, path
 
