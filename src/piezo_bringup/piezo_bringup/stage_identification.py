@@ -25,13 +25,13 @@ FIT_BAND_HZ, FIT_BAND_PER_RATE = 3500.0, 0.4
 # gave 0.373 / 0.863 % at 50 / 100 Hz first sight instead of 0.429 / 0.976 % (offline).
 FF_CUTOFF_HZ, FF_CUTOFF_PER_RATE = 1000.0, 0.2
 FF_STOP_PER_CUTOFF = 1.5
+NOTCH_MAX_PER_RATE = 0.45       # the compensation node's own limit on notch.f0_hz
 
 
 def ff_band_hz(rate_hz):
     """(full-gain edge, zero from) of the 2-DOF inverse at ``rate_hz``."""
     cut = min(FF_CUTOFF_HZ, FF_CUTOFF_PER_RATE * rate_hz)
     return cut, FF_STOP_PER_CUTOFF * cut
-NOTCH_MAX_PER_RATE = 0.45       # the compensation node's own limit on notch.f0_hz
 
 
 def noise_band_hz(rate_hz):
