@@ -20,9 +20,10 @@ from piezo_compensation.core.hysteresis import HysteresisParams, ModifiedPrandtl
 from piezo_compensation.core.identification import fit_inverse
 from piezo_compensation.core.limits import OutputLimiter, VoltageLimits
 from piezo_compensation.core.models import paper_model
-from piezo_compensation.core.notch import Biquad, NotchParams, biquad_coefficients
+from piezo_compensation.core.notch import NotchParams, biquad_coefficients
 from piezo_compensation.core.parameters import default_values, settings_from_values
 from piezo_compensation.core.pi_controller import PIController
+from piezo_compensation.core.sections import Biquad
 from piezo_sim.offline import run_closed_loop
 from piezo_sim.plant import PiezoStagePlant, PlantParams
 from piezo_stage_driver.backends.fake import FakeBackend

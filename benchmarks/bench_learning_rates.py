@@ -31,7 +31,7 @@ import yaml
 
 from piezo_bringup import stage_identification as sid
 from piezo_bringup.main_job import HYSTERESIS_PEAKS_V
-from piezo_compensation.core import learning
+from piezo_compensation.core import learning_design
 from piezo_compensation.core.control_loop import ControlLoop, TrajectorySpec
 from piezo_compensation.core.identification import fit_inverse
 from piezo_compensation.core.parameters import (
@@ -105,7 +105,7 @@ def learn(values: dict, rate_hz: float, spec: TrajectorySpec, periods: int) -> d
     run = st.loop.start_trajectory(spec, learn=True, periods=periods)
     lr = run.learner
     n = lr.n
-    ld = learning.learning_design(st.loop.settings.chain, st.loop.settings.two_dof_taps,
+    ld = learning_design.learning_design(st.loop.settings.chain, st.loop.settings.two_dof_taps,
                                   True, n, st.loop.settings.learning)
     rec = st.run(run.n_samples)
     st.loop.service_learning()

@@ -8,8 +8,8 @@ import pytest
 
 from piezo_compensation.core import design
 from piezo_compensation.core import feedforward as ffm
+from piezo_compensation.core.design import notch_from_model
 from piezo_compensation.core.models import paper_model
-from piezo_compensation.core.notch import notch_from_model
 
 
 @pytest.mark.parametrize('rate_hz', [None, 20000.0])

@@ -6,16 +6,18 @@ import numpy as np
 import pytest
 from scipy import signal
 
-from piezo_compensation.core.limits import OutputLimiter, VoltageLimits
-from piezo_compensation.core.models import paper_model
-from piezo_compensation.core.notch import (
-    Biquad,
-    NotchParams,
-    biquad_coefficients,
+from piezo_compensation.core.design import (
+    lead_discrete,
     notch_discrete,
     notch_from_model,
+    section_coefficients,
 )
+from piezo_compensation.core.lead import LeadParams, lead_biquad_coefficients
+from piezo_compensation.core.limits import OutputLimiter, VoltageLimits
+from piezo_compensation.core.models import paper_model
+from piezo_compensation.core.notch import NotchParams, biquad_coefficients
 from piezo_compensation.core.pi_controller import PIController
+from piezo_compensation.core.sections import Biquad
 
 
 def test_notch_from_eq8_gives_eq9():
@@ -36,6 +38,20 @@ def test_prewarped_notch_has_its_minimum_at_f0():
     sysd = notch_discrete(p, 20000.0)
     mag = abs(sysd(np.exp(2j * np.pi * p.f0_hz / 20000.0)))
     assert mag == pytest.approx(p.zeta1 / p.zeta2, rel=1e-6)
+
+
+@pytest.mark.parametrize('rate_hz', [5000.0, 10000.0, 20000.0])
+def test_the_loops_tustin_equals_python_controls(rate_hz):
+    """The loop process discretises by hand (no python-control there): the same sections
+    as ``control.sample_system``, notch pre-warped, lead first and second order."""
+    for notch in (NotchParams(1878.0, 0.0426, 1.0), NotchParams(900.0, 0.2, 0.7)):
+        ours = biquad_coefficients(notch, rate_hz)
+        theirs = section_coefficients(notch_discrete(notch, rate_hz))
+        assert ours == pytest.approx(theirs, rel=1e-12, abs=1e-12)
+    for lead in (LeadParams(1500.0, 2000.0, 0.0), LeadParams(1200.0, 2200.0, 1800.0)):
+        ours = lead_biquad_coefficients(lead, rate_hz)
+        theirs = section_coefficients(lead_discrete(lead, rate_hz))
+        assert ours == pytest.approx(theirs, rel=1e-12, abs=1e-12)
 
 
 def test_biquad_streaming_equals_lfilter_and_batch():

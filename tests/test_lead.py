@@ -9,12 +9,13 @@ import pytest
 from scipy import signal
 
 from piezo_compensation.core import design
-from piezo_compensation.core import learning as lrn
+from piezo_compensation.core import learning_design as lrd
 from piezo_compensation.core.chain import ChainConfig, CompensationChain
-from piezo_compensation.core.lead import LeadParams, lead_biquad_coefficients, lead_discrete
+from piezo_compensation.core.design import lead_discrete
+from piezo_compensation.core.lead import LeadParams, lead_biquad_coefficients
 from piezo_compensation.core.models import paper_model
-from piezo_compensation.core.notch import Biquad
 from piezo_compensation.core.parameters import default_values, settings_from_values
+from piezo_compensation.core.sections import Biquad
 
 RATE = 20000.0
 LEAD = LeadParams(1600.0, 4800.0, 5000.0)
@@ -83,7 +84,7 @@ def test_the_learning_loop_model_includes_the_section():
     f = np.array([10.0, 200.0, 1000.0])
     c = design.response(design.pi_tf(0.3, 1500.0, RATE), f) * \
         design.response(design.lead_sys(LEAD, RATE), f)
-    np.testing.assert_allclose(lrn.loop_response(cfg, taps, False, f), c / (1 + c),
+    np.testing.assert_allclose(lrd.loop_response(cfg, taps, False, f), c / (1 + c),
                                rtol=1e-9)
 
 

@@ -11,6 +11,7 @@ import pytest
 from piezo_compensation.core import design
 from piezo_compensation.core import feedforward as ffm
 from piezo_compensation.core import learning as lrn
+from piezo_compensation.core import learning_design as lrd
 from piezo_compensation.core.control_loop import ControlLoop, TrajectorySpec
 from piezo_compensation.core.models import paper_model
 from piezo_compensation.core.notch import NotchParams
@@ -52,13 +53,13 @@ def _erms(st):
 def test_loop_model_is_one_with_two_dof_and_the_closed_loop_without(taps):
     s = settings_from_values(_values(taps))
     f = np.array([1.0, 50.0, 300.0, 900.0])
-    assert np.allclose(lrn.loop_response(s.chain, taps, True, f), 1.0)
+    assert np.allclose(lrd.loop_response(s.chain, taps, True, f), 1.0)
     # without 2-DOF: T = G C / (1 + G C) with G = 1/F, C = PI * notch (python-control)
     c = design.response(design.pi_tf(0.175, 1000.0, RATE), f) * design.response(
         design.notch_sys(NotchParams(s.chain.notch.f0_hz, 0.0426, s.chain.notch.zeta2),
                          RATE), f)
     g = 1.0 / ffm.frequency_response(taps, f, RATE)
-    np.testing.assert_allclose(lrn.loop_response(s.chain, taps, False, f),
+    np.testing.assert_allclose(lrd.loop_response(s.chain, taps, False, f),
                                g * c / (1 + g * c), rtol=1e-9)
 
 
@@ -323,8 +324,8 @@ def test_at_5_khz_learning_converges_with_a_wrong_model(designed_5khz, gain, fre
 
 def test_long_periods_learn_every_period_short_ones_settle(designed_5khz):
     s = settings_from_values(designed_5khz)
-    one_hz = lrn.learning_design(s.chain, s.two_dof_taps, True, 5000, s.learning)
-    fifty = lrn.learning_design(s.chain, s.two_dof_taps, True, 100, s.learning)
+    one_hz = lrd.learning_design(s.chain, s.two_dof_taps, True, 5000, s.learning)
+    fifty = lrd.learning_design(s.chain, s.two_dof_taps, True, 100, s.learning)
     assert one_hz.settle_periods == 0 and fifty.settle_periods >= 1
     assert one_hz.transient_samples == fifty.transient_samples <= 0.02 * 5000
     assert 1000.0 < one_hz.cutoff_hz <= s.learning.cutoff_hz
@@ -355,5 +356,5 @@ def test_the_designed_learning_model_is_the_identified_closed_loop(designed_5khz
         c = c * design.response(design.notch_sys(s.chain.notch, rate), f)
     fi = ffm.frequency_response(s.two_dof_taps, f, rate)
     np.testing.assert_allclose(
-        lrn.loop_response(s.chain, s.two_dof_taps, True, f, s.learning.plant_taps),
+        lrd.loop_response(s.chain, s.two_dof_taps, True, f, s.learning.plant_taps),
         g * (c + fi) / (1 + g * c), rtol=2e-3)

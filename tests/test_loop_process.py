@@ -9,6 +9,7 @@ import subprocess
 import sys
 import textwrap
 import time
+from dataclasses import dataclass
 
 import numpy as np
 import pytest
@@ -24,6 +25,15 @@ from piezo_stage_driver.loop_process import (
     LoopProcess,
     RemoteControlLoop,
     RemoteDriverCore,
+)
+from piezo_stage_driver.loop_requests import (
+    InjectBackendFaults,
+    LoopProcessError,
+    ReadFaultReason,
+    ReadLoadedModules,
+    ReadSettings,
+    Request,
+    RunSummary,
 )
 
 RATE = 5000.0
@@ -69,7 +79,7 @@ def test_the_state_goes_over_and_comes_back_with_every_sample_and_write():
     try:
         loop.set_setpoint(20e-6)
         assert _wait(lambda: core.n.samples > 2000)
-        ki = proc.call('loop', 'settings').chain.ki
+        ki = proc.call(ReadSettings()).chain.ki
         loop.request(settings_from_values(_values(**{'pi.ki': 2 * ki})))
         assert _wait(lambda: loop.counters.samples > 4000)
         assert core.voltage_v > 1.0 and not core.fault and not loop.fault
@@ -172,6 +182,54 @@ def test_a_learning_run_reports_its_periods_from_the_loop_process():
     spec = TrajectorySpec(kind='sine', amplitude=10e-6, offset=30e-6, frequency_hz=50.0)
     table = back[1].learning_store.get(spec.period_key(RATE))
     assert table is not None and len(table.correction_m) == run.learner.n
+
+
+@dataclass(frozen=True)
+class _NotARequest(Request):
+    """A request type defined here: the loop process cannot even import it."""
+    value: int = 1
+
+
+def test_a_request_the_loop_process_does_not_know_is_refused_by_name():
+    proc, core, loop = _start()
+    try:
+        with pytest.raises(LoopProcessError, match=r"does not handle 'RunSummary'.*"
+                           r"LatchFault.*StartTrajectory"):
+            proc.call(RunSummary(1, 2, 3))
+        with pytest.raises(LoopProcessError, match='could not read the request.*test_loop'):
+            proc.call(_NotARequest())
+        with pytest.raises(LoopProcessError, match='FakeBackend plays no injected faults'):
+            proc.call(InjectBackendFaults(write_failures=1))
+        # refused, not broken: the next request is answered and the loop ran on
+        k = proc.k
+        assert proc.call(ReadFaultReason('controller')) == ''
+        assert _wait(lambda: proc.k > k + 100), f'the loop stopped at tick {proc.k}'
+    finally:
+        proc.stop()
+
+
+def test_the_loop_process_carries_the_loop_only_no_scipy_nor_python_control():
+    """Settings changed (notch, lead, limits rebuilt there), a trajectory and a learning run
+    started (prepared in this process) and a table saved: the loop process has still
+    imported neither scipy nor python-control (seconds and ~100 MB each; an import between
+    two ticks would stall the loop)."""
+    lead = {'lead.enabled': True, 'lead.zero_hz': 800.0, 'lead.pole_hz': 1600.0}
+    proc, core, loop = _start(**lead)
+    try:
+        loop.set_setpoint(30e-6)
+        assert _wait(lambda: core.n.samples > 1000)
+        loop.request(settings_from_values(_values(**lead, **{'pi.kp': 0.2,
+                                                             'notch.f0_hz': 1500.0})))
+        loop.start_trajectory(TrajectorySpec(kind='noise', amplitude=1e-6, offset=30e-6,
+                                             frequency_hz=500.0, duration_s=0.2))
+        run = loop.start_trajectory(TrajectorySpec(kind='sine', amplitude=5e-6, offset=30e-6,
+                                                   frequency_hz=50.0), True, 3)
+        assert _wait(lambda: loop.counters.samples > run.start_k + run.n_samples), \
+            f'the learning run did not end: {loop.counters.samples} samples'
+        loaded = proc.call(ReadLoadedModules())
+    finally:
+        proc.stop()
+    assert loaded == (), f'the loop process imported {loaded}'
 
 
 def test_sigint_is_ignored_and_sigterm_ends_it_at_the_safe_voltage(tmp_path):

@@ -5,6 +5,7 @@ Graph tests run sim + compensation in one process in lockstep; the invariants ar
 the voltages the compensation node emitted (controller_state = what the sim received).
 """
 
+import math
 import subprocess
 import sys
 import time
@@ -393,8 +394,10 @@ def test_c1_unreachable_setpoint_for_10_s_then_reachable_recovers_without_oversh
 
 def test_d2_one_overrun_in_a_running_timer_loop_is_counted_without_a_burst(rclpy_context):
     """G: compensation on its wall-clock timer (2 kHz) against a free-running sim; one step
-    takes 2 periods. The missed ticks are counted and no catch-up steps follow it closer
-    than half a period apart."""
+    takes 2 periods. The missed ticks are counted and no catch-up steps follow it: after
+    the overrun, never more steps than grid points have passed (a burst would cram the two
+    missed ones in). Gaps alone would not tell: a callback the executor delays by most of a
+    period legitimately comes close before the next one on time (a loaded CI machine)."""
     from piezo_compensation.compensation_node import CompensationNode
     from piezo_sim.sim_node import SimNode
     period = 1 / 2000.0
@@ -423,10 +426,13 @@ def test_d2_one_overrun_in_a_running_timer_loop_is_counted_without_a_burst(rclpy
         sched = comp._schedule
         assert spin_until(ex, lambda: len(calls) > 600, 15)
         i = calls.index(state['overrun_at'])
-        after = calls[i + 1:i + 20]
-        gaps = [b - a for a, b in zip([calls[i]] + after, after)]
+        end = calls[i] + 2 * period                       # the overrun's own sleep ends
         assert sched.missed(time.monotonic()) >= 1
-        assert min(gaps) >= 0.5 * period
+        for m in range(i + 1, i + 40):
+            grid_points = math.floor((calls[m] - end) / period) + 1
+            assert m - i <= grid_points + 1, \
+                f'{m - i} steps within {(calls[m] - end) * 1e3:.2f} ms of the overrun: a burst'
+
     finally:
         for n in (sim, comp):
             ex.remove_node(n)

@@ -51,6 +51,7 @@ from piezo_compensation.ros.runner import init_with_stop_signals
 from piezo_compensation.tools.bag_io import read_batches
 from piezo_interfaces.msg import ControllerStateBatch, Setpoint
 from piezo_interfaces.srv import StartTrajectory, StopTrajectory
+from piezo_stage_driver.loop_requests import BackendFaultsLeft, InjectBackendFaults
 
 from .run_graph import default_discovery, ros_args
 from .run_hardware import activate, make_hardware_nodes
@@ -201,7 +202,7 @@ class HardwareSoak:
         return fut.result()
 
     def inject(self, **hook):
-        return self.driver.fast.call('driver', 'backend.inject', *hook.values())
+        return self.driver.fast.call(InjectBackendFaults(**hook))
 
     def faulted(self):
         core = self.driver.core
@@ -218,7 +219,7 @@ class HardwareSoak:
     def spells_over(self):
         """The injected backend faults have run out (the reset would re-latch before)."""
         fast = self.driver.fast
-        return fast is None or fast.call('driver', 'backend.injected_left') == (0, 0)
+        return fast is None or fast.call(BackendFaultsLeft()) == (0, 0)
 
     def reset_all(self):
         self.call('reset', Trigger.Request())
@@ -371,7 +372,11 @@ class HardwareSoak:
         if not len(k):
             return -1, 0
         # a new loop process (loop_kill) counts from 0 again: not a gap
-        return int(np.count_nonzero((np.diff(k) != 1) & (k[1:] != 0))), len(k)
+        at = np.flatnonzero((np.diff(k) != 1) & (k[1:] != 0))
+        for i in at[:5]:
+            self.failures.append(f'last bag: sample {int(k[i])} followed by {int(k[i + 1])} '
+                                 f'(record {i + 1} of {len(k)})')
+        return len(at), len(k)
 
 
 def main(argv=None):

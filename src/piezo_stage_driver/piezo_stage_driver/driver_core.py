@@ -167,10 +167,14 @@ class DriverCore:
         self.state = UNCONFIGURED
 
     # ------------------------------------------------------------ faults
-    def latch_fault(self, reason: str) -> None:
-        if not self.fault_reason:
-            self.n.faults += 1
-            self.fault_reason = reason
+    def latch_fault(self, reason: str) -> bool:
+        """Safe voltage until ``reset_fault``; True if this latched a new fault (the first
+        reason stays)."""
+        if self.fault_reason:
+            return False
+        self.n.faults += 1
+        self.fault_reason = reason
+        return True
 
     def reset_fault(self) -> str:
         """Clear a latched fault. The output stays where the safe ramp left it until a

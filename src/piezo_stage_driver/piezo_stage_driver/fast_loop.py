@@ -37,6 +37,7 @@ from collections.abc import Callable
 from typing import Any, Protocol
 
 from piezo_compensation.core.flags import FAULT
+from piezo_compensation.core.loop_handle import FaultOwner
 from piezo_compensation.core.timing import PeriodicSchedule
 
 from .driver_core import DriverCore
@@ -51,18 +52,8 @@ LATENESS_BIN_S = 0.1e-6           # the lateness histogram's resolution (``laten
 MIN_IDLE_SHARE = 0.1              # of each period the loop sleeps at least (RT budget: 95 %)
 
 
-class Controller(Protocol):
+class Controller(FaultOwner, Protocol):
     """What the fast loop needs of a controller (``ControlLoop`` is one)."""
-
-    @property
-    def fault(self) -> bool: ...
-
-    @property
-    def fault_reason(self) -> str: ...
-
-    def latch_fault(self, reason: str) -> bool: ...
-
-    def reset_fault(self) -> str: ...
 
     def restart_stream(self) -> None: ...
 

@@ -12,9 +12,10 @@ reached, when the loop stops. While it runs the nodes talk to it through:
   a status block the loop refreshes every ``STATUS_EVERY`` ticks (counters, voltage,
   faults), and a doorbell count the node raises for every request it sends;
 - the latest setpoint in shared memory (a flood of setpoints: the latest wins);
-- a socket pair carrying pickled requests (``call``: a method of the core or the loop,
-  answered at a tick boundary when the loop has ``REQUEST_BUDGET_S`` to spare) and events
-  from the loop (faults latched, learning periods, warnings).
+- a socket pair carrying requests (``call``: one of the types of ``loop_requests``, each
+  carried out by its handler in the loop process's dispatch table, answered at a tick
+  boundary when the loop has ``REQUEST_BUDGET_S`` to spare) and events from the loop
+  (faults latched, learning periods, warnings).
 
 The loop process ignores SIGINT (Ctrl-C reaches the whole process group; the node stops it),
 stops on SIGTERM and when its parent dies (``PR_SET_PDEATHSIG``), and in every case ramps
@@ -33,11 +34,21 @@ import sys
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from typing import Any
 
 import numpy as np
+
+from piezo_compensation.core.control_loop import (
+    ControlLoop,
+    LoopCounters,
+    LoopSettings,
+    TrajectoryRun,
+    prepare_run,
+)
+from piezo_compensation.core.loop_handle import ControlLoopHandle, FaultOwner
 
 from .driver_core import ACTIVE, DriverCore, DriverCounters
 from .fast_loop import (
@@ -49,6 +60,27 @@ from .fast_loop import (
     request_realtime,
 )
 from .loop_load import load_figures
+from .loop_requests import (
+    BackendFaultsLeft,
+    FaultInjecting,
+    FaultTarget,
+    InjectBackendFaults,
+    LatchFault,
+    LearnerSummary,
+    LoadLearningTables,
+    LoopProcessError,
+    ReadFaultReason,
+    ReadLoadedModules,
+    ReadSettings,
+    Request,
+    ResetFault,
+    RunSummary,
+    SaveLearningTables,
+    SetSettings,
+    StartTrajectory,
+    Stop,
+    StopTrajectory,
+)
 
 STATUS_EVERY = 32                 # ticks between status refreshes
 REQUEST_BUDGET_S = 25e-6          # a request is answered only with this much left in a period
@@ -56,9 +88,7 @@ REQUEST_MAX_WAIT_TICKS = 64       # ... or once it has waited this long (a loop 
 SOCKET_BUFFER_BYTES = 4 << 20
 WARN_EVERY_TICKS = 1000           # a refused setpoint is reported at most this often
 OVERLOAD_WARN_EVERY_TICKS = 50_000  # an overloaded loop is reported at most this often
-LOOP_COUNTERS = ('samples', 'missed_samples', 'duplicate_samples', 'rejected_setpoints',
-                 'rejected_samples', 'saturated_samples', 'slew_limited_samples',
-                 'position_limited_samples', 'faults')
+LOOP_COUNTERS = LoopCounters.__slots__   # named once, in the control loop
 DRIVER_COUNTERS = tuple(DriverCounters.__dataclass_fields__)
 LATENESS_BINS = 10_000            # of LATENESS_BIN_S: 0..1 ms, the last bin is "beyond"
 LOAD_STATUS = ('cpu_share', 'cpu_share_max', 'tick_cost_mean_s', 'tick_cost_max_s')
@@ -77,28 +107,6 @@ class LoopOptions:
     lock_memory: bool = False
     ring_size: int = 1 << 16
     cpu: int = -1                    # the CPU the loop process runs on (-1: any)
-
-
-@dataclass(frozen=True)
-class LearnerSummary:
-    n: int                           # samples per period
-    stored_periods: int              # periods the starting table was learned over
-
-
-@dataclass(frozen=True)
-class RunSummary:
-    """What the node needs to know of a trajectory run the loop process queued (the
-    fields of ``TrajectoryRun`` it reads)."""
-    run_id: int
-    start_k: int
-    n_samples: int
-    learner: LearnerSummary | None = None
-    span_m: tuple[float, float] = (0.0, 0.0)
-
-
-class LoopProcessError(ValueError):
-    """The loop process did not answer (gone, or busy beyond the timeout). A ValueError:
-    the nodes refuse the request that met it, as they refuse a bad value."""
 
 
 class _Shared:
@@ -125,7 +133,7 @@ class _Shared:
 class _Server:
     """Runs in the loop process: the status block, requests between ticks, events out."""
 
-    def __init__(self, conn: Connection, shared: _Shared, core: DriverCore, loop: Any,
+    def __init__(self, conn: Connection, shared: _Shared, core: DriverCore, loop: ControlLoop,
                  fast: FastLoop) -> None:
         self.conn, self.shared, self.core, self.loop, self.fast = conn, shared, core, loop, fast
         self.handled = 0
@@ -203,33 +211,103 @@ class _Server:
             pass                               # the node is gone: the loop stops anyway
 
     def handle(self, msg: tuple) -> None:
-        kind = msg[0]
-        if kind == 'stop':
-            self.fast.request_stop()
-            return
-        target = self.core if msg[2] == 'driver' else self.loop
+        """``('call', seq, pickled request)``: the request's handler, its answer (or its
+        exception) sent back under ``seq``. Unpickled here, so a request of a type this
+        process cannot import is refused like one it does not handle."""
+        seq = msg[1]
         try:
-            value = _resolve(target, msg[3])
-            if callable(value):
-                value = value(*msg[4])
-            if hasattr(value, 'start_k') and hasattr(value, 'learner'):   # a TrajectoryRun
-                lr = value.learner
-                value = RunSummary(value.run_id, value.start_k, value.n_samples,
-                                   None if lr is None else
-                                   LearnerSummary(lr.n, lr.stored_periods), value.span_m)
-            ok = True
+            try:
+                request = pickle.loads(msg[2])
+            except Exception as exc:  # noqa: BLE001 - a type this process cannot import
+                raise LoopProcessError(f'the loop process could not read the request: '
+                                       f'{exc!r}') from None
+            handler = _HANDLERS.get(type(request))
+            if handler is None:
+                raise LoopProcessError(
+                    f'the loop process does not handle {type(request).__name__!r}; it '
+                    f'handles {", ".join(sorted(t.__name__ for t in _HANDLERS))}')
+            value, ok = handler(self, request), True
         except Exception as exc:  # noqa: BLE001 - the caller gets it, re-raised
             value, ok = exc, False
         try:
-            self.conn.send(('reply', msg[1], ok, value))
-        except OSError:
+            self.conn.send(('reply', seq, ok, value))
+        except (OSError, pickle.PicklingError):
             pass
 
+    # ------------------------------------------------------------ one handler a request
+    def _stop(self, r: Stop) -> None:
+        self.fast.request_stop()
 
-def _resolve(obj: Any, path: str) -> Any:
-    for name in path.split('.'):
-        obj = getattr(obj, name)
-    return obj
+    def _fault_owner(self, target: FaultTarget) -> DriverCore | ControlLoop:
+        return self.core if target == 'driver' else self.loop
+
+    def _read_fault_reason(self, r: ReadFaultReason) -> str:
+        return self._fault_owner(r.target).fault_reason
+
+    def _reset_fault(self, r: ResetFault) -> str:
+        return self._fault_owner(r.target).reset_fault()
+
+    def _latch_fault(self, r: LatchFault) -> bool:
+        return self._fault_owner(r.target).latch_fault(r.reason)
+
+    def _set_settings(self, r: SetSettings) -> None:
+        self.loop.request(r.settings)
+
+    def _read_settings(self, r: ReadSettings) -> Any:
+        return self.loop.settings
+
+    def _start_trajectory(self, r: StartTrajectory) -> RunSummary:
+        return run_summary(self.loop.start_prepared(r.prepared))
+
+    def _stop_trajectory(self, r: StopTrajectory) -> None:
+        self.loop.stop_trajectory()
+
+    def _save_tables(self, r: SaveLearningTables) -> int:
+        return self.loop.learning_store.save(r.path)
+
+    def _load_tables(self, r: LoadLearningTables) -> int:
+        return self.loop.learning_store.load(r.path, r.rate_hz)
+
+    def _loaded_modules(self, r: ReadLoadedModules) -> tuple[str, ...]:
+        return tuple(p for p in r.packages if p in sys.modules)
+
+    def _injecting_backend(self) -> FaultInjecting:
+        backend = self.core.backend
+        if not isinstance(backend, FaultInjecting):
+            raise LoopProcessError(f'the {type(backend).__name__} plays no injected faults '
+                                   '(the sim backend does)')
+        return backend
+
+    def _inject(self, r: InjectBackendFaults) -> str:
+        return self._injecting_backend().inject(r.write_failures, r.adc_mode, r.adc_samples)
+
+    def _faults_left(self, r: BackendFaultsLeft) -> tuple[int, int]:
+        return self._injecting_backend().injected_left()
+
+
+_HANDLERS: dict[type[Request], Callable[[_Server, Any], Any]] = {
+    Stop: _Server._stop,
+    ReadFaultReason: _Server._read_fault_reason,
+    ResetFault: _Server._reset_fault,
+    LatchFault: _Server._latch_fault,
+    SetSettings: _Server._set_settings,
+    ReadSettings: _Server._read_settings,
+    StartTrajectory: _Server._start_trajectory,
+    StopTrajectory: _Server._stop_trajectory,
+    SaveLearningTables: _Server._save_tables,
+    LoadLearningTables: _Server._load_tables,
+    InjectBackendFaults: _Server._inject,
+    BackendFaultsLeft: _Server._faults_left,
+    ReadLoadedModules: _Server._loaded_modules,
+}
+
+
+def run_summary(run: TrajectoryRun) -> RunSummary:
+    """The plain answer to ``StartTrajectory`` (the run itself stays in the loop)."""
+    lr = run.learner
+    return RunSummary(run.run_id, run.start_k, run.n_samples,
+                      None if lr is None else LearnerSummary(lr.n, lr.stored_periods),
+                      run.span_m)
 
 
 def _child_main(sock_fd: int, mem_fd: int, parent_pid: int) -> None:
@@ -417,17 +495,17 @@ class LoopProcess:
         return out
 
     # ------------------------------------------------------------ requests
-    def call(self, target: str, method: str, *args: Any, timeout_s: float = 2.0) -> Any:
-        """``target`` ('driver' or 'loop').``method``(*args) in the loop process, at a tick
-        boundary; its exception is raised here. A plain attribute is returned as it is."""
+    def call(self, request: Request, timeout_s: float = 2.0) -> Any:
+        """Carry ``request`` out in the loop process, at a tick boundary, and return its
+        answer (``loop_requests`` says what each type answers); its exception is raised
+        here, and a type the loop process does not handle is refused (LoopProcessError)."""
+        name = type(request).__name__
         with self._lock:
-            self._seq += 1
-            seq = self._seq
             try:
-                self._send(('call', seq, target, method, args))
+                seq = self._send_request(request)
                 reply = self._wait(lambda m: m[0] == 'reply' and m[1] == seq, timeout_s)
             except (OSError, EOFError, TimeoutError) as exc:
-                raise LoopProcessError(f'{method}: {exc}') from None
+                raise LoopProcessError(f'{name}: {exc}') from None
         if not reply[2]:
             raise reply[3]
         return reply[3]
@@ -446,7 +524,7 @@ class LoopProcess:
             return self.returned
         with self._lock:
             try:
-                self._send(('stop',))
+                self._send_request(Stop())
             except OSError:
                 pass                  # it ended already (SIGTERM): what it sent is buffered
             try:
@@ -460,11 +538,16 @@ class LoopProcess:
         return self.returned
 
     # ------------------------------------------------------------ plumbing
-    def _send(self, msg: tuple) -> None:
+    def _send_request(self, request: Request) -> int:
+        # pickled apart from its envelope: the loop process reads the sequence number even
+        # when it cannot unpickle the request, and refuses it under that number
+        self._seq += 1
+        msg = ('call', self._seq, pickle.dumps(request))
         # the doorbell first: a message larger than the socket buffer (a trajectory of
         # samples) is only sent while the loop process reads it
         self._shared.doorbell[0] += 1
         self._conn.send(msg)
+        return self._seq
 
     def _wait(self, match: Any, timeout_s: float) -> tuple:
         t_end = time.monotonic() + timeout_s
@@ -502,29 +585,30 @@ class _Remote:
     status block, the rest as requests) and calls whose callers (node callbacks) must not
     raise: an unanswered call returns ``default`` and says why in the node's events."""
 
-    def __init__(self, proc: LoopProcess, target: str) -> None:
+    def __init__(self, proc: LoopProcess, target: FaultTarget) -> None:
         self._proc, self._target = proc, target
 
-    def _quiet(self, default: Any, method: str, *args: Any) -> Any:
+    def _quiet(self, default: Any, request: Request) -> Any:
         try:
-            return self._proc.call(self._target, method, *args)
+            return self._proc.call(request)
         except LoopProcessError as exc:
             self._proc.events.append(('warn', str(exc)))
             return default
 
     @property
     def fault(self) -> bool:
-        return self._proc.status(f'{self._target}_fault') > 0.0
+        slot = 'driver_fault' if self._target == 'driver' else 'loop_fault'
+        return self._proc.status(slot) > 0.0
 
     @property
     def fault_reason(self) -> str:
-        return self._quiet('(no answer)', 'fault_reason') if self.fault else ''
+        return self._quiet('(no answer)', ReadFaultReason(self._target)) if self.fault else ''
 
     def reset_fault(self) -> str:
-        return self._quiet('', 'reset_fault')
+        return str(self._quiet('', ResetFault(self._target)))
 
     def latch_fault(self, reason: str) -> bool:
-        return bool(self._quiet(False, 'latch_fault', reason))
+        return bool(self._quiet(False, LatchFault(self._target, reason)))
 
 
 class RemoteDriverCore(_Remote):
@@ -551,42 +635,51 @@ class RemoteLearningStore:
         self._proc = proc
 
     def save(self, path: str) -> int:
-        return self._proc.call('loop', 'learning_store.save', path, timeout_s=10.0)
+        return int(self._proc.call(SaveLearningTables(path), timeout_s=10.0))
 
     def load(self, path: str, rate_hz: float) -> int:
-        return self._proc.call('loop', 'learning_store.load', path, rate_hz, timeout_s=10.0)
+        return int(self._proc.call(LoadLearningTables(path, rate_hz), timeout_s=10.0))
 
 
 class RemoteControlLoop(_Remote):
     """The compensation node's ``loop`` while the loop process steps the real one: the same
-    calls, each carried out there at a sample boundary (setpoints through shared memory)."""
+    calls (``ControlLoopHandle``), each carried out there at a sample boundary (setpoints
+    through shared memory)."""
 
-    def __init__(self, proc: LoopProcess, local: Any) -> None:
-        super().__init__(proc, 'loop')
+    def __init__(self, proc: LoopProcess, local: ControlLoop) -> None:
+        super().__init__(proc, 'controller')
         self.rate_hz, self.ts, self.lockstep = local.rate_hz, local.ts, local.lockstep
-        self._counters_type = type(local.counters)
         self.learning_store = RemoteLearningStore(proc)
+        # what the loop process runs with, mirrored here: runs are prepared against it
+        self._settings = local.latest_settings
 
     @property
-    def counters(self) -> Any:
-        c = self._counters_type()
+    def counters(self) -> LoopCounters:
+        c = LoopCounters()
         for f in LOOP_COUNTERS:
             setattr(c, f, int(self._proc.status(f'loop.{f}')))
         return c
 
-    def request(self, settings: Any) -> None:
-        self._proc.call('loop', 'request', settings)
+    def request(self, settings: LoopSettings) -> None:
+        self._proc.call(SetSettings(settings))       # raises if refused there
+        self._settings = settings
 
     def set_setpoint(self, position_m: float, age_s: float = 0.0) -> str:
         self._proc.set_setpoint(position_m, age_s)
         return ''                     # a refusal comes back as a 'warn' event
 
     def start_trajectory(self, spec: Any, learn: bool = False, periods: int = 0) -> RunSummary:
-        return self._proc.call('loop', 'start_trajectory', spec, learn, periods,
-                               timeout_s=10.0)
+        """Prepared here (waveform, learning design: scipy), started there."""
+        prepared = prepare_run(self._settings, spec, learn, periods)
+        return self._proc.call(StartTrajectory(prepared), timeout_s=10.0)
 
     def stop_trajectory(self) -> None:
-        self._quiet(None, 'stop_trajectory')
+        self._quiet(None, StopTrajectory())
+
+
+# What the nodes talk to, local or in the loop process: mypy checks the protocols here
+CONTROL_LOOP_HANDLES: tuple[type[ControlLoopHandle], ...] = (ControlLoop, RemoteControlLoop)
+FAULT_OWNERS: tuple[type[FaultOwner], ...] = (DriverCore, RemoteDriverCore, *CONTROL_LOOP_HANDLES)
 
 
 if __name__ == '__main__':

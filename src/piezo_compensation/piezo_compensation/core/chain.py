@@ -21,8 +21,9 @@ from typing import Any
 from .hysteresis import HysteresisParams, ModifiedPrandtlIshlinskii, monotonic_input_limit_m
 from .lead import LeadParams, lead_biquad_coefficients
 from .limits import OutputLimiter, VoltageLimits
-from .notch import Biquad, NotchParams, biquad_coefficients
+from .notch import NotchParams, biquad_coefficients
 from .pi_controller import PIController
+from .sections import Biquad
 
 
 @dataclass(frozen=True)

@@ -21,6 +21,7 @@ latched one, so the caller can log it once.
 
 from collections import deque
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 
@@ -79,6 +80,41 @@ class TrajectorySpec:
         return trajectories.generate(self.kind, rate_hz, self.duration_s, self.amplitude,
                                      self.offset, self.frequency_hz, self.step_period_s,
                                      list(self.levels), list(self.samples), self.seed)
+
+
+@dataclass(frozen=True)
+class PreparedRun:
+    """A run's numerics that come before its first sample (``prepare_run``): the waveform and,
+    for learning, the filter from the loop model. Computed where the run is asked for; the
+    driver's loop process receives them ready-made, so it neither generates waveforms nor
+    loads scipy between two ticks. What depends on the loop's live state (the 2-DOF preview
+    from the present reference, the stored table) is added when the run starts."""
+
+    spec: TrajectorySpec
+    values: np.ndarray               # the whole run; one period of a learning run
+    learn: bool = False
+    periods: int = 0                 # learning: periods to play (0: learning.max_periods)
+    design: Any = None               # learning_design.LearningDesign of a learning run
+
+
+def prepare_run(settings: LoopSettings, spec: TrajectorySpec, learn: bool = False,
+                periods: int = 0) -> PreparedRun:
+    """The waveform of ``spec`` at the settings' rate, and for ``learn`` one period of it
+    with its learning design; ValueError on a bad spec."""
+    rate = settings.chain.rate_hz
+    if not learn:
+        return PreparedRun(spec, spec.generate(rate))
+    if spec.open_loop_voltage:
+        raise ValueError('learning needs a closed-loop trajectory, not open-loop volts')
+    if not 0 <= periods <= 100_000:
+        raise ValueError('periods must be in 0..100000')
+    n = learning.period_samples(spec.kind, rate, spec.frequency_hz, len(spec.samples))
+    one = replace(spec, duration_s=n / rate).generate(rate)
+    # imported here, not at the top: the loop process runs this module without scipy
+    from .learning_design import learning_design
+    design = learning_design(settings.chain, settings.two_dof_taps, settings.two_dof_enabled,
+                             n, settings.learning)
+    return PreparedRun(spec, one, True, periods, design)
 
 
 class TrajectoryRun:
@@ -227,17 +263,22 @@ class ControlLoop:
         starting from the table stored for this trajectory, if any; ``duration_s`` is then
         not used.
         """
-        if learn:
-            return self._queue(self._learning_run(spec, periods))
-        values = spec.generate(self.rate_hz)
+        return self.start_prepared(prepare_run(self.latest_settings, spec, learn, periods))
+
+    def start_prepared(self, prepared: PreparedRun) -> TrajectoryRun:
+        """``start_trajectory`` of a run prepared elsewhere (``prepare_run`` with the settings
+        this loop will run with): numpy only, no waveform generation, no scipy."""
+        s = self.latest_settings
+        values = np.asarray(prepared.values, float)
+        if prepared.learn:
+            return self._queue(self._learning_run(prepared, values, s))
         ff = None
-        s = self._latest_settings
-        if s.two_dof_enabled and not spec.open_loop_voltage:
+        if s.two_dof_enabled and not prepared.spec.open_loop_voltage:
             c = s.chain
             clamped = values.clip(c.position_min_m, c.position_max_m)
             ff = feedforward.apply(s.two_dof_taps, clamped,
                                    before_m=self.chain.reference_m).tolist()
-        return self._queue(TrajectoryRun(self._next_run_id, spec, values.tolist(),
+        return self._queue(TrajectoryRun(self._next_run_id, prepared.spec, values.tolist(),
                                           self.last_k + 1, ff))
 
     def _queue(self, run: TrajectoryRun) -> TrajectoryRun:
@@ -245,16 +286,12 @@ class ControlLoop:
         self._pending_run = run
         return run
 
-    def _learning_run(self, spec: TrajectorySpec, periods: int) -> TrajectoryRun:
-        s = self._latest_settings
-        if spec.open_loop_voltage:
-            raise ValueError('learning needs a closed-loop trajectory, not open-loop volts')
-        if not 0 <= periods <= 100_000:
-            raise ValueError('periods must be in 0..100000')
-        rate = self.rate_hz
-        n = learning.period_samples(spec.kind, rate, spec.frequency_hz, len(spec.samples))
-        one = replace(spec, duration_s=n / rate).generate(rate)
-        key = spec.period_key(rate)
+    def _learning_run(self, prepared: PreparedRun, one: np.ndarray, s: LoopSettings
+                      ) -> TrajectoryRun:
+        spec, ld, n = prepared.spec, prepared.design, len(one)
+        if ld is None or len(ld.filter) != n // 2 + 1:
+            raise ValueError('a learning run needs the learning design of its period')
+        key = spec.period_key(self.rate_hz)
         stored = self.learning_store.get(key)
         initial = np.asarray(stored.correction_m) if stored is not None \
             and len(stored.correction_m) == n else None
@@ -268,12 +305,11 @@ class ControlLoop:
                 r0 = r0 + initial.clip(-s.learning.max_correction_m, s.learning.max_correction_m)
             first_ff = feedforward.apply(taps, np.concatenate([r0, r0]),
                                          before_m=self.chain.reference_m)[:n].tolist()
-        ld = learning.learning_design(c, s.two_dof_taps, taps is not None, n, s.learning)
         learner = PeriodicLearner(self._next_run_id, key, one, ld.filter, s.learning, initial,
                                   taps, first_ff, (c.position_min_m, c.position_max_m),
                                   stored.periods if stored is not None else 0,
                                   ld.settle_periods)
-        total = (periods or s.learning.max_periods) * n
+        total = (prepared.periods or s.learning.max_periods) * n
         return TrajectoryRun(self._next_run_id, spec, one.tolist(), self.last_k + 1, None,
                              n_samples=total, learner=learner)
 
@@ -393,7 +429,7 @@ class ControlLoop:
         return True
 
     @property
-    def _latest_settings(self) -> LoopSettings:
+    def latest_settings(self) -> LoopSettings:
         """The settings the next sample will run with (a pending request, or the present)."""
         try:
             return self._mailbox[0]

@@ -19,9 +19,9 @@ import numpy as np
 from control.xferfcn import TransferFunction
 from numpy import ndarray
 
-from .lead import LeadParams, lead_discrete, lead_tf
+from .lead import LeadParams, lead_polynomials
 from .models import VibrationModel
-from .notch import NotchParams, notch_discrete, notch_tf
+from .notch import NotchParams, notch_polynomials
 
 
 @dataclass
@@ -97,6 +97,55 @@ def pi_tf(kp: float, ki: float, rate_hz: float | None = None) -> TransferFunctio
         return control.tf([kp, ki], [1, 0])
     ts = 1.0 / rate_hz
     return control.tf([kp, ki * ts - kp], [1, -1], ts)
+
+
+def notch_tf(params: NotchParams) -> TransferFunction:
+    """Continuous-time eq. 7 as a python-control transfer function."""
+    return control.tf(*notch_polynomials(params))
+
+
+def notch_discrete(params: NotchParams, rate_hz: float) -> TransferFunction:
+    """Tustin, pre-warped at f0, with the sample time carried by the system (the loop's
+    ``notch.biquad_coefficients`` are held to it by the tests)."""
+    params.validated(rate_hz)
+    return control.sample_system(notch_tf(params), 1.0 / rate_hz, method='tustin',
+                                 prewarp_frequency=2 * math.pi * params.f0_hz)
+
+
+def notch_from_model(sys_ct: TransferFunction) -> NotchParams:
+    """§4.1 design: centre on the least damped complex pole pair of ``sys_ct``, zeta2 = 1."""
+    poles = np.asarray(control.poles(sys_ct))
+    cplx = poles[np.abs(poles.imag) > 1e-9]
+    if len(cplx) == 0:
+        raise ValueError('the model has no resonance (no complex poles) to notch')
+    wn = np.abs(cplx)
+    zeta = -cplx.real / wn
+    i = int(np.argmin(zeta))
+    return NotchParams(f0_hz=float(wn[i] / (2 * math.pi)), zeta1=float(zeta[i]), zeta2=1.0)
+
+
+def lead_tf(params: LeadParams) -> TransferFunction:
+    """Continuous-time lead section, DC gain 1."""
+    return control.tf(*lead_polynomials(params))
+
+
+def lead_discrete(params: LeadParams, rate_hz: float) -> TransferFunction:
+    """Tustin at ``rate_hz`` (no pre-warping: the section has no centre frequency)."""
+    params.validated(rate_hz)
+    return control.sample_system(lead_tf(params), 1.0 / rate_hz, method='tustin')
+
+
+def section_coefficients(sysd: TransferFunction) -> tuple[float, ...]:
+    """(b0, b1, b2, a1, a2), a0 normalised to 1, of a discrete section of order <= 2
+    (a first-order one gets b2 = a2 = 0): ``sections.Biquad``'s form of a system."""
+    num = np.asarray(sysd.num[0][0], float)
+    den = np.asarray(sysd.den[0][0], float)
+    if len(num) > len(den) or len(den) > 3:
+        raise ValueError('not a proper section of order <= 2')
+    num = np.concatenate([np.zeros(len(den) - len(num)), num]) / den[0]
+    den = den / den[0]
+    num, den = np.pad(num, (0, 3 - len(num))), np.pad(den, (0, 3 - len(den)))
+    return tuple(float(c) for c in (num[0], num[1], num[2], den[1], den[2]))
 
 
 def notch_sys(notch_params: NotchParams, rate_hz: float | None = None) -> TransferFunction:

@@ -23,12 +23,13 @@ reference by P samples (a documented latency) so that the same taps become causa
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy import ndarray
 
-from . import design
-from .models import VibrationModel
+if TYPE_CHECKING:                 # the design side (python-control) only where it is used
+    from .models import VibrationModel
 
 
 @dataclass(frozen=True)
@@ -53,10 +54,12 @@ def _taper(f_hz: ndarray, cutoff_hz: float, stop_hz: float) -> ndarray:
     return w
 
 
-def design_inverse_fir(model: VibrationModel, rate_hz: float, preview_samples: int = 40,
+def design_inverse_fir(model: 'VibrationModel', rate_hz: float, preview_samples: int = 40,
                        cutoff_hz: float = 800.0, stop_hz: float = 1400.0, n_fft: int = 8192
                        ) -> InverseFir:
     """Taps of a stable inverse of ``model`` (a VibrationModel) at ``rate_hz``."""
+    # imported here: applying the taps (the loop process) needs numpy only
+    from . import design
     if not 0 < cutoff_hz < stop_hz < 0.5 * rate_hz:
         raise ValueError('need 0 < cutoff_hz < stop_hz < rate_hz / 2')
     if not 1 <= preview_samples <= n_fft // 4:

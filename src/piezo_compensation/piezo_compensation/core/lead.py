@@ -9,18 +9,17 @@ hold and the plant's own lag; ``design.delay_sweep``), not the resonance: a lead
 gain margin is kept. ``lowpass_hz`` 0 leaves the low-pass out (first order). DC gain 1: the
 PI's integral, the 2-DOF hand-over and the anti-windup see the same signal level as without.
 
-Discretised with Tustin (python-control ``sample_system``, the sample time on the system),
-run by the notch's ``Biquad`` (explicit state, ~1 us a sample).
+Discretised with Tustin (``sections.tustin_coefficients``, equal to python-control's
+``sample_system``: ``design.lead_discrete``), run by ``sections.Biquad`` (explicit state,
+~1 us a sample). No python-control here: the loop process builds its lead from this module.
 """
 
 import math
 from dataclasses import dataclass
 
-import control
 import numpy as np
-from control.xferfcn import TransferFunction
 
-from .notch import section_coefficients
+from .sections import tustin_coefficients
 
 
 @dataclass(frozen=True)
@@ -43,23 +42,18 @@ class LeadParams:
         return self
 
 
-def lead_tf(params: LeadParams) -> TransferFunction:
-    """Continuous-time section, DC gain 1."""
+def lead_polynomials(params: LeadParams) -> tuple[list[float], list[float]]:
+    """Numerator and denominator in s, highest power first (DC gain 1)."""
     wz, wp = 2 * math.pi * params.zero_hz, 2 * math.pi * params.pole_hz
     num = np.array([1.0 / wz, 1.0])
     den = np.array([1.0 / wp, 1.0])
     if params.lowpass_hz:
         den = np.polymul(den, [1.0 / (2 * math.pi * params.lowpass_hz), 1.0])
-    return control.tf(num, den)
-
-
-def lead_discrete(params: LeadParams, rate_hz: float) -> TransferFunction:
-    """Tustin at ``rate_hz`` (no pre-warping: the section has no centre frequency)."""
-    params.validated(rate_hz)
-    return control.sample_system(lead_tf(params), 1.0 / rate_hz, method='tustin')
+    return [float(c) for c in num], [float(c) for c in den]
 
 
 def lead_biquad_coefficients(params: LeadParams, rate_hz: float) -> tuple[float, ...]:
-    """(b0, b1, b2, a1, a2) of the discrete section, a0 normalised to 1 (first order:
-    b2 = a2 = 0)."""
-    return section_coefficients(lead_discrete(params, rate_hz))
+    """(b0, b1, b2, a1, a2) of the discrete section (Tustin, no pre-warping: the section
+    has no centre frequency), a0 normalised to 1 (first order: b2 = a2 = 0)."""
+    params.validated(rate_hz)
+    return tustin_coefficients(*lead_polynomials(params), rate_hz)

@@ -23,17 +23,19 @@ taken as 1/F, which holds only inside F's band: there T = 1 with 2-DOF.
 Q is 1 up to ``cutoff_hz`` and 0 above. design_controller derives the cut-off from the same
 model at the loop's rate: the highest harmonic below which the update still contracts,
 |1 - gain T_true / T| < 1, for a plant whose gain is off by 10 % and whose modes are off by
-3 % (``design.learning_cutoff``). Harmonics where |T| < ``MIN_LOOP_GAIN`` are never learned
-(1/T would amplify the sensor noise more than tenfold). Without a plant model the old rule
-holds: the cut stays inside F's band, and without 2-DOF below the -3 dB point of T.
+3 % (``design.learning_cutoff``). Harmonics where |T| < ``learning_design.MIN_LOOP_GAIN``
+are never learned (1/T would amplify the sensor noise more than tenfold). Without a plant
+model the old rule holds: the cut stays inside F's band, and without 2-DOF below the -3 dB
+point of T.
 
 A new table starts at a period boundary, but the loop does not answer it at once: the 2-DOF
 inverse looks ahead P samples and the closed loop rings on. The period after an update holds
 that transient, which the update formula (a steady-state one) knows nothing of; learned from,
 it made 50 and 100 Hz scans at 5 and 10 kHz oscillate and freeze. So when the loop's
-response to a change of table lasts longer than ``SETTLE_SHARE`` of a period, each update is
-followed by ``settle_periods`` periods (enough to cover it) that are played, reported
-('settling') and not learned from.
+response to a change of table lasts longer than ``learning_design.SETTLE_SHARE`` of a period,
+each update is followed by ``settle_periods`` periods (enough to cover it) that are played,
+reported ('settling') and not learned from. The filter, the cut and the settling are computed
+by ``learning_design`` (scipy) where a run is asked for; this module runs them (numpy only).
 
 The first period of a run is not learned from (its error holds the start transient, which
 does not repeat). Safety: the table is bounded (``max_correction_m``) and the last stage
@@ -43,7 +45,6 @@ setpoint message from the topic gives no update. If a period's e_rms grows
 the best table so far is played from then on.
 """
 
-import functools
 import json
 import math
 from collections.abc import Mapping
@@ -51,20 +52,12 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy import ndarray
-from scipy import signal
 
 from . import feedforward
-from .chain import ChainConfig
-from .lead import lead_biquad_coefficients
-from .notch import biquad_coefficients
 
 TABLE_FILE_FORMAT = 'piezo_learning_tables/1'
 PERIODIC_KINDS = ('sine', 'triangle', 'table')
-MAX_CUTOFF_PER_RATE = 0.45   # learning never reaches closer to Nyquist than this
-MIN_LOOP_GAIN = 0.1          # |T| below this is not inverted: 1/|T| > 10 amplifies noise
 NO_PLANT_MODEL = (0.0,)      # learning.plant_taps default: no model, G = 1/F
-SETTLE_SHARE = 0.02          # a table-change transient longer than this share of a period
-TRANSIENT_LEVEL = 0.01       # ... counted where |impulse response| > 1 % of its peak
 RISING_FACTOR = 1.01     # 'grew': by more than the scatter of a converged period
 BLOWUP_FACTOR = 3.0      # a period this much worse than the best freezes at once
 
@@ -132,99 +125,15 @@ def period_samples(kind: str, rate_hz: float, frequency_hz: float, table_len: in
     return n
 
 
-def loop_response(config: ChainConfig, taps: tuple[float, ...], two_dof: bool, f_hz: ndarray,
-                  plant_taps: tuple[float, ...] | None = None) -> ndarray:
-    """T(f): reference -> measurement of the loop (module docstring); G = 1/F without
-    ``plant_taps``."""
-    rate = config.rate_hz
-    f_inv = feedforward.frequency_response(taps, f_hz, rate)
-    g = 1.0 / f_inv if plant_taps is None else \
-        feedforward.frequency_response(plant_taps, f_hz, rate)
-    return _closed_loop(config, f_inv, g, two_dof, np.asarray(f_hz, float))
-
-
-def _controller_response(config: ChainConfig, f_hz: ndarray) -> tuple[ndarray, ndarray]:
-    """(notch N, C = PI * lead * N) at ``f_hz``; C is 1e12 at DC (the integrator)."""
-    rate = config.rate_hz
-    z = np.exp(2j * np.pi * f_hz / rate)
-    n = np.ones_like(z)
-    if config.notch_enabled:
-        b0, b1, b2, a1, a2 = biquad_coefficients(config.notch, rate)
-        _, n = signal.freqz([b0, b1, b2], [1.0, a1, a2], worN=f_hz, fs=rate)
-    c = n
-    if config.lead_enabled:
-        b0, b1, b2, a1, a2 = lead_biquad_coefficients(config.lead, rate)
-        c = n * signal.freqz([b0, b1, b2], [1.0, a1, a2], worN=f_hz, fs=rate)[1]
-    with np.errstate(divide='ignore', invalid='ignore'):
-        c = (config.kp + config.ki / (rate * (z - 1.0))) * c    # PI (fwd Euler) * lead * notch
-    c[f_hz == 0] = 1e12
-    return n, c
-
-
-def _closed_loop(config: ChainConfig, f_inv: ndarray, g: ndarray, two_dof: bool,
-                 f_hz: ndarray) -> ndarray:
-    """T = G (C + F_2dof) / (1 + G C); open loop: G F (2-DOF) or G N."""
-    n, c = _controller_response(config, f_hz)
-    if not config.feedback_enabled:
-        return g * f_inv if two_dof else g * n
-    with np.errstate(divide='ignore', invalid='ignore', over='ignore'):
-        t = g * (c + (f_inv if two_dof else 0.0)) / (1.0 + g * c)
-    t[f_hz == 0] = 1.0            # the integrator: no error at DC
-    return t
-
-
 @dataclass(frozen=True)
 class LearningDesign:
-    """What a learning run needs from the loop model for one period of ``n`` samples."""
+    """What a learning run needs from the loop model for one period of ``n`` samples
+    (computed by ``learning_design.learning_design``)."""
 
     filter: ndarray               # Q(f_h) L(f_h) on the rfft bins (0 where Q cuts)
     cutoff_hz: float              # the highest harmonic learned [Hz] (0: none)
     transient_samples: int        # span of the loop's response to a change of table
     settle_periods: int           # periods played, not learned from, after each update
-
-
-def learning_design(config: ChainConfig, taps: tuple[float, ...], two_dof: bool, n: int,
-                    settings: LearningSettings) -> LearningDesign:
-    """The filter, the cut and the settling of a learning run of period ``n``."""
-    rate = config.rate_hz
-    f = np.fft.rfftfreq(n, 1.0 / rate)
-    plant = settings.plant_taps if settings.has_plant_model else None
-    f_inv = feedforward.periodic_response(taps, n)
-    g = 1.0 / f_inv if plant is None else feedforward.periodic_response(plant, n)
-    t = _closed_loop(config, f_inv, g, two_dof, f)
-    cut = min(settings.cutoff_hz, MAX_CUTOFF_PER_RATE * rate)
-    if plant is None and not two_dof:
-        # Without a plant model, one degree of freedom: T's gain falls beyond the feedback's
-        # bandwidth, where 1/T of a model G = 1/F amplifies every error of the model; learn
-        # only up to where |T| first falls under -3 dB.
-        below = np.flatnonzero((f > 0) & (np.abs(t) < 1 / math.sqrt(2)))
-        if len(below):
-            cut = min(cut, float(f[below[0]]))
-    keep = (f <= cut) & (np.abs(t) >= MIN_LOOP_GAIN)
-    ql = np.zeros(len(f), complex)
-    ql[keep] = 1.0 / t[keep]
-    span = transient_samples(config, taps, two_dof, plant)
-    settle = 0 if span <= SETTLE_SHARE * n else math.ceil(span / n)
-    return LearningDesign(ql, float(f[keep].max()) if keep.any() else 0.0, span, settle)
-
-
-@functools.lru_cache(maxsize=8)
-def transient_samples(config: ChainConfig, taps: tuple[float, ...], two_dof: bool,
-                      plant_taps: tuple[float, ...] | None) -> int:
-    """Samples from the first to the last lag where the loop's impulse response (reference
-    -> measurement) exceeds ``TRANSIENT_LEVEL`` of its peak: how long a change of table
-    takes to play out (the 2-DOF preview ahead of it, the loop's ringing after). Cached: it
-    depends on the settings only, and a learning run starts between two ticks of the fast
-    loop (2-5 ms for the 16 384-point response at 20 kHz)."""
-    span = len(taps) + (0 if plant_taps is None else len(plant_taps))
-    m = 1 << max(12, int(4 * span + 2 * config.rate_hz / 10.0).bit_length())   # >= 0.2 s
-    f = np.fft.rfftfreq(m, 1.0 / config.rate_hz)
-    f_inv = feedforward.periodic_response(taps, m)
-    g = 1.0 / f_inv if plant_taps is None else feedforward.periodic_response(plant_taps, m)
-    h = np.fft.irfft(_closed_loop(config, f_inv, g, two_dof, f), m)
-    big = np.flatnonzero(np.abs(h) > TRANSIENT_LEVEL * np.abs(h).max())
-    lags = np.where(big < m // 2, big, big - m)
-    return int(lags.max() - lags.min() + 1)
 
 
 def period_key(kind: str, amplitude: float, offset: float, frequency_hz: float,

@@ -10,7 +10,6 @@ from collections.abc import Sequence
 
 import numpy as np
 from numpy import ndarray
-from scipy import signal
 
 KINDS = ('sine', 'triangle', 'multi_amplitude', 'steps', 'noise', 'table', 'hold')
 DEFAULT_MULTI_LEVELS = (1.0, 0.8, 0.6, 0.4, 0.6, 0.8, 1.0)
@@ -53,6 +52,8 @@ def _noise(n: int, rate_hz: float, amplitude: float, offset: float, frequency_hz
     """Gaussian, 8th-order Butterworth band limit, scaled to std = amplitude."""
     if frequency_hz >= 0.5 * rate_hz:
         raise ValueError('noise band edge must be below the Nyquist frequency')
+    # imported here: the loop process imports this module (run specs) without scipy
+    from scipy import signal
     rng = np.random.default_rng(seed)
     sos = signal.butter(8, frequency_hz, fs=rate_hz, output='sos')
     w = signal.sosfilt(sos, rng.standard_normal(n + 2000))[2000:]

@@ -23,7 +23,7 @@ import sys
 from ..core import design, feedforward
 from ..core.lead import LeadParams
 from ..core.models import load_model
-from ..core.notch import NotchParams, notch_from_model
+from ..core.notch import NotchParams
 from .param_files import write_parameter_file
 
 PAPER = {'plant_gm_db': 5.4, 'plant_notch_gm_db': 21.7,
@@ -37,7 +37,7 @@ def usable_notch(model, rate_hz):
     """(notch, None) or (None, why not): the model may have no resonance, or its least
     damped one may be beyond what the loop rate can realise (0.45 * rate_hz)."""
     try:
-        return notch_from_model(model.tf()).validated(rate_hz), None
+        return design.notch_from_model(model.tf()).validated(rate_hz), None
     except ValueError as exc:
         return None, str(exc)
 

@@ -1,0 +1,131 @@
+"""The loop process's boundary: one request type per operation, and what each answers.
+
+Why typed: the nodes and the loop process are two programs that meet only here. A request
+names its operation by its type, carries its arguments as fields, and is carried out in the
+loop process by the one handler of that type (``loop_process._Server``'s dispatch table);
+the answer is a plain value (``RunSummary`` for a trajectory, never the live object). A
+type the loop process does not know, or one that does not unpickle there, is refused with a
+:class:`LoopProcessError` that names it and lists the ones it knows.
+
+No rclpy, no scipy: both processes import this.
+"""
+
+from dataclasses import dataclass
+from typing import Any, Literal, Protocol, runtime_checkable
+
+# Whose fault a fault request is about. One reset clears both (``FastLoop._one_fault``);
+# the target says which side's service the user called.
+FaultTarget = Literal['driver', 'controller']
+
+
+class LoopProcessError(ValueError):
+    """The loop process did not answer (gone, busy beyond the timeout) or refused a request
+    it does not know. A ValueError: the nodes refuse the request that met it, as they refuse
+    a bad value."""
+
+
+@dataclass(frozen=True)
+class Request:
+    """Base of every request (carried pickled, answered at a tick boundary)."""
+
+
+@dataclass(frozen=True)
+class Stop(Request):
+    """Ramp to the safe voltage and hand the state back (answered by ``stopped``)."""
+
+
+@dataclass(frozen=True)
+class ReadFaultReason(Request):
+    target: FaultTarget              # -> str ('' when none is latched)
+
+
+@dataclass(frozen=True)
+class ResetFault(Request):
+    target: FaultTarget              # -> str: the reason that was latched
+
+
+@dataclass(frozen=True)
+class LatchFault(Request):
+    target: FaultTarget
+    reason: str                      # -> bool: a new fault was latched
+
+
+@dataclass(frozen=True)
+class SetSettings(Request):
+    settings: Any                    # LoopSettings, taken at the next sample -> None
+
+
+@dataclass(frozen=True)
+class ReadSettings(Request):
+    """-> the LoopSettings in force."""
+
+
+@dataclass(frozen=True)
+class StartTrajectory(Request):
+    """A run prepared by the node (``control_loop.prepare_run``: waveform, learning design),
+    so the loop process generates nothing and loads no scipy -> RunSummary."""
+    prepared: Any                    # PreparedRun
+
+
+@dataclass(frozen=True)
+class StopTrajectory(Request):
+    """Back to the setpoint at the next sample -> None."""
+
+
+@dataclass(frozen=True)
+class SaveLearningTables(Request):
+    path: str                        # -> int: tables written
+
+
+@dataclass(frozen=True)
+class LoadLearningTables(Request):
+    path: str
+    rate_hz: float                   # -> int: tables read
+
+
+@dataclass(frozen=True)
+class InjectBackendFaults(Request):
+    """Test hook of the soak: faults the backend plays on its next writes and reads (only
+    a backend with ``inject``, the sim's) -> str: what was set."""
+    write_failures: int = 0
+    adc_mode: str = 'normal'
+    adc_samples: int = 0
+
+
+@dataclass(frozen=True)
+class BackendFaultsLeft(Request):
+    """-> (writes, reads) of the injected faults still to come."""
+
+
+@dataclass(frozen=True)
+class ReadLoadedModules(Request):
+    """Which of ``packages`` the loop process has imported (it should carry the loop only:
+    no scipy, no python-control, no rclpy) -> tuple of their names."""
+    packages: tuple[str, ...] = ('scipy', 'control', 'rclpy', 'matplotlib')
+
+
+@dataclass(frozen=True)
+class LearnerSummary:
+    n: int                           # samples per period
+    stored_periods: int              # periods the starting table was learned over
+
+
+@dataclass(frozen=True)
+class RunSummary:
+    """What the node needs of a trajectory run the loop process queued (the fields of
+    ``TrajectoryRun`` it reads)."""
+    run_id: int
+    start_k: int
+    n_samples: int
+    learner: LearnerSummary | None = None
+    span_m: tuple[float, float] = (0.0, 0.0)
+
+
+@runtime_checkable
+class FaultInjecting(Protocol):
+    """A backend that plays injected faults (``InjectBackendFaults``)."""
+
+    def inject(self, write_failures: int = 0, adc_mode: str = 'normal',
+               adc_samples: int = 0) -> str: ...
+
+    def injected_left(self) -> tuple[int, int]: ...
