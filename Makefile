@@ -63,7 +63,7 @@ pytest: build
 test: lint pytest
 
 demo: build
-	@$(RUN) $(VPY) -m piezo_bringup.main_job --out results $(DEMO_ARGS)
+	@$(RUN) $(VPY) -m piezo_bringup.paper_demo --out results $(DEMO_ARGS)
 
 # Figures, not pass/fail: speed is measured here, never asserted in timed tests.
 bench: build

@@ -30,7 +30,7 @@ import numpy as np
 import yaml
 
 from piezo_bringup import stage_identification as sid
-from piezo_bringup.main_job import HYSTERESIS_PEAKS_V
+from piezo_bringup.paper_demo import HYSTERESIS_PEAKS_V
 from piezo_compensation.core import learning_design
 from piezo_compensation.core.control_loop import ControlLoop, TrajectorySpec
 from piezo_compensation.core.identification import fit_inverse

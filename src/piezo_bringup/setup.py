@@ -28,7 +28,7 @@ setup(
             'soak = piezo_bringup.soak:main',
             'soak_hardware = piezo_bringup.soak_hardware:main',
             'record_bag = piezo_bringup.record_bag:main',
-            'paper_demo = piezo_bringup.main_job:main',
+            'paper_demo = piezo_bringup.paper_demo:main',
             'identify_stage = piezo_bringup.identify_stage:main',
             'learn_scan = piezo_bringup.learn_scan:main',
         ],

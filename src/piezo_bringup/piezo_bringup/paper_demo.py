@@ -6,7 +6,7 @@ bag. Identification and design run as the executables a user would run on their 
 (``identify_hysteresis``, ``identify_vibration``, ``design_controller``); the experiments are
 the table of ``experiments.py``; every figure of the report is computed from the bags.
 
-    make demo              (python -m piezo_bringup.main_job --out results)
+    make demo              (python -m piezo_bringup.paper_demo --out results)
     ... --quick            shorter records, for the test suite (no wall-clock part)
 
 Then (``wall_clock.py``, unless --no-wall-clock) Table 2's sines once more on the hardware

@@ -40,7 +40,7 @@ KEYS = {
 @pytest.fixture(scope='module')
 def report(tmp_path_factory):
     out = tmp_path_factory.mktemp('results')
-    subprocess.run([sys.executable, '-m', 'piezo_bringup.main_job', '--out', str(out),
+    subprocess.run([sys.executable, '-m', 'piezo_bringup.paper_demo', '--out', str(out),
                     '--quick'], check=True, timeout=600)
     with open(out / 'report.json') as f:
         return out, json.load(f)
