@@ -1,9 +1,10 @@
 """The main job's experiments as data: what each runs, with which gains, and what it yields.
 
 One row per recorded run (name, gain set, trajectory, evaluation window); the runner loop in
-``paper_demo`` (the main job) plays them in order through the graph, and :func:`evaluate` turns the recorded
-columns into the typed result tree that becomes ``report.json``. Paper references: Figs. 7,
-8, 13, 14 (multi-amplitude and step runs), Table 2 / Fig. 16 (sines), Fig. 15 (triangle).
+``paper_demo`` (the main job) plays them in order through the graph, and :func:`evaluate`
+turns the recorded columns into the typed result tree that becomes ``report.json``. Paper
+references: Figs. 7, 8, 13, 14 (multi-amplitude and step runs), Table 2 / Fig. 16 (sines),
+Fig. 15 (triangle).
 """
 
 from collections.abc import Mapping

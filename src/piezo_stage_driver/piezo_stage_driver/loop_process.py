@@ -4,9 +4,10 @@ Why: in the driver's process the loop's thread shares the GIL with the executor;
 publish, callback and timer of the nodes then delays a tick (measured: 2-7 % of the ticks
 missed at 10 kHz with a recorder running, against 0.05 % for the same loop alone in a
 SCHED_FIFO process beside the same load). Here the loop owns a process: the driver node
-hands it the configured :class:`DriverCore` (device closed, reopened there) and the
-compensation node's control loop, by pickling, and gets both back, in the state they
-reached, when the loop stops. While it runs the nodes talk to it through:
+hands it the configured :class:`DriverCore` (device closed, reopened there, by pickling)
+and the compensation node's control loop as a snapshot (``ControlLoop.snapshot``: plain
+data, rebuilt there), and gets both back, in the state they reached, when the loop stops.
+While it runs the nodes talk to it through:
 
 - a shared memory mapping (``memfd``): the :class:`SampleRing` every sample goes into,
   a status block the loop refreshes every ``STATUS_EVERY`` ticks (counters, voltage,
@@ -317,7 +318,8 @@ def _child_main(sock_fd: int, mem_fd: int, parent_pid: int) -> None:
     if libc is not None:
         libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
     conn = Connection(sock_fd)
-    core, loop, opts = conn.recv()
+    core, snapshot, opts = conn.recv()
+    loop = ControlLoop.from_snapshot(snapshot)
     size = _Shared.nbytes(opts.ring_size)
     mem = mmap.mmap(mem_fd, size)
     shared = _Shared(mem, opts.ring_size)
@@ -359,7 +361,7 @@ def _hand_back(conn: Connection, server: _Server, core: DriverCore, loop: Any) -
         server.write_status()
         core.backend.close()
         try:
-            conn.send(('stopped', core, loop))
+            conn.send(('stopped', core, loop.snapshot()))
         except (OSError, pickle.PicklingError):
             pass
 
@@ -405,13 +407,13 @@ class LoopProcess:
     ``learning_reports``, ``stop``) plus ``call`` into the core and the loop and
     ``set_setpoint``."""
 
-    def __init__(self, core: DriverCore, loop: Any, opts: LoopOptions,
+    def __init__(self, core: DriverCore, loop: ControlLoop, opts: LoopOptions,
                  start_timeout_s: float = 30.0) -> None:
         self.opts = opts
         self.period_s = 1.0 / opts.rate_hz
         self.learning_reports: deque[Any] = deque(maxlen=1000)
         self.events: deque[tuple] = deque(maxlen=1000)   # ('fault'|'warn', ...) for the node
-        self.returned: tuple[DriverCore, Any] | None = None
+        self.returned: tuple[DriverCore, ControlLoop] | None = None
         self._stopped = False
         self._lock = threading.Lock()
         self._seq = 0
@@ -439,7 +441,7 @@ class LoopProcess:
             theirs.close()
             os.close(mem_fd)
         try:
-            self._conn.send((core, loop, opts))
+            self._conn.send((core, loop.snapshot(), opts))
             reply = self._wait(lambda m: m[0] in ('ready', 'failed'), start_timeout_s)
         except (OSError, EOFError, TimeoutError, pickle.PicklingError, AttributeError,
                 TypeError) as exc:           # the last three: a state that does not pickle
@@ -517,7 +519,7 @@ class LoopProcess:
         sp[1], sp[2] = position_m, age_s
         sp[0] = sp[0] + 1.0               # last: the loop reads the pair once it changes
 
-    def stop(self, timeout_s: float = 10.0) -> tuple[DriverCore, Any] | None:
+    def stop(self, timeout_s: float = 10.0) -> tuple[DriverCore, ControlLoop] | None:
         """Stop the loop (it ramps to the safe voltage), wait for the state it hands back
         (core with the device closed, control loop); None if the process died without."""
         if self._stopped:
@@ -530,7 +532,7 @@ class LoopProcess:
             try:
                 if self.returned is None:      # not already read by poll_events
                     msg = self._wait(lambda m: m[0] == 'stopped', timeout_s)
-                    self.returned = (msg[1], msg[2])
+                    self._take_back(msg)
             except (OSError, EOFError, TimeoutError):
                 self.returned = None
             self._stopped = True
@@ -568,7 +570,12 @@ class LoopProcess:
         elif msg[0] == 'event':
             self.events.append(msg[1:])
         elif msg[0] == 'stopped':
-            self.returned = (msg[1], msg[2])
+            self._take_back(msg)
+
+    def _take_back(self, msg: tuple) -> None:
+        """The core as the loop process left it and the control loop rebuilt from its
+        snapshot (state as a value: the next samples are those it would have stepped)."""
+        self.returned = (msg[1], ControlLoop.from_snapshot(msg[2]))
 
     def _abandon(self, timeout_s: float = 5.0) -> None:
         try:

@@ -24,6 +24,7 @@ from .limits import OutputLimiter, VoltageLimits
 from .notch import NotchParams, biquad_coefficients
 from .pi_controller import PIController
 from .sections import Biquad
+from .snapshots import ChainState
 
 
 @dataclass(frozen=True)
@@ -130,6 +131,31 @@ class CompensationChain:
             self.pi.reset(self.reference_m)
         self._set_integral_bounds(config)
         self.config = config
+
+    def snapshot(self) -> ChainState:
+        return ChainState(tuple(self.inverse.state), self.notch.state, self.lead.state,
+                          self.pi.state(), self.limiter.state(),
+                          (self.reference_m, self.error_m, self.pi_output_m,
+                           self.notch_output_m, self.voltage_v),
+                          self.position_limited, self.fault_reason, self.fault,
+                          self._ff_active, self._ff_last, self.inverse_clamped)
+
+    def restore(self, s: ChainState) -> None:
+        """The state of ``snapshot`` on a chain built from the same configuration."""
+        if len(s.inverse) != len(self.inverse.state):
+            raise ValueError(f'{len(s.inverse)} operator states for '
+                             f'{len(self.inverse.state)} operators')
+        self.inverse.state = list(s.inverse)
+        self.notch.s1, self.notch.s2 = s.notch
+        self.lead.s1, self.lead.s2 = s.lead
+        self.pi.restore(s.pi)
+        self.limiter.restore(s.limiter)
+        (self.reference_m, self.error_m, self.pi_output_m, self.notch_output_m,
+         self.voltage_v) = s.outputs
+        self.position_limited, self.fault_reason, self.fault = \
+            s.position_limited, s.fault_reason, s.fault
+        self._ff_active, self._ff_last, self.inverse_clamped = \
+            s.ff_active, s.ff_last_m, s.inverse_clamped
 
     def latch_fault(self, reason: str) -> None:
         """Safe state: integrator frozen, output ramps to the safe voltage."""

@@ -29,6 +29,7 @@ from . import feedforward, learning, trajectories
 from .chain import ChainConfig, CompensationChain
 from .flags import FAULT, OPEN_LOOP, POSITION_LIMITED, SLEW_LIMITED, VOLTAGE_SATURATED
 from .learning import LearningSettings, LearningStore, PeriodicLearner, PeriodReport
+from .snapshots import LoopSnapshot, RunState
 from .supervision import LoopSupervisor, SupervisorLimits
 
 SETPOINT_MAX_ABS_M = 1.0        # a finite number beyond 1 m is no position of a piezo stage
@@ -139,6 +140,17 @@ class TrajectoryRun:
         # lowest and highest reference (or volts, open loop) asked for, before any clamp
         self.span_m = (min(values), max(values)) if values else (0.0, 0.0)
 
+    def snapshot(self) -> RunState:
+        return RunState(self.run_id, self.spec, tuple(self.values), self.start_k,
+                        None if self.ff is None else tuple(self.ff), self.n_samples,
+                        None if self.learner is None else self.learner.snapshot())
+
+    @classmethod
+    def from_snapshot(cls, s: RunState) -> 'TrajectoryRun':
+        return cls(s.run_id, s.spec, list(s.values), s.start_k,
+                   None if s.ff_m is None else list(s.ff_m), s.n_samples,
+                   None if s.learner is None else PeriodicLearner.from_snapshot(s.learner))
+
 
 class StepRecord:
     """What one step did (the fields of ``ControllerState``); reused every sample."""
@@ -210,6 +222,46 @@ class ControlLoop:
         self._preview = self._make_preview(settings)
         self.learning_store = LearningStore()
         self._ended_learner: PeriodicLearner | None = None
+
+    # ------------------------------------------------------------ state as a value
+    def snapshot(self) -> LoopSnapshot:
+        """Everything the next samples depend on, as plain data (``snapshots``); take it
+        between two steps."""
+        pending = self._mailbox[0] if self._mailbox else None
+        ended = self._ended_learner
+        return LoopSnapshot(
+            self.settings, pending, self.lockstep, self.chain.snapshot(),
+            self.supervisor.state(), tuple(self.counters.as_dict().items()), self.setpoint_m,
+            self.last_k, self._last_y, self._next_run_id,
+            None if self._preview is None else self._preview.state(),
+            None if self.run is None else self.run.snapshot(),
+            None if self._pending_run is None else self._pending_run.snapshot(),
+            None if ended is None else ended.snapshot(),
+            tuple(self.learning_store.tables.values()))
+
+    @classmethod
+    def from_snapshot(cls, s: LoopSnapshot) -> 'ControlLoop':
+        """A loop whose next samples equal those of the loop ``s`` was taken from."""
+        loop = cls(s.settings, s.lockstep)
+        loop.chain.restore(s.chain)
+        loop.supervisor.restore(s.supervisor)
+        for name, value in s.counters:
+            setattr(loop.counters, name, value)
+        loop.setpoint_m, loop.last_k, loop._last_y = s.setpoint_m, s.last_k, s.last_y_m
+        loop._next_run_id = s.next_run_id
+        loop._preview = loop._make_preview(s.settings)
+        if loop._preview is not None and s.preview is not None:
+            loop._preview.restore(s.preview)
+        loop.run = None if s.run is None else TrajectoryRun.from_snapshot(s.run)
+        loop._pending_run = None if s.pending_run is None else \
+            TrajectoryRun.from_snapshot(s.pending_run)
+        loop._ended_learner = None if s.ended_learner is None else \
+            PeriodicLearner.from_snapshot(s.ended_learner)
+        for table in s.tables:
+            loop.learning_store.put(table)
+        if s.pending_settings is not None:
+            loop._mailbox.append(s.pending_settings)
+        return loop
 
     # ------------------------------------------------------------ outside the hot path
     def _make_preview(self, s: LoopSettings) -> feedforward.PreviewFir | None:

@@ -150,6 +150,15 @@ class PreviewFir:
         for j in range(self.n):
             self.buf[j] = value_m
 
+    def state(self) -> tuple[tuple[float, ...], int]:
+        """(the last n references, the write index)."""
+        return (tuple(self.buf), self.i)
+
+    def restore(self, state: tuple[tuple[float, ...], int]) -> None:
+        if len(state[0]) != self.n:
+            raise ValueError(f'a preview state of {len(state[0])} samples for {self.n} taps')
+        self.buf, self.i = list(state[0]), state[1]
+
     def step(self, r: float) -> tuple[float, float]:
         buf, n, taps = self.buf, self.n, self.taps
         i = self.i

@@ -54,6 +54,7 @@ import numpy as np
 from numpy import ndarray
 
 from . import feedforward
+from .snapshots import LearnerState
 
 TABLE_FILE_FORMAT = 'piezo_learning_tables/1'
 PERIODIC_KINDS = ('sine', 'triangle', 'table')
@@ -232,6 +233,7 @@ class PeriodicLearner:
         self.ql = learning_filter
         self.settings = settings
         self.u = np.zeros(self.n) if initial_m is None else np.asarray(initial_m, float)
+        self.ff_taps = ff_taps
         self._taps_f = None if ff_taps is None else \
             feedforward.periodic_response(ff_taps, self.n)
         self.range_m = float(self.r.max() - self.r.min()) or 1.0
@@ -256,6 +258,30 @@ class PeriodicLearner:
         self.settle_periods = settle_periods
         self.settle_left = 0           # periods still to play before the next is learned from
         self.last_learned_erms = math.inf
+
+    def snapshot(self) -> LearnerState:
+        return LearnerState(
+            self.run_id, self.key, tuple(self.r_list), tuple(self.ql.tolist()), self.settings,
+            self.ff_taps, (self.lo, self.hi), self.stored_periods, self.settle_periods,
+            tuple(self._u_list), None if self.ff_table is None else tuple(self.ff_table),
+            self.i, tuple(self.e), self.tainted, self.due, self.desired_m, self.correction_m,
+            self.period, tuple(self.history), self.best_erms, tuple(self.best_u.tolist()),
+            self.rising, self.frozen, self.settle_left, self.last_learned_erms, self.stored)
+
+    @classmethod
+    def from_snapshot(cls, s: LearnerState) -> 'PeriodicLearner':
+        lr = cls(s.run_id, s.key, np.asarray(s.reference_m, float),
+                 np.asarray(s.learning_filter, complex), s.settings,
+                 np.asarray(s.correction_m, float), s.ff_taps,
+                 None if s.ff_table_m is None else list(s.ff_table_m), s.position_range_m,
+                 s.stored_periods, s.settle_periods)
+        lr.i, lr.e, lr.tainted, lr.due = s.index, list(s.errors_m), s.tainted, s.due
+        lr.desired_m, lr.correction_m, lr.period = s.desired_m, s.correction_now_m, s.period
+        lr.history, lr.best_erms = list(s.history), s.best_erms_m
+        lr.best_u = np.asarray(s.best_correction_m, float)
+        lr.rising, lr.frozen, lr.settle_left = s.rising, s.frozen, s.settle_left
+        lr.last_learned_erms, lr.stored = s.last_learned_erms_m, s.stored
+        return lr
 
     def _install(self, u: ndarray, ff_m: list[float] | None = None) -> None:
         lim = self.settings.max_correction_m

@@ -41,6 +41,13 @@ class OutputLimiter:
         self.vmin, self.vmax = float(limits.voltage_min_v), float(limits.voltage_max_v)
         self.max_step = float(limits.slew_rate_v_per_s) * ts
 
+    def state(self) -> tuple[float, bool, bool, bool]:
+        """(last voltage, saturated high, saturated low, slew limited)."""
+        return (self.last_v, self.saturated_high, self.saturated_low, self.slew_limited)
+
+    def restore(self, state: tuple[float, bool, bool, bool]) -> None:
+        self.last_v, self.saturated_high, self.saturated_low, self.slew_limited = state
+
     def step(self, v: float) -> float:
         """Limit one requested voltage; returns the voltage to write."""
         last = self.last_v

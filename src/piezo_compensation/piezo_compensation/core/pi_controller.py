@@ -32,6 +32,13 @@ class PIController:
         self.integral = integral
         self._last_error = 0.0
 
+    def state(self) -> tuple[float, float, bool]:
+        """(integral, last error, frozen): what the next step depends on beyond the gains."""
+        return (self.integral, self._last_error, self.frozen)
+
+    def restore(self, state: tuple[float, float, bool]) -> None:
+        self.integral, self._last_error, self.frozen = state
+
     def step(self, error: float, saturated_high: bool = False, saturated_low: bool = False
              ) -> float:
         """Output for this sample; integrates this sample's error for the next one."""

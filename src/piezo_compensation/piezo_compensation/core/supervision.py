@@ -52,6 +52,12 @@ class LoopSupervisor:
         self.bad_in_row = self.adc_pinned = self.diverging = 0
         self.slew_share = 0.0
 
+    def state(self) -> tuple[int, int, int, float]:
+        return (self.bad_in_row, self.adc_pinned, self.diverging, self.slew_share)
+
+    def restore(self, state: tuple[int, int, int, float]) -> None:
+        self.bad_in_row, self.adc_pinned, self.diverging, self.slew_share = state
+
     def measurement(self, finite: bool, adc_saturated: bool) -> str:
         """Check one measurement; returns a fault reason or ''."""
         if not finite:
