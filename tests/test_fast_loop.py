@@ -226,6 +226,17 @@ def test_a_loop_process_that_dies_leaves_a_fault_and_the_driver_ramps_from_what_
     try:
         activate(driver)
         assert isinstance(driver.fast, LoopProcess)
+        # who publishes what, as in every mode: the controller's topics from the
+        # compensation node, the displacement from the driver (never command_voltage)
+        controller_topics = ('/command_voltage', '/controller_state', '/command_voltage_batch',
+                             '/controller_state_batch')
+
+        def publishers(topic):
+            return sorted(i.node_name for i in driver.get_publishers_info_by_topic(topic))
+        assert spin_until(ex, lambda: all(publishers(t) == ['compensation']
+                                          for t in controller_topics), 5), \
+            {t: publishers(t) for t in controller_topics}
+        assert publishers('/displacement_batch') == ['driver']
         # the fake sysfs ADC reads a fixed code (2.3 um) below the setpoint: the integrator
         # winds the output up (an error under the 30 um divergence bound: no fault yet)
         comp.loop.set_setpoint(25e-6)

@@ -40,7 +40,7 @@ def make_hardware_nodes(args, backend_factory=None, context=None):
         raise RuntimeError('set fast_loop.enabled the same for the driver and the compensation '
                            f'node (driver {driver.fast_mode}, compensation {comp.external})')
     if driver.fast_mode:
-        driver.attach_controller(comp.loop, comp.publish_learning_report, comp.use_loop)
+        driver.attach_controller(comp.loop, comp.publish_learning_report, comp.use_loop, comp)
     return driver, comp
 
 

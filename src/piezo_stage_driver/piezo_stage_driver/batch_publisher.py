@@ -7,6 +7,12 @@ samples since the last call (a few hundred messages a second) is not. The per-sa
 ``ros2 topic echo`` and the tools work as with the topic loop, at every
 ``per_sample_every``-th sample. Samples the ring overwrote before they were published are
 counted (``lost``), never hidden.
+
+Which node publishes what: the displacement topics are the driver's; the command and the
+controller's state are the controller's, in every run mode. So with ``controller_node``
+(the compensation node in the same process, ``run_hardware``) ``command_voltage``,
+``controller_state`` and their batches go out through that node's publishers, as they do on
+the topic loop; without it (a driver alone, the tests) through ``node``'s.
 """
 
 import time
@@ -39,7 +45,7 @@ MAX_CALL = 4 * MAX_BATCH  # samples per call at most
 class BatchPublisher:
     def __init__(self, node: Node, ring: SampleRing, period_s: float, per_sample_every: int,
                  pub_displacement=None, frame_id: str = 'stage',
-                 before_publish=None, fault_reason=None) -> None:
+                 before_publish=None, fault_reason=None, controller_node=None) -> None:
         self.node, self.ring = node, ring
         self.period_s = period_s
         self.every = max(1, per_sample_every)
@@ -53,25 +59,36 @@ class BatchPublisher:
         self.published = 0
         self.pub_disp_b = node.create_publisher(DisplacementBatch, 'displacement_batch',
                                                 BATCH_QOS)
-        self.pub_cmd_b = node.create_publisher(CommandVoltageBatch, 'command_voltage_batch',
-                                               BATCH_QOS)
-        self.pub_state_b = node.create_publisher(ControllerStateBatch, 'controller_state_batch',
-                                                 BATCH_QOS)
+        # the controller's topics: its node's own per-sample publishers where it has them
+        ctl = controller_node or node
+        self._ctl_node = ctl
+        self.pub_cmd_b = ctl.create_publisher(CommandVoltageBatch, 'command_voltage_batch',
+                                              BATCH_QOS)
+        self.pub_state_b = ctl.create_publisher(ControllerStateBatch, 'controller_state_batch',
+                                                BATCH_QOS)
         # the driver's own (lifecycle) displacement publisher, where it has one
         self._own_disp = pub_displacement is None
         self.pub_disp = pub_displacement or node.create_publisher(Displacement, 'displacement',
                                                                   DATA_QOS)
-        self.pub_cmd = node.create_publisher(CommandVoltage, 'command_voltage', DATA_QOS)
+        self._own_ctl = controller_node is None
+        if controller_node is None:
+            self.pub_cmd = node.create_publisher(CommandVoltage, 'command_voltage', DATA_QOS)
+            self.pub_state = node.create_publisher(ControllerState, 'controller_state',
+                                                   STATE_QOS)
+        else:
+            self.pub_cmd, self.pub_state = controller_node.pub_cmd, controller_node.pub_state
         self._disp, self._cmd, self._state = Displacement(), CommandVoltage(), ControllerState()
         self._disp.header.frame_id = frame_id
-        self.pub_state = node.create_publisher(ControllerState, 'controller_state', STATE_QOS)
 
     def destroy(self) -> None:
-        pubs = [self.pub_disp_b, self.pub_cmd_b, self.pub_state_b, self.pub_cmd, self.pub_state]
+        self.node.destroy_publisher(self.pub_disp_b)
         if self._own_disp:
-            pubs.append(self.pub_disp)
-        for p in pubs:
-            self.node.destroy_publisher(p)
+            self.node.destroy_publisher(self.pub_disp)
+        for p in (self.pub_cmd_b, self.pub_state_b):
+            self._ctl_node.destroy_publisher(p)
+        if self._own_ctl:
+            for p in (self.pub_cmd, self.pub_state):
+                self.node.destroy_publisher(p)
 
     def publish(self) -> int:
         """What was recorded since the last call, up to ``MAX_CALL`` samples (a callback

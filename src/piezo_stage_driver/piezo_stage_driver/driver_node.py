@@ -150,6 +150,7 @@ class DriverNode(LifecycleNode):
         self._timer = None
         self._schedule = None
         self._controller = None          # the fast loop's controller (attach_controller)
+        self._controller_node = None
         self._on_learning_report = None
         self._on_handover = None
         self._local_core = None          # the core handed to the loop process
@@ -173,14 +174,19 @@ class DriverNode(LifecycleNode):
         self.create_timer(1.0, self.rate_check.ask, clock=self._steady)
         self.get_logger().info('driver unconfigured; configure to open the device')
 
-    def attach_controller(self, controller, on_learning_report=None, on_handover=None) -> None:
+    def attach_controller(self, controller, on_learning_report=None, on_handover=None,
+                          controller_node=None) -> None:
         """The controller the fast loop steps (``ControlLoop`` of the compensation node in
         this process); ``on_learning_report(report)`` is called on the executor for every
         finished learning period. With ``fast_loop.process`` the loop process owns the
         controller while it runs: ``on_handover(obj)`` gives its owner the stand-in
         (``RemoteControlLoop``) at activation and the controller back, in the state it
-        reached, when the loop stops."""
+        reached, when the loop stops. ``controller_node`` (the compensation node) publishes
+        what the loop records of the controller (``command_voltage``, ``controller_state``
+        and their batches), as it does on the topic loop; the driver keeps the
+        displacement topics."""
         self._controller = controller
+        self._controller_node = controller_node   # publishes command and state (batches)
         self._on_learning_report = on_learning_report
         self._on_handover = on_handover or (lambda obj: None)
 
@@ -282,7 +288,8 @@ class DriverNode(LifecycleNode):
         quiet_s = min(40e-6, 0.4 * self.core.ts)
         self._batch = BatchPublisher(self, fast.ring, self.core.ts, every, self._pub_disp,
                                      before_publish=lambda: fast.wait_quiet(quiet_s),
-                                     fault_reason=self._stage_fault_reason)
+                                     fault_reason=self._stage_fault_reason,
+                                     controller_node=self._controller_node)
         self._batch_timer = self.create_timer(1.0 / float(v['batch.rate_hz']),
                                               self._publish_batches, clock=self._steady)
         log.info(f'active: fast loop at {rate:g} Hz {where} (read -> control -> write), '
