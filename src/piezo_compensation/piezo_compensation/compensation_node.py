@@ -18,6 +18,7 @@ from lifecycle_msgs.msg import State, TransitionEvent
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
 from piezo_interfaces.msg import (
@@ -42,7 +43,7 @@ from .core.timing import PeriodicSchedule, TimingRing
 from .ros.diagnostics import QosWatch, RateMeter, diagnostic_array
 from .ros.params import accept_numbers_given_as_text, declare
 from .ros.polled_reader import PolledReader
-from .ros.qos import DATA_QOS, DIAG_QOS, SETPOINT_QOS, STATE_QOS
+from .ros.qos import DATA_QOS, DIAG_QOS, FAULT_QOS, SETPOINT_QOS, STATE_QOS
 from .ros.runner import run_node
 from .ros.state_batch import StateBatcher
 
@@ -97,6 +98,13 @@ class CompensationNode(Node):
         self._driver_active = True
         self.create_subscription(TransitionEvent, 'driver/transition_event',
                                  self._on_driver_transition, 10)
+        # One fault for the stage on the topic loop too (the fast loop couples them in its
+        # tick): the driver's latched fault latches the controller (integrator frozen, no
+        # learning against a DAC it no longer drives), its reset clears it, and this node's
+        # reset resets the driver as well.
+        self._driver_fault = ''
+        self.create_subscription(String, 'driver/fault', self._on_driver_fault, FAULT_QOS)
+        self._driver_reset = self.create_client(Trigger, 'driver/reset_fault')
         self.create_service(StartTrajectory, '~/start_trajectory', self._on_start)
         self.create_service(StopTrajectory, '~/stop_trajectory', self._on_stop)
         self.create_service(Trigger, '~/reset_fault', self._on_reset)
@@ -205,7 +213,22 @@ class CompensationNode(Node):
         reason = self.loop.reset_fault()
         resp.success = True
         resp.message = f'fault cleared ({reason})' if reason else 'no fault was latched'
+        if self._driver_fault and not self.external and self._driver_reset.service_is_ready():
+            self._driver_reset.call_async(Trigger.Request())      # one reset for the stage
+            resp.message += f'; driver reset asked ({self._driver_fault})'
         return resp
+
+    def _on_driver_fault(self, msg: String) -> None:
+        if self.external:                # the fast loop couples the two faults itself
+            return
+        was, self._driver_fault = self._driver_fault, msg.data
+        if msg.data:
+            why = f'driver: {msg.data}'
+            if self.loop.latch_fault(why):
+                self._log_fault(why)
+        elif was and self.loop.fault and self.loop.fault_reason.startswith('driver: '):
+            self.loop.reset_fault()
+            self.get_logger().info(f'driver reset: controller fault cleared ({was})')
 
     # ---------------------------------------------------------------- the loop
     def _on_displacement(self, msg: Displacement) -> None:

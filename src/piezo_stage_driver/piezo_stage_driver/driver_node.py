@@ -23,13 +23,14 @@ from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.msg import ParameterType, SetParametersResult
 from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from rclpy.parameter_client import AsyncParameterClient
+from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
 from piezo_compensation.core.limits import VoltageLimits
 from piezo_compensation.core.timing import PeriodicSchedule
 from piezo_compensation.ros.diagnostics import QosWatch, RateMeter, diagnostic_array
 from piezo_compensation.ros.params import accept_numbers_given_as_text, declare
-from piezo_compensation.ros.qos import DATA_QOS, DIAG_QOS
+from piezo_compensation.ros.qos import DATA_QOS, DIAG_QOS, FAULT_QOS
 from piezo_compensation.ros.runner import run_nodes
 from piezo_interfaces.msg import CommandVoltage, Displacement
 
@@ -168,6 +169,10 @@ class DriverNode(LifecycleNode):
         self.create_subscription(CommandVoltage, 'command_voltage', self._on_command, DATA_QOS,
                                  event_callbacks=self.qos_watch.callbacks('command_voltage'))
         self.create_service(Trigger, '~/reset_fault', self._on_reset)
+        # the latched fault as a state: on the topic loop the compensation node latches its
+        # controller on it, and clears it when this is cleared (one fault for the stage)
+        self._pub_fault = self.create_publisher(String, '~/fault', FAULT_QOS)
+        self._fault_said: str | None = None
         self._rate = RateMeter(time.monotonic())
         self.rate_check = ControllerRateCheck(self, self.get_parameter('controller_node').value)
         self.create_timer(1.0, self._publish_diagnostics, clock=self._steady)
@@ -462,6 +467,8 @@ class DriverNode(LifecycleNode):
             if core.fault and not was_fault:
                 self.get_logger().error(f'fault latched: {core.fault_reason}; ramping to '
                                         f'{core.cfg.safe_voltage_v:g} V, call ~/reset_fault')
+            if core.fault_reason != self._fault_said:   # latched or cleared, here or not
+                self._say_fault()
         except Exception as exc:  # noqa: BLE001 - the callback boundary: never die (E2)
             core.latch_fault(f'exception in the sample loop: {exc!r}')
 
@@ -490,13 +497,23 @@ class DriverNode(LifecycleNode):
         resp.success = True
         resp.message = f'fault cleared ({reason})' if reason else 'no fault was latched'
         self.get_logger().info(resp.message)
+        self._say_fault()
         return resp
+
+    def _say_fault(self) -> None:
+        """``~/fault`` when the latched fault changed ('' once cleared)."""
+        core = self.core
+        reason = core.fault_reason if core is not None else ''
+        if reason != self._fault_said:
+            self._fault_said = reason
+            self._pub_fault.publish(String(data=reason))
 
     def _publish_diagnostics(self):
         core = self.core
         now = time.monotonic()
         values = {'state': core.state if core else 'unconfigured',
                   'incompatible_qos_events': self.qos_watch.events}
+        self._say_fault()                     # a fault latched outside the tick (rare)
         if core is not None:
             n = core.n
             values.update(vars(n))

@@ -3,7 +3,7 @@
 Every topic is reliable, volatile and keep-last: reliable so that lockstep never loses a
 sample; volatile and keep-last so that ``ros2 topic echo`` and ``ros2 bag record`` with
 default settings match, and a slow subscriber cannot stall the loop. Only the depth differs
-by what the topic is for.
+by what the topic is for; the exception is ``driver/fault`` (``FAULT_QOS``), a state.
 """
 
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -28,3 +28,8 @@ SETPOINT_QOS = reliable(1)
 BATCH_QOS = reliable(1000)
 CLOCK_QOS = reliable(10)
 DIAG_QOS = reliable(10)
+# driver/fault: the driver's latched fault ('' when none), published when it changes. The one
+# latched topic: a compensation node that starts (or restarts) after the fault learns it.
+FAULT_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                       durability=DurabilityPolicy.TRANSIENT_LOCAL,
+                       history=HistoryPolicy.KEEP_LAST)
