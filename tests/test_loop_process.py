@@ -232,6 +232,26 @@ def test_the_loop_process_carries_the_loop_only_no_scipy_nor_python_control():
     assert loaded == (), f'the loop process imported {loaded}'
 
 
+def test_a_stopped_loop_process_is_freed_without_waiting_for_the_garbage_collector():
+    """Its mapping (the ring: megabytes, every page touched) goes when the last reference
+    does. A reference cycle kept each one until a full collection: +6 MB a minute in the
+    hardware soak, which starts a new loop process every minute."""
+    import gc
+    import weakref
+    gc.disable()
+    try:
+        proc, core, loop = _start()
+        loop.set_setpoint(20e-6)
+        assert _wait(lambda: proc.k > 1000)
+        proc.schedule.lateness.percentiles()
+        proc.stop()
+        gone = weakref.ref(proc)
+        del proc, core, loop
+        assert gone() is None, [type(r).__name__ for r in gc.get_referrers(gone())]
+    finally:
+        gc.enable()
+
+
 def test_sigint_is_ignored_and_sigterm_ends_it_at_the_safe_voltage(tmp_path):
     tree = make_iio_tree(str(tmp_path / 'iio:device0'), adc_code=2000)
     backend = IioBackend(tree, 0, 0, 16, 10.0, 16, 10.0)

@@ -372,33 +372,39 @@ class _Lateness:
     past its deadline since the start, from the shared histogram (p50 and p99 to the upper
     edge of their bin, ``LATENESS_BIN_S``; the max exact)."""
 
-    def __init__(self, owner: 'LoopProcess') -> None:
-        self._owner = owner
+    def __init__(self, shared: _Shared) -> None:
+        self._shared = shared
 
     def percentiles(self) -> list[float]:
-        counts = np.frombuffer(self._owner._shared.lateness_hist, dtype=np.int64).copy()
+        counts = np.frombuffer(self._shared.lateness_hist, dtype=np.int64).copy()
         total = int(counts.sum())
         if total == 0:
             return [math.nan] * 3
         cum = np.cumsum(counts)
         edges = [(int(np.searchsorted(cum, q * total)) + 1) * LATENESS_BIN_S
                  for q in (0.5, 0.99)]
-        return [*edges, self._owner.status('lateness_max_s')]
+        return [*edges, self._shared.status[_SLOT['lateness_max_s']]]
 
 
 class _Schedule:
-    """``FastLoop.schedule``'s read side for the loop process (missed, bursts, lateness)."""
+    """``FastLoop.schedule``'s read side for the loop process (missed, bursts, lateness).
 
-    def __init__(self, owner: 'LoopProcess') -> None:
-        self._owner = owner
-        self.lateness = _Lateness(owner)
+    It holds the shared block, not the ``LoopProcess``: a reference back would make a cycle,
+    and a cycle keeps the process's mapping (ring, histogram: ~5 MB at the default ring
+    size, all pages touched) alive until a full garbage collection. In the hardware soak,
+    whose ``loop_kill`` starts a new loop process every minute, that was 6 MB a minute of
+    RSS growth."""
+
+    def __init__(self, shared: _Shared) -> None:
+        self._shared = shared
+        self.lateness = _Lateness(shared)
 
     def missed(self, now_s: float) -> int:
-        return int(self._owner.status('missed'))
+        return int(self._shared.status[_SLOT['missed']])
 
     @property
     def bursts(self) -> int:
-        return int(self._owner.status('bursts'))
+        return int(self._shared.status[_SLOT['bursts']])
 
 
 class LoopProcess:
@@ -423,7 +429,7 @@ class LoopProcess:
         self._mem = mmap.mmap(mem_fd, size)
         self._shared = _Shared(self._mem, opts.ring_size)
         self.ring = self._shared.ring
-        self.schedule = _Schedule(self)
+        self.schedule = _Schedule(self._shared)
         ours, theirs = socket.socketpair()
         for sock in (ours, theirs):   # room for large requests and bursts of events
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SOCKET_BUFFER_BYTES)
