@@ -20,12 +20,7 @@ from piezo_compensation.core.parameters import default_values, settings_from_val
 from piezo_stage_driver.backends.fake import FakeBackend
 from piezo_stage_driver.backends.iio import IioBackend
 from piezo_stage_driver.driver_core import DriverConfig, DriverCore
-from piezo_stage_driver.loop_process import (
-    LoopOptions,
-    LoopProcess,
-    RemoteControlLoop,
-    RemoteDriverCore,
-)
+from piezo_stage_driver.loop_process import LoopOptions, LoopProcess
 from piezo_stage_driver.loop_requests import (
     InjectBackendFaults,
     LoopProcessError,
@@ -35,6 +30,7 @@ from piezo_stage_driver.loop_requests import (
     Request,
     RunSummary,
 )
+from piezo_stage_driver.loop_standins import RemoteControlLoop, RemoteDriverCore
 
 RATE = 5000.0
 
@@ -242,7 +238,7 @@ def test_a_stopped_loop_process_is_freed_without_waiting_for_the_garbage_collect
     try:
         proc, core, loop = _start()
         loop.set_setpoint(20e-6)
-        assert _wait(lambda: proc.k > 1000)
+        assert _wait(lambda p=proc: p.k > 1000)
         proc.schedule.lateness.percentiles()
         proc.stop()
         gone = weakref.ref(proc)

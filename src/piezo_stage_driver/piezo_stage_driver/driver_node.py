@@ -38,7 +38,8 @@ from . import backends
 from .batch_publisher import BatchPublisher
 from .driver_core import ACTIVE, DriverConfig, DriverCore
 from .fast_loop import FastLoop, keep_off_cpu
-from .loop_process import LoopOptions, LoopProcess, RemoteControlLoop, RemoteDriverCore
+from .loop_process import LoopOptions, LoopProcess
+from .loop_standins import RemoteControlLoop, RemoteDriverCore
 
 _D = DriverConfig()
 _L = VoltageLimits()

@@ -2,7 +2,7 @@
 
 Why typed: the nodes and the loop process are two programs that meet only here. A request
 names its operation by its type, carries its arguments as fields, and is carried out in the
-loop process by the one handler of that type (``loop_process._Server``'s dispatch table);
+loop process by the one handler of that type (``loop_server._HANDLERS``);
 the answer is a plain value (``RunSummary`` for a trajectory, never the live object). A
 type the loop process does not know, or one that does not unpickle there, is refused with a
 :class:`LoopProcessError` that names it and lists the ones it knows.
