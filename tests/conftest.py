@@ -6,8 +6,10 @@ import sys
 
 import pytest
 
-# A domain of our own so parallel runs on one machine (or a user's graph) never cross-talk.
-os.environ.setdefault('ROS_DOMAIN_ID', str(random.Random(os.getpid()).randint(1, 100)))
+# A domain of our own so parallel runs on one machine (or a user's graph) never cross-talk:
+# 1..70, below the soaks' 77 and 78 (a test run that drew 77 once sent its lifecycle
+# requests to a running soak's driver: both failed) and above a user's default 0.
+os.environ.setdefault('ROS_DOMAIN_ID', str(random.Random(os.getpid()).randint(1, 70)))
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

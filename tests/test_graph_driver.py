@@ -85,6 +85,28 @@ def _args(**params):
     return args
 
 
+def test_a_transition_the_state_does_not_offer_is_refused_and_the_node_lives_on(rclpy_context):
+    """An id the present state has no transition for (activate while unconfigured, a
+    deactivate sent twice): success false, and the driver keeps answering. rclpy's own
+    service raised out of the executor here and ended the process."""
+    from piezo_stage_driver.driver_node import DriverNode
+    node = DriverNode(backend_factory=lambda values: FakeBackend(), context=rclpy_context,
+                      cli_args=_args(backend='fake'))
+    p = Probe(rclpy_context, node)
+    try:
+        assert p.state() == 'unconfigured'
+        assert not p.transition(Transition.TRANSITION_ACTIVATE)
+        assert not p.transition(Transition.TRANSITION_DEACTIVATE)
+        assert p.state() == 'unconfigured', 'refused, and it still answers'
+        assert p.transition(Transition.TRANSITION_CONFIGURE)
+        assert not p.transition(Transition.TRANSITION_CONFIGURE), 'configured twice'
+        assert p.state() == 'inactive'
+    finally:
+        p.ex.shutdown()
+        node.destroy_node()
+        p.node.destroy_node()
+
+
 def test_e6_lifecycle_sweep_and_e3_watchdog_in_process(rclpy_context):
     from piezo_stage_driver.driver_node import DriverNode
     fake = FakeBackend()

@@ -141,6 +141,7 @@ def config_from(values):
 class DriverNode(LifecycleNode):
     def __init__(self, backend_factory=None, **kwargs):
         super().__init__('driver', **kwargs)
+        self._refuse_unavailable_transitions()
         for name, default, desc in PARAMS:
             declare(self, name, default, desc)
         self.add_on_set_parameters_callback(self._on_set_parameters)
@@ -179,6 +180,27 @@ class DriverNode(LifecycleNode):
         self.create_timer(1.0, self._publish_diagnostics, clock=self._steady)
         self.create_timer(1.0, self.rate_check.ask, clock=self._steady)
         self.get_logger().info('driver unconfigured; configure to open the device')
+
+    def _refuse_unavailable_transitions(self) -> None:
+        """``~/change_state`` with a transition id the present state does not offer: refused
+        (success false, the reason logged), as rclpy already refuses an unknown label.
+        Why: rclpy's lifecycle service raises ``RCLError: Transition is not registered``
+        out of the executor for such an id, which ends the node and the process that spins
+        it; a client retrying a deactivate whose answer it lost (the hardware soak, under
+        load) did exactly that."""
+        service = self._service_change_state
+        carry_out = service.callback
+
+        def change_state(req, resp):
+            offered = {t[0] for t in self._state_machine.available_transitions}
+            if not req.transition.label and req.transition.id not in offered:
+                state = self._state_machine.current_state[1]
+                self.get_logger().warn(f'change_state refused: transition {req.transition.id} '
+                                       f'is not available in state {state!r}')
+                resp.success = False
+                return resp
+            return carry_out(req, resp)
+        service.callback = change_state
 
     def attach_controller(self, controller, on_learning_report=None, on_handover=None,
                           controller_node=None) -> None:
