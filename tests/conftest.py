@@ -11,8 +11,6 @@ import pytest
 # requests to a running soak's driver: both failed) and above a user's default 0.
 os.environ.setdefault('ROS_DOMAIN_ID', str(random.Random(os.getpid()).randint(1, 70)))
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
-# as tools/ros_env.bash: no Fast DDS shared memory (a killed peer can hang a publisher)
-os.environ.setdefault('FASTDDS_BUILTIN_TRANSPORTS', 'UDPv4')
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 INSTALL = os.path.join(ROOT, 'install')

@@ -19,10 +19,4 @@ esac
 # shellcheck disable=SC1091
 source "$_piezo_root/install/setup.bash"
 export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"
-# Fast DDS over UDP loopback, not its shared-memory transport: a process SIGKILLed while it
-# holds a shared-memory port's lock (a viewer or recorder killed mid-message) left the
-# driver's next publish waiting on that lock forever (seen in the hardware soak: the node
-# frozen inside SharedMemManager::Port::regenerate_port; Fast DDS 2.14, eProsima/Fast-DDS
-# issues 6484/6485). The stage's loop runs without DDS; its topics are ~100 batches a second.
-export FASTDDS_BUILTIN_TRANSPORTS="${FASTDDS_BUILTIN_TRANSPORTS:-UDPv4}"
 unset _piezo_root
