@@ -30,6 +30,8 @@ from piezo_interfaces.srv import StartTrajectory
 from .recorder import BagRecorder
 from .stage_health import FaultWatch
 
+RETRY_EVERY_S = 2.0       # an idempotent request unanswered this long is sent again
+
 
 def parameter_value(v):
     """A Python value (bool, float, int, list of floats) as an rcl_interfaces ParameterValue."""
@@ -148,13 +150,24 @@ class GraphClient:
             raise KeyboardInterrupt('stop signal')
         return False
 
-    def call(self, cli, req):
+    def call(self, cli, req, idempotent=False):
+        """``req`` on ``cli``, its answer. ``idempotent``: sent again every
+        ``RETRY_EVERY_S`` until answered. Why: a client made just now can see the service
+        before the server has matched its reply reader (a DDS race on a loaded machine), and
+        that first answer is lost; the clean-up after a signal makes its stop client then."""
         self.spin_until(cli.service_is_ready, self.service_timeout_s,
                         f'service {cli.srv_name} not available: is the compensation node '
                         f'running under namespace {self.namespace or "/"}?')
-        fut = cli.call_async(req)
-        self.spin_until(fut.done, self.service_timeout_s, f'no answer from {cli.srv_name}')
-        return fut.result()
+        t_end = time.monotonic() + self.service_timeout_s
+        while True:
+            fut = cli.call_async(req)
+            left = t_end - time.monotonic()
+            wait = min(RETRY_EVERY_S, left) if idempotent else left
+            if self._spin(fut.done, max(wait, 0.0)):
+                return fut.result()
+            cli.remove_pending_request(fut)
+            if time.monotonic() >= t_end:
+                raise TimeoutError(f'no answer from {cli.srv_name}')
 
     def get_params(self, names):
         """Current values of the compensation node's parameters, by name."""
@@ -172,9 +185,11 @@ class GraphClient:
         return self.rate_hz
 
     def set_params(self, values):
-        """All of ``values`` in one atomic update; raises with the node's reason if refused."""
+        """All of ``values`` in one atomic update; raises with the node's reason if refused.
+        Sent again if unanswered (setting the same values twice is the same)."""
         ps = [Parameter(name=k, value=parameter_value(v)) for k, v in values.items()]
-        res = self.call(self.param_cli, SetParametersAtomically.Request(parameters=ps)).result
+        res = self.call(self.param_cli, SetParametersAtomically.Request(parameters=ps),
+                        idempotent=True).result
         if not res.successful:
             raise RuntimeError(f'parameter update refused: {res.reason}')
 

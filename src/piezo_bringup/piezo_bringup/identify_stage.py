@@ -210,7 +210,7 @@ def _finish(c, originals, loaded, code):
         if code != 0 and originals is not None:
             stop = c.node.create_client(StopTrajectory, f'{c.namespace}/compensation/'
                                         'stop_trajectory')
-            c.call(stop, StopTrajectory.Request())
+            c.call(stop, StopTrajectory.Request(), idempotent=True)
         if originals is not None and not loaded:
             c.set_params(originals)
             print("identify_stage: the node's parameters are as they were", file=sys.stderr)
