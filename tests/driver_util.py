@@ -17,6 +17,23 @@ def make_iio_tree(root, dac_code=0, adc_code=0, scale=True):
     return root
 
 
+def active_hardware_nodes(ctx, config_path, *params):
+    """run_hardware's driver + compensation on ``config_path`` (``-p`` overrides in
+    ``params``), activated, on an executor of their own: (ex, driver, comp)."""
+    from rclpy.experimental import EventsExecutor
+
+    from piezo_bringup.run_graph import ros_args
+    from piezo_bringup.run_hardware import activate, make_hardware_nodes
+    extra = [a for p in params for a in ('-p', p)]
+    driver, comp = make_hardware_nodes(ros_args([config_path], use_sim_time=False,
+                                                extra=extra), context=ctx)
+    activate(driver, comp)
+    ex = EventsExecutor(context=ctx)
+    for n in (driver, comp):
+        ex.add_node(n)
+    return ex, driver, comp
+
+
 def close_hardware_nodes(ex, driver, comp):
     """Stop a driver's fast loop (a failed assertion must leave no loop process behind),
     ramp its backend to the safe voltage, and destroy both nodes and the executor."""

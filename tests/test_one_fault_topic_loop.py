@@ -5,13 +5,10 @@ clears both (the fast loop's coupling: test_fast_loop.py)."""
 import os
 
 import pytest
-from rclpy.experimental import EventsExecutor
 from std_srvs.srv import Trigger
 
 from conftest import spin_until
-from driver_util import close_hardware_nodes
-from piezo_bringup.run_graph import ros_args
-from piezo_bringup.run_hardware import activate, make_hardware_nodes
+from driver_util import active_hardware_nodes, close_hardware_nodes
 
 CONFIG = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), 'src',
                       'piezo_bringup', 'config', 'hardware_topic_loop.yaml')
@@ -28,12 +25,7 @@ def _call(ex, node, name):
 @pytest.mark.parametrize('reset_by', ['/driver/reset_fault', '/compensation/reset_fault'])
 def test_a_driver_fault_latches_the_controller_and_one_reset_clears_both(rclpy_context,
                                                                          reset_by):
-    args = ros_args([CONFIG], use_sim_time=False, extra=['-p', 'backend:=fake'])
-    driver, comp = make_hardware_nodes(args, context=rclpy_context)
-    activate(driver, comp)
-    ex = EventsExecutor(context=rclpy_context)
-    for n in (driver, comp):
-        ex.add_node(n)
+    ex, driver, comp = active_hardware_nodes(rclpy_context, CONFIG, 'backend:=fake')
     try:
         comp.loop.set_setpoint(30e-6)
         n0 = comp.loop.counters.samples

@@ -5,13 +5,10 @@ activate; a stream lost while the driver is active still faults."""
 import os
 
 import pytest
-from rclpy.experimental import EventsExecutor
 from rclpy.lifecycle import TransitionCallbackReturn
 
 from conftest import spin_until
-from driver_util import close_hardware_nodes
-from piezo_bringup.run_graph import ros_args
-from piezo_bringup.run_hardware import activate, make_hardware_nodes
+from driver_util import active_hardware_nodes, close_hardware_nodes
 
 CONFIG = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), 'src',
                       'piezo_bringup', 'config')
@@ -19,13 +16,8 @@ CONFIG = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))
 
 @pytest.mark.parametrize('config', ['hardware.yaml', 'hardware_topic_loop.yaml'])
 def test_deactivate_then_activate_leaves_no_fault(rclpy_context, config):
-    args = ros_args([os.path.join(CONFIG, config)], use_sim_time=False,
-                    extra=['-p', 'backend:=fake', '-p', 'watchdog.timeout_s:=0.2'])
-    driver, comp = make_hardware_nodes(args, context=rclpy_context)
-    activate(driver, comp)
-    ex = EventsExecutor(context=rclpy_context)
-    for n in (driver, comp):
-        ex.add_node(n)
+    ex, driver, comp = active_hardware_nodes(rclpy_context, os.path.join(CONFIG, config),
+                                             'backend:=fake', 'watchdog.timeout_s:=0.2')
     try:
         samples = lambda: comp.loop.counters.samples  # noqa: E731
         n0 = samples()
