@@ -42,10 +42,39 @@ MAX_BATCH = 4096          # samples per message at most (a late timer catches up
 MAX_CALL = 4 * MAX_BATCH  # samples per call at most
 
 
+class BatchTopics:
+    """The publishers of what the fast loop records, made once for the node's life.
+
+    A loop (re)started by deactivate -> activate, or after its process was killed, keeps
+    publishing through the same writers: a recorder already matched to them loses nothing.
+    New writers on every activation would have to be discovered again, and the batches
+    published before a subscriber matched them were lost from its bag (seen in the soak: the
+    first 1623 samples of a restarted loop missing)."""
+
+    def __init__(self, node: Node, pub_displacement=None, controller_node=None) -> None:
+        self.disp_b = node.create_publisher(DisplacementBatch, 'displacement_batch', BATCH_QOS)
+        # the controller's topics: its node's own per-sample publishers where it has them
+        ctl = controller_node or node
+        self.cmd_b = ctl.create_publisher(CommandVoltageBatch, 'command_voltage_batch',
+                                          BATCH_QOS)
+        self.state_b = ctl.create_publisher(ControllerStateBatch, 'controller_state_batch',
+                                            BATCH_QOS)
+        # the driver's own (lifecycle) displacement publisher, where it has one
+        self.disp = pub_displacement or node.create_publisher(Displacement, 'displacement',
+                                                              DATA_QOS)
+        if controller_node is None:
+            self.cmd = node.create_publisher(CommandVoltage, 'command_voltage', DATA_QOS)
+            self.state = node.create_publisher(ControllerState, 'controller_state', STATE_QOS)
+        else:
+            self.cmd, self.state = controller_node.pub_cmd, controller_node.pub_state
+
+
 class BatchPublisher:
-    def __init__(self, node: Node, ring: SampleRing, period_s: float, per_sample_every: int,
-                 pub_displacement=None, frame_id: str = 'stage',
-                 before_publish=None, fault_reason=None, controller_node=None) -> None:
+    """One loop's samples out through ``topics``: what was published, what was lost."""
+
+    def __init__(self, node: Node, topics: BatchTopics, ring: SampleRing, period_s: float,
+                 per_sample_every: int, frame_id: str = 'stage',
+                 before_publish=None, fault_reason=None) -> None:
         self.node, self.ring = node, ring
         self.period_s = period_s
         self.every = max(1, per_sample_every)
@@ -57,38 +86,11 @@ class BatchPublisher:
         self.next = 0              # first sample index not yet published
         self.lost = 0
         self.published = 0
-        self.pub_disp_b = node.create_publisher(DisplacementBatch, 'displacement_batch',
-                                                BATCH_QOS)
-        # the controller's topics: its node's own per-sample publishers where it has them
-        ctl = controller_node or node
-        self._ctl_node = ctl
-        self.pub_cmd_b = ctl.create_publisher(CommandVoltageBatch, 'command_voltage_batch',
-                                              BATCH_QOS)
-        self.pub_state_b = ctl.create_publisher(ControllerStateBatch, 'controller_state_batch',
-                                                BATCH_QOS)
-        # the driver's own (lifecycle) displacement publisher, where it has one
-        self._own_disp = pub_displacement is None
-        self.pub_disp = pub_displacement or node.create_publisher(Displacement, 'displacement',
-                                                                  DATA_QOS)
-        self._own_ctl = controller_node is None
-        if controller_node is None:
-            self.pub_cmd = node.create_publisher(CommandVoltage, 'command_voltage', DATA_QOS)
-            self.pub_state = node.create_publisher(ControllerState, 'controller_state',
-                                                   STATE_QOS)
-        else:
-            self.pub_cmd, self.pub_state = controller_node.pub_cmd, controller_node.pub_state
+        self.pub_disp_b, self.pub_cmd_b, self.pub_state_b = \
+            topics.disp_b, topics.cmd_b, topics.state_b
+        self.pub_disp, self.pub_cmd, self.pub_state = topics.disp, topics.cmd, topics.state
         self._disp, self._cmd, self._state = Displacement(), CommandVoltage(), ControllerState()
         self._disp.header.frame_id = frame_id
-
-    def destroy(self) -> None:
-        self.node.destroy_publisher(self.pub_disp_b)
-        if self._own_disp:
-            self.node.destroy_publisher(self.pub_disp)
-        for p in (self.pub_cmd_b, self.pub_state_b):
-            self._ctl_node.destroy_publisher(p)
-        if self._own_ctl:
-            for p in (self.pub_cmd, self.pub_state):
-                self.node.destroy_publisher(p)
 
     def publish(self) -> int:
         """What was recorded since the last call, up to ``MAX_CALL`` samples (a callback

@@ -35,7 +35,7 @@ from piezo_compensation.ros.runner import run_nodes
 from piezo_interfaces.msg import CommandVoltage, Displacement
 
 from . import backends
-from .batch_publisher import BatchPublisher
+from .batch_publisher import BatchPublisher, BatchTopics
 from .driver_core import ACTIVE, DriverConfig, DriverCore
 from .fast_loop import FastLoop, keep_off_cpu
 from .loop_process import LoopOptions, LoopProcess
@@ -160,6 +160,7 @@ class DriverNode(LifecycleNode):
         self._fault_reasons: dict[str, str] = {}   # loop process: source -> reason
         self.fast: FastLoop | LoopProcess | None = None
         self._batch: BatchPublisher | None = None
+        self._batch_topics: BatchTopics | None = None    # made at the first activation, kept
         self._batch_timer = None
         self._k = 0
         self._msg = Displacement()
@@ -314,10 +315,11 @@ class DriverNode(LifecycleNode):
         # a publish holds the GIL ~20 us: only where a thread loop has that much before its
         # tick (a loop process has a GIL of its own: no wait)
         quiet_s = min(40e-6, 0.4 * self.core.ts)
-        self._batch = BatchPublisher(self, fast.ring, self.core.ts, every, self._pub_disp,
+        if self._batch_topics is None:
+            self._batch_topics = BatchTopics(self, self._pub_disp, self._controller_node)
+        self._batch = BatchPublisher(self, self._batch_topics, fast.ring, self.core.ts, every,
                                      before_publish=lambda: fast.wait_quiet(quiet_s),
-                                     fault_reason=self._stage_fault_reason,
-                                     controller_node=self._controller_node)
+                                     fault_reason=self._stage_fault_reason)
         self._batch_timer = self.create_timer(1.0 / float(v['batch.rate_hz']),
                                               self._publish_batches, clock=self._steady)
         log.info(f'active: fast loop at {rate:g} Hz {where} (read -> control -> write), '
@@ -414,7 +416,6 @@ class DriverNode(LifecycleNode):
             self.get_logger().info(
                 f'fast loop stopped: {self.fast.k} samples, {self._batch.published} '
                 f'published in batches, {self._batch.lost} lost')
-            self._batch.destroy()
             self.fast = self._batch = None
         if self._batch_timer is not None:
             self.destroy_timer(self._batch_timer)
