@@ -21,6 +21,7 @@ import rclpy
 from rclpy.experimental import EventsExecutor
 from std_msgs.msg import Int64
 
+from piezo_bringup.discovery import default_discovery
 from piezo_compensation.ros.qos import DATA_QOS
 from piezo_compensation.ros.runner import spin_for, spin_until
 
@@ -212,7 +213,7 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('--seconds', type=float, default=5.0)
     a = parser.parse_args()
-    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    default_discovery()
     pp1 = ping_pong(a.seconds, in_process=True)
     g1, missed = graph_in_process(a.seconds)
     g1s, _ = graph_in_process(a.seconds, with_state_subscriber=True)

@@ -10,7 +10,10 @@ import pytest
 # 1..70, below the soaks' 77 and 78 (a test run that drew 77 once sent its lifecycle
 # requests to a running soak's driver: both failed) and above a user's default 0.
 os.environ.setdefault('ROS_DOMAIN_ID', str(random.Random(os.getpid()).randint(1, 70)))
-os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+# The graph on this host over loopback UDP (piezo_bringup.discovery), unless the shell chose.
+from piezo_bringup.discovery import default_discovery  # noqa: E402
+
+default_discovery()
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 INSTALL = os.path.join(ROOT, 'install')

@@ -126,7 +126,7 @@ def test_launch_files_start_installed_executables_with_installed_yaml(name, expe
     yaml_name = name.replace('.launch.py', '.yaml')
     assert os.path.exists(os.path.join(INSTALL, 'piezo_bringup', 'share', 'piezo_bringup',
                                        'config', yaml_name))
-    assert "'LOCALHOST'" in open(path).read()
+    assert 'OpaqueFunction(function=discovery_launch_actions)' in open(path).read()
     if name == 'hardware.launch.py':     # the stage file goes on top of the hardware file
         text = open(path).read()
         assert "DeclareLaunchArgument('stage_file'" in text and 'files.append(stage)' in text

@@ -18,5 +18,15 @@ case ":${AMENT_PREFIX_PATH:-}:" in
 esac
 # shellcheck disable=SC1091
 source "$_piezo_root/install/setup.bash"
-export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"
+# The graph on this host only, over UDP on loopback (Fast DDS's shared memory does not
+# recover a SIGKILLed peer): what piezo_bringup.discovery does for the runners and launch
+# files, unless the discovery range or a Fast DDS profile was chosen already.
+if [ -z "${ROS_AUTOMATIC_DISCOVERY_RANGE:-}${FASTRTPS_DEFAULT_PROFILES_FILE:-}${FASTDDS_DEFAULT_PROFILES_FILE:-}" ]; then
+    if [ "${RMW_IMPLEMENTATION:-rmw_fastrtps_cpp}" = rmw_fastrtps_cpp ]; then
+        export ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET
+        export FASTRTPS_DEFAULT_PROFILES_FILE="$_piezo_root/install/piezo_bringup/share/piezo_bringup/config/fastdds_loopback.xml"
+    else
+        export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
+    fi
+fi
 unset _piezo_root

@@ -31,14 +31,15 @@ from launch.actions import (
     EmitEvent,
     OpaqueFunction,
     RegisterEventHandler,
-    SetEnvironmentVariable,
 )
 from launch.events import matches_action
-from launch.substitutions import EnvironmentVariable, LaunchConfiguration
+from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import LifecycleNode, Node
 from launch_ros.event_handlers import OnStateTransition
 from launch_ros.events.lifecycle import ChangeState
 from lifecycle_msgs.msg import Transition
+
+from piezo_bringup.discovery import discovery_launch_actions
 
 
 def _files(context, default_name):
@@ -118,7 +119,6 @@ def generate_launch_description():
         DeclareLaunchArgument('topic_loop', default_value='false',
                               description='true: driver and compensation as two processes '
                                           'on topics (the slow path, 1 kHz)'),
-        SetEnvironmentVariable('ROS_AUTOMATIC_DISCOVERY_RANGE', EnvironmentVariable(
-            'ROS_AUTOMATIC_DISCOVERY_RANGE', default_value='LOCALHOST')),
+        OpaqueFunction(function=discovery_launch_actions),
         OpaqueFunction(function=_stage),
     ])

@@ -16,9 +16,11 @@ import os
 
 from ament_index_python.packages import get_package_share_directory
 from launch import LaunchDescription
-from launch.actions import DeclareLaunchArgument, OpaqueFunction, SetEnvironmentVariable
-from launch.substitutions import EnvironmentVariable, LaunchConfiguration
+from launch.actions import DeclareLaunchArgument, OpaqueFunction
+from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
+
+from piezo_bringup.discovery import discovery_launch_actions
 
 
 def _stages(context):
@@ -38,7 +40,6 @@ def generate_launch_description():
                               description='comma-separated namespaces, one stage each'),
         DeclareLaunchArgument('params_file',
                               default_value=os.path.join(share, 'config', 'sim.yaml')),
-        SetEnvironmentVariable('ROS_AUTOMATIC_DISCOVERY_RANGE', EnvironmentVariable(
-            'ROS_AUTOMATIC_DISCOVERY_RANGE', default_value='LOCALHOST')),
+        OpaqueFunction(function=discovery_launch_actions),
         OpaqueFunction(function=_stages),
     ])

@@ -2,16 +2,19 @@
 
     ros2 launch piezo_bringup sim.launch.py [namespace:=/x] [params_file:=...]
 
-Discovery stays on localhost unless ROS_AUTOMATIC_DISCOVERY_RANGE is set (security default).
+The graph stays on this host, over loopback UDP, unless the user chose the discovery range
+or a Fast DDS profile (piezo_bringup.discovery).
 """
 
 import os
 
 from ament_index_python.packages import get_package_share_directory
 from launch import LaunchDescription
-from launch.actions import DeclareLaunchArgument, SetEnvironmentVariable
-from launch.substitutions import EnvironmentVariable, LaunchConfiguration
+from launch.actions import DeclareLaunchArgument, OpaqueFunction
+from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
+
+from piezo_bringup.discovery import discovery_launch_actions
 
 
 def generate_launch_description():
@@ -22,8 +25,7 @@ def generate_launch_description():
         DeclareLaunchArgument('params_file', default_value=os.path.join(share, 'config',
                                                                         'sim.yaml')),
         DeclareLaunchArgument('namespace', default_value=''),
-        SetEnvironmentVariable('ROS_AUTOMATIC_DISCOVERY_RANGE', EnvironmentVariable(
-            'ROS_AUTOMATIC_DISCOVERY_RANGE', default_value='LOCALHOST')),
+        OpaqueFunction(function=discovery_launch_actions),
         # /clock is absolute: each stage keeps its own under its namespace
         Node(package='piezo_sim', executable='sim_node', name='sim', namespace=ns,
              parameters=[params], remappings=[('/clock', [ns, '/clock'])], output='screen'),

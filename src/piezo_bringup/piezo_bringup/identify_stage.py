@@ -36,8 +36,8 @@ from piezo_compensation.tools.param_files import write_parameter_file
 from piezo_interfaces.srv import StopTrajectory
 
 from . import stage_identification as sid
+from .discovery import default_discovery
 from .graph_client import GraphClient
-from .run_graph import default_discovery
 
 # what the steps may change; the originals are read first and restored unless --load
 TOUCHED = ('feedforward.enabled', 'feedback.enabled', 'notch.enabled', 'two_dof.enabled',

@@ -32,7 +32,7 @@ from piezo_compensation.ros.runner import init_with_stop_signals, spin_until
 from piezo_interfaces.msg import LearningPeriod
 from piezo_interfaces.srv import LearningTables, StartTrajectory, StopTrajectory
 
-from .run_graph import default_discovery
+from .discovery import default_discovery
 from .stage_health import FaultWatch
 
 SERVICE_TIMEOUT_S = 10.0

@@ -27,6 +27,7 @@ from piezo_compensation.tools.param_files import read_parameter_file
 from piezo_sim.sim_node import SimNode
 
 from . import experiments, report, stage_identification, wall_clock
+from .discovery import default_discovery
 from .graph_client import GraphClient
 
 RATE_HZ = 20000.0
@@ -170,7 +171,7 @@ def main(argv: list[str] | None = None) -> None:
                     help='skip Table 2 on the wall clock (run_hardware with the simulated '
                          'stage at the rate of hardware.yaml; about 2 minutes)')
     a = ap.parse_args(argv)
-    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    default_discovery()
     rclpy.init(args=[])
     args = ['--ros-args', '-p', 'use_sim_time:=true']
     sim, comp = SimNode(cli_args=args), CompensationNode(cli_args=args)

@@ -17,6 +17,8 @@ from piezo_compensation.compensation_node import CompensationNode
 from piezo_compensation.ros.runner import run_nodes
 from piezo_sim.sim_node import SimNode
 
+from .discovery import default_discovery
+
 
 def ros_args(params_files=(), namespace=None, use_sim_time=True, extra=()):
     args = ['--ros-args']
@@ -43,11 +45,6 @@ def existing_params_files(files):
             raise SystemExit(f'no parameter file {f!r} (from {os.getcwd()}); the installed '
                              f'ones are in {os.path.dirname(installed_config("sim.yaml"))}')
     return files
-
-
-def default_discovery():
-    """Keep discovery on this host unless the user chose otherwise (security default)."""
-    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
 
 
 def make_nodes(context_args, context=None):

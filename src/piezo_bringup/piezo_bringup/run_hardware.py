@@ -27,7 +27,8 @@ from piezo_compensation.compensation_node import CompensationNode
 from piezo_compensation.ros.runner import run_nodes, spin_until
 from piezo_stage_driver.driver_node import DriverNode, write_safe_voltage_at_exit
 
-from .run_graph import default_discovery, existing_params_files, installed_config, ros_args
+from .discovery import default_discovery
+from .run_graph import existing_params_files, installed_config, ros_args
 
 
 def make_hardware_nodes(args, backend_factory=None, context=None):
