@@ -34,7 +34,8 @@ from piezo_interfaces.msg import ControllerState, Setpoint
 from piezo_sim.sim_node import SimNode
 from piezo_stage_driver.backends.fake import FakeBackend
 
-from .run_graph import default_discovery, ros_args
+from .discovery import default_discovery
+from .run_graph import ros_args
 from .run_hardware import activate, make_hardware_nodes
 
 SIM_RATE = 20000.0
@@ -48,6 +49,25 @@ def rss_mb():
             if line.startswith('VmRSS:'):
                 return int(line.split()[1]) / 1024.0
     return math.nan
+
+
+class RssGrowth:
+    """This process's RSS growth after the first report (the first minute: imports, DDS
+    discovery and message pools filling), in MB per minute, for the summary line."""
+
+    def __init__(self) -> None:
+        self.first: tuple[float, float] | None = None      # (elapsed s, RSS MB)
+
+    def sample(self, elapsed_s: float) -> None:
+        if self.first is None:
+            self.first = (elapsed_s, rss_mb())
+
+    def text(self, elapsed_s: float) -> str:
+        if self.first is None or elapsed_s - self.first[0] < 60.0:
+            return ''
+        t1, r1 = self.first
+        rate = (rss_mb() - r1) / ((elapsed_s - t1) / 60.0)
+        return f', {rate:+.3f} MB/min after {t1:.0f} s'
 
 
 class InvariantMonitor:
@@ -362,13 +382,18 @@ def main(argv=None):
     rss0 = rss_mb()
     print(f'soak: {a.duration_s:g} s, a fault every {a.fault_every_s:g} s '
           f'({", ".join(a.faults)})', flush=True)
+    growth = RssGrowth()
+
+    def report(elapsed_s):
+        growth.sample(elapsed_s)
+        print(soak.line(elapsed_s, rss0), flush=True)
     t0 = run_schedule(a, lambda i: soak.inject(i, a.faults),
                       lambda: soak.tracking('') and soak.tracking('/hw'), soak.spin,
-                      lambda elapsed: print(soak.line(elapsed, rss0), flush=True),
-                      soak.driver.core.safe_exit, stopped)
+                      report, soak.driver.core.safe_exit, stopped)
     for f in soak.failures:
         print('  ' + f)
-    print('SOAK SUMMARY ' + soak.line(time.monotonic() - t0, rss0).strip(), flush=True)
+    elapsed = time.monotonic() - t0
+    print(f'SOAK SUMMARY {soak.line(elapsed, rss0).strip()}{growth.text(elapsed)}', flush=True)
     rclpy.try_shutdown()
     ok = (soak.breaks() == 0 and soak.index_gaps() == 0 and not soak.failures
           and soak.dac_log.checked > 0)

@@ -53,9 +53,10 @@ from piezo_interfaces.msg import ControllerStateBatch, Setpoint
 from piezo_interfaces.srv import StartTrajectory, StopTrajectory
 from piezo_stage_driver.loop_requests import BackendFaultsLeft, InjectBackendFaults
 
-from .run_graph import default_discovery, ros_args
+from .discovery import default_discovery
+from .run_graph import ros_args
 from .run_hardware import activate, make_hardware_nodes
-from .soak import param_storm, rss_mb, run_schedule
+from .soak import RssGrowth, param_storm, rss_mb, run_schedule
 
 TARGET_M = 30e-6
 SLEW_V_PER_S = 2e5
@@ -402,14 +403,21 @@ def main(argv=None):
         print(f'soak_hardware: {a.duration_s:g} s at {soak.rate:g} Hz (hardware.yaml, backend '
               f'sim, ROS_DOMAIN_ID {os.environ["ROS_DOMAIN_ID"]}), a fault every '
               f'{a.fault_every_s:g} s ({", ".join(a.faults)})', flush=True)
+        growth = RssGrowth()
+
+        def report(elapsed_s):
+            growth.sample(elapsed_s)
+            print(soak.line(elapsed_s, rss0), flush=True)
         t0 = run_schedule(a, lambda i: soak.inject_fault(i, a.faults), soak.tracking,
-                          soak.spin, lambda elapsed: print(soak.line(elapsed, rss0),
-                                                           flush=True), soak.close, stopped)
+                          soak.spin, report, soak.close, stopped)
+        # before the bag is read back into this process (its arrays would count)
+        elapsed = time.monotonic() - t0
+        summary = f'{soak.line(elapsed, rss0).strip()}{growth.text(elapsed)}'
         gaps, recorded = soak.last_bag_gaps()
         for f in soak.failures + soak.mon.notes[:20]:
             print('  ' + f)
-        print(f'SOAK SUMMARY (hardware) {soak.line(time.monotonic() - t0, rss0).strip()}  '
-              f'last bag: {recorded} samples, {gaps} index gaps', flush=True)
+        print(f'SOAK SUMMARY (hardware) {summary}  last bag: {recorded} samples, {gaps} index '
+              'gaps', flush=True)
     rclpy.try_shutdown()
     m = soak.mon
     ok = (m.breaks == 0 and m.index_gaps == 0 and m.slow_ramps == 0 and not soak.failures
