@@ -11,6 +11,7 @@ import time
 import tracemalloc
 
 import numpy as np
+from piezo_common.limits import OutputLimiter, VoltageLimits
 
 from piezo_compensation.core import trajectories
 from piezo_compensation.core.chain import ChainConfig, CompensationChain
@@ -18,7 +19,6 @@ from piezo_compensation.core.control_loop import ControlLoop, TrajectorySpec
 from piezo_compensation.core.feedforward import PreviewFir, design_inverse_fir
 from piezo_compensation.core.hysteresis import HysteresisParams, ModifiedPrandtlIshlinskii
 from piezo_compensation.core.identification import fit_inverse
-from piezo_compensation.core.limits import OutputLimiter, VoltageLimits
 from piezo_compensation.core.models import paper_model
 from piezo_compensation.core.notch import NotchParams, biquad_coefficients
 from piezo_compensation.core.parameters import default_values, settings_from_values

@@ -18,12 +18,12 @@ import sys
 import time
 
 import rclpy
+from piezo_common.ros.qos import DATA_QOS
+from piezo_common.ros.runner import spin_for, spin_until
 from rclpy.experimental import EventsExecutor
 from std_msgs.msg import Int64
 
 from piezo_bringup.discovery import default_discovery
-from piezo_compensation.ros.qos import DATA_QOS
-from piezo_compensation.ros.runner import spin_for, spin_until
 
 ECHO = '--echo'
 ECHO_CONTROLLER = '--echo-controller'
@@ -123,8 +123,9 @@ def ping_pong(seconds, in_process):
 
 
 def graph_in_process(seconds, with_state_subscriber=False):
+    from piezo_common.ros.qos import STATE_QOS
+
     from piezo_compensation.compensation_node import CompensationNode
-    from piezo_compensation.ros.qos import STATE_QOS
     from piezo_interfaces.msg import ControllerState
     from piezo_sim.sim_node import SimNode
     ctx = rclpy.context.Context()
@@ -159,8 +160,7 @@ def graph_in_process(seconds, with_state_subscriber=False):
 
 def graph_processes(seconds):
     from diagnostic_msgs.msg import DiagnosticArray
-
-    from piezo_compensation.ros.qos import DIAG_QOS
+    from piezo_common.ros.qos import DIAG_QOS
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     exe = [os.path.join(root, 'install', p, 'lib', p, e) for p, e in
            (('piezo_sim', 'sim_node'), ('piezo_compensation', 'compensation_node'))]

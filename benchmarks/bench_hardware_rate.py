@@ -30,12 +30,12 @@ import time
 
 import numpy as np
 import rclpy
+from piezo_common.ros.runner import spin_for
 from rclpy.experimental import EventsExecutor
 
 from piezo_bringup.discovery import default_discovery
 from piezo_bringup.run_graph import ros_args
 from piezo_bringup.run_hardware import activate, make_hardware_nodes
-from piezo_compensation.ros.runner import spin_for
 from piezo_compensation.tools.bag_io import read_batches, topic_counts
 
 BATCH_TOPICS = ('displacement_batch', 'command_voltage_batch', 'controller_state_batch')

@@ -47,7 +47,7 @@ def graph(rclpy_context):
 
 
 def spin_until(executor, predicate, timeout_s=20.0):
-    from piezo_compensation.ros.runner import spin_until as _spin_until
+    from piezo_common.ros.runner import spin_until as _spin_until
     return _spin_until(executor, predicate, timeout_s)
 
 

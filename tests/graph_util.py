@@ -3,10 +3,10 @@
 import math
 
 import rclpy
+from piezo_common.ros.qos import BATCH_QOS, STATE_QOS
 from rclpy.experimental import EventsExecutor
 
 from conftest import spin_until
-from piezo_compensation.ros.qos import BATCH_QOS, STATE_QOS
 from piezo_interfaces.msg import ControllerState, ControllerStateBatch
 from piezo_interfaces.srv import StartTrajectory
 

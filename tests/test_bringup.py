@@ -15,10 +15,10 @@ import threading
 import pytest
 import rclpy
 import yaml
+from piezo_common.ros.qos import DATA_QOS, STATE_QOS
 from rclpy.experimental import EventsExecutor
 
 from conftest import INSTALL, ROOT, installed_executable, spin_until
-from piezo_compensation.ros.qos import DATA_QOS, STATE_QOS
 from piezo_interfaces.msg import ControllerState, Setpoint
 
 CONFIG = os.path.join(ROOT, 'src', 'piezo_bringup', 'config')
@@ -169,8 +169,9 @@ def test_record_bag_closes_a_readable_bag_on_sigterm(tmp_path):
     it): the MCAP bag is closed whole, reads back with rosbags and holds what it counted."""
     import signal
 
+    from piezo_common.ros.qos import DATA_QOS, STATE_QOS
+
     from graph_util import TopicWatch, stop_process
-    from piezo_compensation.ros.qos import DATA_QOS, STATE_QOS
     from piezo_compensation.tools.bag_io import read_controller_state, topic_counts
     from piezo_interfaces.msg import ControllerState, Displacement
     graph = subprocess.Popen([installed_executable('piezo_bringup', 'run_graph')],

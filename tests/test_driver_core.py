@@ -6,9 +6,9 @@ No ROS here: DriverCore is the whole safety logic of the driver node.
 import math
 
 import pytest
+from piezo_common.limits import VoltageLimits
 
 from driver_util import check_invariants, make_iio_tree, read_code
-from piezo_compensation.core.limits import VoltageLimits
 from piezo_stage_driver.backends import BackendError
 from piezo_stage_driver.backends.fake import FakeBackend
 from piezo_stage_driver.backends.iio import IioBackend

@@ -159,8 +159,9 @@ def test_run_hardware_fast_records_contiguous_batches_and_sigterm_leaves_it_safe
     # iio: hardware.yaml's backend on a fake sysfs tree (the file is the DAC)
     args += ['-p', f'iio.device_path:={tree}'] if backend == 'iio' else ['-p', 'backend:=sim']
     bag = str(tmp_path / 'bag')
+    from piezo_common.ros.qos import BATCH_QOS
+
     from graph_util import TopicWatch
-    from piezo_compensation.ros.qos import BATCH_QOS
     from piezo_interfaces.msg import ControllerStateBatch, DisplacementBatch
     topics = {'controller_state_batch': (ControllerStateBatch, BATCH_QOS),
               'displacement_batch': (DisplacementBatch, BATCH_QOS)}

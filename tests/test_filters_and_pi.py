@@ -4,6 +4,7 @@ import math
 
 import numpy as np
 import pytest
+from piezo_common.limits import OutputLimiter, VoltageLimits
 from scipy import signal
 
 from piezo_compensation.core.design import (
@@ -13,7 +14,6 @@ from piezo_compensation.core.design import (
     section_coefficients,
 )
 from piezo_compensation.core.lead import LeadParams, lead_biquad_coefficients
-from piezo_compensation.core.limits import OutputLimiter, VoltageLimits
 from piezo_compensation.core.models import paper_model
 from piezo_compensation.core.notch import NotchParams, biquad_coefficients
 from piezo_compensation.core.pi_controller import PIController

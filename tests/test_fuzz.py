@@ -11,12 +11,12 @@ import math
 
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from piezo_common.ros.qos import DATA_QOS
 from rcl_interfaces.srv import GetParameters, SetParametersAtomically
 from rclpy.parameter import Parameter
 
 from graph_util import check_voltages
 from piezo_compensation.core.parameters import SPECS, config_from_values
-from piezo_compensation.ros.qos import DATA_QOS
 from piezo_interfaces.msg import Setpoint
 
 RATE = 20000.0

@@ -3,10 +3,10 @@
 import math
 
 import pytest
+from piezo_common.ros.qos import DATA_QOS
 from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
 from rcl_interfaces.srv import GetParameters, SetParametersAtomically
 
-from piezo_compensation.ros.qos import DATA_QOS
 from piezo_interfaces.msg import Setpoint
 
 

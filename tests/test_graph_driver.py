@@ -13,12 +13,12 @@ import pytest
 import rclpy
 from lifecycle_msgs.msg import Transition
 from lifecycle_msgs.srv import ChangeState, GetState
+from piezo_common.ros.qos import DATA_QOS
 from rclpy.experimental import EventsExecutor
 from std_srvs.srv import Trigger
 
 from conftest import installed_executable, spin_until
 from driver_util import check_invariants, make_iio_tree, read_code
-from piezo_compensation.ros.qos import DATA_QOS
 from piezo_interfaces.msg import CommandVoltage, Displacement
 from piezo_stage_driver.backends.fake import FakeBackend
 

@@ -8,13 +8,13 @@ import time
 
 import pytest
 import rclpy
+from piezo_common.ros.qos import DATA_QOS, STATE_QOS
 from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
 from rcl_interfaces.srv import GetParameters, SetParameters
 from rclpy.experimental import EventsExecutor
 
 from conftest import installed_executable, spin_until
 from graph_util import stop_process
-from piezo_compensation.ros.qos import DATA_QOS, STATE_QOS
 from piezo_interfaces.msg import CommandVoltage, ControllerState, Displacement, Setpoint
 
 

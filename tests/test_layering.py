@@ -1,9 +1,10 @@
 """The package layers hold: what each package imports, from where, and that it says so.
 
-Layers, lowest first: piezo_interfaces < piezo_compensation (core < ros, tools, node) <
-piezo_sim, piezo_stage_driver < piezo_bringup. No import runs upwards; the numerical core
-never imports rclpy; starting the safety-critical driver never loads scipy or
-python-control; and every package.xml declares each dependency its code imports.
+Layers, lowest first: piezo_interfaces < piezo_common < piezo_compensation (core < ros,
+tools, node) < piezo_sim, piezo_stage_driver < piezo_bringup. No import runs upwards; the
+numerical core never imports rclpy; starting the safety-critical driver never loads scipy or
+python-control, nor does the common package; and every package.xml declares each dependency
+its code imports.
 """
 
 import ast
@@ -17,14 +18,17 @@ import pytest
 from conftest import ROOT
 
 SRC = os.path.join(ROOT, 'src')
-PACKAGES = ('piezo_compensation', 'piezo_sim', 'piezo_stage_driver', 'piezo_bringup')
+PACKAGES = ('piezo_common', 'piezo_compensation', 'piezo_sim', 'piezo_stage_driver',
+            'piezo_bringup')
 # Imported module -> the package.xml key that provides it: keys of the rosdep database for
 # Jazzy (python-control and rosbags have only pip keys there: python3-control and
 # python3-rosbags do not resolve).
 ROSDEP = {'numpy': 'python3-numpy', 'scipy': 'python3-scipy', 'control': 'python-control-pip',
           'yaml': 'python3-yaml', 'rosbags': 'python3-rosbags-pip',
           'matplotlib': 'python3-matplotlib'}
-HIGHER = {'piezo_compensation': {'piezo_sim', 'piezo_stage_driver', 'piezo_bringup'},
+HIGHER = {'piezo_common': {'piezo_compensation', 'piezo_sim', 'piezo_stage_driver',
+                          'piezo_bringup'},
+          'piezo_compensation': {'piezo_sim', 'piezo_stage_driver', 'piezo_bringup'},
           'piezo_sim': {'piezo_bringup'}, 'piezo_stage_driver': {'piezo_bringup'},
           'piezo_bringup': set()}
 
@@ -99,3 +103,18 @@ def test_starting_the_driver_never_loads_scipy_or_python_control(module):
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == '', f'{module} loaded {out.stdout.strip()}'
 
+
+
+def test_the_common_package_loads_neither_scipy_nor_python_control():
+    modules = sorted('piezo_common.' + os.path.relpath(f, os.path.join(SRC, 'piezo_common',
+                                                                       'piezo_common'))
+                     [:-3].replace(os.sep, '.').removesuffix('.__init__')
+                     for f in _python_files('piezo_common'))
+    code = (f'import sys, {", ".join(modules)}\n'
+            "print(','.join(sorted({m.split('.')[0] for m in sys.modules} & "
+            "{'scipy', 'control', 'matplotlib', 'rosbags', 'piezo_compensation', 'piezo_sim', "
+            "'piezo_stage_driver', 'piezo_bringup'})))")
+    out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
+                         timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert len(modules) >= 8 and out.stdout.strip() == '', (modules, out.stdout)

@@ -2,6 +2,7 @@
 ``~/learning`` reports every period, and the table services save and load the store."""
 
 import numpy as np
+from piezo_common.ros.qos import STATE_QOS
 from rclpy.parameter import Parameter
 
 from graph_util import Graph
@@ -9,7 +10,6 @@ from piezo_compensation.core import feedforward as ffm
 from piezo_compensation.core.control_loop import ControlLoop, TrajectorySpec
 from piezo_compensation.core.models import paper_model
 from piezo_compensation.core.parameters import default_values, settings_from_values
-from piezo_compensation.ros.qos import STATE_QOS
 from piezo_interfaces.msg import LearningPeriod
 from piezo_interfaces.srv import LearningTables
 from piezo_sim.offline import OfflineStage

@@ -5,11 +5,11 @@ import os
 import time
 
 import rclpy
+from piezo_common.ros.qos import DATA_QOS, STATE_QOS
 from rclpy.experimental import EventsExecutor
 
 from conftest import ROOT, spin_until
 from piezo_bringup.run_graph import make_stages
-from piezo_compensation.ros.qos import DATA_QOS, STATE_QOS
 from piezo_interfaces.msg import ControllerState, Setpoint
 
 SIM_YAML = os.path.join(ROOT, 'src', 'piezo_bringup', 'config', 'sim.yaml')

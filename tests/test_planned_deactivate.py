@@ -44,7 +44,8 @@ def test_a_restarted_loop_publishes_its_batches_through_the_writers_a_recorder_m
     batches go out through the same writers, so a recorder matched before the restart has
     its first sample (index 0). New writers had to be discovered again, and what was
     published before the recorder matched them was missing from its bag (the soak)."""
-    from piezo_compensation.ros.qos import BATCH_QOS
+    from piezo_common.ros.qos import BATCH_QOS
+
     from piezo_interfaces.msg import DisplacementBatch
     ex, driver, comp = active_hardware_nodes(rclpy_context, os.path.join(CONFIG, 'hardware.yaml'),
                                              'backend:=fake')

@@ -14,13 +14,13 @@ import pytest
 import rclpy
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray
+from piezo_common.ros.qos import DATA_QOS, DIAG_QOS
+from piezo_common.timing import PeriodicSchedule
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from test_graph_compensation import _param, _set
 
 from conftest import spin_until
 from graph_util import Graph, check_voltages
-from piezo_compensation.core.timing import PeriodicSchedule
-from piezo_compensation.ros.qos import DATA_QOS, DIAG_QOS
 from piezo_interfaces.msg import Setpoint
 
 RATE = 20000.0
@@ -189,7 +189,7 @@ def test_a3_stamp_rule_zero_is_now_far_future_and_stale_are_rejected(rclpy_conte
 
 FLOOD = '''
 import sys, time, rclpy
-from piezo_compensation.ros.qos import DATA_QOS
+from piezo_common.ros.qos import DATA_QOS
 from piezo_interfaces.msg import Setpoint
 rclpy.init()
 node = rclpy.create_node('setpoint_flood')

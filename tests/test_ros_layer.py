@@ -6,10 +6,10 @@ import subprocess
 
 import pytest
 import rclpy
+from piezo_common.ros.params import declare
 from rcl_interfaces.msg import ParameterType
 
 from conftest import installed_executable
-from piezo_compensation.ros.params import declare
 
 
 def _node(ctx, *overrides):

@@ -16,6 +16,7 @@
   <exec_depend>launch</exec_depend>
   <exec_depend>launch_ros</exec_depend>
   <exec_depend>piezo_interfaces</exec_depend>
+  <exec_depend>piezo_common</exec_depend>
   <exec_depend>piezo_compensation</exec_depend>
   <exec_depend>piezo_sim</exec_depend>
   <exec_depend>piezo_stage_driver</exec_depend>

@@ -12,6 +12,7 @@
   <exec_depend>rosgraph_msgs</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>
   <exec_depend>piezo_interfaces</exec_depend>
+  <exec_depend>piezo_common</exec_depend>
   <exec_depend>piezo_compensation</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>

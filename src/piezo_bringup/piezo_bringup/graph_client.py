@@ -15,14 +15,14 @@ import sys
 import time
 
 import rclpy
+from piezo_common.flags import FAULT
+from piezo_common.ros.qos import BATCH_QOS
+from piezo_common.ros.runner import spin_until
 from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
 from rcl_interfaces.srv import GetParameters, SetParametersAtomically
 from rclpy.experimental import EventsExecutor
 from rclpy.serialization import deserialize_message
 
-from piezo_compensation.core.flags import FAULT
-from piezo_compensation.ros.qos import BATCH_QOS
-from piezo_compensation.ros.runner import spin_until
 from piezo_compensation.tools.bag_io import read_controller_state
 from piezo_interfaces.msg import ControllerStateBatch
 from piezo_interfaces.srv import StartTrajectory

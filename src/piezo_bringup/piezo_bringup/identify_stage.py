@@ -28,10 +28,10 @@ import time
 
 import numpy as np
 import rclpy
+from piezo_common.ros.runner import init_with_stop_signals
 from rclpy.utilities import remove_ros_args
 
 from piezo_compensation.core import metrics
-from piezo_compensation.ros.runner import init_with_stop_signals
 from piezo_compensation.tools.param_files import write_parameter_file
 from piezo_interfaces.srv import StopTrajectory
 

@@ -22,13 +22,13 @@ from collections.abc import Callable
 
 import numpy as np
 import rclpy
+from piezo_common.ros.qos import STATE_QOS
+from piezo_common.ros.runner import init_with_stop_signals, spin_until
 from rcl_interfaces.srv import GetParameters
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.utilities import remove_ros_args
 
-from piezo_compensation.ros.qos import STATE_QOS
-from piezo_compensation.ros.runner import init_with_stop_signals, spin_until
 from piezo_interfaces.msg import LearningPeriod
 from piezo_interfaces.srv import LearningTables, StartTrajectory, StopTrajectory
 

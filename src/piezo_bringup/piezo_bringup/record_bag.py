@@ -11,9 +11,9 @@ import argparse
 import time
 
 import rclpy
+from piezo_common.ros.qos import STATE_QOS
+from piezo_common.ros.runner import run_nodes
 
-from piezo_compensation.ros.qos import STATE_QOS
-from piezo_compensation.ros.runner import run_nodes
 from piezo_interfaces import msg as pm
 
 from .recorder import BagRecorder

@@ -13,8 +13,9 @@ through the middleware, so every topic can be echoed and recorded from outside.
 import argparse
 import os
 
+from piezo_common.ros.runner import run_nodes
+
 from piezo_compensation.compensation_node import CompensationNode
-from piezo_compensation.ros.runner import run_nodes
 from piezo_sim.sim_node import SimNode
 
 from .discovery import default_discovery

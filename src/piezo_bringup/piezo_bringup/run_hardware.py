@@ -21,10 +21,10 @@ import argparse
 import sys
 import time
 
+from piezo_common.ros.runner import run_nodes, spin_until
 from rclpy.experimental import EventsExecutor
 
 from piezo_compensation.compensation_node import CompensationNode
-from piezo_compensation.ros.runner import run_nodes, spin_until
 from piezo_stage_driver.driver_node import DriverNode, write_safe_voltage_at_exit
 
 from .discovery import default_discovery

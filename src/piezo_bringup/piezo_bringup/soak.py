@@ -20,16 +20,17 @@ import argparse
 import math
 import os
 import time
+import tracemalloc
 
 import rclpy
+from piezo_common.ros.qos import DATA_QOS, STATE_QOS
+from piezo_common.ros.runner import init_with_stop_signals
 from rcl_interfaces.srv import SetParametersAtomically
 from rclpy.experimental import EventsExecutor
 from rclpy.parameter import Parameter
 from std_srvs.srv import Trigger
 
 from piezo_compensation.compensation_node import CompensationNode
-from piezo_compensation.ros.qos import DATA_QOS, STATE_QOS
-from piezo_compensation.ros.runner import init_with_stop_signals
 from piezo_interfaces.msg import ControllerState, Setpoint
 from piezo_sim.sim_node import SimNode
 from piezo_stage_driver.backends.fake import FakeBackend
@@ -53,21 +54,51 @@ def rss_mb():
 
 class RssGrowth:
     """This process's RSS growth after the first report (the first minute: imports, DDS
-    discovery and message pools filling), in MB per minute, for the summary line."""
+    discovery and message pools filling), in MB per minute, for the summary line.
 
-    def __init__(self) -> None:
+    With ``python_heap`` (``--python-heap``), tracemalloc follows the Python heap too, so a
+    growth can be told apart: Python objects kept (``top()`` says where they were allocated)
+    or native memory (the middleware, the allocator). It slows every allocation down."""
+
+    def __init__(self, python_heap: bool = False) -> None:
         self.first: tuple[float, float] | None = None      # (elapsed s, RSS MB)
+        self._heap0 = None
+        self.python_heap = python_heap
+        if python_heap:
+            tracemalloc.start(4)
 
     def sample(self, elapsed_s: float) -> None:
         if self.first is None:
             self.first = (elapsed_s, rss_mb())
+            if self.python_heap:
+                self._heap0 = tracemalloc.take_snapshot()
+
+    def heap_mb(self) -> float:
+        return tracemalloc.get_traced_memory()[0] / 2**20 if self.python_heap else math.nan
 
     def text(self, elapsed_s: float) -> str:
         if self.first is None or elapsed_s - self.first[0] < 60.0:
             return ''
         t1, r1 = self.first
-        rate = (rss_mb() - r1) / ((elapsed_s - t1) / 60.0)
-        return f', {rate:+.3f} MB/min after {t1:.0f} s'
+        per_min = (elapsed_s - t1) / 60.0
+        out = f', {(rss_mb() - r1) / per_min:+.3f} MB/min after {t1:.0f} s'
+        if self._heap0 is not None:
+            heap0 = sum(s.size for s in self._heap0.statistics('filename'))
+            grown_mb = (tracemalloc.get_traced_memory()[0] - heap0) / 2**20
+            out += f' (Python heap {grown_mb / per_min:+.3f} MB/min)'
+        return out
+
+    def top(self, n: int = 8) -> list[str]:
+        """Where the Python heap grew most since the first report."""
+        if self._heap0 is None:
+            return []
+        diff = tracemalloc.take_snapshot().compare_to(self._heap0, 'traceback')
+        out = []
+        for d in diff[:n]:
+            where = ' <- '.join(f'{os.path.basename(f.filename)}:{f.lineno}'
+                                for f in d.traceback)
+            out.append(f'{d.size_diff / 1024:+.1f} KiB in {d.count_diff:+d} blocks at {where}')
+        return out
 
 
 class InvariantMonitor:
@@ -372,6 +403,8 @@ def main(argv=None):
     parser.add_argument('--fault-every-s', type=float, default=5.0)
     parser.add_argument('--report-every-s', type=float, default=60.0)
     parser.add_argument('--faults', nargs='+', choices=Soak.FAULTS, default=Soak.FAULTS)
+    parser.add_argument('--python-heap', action='store_true',
+                        help='follow the Python heap too (tracemalloc; slower)')
     parser.add_argument('--max-faults', type=int, default=1 << 30,
                         help='stop after this many injected faults (or --duration-s)')
     a = parser.parse_args(argv)
@@ -382,7 +415,7 @@ def main(argv=None):
     rss0 = rss_mb()
     print(f'soak: {a.duration_s:g} s, a fault every {a.fault_every_s:g} s '
           f'({", ".join(a.faults)})', flush=True)
-    growth = RssGrowth()
+    growth = RssGrowth(a.python_heap)
 
     def report(elapsed_s):
         growth.sample(elapsed_s)
@@ -390,7 +423,7 @@ def main(argv=None):
     t0 = run_schedule(a, lambda i: soak.inject(i, a.faults),
                       lambda: soak.tracking('') and soak.tracking('/hw'), soak.spin,
                       report, soak.driver.core.safe_exit, stopped)
-    for f in soak.failures:
+    for f in soak.failures + growth.top():
         print('  ' + f)
     elapsed = time.monotonic() - t0
     print(f'SOAK SUMMARY {soak.line(elapsed, rss0).strip()}{growth.text(elapsed)}', flush=True)

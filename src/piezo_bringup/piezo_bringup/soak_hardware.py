@@ -41,13 +41,13 @@ import rclpy
 from ament_index_python.packages import get_package_share_directory
 from lifecycle_msgs.msg import Transition
 from lifecycle_msgs.srv import ChangeState
+from piezo_common.flags import FAULT
+from piezo_common.ros.qos import BATCH_QOS, SETPOINT_QOS
+from piezo_common.ros.runner import init_with_stop_signals
 from rcl_interfaces.srv import SetParametersAtomically
 from rclpy.experimental import EventsExecutor
 from std_srvs.srv import Trigger
 
-from piezo_compensation.core.flags import FAULT
-from piezo_compensation.ros.qos import BATCH_QOS, SETPOINT_QOS
-from piezo_compensation.ros.runner import init_with_stop_signals
 from piezo_compensation.tools.bag_io import read_batches
 from piezo_interfaces.msg import ControllerStateBatch, Setpoint
 from piezo_interfaces.srv import StartTrajectory, StopTrajectory
@@ -62,7 +62,7 @@ TARGET_M = 30e-6
 SLEW_V_PER_S = 2e5
 VIEWER = '''
 import sys, rclpy
-from piezo_compensation.ros.qos import BATCH_QOS, STATE_QOS
+from piezo_common.ros.qos import BATCH_QOS, STATE_QOS
 from piezo_interfaces.msg import ControllerState, ControllerStateBatch, DisplacementBatch
 rclpy.init()
 n = rclpy.create_node('soak_viewer')
@@ -388,6 +388,8 @@ def main(argv=None):
     parser.add_argument('--rate-hz', type=float, default=0.0, help="0: hardware.yaml's")
     parser.add_argument('--faults', nargs='+', choices=HardwareSoak.FAULTS,
                         default=HardwareSoak.FAULTS)
+    parser.add_argument('--python-heap', action='store_true',
+                        help='follow the Python heap too (tracemalloc; slower)')
     parser.add_argument('--max-faults', type=int, default=1 << 30,
                         help='stop after this many injected faults (or --duration-s)')
     a = parser.parse_args(argv)
@@ -403,7 +405,7 @@ def main(argv=None):
         print(f'soak_hardware: {a.duration_s:g} s at {soak.rate:g} Hz (hardware.yaml, backend '
               f'sim, ROS_DOMAIN_ID {os.environ["ROS_DOMAIN_ID"]}), a fault every '
               f'{a.fault_every_s:g} s ({", ".join(a.faults)})', flush=True)
-        growth = RssGrowth()
+        growth = RssGrowth(a.python_heap)
 
         def report(elapsed_s):
             growth.sample(elapsed_s)
@@ -414,7 +416,7 @@ def main(argv=None):
         elapsed = time.monotonic() - t0
         summary = f'{soak.line(elapsed, rss0).strip()}{growth.text(elapsed)}'
         gaps, recorded = soak.last_bag_gaps()
-        for f in soak.failures + soak.mon.notes[:20]:
+        for f in soak.failures + soak.mon.notes[:20] + growth.top():
             print('  ' + f)
         print(f'SOAK SUMMARY (hardware) {summary}  last bag: {recorded} samples, {gaps} index '
               'gaps', flush=True)

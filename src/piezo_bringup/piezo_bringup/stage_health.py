@@ -9,9 +9,8 @@ fault with its reason and the command that resets it.
 """
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from piezo_common.ros.qos import DIAG_QOS
 from rclpy.node import Node
-
-from piezo_compensation.ros.qos import DIAG_QOS
 
 
 class StageFaultError(RuntimeError):

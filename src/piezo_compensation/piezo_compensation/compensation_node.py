@@ -15,6 +15,11 @@ from collections.abc import Callable
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from lifecycle_msgs.msg import State, TransitionEvent
+from piezo_common.ros.diagnostics import QosWatch, RateMeter, diagnostic_array
+from piezo_common.ros.params import accept_numbers_given_as_text, declare
+from piezo_common.ros.qos import DATA_QOS, DIAG_QOS, FAULT_QOS, SETPOINT_QOS, STATE_QOS
+from piezo_common.ros.runner import run_node
+from piezo_common.timing import PeriodicSchedule, TimingRing
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -39,12 +44,7 @@ from .core.parameters import (
     settings_from_values,
 )
 from .core.supervision import StreamWatchdog
-from .core.timing import PeriodicSchedule, TimingRing
-from .ros.diagnostics import QosWatch, RateMeter, diagnostic_array
-from .ros.params import accept_numbers_given_as_text, declare
 from .ros.polled_reader import PolledReader
-from .ros.qos import DATA_QOS, DIAG_QOS, FAULT_QOS, SETPOINT_QOS, STATE_QOS
-from .ros.runner import run_node
 from .ros.state_batch import StateBatcher
 
 

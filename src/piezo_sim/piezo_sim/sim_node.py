@@ -16,13 +16,13 @@ import time
 import rclpy
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray
+from piezo_common.ros.diagnostics import QosWatch, RateMeter, diagnostic_array
+from piezo_common.ros.params import accept_numbers_given_as_text, declare
+from piezo_common.ros.qos import CLOCK_QOS, DATA_QOS, DIAG_QOS
+from piezo_common.ros.runner import run_node
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 
-from piezo_compensation.ros.diagnostics import QosWatch, RateMeter, diagnostic_array
-from piezo_compensation.ros.params import accept_numbers_given_as_text, declare
-from piezo_compensation.ros.qos import CLOCK_QOS, DATA_QOS, DIAG_QOS
-from piezo_compensation.ros.runner import run_node
 from piezo_interfaces.msg import CommandVoltage, Displacement
 
 from .plant import PiezoStagePlant, PlantParams

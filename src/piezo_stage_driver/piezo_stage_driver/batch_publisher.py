@@ -17,16 +17,16 @@ the topic loop; without it (a driver alone, the tests) through ``node``'s.
 
 import time
 
-from rclpy.node import Node
-
-from piezo_compensation.core.flags import (
+from piezo_common.flags import (
     FAULT,
     OPEN_LOOP,
     POSITION_LIMITED,
     SLEW_LIMITED,
     VOLTAGE_SATURATED,
 )
-from piezo_compensation.ros.qos import BATCH_QOS, DATA_QOS, STATE_QOS
+from piezo_common.ros.qos import BATCH_QOS, DATA_QOS, STATE_QOS
+from rclpy.node import Node
+
 from piezo_interfaces.msg import (
     CommandVoltage,
     CommandVoltageBatch,

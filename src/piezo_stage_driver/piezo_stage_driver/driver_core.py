@@ -15,7 +15,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from piezo_compensation.core.limits import OutputLimiter, VoltageLimits
+from piezo_common.limits import OutputLimiter, VoltageLimits
 
 from .backends import Backend, BackendError
 from .calibration import NonFiniteVoltageError

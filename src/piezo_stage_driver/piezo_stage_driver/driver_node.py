@@ -20,18 +20,18 @@ import time
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
+from piezo_common.limits import VoltageLimits
+from piezo_common.ros.diagnostics import QosWatch, RateMeter, diagnostic_array
+from piezo_common.ros.params import accept_numbers_given_as_text, declare
+from piezo_common.ros.qos import DATA_QOS, DIAG_QOS, FAULT_QOS
+from piezo_common.ros.runner import run_nodes
+from piezo_common.timing import PeriodicSchedule
 from rcl_interfaces.msg import ParameterType, SetParametersResult
 from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from rclpy.parameter_client import AsyncParameterClient
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
-from piezo_compensation.core.limits import VoltageLimits
-from piezo_compensation.core.timing import PeriodicSchedule
-from piezo_compensation.ros.diagnostics import QosWatch, RateMeter, diagnostic_array
-from piezo_compensation.ros.params import accept_numbers_given_as_text, declare
-from piezo_compensation.ros.qos import DATA_QOS, DIAG_QOS, FAULT_QOS
-from piezo_compensation.ros.runner import run_nodes
 from piezo_interfaces.msg import CommandVoltage, Displacement
 
 from . import backends

@@ -36,9 +36,10 @@ from collections import deque
 from collections.abc import Callable
 from typing import Any, Protocol
 
-from piezo_compensation.core.flags import FAULT
+from piezo_common.flags import FAULT
+from piezo_common.timing import PeriodicSchedule
+
 from piezo_compensation.core.loop_handle import FaultOwner
-from piezo_compensation.core.timing import PeriodicSchedule
 
 from .driver_core import DriverCore
 from .loop_load import LoopLoad, load_figures

@@ -18,9 +18,10 @@ import math
 from dataclasses import dataclass, field, replace
 from typing import Any
 
+from piezo_common.limits import OutputLimiter, VoltageLimits
+
 from .hysteresis import HysteresisParams, ModifiedPrandtlIshlinskii, monotonic_input_limit_m
 from .lead import LeadParams, lead_biquad_coefficients
-from .limits import OutputLimiter, VoltageLimits
 from .notch import NotchParams, biquad_coefficients
 from .pi_controller import PIController
 from .sections import Biquad

@@ -24,10 +24,10 @@ from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
+from piezo_common.flags import FAULT, OPEN_LOOP, POSITION_LIMITED, SLEW_LIMITED, VOLTAGE_SATURATED
 
 from . import feedforward, learning, trajectories
 from .chain import ChainConfig, CompensationChain
-from .flags import FAULT, OPEN_LOOP, POSITION_LIMITED, SLEW_LIMITED, VOLTAGE_SATURATED
 from .learning import LearningSettings, LearningStore, PeriodicLearner, PeriodReport
 from .snapshots import LoopSnapshot, RunState
 from .supervision import LoopSupervisor, SupervisorLimits

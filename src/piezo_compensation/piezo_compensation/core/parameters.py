@@ -13,13 +13,14 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
+from piezo_common.limits import VoltageLimits
+
 from .chain import ChainConfig
 from .control_loop import LoopSettings
 from .feedforward import validate_taps
 from .hysteresis import HysteresisParams
 from .lead import LeadParams
 from .learning import LearningSettings
-from .limits import VoltageLimits
 from .notch import NotchParams
 from .supervision import SupervisorLimits
 

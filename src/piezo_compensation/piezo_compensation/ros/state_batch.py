@@ -13,12 +13,12 @@ per ``n`` samples, or earlier when the sample index jumps (a batch holds consecu
 
 from array import array
 
+from piezo_common.ros.qos import BATCH_QOS
 from rclpy.node import Node
 
 from piezo_interfaces.msg import ControllerStateBatch
 
 from ..core.control_loop import StepRecord
-from .qos import BATCH_QOS
 
 _FLOAT_FIELDS = ('reference_m', 'measured_m', 'error_m', 'learned_m', 'pi_output_m',
                  'notch_output_m', 'voltage_v')

@@ -9,10 +9,9 @@ import os
 from pathlib import Path
 
 import numpy as np
+from piezo_common.flags import FLAG_BITS  # ControllerStateBatch.flags, one bit a boolean
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
-
-from ..core.flags import FLAG_BITS  # ControllerStateBatch.flags, one bit a boolean
 
 OUR_MESSAGES = ('Setpoint', 'CommandVoltage', 'Displacement', 'ControllerState',
                 'LearningPeriod', 'DisplacementBatch', 'CommandVoltageBatch',

@@ -1,0 +1,20 @@
+<?xml version="1.0"?>
+<?xml-model href="http://download.ros.org/schema/package_format3.xsd" schematypens="http://www.w3.org/2001/XMLSchema"?>
+<package format="3">
+  <name>piezo_common</name>
+  <version>0.1.0</version>
+  <description>Shared by every piezo stage package, below all of them: voltage limits and the output limiter, controller-state flags, loop timing, QoS profiles, parameter declaration, diagnostics and the node runner. No scipy, no python-control.</description>
+  <maintainer email="maintainers@piezo-stage.org">Piezo stage maintainers</maintainer>
+  <license>Apache-2.0</license>
+
+  <exec_depend>rclpy</exec_depend>
+  <exec_depend>rcl_interfaces</exec_depend>
+  <exec_depend>diagnostic_msgs</exec_depend>
+  <exec_depend>python3-numpy</exec_depend>
+
+  <test_depend>python3-pytest</test_depend>
+
+  <export>
+    <build_type>ament_python</build_type>
+  </export>
+</package>

@@ -1,0 +1,1 @@
+"""The ROS side shared by every node: QoS, parameters, diagnostics, the runner."""
