@@ -203,7 +203,10 @@ class HardwareSoak:
         return fut.result()
 
     def inject(self, **hook):
-        return self.driver.fast.call(InjectBackendFaults(**hook))
+        """Faults into the running loop's backend; False when no loop runs (a loop that did
+        not restart: the fault then counts as not detected, and the state says why)."""
+        fast = self.driver.fast
+        return fast is not None and fast.call(InjectBackendFaults(**hook))
 
     def faulted(self):
         core = self.driver.core
@@ -236,8 +239,7 @@ class HardwareSoak:
         return ok
 
     def _backend_fault(self, until, **hook):
-        self.inject(**hook)
-        return self.spin(3.0, until)
+        return bool(self.inject(**hook)) and self.spin(3.0, until)
 
     def f_dac_errors(self):
         # 3 samples in a row with every retry failing (write_retries 2): 9 failures
@@ -268,7 +270,8 @@ class HardwareSoak:
         # stage tracks again afterwards
         k0 = self.loop_ticks()
         breaks = self.mon.breaks
-        self.inject(write_failures=0, adc_mode='frozen', adc_samples=int(0.2 * self.rate))
+        if not self.inject(write_failures=0, adc_mode='frozen', adc_samples=int(0.2 * self.rate)):
+            return False
         return self.spin(2.0, lambda: self.loop_ticks() > k0 + 0.5 * self.rate) and \
             self.mon.breaks == breaks
 
