@@ -15,8 +15,8 @@ from conftest import installed_executable
 from driver_util import close_hardware_nodes, make_iio_tree, read_code
 from piezo_compensation.core.control_loop import ControlLoop
 from piezo_compensation.core.parameters import default_values, settings_from_values
+from piezo_sim.driver_backend import SimBackend
 from piezo_stage_driver.backends.fake import FakeBackend
-from piezo_stage_driver.backends.sim import SimBackend
 from piezo_stage_driver.driver_core import DriverConfig, DriverCore
 from piezo_stage_driver.fast_loop import FAULT, FastLoop, SampleRing
 

@@ -29,7 +29,8 @@ ROSDEP = {'numpy': 'python3-numpy', 'scipy': 'python3-scipy', 'control': 'python
 HIGHER = {'piezo_common': {'piezo_compensation', 'piezo_sim', 'piezo_stage_driver',
                           'piezo_bringup'},
           'piezo_compensation': {'piezo_sim', 'piezo_stage_driver', 'piezo_bringup'},
-          'piezo_sim': {'piezo_bringup'}, 'piezo_stage_driver': {'piezo_bringup'},
+          'piezo_sim': {'piezo_bringup'},
+          'piezo_stage_driver': {'piezo_sim', 'piezo_bringup'},
           'piezo_bringup': set()}
 
 
@@ -118,3 +119,20 @@ def test_the_common_package_loads_neither_scipy_nor_python_control():
                          timeout=60)
     assert out.returncode == 0, out.stderr
     assert len(modules) >= 8 and out.stdout.strip() == '', (modules, out.stdout)
+
+
+def test_the_sim_backend_is_found_through_its_entry_point_and_loaded_only_when_asked():
+    """The driver does not import piezo_sim: piezo_sim registers ``sim`` through the entry
+    point group the driver reads, which imports it only when that backend is created."""
+    code = ('import sys\n'
+            'from piezo_stage_driver import backends\n'
+            "print(backends.names(), 'piezo_sim' in sys.modules)\n"
+            "b = backends.create('sim', {'rate_hz': 5000.0, 'dac.bits': 16, "
+            "'dac.full_scale_v': 10.0, 'adc.bits': 16, 'adc.full_scale_v': 10.0, "
+            "'amplifier.gain': 15.0, 'sensor.gain_m_per_v': 7.5e-6})\n"
+            "print(type(b).__module__, 'piezo_sim' in sys.modules)")
+    out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
+                         timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.splitlines() == ["['fake', 'iio', 'sim'] False",
+                                       'piezo_sim.driver_backend True'], out.stdout

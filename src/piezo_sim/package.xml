@@ -14,6 +14,7 @@
   <exec_depend>piezo_interfaces</exec_depend>
   <exec_depend>piezo_common</exec_depend>
   <exec_depend>piezo_compensation</exec_depend>
+  <exec_depend>piezo_stage_driver</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
 

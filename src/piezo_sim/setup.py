@@ -20,5 +20,9 @@ setup(
         'console_scripts': [
             'sim_node = piezo_sim.sim_node:main',
         ],
+        # the simulated plant as the driver's `backend: sim` (piezo_stage_driver.backends)
+        'piezo_stage_driver.backends': [
+            'sim = piezo_sim.driver_backend:create_backend',
+        ],
     },
 )

@@ -16,7 +16,6 @@
   <exec_depend>piezo_interfaces</exec_depend>
   <exec_depend>piezo_common</exec_depend>
   <exec_depend>piezo_compensation</exec_depend>
-  <exec_depend>piezo_sim</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
 
   <test_depend>python3-pytest</test_depend>

@@ -1,4 +1,6 @@
-"""DAC/ADC backends of the driver; importing this package registers the built-in ones."""
+"""DAC/ADC backends of the driver; importing this package registers the built-in ones (iio,
+fake). Other packages add theirs through the entry point group ``piezo_stage_driver.backends``
+(piezo_sim registers ``sim``)."""
 
-from . import fake, iio, sim  # noqa: F401  (registration side effect)
-from .base import Backend, BackendError, create, names, register  # noqa: F401
+from . import fake, iio  # noqa: F401  (registration side effect)
+from .base import ENTRY_POINT_GROUP, Backend, BackendError, create, names, register  # noqa: F401

@@ -6,18 +6,22 @@ its code conversion (a :class:`~piezo_stage_driver.calibration.LinearConverter`)
 the hardware knows its own scale: IIO publishes it in sysfs.
 
 To add a backend (an NI-DAQmx card, a serial amplifier, ...): subclass :class:`Backend`,
-implement the five methods, and register a factory with :func:`register`; the driver's
-``backend`` parameter then selects it by name. See the README, "Adding a backend".
+implement the five methods, and give a factory ``(params) -> Backend`` as an entry point of
+the group ``piezo_stage_driver.backends`` in your package's setup.py (``sim`` is one, in
+piezo_sim), or :func:`register` it in a process you start yourself; the driver's ``backend``
+parameter then selects it by name. See the README, "Adding a backend".
 """
 
 import abc
 from collections.abc import Callable, Mapping
+from importlib.metadata import EntryPoint, entry_points
 from typing import Any
 
 from ..calibration import LinearConverter
 
 BackendFactory = Callable[[Mapping[str, Any]], 'Backend']
 _REGISTRY: dict[str, BackendFactory] = {}
+ENTRY_POINT_GROUP = 'piezo_stage_driver.backends'
 
 
 class BackendError(RuntimeError):
@@ -78,11 +82,21 @@ def register(name: str, factory: BackendFactory) -> None:
     _REGISTRY[name] = factory
 
 
+def _entry_points() -> dict[str, EntryPoint]:
+    return {ep.name: ep for ep in entry_points(group=ENTRY_POINT_GROUP)}
+
+
 def create(name: str, params: Mapping[str, Any]) -> Backend:
-    if name not in _REGISTRY:
-        raise ValueError(f'unknown backend {name!r}; available: {", ".join(sorted(_REGISTRY))}')
-    return _REGISTRY[name](params)
+    """The backend ``name``: registered here, or an entry point loaded now (its package is
+    imported only when asked for)."""
+    factory = _REGISTRY.get(name)
+    if factory is None:
+        ep = _entry_points().get(name)
+        if ep is None:
+            raise ValueError(f'unknown backend {name!r}; available: {", ".join(names())}')
+        factory = _REGISTRY[name] = ep.load()
+    return factory(params)
 
 
 def names() -> list[str]:
-    return sorted(_REGISTRY)
+    return sorted(set(_REGISTRY) | set(_entry_points()))

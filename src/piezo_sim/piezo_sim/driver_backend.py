@@ -1,18 +1,25 @@
-"""The simulated stage as a driver backend: the plant runs inside the driver's sample loop.
+"""The simulated stage as a driver backend (``backend: sim``): the plant runs inside the
+driver's sample loop.
 
 Why: the hardware path (lifecycle driver, wall clock, fast loop, limits, watchdogs) then runs
 end to end without hardware: ``run_hardware -p backend:=sim``. The plant is
 ``piezo_sim.plant.PiezoStagePlant`` at the driver's ``rate_hz`` with its own DAC and ADC
 quantisation; it advances one sample per DAC write, in the graph's order: the reading of
-sample k is y_k, the write of v_k gives y_{k+1}. piezo_sim (and scipy) is imported only
-when this backend is created, so starting the driver on real hardware never loads them.
+sample k is y_k, the write of v_k gives y_{k+1}.
+
+This package registers it with the driver through the entry point group
+``piezo_stage_driver.backends`` (setup.py), which the driver reads when a backend it does
+not know by itself is asked for: the driver never imports piezo_sim, and starting it on
+real hardware never loads the plant or scipy.
 """
 
 import math
 from collections.abc import Mapping
 from typing import Any
 
-from .base import BackendError, FullScaleBackend, register
+from piezo_stage_driver.backends.base import BackendError, FullScaleBackend
+
+from .plant import PiezoStagePlant, PlantParams
 
 
 class SimBackend(FullScaleBackend):
@@ -20,7 +27,6 @@ class SimBackend(FullScaleBackend):
                  adc_bits: int = 16, adc_full_scale_v: float = 10.0,
                  amplifier_gain: float = 15.0, sensor_gain_m_per_v: float = 7.5e-6,
                  seed: int = 0) -> None:
-        from piezo_sim.plant import PiezoStagePlant, PlantParams
         self.plant = PiezoStagePlant(PlantParams(
             rate_hz=rate_hz, dac_bits=dac_bits, dac_full_scale_v=dac_full_scale_v,
             adc_bits=adc_bits, adc_full_scale_v=adc_full_scale_v,
@@ -85,9 +91,7 @@ class SimBackend(FullScaleBackend):
         return self.held_dac_v
 
 
-def _factory(p: Mapping[str, Any]) -> SimBackend:
+def create_backend(p: Mapping[str, Any]) -> SimBackend:
+    """The entry point: the driver's parameters -> the backend."""
     return SimBackend(float(p['rate_hz']), p['dac.bits'], p['dac.full_scale_v'], p['adc.bits'],
                       p['adc.full_scale_v'], p['amplifier.gain'], p['sensor.gain_m_per_v'])
-
-
-register('sim', _factory)
