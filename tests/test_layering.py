@@ -1,7 +1,7 @@
 """The package layers hold: what each package imports, from where, and that it says so.
 
 Layers, lowest first: piezo_interfaces < piezo_common < piezo_compensation (core < ros,
-tools, node) < piezo_sim, piezo_stage_driver < piezo_bringup. No import runs upwards; the
+tools, node) < piezo_stage_driver < piezo_sim < piezo_bringup. No import runs upwards; the
 numerical core never imports rclpy; starting the safety-critical driver never loads scipy or
 python-control, nor does the common package; and every package.xml declares each dependency
 its code imports.
