@@ -92,17 +92,29 @@ def test_the_numerical_core_never_imports_rclpy_or_the_ros_layer():
         assert not relative_up, f'{f} imports {relative_up} from outside the core'
 
 
-@pytest.mark.parametrize('module', ['piezo_stage_driver.driver_node',
-                                    'piezo_stage_driver.backends'])
-def test_starting_the_driver_never_loads_scipy_or_python_control(module):
-    code = (f'import sys, {module}\n'
-            "heavy = sorted({m.split('.')[0] for m in sys.modules} & "
-            "{'scipy', 'control', 'matplotlib', 'rosbags'})\n"
-            'print(",".join(heavy))')
+def _fresh_python(code: str) -> str:
+    """What ``code`` prints in an interpreter of its own (nothing imported before it)."""
     out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
                          timeout=60)
     assert out.returncode == 0, out.stderr
-    assert out.stdout.strip() == '', f'{module} loaded {out.stdout.strip()}'
+    return out.stdout
+
+
+def _loaded_among(modules, among) -> str:
+    """Which top-level packages of ``among`` importing ``modules`` loads, comma-separated."""
+    return _fresh_python(f'import sys, {", ".join(modules)}\n'
+                         f"print(','.join(sorted({{m.split('.')[0] for m in sys.modules}} & "
+                         f'{set(among)!r})))').strip()
+
+
+HEAVY = ('scipy', 'control', 'matplotlib', 'rosbags')
+
+
+@pytest.mark.parametrize('module', ['piezo_stage_driver.driver_node',
+                                    'piezo_stage_driver.backends'])
+def test_starting_the_driver_never_loads_scipy_or_python_control(module):
+    loaded = _loaded_among([module], HEAVY)
+    assert loaded == '', f'{module} loaded {loaded}'
 
 
 
@@ -111,14 +123,9 @@ def test_the_common_package_loads_neither_scipy_nor_python_control():
                                                                        'piezo_common'))
                      [:-3].replace(os.sep, '.').removesuffix('.__init__')
                      for f in _python_files('piezo_common'))
-    code = (f'import sys, {", ".join(modules)}\n'
-            "print(','.join(sorted({m.split('.')[0] for m in sys.modules} & "
-            "{'scipy', 'control', 'matplotlib', 'rosbags', 'piezo_compensation', 'piezo_sim', "
-            "'piezo_stage_driver', 'piezo_bringup'})))")
-    out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
-                         timeout=60)
-    assert out.returncode == 0, out.stderr
-    assert len(modules) >= 8 and out.stdout.strip() == '', (modules, out.stdout)
+    loaded = _loaded_among(modules, HEAVY + ('piezo_compensation', 'piezo_sim',
+                                             'piezo_stage_driver', 'piezo_bringup'))
+    assert len(modules) >= 8 and loaded == '', (modules, loaded)
 
 
 def test_the_sim_backend_is_found_through_its_entry_point_and_loaded_only_when_asked():
@@ -131,8 +138,6 @@ def test_the_sim_backend_is_found_through_its_entry_point_and_loaded_only_when_a
             "'dac.full_scale_v': 10.0, 'adc.bits': 16, 'adc.full_scale_v': 10.0, "
             "'amplifier.gain': 15.0, 'sensor.gain_m_per_v': 7.5e-6})\n"
             "print(type(b).__module__, 'piezo_sim' in sys.modules)")
-    out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
-                         timeout=60)
-    assert out.returncode == 0, out.stderr
-    assert out.stdout.splitlines() == ["['fake', 'iio', 'sim'] False",
-                                       'piezo_sim.driver_backend True'], out.stdout
+    out = _fresh_python(code)
+    assert out.splitlines() == ["['fake', 'iio', 'sim'] False",
+                                       'piezo_sim.driver_backend True'], out

@@ -62,7 +62,8 @@ class RssGrowth:
 
     def __init__(self, python_heap: bool = False) -> None:
         self.first: tuple[float, float] | None = None      # (elapsed s, RSS MB)
-        self._heap0 = None
+        self._heap0 = None                  # tracemalloc snapshot at the first report
+        self._heap0_bytes = 0
         self.python_heap = python_heap
         if python_heap:
             tracemalloc.start(4)
@@ -72,9 +73,7 @@ class RssGrowth:
             self.first = (elapsed_s, rss_mb())
             if self.python_heap:
                 self._heap0 = tracemalloc.take_snapshot()
-
-    def heap_mb(self) -> float:
-        return tracemalloc.get_traced_memory()[0] / 2**20 if self.python_heap else math.nan
+                self._heap0_bytes = tracemalloc.get_traced_memory()[0]
 
     def text(self, elapsed_s: float) -> str:
         if self.first is None or elapsed_s - self.first[0] < 60.0:
@@ -83,8 +82,7 @@ class RssGrowth:
         per_min = (elapsed_s - t1) / 60.0
         out = f', {(rss_mb() - r1) / per_min:+.3f} MB/min after {t1:.0f} s'
         if self._heap0 is not None:
-            heap0 = sum(s.size for s in self._heap0.statistics('filename'))
-            grown_mb = (tracemalloc.get_traced_memory()[0] - heap0) / 2**20
+            grown_mb = (tracemalloc.get_traced_memory()[0] - self._heap0_bytes) / 2**20
             out += f' (Python heap {grown_mb / per_min:+.3f} MB/min)'
         return out
 

@@ -86,11 +86,12 @@ class BatchPublisher:
         self.next = 0              # first sample index not yet published
         self.lost = 0
         self.published = 0
-        self.pub_disp_b, self.pub_cmd_b, self.pub_state_b = \
-            topics.disp_b, topics.cmd_b, topics.state_b
-        self.pub_disp, self.pub_cmd, self.pub_state = topics.disp, topics.cmd, topics.state
+        self.topics = topics
         self._disp, self._cmd, self._state = Displacement(), CommandVoltage(), ControllerState()
         self._disp.header.frame_id = frame_id
+        # (message, writer) pairs, made once: the messages are reused for every sample
+        self._sample_pairs = ((self._disp, topics.disp), (self._cmd, topics.cmd),
+                              (self._state, topics.state))
 
     def publish(self) -> int:
         """What was recorded since the last call, up to ``MAX_CALL`` samples (a callback
@@ -131,7 +132,8 @@ class BatchPublisher:
         s.run_id, s.reference_m, s.measured_m = c['run_id'], c['reference_m'], c['position_m']
         s.error_m, s.learned_m, s.pi_output_m = c['error_m'], c['learned_m'], c['pi_output_m']
         s.notch_output_m, s.voltage_v, s.flags = c['notch_output_m'], c['voltage_v'], c['flags']
-        for m, pub in ((d, self.pub_disp_b), (v, self.pub_cmd_b), (s, self.pub_state_b)):
+        t = self.topics
+        for m, pub in ((d, t.disp_b), (v, t.cmd_b), (s, t.state_b)):
             m.first_sample_index = first
             m.period_s = self.period_s
             m.header.frame_id = self.frame_id
@@ -142,6 +144,7 @@ class BatchPublisher:
     def _per_sample(self, first: int, c: dict, offset_ns: int) -> None:
         every = self.every
         d, v, s = self._disp, self._cmd, self._state      # reused: fields set, no allocation
+        pairs = self._sample_pairs
         for j in range(-first % every, len(c['t_s']), every):
             k = first + j
             f = c['flags'][j]
@@ -158,7 +161,7 @@ class BatchPublisher:
             s.fault_reason = self.fault_reason() if s.fault else ''
             s.voltage_saturated = bool(f & VOLTAGE_SATURATED)
             s.slew_limited, s.position_limited = bool(f & SLEW_LIMITED), bool(f & POSITION_LIMITED)
-            for m, pub in ((d, self.pub_disp), (v, self.pub_cmd), (s, self.pub_state)):
+            for m, pub in pairs:
                 self._header(m, c['t_s'][j], offset_ns)
                 self.before_publish()
                 pub.publish(m)
