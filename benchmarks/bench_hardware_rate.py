@@ -109,12 +109,12 @@ def run_at(backend, rate_hz, seconds, topic_loop, tmp, record=True, extra=()):
     rec = start_recorder(bag) if record and not topic_loop else None
     try:
         activate(driver)
-    except RuntimeError:                          # the rate does not fit: the log said why
+    except RuntimeError:                          # the rate does not fit: the reason kept
         if rec is not None:
             rec.send_signal(signal.SIGINT)
             rec.wait(30)
         _teardown(ctx, ex, driver, comp)
-        return dict(backend=backend, rate_hz=rate_hz, refused=True,
+        return dict(backend=backend, rate_hz=rate_hz, refused=driver.activation_error or True,
                     loop='topic' if topic_loop else 'fast')
     spin_for(ex, 2.0, 0.01)                       # the recorder matches, the loop settles
     n0, c0 = driver.core.n.samples, comp.loop.counters.samples
@@ -165,7 +165,9 @@ def bare_loop(rate_hz, seconds, priority, cpu):
 
 def line(x, bare):
     if x.get('refused'):
-        return f"{x['backend']:5s} {x['rate_hz']:8.0f} Hz: refused at activation (see the log)"
+        why = x['refused'] if isinstance(x['refused'], str) else 'see the log'
+        text = f"{x['backend']:5s} {x['rate_hz']:8.0f} Hz: refused at activation: {why}"
+        return text + ('' if bare is None else f" | bare loop: CPU {bare['cpu_pct']:.0f} %")
     text = (f"{x['backend']:5s} {x['loop']:5s} {x['rate_hz']:8.0f} Hz: missed "
             f"{x['missed_pct']:6.3f} %, late p99/max {x['lateness_p99_us']:.1f}/"
             f"{x['lateness_max_us']:.0f} us, cmd/sample {x['commands_per_sample']:.4f}, faults "
@@ -176,8 +178,10 @@ def line(x, bare):
     if bare is not None:
         ratio = x['missed_pct'] / bare['missed_pct'] if bare['missed_pct'] > 0 else math.inf
         text += (f" | bare loop: missed {bare['missed_pct']:.3f} %, p99 "
-                 f"{bare['lateness_p99_us']:.1f} us -> missed x{ratio:.1f}, p99 "
-                 f"+{x['lateness_p99_us'] - bare['lateness_p99_us']:.1f} us")
+                 f"{bare['lateness_p99_us']:.1f} us, CPU {bare['cpu_pct']:.0f} % (a sleep: "
+                 f"{bare['sleep_cpu_us']:.0f} us CPU, {bare['sleep_late_us']:.0f} us late) -> "
+                 f"missed x{ratio:.1f}, p99 "
+                 f"{x['lateness_p99_us'] - bare['lateness_p99_us']:+.1f} us")
     return text
 
 

@@ -16,14 +16,14 @@ class Clocks:
         self.wall = self.cpu = 0.0
 
 
-def _run(load, clocks, seconds, rate_hz, tick_s, spin_s, ticks0=0, cost0=0.0):
-    """Advance both clocks as a loop with this tick cost would; returns (ticks, cost_sum,
-    windows closed)."""
+def _run(load, clocks, seconds, rate_hz, tick_s, spin_s, ticks0=0, cost0=0.0, sleep_cpu_s=0.0):
+    """Advance both clocks as a loop with this tick cost would (and ``sleep_cpu_s`` of CPU
+    for each sleep: a hypervisor's timer); returns (ticks, cost_sum, windows closed)."""
     period = 1.0 / rate_hz
     ticks, cost, closed = ticks0, cost0, 0
     for _ in range(int(seconds * rate_hz)):
         clocks.wall += period
-        clocks.cpu += min(period, tick_s + spin_s)
+        clocks.cpu += min(period, tick_s + spin_s + sleep_cpu_s)
         ticks += 1
         cost += tick_s
         if ticks % 32 == 0:
@@ -49,8 +49,19 @@ def test_a_tick_that_does_not_fit_is_refused_with_the_figures_and_a_rate_that_fi
     _run(load, c, CALIBRATION_S + 0.01, 10000.0, 80e-6, 10e-6)
     why = load.start_refusal()
     assert 'rate_hz 10000 does not fit' in why and '90 % of a CPU' in why
-    assert 'tick 80.0 us mean' in why and 'at most 8000 Hz fits' in why
+    assert 'tick 80.0 us mean' in why and 'about 8000 Hz fits' in why
     assert 90e-6 * 8000 <= MAX_START_SHARE
+
+
+def test_the_rate_hinted_counts_what_a_sleep_costs_and_is_never_the_refused_one():
+    # the development VM at 20 kHz: a 24.5 us tick and 10 us spin would fit (69 %), but
+    # each sleep costs the thread ~8 us more of CPU, so the loop uses 85 %
+    load, c = _load(20000.0)
+    _run(load, c, CALIBRATION_S + 0.01, 20000.0, 24.5e-6, 10e-6, sleep_cpu_s=8e-6)
+    why = load.start_refusal()
+    assert 'rate_hz 20000 does not fit' in why and '85 % of a CPU' in why
+    assert 'sleep and the rest 18.0 us' in why
+    assert 'about 16000 Hz fits' in why and '20000 Hz fits' not in why
 
 
 def test_later_windows_report_an_overload():
@@ -63,7 +74,7 @@ def test_later_windows_report_an_overload():
 
 
 def test_the_highest_rate_that_fits():
-    assert highest_rate_that_fits(25e-6, 10e-6) == 20000.0
-    assert highest_rate_that_fits(30e-6, 10e-6) == 16000.0
-    assert highest_rate_that_fits(90e-6, 10e-6) == 6250.0
-    assert highest_rate_that_fits(5e-3, 10e-6) == 0.0
+    assert highest_rate_that_fits(35e-6) == 20000.0
+    assert highest_rate_that_fits(40e-6) == 16000.0
+    assert highest_rate_that_fits(100e-6) == 6250.0
+    assert highest_rate_that_fits(5e-3) == 0.0

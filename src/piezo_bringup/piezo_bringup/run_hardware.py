@@ -64,7 +64,8 @@ def activate(driver, comp=None, wait_s=5.0):
             ex.remove_node(n)
         ex.shutdown()
     if driver.trigger_activate() != TransitionCallbackReturn.SUCCESS:
-        raise RuntimeError('driver activate failed (see the log above)')
+        raise RuntimeError('driver activate failed: '
+                           f"{driver.activation_error or 'see the log above'}")
 
 
 def main(argv: list[str] | None = None) -> None:

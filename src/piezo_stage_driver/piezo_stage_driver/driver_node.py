@@ -159,6 +159,7 @@ class DriverNode(LifecycleNode):
         self._local_core = None          # the core handed to the loop process
         self._fault_reasons: dict[str, str] = {}   # loop process: source -> reason
         self.fast: FastLoop | LoopProcess | None = None
+        self.activation_error = ''       # why the last activation failed ('' : it did not)
         self._batch: BatchPublisher | None = None
         self._batch_topics: BatchTopics | None = None    # made at the first activation, kept
         self._batch_timer = None
@@ -258,9 +259,11 @@ class DriverNode(LifecycleNode):
         return super().on_configure(state)
 
     def on_activate(self, state):
+        self.activation_error = ''
         self.rate_check.ask()
         why = self.rate_check.mismatch(self.core.cfg.rate_hz)
         if why:
+            self.activation_error = why
             self.get_logger().error(f'activate refused: {why}')
             return TransitionCallbackReturn.FAILURE
         self.core.activate()
@@ -290,6 +293,7 @@ class DriverNode(LifecycleNode):
                 if kept_off:
                     self.fast.realtime_report.append(kept_off)
             except RuntimeError as exc:
+                self.activation_error = str(exc)
                 log.error(f'activate failed: {exc}')
                 local.backend.open()                  # back to this process, unchanged
                 return False
@@ -306,6 +310,7 @@ class DriverNode(LifecycleNode):
             try:
                 self.fast.start()
             except RuntimeError as exc:            # the rate does not fit (loop_load)
+                self.activation_error = str(exc)
                 log.error(f'activate failed: {exc}')
                 self.fast = None
                 return False

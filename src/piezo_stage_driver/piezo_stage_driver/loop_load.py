@@ -38,13 +38,17 @@ def rt_budget_share() -> float:
     return 1.0 if runtime < 0 or period <= 0 else runtime / period
 
 
-def highest_rate_that_fits(tick_cost_s: float, spin_s: float,
-                           share: float = MAX_START_SHARE) -> float:
-    """The highest of ``NICE_RATES_HZ`` at which tick + spin stays within ``share`` of a
-    period (0 if none)."""
-    busy = tick_cost_s + spin_s
+def highest_rate_that_fits(cpu_per_tick_s: float, share: float = MAX_START_SHARE) -> float:
+    """The highest of ``NICE_RATES_HZ`` at which ``cpu_per_tick_s`` a tick stays within
+    ``share`` of a CPU (0 if none).
+
+    ``cpu_per_tick_s`` is what the loop measured (its CPU share times its period): the tick,
+    the spin and what one sleep costs the thread. The last is not small everywhere: on the
+    development VM a timer sleep costs about 21 us of CPU (the hypervisor's timer), more
+    than the tick itself, so a hint from the tick and spin alone named a rate that is then
+    refused (seen: "20000 Hz does not fit ... at most 20000 Hz fits")."""
     for rate in NICE_RATES_HZ:
-        if busy * rate <= share:
+        if cpu_per_tick_s * rate <= share:
             return float(rate)
     return 0.0
 
@@ -92,18 +96,26 @@ class LoopLoad:
         self.start(now_s, ticks, cost_sum_s)
         return True
 
+    @property
+    def cpu_per_tick_s(self) -> float:
+        """CPU per tick over the last window: tick, spin, sleep and what runs between."""
+        return self.share * self.period_s
+
     def describe(self) -> str:
+        other = self.cpu_per_tick_s - self.tick_cost_mean_s
         return (f'the loop used {self.share * 100:.0f} % of a CPU at '
-                f'{1.0 / self.period_s:g} Hz (tick {self.tick_cost_mean_s * 1e6:.1f} us mean, '
-                f'{self.tick_cost_max_s * 1e6:.1f} us max, spin {self.spin_s * 1e6:g} us, '
-                f'period {self.period_s * 1e6:.1f} us)')
+                f'{1.0 / self.period_s:g} Hz ({self.cpu_per_tick_s * 1e6:.1f} us a period: '
+                f'tick {self.tick_cost_mean_s * 1e6:.1f} us mean, '
+                f'{self.tick_cost_max_s * 1e6:.1f} us max; spin (up to {self.spin_s * 1e6:g} us), '
+                f'sleep and the rest {other * 1e6:.1f} us; period {self.period_s * 1e6:.1f} us)')
 
     def start_refusal(self) -> str:
         """After the first window: why the rate does not fit, or ''."""
         if not self.share > MAX_START_SHARE:
             return ''
-        fits = highest_rate_that_fits(self.tick_cost_mean_s, self.spin_s)
-        hint = f'; at most {fits:g} Hz fits this tick' if fits else ''
+        fits = highest_rate_that_fits(self.cpu_per_tick_s)
+        hint = (f'; about {fits:g} Hz fits at this CPU per period (pick it with rate_hz; '
+                '`make bench` measures your machine)') if fits else ''
         return (f'rate_hz {1.0 / self.period_s:g} does not fit: {self.describe()}, more than '
                 f'{MAX_START_SHARE * 100:.0f} % (a real-time loop above '
                 f'{rt_budget_share() * 100:.0f} % is stopped by the kernel){hint}')
