@@ -33,21 +33,34 @@ def paper_vibration_zpk():
     return zeros, poles, -0.017996
 
 
-def state_update(a, b):
-    """x[k+1] = A x[k] + B w[k] as a function of (x, w) with A and B written into its code.
+def linear_dynamics(creep_a, creep_g, creep_norm, a, b, c, d):
+    """The plant's linear part as one function ``f(h, creep, x) -> y`` with every
+    coefficient written into its code: creep input w = (h + sum g_i creep_i) * norm,
+    output y = D w + C x, then creep_i <- a_i creep_i + (1 - a_i) h and x <- A x + B w (both
+    in place).
 
-    Why generated: the 5-state update costs 5 us a sample as loops over lists here and 2 us
-    as one expression over locals and constants, and the plant runs inside the driver's
-    20 kHz loop (backend ``sim``). The sum runs in the same order as
-    ``sum(A[i][j] * x[j] for j) + B[i] * w`` (left to right), so the numbers are the same.
-    ``repr`` of a float reads back as the same float.
+    Why generated: the creep (3 lags) and the 5-state vibration cost 5 us a sample as loops
+    over lists here and about 2 us as straight-line code over locals and constants, and the
+    plant runs inside the driver's 20 kHz loop (backend ``sim``). Every sum runs in the order
+    of the loops it replaces (left to right, as ``tests/test_plant_speed.py``'s reference
+    plant writes them), and ``repr`` of a float reads back as the same float, so the numbers
+    are the same. ``1 - a_i`` is written as the float it evaluates to, which is what the
+    loop computed.
     """
-    n = len(b)
-    rows = [' + '.join([f'{a[i][j]!r} * x[{j}]' for j in range(n)] + [f'{b[i]!r} * w'])
-            for i in range(n)]
-    namespace = {}
-    exec(f"def advance(x, w):\n    return [{', '.join(rows)}]\n", namespace)  # noqa: S102
-    return namespace['advance']
+    n, m = len(b), len(creep_a)
+    w = ' + '.join(['h'] + [f'{creep_g[i]!r} * cr[{i}]' for i in range(m)])
+    y = ' + '.join([f'{d!r} * w'] + [f'{c[j]!r} * x[{j}]' for j in range(n)])
+    lines = [f'w = ({w}) * {creep_norm!r}', f'y = {y}']
+    lines += [f'cr[{i}] = {creep_a[i]!r} * cr[{i}] + {1.0 - creep_a[i]!r} * h' for i in range(m)]
+    if n:
+        rows = [' + '.join([f'{a[i][j]!r} * x[{j}]' for j in range(n)] + [f'{b[i]!r} * w'])
+                for i in range(n)]
+        targets = ', '.join(f'x[{i}]' for i in range(n))
+        lines.append(f'{targets}, = ({", ".join(rows)},)')
+    body = ''.join(f'    {line}\n' for line in lines)
+    namespace: dict = {}
+    exec(f'def linear(h, cr, x):\n{body}    return y\n', namespace)  # noqa: S102
+    return namespace['linear']
 
 
 @dataclass(frozen=True)
@@ -139,18 +152,22 @@ class PiezoStagePlant:
             self._D = float(d[0, 0])
         else:
             self._A, self._B, self._C, self._D = [], [], [], 1.0
-        self._advance = state_update(self._A, self._B)
+        self._linear = self._make_linear()
+
+    def _make_linear(self):
+        return linear_dynamics(self._creep_a, self._creep_g, self._creep_norm, self._A,
+                               self._B, self._C, self._D)
 
     def __getstate__(self):
         # the generated update is code, not data: rebuilt from A and B on unpickling (the
         # driver hands the sim backend to its loop process by pickling)
         state = self.__dict__.copy()
-        del state['_advance']
+        del state['_linear']
         return state
 
     def __setstate__(self, state):
         self.__dict__.update(state)
-        self._advance = state_update(self._A, self._B)
+        self._linear = self._make_linear()
 
     def _hysteresis_major_top(self):
         # Output of the hysteresis core at full input after a monotonic rise from 0.
@@ -216,19 +233,7 @@ class PiezoStagePlant:
         floats and locals, the arithmetic in the order of the straightforward formulation
         (``tests/test_plant_speed.py`` checks the numbers against it)."""
         v = self.piezo_voltage(command_v)
-        h = self.hysteresis(v)
-        creep = self._creep
-        acc = h
-        for g, c in zip(self._creep_g, creep):
-            acc += g * c
-        w = acc * self._creep_norm
-        x = self._x
-        y = self._D * w
-        for c, xi in zip(self._C, x):
-            y += c * xi
-        self._x = self._advance(x, w)
-        for i, a in enumerate(self._creep_a):
-            creep[i] = a * creep[i] + (1.0 - a) * h
+        y = self._linear(self.hysteresis(v), self._creep, self._x)
         self.true_position_m = y
         i = self._noise_i
         if i >= len(self._noise):
