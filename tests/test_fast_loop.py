@@ -6,6 +6,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 import numpy as np
@@ -169,20 +170,29 @@ def test_run_hardware_fast_records_contiguous_batches_and_sigterm_leaves_it_safe
     rec = subprocess.Popen([sys.executable, '-m', 'piezo_bringup.record_bag', '--out', bag,
                             *topics], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                            text=True)
+    rec_lines: list[str] = []
+    threading.Thread(target=lambda: rec_lines.extend(rec.stdout), daemon=True).start()
     hw = None
     lines = []
     try:
         watch.wait(lambda: all(watch.subscribers(t) >= 2 for t in topics),
                    'record_bag to subscribe to the batch topics')
         hw = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-        # until the loop runs (the loop process takes a second or two to start), then 200
-        # batches (~2 s of samples at 100 batches a second) on each topic
+        # until the loop runs (the loop process takes a second or two to start) ...
         for line in hw.stdout:
             lines.append(line)
             if 'fast loop at' in line or 'failed' in line:
                 break
-        watch.wait(lambda: hw.poll() is not None or min(watch.counts.values()) > 200,
-                   '200 batches of each topic from run_hardware')
+        # ... and the recorder has its first batch of each topic (a subscriber seen on the
+        # graph is not yet one the publisher sends to: under load it matches seconds later),
+        # then 200 batches more (~2 s of samples at 100 batches a second) on each topic
+        watch.wait(lambda: hw.poll() is not None or
+                   sum('first message received' in x for x in rec_lines) == len(topics),
+                   'record_bag to receive the first batch of each topic')
+        seen = dict(watch.counts)
+        watch.wait(lambda: hw.poll() is not None or
+                   all(watch.counts[t] > seen[t] + 200 for t in topics),
+                   '200 batches of each topic from run_hardware after record_bag had one')
         hw.send_signal(signal.SIGTERM)
         out, _ = hw.communicate(timeout=20)
         out = ''.join(lines) + out
@@ -191,7 +201,7 @@ def test_run_hardware_fast_records_contiguous_batches_and_sigterm_leaves_it_safe
             hw.kill()
         watch.close()
         rec.send_signal(signal.SIGINT)
-        rec.communicate(timeout=20)
+        rec.wait(timeout=20)
     assert hw.returncode == 0, out
     assert 'fast loop at 5000 Hz in process' in out and 'written directly' in out, out
     if backend == 'iio':
