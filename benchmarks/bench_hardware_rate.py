@@ -130,8 +130,9 @@ def run_at(backend, rate_hz, seconds, topic_loop, tmp, record=True, extra=()):
     stepped = comp.loop.counters.samples - c0
     writes = driver.core.n.writes
     faults = driver.core.n.faults + comp.loop.counters.faults
-    total = driver.fast.k if driver.fast is not None else 0
-    load = driver.fast.load_figures() if driver.fast is not None else {}
+    fast = driver.runtime.fast if driver.runtime is not None else None
+    total = fast.k if fast is not None else 0
+    load = fast.load_figures() if fast is not None else {}
     driver.stop_fast_loop()                       # the core is back in this process
     io_us = io_cost_us(driver.core.backend) if backend == 'iio' else None
     spin_for(ex, 1.0, 0.01)                       # the last batches reach the recorder

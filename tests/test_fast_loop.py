@@ -16,10 +16,10 @@ from conftest import installed_executable
 from driver_util import close_hardware_nodes, make_iio_tree, read_code
 from piezo_compensation.core.control_loop import ControlLoop
 from piezo_compensation.core.parameters import default_values, settings_from_values
+from piezo_runtime.fast_loop import FAULT, FastLoop, SampleRing
 from piezo_sim.driver_backend import SimBackend
 from piezo_stage_driver.backends.fake import FakeBackend
 from piezo_stage_driver.driver_core import DriverConfig, DriverCore
-from piezo_stage_driver.fast_loop import FAULT, FastLoop, SampleRing
 
 RATE = 5000.0
 HW_YAML = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), 'src',
@@ -223,7 +223,7 @@ def test_a_loop_process_that_dies_leaves_a_fault_and_the_driver_ramps_from_what_
     from conftest import spin_until
     from piezo_bringup.run_graph import ros_args
     from piezo_bringup.run_hardware import activate, make_hardware_nodes
-    from piezo_stage_driver.loop_process import LoopProcess
+    from piezo_runtime.loop_process import LoopProcess
     tree = make_iio_tree(str(tmp_path / 'iio:device0'), adc_code=2000)
     slow = tmp_path / 'driver_slew.yaml'          # the driver's ramps: 4 V a sample
     slow.write_text('/**/driver:\n  ros__parameters:\n    limits.slew_rate_v_per_s: 20000.0\n')
@@ -236,7 +236,7 @@ def test_a_loop_process_that_dies_leaves_a_fault_and_the_driver_ramps_from_what_
         ex.add_node(n)
     try:
         activate(driver)
-        assert isinstance(driver.fast, LoopProcess)
+        assert isinstance(driver.runtime.fast, LoopProcess)
         # who publishes what, as in every mode: the controller's topics from the
         # compensation node, the displacement from the driver (never command_voltage)
         controller_topics = ('/command_voltage', '/controller_state', '/command_voltage_batch',
@@ -253,8 +253,8 @@ def test_a_loop_process_that_dies_leaves_a_fault_and_the_driver_ramps_from_what_
         comp.loop.set_setpoint(25e-6)
         assert spin_until(ex, lambda: read_code(tree) > 20000, 10), \
             (read_code(tree), comp.loop.fault_reason, driver.core.fault_reason)   # > 45 V
-        os.kill(driver.fast.proc.pid, signal.SIGKILL)
-        driver.fast.proc.wait(10)
+        os.kill(driver.runtime.fast.proc.pid, signal.SIGKILL)
+        driver.runtime.fast.proc.wait(10)
         held = read_code(tree)
         assert held > 20000, 'killed: nothing ramped the DAC'
         driver.trigger_deactivate()

@@ -15,6 +15,7 @@ from lifecycle_msgs.msg import Transition
 from lifecycle_msgs.srv import ChangeState, GetState
 from piezo_common.ros.qos import DATA_QOS
 from rclpy.experimental import EventsExecutor
+from rclpy.lifecycle import TransitionCallbackReturn
 from std_srvs.srv import Trigger
 
 from conftest import installed_executable, spin_until
@@ -105,6 +106,31 @@ def test_a_transition_the_state_does_not_offer_is_refused_and_the_node_lives_on(
         p.ex.shutdown()
         node.destroy_node()
         p.node.destroy_node()
+
+
+def test_a_driver_alone_refuses_the_fast_loop_at_configure_and_says_how_to_run_it(
+        rclpy_context):
+    """The fast loop is composed from above (piezo_runtime, attached by run_hardware): a
+    driver started alone with fast_loop.enabled refuses to configure, writes nothing, and
+    its log says what to do; the same node configures on the topic loop."""
+    from piezo_stage_driver.driver_node import DriverNode
+    fake = FakeBackend()
+    node = DriverNode(backend_factory=lambda values: fake, context=rclpy_context,
+                      cli_args=_args(backend='fake', **{'fast_loop.enabled': 'true'}))
+    said = []
+    node.get_logger().error = lambda msg, **kw: said.append(msg)
+    try:
+        assert node.runtime is None
+        assert node.trigger_configure() == TransitionCallbackReturn.FAILURE
+        assert node._state_machine.current_state[1] == 'unconfigured'
+        assert fake.log == [], 'nothing written'
+        assert len(said) == 1 and 'fast_loop.enabled needs the fast loop' in said[0] \
+            and 'run_hardware' in said[0] and 'fast_loop.enabled false' in said[0], said
+        node.set_parameters([rclpy.parameter.Parameter('fast_loop.enabled', value=False)])
+        assert node.trigger_configure() == TransitionCallbackReturn.SUCCESS
+        assert node._state_machine.current_state[1] == 'inactive'
+    finally:
+        node.destroy_node()
 
 
 def test_e6_lifecycle_sweep_and_e3_watchdog_in_process(rclpy_context):

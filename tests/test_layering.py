@@ -1,7 +1,9 @@
 """The package layers hold: what each package imports, from where, and that it says so.
 
 Layers, lowest first: piezo_interfaces < piezo_common < piezo_compensation (core < ros,
-tools, node) < piezo_stage_driver < piezo_sim < piezo_bringup. No import runs upwards; the
+tools, node) < piezo_stage_driver < piezo_runtime, piezo_sim < piezo_bringup; the driver
+imports nothing of piezo_compensation, and piezo_runtime and piezo_sim nothing of each other.
+No import runs upwards; the
 numerical core never imports rclpy; starting the safety-critical driver never loads scipy or
 python-control, nor does the common package; and every package.xml declares each dependency
 its code imports.
@@ -19,7 +21,7 @@ from conftest import ROOT
 
 SRC = os.path.join(ROOT, 'src')
 PACKAGES = ('piezo_common', 'piezo_compensation', 'piezo_sim', 'piezo_stage_driver',
-            'piezo_bringup')
+            'piezo_runtime', 'piezo_bringup')
 # Imported module -> the package.xml key that provides it: keys of the rosdep database for
 # Jazzy (python-control and rosbags have only pip keys there: python3-control and
 # python3-rosbags do not resolve).
@@ -27,10 +29,14 @@ ROSDEP = {'numpy': 'python3-numpy', 'scipy': 'python3-scipy', 'control': 'python
           'yaml': 'python3-yaml', 'rosbags': 'python3-rosbags-pip',
           'matplotlib': 'python3-matplotlib'}
 HIGHER = {'piezo_common': {'piezo_compensation', 'piezo_sim', 'piezo_stage_driver',
-                          'piezo_bringup'},
-          'piezo_compensation': {'piezo_sim', 'piezo_stage_driver', 'piezo_bringup'},
-          'piezo_sim': {'piezo_bringup'},
-          'piezo_stage_driver': {'piezo_sim', 'piezo_bringup'},
+                          'piezo_runtime', 'piezo_bringup'},
+          'piezo_compensation': {'piezo_sim', 'piezo_stage_driver', 'piezo_runtime',
+                                 'piezo_bringup'},
+          # the driver and the controller are composed above both (piezo_runtime)
+          'piezo_stage_driver': {'piezo_compensation', 'piezo_sim', 'piezo_runtime',
+                                 'piezo_bringup'},
+          'piezo_sim': {'piezo_runtime', 'piezo_bringup'},
+          'piezo_runtime': {'piezo_sim', 'piezo_bringup'},
           'piezo_bringup': set()}
 
 
@@ -113,7 +119,9 @@ HEAVY = ('scipy', 'control', 'matplotlib', 'rosbags')
 @pytest.mark.parametrize('module', ['piezo_stage_driver.driver_node',
                                     'piezo_stage_driver.backends'])
 def test_starting_the_driver_never_loads_scipy_or_python_control(module):
-    loaded = _loaded_among([module], HEAVY)
+    """... nor the controller or the fast loop: those are composed with it from above
+    (piezo_runtime, attached by run_hardware)."""
+    loaded = _loaded_among([module], HEAVY + ('piezo_compensation', 'piezo_runtime'))
     assert loaded == '', f'{module} loaded {loaded}'
 
 
@@ -124,7 +132,8 @@ def test_the_common_package_loads_neither_scipy_nor_python_control():
                      [:-3].replace(os.sep, '.').removesuffix('.__init__')
                      for f in _python_files('piezo_common'))
     loaded = _loaded_among(modules, HEAVY + ('piezo_compensation', 'piezo_sim',
-                                             'piezo_stage_driver', 'piezo_bringup'))
+                                             'piezo_stage_driver', 'piezo_runtime',
+                                             'piezo_bringup'))
     assert len(modules) >= 8 and loaded == '', (modules, loaded)
 
 

@@ -2,7 +2,7 @@
 
 import pytest
 
-from piezo_stage_driver.loop_load import (
+from piezo_runtime.loop_load import (
     CALIBRATION_S,
     MAX_START_SHARE,
     WINDOW_S,

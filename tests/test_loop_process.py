@@ -17,11 +17,8 @@ import pytest
 from driver_util import check_invariants, make_iio_tree, read_code
 from piezo_compensation.core.control_loop import ControlLoop, TrajectorySpec
 from piezo_compensation.core.parameters import default_values, settings_from_values
-from piezo_stage_driver.backends.fake import FakeBackend
-from piezo_stage_driver.backends.iio import IioBackend
-from piezo_stage_driver.driver_core import DriverConfig, DriverCore
-from piezo_stage_driver.loop_process import LoopOptions, LoopProcess
-from piezo_stage_driver.loop_requests import (
+from piezo_runtime.loop_process import LoopOptions, LoopProcess
+from piezo_runtime.loop_requests import (
     InjectBackendFaults,
     LoopProcessError,
     ReadFaultReason,
@@ -30,7 +27,10 @@ from piezo_stage_driver.loop_requests import (
     Request,
     RunSummary,
 )
-from piezo_stage_driver.loop_standins import RemoteControlLoop, RemoteDriverCore
+from piezo_runtime.loop_standins import RemoteControlLoop, RemoteDriverCore
+from piezo_stage_driver.backends.fake import FakeBackend
+from piezo_stage_driver.backends.iio import IioBackend
+from piezo_stage_driver.driver_core import DriverConfig, DriverCore
 
 RATE = 5000.0
 

@@ -20,6 +20,7 @@
   <exec_depend>piezo_compensation</exec_depend>
   <exec_depend>piezo_sim</exec_depend>
   <exec_depend>piezo_stage_driver</exec_depend>
+  <exec_depend>piezo_runtime</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
   <exec_depend>python3-rosbags-pip</exec_depend>

@@ -15,7 +15,6 @@
   <exec_depend>diagnostic_msgs</exec_depend>
   <exec_depend>piezo_interfaces</exec_depend>
   <exec_depend>piezo_common</exec_depend>
-  <exec_depend>piezo_compensation</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
 
   <test_depend>python3-pytest</test_depend>

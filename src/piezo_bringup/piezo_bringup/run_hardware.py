@@ -25,6 +25,7 @@ from piezo_common.ros.runner import run_nodes, spin_until
 from rclpy.experimental import EventsExecutor
 
 from piezo_compensation.compensation_node import CompensationNode
+from piezo_runtime.host import FastLoopHost
 from piezo_stage_driver.driver_node import DriverNode, write_safe_voltage_at_exit
 
 from .discovery import default_discovery
@@ -41,7 +42,8 @@ def make_hardware_nodes(args, backend_factory=None, context=None):
         raise RuntimeError('set fast_loop.enabled the same for the driver and the compensation '
                            f'node (driver {driver.fast_mode}, compensation {comp.external})')
     if driver.fast_mode:
-        driver.attach_controller(comp.loop, comp.publish_learning_report, comp.use_loop, comp)
+        driver.attach_runtime(FastLoopHost(driver, comp.loop, comp.publish_learning_report,
+                                           comp.use_loop, comp))
     return driver, comp
 
 

@@ -51,7 +51,7 @@ from std_srvs.srv import Trigger
 from piezo_compensation.tools.bag_io import read_batches
 from piezo_interfaces.msg import ControllerStateBatch, Setpoint
 from piezo_interfaces.srv import StartTrajectory, StopTrajectory
-from piezo_stage_driver.loop_requests import BackendFaultsLeft, InjectBackendFaults
+from piezo_runtime.loop_requests import BackendFaultsLeft, InjectBackendFaults
 
 from .discovery import default_discovery
 from .run_graph import ros_args
@@ -165,6 +165,7 @@ class HardwareSoak:
         self.bags = 0
         self.recorder = self._start_recorder()
         activate(self.driver, self.comp)
+        self.runtime = self.driver.runtime        # the fast loop (run_hardware attached it)
         self.ex = EventsExecutor()
         for n in (self.driver, self.comp, self.probe):
             self.ex.add_node(n)
@@ -205,7 +206,7 @@ class HardwareSoak:
     def inject(self, **hook):
         """Faults into the running loop's backend; False when no loop runs (a loop that did
         not restart: the fault then counts as not detected, and the state says why)."""
-        fast = self.driver.fast
+        fast = self.runtime.fast
         return fast is not None and fast.call(InjectBackendFaults(**hook))
 
     def faulted(self):
@@ -215,14 +216,14 @@ class HardwareSoak:
     def tracking(self):
         m = self.mon
         return (not m.last_fault and abs(m.last_measured - TARGET_M) < 0.01 * TARGET_M
-                and self.driver.fast is not None)
+                and self.runtime.fast is not None)
 
     def loop_ticks(self):
-        return self.driver.fast.k if self.driver.fast is not None else -1
+        return self.runtime.fast.k if self.runtime.fast is not None else -1
 
     def spells_over(self):
         """The injected backend faults have run out (the reset would re-latch before)."""
-        fast = self.driver.fast
+        fast = self.runtime.fast
         return fast is None or fast.call(BackendFaultsLeft()) == (0, 0)
 
     def reset_all(self):
@@ -231,8 +232,8 @@ class HardwareSoak:
 
     # ------------------------------------------------------------ faults
     def f_loop_kill(self):
-        os.kill(self.driver.fast.proc.pid, signal.SIGKILL)
-        ok = self.spin(3.0, lambda: self.driver.fast is None and self.faulted())
+        os.kill(self.runtime.fast.proc.pid, signal.SIGKILL)
+        ok = self.spin(3.0, lambda: self.runtime.fast is None and self.faulted())
         for t in (Transition.TRANSITION_DEACTIVATE, Transition.TRANSITION_ACTIVATE):
             res = self.call('lifecycle', ChangeState.Request(transition=Transition(id=t)), 30.0)
             ok = ok and res is not None and res.success
@@ -261,7 +262,7 @@ class HardwareSoak:
 
     def f_adc_pinned(self):
         return self._backend_fault(lambda: self.faulted() and 'pinned' in
-                                   self.driver._stage_fault_reason(), write_failures=0,
+                                   self.runtime.stage_fault_reason(), write_failures=0,
                                    adc_mode='pinned_high', adc_samples=int(0.2 * self.rate))
 
     def f_adc_frozen(self):
@@ -338,9 +339,9 @@ class HardwareSoak:
     def state(self):
         core = self.driver.core
         return (f'driver fault {core.fault_reason if core else "-"!r}, stage '
-                f'{self.driver._stage_fault_reason() if self.faulted() else "ok"}, last '
+                f'{self.runtime.stage_fault_reason() if self.faulted() else "ok"}, last '
                 f'measured {self.mon.last_measured * 1e6:.3f} um, loop '
-                f'{"running" if self.driver.fast is not None else "stopped"}')
+                f'{"running" if self.runtime.fast is not None else "stopped"}')
 
     # ------------------------------------------------------------ report
     def line(self, elapsed, rss0):
@@ -354,8 +355,8 @@ class HardwareSoak:
 
     def _sample_loop_rss(self):
         """The loop process's RSS now, or the last one seen once it has stopped."""
-        if self.driver.fast is not None:
-            self._loop_rss_mb = pid_rss_mb(self.driver.fast.proc.pid)
+        if self.runtime.fast is not None:
+            self._loop_rss_mb = pid_rss_mb(self.runtime.fast.proc.pid)
         return self._loop_rss_mb
 
     def close(self):

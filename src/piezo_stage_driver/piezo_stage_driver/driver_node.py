@@ -35,11 +35,8 @@ from std_srvs.srv import Trigger
 from piezo_interfaces.msg import CommandVoltage, Displacement
 
 from . import backends
-from .batch_publisher import BatchPublisher, BatchTopics
 from .driver_core import ACTIVE, DriverConfig, DriverCore
-from .fast_loop import FastLoop, keep_off_cpu
-from .loop_process import LoopOptions, LoopProcess
-from .loop_standins import RemoteControlLoop, RemoteDriverCore
+from .loop_host import LoopHost
 
 _D = DriverConfig()
 _L = VoltageLimits()
@@ -152,22 +149,15 @@ class DriverNode(LifecycleNode):
         self.backend = None
         self._timer = None
         self._schedule = None
-        self._controller = None          # the fast loop's controller (attach_controller)
-        self._controller_node = None
-        self._on_learning_report = None
-        self._on_handover = None
-        self._local_core = None          # the core handed to the loop process
-        self._fault_reasons: dict[str, str] = {}   # loop process: source -> reason
-        self.fast: FastLoop | LoopProcess | None = None
+        self.runtime: LoopHost | None = None   # the fast loop (attach_runtime)
         self.activation_error = ''       # why the last activation failed ('' : it did not)
-        self._batch: BatchPublisher | None = None
-        self._batch_topics: BatchTopics | None = None    # made at the first activation, kept
-        self._batch_timer = None
         self._k = 0
         self._msg = Displacement()
         self._msg.header.frame_id = 'stage'
-        self._steady = rclpy.clock.Clock(clock_type=rclpy.clock.ClockType.STEADY_TIME)
-        self._pub_disp = self.create_lifecycle_publisher(Displacement, 'displacement', DATA_QOS)
+        self.steady_clock = rclpy.clock.Clock(clock_type=rclpy.clock.ClockType.STEADY_TIME)
+        # the fast loop publishes its decimated samples through it too (runtime)
+        self.displacement_publisher = self.create_lifecycle_publisher(
+            Displacement, 'displacement', DATA_QOS)
         self._pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', DIAG_QOS)
         self.qos_watch = QosWatch(self)
         self.create_subscription(CommandVoltage, 'command_voltage', self._on_command, DATA_QOS,
@@ -179,8 +169,8 @@ class DriverNode(LifecycleNode):
         self._fault_said: str | None = None
         self._rate = RateMeter(time.monotonic())
         self.rate_check = ControllerRateCheck(self, self.get_parameter('controller_node').value)
-        self.create_timer(1.0, self._publish_diagnostics, clock=self._steady)
-        self.create_timer(1.0, self.rate_check.ask, clock=self._steady)
+        self.create_timer(1.0, self._publish_diagnostics, clock=self.steady_clock)
+        self.create_timer(1.0, self.rate_check.ask, clock=self.steady_clock)
         self.get_logger().info('driver unconfigured; configure to open the device')
 
     def _refuse_unavailable_transitions(self) -> None:
@@ -204,21 +194,11 @@ class DriverNode(LifecycleNode):
             return carry_out(req, resp)
         service.callback = change_state
 
-    def attach_controller(self, controller, on_learning_report=None, on_handover=None,
-                          controller_node=None) -> None:
-        """The controller the fast loop steps (``ControlLoop`` of the compensation node in
-        this process); ``on_learning_report(report)`` is called on the executor for every
-        finished learning period. With ``fast_loop.process`` the loop process owns the
-        controller while it runs: ``on_handover(obj)`` gives its owner the stand-in
-        (``RemoteControlLoop``) at activation and the controller back, in the state it
-        reached, when the loop stops. ``controller_node`` (the compensation node) publishes
-        what the loop records of the controller (``command_voltage``, ``controller_state``
-        and their batches), as it does on the topic loop; the driver keeps the
-        displacement topics."""
-        self._controller = controller
-        self._controller_node = controller_node   # publishes command and state (batches)
-        self._on_learning_report = on_learning_report
-        self._on_handover = on_handover or (lambda obj: None)
+    def attach_runtime(self, runtime: LoopHost) -> None:
+        """The fast loop this node starts at activation when ``fast_loop.enabled``
+        (``piezo_runtime.FastLoopHost``, composed with the controller by whoever starts
+        both in one process: ``run_hardware``)."""
+        self.runtime = runtime
 
     @property
     def fast_mode(self) -> bool:
@@ -236,10 +216,11 @@ class DriverNode(LifecycleNode):
     # ------------------------------------------------------------ transitions
     def on_configure(self, state):
         values = self._values()
-        if values['fast_loop.enabled'] and self._controller is None:
-            self.get_logger().error('configure failed: fast_loop.enabled needs the compensation '
-                                    "node's loop in this process (run_hardware, or "
-                                    'attach_controller)')
+        if values['fast_loop.enabled'] and self.runtime is None:
+            self.get_logger().error('configure failed: fast_loop.enabled needs the fast loop '
+                                    "and the compensation node's controller in this process "
+                                    '(run_hardware, or attach_runtime); alone the driver runs '
+                                    'the topic loop: fast_loop.enabled false')
             return TransitionCallbackReturn.FAILURE
         self.rate_check.ask()
         try:
@@ -273,158 +254,22 @@ class DriverNode(LifecycleNode):
                 return TransitionCallbackReturn.FAILURE
         else:
             self._schedule = PeriodicSchedule(self.core.ts, time.monotonic() + self.core.ts)
-            self._timer = self.create_timer(self.core.ts, self._on_tick, clock=self._steady)
+            self._timer = self.create_timer(self.core.ts, self._on_tick, clock=self.steady_clock)
             self.get_logger().info('active: sampling and accepting command_voltage')
         return super().on_activate(state)
 
     def _start_fast(self) -> bool:
-        v = self._values()
-        rate = self.core.cfg.rate_hz
-        spin_s = float(v['fast_loop.spin_us']) * 1e-6
-        log = self.get_logger()
-        if v['fast_loop.process']:
-            local = self.core
-            try:
-                cpu = int(v['fast_loop.cpu'])
-                self.fast = LoopProcess(local, self._controller, LoopOptions(
-                    rate, spin_s, int(v['fast_loop.priority']), bool(v['fast_loop.lock_memory']),
-                    cpu=cpu))
-                kept_off = keep_off_cpu(cpu)
-                if kept_off:
-                    self.fast.realtime_report.append(kept_off)
-            except RuntimeError as exc:
-                self.activation_error = str(exc)
-                log.error(f'activate failed: {exc}')
-                local.backend.open()                  # back to this process, unchanged
-                return False
-            self._local_core = local
-            self.core = RemoteDriverCore(self.fast, local)
-            self._on_handover(RemoteControlLoop(self.fast, self._controller))
-            where = f'in process {self.fast.proc.pid}'
-        else:
-            self.fast = FastLoop(self.core, self._controller, rate, spin_s=spin_s,
-                                 priority=int(v['fast_loop.priority']),
-                                 lock_memory=bool(v['fast_loop.lock_memory']),
-                                 gil_switch_interval_s=float(
-                                     v['fast_loop.gil_switch_interval_us']) * 1e-6)
-            try:
-                self.fast.start()
-            except RuntimeError as exc:            # the rate does not fit (loop_load)
-                self.activation_error = str(exc)
-                log.error(f'activate failed: {exc}')
-                self.fast = None
-                return False
-            where = 'in a thread of this process'
-        every = max(1, round(rate / float(v['batch.per_sample_rate_hz'])))
-        fast = self.fast
-        # a publish holds the GIL ~20 us: only where a thread loop has that much before its
-        # tick (a loop process has a GIL of its own: no wait)
-        quiet_s = min(40e-6, 0.4 * self.core.ts)
-        if self._batch_topics is None:
-            self._batch_topics = BatchTopics(self, self._pub_disp, self._controller_node)
-        self._batch = BatchPublisher(self, self._batch_topics, fast.ring, self.core.ts, every,
-                                     before_publish=lambda: fast.wait_quiet(quiet_s),
-                                     fault_reason=self._stage_fault_reason)
-        self._batch_timer = self.create_timer(1.0 / float(v['batch.rate_hz']),
-                                              self._publish_batches, clock=self._steady)
-        log.info(f'active: fast loop at {rate:g} Hz {where} (read -> control -> write), '
-                 f"batches at {v['batch.rate_hz']:g} Hz; " + '; '.join(fast.realtime_report))
-        if any('refused' in x for x in fast.realtime_report):
-            log.warn('the fast loop runs without real-time scheduling or locked memory: '
-                     'expect more lateness under load (see the line above)')
-        return True
-
-    def _publish_batches(self) -> None:
-        fast = self.fast
-        if isinstance(fast, LoopProcess):
-            self._log_events(fast.poll_events())
-            if not fast.running and not fast.stopped:
-                self._loop_process_died()
-                return
-        if self._batch is not None:
-            self._batch.publish()
-        while fast is not None and fast.learning_reports:
-            report = fast.learning_reports.popleft()
-            if self._on_learning_report is not None:
-                self._on_learning_report(report)
-
-    def _stage_fault_reason(self) -> str:
-        """Why the stage is faulted, for controller_state: the controller's reason (a
-        driver fault reaches it as 'driver: ...'), else the driver's."""
-        if isinstance(self.fast, LoopProcess):
-            r = self._fault_reasons
-            return r.get('compensation') or r.get('driver') or '(reason not yet reported)'
-        ctl = self._controller
-        return (ctl.fault_reason if ctl is not None and ctl.fault else '') or \
-            (self.core.fault_reason if self.core is not None else '')
-
-    def _log_events(self, events) -> None:
-        log = self.get_logger()
-        fast = self.fast
-        if isinstance(fast, LoopProcess) and fast.running and \
-                not fast.status('driver_fault') and not fast.status('loop_fault'):
-            self._fault_reasons.clear()                  # reset since the last call
-        for ev in events:
-            if ev[0] == 'fault':
-                self._fault_reasons[ev[1]] = ev[2]
-                log.error(f'fault latched ({ev[1]}, in the loop process): {ev[2]}; ramping to '
-                          'the safe voltage, call ~/reset_fault to resume')
-            else:
-                log.warn(f'loop process: {ev[1]}', throttle_duration_sec=1.0)
-
-    def _loop_process_died(self) -> None:
-        """The loop process ended by itself (killed, crashed): take the device back, latch
-        the fault on both nodes, ramp from what the DAC holds to the safe voltage now. The
-        driver stays active without a loop; deactivate -> activate starts a new one."""
-        self.get_logger().error(f'the loop process {self.fast.proc.pid} ended unexpectedly '
-                                f'(exit {self.fast.proc.returncode}): taking the device back')
-        self.stop_fast_loop()
-        core = self.core
-        if core is not None and core.limiter is not None and core.state == ACTIVE:
-            core.ramp_to_safe()
-            self.get_logger().error(f'ramped to {core.voltage_v:.3f} V; deactivate and '
-                                    'activate to start a new loop, then ~/reset_fault')
-
-    def _take_back(self, proc: LoopProcess) -> None:
-        """The core and the controller, back from the loop process (which ramped to the
-        safe voltage); if it died without handing them back, our own copies, the DAC read
-        back, and a fault latched."""
-        if proc.returned is not None:
-            core, loop = proc.returned
-        else:
-            core, loop = self._local_core, self._controller
-            why = f'the loop process ended without handing back (exit {proc.proc.returncode})'
-            core.latch_fault(why)
-            loop.latch_fault(why)
-            self.get_logger().error(f'fault latched: {why}')
-        try:
-            core.backend.open()
-            if proc.returned is None:
-                held = core.backend.read_back_voltage()
-                if held is not None and held == held:
-                    core.limiter.last_v = held * core.cfg.amplifier_gain
-        except (backends.BackendError, OSError) as exc:
-            core.latch_fault(f'device not reopened after the loop process: {exc}')
-            self.get_logger().error(core.fault_reason)
-        self.core, self._controller, self._local_core = core, loop, None
-        self._on_handover(loop)
+        assert self.runtime is not None, 'configure refuses fast_loop.enabled without one'
+        why = self.runtime.start(self._values())
+        if why:
+            self.activation_error = why
+            self.get_logger().error(f'activate failed: {why}')
+        return not why
 
     def stop_fast_loop(self) -> None:
-        """Stop the fast loop (before any ramp: one writer at a time), take the core and
-        the controller back from a loop process, then publish what it recorded last."""
-        if self.fast is not None:
-            self.fast.stop()
-            if isinstance(self.fast, LoopProcess):
-                self._log_events(self.fast.poll_events())
-                self._take_back(self.fast)
-            self._publish_batches()
-            self.get_logger().info(
-                f'fast loop stopped: {self.fast.k} samples, {self._batch.published} '
-                f'published in batches, {self._batch.lost} lost')
-            self.fast = self._batch = None
-        if self._batch_timer is not None:
-            self.destroy_timer(self._batch_timer)
-            self._batch_timer = None
+        """Stop the fast loop, if one runs (before any ramp: one writer at a time)."""
+        if self.runtime is not None:
+            self.runtime.stop()
 
     def on_controller_rate(self, rate_hz: float) -> None:
         """The controller's rate arrived: a mismatch while active is a fault."""
@@ -469,8 +314,8 @@ class DriverNode(LifecycleNode):
     # ------------------------------------------------------------ per sample
     def _on_command(self, msg):
         core = self.core
-        if core is None or self.fast is not None:    # the fast loop commands in-process
-            return
+        if core is None or (self.runtime is not None and self.runtime.running):
+            return                                   # the fast loop commands in-process
         if not core.on_command(msg.voltage_v, time.monotonic()) and core.state == ACTIVE \
                 and core.fault:
             self.get_logger().warn(f'command ignored, fault latched: {core.fault_reason}',
@@ -491,7 +336,7 @@ class DriverNode(LifecycleNode):
                 m.position_m = s.position_m
                 m.sensor_voltage_v = s.adc_v
                 m.adc_saturated = s.saturated
-                self._pub_disp.publish(m)
+                self.displacement_publisher.publish(m)
                 self._k += 1
             if core.fault and not was_fault:
                 self.get_logger().error(f'fault latched: {core.fault_reason}; ramping to '
@@ -504,7 +349,8 @@ class DriverNode(LifecycleNode):
     @property
     def schedule(self) -> PeriodicSchedule | None:
         """The tick grid in use: the fast loop's, or the sample timer's."""
-        return self.fast.schedule if self.fast is not None else self._schedule
+        running = self.runtime is not None and self.runtime.running
+        return self.runtime.schedule if running else self._schedule
 
     def missed_ticks(self, now_s: float) -> int:
         """Sample grid points without a tick since activation (0 before)."""
@@ -556,14 +402,8 @@ class DriverNode(LifecycleNode):
                               burst_ticks_skipped=sched.bursts,
                               lateness_p50_us=l50 * 1e6,
                               lateness_p99_us=l99 * 1e6, lateness_max_us=lmax * 1e6)
-            if self.fast is not None:
-                values.update(self.fast.load_figures())
-                values.update(fast_loop=True, fast_loop_exceptions=self.fast.exceptions,
-                              realtime='; '.join(self.fast.realtime_report),
-                              fast_loop_process=isinstance(self.fast, LoopProcess))
-            if self._batch is not None:
-                values.update(batch_samples_published=self._batch.published,
-                              batch_samples_lost=self._batch.lost)
+            if self.runtime is not None:
+                values.update(self.runtime.diagnostics())
         ok = core is None or not core.fault
         msg = (core.fault_reason if core is not None and core.fault else values['state'])
         self._pub_diag.publish(diagnostic_array(self, 'driver', ok, msg, values))

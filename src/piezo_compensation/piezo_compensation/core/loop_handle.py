@@ -3,7 +3,7 @@
 Why: the node talks to a :class:`~piezo_compensation.core.control_loop.ControlLoop` it
 steps itself (lockstep, timer, fast loop in its thread) or, while the driver's loop process
 owns the controller, to a stand-in that carries each call there
-(``piezo_stage_driver.loop_standins.RemoteControlLoop``). Both satisfy
+(``piezo_runtime.loop_standins.RemoteControlLoop``). Both satisfy
 :class:`ControlLoopHandle`; mypy checks it (``loop_standins``), so a method added to one and
 not the other fails the lint, not a user's run. Stepping (``step``, ``service_learning``) is
 not part of it: whoever owns the controller steps it.

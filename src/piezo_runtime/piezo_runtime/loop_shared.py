@@ -13,8 +13,8 @@ from dataclasses import dataclass
 from typing import Any
 
 from piezo_compensation.core.control_loop import LoopCounters
+from piezo_stage_driver.driver_core import DriverCounters
 
-from .driver_core import DriverCounters
 from .fast_loop import SampleRing
 
 STATUS_EVERY = 32                 # ticks between status refreshes

@@ -1,4 +1,4 @@
-"""The loop process itself (``python -m piezo_stage_driver.loop_server``, started by
+"""The loop process itself (``python -m piezo_runtime.loop_server``, started by
 ``loop_process.LoopProcess``): the fast loop, the status block, one request between two
 ticks, events out, and the safe voltage whatever ends it.
 
@@ -24,8 +24,8 @@ from multiprocessing.connection import Connection
 from typing import Any
 
 from piezo_compensation.core.control_loop import ControlLoop, TrajectoryRun
+from piezo_stage_driver.driver_core import ACTIVE, DriverCore
 
-from .driver_core import ACTIVE, DriverCore
 from .fast_loop import FastLoop, _libc, pin_to_cpu, request_realtime
 from .loop_requests import (
     BackendFaultsLeft,
@@ -238,7 +238,7 @@ def run_summary(run: TrajectoryRun) -> RunSummary:
 
 
 def _child_main(sock_fd: int, mem_fd: int, parent_pid: int) -> None:
-    """Entry of the loop process (``python -m piezo_stage_driver.loop_process``)."""
+    """Entry of the loop process (``python -m piezo_runtime.loop_process``)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C: the node stops us, in order
     libc = _libc()
     if libc is not None:
@@ -294,5 +294,5 @@ def _hand_back(conn: Connection, server: _Server, core: DriverCore, loop: Any) -
 
 if __name__ == '__main__':
     # through the package, not as __main__: what it pickles must unpickle in the node
-    from piezo_stage_driver import loop_server
+    from piezo_runtime import loop_server
     loop_server._child_main(int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]))

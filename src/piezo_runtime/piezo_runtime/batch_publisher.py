@@ -16,6 +16,8 @@ the topic loop; without it (a driver alone, the tests) through ``node``'s.
 """
 
 import time
+from collections.abc import Callable
+from typing import Any
 
 from piezo_common.flags import (
     FAULT,
@@ -51,7 +53,8 @@ class BatchTopics:
     published before a subscriber matched them were lost from its bag (seen in the soak: the
     first 1623 samples of a restarted loop missing)."""
 
-    def __init__(self, node: Node, pub_displacement=None, controller_node=None) -> None:
+    def __init__(self, node: Node, pub_displacement: Any = None,
+                 controller_node: Any = None) -> None:
         self.disp_b = node.create_publisher(DisplacementBatch, 'displacement_batch', BATCH_QOS)
         # the controller's topics: its node's own per-sample publishers where it has them
         ctl = controller_node or node
@@ -74,7 +77,8 @@ class BatchPublisher:
 
     def __init__(self, node: Node, topics: BatchTopics, ring: SampleRing, period_s: float,
                  per_sample_every: int, frame_id: str = 'stage',
-                 before_publish=None, fault_reason=None) -> None:
+                 before_publish: Callable[[], None] | None = None,
+                 fault_reason: Callable[[], str] | None = None) -> None:
         self.node, self.ring = node, ring
         self.period_s = period_s
         self.every = max(1, per_sample_every)
@@ -117,7 +121,7 @@ class BatchPublisher:
             total += n
         return total
 
-    def _header(self, msg, t_s: float, offset_ns: int) -> None:
+    def _header(self, msg: Any, t_s: float, offset_ns: int) -> None:
         ns = int(t_s * 1e9) + offset_ns
         msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(ns, 1_000_000_000)
 

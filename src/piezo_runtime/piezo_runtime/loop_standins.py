@@ -12,8 +12,8 @@ from piezo_compensation.core.control_loop import (
     prepare_run,
 )
 from piezo_compensation.core.loop_handle import ControlLoopHandle, FaultOwner
+from piezo_stage_driver.driver_core import ACTIVE, DriverCore, DriverCounters
 
-from .driver_core import ACTIVE, DriverCore, DriverCounters
 from .loop_process import LoopProcess
 from .loop_requests import (
     FaultTarget,

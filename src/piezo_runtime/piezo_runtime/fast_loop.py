@@ -40,8 +40,8 @@ from piezo_common.flags import FAULT
 from piezo_common.timing import PeriodicSchedule
 
 from piezo_compensation.core.loop_handle import FaultOwner
+from piezo_stage_driver.driver_core import DriverCore
 
-from .driver_core import DriverCore
 from .loop_load import LoopLoad, load_figures
 
 # Column -> array typecode. Typed arrays: a slice goes into a message's array field without

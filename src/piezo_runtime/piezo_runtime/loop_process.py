@@ -41,8 +41,8 @@ from typing import Any
 import numpy as np
 
 from piezo_compensation.core.control_loop import ControlLoop
+from piezo_stage_driver.driver_core import DriverCore
 
-from .driver_core import DriverCore
 from .fast_loop import LATENESS_BIN_S
 from .loop_load import load_figures
 from .loop_requests import LoopProcessError, Request, Stop
@@ -124,7 +124,7 @@ class LoopProcess:
         core.backend.close()                         # handed over: the loop process opens it
         try:
             self.proc = subprocess.Popen(
-                [sys.executable, '-m', 'piezo_stage_driver.loop_server', str(theirs.fileno()),
+                [sys.executable, '-m', 'piezo_runtime.loop_server', str(theirs.fileno()),
                  str(mem_fd), str(os.getpid())], pass_fds=(theirs.fileno(), mem_fd))
         except OSError as exc:
             self._conn.close()
