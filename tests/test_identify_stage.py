@@ -9,6 +9,7 @@ import subprocess
 
 import pytest
 import rclpy
+import yaml
 from rcl_interfaces.srv import GetParameters
 from rclpy.experimental import EventsExecutor
 from rclpy.parameter_client import AsyncParameterClient
@@ -184,7 +185,9 @@ def test_identify_stage_through_the_hardware_default(tmp_path, rclpy_context):
             log = hw.stdout.read()[-3000:]
         assert r.returncode == 0, r.stdout + r.stderr + log
         summary = json.loads((tmp_path / 'stage' / 'identification.json').read_text())
-        assert summary['rate_hz'] == 5000.0
+        with open(hw_yaml) as f:
+            hw_rate = yaml.safe_load(f)['/**/driver']['ros__parameters']['rate_hz']
+        assert summary['rate_hz'] == hw_rate, 'identified at the rate of hardware.yaml'
         assert summary['hysteresis']['lsq']['sigma_h_pct'] < 2.0
         modes = [m['f_hz'] for m in summary['vibration']['resonances']]
         assert any(1700.0 < f < 2100.0 for f in modes), modes    # the 1.88 kHz resonance

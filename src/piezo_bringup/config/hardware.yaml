@@ -1,14 +1,16 @@
 # Real stage: lifecycle driver on a Linux IIO DAC/ADC + compensation on the wall clock, the
 # fast loop (read ADC -> control -> write DAC) in a process of its own under SCHED_FIFO, the
 # nodes publishing every sample in batches (README "The fast loop").
-# rate_hz 5000: the highest rate whose tick fits on the 2-core development machine with the
-# simulated plant in the loop (backend sim): the loop measures its CPU share during its first
-# 0.3 s and refuses a rate above 75 % of a CPU (a SCHED_FIFO loop above the kernel's 95 %
-# budget is stopped for ~50 ms). Measured there (docs/measurements.md, `make bench`): the
-# tick costs 60-110 us with the plant, 50-55 us on the fake backend, so 10 kHz used 70-97 %
-# of a CPU and was refused or faulted, 5 kHz 45-70 %. The refusal names the highest rate
-# that fits your machine's tick: run `make bench` or try `-p rate_hz:=...` and read the
-# driver's log. The notch (the 1.88 kHz resonance) is on: at 5 kHz it lies below 0.45 rate_hz.
+# rate_hz 10000: the highest rate that meets `make bench`'s target on the 2-core development
+# VM (missed ticks within 2x a bare sleep-and-spin loop's at the same priority, no recorded
+# sample lost, one command per sample, on the fake and the simulated backends; docs/
+# measurements.md) and holds under load: beside two busy-loop processes, `run_hardware -p
+# backend:=sim` ran 658 s with identify_stage --load during it: 0 faults, 0 of 6 247 279
+# samples lost (2026-12-20). 20 kHz does not fit there: a timer sleep costs that VM ~21 us
+# of CPU, so the loop used 88 % of a CPU with the plant in it and is refused (above 75 %).
+# The loop measures its CPU share during its first 0.3 s and refuses a rate it cannot hold,
+# with the figures and a rate that fits: on your machine run `make bench` or try
+# `-p rate_hz:=...` and read the driver's log. The notch (the 1.88 kHz resonance) is on.
 # watchdog.timeout_s 0.5: in the fast loop the compensation node checks from a non-real-time
 # process that samples keep coming; the machine (a VM) stalls a busy process for up to
 # ~100 ms under load, which 0.05 s counted as a lost stream.
@@ -25,7 +27,7 @@
     iio.device_path: /sys/bus/iio/devices/iio:device0
     iio.dac_channel: 0
     iio.adc_channel: 0
-    rate_hz: 5000.0
+    rate_hz: 10000.0
     fast_loop.enabled: true      # read -> control -> write in one loop, no middleware inside
     fast_loop.process: true      # ... in a process of its own (its own GIL)
     dac.bits: 16
@@ -42,7 +44,7 @@
 /**/compensation:
   ros__parameters:
     use_sim_time: false
-    rate_hz: 5000.0
+    rate_hz: 10000.0
     fast_loop.enabled: true      # stepped by the driver's fast loop (run_hardware, launch)
     watchdog.timeout_s: 0.5
     feedforward.enabled: true

@@ -5,7 +5,7 @@
         [namespace:=/x] [topic_loop:=true]
 
 Default: both nodes in one process (``run_hardware``), the fast loop (read ADC -> control ->
-write DAC) in a process of its own, at ``config/hardware.yaml``'s 5 kHz with the notch on;
+write DAC) in a process of its own, at ``config/hardware.yaml``'s 10 kHz with the notch on;
 run_hardware brings the driver through configure -> activate. ``topic_loop:=true``: the slow
 path, two processes meeting on topics (``config/hardware_topic_loop.yaml``, 1 kHz, notch
 off), the driver configured and activated by lifecycle events as in ros2/demos' lifecycle
