@@ -49,8 +49,8 @@ def test_a_tick_that_does_not_fit_is_refused_with_the_figures_and_a_rate_that_fi
     _run(load, c, CALIBRATION_S + 0.01, 10000.0, 80e-6, 10e-6)
     why = load.start_refusal()
     assert 'rate_hz 10000 does not fit' in why and '90 % of a CPU' in why
-    assert 'tick 80.0 us mean' in why and 'about 8000 Hz fits' in why
-    assert 90e-6 * 8000 <= MAX_START_SHARE
+    assert 'tick 80.0 us mean' in why and 'about 6250 Hz should fit' in why
+    assert (80e-6 * 1.25 + 10e-6) * 6250 <= MAX_START_SHARE < (80e-6 * 1.25 + 10e-6) * 8000
 
 
 def test_the_rate_hinted_counts_what_a_sleep_costs_and_is_never_the_refused_one():
@@ -61,7 +61,8 @@ def test_the_rate_hinted_counts_what_a_sleep_costs_and_is_never_the_refused_one(
     why = load.start_refusal()
     assert 'rate_hz 20000 does not fit' in why and '85 % of a CPU' in why
     assert 'sleep and the rest 18.0 us' in why
-    assert 'about 16000 Hz fits' in why and '20000 Hz fits' not in why
+    # the tick counted dearer at a lower rate: 16 kHz was refused in turn there (77 %)
+    assert 'about 12500 Hz should fit' in why and '20000 Hz should' not in why
 
 
 def test_later_windows_report_an_overload():
@@ -74,7 +75,7 @@ def test_later_windows_report_an_overload():
 
 
 def test_the_highest_rate_that_fits():
-    assert highest_rate_that_fits(35e-6) == 20000.0
-    assert highest_rate_that_fits(40e-6) == 16000.0
-    assert highest_rate_that_fits(100e-6) == 6250.0
-    assert highest_rate_that_fits(5e-3) == 0.0
+    assert highest_rate_that_fits(12e-6, 22e-6) == 20000.0     # 37 us a period: 74 %
+    assert highest_rate_that_fits(23e-6, 21e-6) == 12500.0     # the VM with the plant
+    assert highest_rate_that_fits(80e-6, 10e-6) == 6250.0
+    assert highest_rate_that_fits(5e-3, 10e-6) == 0.0

@@ -23,6 +23,7 @@ MAX_START_SHARE = 0.75        # the first window: refuse the rate above this CPU
 MAX_RUNNING_SHARE = 0.85      # later windows: reported as an overload above this
 CALIBRATION_S = 0.3           # the first window
 WINDOW_S = 0.25               # later windows
+TICK_GROWTH = 1.25            # a tick at a lower rate, against the one measured (above)
 NICE_RATES_HZ = (20000, 16000, 12500, 10000, 8000, 6250, 5000, 4000, 2500, 2000, 1000, 500)
 
 
@@ -38,17 +39,21 @@ def rt_budget_share() -> float:
     return 1.0 if runtime < 0 or period <= 0 else runtime / period
 
 
-def highest_rate_that_fits(cpu_per_tick_s: float, share: float = MAX_START_SHARE) -> float:
-    """The highest of ``NICE_RATES_HZ`` at which ``cpu_per_tick_s`` a tick stays within
-    ``share`` of a CPU (0 if none).
+def highest_rate_that_fits(tick_s: float, rest_s: float,
+                           share: float = MAX_START_SHARE) -> float:
+    """The highest of ``NICE_RATES_HZ`` at which a period's CPU stays within ``share`` of a
+    CPU (0 if none), from what the loop measured at its own rate: ``tick_s`` for a tick and
+    ``rest_s`` for the rest of a period (the spin, and what one sleep costs the thread).
 
-    ``cpu_per_tick_s`` is what the loop measured (its CPU share times its period): the tick,
-    the spin and what one sleep costs the thread. The last is not small everywhere: on the
-    development VM a timer sleep costs about 21 us of CPU (the hypervisor's timer), more
-    than the tick itself, so a hint from the tick and spin alone named a rate that is then
-    refused (seen: "20000 Hz does not fit ... at most 20000 Hz fits")."""
+    Why both, and why the tick counted ``TICK_GROWTH`` dearer: on the development VM a timer
+    sleep costs about 21 us of CPU (the hypervisor's timer), more than the tick itself, and
+    about the same at every rate, while the tick costs more at a lower rate (the caches go
+    colder in a longer sleep: 23 us at 20 kHz, 26 at 16 kHz, 39 at 10 kHz with the simulated
+    plant). A hint from tick + spin alone named the very rate it refused ("20000 Hz does not
+    fit ... at most 20000 Hz fits"); one scaled from the period's CPU alone named 16 kHz,
+    which was refused in turn (77 %); this one names 12.5 kHz, which ran (59 %)."""
     for rate in NICE_RATES_HZ:
-        if cpu_per_tick_s * rate <= share:
+        if (tick_s * TICK_GROWTH + rest_s) * rate <= share:
             return float(rate)
     return 0.0
 
@@ -113,9 +118,10 @@ class LoopLoad:
         """After the first window: why the rate does not fit, or ''."""
         if not self.share > MAX_START_SHARE:
             return ''
-        fits = highest_rate_that_fits(self.cpu_per_tick_s)
-        hint = (f'; about {fits:g} Hz fits at this CPU per period (pick it with rate_hz; '
-                '`make bench` measures your machine)') if fits else ''
+        fits = highest_rate_that_fits(self.tick_cost_mean_s,
+                                      self.cpu_per_tick_s - self.tick_cost_mean_s)
+        hint = (f'; about {fits:g} Hz should fit (pick it with rate_hz; `make bench` measures '
+                'your machine)') if fits else ''
         return (f'rate_hz {1.0 / self.period_s:g} does not fit: {self.describe()}, more than '
                 f'{MAX_START_SHARE * 100:.0f} % (a real-time loop above '
                 f'{rt_budget_share() * 100:.0f} % is stopped by the kernel){hint}')
