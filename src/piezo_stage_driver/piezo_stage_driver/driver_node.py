@@ -6,7 +6,10 @@ Transitions (ros2/demos lifecycle talker pattern) map onto :class:`DriverCore`:
   read back; the node is then *inactive*: no DAC writes, commands ignored.
 - activate: start the sample timer at ``rate_hz`` (steady clock): read ADC -> publish
   ``displacement``, write the latest command (clamped, slew-limited). The output holds until
-  the first command after activation arrives, so a re-activation is bumpless.
+  the first command after activation arrives, so a re-activation is bumpless. With
+  ``fast_loop.enabled`` it starts instead the fast loop it was given (``attach_runtime``:
+  ``piezo_runtime``, composed with the controller by ``run_hardware``; ``loop_host`` says
+  why the driver does not import it).
 - deactivate: stop the timer, ramp to the safe voltage. cleanup / shutdown: ramp, close.
 - command watchdog: armed by the first command; no command for ``watchdog.timeout_s`` ->
   fault latched, ramp to safe, until ``~/reset_fault`` (std_srvs/Trigger).
