@@ -260,9 +260,9 @@ def test_periodic_response_is_the_filter_at_the_bins_of_a_period(n, taps):
 
 @pytest.fixture(scope='module')
 def designed_5khz(tmp_path_factory):
-    """design_controller at 5 kHz (the rate of hardware.yaml) on the paper's model as an
-    identification returns it (its 1.5 samples of delay, fitted to 2 kHz): PI + lead, the
-    2-DOF inverse, learning.plant_taps and learning.cutoff_hz."""
+    """design_controller at 5 kHz (a slower loop than hardware.yaml's 10 kHz) on the paper's
+    model as an identification returns it (its 1.5 samples of delay, fitted to 2 kHz): PI +
+    lead, the 2-DOF inverse, learning.plant_taps and learning.cutoff_hz."""
     import yaml
 
     from piezo_compensation.tools import design_controller
