@@ -211,3 +211,17 @@ def test_record_bag_closes_a_readable_bag_on_sigterm(tmp_path):
 
 if __name__ == '__main__':
     sys.exit(pytest.main([__file__, '-q']))
+
+
+def test_the_operator_count_is_chosen_on_the_validation_record_not_on_sigma_h():
+    """More operators lower sigma_h on the fit's own triangles; the count used is the one of
+    lowest error on the validation record, among the fits increasing over the stroke."""
+    from piezo_bringup.stage_identification import best_operator_count
+    sweep = {10: {'sigma_h_pct': 0.79, 'monotonic_limit_um': 103.0, 'validation_erms_pct': 0.6},
+             20: {'sigma_h_pct': 0.64, 'monotonic_limit_um': 85.0, 'validation_erms_pct': 0.9},
+             30: {'sigma_h_pct': 0.58, 'monotonic_limit_um': 76.0, 'validation_erms_pct': 0.5}}
+    assert best_operator_count(sweep, 75e-6) == 10       # 30 folds inside 0.95 * 76 um < 75 um
+    assert best_operator_count(sweep, 70e-6) == 30
+    del sweep[10]['validation_erms_pct'], sweep[20]['validation_erms_pct'], \
+        sweep[30]['validation_erms_pct']
+    assert best_operator_count(sweep, 75e-6) == 20       # no validation: sigma_h decides

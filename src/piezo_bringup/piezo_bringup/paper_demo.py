@@ -84,8 +84,10 @@ class MainJob:
         self.report['identification']['vibration'] = vj
 
     def choose_operator_count(self, first: dict) -> None:
-        """σ_h and e_maxh for each operator count; the best inverse that stays increasing
-        over the stroke is loaded for everything after (the n = 10 row stays the paper's)."""
+        """σ_h and e_maxh for each operator count, and each inverse validated on a record
+        the fits did not see (``stage_identification.validate_inverse``); the one of lowest
+        validation error that stays increasing over the stroke is loaded for everything
+        after (the n = 10 row stays the paper's)."""
         ih = self.report['identification']['hysteresis']
         sweep = stage_identification.operator_sweep(self.client, OPERATOR_COUNTS[1:])
         lim = first['monotonic_limit_m']
@@ -93,14 +95,19 @@ class MainJob:
                                       'e_maxh_pct': ih['e_maxh_pct'],
                                       'monotonic_limit_um': None if lim is None else lim * 1e6,
                                       'path': ''}, **sweep}
+        fits = {n: self.hysteresis_params if not r['path'] else read_parameter_file(r['path'])
+                for n, r in sweep.items()}
+        freq = 20.0 if self.quick else stage_identification.VALIDATION_HZ
+        for n, r in sweep.items():
+            r['validation_erms_pct'] = stage_identification.validate_inverse(
+                self.client, f'hysteresis_validation_n{n}', fits[n], freq)
         best = stage_identification.best_operator_count(sweep, POSITION_MAX_M) \
             or OPERATOR_COUNTS[0]
         ih['by_operators'] = {str(n): {k: v for k, v in r.items() if k != 'path'}
                               for n, r in sweep.items()}
         ih['tracking_operators'] = best
-        if best != OPERATOR_COUNTS[0]:
-            self.hysteresis_params = read_parameter_file(sweep[best]['path'])
-            self.client.set_params(self.hysteresis_params)
+        self.hysteresis_params = fits[best]
+        self.client.set_params(self.hysteresis_params)
 
     def design_and_load(self) -> dict:
         """Notch and PI for the loop rate; loaded through the parameter services. Returns

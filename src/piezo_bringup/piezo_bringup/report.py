@@ -58,6 +58,9 @@ def _rows(R: Mapping) -> list[Row]:
          ' / '.join(f"{r['sigma_h_pct']:.3g}" for r in ih['by_operators'].values()), 0.55, ''),
         ('e_maxh (LSQ) with ' + ' / '.join(ih['by_operators']) + ' operators [%]',
          ' / '.join(f"{r['e_maxh_pct']:.3g}" for r in ih['by_operators'].values()), 1.29, ''),
+        ('e_rms of each inverse alone on the validation record, ' + ' / '.join(ih['by_operators'])
+         + ' operators [%]', ' / '.join(_fmt(r.get('validation_erms_pct'))
+                                        for r in ih['by_operators'].values()), '-', ''),
         ('operators of the inverse used for tracking', str(ih['tracking_operators']), '10', ''),
         ('e_mhe open loop (Fig. 8) [%]' + CALIBRATION, h['open_loop_emhe_pct'], 13.19, ''),
         ('e_mhe feedforward (Fig. 7) [%]', h['feedforward_emhe_pct'], 2.46, ''),
@@ -396,12 +399,16 @@ def why_operators(R: Mapping) -> str:
     for n, r in ih['by_operators'].items():
         lim = r['monotonic_limit_um']
         fold = 'increasing everywhere' if lim is None else f'increasing up to {lim:.0f} um'
-        parts.append(f"n = {n}: sigma_h {r['sigma_h_pct']:.3g} %, {fold}")
+        parts.append(f"n = {n}: sigma_h {r['sigma_h_pct']:.3g} %, validation e_rms "
+                     f"{_fmt(r.get('validation_erms_pct'))} %, {fold}")
     return (f"Hysteresis model order: {'; '.join(parts)}. Tracking uses n = "
-            f"{ih['tracking_operators']}, the lowest sigma_h among the fits that stay "
-            "increasing over the 75 um position range with the 5 % margin of the chain's "
-            'clamp: a fitted cubic with p1 < 0 and negative weights folds over, and past the '
-            'fold more command gives less voltage.')
+            f"{ih['tracking_operators']}, the lowest error on the validation record (the "
+            'inverse alone, open loop, on a multi-amplitude sine over 90 % of the identified '
+            'range: a record no fit saw) among the fits that stay increasing over the 75 um '
+            "position range with the 5 % margin of the chain's clamp (a fitted cubic with "
+            'p1 < 0 and negative weights folds over, and past the fold more command gives less '
+            "voltage). sigma_h is the error on the fit's own triangles: more operators always "
+            'lower it, and need not track better.')
 
 
 def why_margins(R: Mapping, peak_db: float, peak_hz: float) -> str:

@@ -11,6 +11,7 @@ import os
 
 import numpy as np
 
+from piezo_compensation.core import metrics
 from piezo_compensation.tools.param_files import read_parameter_file
 
 # Bands of the excitation and the fit: 5 kHz and 3.5 kHz (the main job's, where the paper's
@@ -92,12 +93,46 @@ def operator_sweep(client, counts, method='lsq', skip_samples=0):
     return out
 
 
+# Validation of each fitted inverse: a multi-amplitude sine (a major loop, then minor loops
+# inside it: paper Fig. 7's waveform) over this share of the identified range, at this rate,
+# open loop through the inverse alone. A record the fits did not see: sigma_h measures how
+# well a fit reproduces its own triangles, and more operators always lower it; on the
+# simulated stage the 15-30-operator fits had the lower sigma_h (0.70-0.58 % against 0.79 %)
+# and twice the feedforward error of the 10-operator fit on a 60 um sine (2.0 % against
+# 0.97 % at 1 Hz, offline): they had learnt the triangles, not the stage.
+VALIDATION_RANGE_SHARE = 0.9
+VALIDATION_HZ = 5.0
+
+
+def validate_inverse(client, name, params, frequency_hz=VALIDATION_HZ):
+    """One inverse P-I alone (no feedback, no 2-DOF, no notch) on the validation waveform
+    over ``VALIDATION_RANGE_SHARE`` of the range it was identified on (``params``' own
+    ``hysteresis.identified_*_m``). Returns e_rms [%] after the first period (eq. 12)."""
+    lo, hi = params['hysteresis.identified_min_m'], params['hysteresis.identified_max_m']
+    if not hi > lo:
+        raise ValueError(f'{name}: the inverse does not say what range it was identified on')
+    periods = 7                                # trajectories.DEFAULT_MULTI_LEVELS
+    run = client.run(name, {**params, 'feedback.enabled': False, 'feedforward.enabled': True,
+                            'two_dof.enabled': False, 'notch.enabled': False,
+                            'lead.enabled': False},
+                     1.0 / frequency_hz, kind='multi_amplitude', offset=0.5 * (lo + hi),
+                     amplitude=0.5 * VALIDATION_RANGE_SHARE * (hi - lo),
+                     frequency_hz=frequency_hz, duration_s=periods / frequency_hz)
+    keep = run['t'] >= 1.0 / frequency_hz
+    return metrics.e_rms_pct(run['measured_m'][keep], run['reference_m'][keep])
+
+
 def best_operator_count(sweep, position_max_m):
-    """The count of lowest sigma_h whose inverse is increasing over the whole position
-    range with the chain's 5 % margin (else its clamp would cut the stroke short)."""
+    """Of the counts whose inverse is increasing over the whole position range with the
+    chain's 5 % margin (else its clamp would cut the stroke short), the one of lowest
+    validation e_rms (``validate_inverse``; sigma_h where a row has none)."""
     ok = [n for n, r in sweep.items() if r['monotonic_limit_um'] is None
           or 0.95 * r['monotonic_limit_um'] * 1e-6 >= position_max_m]
-    return min(ok, key=lambda n: sweep[n]['sigma_h_pct']) if ok else None
+
+    def score(n):
+        r = sweep[n]
+        return r.get('validation_erms_pct', r['sigma_h_pct'])
+    return min(ok, key=score) if ok else None
 
 
 def identify_vibration(client, offset_m, amplitude_m, duration_s, order=None, seed=7):
