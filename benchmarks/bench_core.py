@@ -40,12 +40,13 @@ def per_call_us(fn, args_seq):
     return (time.perf_counter() - t0) / len(args_seq) * 1e6
 
 
-def _loop(two_dof, lead=False):
+def _loop(two_dof, lead=False, lag=False):
     """A control loop with the notch on (and the paper model's 2-DOF inverse, the lead
-    section, if asked)."""
+    section, the lag section, if asked)."""
     values = default_values()
     values.update({'notch.enabled': True, 'notch.f0_hz': 1878.0, 'pi.kp': 0.2, 'pi.ki': 1e3,
-                   'lead.enabled': lead, 'lead.zero_hz': 1600.0, 'lead.pole_hz': 4800.0})
+                   'lead.enabled': lead, 'lead.zero_hz': 1600.0, 'lead.pole_hz': 4800.0,
+                   'lag.enabled': lag, 'lag.zero_hz': 30.0, 'lag.pole_hz': 1.0})
     if two_dof:
         values.update({'two_dof.enabled': True,
                        'two_dof.fir_taps': list(design_inverse_fir(paper_model(), RATE,
@@ -75,6 +76,10 @@ def main():
     loop = _loop(True, lead=True)
     loop.start_trajectory(TrajectorySpec('table', samples=tuple(ref)))
     rows.append(('ControlLoop.step on a 2-DOF trajectory run, PI + lead + notch',
+                 per_call_us(loop.step, [(k, m) for k, (_, m) in enumerate(pairs)])))
+    loop = _loop(True, lead=True, lag=True)
+    loop.start_trajectory(TrajectorySpec('table', samples=tuple(ref)))
+    rows.append(('ControlLoop.step on a 2-DOF run, lag + PI + lead + notch',
                  per_call_us(loop.step, [(k, m) for k, (_, m) in enumerate(pairs)])))
     loop = _loop(True)
     run = loop.start_trajectory(TrajectorySpec('sine', amplitude=20e-6, offset=30e-6,

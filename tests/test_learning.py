@@ -342,7 +342,7 @@ def test_plant_taps_are_checked(bad, why):
 def test_the_designed_learning_model_is_the_identified_closed_loop(designed_5khz):
     """design_controller's file carries the plant taps and the designed cut, and the loop
     built from it is T = G (C + F) / (1 + G C) with G the model as identified, its delay
-    included, and C the PI + lead (+ notch) it chose (python-control)."""
+    included, and C the lag + PI + lead (+ notch) it chose (python-control)."""
     s = settings_from_values(designed_5khz)
     rate = s.chain.rate_hz
     assert s.learning.has_plant_model and 1000.0 < s.learning.cutoff_hz <= 2000.0
@@ -352,6 +352,8 @@ def test_the_designed_learning_model_is_the_identified_closed_loop(designed_5khz
     c = design.response(design.pi_tf(s.chain.kp, s.chain.ki, rate), f)
     if s.chain.lead_enabled:
         c = c * design.response(design.lead_sys(s.chain.lead, rate), f)
+    if s.chain.lag_enabled:
+        c = c * design.response(design.lag_sys(s.chain.lag, rate), f)
     if s.chain.notch_enabled:
         c = c * design.response(design.notch_sys(s.chain.notch, rate), f)
     fi = ffm.frequency_response(s.two_dof_taps, f, rate)

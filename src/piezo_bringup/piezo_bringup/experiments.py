@@ -18,9 +18,9 @@ SINE_FREQS_HZ = (1, 10, 50, 100)
 SINE_AMPLITUDE_M, SINE_OFFSET_M = 30e-6, 37.5e-6        # 60 um peak to peak, mid-stroke
 NOMINAL_STROKE_M = 75e-6                                # data-sheet stroke at 150 V
 # Tracking gain sets of Table 2 and Fig. 15: ours (tuned on the identified model), 2-DOF
-# with the paper's feedback (PI + notch) and with the best feedback at the same margins
-# (design_controller's 'best': PI [+ lead] [+ notch]), and the paper's Table 1 gains on the
-# same identified plant (like with like).
+# with the paper's feedback (PI + notch) and with the best feedback (design_controller's
+# 'best': PI [+ lead] [+ notch] [+ lag] at the same margins), and the paper's Table 1 gains on
+# the same identified plant (like with like).
 TRACKING = ('without_vc', 'with_vc', 'two_dof', 'two_dof_best', 'paper_gains_without_vc',
             'paper_gains_with_vc')
 PAPER_GAINS = {'paper_gains_without_vc': (0.1, 100.0, False),
@@ -108,11 +108,13 @@ def gain_sets(discrete_design: Mapping[str, Mapping[str, float]],
     ``feedforward`` is the identified inverse P-I alone (Fig. 7).
     """
     def closed(kp: float, ki: float, notch: bool, two_dof: bool = False,
-               lead: Mapping[str, float] | None = None) -> dict:
+               lead: Mapping[str, float] | None = None,
+               lag: Mapping[str, float] | None = None) -> dict:
         return {'notch.enabled': notch, 'feedback.enabled': True, 'feedforward.enabled': True,
                 'pi.kp': kp, 'pi.ki': ki, 'two_dof.enabled': two_dof,
-                'lead.enabled': lead is not None,
-                **({} if lead is None else {f'lead.{k}': v for k, v in lead.items()})}
+                'lead.enabled': lead is not None, 'lag.enabled': lag is not None,
+                **({} if lead is None else {f'lead.{k}': v for k, v in lead.items()}),
+                **({} if lag is None else {f'lag.{k}': v for k, v in lag.items()})}
     wo, wi = discrete_design['without_notch'], discrete_design['with_notch']
     best = discrete_design['best']
     sets = {
@@ -126,7 +128,8 @@ def gain_sets(discrete_design: Mapping[str, Mapping[str, float]],
         'with_vc': closed(wi['kp'], wi['ki'], True),
         'two_dof': closed(wi['kp'], wi['ki'], True, two_dof=True),
         'two_dof_best': closed(best['kp'], best['ki'], bool(best['notch_enabled']),
-                               two_dof=True, lead=best['lead']),  # type: ignore[arg-type]
+                               two_dof=True, lead=best['lead'],  # type: ignore[arg-type]
+                               lag=best.get('lag')),  # type: ignore[arg-type]
         'learned': dict(closed(wi['kp'], wi['ki'], True, two_dof=True),
                         **{'learning.enabled': True}),
     }

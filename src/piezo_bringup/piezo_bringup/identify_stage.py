@@ -46,7 +46,7 @@ TOUCHED = ('feedforward.enabled', 'feedback.enabled', 'notch.enabled', 'two_dof.
            'hysteresis.identified_min_m', 'hysteresis.identified_max_m',
            'notch.f0_hz', 'notch.zeta1', 'notch.zeta2', 'pi.kp', 'pi.ki', 'two_dof.fir_taps',
            'learning.cutoff_hz', 'learning.plant_taps', 'lead.enabled', 'lead.zero_hz',
-           'lead.pole_hz', 'lead.lowpass_hz')
+           'lead.pole_hz', 'lead.lowpass_hz', 'lag.enabled', 'lag.zero_hz', 'lag.pole_hz')
 
 
 VOLTAGE_MARGIN_V = 2.0      # the largest triangle's peak under limits.voltage_max_v
@@ -74,7 +74,8 @@ def parse_args(argv):
     ap.add_argument('--feedback', choices=('paper', 'best'), default='paper',
                     help="the feedback stage.yaml holds: 'paper' (PI + notch) or 'best' (of "
                          'PI, PI + notch, PI + lead, PI + lead + notch, the largest tracking '
-                         'bandwidth at the same margins: design_controller --feedback best)')
+                         'bandwidth at the same margins, with a lag below its crossover: '
+                         'design_controller --feedback best)')
     ap.add_argument('--load', action='store_true',
                     help='load stage.yaml into the running node and check tracking')
     ap.add_argument('--verify-hz', type=float, default=10.0,

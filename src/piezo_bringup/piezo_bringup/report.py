@@ -82,7 +82,7 @@ def _rows(R: Mapping) -> list[Row]:
         ('tracking bandwidth with / without notch (target >= 2)',
          wi['tracking_bandwidth_hz'] / wo['tracking_bandwidth_hz'], '-', 'x2'),
         ('best feedback at the same margins (column "2-DOF, best feedback"): '
-         'GM dB / PM deg / tracking BW Hz',
+         'GM dB / PM deg / tracking BW Hz (target >= 200 Hz)',
          f"{_best_structure(d['best'])}: {d['best']['gain_margin_db']:.2f} / "
          f"{d['best']['phase_margin_deg']:.0f} / {d['best']['tracking_bandwidth_hz']:.0f}",
          '-', ''),
@@ -115,6 +115,9 @@ def _best_structure(b: Mapping) -> str:
     sec = '' if not lead else (f" (zero {lead['zero_hz']:.0f} Hz, pole {lead['pole_hz']:.0f} Hz"
                                + (f", low-pass {lead['lowpass_hz']:.0f} Hz"
                                   if lead['lowpass_hz'] else '') + ')')
+    lag = b.get('lag')
+    if lag:
+        sec += f" (lag zero {lag['zero_hz']:.1f} Hz, pole {lag['pole_hz']:.2f} Hz)"
     return f"{b['structure']}{sec}, kp {b['kp']:.3g}, ki {b['ki']:.4g}"
 
 

@@ -114,7 +114,7 @@ def validate_inverse(client, name, params, frequency_hz=VALIDATION_HZ):
     periods = 7                                # trajectories.DEFAULT_MULTI_LEVELS
     run = client.run(name, {**params, 'feedback.enabled': False, 'feedforward.enabled': True,
                             'two_dof.enabled': False, 'notch.enabled': False,
-                            'lead.enabled': False},
+                            'lead.enabled': False, 'lag.enabled': False},
                      1.0 / frequency_hz, kind='multi_amplitude', offset=0.5 * (lo + hi),
                      amplitude=0.5 * VALIDATION_RANGE_SHARE * (hi - lo),
                      frequency_hz=frequency_hz, duration_s=periods / frequency_hz)
@@ -154,8 +154,8 @@ def identify_vibration(client, offset_m, amplitude_m, duration_s, order=None, se
 
 def design(client, model_path, feedback='paper'):
     """§4.1 and §5.1: ``design_controller`` for the loop rate, its parameter file holding the
-    ``feedback`` design ('paper': PI + notch; 'best': the largest tracking bandwidth at the
-    same margins). Returns (tool JSON, YAML path)."""
+    ``feedback`` design ('paper': PI + notch; 'best': design_controller's best feedback, with
+    its lead and lag). Returns (tool JSON, YAML path)."""
     rate = client.rate_hz
     path = os.path.join(client.out, 'params', 'design.yaml')
     cut, stop = ff_band_hz(rate)
@@ -192,12 +192,13 @@ def controller_values(design_report, design_path, rate_hz, fit_band_hz, feedback
         d, with_notch = best, bool(best['notch_enabled'])
         why = f"{best['structure']}, the best feedback at the same margins" + (
             f'; {why}' if with_notch else '')
-        lead = best['lead']
-        values = {'lead.enabled': lead is not None,
-                  **({} if lead is None else {f'lead.{k}': v for k, v in lead.items()})}
+        lead, lag = best['lead'], best.get('lag')
+        values = {'lead.enabled': lead is not None, 'lag.enabled': lag is not None,
+                  **({} if lead is None else {f'lead.{k}': v for k, v in lead.items()}),
+                  **({} if lag is None else {f'lag.{k}': v for k, v in lag.items()})}
     else:
         d = design_report['discrete']['with_notch' if usable else 'without_notch']
-        with_notch, values = usable, {'lead.enabled': False}
+        with_notch, values = usable, {'lead.enabled': False, 'lag.enabled': False}
     values.update({'notch.enabled': with_notch, 'pi.kp': d['kp'], 'pi.ki': d['ki'],
                    'two_dof.fir_taps': designed['two_dof.fir_taps']})
     for key in ('learning.cutoff_hz', 'learning.plant_taps'):   # older design files lack them

@@ -1,10 +1,13 @@
 """One control sample of the integrated controller (Fig. 11 of the paper).
 
-reference -> clamp to position limits -> (-measured) -> PI -> [lead] -> notch -> inverse
-P-I -> voltage clamp and slew limit -> voltage.  Switches: ``feedback_enabled`` off means the
-PI is bypassed (its output is the reference: open-loop); ``lead_enabled`` on puts the
-phase-lead section of ``lead.py`` after the PI (not in the paper: a feedback that buys
-bandwidth, tuned by ``design.autotune_lead``); ``notch_enabled`` off bypasses the
+reference -> clamp to position limits -> (-measured) -> [lag] -> PI -> [lead] -> notch ->
+inverse P-I -> voltage clamp and slew limit -> voltage.  Switches: ``feedback_enabled`` off
+means the PI is bypassed (its output is the reference: open-loop); ``lead_enabled`` on puts
+the phase-lead section of ``lead.py`` after the PI (not in the paper: a feedback that buys
+bandwidth, tuned by ``design.autotune_lead``); ``lag_enabled`` on puts the phase-lag of
+``lag.py`` on the error before the PI (not in the paper: loop gain below a few tens of hertz,
+placed by ``design.autotune_lag``; bypassed during learning runs, ``bypass_lag``);
+``notch_enabled`` off bypasses the
 notch; ``feedforward_enabled`` off replaces the inverse P-I with the linear map
 v = voltage_scale_v * y / position_scale_m (the paper's uncompensated open loop, Fig. 8).
 
@@ -21,6 +24,7 @@ from typing import Any
 from piezo_common.limits import OutputLimiter, VoltageLimits
 
 from .hysteresis import HysteresisParams, ModifiedPrandtlIshlinskii, monotonic_input_limit_m
+from .lag import LagParams, lag_biquad_coefficients
 from .lead import LeadParams, lead_biquad_coefficients
 from .notch import NotchParams, biquad_coefficients
 from .pi_controller import PIController
@@ -38,6 +42,8 @@ class ChainConfig:
     notch: NotchParams = field(default_factory=NotchParams)
     lead_enabled: bool = False
     lead: LeadParams = field(default_factory=LeadParams)
+    lag_enabled: bool = False
+    lag: LagParams = field(default_factory=LagParams)
     kp: float = 0.1
     ki: float = 100.0
     limits: VoltageLimits = field(default_factory=VoltageLimits)
@@ -53,6 +59,8 @@ class ChainConfig:
         self.notch.validated(self.rate_hz)
         if self.lead_enabled:          # off, its frequencies may be anything (any rate)
             self.lead.validated(self.rate_hz)
+        if self.lag_enabled:
+            self.lag.validated(self.rate_hz)
         self.limits.validated()
         for name in ('kp', 'ki'):
             g = getattr(self, name)
@@ -79,6 +87,8 @@ class CompensationChain:
         self.inverse = ModifiedPrandtlIshlinskii(config.hysteresis)
         self.notch = Biquad(biquad_coefficients(config.notch, config.rate_hz))
         self.lead = Biquad(_lead_coefficients(config))
+        self.lag = Biquad(_lag_coefficients(config))
+        self.lag_bypassed = False
         self.pi = PIController(config.kp, config.ki, self.ts)
         self.limiter = OutputLimiter(config.limits, self.ts, initial_voltage_v)
         self._set_integral_bounds(config)
@@ -115,27 +125,38 @@ class CompensationChain:
         if config.hysteresis != old.hysteresis:
             self.inverse.set_params(config.hysteresis)
             self._inverse_limit_m = self._inverse_input_limit(config)
-        if config.notch != old.notch:
-            self.notch.set_coefficients(biquad_coefficients(config.notch, config.rate_hz))
-        if (config.lead_enabled, config.lead) != (old.lead_enabled, old.lead):
-            self.lead.set_coefficients(_lead_coefficients(config))
+        self._apply_sections(config, old)
         if (config.kp, config.ki) != (old.kp, old.ki):
             self.pi.set_gains(config.kp, config.ki)
         if config.limits != old.limits:
             self.limiter.set_limits(config.limits, self.ts)
-        if config.lead_enabled and not old.lead_enabled:
-            self.lead.reset_to(self.pi_output_m)    # engage without a transient
-        if config.notch_enabled and not old.notch_enabled:
-            self.notch.reset_to(self.pi_output_m)   # engage without a transient
         if config.feedback_enabled and not old.feedback_enabled:
             # Bumpless transfer from open loop: the integrator takes over the reference.
             self.pi.reset(self.reference_m)
+            self.lag.reset_to(0.0)
         self._set_integral_bounds(config)
         self.config = config
 
+    def _apply_sections(self, config: ChainConfig, old: ChainConfig) -> None:
+        """The notch, lead and lag of ``config``: new coefficients, and a section switched on
+        starts from the state that makes it transparent (no transient)."""
+        if config.notch != old.notch:
+            self.notch.set_coefficients(biquad_coefficients(config.notch, config.rate_hz))
+        if (config.lead_enabled, config.lead) != (old.lead_enabled, old.lead):
+            self.lead.set_coefficients(_lead_coefficients(config))
+        if (config.lag_enabled, config.lag) != (old.lag_enabled, old.lag):
+            self.lag.set_coefficients(_lag_coefficients(config))
+        if config.lead_enabled and not old.lead_enabled:
+            self.lead.reset_to(self.pi_output_m)
+        if config.notch_enabled and not old.notch_enabled:
+            self.notch.reset_to(self.pi_output_m)
+        if config.lag_enabled and not old.lag_enabled:
+            self.lag.reset_to(0.0)                  # on the error: from rest
+
     def snapshot(self) -> ChainState:
         return ChainState(tuple(self.inverse.state), self.notch.state, self.lead.state,
-                          self.pi.state(), self.limiter.state(),
+                          self.lag.state, self.lag_bypassed, self.pi.state(),
+                          self.limiter.state(),
                           (self.reference_m, self.error_m, self.pi_output_m,
                            self.notch_output_m, self.voltage_v),
                           self.position_limited, self.fault_reason, self.fault,
@@ -149,6 +170,8 @@ class CompensationChain:
         self.inverse.state = list(s.inverse)
         self.notch.s1, self.notch.s2 = s.notch
         self.lead.s1, self.lead.s2 = s.lead
+        self.lag.s1, self.lag.s2 = s.lag
+        self.lag_bypassed = s.lag_bypassed
         self.pi.restore(s.pi)
         self.limiter.restore(s.limiter)
         (self.reference_m, self.error_m, self.pi_output_m, self.notch_output_m,
@@ -157,6 +180,18 @@ class CompensationChain:
             s.position_limited, s.fault_reason, s.fault
         self._ff_active, self._ff_last, self.inverse_clamped = \
             s.ff_active, s.ff_last_m, s.inverse_clamped
+
+    def bypass_lag(self, bypassed: bool) -> None:
+        """Run the PI on the plain error (True) or through the lag, when it is on (False);
+        the section restarts from rest either way (it acts on the error, which is small).
+
+        Why: a learning run cancels the periodic error itself, and with the lag in the
+        loop it did worse (offline, 10 kHz, 20 um at 100 Hz, 20 periods: 0.12 % against
+        0.030 % without, the rest at the 7th-10th harmonics; at 5 kHz with the plant's
+        gain 10 % off it froze at 1.3 %). ``ControlLoop`` bypasses it for learning runs."""
+        if bypassed != self.lag_bypassed:
+            self.lag_bypassed = bypassed
+            self.lag.reset_to(0.0)
 
     def latch_fault(self, reason: str) -> None:
         """Safe state: integrator frozen, output ramps to the safe voltage."""
@@ -173,6 +208,7 @@ class CompensationChain:
         self.pi.reset(0.0)
         self.inverse.reset()
         self.lead.reset_to(0.0)
+        self.lag.reset_to(0.0)
         self.notch.reset_to(0.0)
 
     def _inverse_step(self, u: float) -> float:
@@ -197,11 +233,13 @@ class CompensationChain:
         return self.voltage_v
 
     def _feedback(self, c: ChainConfig, r: float, measured_m: float) -> float:
-        """PI on the error (anti-windup from the last stage's flags and the inverse's input
-        clamp), then the lead section when it is on."""
+        """[lag on the error,] PI (anti-windup from the last stage's flags and the inverse's
+        input clamp), then the lead section when it is on."""
         lim = self.limiter
         e = r - measured_m
         self.error_m = e
+        if c.lag_enabled and not self.lag_bypassed:
+            e = self.lag.step(e)        # what the PI integrates, and its anti-windup's sign
         clamped = self.inverse_clamped
         u = self.pi.step(e, lim.saturated_high or clamped > 0 or (lim.slew_limited and e > 0.0),
                          lim.saturated_low or clamped < 0 or (lim.slew_limited and e < 0.0))
@@ -278,3 +316,10 @@ def _lead_coefficients(c: ChainConfig) -> tuple[float, ...]:
     if not c.lead_enabled:
         return (1.0, 0.0, 0.0, 0.0, 0.0)
     return lead_biquad_coefficients(c.lead, c.rate_hz)
+
+
+def _lag_coefficients(c: ChainConfig) -> tuple[float, ...]:
+    """The lag section's; a pass-through while it is off (as ``_lead_coefficients``)."""
+    if not c.lag_enabled:
+        return (1.0, 0.0, 0.0, 0.0, 0.0)
+    return lag_biquad_coefficients(c.lag, c.rate_hz)

@@ -113,8 +113,9 @@ def prepare_run(settings: LoopSettings, spec: TrajectorySpec, learn: bool = Fals
     one = replace(spec, duration_s=n / rate).generate(rate)
     # imported here, not at the top: the loop process runs this module without scipy
     from .learning_design import learning_design
-    design = learning_design(settings.chain, settings.two_dof_taps, settings.two_dof_enabled,
-                             n, settings.learning)
+    # the loop as a learning run plays it: without the lag (CompensationChain.bypass_lag)
+    design = learning_design(settings.chain.with_(lag_enabled=False), settings.two_dof_taps,
+                             settings.two_dof_enabled, n, settings.learning)
     return PreparedRun(spec, one, True, periods, design)
 
 
@@ -518,6 +519,9 @@ class ControlLoop:
             self.run = run = None
             if self._preview is not None:
                 self._preview.reset(self.setpoint_m)
+        learning = run is not None and run.learner is not None
+        if learning is not self.chain.lag_bypassed:
+            self.chain.bypass_lag(learning)
         return run
 
     def _control(self, run: TrajectoryRun | None, k: int, y: float) -> float:

@@ -19,6 +19,7 @@ import numpy as np
 from control.xferfcn import TransferFunction
 from numpy import ndarray
 
+from .lag import LagParams, lag_polynomials
 from .lead import LeadParams, lead_polynomials
 from .models import VibrationModel
 from .notch import NotchParams, notch_polynomials
@@ -135,6 +136,17 @@ def lead_discrete(params: LeadParams, rate_hz: float) -> TransferFunction:
     return control.sample_system(lead_tf(params), 1.0 / rate_hz, method='tustin')
 
 
+def lag_tf(params: LagParams) -> TransferFunction:
+    """Continuous-time lag section, high-frequency gain 1."""
+    return control.tf(*lag_polynomials(params))
+
+
+def lag_discrete(params: LagParams, rate_hz: float) -> TransferFunction:
+    """Tustin at ``rate_hz`` (no pre-warping)."""
+    params.validated(rate_hz)
+    return control.sample_system(lag_tf(params), 1.0 / rate_hz, method='tustin')
+
+
 def section_coefficients(sysd: TransferFunction) -> tuple[float, ...]:
     """(b0, b1, b2, a1, a2), a0 normalised to 1, of a discrete section of order <= 2
     (a first-order one gets b2 = a2 = 0): ``sections.Biquad``'s form of a system."""
@@ -154,6 +166,10 @@ def notch_sys(notch_params: NotchParams, rate_hz: float | None = None) -> Transf
 
 def lead_sys(lead_params: LeadParams, rate_hz: float | None = None) -> TransferFunction:
     return lead_tf(lead_params) if rate_hz is None else lead_discrete(lead_params, rate_hz)
+
+
+def lag_sys(lag_params: LagParams, rate_hz: float | None = None) -> TransferFunction:
+    return lag_tf(lag_params) if rate_hz is None else lag_discrete(lag_params, rate_hz)
 
 
 def response(sys: TransferFunction, f_hz: ndarray) -> ndarray:
@@ -204,9 +220,12 @@ def figures_from_response(L: ndarray, f_hz: ndarray) -> LoopFigures:
 
 
 def _filters_response(f: ndarray, rate_hz: float | None, notch_params: NotchParams | None,
-                      lead_params: LeadParams | None) -> ndarray:
-    """[lead] * [notch], the sections between the PI and the plant."""
+                      lead_params: LeadParams | None, lag_params: LagParams | None = None
+                      ) -> ndarray:
+    """[lead] * [notch] (the sections between the PI and the plant) * [lag] (before it)."""
     r = np.ones(len(f), complex)
+    if lag_params is not None:
+        r = r * response(lag_sys(lag_params, rate_hz), f)
     if notch_params is not None:
         r = r * response(notch_sys(notch_params, rate_hz), f)
     if lead_params is not None:
@@ -217,12 +236,13 @@ def _filters_response(f: ndarray, rate_hz: float | None, notch_params: NotchPara
 def loop_figures(model: VibrationModel, kp: float, ki: float,
                  notch_params: NotchParams | None = None, rate_hz: float | None = None,
                  f_hz: ndarray | None = None, delay_samples: int = 1,
-                 lead_params: LeadParams | None = None) -> LoopFigures:
-    """Margins and bandwidth of the loop PI [* lead] [* notch] * plant."""
+                 lead_params: LeadParams | None = None, lag_params: LagParams | None = None
+                 ) -> LoopFigures:
+    """Margins and bandwidth of the loop [lag *] PI [* lead] [* notch] * plant."""
     f = model_grid_hz(model, rate_hz) if f_hz is None else f_hz
     L = plant_response(model, f, rate_hz, delay_samples) * response(pi_tf(kp, ki, rate_hz), f)
-    return figures_from_response(L * _filters_response(f, rate_hz, notch_params, lead_params),
-                                 f)
+    return figures_from_response(
+        L * _filters_response(f, rate_hz, notch_params, lead_params, lag_params), f)
 
 
 def plant_gain_margin_db(model: VibrationModel, notch_params: NotchParams | None = None,
@@ -254,8 +274,8 @@ def autotune_pi(model: VibrationModel, notch_params: NotchParams | None = None,
                 rate_hz: float | None = None, gm_min_db: float = 7.0, pm_min_deg: float = 45.0,
                 peak_max_db: float = 3.0, kp_grid: ndarray | None = None,
                 ki_grid: ndarray | None = None, s_at_1hz_max: float = 0.01,
-                delay_samples: int = 1, lead_params: LeadParams | None = None
-                ) -> TuningResult:
+                delay_samples: int = 1, lead_params: LeadParams | None = None,
+                lag_params: LagParams | None = None) -> TuningResult:
     """PI gains of largest tracking bandwidth (|S| < -3 dB) meeting GM, PM and |T| peak,
     with |L| at the top of the model's band at least GM below 0 dB (``edge_margin_db``).
 
@@ -267,7 +287,7 @@ def autotune_pi(model: VibrationModel, notch_params: NotchParams | None = None,
     """
     f = model_grid_hz(model, rate_hz, n=1500)
     base = plant_response(model, f, rate_hz, delay_samples) * \
-        _filters_response(f, rate_hz, notch_params, lead_params)
+        _filters_response(f, rate_hz, notch_params, lead_params, lag_params)
     kp_grid = np.linspace(0.0, 1.5, 61) if kp_grid is None else kp_grid
     ki_grid = np.logspace(1, 5, 81) if ki_grid is None else ki_grid
     i1 = int(np.argmin(np.abs(f - 1.0)))
@@ -308,7 +328,8 @@ def autotune_pi(model: VibrationModel, notch_params: NotchParams | None = None,
             kp, ki = key
             return TuningResult(kp, ki, loop_figures(model, kp, ki, notch_params, rate_hz,
                                                      delay_samples=delay_samples,
-                                                     lead_params=lead_params),
+                                                     lead_params=lead_params,
+                                                     lag_params=lag_params),
                                 len(s_1hz), bound)
     raise ValueError('no PI gains on the grid meet the margins; relax them or check the model')
 
@@ -363,6 +384,60 @@ def autotune_lead(model: VibrationModel, notch_params: NotchParams | None, rate_
     if best is None:
         raise ValueError('no lead section admits PI gains that meet the margins')
     return LeadTuning(best[1], best[2], len(candidates))
+
+
+# ---------------------------------------------------------------- + lag
+# The lag's zero a decade below the loop's gain crossover (the classical placement: it costs
+# about atan(0.1) = 6 degrees of phase there), its pole LAG_DC_GAIN times lower (~1 Hz on
+# the simulated stage at 20 kHz): 30x the loop gain far below the zero, for a closed-loop
+# tail of about 1 / (2 pi zero) (~5 ms) after a step. Placed by rule, not searched: a search
+# would need an objective, and the tracking bandwidth (|S| < -3 dB) only ever falls with it.
+LAG_ZERO_PER_CROSSOVER = 0.1
+LAG_DC_GAIN = 30.0
+
+
+@dataclass
+class LagTuning:
+    lag: LagParams
+    pi: TuningResult
+    crossover_hz: float           # of the loop the lag was placed for
+
+
+def gain_crossover_hz(model: VibrationModel, kp: float, ki: float,
+                      notch_params: NotchParams | None, lead_params: LeadParams | None,
+                      rate_hz: float) -> float:
+    """First frequency where |L| falls under 1 (the loop without a lag)."""
+    f = model_grid_hz(model, rate_hz)
+    L = plant_response(model, f, rate_hz) * response(pi_tf(kp, ki, rate_hz), f) * \
+        _filters_response(f, rate_hz, notch_params, lead_params)
+    below = np.flatnonzero(np.abs(L) < 1.0)
+    if not len(below):
+        raise ValueError('the loop gain never falls under 1 on the model band')
+    return float(f[below[0]])
+
+
+def autotune_lag(model: VibrationModel, notch_params: NotchParams | None,
+                 lead_params: LeadParams | None, rate_hz: float, kp: float, ki: float,
+                 gm_min_db: float = 7.0, pm_min_deg: float = 45.0) -> LagTuning:
+    """A lag placed for the loop (kp, ki [, lead] [, notch]) by the rule above, then the PI
+    tuned again with it in the loop, to the same margins (``autotune_pi``). ValueError when
+    no gains meet them."""
+    fc = gain_crossover_hz(model, kp, ki, notch_params, lead_params, rate_hz)
+    zero = LAG_ZERO_PER_CROSSOVER * fc
+    lag = LagParams(zero, zero / LAG_DC_GAIN).validated(rate_hz)
+    r = autotune_pi(model, notch_params, rate_hz, gm_min_db, pm_min_deg,
+                    lead_params=lead_params, lag_params=lag)
+    return LagTuning(lag, r, fc)
+
+
+def sensitivity_at(model: VibrationModel, kp: float, ki: float,
+                   notch_params: NotchParams | None, lead_params: LeadParams | None,
+                   lag_params: LagParams | None, rate_hz: float, f_hz: ndarray) -> ndarray:
+    """|S| = 1 / |1 + L| at ``f_hz``: the share of the feedforward's residual left there."""
+    f = np.asarray(f_hz, float)
+    L = plant_response(model, f, rate_hz) * response(pi_tf(kp, ki, rate_hz), f) * \
+        _filters_response(f, rate_hz, notch_params, lead_params, lag_params)
+    return np.abs(1.0 / (1.0 + L))
 
 
 # ---------------------------------------------------------------- what the notch can give
@@ -480,7 +555,8 @@ class LearningCutoff:
 
 def learning_cutoff(model: VibrationModel, kp: float, ki: float, notch_params: NotchParams | None,
                     lead_params: LeadParams | None, rate_hz: float, learning_gain: float = 0.9,
-                    max_per_rate: float = 0.45) -> LearningCutoff:
+                    max_per_rate: float = 0.45, lag_params: LagParams | None = None
+                    ) -> LearningCutoff:
     """The highest frequency up to which iterative learning on this loop converges for every
     plant within the robustness set (gain +-10 %, modes +-3 %), and below the model's fitted
     band and ``max_per_rate`` of the rate.
@@ -501,7 +577,7 @@ def learning_cutoff(model: VibrationModel, kp: float, ki: float, notch_params: N
     f = np.arange(1.0, top + 1.0, 1.0)
     g = plant_response(model, f, rate_hz)
     c = response(pi_tf(kp, ki, rate_hz), f) * _filters_response(f, rate_hz, notch_params,
-                                                                 lead_params)
+                                                                 lead_params, lag_params)
     t_fb = g * c / (1.0 + g * c)
     worst = np.zeros(len(f))
     for gs in (1.0 - LEARNING_GAIN_TOLERANCE, 1.0 + LEARNING_GAIN_TOLERANCE):

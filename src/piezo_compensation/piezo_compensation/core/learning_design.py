@@ -16,6 +16,7 @@ from scipy import signal
 
 from . import feedforward
 from .chain import ChainConfig
+from .lag import lag_biquad_coefficients
 from .lead import lead_biquad_coefficients
 from .learning import LearningDesign, LearningSettings
 from .notch import biquad_coefficients
@@ -38,7 +39,7 @@ def loop_response(config: ChainConfig, taps: tuple[float, ...], two_dof: bool, f
 
 
 def _controller_response(config: ChainConfig, f_hz: ndarray) -> tuple[ndarray, ndarray]:
-    """(notch N, C = PI * lead * N) at ``f_hz``; C is 1e12 at DC (the integrator)."""
+    """(notch N, C = lag * PI * lead * N) at ``f_hz``; C is 1e12 at DC (the integrator)."""
     rate = config.rate_hz
     z = np.exp(2j * np.pi * f_hz / rate)
     n = np.ones_like(z)
@@ -49,8 +50,11 @@ def _controller_response(config: ChainConfig, f_hz: ndarray) -> tuple[ndarray, n
     if config.lead_enabled:
         b0, b1, b2, a1, a2 = lead_biquad_coefficients(config.lead, rate)
         c = n * signal.freqz([b0, b1, b2], [1.0, a1, a2], worN=f_hz, fs=rate)[1]
+    if config.lag_enabled:
+        b0, b1, b2, a1, a2 = lag_biquad_coefficients(config.lag, rate)
+        c = c * signal.freqz([b0, b1, b2], [1.0, a1, a2], worN=f_hz, fs=rate)[1]
     with np.errstate(divide='ignore', invalid='ignore'):
-        c = (config.kp + config.ki / (rate * (z - 1.0))) * c    # PI (fwd Euler) * lead * notch
+        c = (config.kp + config.ki / (rate * (z - 1.0))) * c    # PI (fwd Euler) * the rest
     c[f_hz == 0] = 1e12
     return n, c
 

@@ -19,6 +19,7 @@ from .chain import ChainConfig
 from .control_loop import LoopSettings
 from .feedforward import validate_taps
 from .hysteresis import HysteresisParams
+from .lag import LagParams
 from .lead import LeadParams
 from .learning import LearningSettings
 from .notch import NotchParams
@@ -56,6 +57,12 @@ SPECS = (
     ParamSpec('lead.pole_hz', _D.lead.pole_hz, 'lead pole [Hz], < 0.45 rate_hz'),
     ParamSpec('lead.lowpass_hz', _D.lead.lowpass_hz,
               'low-pass pole after the lead [Hz], < 0.45 rate_hz; 0 = none'),
+    ParamSpec('lag.enabled', _D.lag_enabled,
+              'phase-lag on the error before the PI (not in the paper; design_controller '
+              'places it a decade below the crossover, "best" design)'),
+    ParamSpec('lag.zero_hz', _D.lag.zero_hz, 'lag zero [Hz], > lag.pole_hz, < 0.45 rate_hz'),
+    ParamSpec('lag.pole_hz', _D.lag.pole_hz,
+              'lag pole [Hz], > 0; zero_hz / pole_hz is its low-frequency gain'),
     ParamSpec('hysteresis.p1', _D.hysteresis.p1, 'cubic coefficient of g(y) (eq. 2) [-]'),
     ParamSpec('hysteresis.p2', _D.hysteresis.p2, 'linear coefficient of g(y) (eq. 2) [-]'),
     ParamSpec('hysteresis.weights', list(_D.hysteresis.weights),
@@ -131,7 +138,8 @@ SPECS = (
               'table [-]'),
 )
 SPEC_BY_NAME = {s.name: s for s in SPECS}
-_BOOL = {'feedforward.enabled', 'notch.enabled', 'feedback.enabled', 'lead.enabled', 'lockstep',
+_BOOL = {'feedforward.enabled', 'notch.enabled', 'feedback.enabled', 'lead.enabled', 'lag.enabled',
+         'lockstep',
          'fast_loop.enabled',
          'two_dof.enabled', 'two_dof.stream_preview', 'learning.enabled'}
 _ARRAYS = {'hysteresis.weights', 'hysteresis.thresholds', 'two_dof.fir_taps',
@@ -189,6 +197,8 @@ def config_from_values(values: ParamValues) -> ChainConfig:
         lead_enabled=values['lead.enabled'],
         lead=LeadParams(_number(values, 'lead.zero_hz'), _number(values, 'lead.pole_hz'),
                         _number(values, 'lead.lowpass_hz')),
+        lag_enabled=values['lag.enabled'],
+        lag=LagParams(_number(values, 'lag.zero_hz'), _number(values, 'lag.pole_hz')),
         kp=_number(values, 'pi.kp'), ki=_number(values, 'pi.ki'),
         limits=VoltageLimits(_number(values, 'limits.voltage_min_v'),
                              _number(values, 'limits.voltage_max_v'),

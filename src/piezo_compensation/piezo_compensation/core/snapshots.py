@@ -23,6 +23,8 @@ class ChainState:
     inverse: tuple[float, ...]               # operator outputs of the inverse P-I
     notch: tuple[float, float]
     lead: tuple[float, float]
+    lag: tuple[float, float]
+    lag_bypassed: bool                       # during a learning run
     pi: tuple[float, float, bool]            # integral, last error, frozen
     limiter: tuple[float, bool, bool, bool]  # last voltage, saturated high / low, slew limited
     outputs: tuple[float, float, float, float, float]   # reference, error, PI, notch, voltage

@@ -7,9 +7,10 @@ Prints plant gain margins with and without the notch, the paper's Table 1 gains 
 automatic tuning (largest bandwidth with GM >= 7 dB, PM >= 45 deg), for the continuous
 model and for the discrete loop at --rate-hz (ZOH + one sample of computation delay), and
 the best feedback at the same margins on the discrete loop: of PI, PI + notch, PI + lead
-and PI + lead + notch, the one of largest tracking bandwidth (``lead.py``; not in the paper).
+and PI + lead + notch, the one of largest tracking bandwidth (``lead.py``), with a lag on
+the error placed a decade below its crossover (``lag.py``): neither is in the paper.
 The YAML is a ROS parameter file with notch.* and pi.* of the with-notch design (the
-paper's; ``--feedback best``: the best one, lead.* included), and two_dof.fir_taps: the
+paper's; ``--feedback best``: the best one, lead.* and lag.* included), and two_dof.fir_taps: the
 stable inverse of the model for 2-DOF tracking (feedforward.py; enable it with
 two_dof.enabled), and the learning's loop model: learning.plant_taps (the model as the loop
 sees it) and learning.cutoff_hz (where the update converges for the model's gain +-10 % and
@@ -21,6 +22,7 @@ import json
 import sys
 
 from ..core import design, feedforward
+from ..core.lag import LagParams
 from ..core.lead import LeadParams
 from ..core.models import load_model
 from ..core.notch import NotchParams
@@ -113,9 +115,18 @@ def run_design(model, rate_hz, gm_min_db=7.0, pm_min_deg=45.0, notch_width=None)
 
 
 def best_feedback(model, notch, rate_hz, discrete, gm_min_db, pm_min_deg):
-    """The feedback of largest tracking bandwidth on the discrete loop at the same margins:
-    PI and PI + notch as tuned in ``discrete``, PI + lead and PI + lead + notch tuned here
-    (``design.autotune_lead``). Returns the pick with every candidate's bandwidth."""
+    """The best feedback on the discrete loop at the same margins: of PI and PI + notch as
+    tuned in ``discrete``, PI + lead and PI + lead + notch tuned here
+    (``design.autotune_lead``), the one of largest tracking bandwidth; then a lag on its
+    error placed a decade below its crossover and the PI tuned again with it
+    (``design.autotune_lag``), kept when gains meet the margins. Returns the pick with every
+    candidate's bandwidth, and what the lag changed (``without_lag``, ``s_at_hz``).
+
+    The lag is not chosen by bandwidth: the |S| < -3 dB point only falls with it (204 ->
+    185 Hz on the simulated stage's identified model at 20 kHz), while |S| falls 18x at
+    1 Hz and 3x at 10 Hz, where a first-sight run's error is; offline, first sight 0.0074 /
+    0.042 / 0.197 / 0.367 % at 1 / 10 / 50 / 100 Hz without it, 0.0061 / 0.034 / 0.207 /
+    0.396 % with it."""
     options = [('PI', discrete['without_notch'], False, None)]
     if discrete['with_notch'] is not None:
         options.append(('PI + notch', discrete['with_notch'], True, None))
@@ -132,9 +143,35 @@ def best_feedback(model, notch, rate_hz, discrete, gm_min_db, pm_min_deg):
     name, tuned, with_notch, lead = max(options, key=lambda o: o[1]['tracking_bandwidth_hz'])
     keep = ('kp', 'ki', 'gain_margin_db', 'phase_margin_deg', 'bandwidth_hz',
             'tracking_bandwidth_hz', 's_at_1hz_max')
-    return {'structure': name, **{k: tuned[k] for k in keep}, 'notch_enabled': with_notch,
-            'lead_enabled': lead is not None, 'lead': lead,
+    used_notch = notch if with_notch else None
+    lead_p = None if lead is None else LeadParams(**lead)
+    best = {'structure': name, **{k: tuned[k] for k in keep}, 'notch_enabled': with_notch,
+            'lead_enabled': lead is not None, 'lead': lead, 'lag_enabled': False, 'lag': None,
             'candidates': {o[0]: o[1]['tracking_bandwidth_hz'] for o in options}}
+    before = design.sensitivity_at(model, tuned['kp'], tuned['ki'], used_notch, lead_p, None,
+                                   rate_hz, LAG_REPORT_HZ)
+    try:
+        lg = design.autotune_lag(model, used_notch, lead_p, rate_hz, tuned['kp'], tuned['ki'],
+                                 gm_min_db, pm_min_deg)
+    except ValueError as exc:
+        best['lag_refused'] = str(exc)
+        return best
+    with_lag = _tuned(lg.pi)
+    after = design.sensitivity_at(model, lg.pi.kp, lg.pi.ki, used_notch, lead_p, lg.lag,
+                                  rate_hz, LAG_REPORT_HZ)
+    best['candidates'][f'{name} + lag'] = with_lag['tracking_bandwidth_hz']
+    best['without_lag'] = {**{k: tuned[k] for k in keep},
+                           's_at_hz': dict(zip(LAG_REPORT_KEYS, map(float, before)))}
+    best.update({k: with_lag[k] for k in keep}, structure=f'{name} + lag', lag_enabled=True,
+                lag={'zero_hz': lg.lag.zero_hz, 'pole_hz': lg.lag.pole_hz},
+                lag_crossover_hz=lg.crossover_hz,
+                s_at_hz=dict(zip(LAG_REPORT_KEYS, map(float, after))))
+    return best
+
+
+# |S| reported with and without the lag, where the feedforward's residual lives
+LAG_REPORT_HZ = (1.0, 10.0, 50.0, 100.0)
+LAG_REPORT_KEYS = tuple(f'{f:g}' for f in LAG_REPORT_HZ)
 
 
 def run_two_dof(model, rate_hz, preview_samples, cutoff_hz, stop_hz):
@@ -148,10 +185,11 @@ def run_learning(model, rate_hz, d, notch, learning_gain):
     """The learning's loop model for the feedback ``d``: the plant as taps (the identified
     delay in them) and the cut-off where the update converges for the robustness set
     (``design.learning_cutoff``). Returns (plant taps, report dict)."""
-    lead = d.get('lead')
+    lead, lag = d.get('lead'), d.get('lag')
     cut = design.learning_cutoff(model, d['kp'], d['ki'], notch,
                                  None if lead is None else LeadParams(**lead), rate_hz,
-                                 learning_gain)
+                                 learning_gain,
+                                 lag_params=None if lag is None else LagParams(**lag))
     taps, err = design.plant_taps(model, rate_hz)
     return taps, {'cutoff_hz': cut.cutoff_hz, 'limited_by': cut.limited_by,
                   'worst_contraction': cut.worst_contraction, 'learning_gain': learning_gain,
@@ -177,7 +215,7 @@ def main(argv=None):
     ap.add_argument('--feedback', choices=('paper', 'best'), default='paper',
                     help="what --out holds: 'paper' (PI + notch, as in the paper) or 'best' "
                          '(of PI, PI + notch, PI + lead, PI + lead + notch, the largest '
-                         'tracking bandwidth at the same margins)')
+                         'tracking bandwidth at the same margins, with its lag)')
     ap.add_argument('--learning-gain', type=float, default=0.9,
                     help='learning.gain the cut-off is designed for (the node default 0.9)')
     ap.add_argument('--json', action='store_true', help='one JSON document on stdout')
@@ -220,6 +258,10 @@ def _write_parameters(a, notch, out, fir, d, plant):
     values['lead.enabled'] = lead is not None
     if lead is not None:
         values.update({f'lead.{k}': v for k, v in lead.items()})
+    lag = d.get('lag') if a.feedback == 'best' else None
+    values['lag.enabled'] = lag is not None
+    if lag is not None:
+        values.update({f'lag.{k}': v for k, v in lag.items()})
     if a.feedback == 'best' and not d['notch_enabled']:
         values = {'notch.enabled': False, **values}
         what = f"{d['structure']} (the best feedback at the same margins)"
@@ -279,10 +321,17 @@ def _print_summary(a, notch, out):
     lead = '' if b['lead'] is None else (
         f", lead zero {b['lead']['zero_hz']:.0f} Hz, pole {b['lead']['pole_hz']:.0f} Hz"
         + (f", low-pass {b['lead']['lowpass_hz']:.0f} Hz" if b['lead']['lowpass_hz'] else ''))
+    if b.get('lag'):
+        lead += f", lag zero {b['lag']['zero_hz']:.1f} Hz, pole {b['lag']['pole_hz']:.2f} Hz"
     print(f"best feedback at the same margins: {b['structure']}: kp {b['kp']:.3f}, ki "
           f"{b['ki']:.1f}{lead}; GM {b['gain_margin_db']:.2f} dB, PM "
           f"{b['phase_margin_deg']:.1f} deg, |S| < -3 dB to {b['tracking_bandwidth_hz']:.1f} Hz"
           ' (' + ', '.join(f'{k} {v:.0f} Hz' for k, v in b['candidates'].items()) + ')')
+    if b.get('lag'):
+        s0, s1 = b['without_lag']['s_at_hz'], b['s_at_hz']
+        print('  the lag (a decade below the crossover, '
+              f"{b['lag_crossover_hz']:.0f} Hz): |S| at " + ', '.join(
+                  f'{f} Hz {s0[f]:.4f} -> {s1[f]:.4f}' for f in s1))
     t = out['two_dof']
     print(f"2-DOF inverse: {t['taps']} taps, preview {t['preview_samples']} samples "
           f"({t['preview_samples'] / a.rate_hz * 1e3:.1f} ms), full gain to {t['cutoff_hz']:g} "
