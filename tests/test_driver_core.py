@@ -218,3 +218,78 @@ def test_bad_driver_configuration_is_refused():
                     (dict(max_bad_reads=0), 'max_bad_reads')):
         with pytest.raises(ValueError, match=why):
             DriverConfig(**kw).validated()
+
+
+# ---------------------------------------------------------------- state as a value
+def _globals_in(blob):
+    """Every class or function a pickle names: what unpickling it would build."""
+    import pickletools
+    names, strings = set(), []
+    for op, arg, _ in pickletools.genops(blob):
+        if op.name in ('SHORT_BINUNICODE', 'BINUNICODE', 'UNICODE'):
+            strings.append(arg)
+        elif op.name == 'STACK_GLOBAL':
+            names.add(f'{strings[-2]}.{strings[-1]}')
+        elif op.name == 'GLOBAL':
+            names.add(arg.replace(' ', '.'))
+    return names
+
+
+def _sim_backend():
+    from piezo_sim.driver_backend import SimBackend
+    return SimBackend(10000.0)
+
+
+@pytest.mark.parametrize('make_backend', [lambda: FakeBackend(log_limit=None), _sim_backend],
+                         ids=['fake', 'sim'])
+def test_a_core_rebuilt_from_its_snapshot_goes_on_as_the_original(make_backend):
+    """N samples in (a latched and reset fault, injected faults pending), snapshot, rebuild
+    on a new backend from the snapshot alone, open it: the next M samples and writes are the
+    original's, bit for bit. The snapshot is data: it names no backend, core or device."""
+    import pickle
+    clock = FakeClock()
+    core = DriverCore(DriverConfig(rate_hz=10000.0, watchdog_timeout_s=1.0), make_backend(),
+                      clock=clock, sleep=clock.sleep)
+    core.configure()
+    core.activate()
+
+    def step(c, k):
+        c.on_command(40.0 + 20.0 * math.sin(k / 50.0), clock())
+        s = c.tick(clock())
+        return None if s is None else (s.position_m, s.code, c.voltage_v)
+    for k in range(3000):
+        step(core, k)
+        clock.t += 1e-4
+    core.latch_fault('test')
+    for k in range(50):
+        step(core, k)
+    core.reset_fault()
+    for k in range(3000, 4000):
+        step(core, k)
+    blob = pickle.dumps(core.snapshot())
+    named = _globals_in(blob)
+    assert not any(n.endswith(('Backend', 'DriverCore', 'PiezoStagePlant', 'OutputLimiter',
+                               'Generator', 'PCG64')) for n in named), named
+    twin = DriverCore.from_snapshot(pickle.loads(blob), clock=clock, sleep=clock.sleep)
+    assert type(twin.backend) is type(core.backend) and twin.backend is not core.backend
+    twin.backend.open()
+    for k in range(4000, 9000):
+        assert step(twin, k) == step(core, k), k
+        clock.t += 1e-4
+    assert twin.n == core.n and twin.voltage_v == core.voltage_v
+
+
+def test_a_backend_that_cannot_be_rebuilt_is_refused_before_the_loop_process_starts():
+    from piezo_compensation.core.control_loop import ControlLoop
+    from piezo_compensation.core.parameters import default_values, settings_from_values
+    from piezo_runtime.loop_process import LoopOptions, LoopProcess
+
+    class Opaque(FakeBackend):
+        def construction_args(self):
+            return None
+    core, backend, _ = make_core(Opaque())
+    core.configure()
+    loop = ControlLoop(settings_from_values({**default_values(), 'lockstep': False}), False)
+    with pytest.raises(RuntimeError, match='cannot take the device.*construction_args'):
+        LoopProcess(core, loop, LoopOptions(2000.0, priority=0))
+    assert backend.is_open, 'refused before anything: the device stays with the node'

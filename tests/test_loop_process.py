@@ -204,13 +204,17 @@ def test_a_request_the_loop_process_does_not_know_is_refused_by_name():
         proc.stop()
 
 
-def test_the_loop_process_carries_the_loop_only_no_scipy_nor_python_control():
-    """Settings changed (notch, lead, limits rebuilt there), a trajectory and a learning run
-    started (prepared in this process) and a table saved: the loop process has still
-    imported neither scipy nor python-control (seconds and ~100 MB each; an import between
-    two ticks would stall the loop)."""
-    lead = {'lead.enabled': True, 'lead.zero_hz': 800.0, 'lead.pole_hz': 1600.0}
-    proc, core, loop = _start(**lead)
+@pytest.mark.parametrize('backend', ['fake', 'sim'])
+def test_the_loop_process_carries_the_loop_only_no_scipy_nor_python_control(backend):
+    """Settings changed (notch, lead, lag, limits rebuilt there), a trajectory and a learning
+    run started (prepared in this process) and a table saved, on the fake backend and on the
+    simulated stage (its plant rebuilt there from its parameters and state): the loop
+    process has still imported neither scipy nor python-control (seconds and ~100 MB each;
+    an import between two ticks would stall the loop)."""
+    from piezo_sim.driver_backend import SimBackend
+    lead = {'lead.enabled': True, 'lead.zero_hz': 800.0, 'lead.pole_hz': 1600.0,
+            'lag.enabled': True, 'lag.zero_hz': 20.0, 'lag.pole_hz': 1.0}
+    proc, core, loop = _start(SimBackend(RATE) if backend == 'sim' else None, **lead)
     try:
         loop.set_setpoint(30e-6)
         assert _wait(lambda: core.n.samples > 1000)

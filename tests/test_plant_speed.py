@@ -92,12 +92,15 @@ def test_fast_step_equals_the_plain_formulation(rate_hz):
     assert fast._play == pytest.approx(ref._play, abs=1e-15)
 
 
-def test_a_pickled_plant_goes_on_with_the_same_samples():
-    """The driver hands the sim backend to its loop process by pickling."""
-    import pickle
+def test_a_plant_rebuilt_from_its_state_goes_on_with_the_same_samples():
+    """The driver hands the sim backend to its loop process as data (parameters and
+    ``state()``): the stage goes on where it was, not from rest."""
     a = PiezoStagePlant(PlantParams(rate_hz=10000.0))
     for c in _commands(10000.0)[:5000]:
         a.step(c)
-    b = pickle.loads(pickle.dumps(a))
+    b = PiezoStagePlant(PlantParams(rate_hz=10000.0))
+    b.restore(a.state())
     for c in _commands(10000.0)[5000:8000]:
         assert a.step(c) == b.step(c)
+    with pytest.raises(ValueError, match='other parameters'):
+        PiezoStagePlant(PlantParams(hysteresis_operators=12)).restore(a.state())

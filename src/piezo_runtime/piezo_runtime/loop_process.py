@@ -4,9 +4,10 @@ Why: in the driver's process the loop's thread shares the GIL with the executor;
 publish, callback and timer of the nodes then delays a tick (measured: 2-7 % of the ticks
 missed at 10 kHz with a recorder running, against 0.05 % for the same loop alone in a
 SCHED_FIFO process beside the same load). Here the loop owns a process: the driver node
-hands it the configured :class:`DriverCore` (device closed, reopened there, by pickling)
-and the compensation node's control loop as a snapshot (``ControlLoop.snapshot``: plain
-data, rebuilt there), and gets both back, in the state they reached, when the loop stops.
+hands it the configured :class:`DriverCore` and the compensation node's control loop as
+snapshots (``DriverCore.snapshot``, ``ControlLoop.snapshot``: plain data, rebuilt there;
+the backend as its class, construction arguments and state, the device opened there), and
+gets both back the same way, in the state they reached, when the loop stops.
 While it runs the nodes talk to it through:
 
 - a shared memory mapping (``memfd``): the :class:`SampleRing` every sample goes into,
@@ -101,6 +102,10 @@ class LoopProcess:
 
     def __init__(self, core: DriverCore, loop: ControlLoop, opts: LoopOptions,
                  start_timeout_s: float = 30.0) -> None:
+        try:
+            core_state = core.snapshot()         # first: a refusal leaves everything as it was
+        except ValueError as exc:
+            raise RuntimeError(f'the loop process cannot take the device: {exc}') from None
         self.opts = opts
         self.period_s = 1.0 / opts.rate_hz
         self.learning_reports: deque[Any] = deque(maxlen=1000)
@@ -133,7 +138,7 @@ class LoopProcess:
             theirs.close()
             os.close(mem_fd)
         try:
-            self._conn.send((core, loop.snapshot(), opts))
+            self._conn.send((core_state, loop.snapshot(), opts))
             reply = self._wait(lambda m: m[0] in ('ready', 'failed'), start_timeout_s)
         except (OSError, EOFError, TimeoutError, pickle.PicklingError, AttributeError,
                 TypeError) as exc:           # the last three: a state that does not pickle
@@ -265,9 +270,10 @@ class LoopProcess:
             self._take_back(msg)
 
     def _take_back(self, msg: tuple) -> None:
-        """The core as the loop process left it and the control loop rebuilt from its
-        snapshot (state as a value: the next samples are those it would have stepped)."""
-        self.returned = (msg[1], ControlLoop.from_snapshot(msg[2]))
+        """The core and the control loop rebuilt from the snapshots the loop process left
+        (state as a value: the next samples are those it would have stepped; the device
+        closed, for the node to open)."""
+        self.returned = (DriverCore.from_snapshot(msg[1]), ControlLoop.from_snapshot(msg[2]))
 
     def _abandon(self, timeout_s: float = 5.0) -> None:
         try:

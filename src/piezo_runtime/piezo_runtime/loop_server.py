@@ -244,7 +244,8 @@ def _child_main(sock_fd: int, mem_fd: int, parent_pid: int) -> None:
     if libc is not None:
         libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
     conn = Connection(sock_fd)
-    core, snapshot, opts = conn.recv()
+    core_state, snapshot, opts = conn.recv()
+    core = DriverCore.from_snapshot(core_state)        # the backend rebuilt, opened below
     loop = ControlLoop.from_snapshot(snapshot)
     size = Shared.nbytes(opts.ring_size)
     mem = mmap.mmap(mem_fd, size)
@@ -287,7 +288,7 @@ def _hand_back(conn: Connection, server: _Server, core: DriverCore, loop: Any) -
         server.write_status()
         core.backend.close()
         try:
-            conn.send(('stopped', core, loop.snapshot()))
+            conn.send(('stopped', core.snapshot(), loop.snapshot()))
         except (OSError, pickle.PicklingError):
             pass
 

@@ -19,19 +19,25 @@ from typing import Any
 
 from piezo_stage_driver.backends.base import BackendError, FullScaleBackend
 
-from .plant import PiezoStagePlant, PlantParams
+from .plant import PiezoStagePlant, PlantOutput, PlantParams
 
 
 class SimBackend(FullScaleBackend):
     def __init__(self, rate_hz: float, dac_bits: int = 16, dac_full_scale_v: float = 10.0,
                  adc_bits: int = 16, adc_full_scale_v: float = 10.0,
                  amplifier_gain: float = 15.0, sensor_gain_m_per_v: float = 7.5e-6,
-                 seed: int = 0) -> None:
+                 seed: int = 0, vibration_discrete: Any = None) -> None:
         self.plant = PiezoStagePlant(PlantParams(
             rate_hz=rate_hz, dac_bits=dac_bits, dac_full_scale_v=dac_full_scale_v,
             adc_bits=adc_bits, adc_full_scale_v=adc_full_scale_v,
             amplifier_gain=amplifier_gain, sensor_gain_m_per_v=sensor_gain_m_per_v,
-            seed=seed))
+            seed=seed), vibration_discrete)
+        # what builds it again in the loop process, the discretised model included: there
+        # scipy, which discretises it, is not loaded
+        self._args = dict(rate_hz=rate_hz, dac_bits=dac_bits, dac_full_scale_v=dac_full_scale_v,
+                          adc_bits=adc_bits, adc_full_scale_v=adc_full_scale_v,
+                          amplifier_gain=amplifier_gain, sensor_gain_m_per_v=sensor_gain_m_per_v,
+                          seed=seed, vibration_discrete=self.plant.discrete_vibration())
         super().__init__(dac_bits, dac_full_scale_v, adc_bits, adc_full_scale_v)
         self._gain = amplifier_gain
         self.held_dac_v = 0.0
@@ -89,6 +95,26 @@ class SimBackend(FullScaleBackend):
 
     def read_back_voltage(self) -> float:
         return self.held_dac_v
+
+    def construction_args(self) -> dict[str, Any]:
+        return dict(self._args)
+
+    def state(self) -> tuple:
+        """The plant's state, what the DAC holds and the reading it gives, the injected
+        faults still to come."""
+        o = self._out
+        return (self.plant.state(), self.held_dac_v,
+                (o.position_m, o.sensor_voltage_v, o.adc_saturated, o.piezo_voltage_v),
+                self._write_failures, self._adc_mode, self._adc_left,
+                getattr(self, '_last_reading', None))
+
+    def restore(self, state: tuple) -> None:
+        plant, self.held_dac_v, out, self._write_failures, self._adc_mode, self._adc_left, \
+            last = state
+        self.plant.restore(plant)
+        self._out = PlantOutput(*out)
+        if last is not None:
+            self._last_reading = last
 
 
 def create_backend(p: Mapping[str, Any]) -> SimBackend:

@@ -23,7 +23,6 @@ from dataclasses import dataclass
 from operator import mul
 
 import numpy as np
-from scipy import signal
 
 
 def paper_vibration_zpk():
@@ -111,12 +110,19 @@ class PiezoStagePlant:
     # ~150 us, a missed tick every 0.4 s; the generator's stream is the same either way.
     NOISE_BLOCK = 256
 
-    def __init__(self, params=PlantParams()):
+    def __init__(self, params=PlantParams(), vibration_discrete=None):
+        """``vibration_discrete``: (A, B, C, D) of ``discrete_vibration()`` for these
+        parameters, given when the plant is rebuilt elsewhere (the driver's loop process),
+        where scipy, which discretises it, must not be loaded."""
         self.p = params
-        self._build()
+        self._build(vibration_discrete)
         self.reset()
 
-    def _build(self):
+    def discrete_vibration(self):
+        """(A, B, C, D) of the vibration model at the plant's rate, as nested tuples."""
+        return (tuple(tuple(row) for row in self._A), tuple(self._B), tuple(self._C), self._D)
+
+    def _build(self, vibration_discrete=None):
         p = self.p
         n = p.hysteresis_operators
         self._r = [p.hysteresis_threshold_max * j / (n - 1) for j in range(n)]
@@ -139,7 +145,12 @@ class PiezoStagePlant:
         self._dac_max_code = 2 ** p.dac_bits - 1
         self._adc_lsb = p.adc_full_scale_v / (2 ** p.adc_bits - 1)
         self._adc_max_code = 2 ** p.adc_bits - 1
-        if p.vibration_enabled:
+        if p.vibration_enabled and vibration_discrete is not None:
+            a, b, c, d = vibration_discrete
+            self._A = [[float(v) for v in row] for row in a]
+            self._B, self._C, self._D = [float(v) for v in b], [float(v) for v in c], float(d)
+        elif p.vibration_enabled:
+            from scipy import signal     # here: a plant rebuilt from its matrices needs none
             z = np.asarray(p.vibration_zeros) * p.vibration_frequency_scale
             pl = np.asarray(p.vibration_poles) * p.vibration_frequency_scale
             num = np.real(np.poly(z))
@@ -158,16 +169,23 @@ class PiezoStagePlant:
         return linear_dynamics(self._creep_a, self._creep_g, self._creep_norm, self._A,
                                self._B, self._C, self._D)
 
-    def __getstate__(self):
-        # the generated update is code, not data: rebuilt from A and B on unpickling (the
-        # driver hands the sim backend to its loop process by pickling)
-        state = self.__dict__.copy()
-        del state['_linear']
-        return state
+    def state(self):
+        """What the next samples depend on beyond the parameters, as plain data: the play
+        operators, the creep and vibration states, the noise generator and its block. The
+        driver's loop process rebuilds the sim backend from its parameters and this
+        (``SimBackend.restore``), so the stage goes on where it was, not from rest."""
+        return (tuple(self._play), tuple(self._creep), tuple(self._x),
+                self._rng.bit_generator.state, tuple(self._noise), self._noise_i, self.k,
+                getattr(self, 'true_position_m', 0.0))
 
-    def __setstate__(self, state):
-        self.__dict__.update(state)
-        self._linear = self._make_linear()
+    def restore(self, state):
+        """The state of ``state()`` on a plant of the same parameters."""
+        play, creep, x, rng, noise, self._noise_i, self.k, self.true_position_m = state
+        if (len(play), len(creep), len(x)) != (len(self._play), len(self._creep), len(self._x)):
+            raise ValueError('a plant state of other parameters')
+        self._play, self._creep, self._x, self._noise = \
+            list(play), list(creep), list(x), list(noise)
+        self._rng.bit_generator.state = rng
 
     def _hysteresis_major_top(self):
         # Output of the hysteresis core at full input after a monotonic rise from 0.

@@ -13,11 +13,11 @@ included, because each of them goes through the same limiter one sample at a tim
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 
 from piezo_common.limits import OutputLimiter, VoltageLimits
 
-from .backends import Backend, BackendError
+from .backends import Backend, BackendError, BackendHandover, handover, rebuild
 from .calibration import NonFiniteVoltageError
 
 UNCONFIGURED, INACTIVE, ACTIVE = 'unconfigured', 'inactive', 'active'
@@ -69,6 +69,24 @@ class DriverCounters:
     faults: int = 0
 
 
+@dataclass(frozen=True)
+class DriverCoreState:
+    """A :class:`DriverCore` as data (``DriverCore.snapshot``): what its next samples
+    depend on, and its backend as a ``BackendHandover`` (never an open device: whoever
+    rebuilds it opens it where it is used, the driver's loop process)."""
+
+    config: DriverConfig
+    backend: BackendHandover
+    lifecycle: str
+    fault_reason: str
+    counters: tuple[tuple[str, int], ...]
+    limiter: tuple[float, bool, bool, bool] | None     # None before configure
+    command_v: float | None
+    last_command_s: float | None                       # time.monotonic(): one clock per host
+    failed_in_row: int
+    bad_in_row: int
+
+
 class Sample:
     """One ADC reading, reused: the hot path fills it, it does not allocate."""
 
@@ -97,6 +115,30 @@ class DriverCore:
         self._failed_in_row = 0
         self._bad_in_row = 0
         self._sample = Sample()
+
+    # ------------------------------------------------------------ state as a value
+    def snapshot(self) -> DriverCoreState:
+        """The core as data; ValueError if its backend cannot be built elsewhere."""
+        lim = self.limiter
+        return DriverCoreState(self.cfg, handover(self.backend), self.state, self.fault_reason,
+                               tuple(asdict(self.n).items()),
+                               None if lim is None else lim.state(), self._command_v,
+                               self._last_command_s, self._failed_in_row, self._bad_in_row)
+
+    @classmethod
+    def from_snapshot(cls, s: DriverCoreState, clock: Callable[[], float] = time.monotonic,
+                      sleep: Callable[[float], None] = time.sleep) -> 'DriverCore':
+        """A core whose next samples are those of the core ``s`` was taken from, on its
+        backend rebuilt and still closed (``open()`` it where it is used)."""
+        core = cls(s.config, rebuild(s.backend), clock, sleep)
+        core.state, core.fault_reason = s.lifecycle, s.fault_reason
+        core.n = DriverCounters(**dict(s.counters))
+        if s.limiter is not None:
+            core.limiter = OutputLimiter(s.config.limits, core.ts, initial_v=s.limiter[0])
+            core.limiter.restore(s.limiter)
+        core._command_v, core._last_command_s = s.command_v, s.last_command_s
+        core._failed_in_row, core._bad_in_row = s.failed_in_row, s.bad_in_row
+        return core
 
     # ------------------------------------------------------------ lifecycle
     @property

@@ -149,7 +149,6 @@ class DriverNode(LifecycleNode):
         # tests inject a backend instance; otherwise the `backend` parameter picks one
         self._backend_factory = backend_factory
         self.core = None
-        self.backend = None
         self._timer = None
         self._schedule = None
         self.runtime: LoopHost | None = None   # the fast loop (attach_runtime)
@@ -227,9 +226,9 @@ class DriverNode(LifecycleNode):
             return TransitionCallbackReturn.FAILURE
         self.rate_check.ask()
         try:
-            self.backend = (self._backend_factory(values) if self._backend_factory
-                            else backends.create(values['backend'], values))
-            self.core = DriverCore(config_from(values), self.backend)
+            backend = (self._backend_factory(values) if self._backend_factory
+                       else backends.create(values['backend'], values))
+            self.core = DriverCore(config_from(values), backend)
             self.core.configure()
         except (ValueError, backends.BackendError, OSError) as exc:
             self.get_logger().error(f'configure failed: {exc}')

@@ -3,4 +3,14 @@ fake). Other packages add theirs through the entry point group ``piezo_stage_dri
 (piezo_sim registers ``sim``)."""
 
 from . import fake, iio  # noqa: F401  (registration side effect)
-from .base import ENTRY_POINT_GROUP, Backend, BackendError, create, names, register  # noqa: F401
+from .base import (  # noqa: F401  (the package's interface)
+    ENTRY_POINT_GROUP,
+    Backend,
+    BackendError,
+    BackendHandover,
+    create,
+    handover,
+    names,
+    rebuild,
+    register,
+)

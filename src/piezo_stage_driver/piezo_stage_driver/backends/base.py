@@ -13,7 +13,9 @@ parameter then selects it by name. See the README, "Adding a backend".
 """
 
 import abc
+import importlib
 from collections.abc import Callable, Mapping
+from dataclasses import dataclass
 from importlib.metadata import EntryPoint, entry_points
 from typing import Any
 
@@ -52,6 +54,20 @@ class Backend(abc.ABC):
     def close(self) -> None:
         """Release the device. The DAC keeps its last value: write the safe voltage first."""
 
+    # ------------------------------------------------------------ as data (``handover``)
+    def construction_args(self) -> dict[str, Any] | None:
+        """The keyword arguments that build this backend again with its class, as plain
+        data; None (the default): it cannot be built in another process."""
+        return None
+
+    def state(self) -> Any:
+        """What the backend holds that the device does not (a simulated stage's plant, a
+        fake's write log), as plain data; None for a real device, which holds its own."""
+        return None
+
+    def restore(self, state: Any) -> None:  # noqa: B027 - optional: a device holds its own
+        """Take ``state`` (of ``state()``) on a backend built from the same arguments."""
+
 
 class FullScaleBackend(Backend):
     """A backend whose converters are given by resolution and full scale (the fake and the
@@ -75,6 +91,39 @@ class FullScaleBackend(Backend):
         if not self.is_open:
             raise BackendError('write on a closed device')
         return self.dac.code(dac_v)
+
+
+@dataclass(frozen=True)
+class BackendHandover:
+    """A backend as data, to be built again where it is used (the driver's loop process):
+    its class by import path, its construction arguments, its ``state()``. Never a device:
+    the receiver opens it."""
+
+    factory: str                              # 'package.module:Class'
+    kwargs: tuple[tuple[str, Any], ...]
+    state: Any = None
+
+
+def handover(backend: Backend) -> BackendHandover:
+    """``backend`` as a :class:`BackendHandover`; ValueError if it cannot be built again
+    elsewhere (its class gives no ``construction_args``)."""
+    args = backend.construction_args()
+    cls = type(backend)
+    if args is None:
+        raise ValueError(f'the {cls.__name__} backend cannot be handed to another process: '
+                         'it gives no construction_args()')
+    return BackendHandover(f'{cls.__module__}:{cls.__qualname__}', tuple(sorted(args.items())),
+                           backend.state())
+
+
+def rebuild(h: BackendHandover) -> Backend:
+    """The backend of ``h``, closed, in the state it was handed over in."""
+    module, _, name = h.factory.partition(':')
+    cls = getattr(importlib.import_module(module), name)
+    backend = cls(**dict(h.kwargs))
+    if h.state is not None:
+        backend.restore(h.state)
+    return backend
 
 
 def register(name: str, factory: BackendFactory) -> None:

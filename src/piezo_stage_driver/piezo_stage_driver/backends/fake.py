@@ -25,6 +25,11 @@ class FakeBackend(FullScaleBackend):
                  initial_dac_v: float = 0.0, sensor_offset_v: float = 0.1,
                  log_limit: int | None = None) -> None:
         super().__init__(dac_bits, dac_full_scale_v, adc_bits, adc_full_scale_v)
+        self._args = dict(dac_bits=dac_bits, dac_full_scale_v=dac_full_scale_v,
+                          adc_bits=adc_bits, adc_full_scale_v=adc_full_scale_v,
+                          amplifier_gain=amplifier_gain, sensor_gain_m_per_v=sensor_gain_m_per_v,
+                          loopback_m_per_v=loopback_m_per_v, initial_dac_v=initial_dac_v,
+                          sensor_offset_v=sensor_offset_v, log_limit=log_limit)
         self._adc_v_per_dac_v = amplifier_gain * loopback_m_per_v / sensor_gain_m_per_v
         self.sensor_offset_v = sensor_offset_v
         self.held_dac_v = initial_dac_v     # survives close(): a real DAC holds its value
@@ -64,6 +69,20 @@ class FakeBackend(FullScaleBackend):
 
     def read_back_voltage(self) -> float:
         return self.held_dac_v
+
+    def construction_args(self) -> dict[str, Any]:
+        return dict(self._args)
+
+    def state(self) -> tuple:
+        """What the DAC holds, the write log, the injected faults."""
+        return (self.held_dac_v, tuple(self.log), self.write_failures, self.adc_mode,
+                self._frozen)
+
+    def restore(self, state: tuple) -> None:
+        held, log, self.write_failures, self.adc_mode, self._frozen = state
+        self.held_dac_v = held
+        self.log.clear()
+        self.log.extend(log)
 
 
 def _factory(p: Mapping[str, Any]) -> FakeBackend:

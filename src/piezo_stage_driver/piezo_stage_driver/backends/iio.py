@@ -35,6 +35,10 @@ class IioBackend(Backend):
         self._out_fd: int | None = None
         self._in_fd: int | None = None
         self._truncate = not os.path.realpath(device_path).startswith('/sys/')
+        self._args = dict(device_path=device_path, dac_channel=self.dac_channel,
+                          adc_channel=self.adc_channel, dac_bits=int(dac_bits),
+                          dac_full_scale_v=float(dac_full_scale_v), adc_bits=int(adc_bits),
+                          adc_full_scale_v=float(adc_full_scale_v))
 
     def _converter(self, direction: str, channel: int, bits: int, full_scale_v: float
                    ) -> LinearConverter:
@@ -103,6 +107,11 @@ class IioBackend(Backend):
                 except OSError:
                     pass
         self._out_fd = self._in_fd = None
+
+    def construction_args(self) -> dict[str, Any]:
+        """The device path and channels: the loop process opens the files itself (the
+        device holds its state: ``state()`` stays None)."""
+        return dict(self._args)
 
 
 def _factory(p: Mapping[str, Any]) -> IioBackend:
