@@ -150,7 +150,7 @@ class PiezoStagePlant:
             self._A = [[float(v) for v in row] for row in a]
             self._B, self._C, self._D = [float(v) for v in b], [float(v) for v in c], float(d)
         elif p.vibration_enabled:
-            from scipy import signal     # here: a plant rebuilt from its matrices needs none
+            from scipy import signal  # here: a plant rebuilt from its matrices needs none
             z = np.asarray(p.vibration_zeros) * p.vibration_frequency_scale
             pl = np.asarray(p.vibration_poles) * p.vibration_frequency_scale
             num = np.real(np.poly(z))
