@@ -106,20 +106,24 @@ class LoopLoad:
         """CPU per tick over the last window: tick, spin, sleep and what runs between."""
         return self.share * self.period_s
 
+    @property
+    def rest_per_tick_s(self) -> float:
+        """CPU per period outside the tick: spin, sleep (the timer's own cost) and the rest."""
+        return self.cpu_per_tick_s - self.tick_cost_mean_s
+
     def describe(self) -> str:
-        other = self.cpu_per_tick_s - self.tick_cost_mean_s
         return (f'the loop used {self.share * 100:.0f} % of a CPU at '
                 f'{1.0 / self.period_s:g} Hz ({self.cpu_per_tick_s * 1e6:.1f} us a period: '
                 f'tick {self.tick_cost_mean_s * 1e6:.1f} us mean, '
                 f'{self.tick_cost_max_s * 1e6:.1f} us max; spin (up to {self.spin_s * 1e6:g} us), '
-                f'sleep and the rest {other * 1e6:.1f} us; period {self.period_s * 1e6:.1f} us)')
+                f'sleep and the rest {self.rest_per_tick_s * 1e6:.1f} us; '
+                f'period {self.period_s * 1e6:.1f} us)')
 
     def start_refusal(self) -> str:
         """After the first window: why the rate does not fit, or ''."""
         if not self.share > MAX_START_SHARE:
             return ''
-        fits = highest_rate_that_fits(self.tick_cost_mean_s,
-                                      self.cpu_per_tick_s - self.tick_cost_mean_s)
+        fits = highest_rate_that_fits(self.tick_cost_mean_s, self.rest_per_tick_s)
         hint = (f'; about {fits:g} Hz should fit (pick it with rate_hz; `make bench` measures '
                 'your machine)') if fits else ''
         return (f'rate_hz {1.0 / self.period_s:g} does not fit: {self.describe()}, more than '
