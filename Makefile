@@ -69,6 +69,8 @@ demo: build
 bench: build
 	@echo '[bench] per-sample cost of the core, LSQ vs PSO'
 	@$(RUN) $(VPY) benchmarks/bench_core.py
+	@echo '[bench] the best feedback of the last make demo on a stage 10 % / 3 % off its model'
+	@$(RUN) $(VPY) benchmarks/bench_robustness.py
 	@echo '[bench] graph throughput vs bare rclpy ping-pong'
 	@$(RUN) $(VPY) benchmarks/bench_graph.py 2>&1 | grep -v '^\[INFO\]'
 	@echo '[bench] learning at 5, 10 and 20 kHz on the offline plant: identify, design, learn'

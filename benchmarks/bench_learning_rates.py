@@ -32,7 +32,7 @@ import yaml
 from piezo_bringup import stage_identification as sid
 from piezo_bringup.paper_demo import HYSTERESIS_PEAKS_V
 from piezo_compensation.core import learning_design
-from piezo_compensation.core.control_loop import ControlLoop, TrajectorySpec
+from piezo_compensation.core.control_loop import ControlLoop, TrajectorySpec, learning_chain
 from piezo_compensation.core.identification import fit_inverse
 from piezo_compensation.core.parameters import (
     default_values,
@@ -105,8 +105,9 @@ def learn(values: dict, rate_hz: float, spec: TrajectorySpec, periods: int) -> d
     run = st.loop.start_trajectory(spec, learn=True, periods=periods)
     lr = run.learner
     n = lr.n
-    ld = learning_design.learning_design(st.loop.settings.chain, st.loop.settings.two_dof_taps,
-                                  True, n, st.loop.settings.learning)
+    ld = learning_design.learning_design(learning_chain(st.loop.settings.chain),
+                                         st.loop.settings.two_dof_taps, True, n,
+                                         st.loop.settings.learning)
     rec = st.run(run.n_samples)
     st.loop.service_learning()
     e = [r.erms_pct for r in st.learning_reports]

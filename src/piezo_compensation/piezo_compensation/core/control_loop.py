@@ -98,6 +98,12 @@ class PreparedRun:
     design: Any = None               # learning_design.LearningDesign of a learning run
 
 
+def learning_chain(chain: ChainConfig) -> ChainConfig:
+    """The chain as a learning run plays it: without the lag (``CompensationChain.bypass_lag``
+    says why); its loop model is designed on this."""
+    return chain.with_(lag_enabled=False)
+
+
 def prepare_run(settings: LoopSettings, spec: TrajectorySpec, learn: bool = False,
                 periods: int = 0) -> PreparedRun:
     """The waveform of ``spec`` at the settings' rate, and for ``learn`` one period of it
@@ -113,8 +119,7 @@ def prepare_run(settings: LoopSettings, spec: TrajectorySpec, learn: bool = Fals
     one = replace(spec, duration_s=n / rate).generate(rate)
     # imported here, not at the top: the loop process runs this module without scipy
     from .learning_design import learning_design
-    # the loop as a learning run plays it: without the lag (CompensationChain.bypass_lag)
-    design = learning_design(settings.chain.with_(lag_enabled=False), settings.two_dof_taps,
+    design = learning_design(learning_chain(settings.chain), settings.two_dof_taps,
                              settings.two_dof_enabled, n, settings.learning)
     return PreparedRun(spec, one, True, periods, design)
 

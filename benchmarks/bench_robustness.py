@@ -1,0 +1,118 @@
+"""The best feedback of the last `make demo` on a stage that is not its model (figures).
+
+The design of ``results/`` (report.json's ``design.best`` and the 2-DOF inverse of
+``results/params/design.yaml``, on the inverse P-I the main job tracked with) is run offline
+on the simulated stage with its vibration gain 10 % off and its modes 3 % off, the
+robustness set of the tracking targets: the margins on the identified model scaled the same
+way (``design.scaled_model``), and first-sight e_rms of the 60 um sines at 1, 10, 50 and
+100 Hz (held at the sine's offset first, as the main job's runs start; the first 20 % of
+two periods left out, as in Table 2).
+
+    .venv/bin/python benchmarks/bench_robustness.py [--results results]
+"""
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+
+from piezo_compensation.core import design, metrics
+from piezo_compensation.core.control_loop import ControlLoop, TrajectorySpec
+from piezo_compensation.core.lag import LagParams
+from piezo_compensation.core.lead import LeadParams
+from piezo_compensation.core.models import load_model
+from piezo_compensation.core.notch import NotchParams
+from piezo_compensation.core.parameters import default_values, settings_from_values
+from piezo_compensation.tools.param_files import read_parameter_file
+from piezo_sim.offline import OfflineStage
+from piezo_sim.plant import PiezoStagePlant, PlantParams
+
+RATE_HZ = 20000.0
+AMPLITUDE_M, OFFSET_M = 30e-6, 37.5e-6
+FREQS_HZ = (1.0, 10.0, 50.0, 100.0)
+VARIANTS = (('nominal', 1.0, 1.0), ('gain -10 %', 0.9, 1.0), ('gain +10 %', 1.1, 1.0),
+            ('modes -3 %', 1.0, 0.97), ('modes +3 %', 1.0, 1.03))
+
+
+def values_of(results: str) -> tuple[dict, dict]:
+    """(parameter values of the two_dof_best runs, report.json's design.best)."""
+    with open(os.path.join(results, 'report.json')) as f:
+        report = json.load(f)
+    best = report['design']['best']
+    n = report['identification']['hysteresis']['tracking_operators']
+    params = os.path.join(results, 'params')
+    hyst = os.path.join(params, 'hysteresis.yaml' if n == 10 else f'hysteresis_n{n}.yaml')
+    v = {**default_values(), 'rate_hz': RATE_HZ, **read_parameter_file(hyst)}
+    v['two_dof.fir_taps'] = read_parameter_file(os.path.join(params, 'design.yaml'))[
+        'two_dof.fir_taps']
+    v.update({'two_dof.enabled': True, 'feedback.enabled': True, 'pi.kp': best['kp'],
+              'pi.ki': best['ki'], 'notch.enabled': bool(best['notch_enabled']),
+              'lead.enabled': bool(best['lead_enabled']),
+              'lag.enabled': bool(best.get('lag_enabled'))})
+    if best['notch_enabled']:
+        v.update({f'notch.{k}': x for k, x in report['design']['notch'].items()})
+    for section in ('lead', 'lag'):
+        if best.get(section):
+            v.update({f'{section}.{k}': x for k, x in best[section].items()})
+    return v, best
+
+
+def first_sight_pct(values: dict, f_hz: float, gain: float, freq: float) -> tuple[float, bool]:
+    """(e_rms [%], whether the voltage reached its upper limit: the stage too weak to
+    reach the sine's top, which no feedback can help)."""
+    plant = PiezoStagePlant(dataclasses.replace(PlantParams(rate_hz=RATE_HZ),
+                                                vibration_gain_scale=gain,
+                                                vibration_frequency_scale=freq))
+    st = OfflineStage(plant, ControlLoop(settings_from_values(values)))
+    st.run_trajectory(TrajectorySpec('steps', levels=(OFFSET_M,), step_period_s=0.3,
+                                     duration_s=0.3))
+    dur = max(2.0 / f_hz, 0.1)
+    rec = st.run_trajectory(TrajectorySpec('sine', amplitude=AMPLITUDE_M, offset=OFFSET_M,
+                                           frequency_hz=f_hz, duration_s=dur))
+    i0 = int(0.2 * len(rec.reference_m))
+    if rec.fault.any():
+        return float('nan'), False
+    top = rec.voltage_v.max() >= values['limits.voltage_max_v'] - 1e-6
+    return metrics.e_rms_pct(rec.measured_m[i0:], rec.reference_m[i0:]), bool(top)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument('--results', default='results')
+    a = ap.parse_args()
+    if not os.path.exists(os.path.join(a.results, 'report.json')):
+        print(f'bench_robustness: nothing to run: no {a.results}/report.json (`make demo` '
+              'writes it)')
+        return
+    try:
+        values, best = values_of(a.results)
+    except (OSError, KeyError) as exc:
+        sys.exit(f'bench_robustness: {a.results}/ holds no usable design ({exc!r})')
+    model = load_model(os.path.join(a.results, 'params', 'vibration_model.yaml'))
+    s = settings_from_values(values).chain
+    lead = LeadParams(**best['lead']) if best.get('lead') else None
+    lag = LagParams(**best['lag']) if best.get('lag') else None
+    notch = NotchParams(s.notch.f0_hz, s.notch.zeta1, s.notch.zeta2) \
+        if best['notch_enabled'] else None
+    print(f"best feedback {best['structure']}: kp {best['kp']:.3g}, ki {best['ki']:.4g}; "
+          f'first-sight e_rms [%] of the 60 um sines, offline at {RATE_HZ:g} Hz')
+    print(f"{'plant':12s} {'GM dB':>6s} {'PM deg':>6s} {'stable':>6s} " +
+          ' '.join(f'{f:>7g} Hz' for f in FREQS_HZ) + '   50 / 100 Hz vs nominal')
+    nominal = None
+    for name, gain, freq in VARIANTS:
+        fig = design.loop_figures(design.scaled_model(model, gain, freq), s.kp, s.ki, notch,
+                                  RATE_HZ, lead_params=lead, lag_params=lag)
+        runs = [first_sight_pct(values, f, gain, freq) for f in FREQS_HZ]
+        e = [x for x, _ in runs]
+        nominal = nominal or e
+        ratio = f'x{e[2] / nominal[2]:.2f} / x{e[3] / nominal[3]:.2f}'
+        short = ' (the voltage at its limit: the stroke falls short of the top)' \
+            if any(t for _, t in runs) else ''
+        print(f'{name:12s} {fig.gain_margin_db:6.2f} {fig.phase_margin_deg:6.1f} '
+              f"{'yes' if fig.stable else 'NO':>6s} " + ' '.join(f'{x:10.4f}' for x in e) +
+              f'   {ratio}{short}', flush=True)
+
+
+if __name__ == '__main__':
+    main()
