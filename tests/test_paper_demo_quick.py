@@ -29,7 +29,8 @@ KEYS = {
                'with_notch': ['kp', 'ki', 'gain_margin_db', 'phase_margin_deg',
                               'bandwidth_hz'],
                'best': ['structure', 'kp', 'ki', 'gain_margin_db', 'phase_margin_deg',
-                        'tracking_bandwidth_hz', 'lead_enabled', 'lead', 'candidates']},
+                        'tracking_bandwidth_hz', 'lead_enabled', 'lead', 'lag_enabled', 'lag',
+                        'candidates']},
     'hysteresis': ['open_loop_emhe_pct', 'feedforward_emhe_pct', 'feedback_emhe_pct',
                    'feedback_erms_pct'],
     'step': ['rise_time_ms', 'settling_time_ms', 'steady_state_error_pct'],
@@ -91,17 +92,30 @@ def test_numbers_are_plausible(report):
     assert r['loop']['missed_steps'] == 0 and r['loop']['steps'] > 10000
     for f in ('50', '100'):                             # 2-DOF beats feedback alone
         assert r['sine'][f]['two_dof_erms_pct'] < r['sine'][f]['with_vc_erms_pct']
-    # the best feedback is the widest of the candidates, at the paper configuration's margins
+    # the best feedback is the widest of the candidates, at the paper configuration's margins,
+    # then a lag a decade below its crossover, the PI tuned again with it to the same margins
     b = r['design']['best']
-    assert b['tracking_bandwidth_hz'] == max(b['candidates'].values())
-    assert b['tracking_bandwidth_hz'] >= r['design']['with_notch']['tracking_bandwidth_hz']
+    widest = {k: v for k, v in b['candidates'].items() if not k.endswith('+ lag')}
+    assert b['lag_enabled'] and b['structure'].endswith(' + lag')
+    assert b['without_lag']['tracking_bandwidth_hz'] == max(widest.values()) >= \
+        r['design']['with_notch']['tracking_bandwidth_hz']
+    assert b['lag']['zero_hz'] == pytest.approx(0.1 * b['lag_crossover_hz'])
+    assert b['s_at_hz']['1'] < b['without_lag']['s_at_hz']['1'] / 5
+    assert b['s_at_hz']['10'] < b['without_lag']['s_at_hz']['10']
     assert b['gain_margin_db'] >= 7.0 and b['phase_margin_deg'] >= 45.0
+    # the operator count tracked with is the one of lowest error on the validation record
+    rows = r['identification']['hysteresis']['by_operators']
+    ok = {n: x['validation_erms_pct'] for n, x in rows.items()
+          if x['monotonic_limit_um'] is None or 0.95 * x['monotonic_limit_um'] >= 75.0}
+    assert all(0 < x['validation_erms_pct'] < 20 for x in rows.values())
+    assert str(r['identification']['hysteresis']['tracking_operators']) == min(ok, key=ok.get)
 
 
 def test_bags_read_back_with_the_reported_counts(report):
     out, r = report
-    # 2 identification runs + the table: 3 multi-amplitude, step, 4 x 7 sines, 7 triangles
-    assert len(r['experiments']) == 2 + len(paper_experiments(quick=True)) == 41
+    # 2 identification runs, 4 validation runs (one per operator count), the table:
+    # 3 multi-amplitude, step, 4 x 7 sines, 7 triangles
+    assert len(r['experiments']) == 2 + 4 + len(paper_experiments(quick=True)) == 45
     for name, x in r['experiments'].items():
         bag = os.path.join(out, x['bag'])
         counts = topic_counts(bag)
