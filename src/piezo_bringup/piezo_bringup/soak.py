@@ -62,6 +62,10 @@ class RssGrowth:
 
     def __init__(self, python_heap: bool = False) -> None:
         self.first: tuple[float, float] | None = None      # (elapsed s, RSS MB)
+        # the last report's: the summary comes after the nodes were closed, which frees (or
+        # allocates) memory of its own; the growth is the run's, up to its last report
+        self.last: tuple[float, float] | None = None
+        self._heap_last_bytes = 0
         self._heap0 = None                  # tracemalloc snapshot at the first report
         self._heap0_bytes = 0
         self.python_heap = python_heap
@@ -69,20 +73,25 @@ class RssGrowth:
             tracemalloc.start(4)
 
     def sample(self, elapsed_s: float) -> None:
+        self.last = (elapsed_s, rss_mb())
+        if self.python_heap:
+            self._heap_last_bytes = tracemalloc.get_traced_memory()[0]
         if self.first is None:
-            self.first = (elapsed_s, rss_mb())
+            self.first = self.last
             if self.python_heap:
                 self._heap0 = tracemalloc.take_snapshot()
-                self._heap0_bytes = tracemalloc.get_traced_memory()[0]
+                self._heap0_bytes = self._heap_last_bytes
 
-    def text(self, elapsed_s: float) -> str:
-        if self.first is None or elapsed_s - self.first[0] < 60.0:
+    def text(self) -> str:
+        """', +x MB/min after t s': from the first report to the last (the run's last
+        moment before its nodes were closed), or '' under a minute apart."""
+        if self.first is None or self.last is None or self.last[0] - self.first[0] < 60.0:
             return ''
-        t1, r1 = self.first
-        per_min = (elapsed_s - t1) / 60.0
-        out = f', {(rss_mb() - r1) / per_min:+.3f} MB/min after {t1:.0f} s'
+        (t1, r1), (t2, r2) = self.first, self.last
+        per_min = (t2 - t1) / 60.0
+        out = f', {(r2 - r1) / per_min:+.3f} MB/min from {t1:.0f} to {t2:.0f} s'
         if self._heap0 is not None:
-            grown_mb = (tracemalloc.get_traced_memory()[0] - self._heap0_bytes) / 2**20
+            grown_mb = (self._heap_last_bytes - self._heap0_bytes) / 2**20
             out += f' (Python heap {grown_mb / per_min:+.3f} MB/min)'
         return out
 
@@ -391,7 +400,10 @@ def run_schedule(a, inject, tracking, spin, report, close, stopped):
     except KeyboardInterrupt:
         pass
     finally:
-        close()
+        try:
+            report(time.monotonic() - t0)        # the run's last figures, before closing
+        finally:
+            close()
     return t0
 
 
@@ -424,7 +436,7 @@ def main(argv=None):
     for f in soak.failures + growth.top():
         print('  ' + f)
     elapsed = time.monotonic() - t0
-    print(f'SOAK SUMMARY {soak.line(elapsed, rss0).strip()}{growth.text(elapsed)}', flush=True)
+    print(f'SOAK SUMMARY {soak.line(elapsed, rss0).strip()}{growth.text()}', flush=True)
     rclpy.try_shutdown()
     ok = (soak.breaks() == 0 and soak.index_gaps() == 0 and not soak.failures
           and soak.dac_log.checked > 0)

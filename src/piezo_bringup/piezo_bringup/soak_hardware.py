@@ -418,7 +418,7 @@ def main(argv=None):
                           soak.spin, report, soak.close, stopped)
         # before the bag is read back into this process (its arrays would count)
         elapsed = time.monotonic() - t0
-        summary = f'{soak.line(elapsed, rss0).strip()}{growth.text(elapsed)}'
+        summary = f'{soak.line(elapsed, rss0).strip()}{growth.text()}'
         gaps, recorded = soak.last_bag_gaps()
         for f in soak.failures + soak.mon.notes[:20] + growth.top():
             print('  ' + f)
