@@ -12,8 +12,9 @@ a ``record_bag`` process recording ``controller_state_batch``. Faults cycle thro
   called in the loop process between two ticks;
 - ``setpoint_flood`` (20 000 setpoints as fast as they go), ``param_storm`` (60 atomic
   sets, every third invalid), ``viewers`` (three processes subscribing to the per-sample
-  and batch topics, then killed), ``recorder_kill`` (record_bag SIGKILLed mid-bag and
-  started again), ``learning_interrupt`` (a learning scan stopped after 0.3 s).
+  and batch topics, then stopped by SIGINT, as Ctrl-C does), ``recorder_kill``
+  (record_bag SIGKILLed mid-bag and started again), ``learning_interrupt`` (a learning
+  scan stopped after 0.3 s).
 
 Each must be detected (the fault latched, the invalid sets refused, or for the load cases
 the loop going on without a fault) and recovered (one reset, tracking within 1 % within
@@ -299,9 +300,17 @@ class HardwareSoak:
         ok = self.spin(30.0, lambda: self.probe.count_subscribers('controller_state_batch')
                        >= 5)
         self.spin(1.0)
+        # they go as a user's viewer goes, by Ctrl-C (a crashed peer is recorder_kill's
+        # case): a SIGKILLed participant leaves the middleware holding memory for it here
+        # (Fast DDS 2.14, measured: docs/measurements.md), a clean exit does not
         for v in viewers:
-            v.kill()
-            v.wait()
+            v.send_signal(signal.SIGINT)
+        for v in viewers:
+            try:
+                v.wait(10.0)
+            except subprocess.TimeoutExpired:
+                v.kill()
+                v.wait()
         return ok and not self.faulted()
 
     def f_recorder_kill(self):
