@@ -17,6 +17,7 @@ import json
 import os
 import sys
 
+from piezo_bringup.experiments import gain_sets
 from piezo_compensation.core import design, metrics
 from piezo_compensation.core.control_loop import ControlLoop, TrajectorySpec
 from piezo_compensation.core.lag import LagParams
@@ -46,15 +47,10 @@ def values_of(results: str) -> tuple[dict, dict]:
     v = {**default_values(), 'rate_hz': RATE_HZ, **read_parameter_file(hyst)}
     v['two_dof.fir_taps'] = read_parameter_file(os.path.join(params, 'design.yaml'))[
         'two_dof.fir_taps']
-    v.update({'two_dof.enabled': True, 'feedback.enabled': True, 'pi.kp': best['kp'],
-              'pi.ki': best['ki'], 'notch.enabled': bool(best['notch_enabled']),
-              'lead.enabled': bool(best['lead_enabled']),
-              'lag.enabled': bool(best.get('lag_enabled'))})
+    # the main job's own gain set of the 'two_dof_best' runs (the notch it loaded with it)
+    v.update(gain_sets(report['design'], {})['two_dof_best'])
     if best['notch_enabled']:
         v.update({f'notch.{k}': x for k, x in report['design']['notch'].items()})
-    for section in ('lead', 'lag'):
-        if best.get(section):
-            v.update({f'{section}.{k}': x for k, x in best[section].items()})
     return v, best
 
 

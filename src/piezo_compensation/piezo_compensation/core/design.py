@@ -233,6 +233,18 @@ def _filters_response(f: ndarray, rate_hz: float | None, notch_params: NotchPara
     return r
 
 
+def open_loop_response(model: VibrationModel, kp: float, ki: float,
+                       notch_params: NotchParams | None, lead_params: LeadParams | None,
+                       lag_params: LagParams | None, rate_hz: float | None, f_hz: ndarray,
+                       delay_samples: int = 1) -> ndarray:
+    """L(f) = plant [* notch] [* lead] * PI [* lag]: what the margins, the crossover and
+    |S| are read from."""
+    f = np.asarray(f_hz, float)
+    return plant_response(model, f, rate_hz, delay_samples) * \
+        response(pi_tf(kp, ki, rate_hz), f) * \
+        _filters_response(f, rate_hz, notch_params, lead_params, lag_params)
+
+
 def loop_figures(model: VibrationModel, kp: float, ki: float,
                  notch_params: NotchParams | None = None, rate_hz: float | None = None,
                  f_hz: ndarray | None = None, delay_samples: int = 1,
@@ -240,9 +252,8 @@ def loop_figures(model: VibrationModel, kp: float, ki: float,
                  ) -> LoopFigures:
     """Margins and bandwidth of the loop [lag *] PI [* lead] [* notch] * plant."""
     f = model_grid_hz(model, rate_hz) if f_hz is None else f_hz
-    L = plant_response(model, f, rate_hz, delay_samples) * response(pi_tf(kp, ki, rate_hz), f)
-    return figures_from_response(
-        L * _filters_response(f, rate_hz, notch_params, lead_params, lag_params), f)
+    return figures_from_response(open_loop_response(
+        model, kp, ki, notch_params, lead_params, lag_params, rate_hz, f, delay_samples), f)
 
 
 def plant_gain_margin_db(model: VibrationModel, notch_params: NotchParams | None = None,
@@ -408,8 +419,7 @@ def gain_crossover_hz(model: VibrationModel, kp: float, ki: float,
                       rate_hz: float) -> float:
     """First frequency where |L| falls under 1 (the loop without a lag)."""
     f = model_grid_hz(model, rate_hz)
-    L = plant_response(model, f, rate_hz) * response(pi_tf(kp, ki, rate_hz), f) * \
-        _filters_response(f, rate_hz, notch_params, lead_params)
+    L = open_loop_response(model, kp, ki, notch_params, lead_params, None, rate_hz, f)
     below = np.flatnonzero(np.abs(L) < 1.0)
     if not len(below):
         raise ValueError('the loop gain never falls under 1 on the model band')
@@ -434,9 +444,7 @@ def sensitivity_at(model: VibrationModel, kp: float, ki: float,
                    notch_params: NotchParams | None, lead_params: LeadParams | None,
                    lag_params: LagParams | None, rate_hz: float, f_hz: ndarray) -> ndarray:
     """|S| = 1 / |1 + L| at ``f_hz``: the share of the feedforward's residual left there."""
-    f = np.asarray(f_hz, float)
-    L = plant_response(model, f, rate_hz) * response(pi_tf(kp, ki, rate_hz), f) * \
-        _filters_response(f, rate_hz, notch_params, lead_params, lag_params)
+    L = open_loop_response(model, kp, ki, notch_params, lead_params, lag_params, rate_hz, f_hz)
     return np.abs(1.0 / (1.0 + L))
 
 
