@@ -54,7 +54,11 @@ def rss_mb():
 
 class RssGrowth:
     """This process's RSS growth after the first report (the first minute: imports, DDS
-    discovery and message pools filling), in MB per minute, for the summary line.
+    discovery and message pools filling), in MB per minute, for the summary line; and over
+    the run's second half, which tells a leak (the same slope in both) from a bounded fill
+    (a slope that falls): the middleware's histories grow to their depth (QoS ``depth`` x
+    message size) only as far as the readers have once fallen behind, so under load they
+    keep filling for a long time, and stop at that bound.
 
     With ``python_heap`` (``--python-heap``), tracemalloc follows the Python heap too, so a
     growth can be told apart: Python objects kept (``top()`` says where they were allocated)
@@ -65,6 +69,7 @@ class RssGrowth:
         # the last report's: the summary comes after the nodes were closed, which frees (or
         # allocates) memory of its own; the growth is the run's, up to its last report
         self.last: tuple[float, float] | None = None
+        self.reports: list[tuple[float, float]] = []    # every report's (s, MB): ~60 an hour
         self._heap_last_bytes = 0
         self._heap0 = None                  # tracemalloc snapshot at the first report
         self._heap0_bytes = 0
@@ -72,8 +77,9 @@ class RssGrowth:
         if python_heap:
             tracemalloc.start(4)
 
-    def sample(self, elapsed_s: float) -> None:
-        self.last = (elapsed_s, rss_mb())
+    def sample(self, elapsed_s: float, rss_now_mb: float | None = None) -> None:
+        self.last = (elapsed_s, rss_mb() if rss_now_mb is None else rss_now_mb)
+        self.reports.append(self.last)
         if self.python_heap:
             self._heap_last_bytes = tracemalloc.get_traced_memory()[0]
         if self.first is None:
@@ -90,6 +96,10 @@ class RssGrowth:
         (t1, r1), (t2, r2) = self.first, self.last
         per_min = (t2 - t1) / 60.0
         out = f', {(r2 - r1) / per_min:+.3f} MB/min from {t1:.0f} to {t2:.0f} s'
+        half = next((r for r in self.reports if r[0] >= (t1 + t2) / 2.0), None)
+        if half is not None and t2 - half[0] >= 60.0:
+            th, rh = half
+            out += f' ({(r2 - rh) / ((t2 - th) / 60.0):+.3f} MB/min from {th:.0f} s)'
         if self._heap0 is not None:
             grown_mb = (self._heap_last_bytes - self._heap0_bytes) / 2**20
             out += f' (Python heap {grown_mb / per_min:+.3f} MB/min)'
