@@ -276,6 +276,10 @@ def _child_main(sock_fd: int, mem_fd: int, parent_pid: int) -> None:
                       on_calibrated=calibrated)
     finally:
         _hand_back(conn, server, core, loop)     # the mapping goes with the process
+        # Stopped and handed back. A late TERM of a burst would otherwise kill us in the
+        # interpreter's finalisation, which puts the default action back on handlers set
+        # from Python (but leaves SIG_IGN): exit -15 after a clean stop, seen under load.
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
 
 
 def _hand_back(conn: Connection, server: _Server, core: DriverCore, loop: Any) -> None:
