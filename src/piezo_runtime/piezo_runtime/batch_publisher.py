@@ -78,8 +78,17 @@ class BatchPublisher:
     def __init__(self, node: Node, topics: BatchTopics, ring: SampleRing, period_s: float,
                  per_sample_every: int, frame_id: str = 'stage',
                  before_publish: Callable[[], None] | None = None,
-                 fault_reason: Callable[[], str] | None = None) -> None:
+                 fault_reason: Callable[[], str] | None = None,
+                 samples_per_batch: int = MAX_BATCH) -> None:
         self.node, self.ring = node, ring
+        # Every batch message holds this many samples (the loop rate over the batch rate),
+        # whatever the timer's lateness: a late call publishes several, and a remainder
+        # waits for the next call (``final`` publishes it). The middleware keeps each slot
+        # of a writer's (and a reader's) history at the largest message it ever held, so
+        # batches of varying size (a late timer's 2000 samples now and then) made the
+        # processes grow under load for as long as they ran (+32 MB in 15 stalls of a
+        # reader, against +2 MB once with one size: docs/measurements.md).
+        self.samples_per_batch = max(1, min(int(samples_per_batch), MAX_BATCH))
         self.period_s = period_s
         self.every = max(1, per_sample_every)
         self.frame_id = frame_id
@@ -97,16 +106,20 @@ class BatchPublisher:
         self._sample_pairs = ((self._disp, topics.disp), (self._cmd, topics.cmd),
                               (self._state, topics.state))
 
-    def publish(self) -> int:
-        """What was recorded since the last call, up to ``MAX_CALL`` samples (a callback
-        that cannot keep up returns anyway; the ring then overwrites, and ``lost`` says
-        how many); returns the samples published."""
+    def publish(self, final: bool = False) -> int:
+        """What was recorded since the last call in whole batches of ``samples_per_batch``
+        (with ``final``, the loop has stopped: the remainder too), up to ``MAX_CALL``
+        samples (a callback that cannot keep up returns anyway; the ring then overwrites,
+        and ``lost`` says how many); returns the samples published."""
         total = 0
+        size = self.samples_per_batch
         # up to what was written when the call began: chasing the writer would publish a
         # stream of batches of a few samples each (the loop writes while we publish)
         end = self.ring.written
         while total < MAX_CALL and self.next < end:
-            first, lost, c = self.ring.read(self.next, min(MAX_BATCH, end - self.next))
+            if end - self.next < size and not final:
+                return total
+            first, lost, c = self.ring.read(self.next, min(size, end - self.next))
             self.lost += lost
             n = len(c['t_s'])
             if n == 0:

@@ -116,9 +116,11 @@ class FastLoopHost:
         if self._batch_topics is None:
             self._batch_topics = BatchTopics(node, node.displacement_publisher,
                                              self._controller_node)
+        per_batch = max(1, round(rate / float(values['batch.rate_hz'])))
         self._batch = BatchPublisher(node, self._batch_topics, fast.ring, node.core.ts, every,
                                      before_publish=lambda: fast.wait_quiet(quiet_s),
-                                     fault_reason=self.stage_fault_reason)
+                                     fault_reason=self.stage_fault_reason,
+                                     samples_per_batch=per_batch)
         self._batch_timer = node.create_timer(1.0 / float(values['batch.rate_hz']),
                                               self.publish_batches, clock=node.steady_clock)
         log = node.get_logger()
@@ -137,7 +139,7 @@ class FastLoopHost:
             if isinstance(self.fast, LoopProcess):
                 self._log_events(self.fast.poll_events())
                 self._take_back(self.fast)
-            self.publish_batches()
+            self.publish_batches(final=True)
             assert self._batch is not None
             node.get_logger().info(
                 f'fast loop stopped: {self.fast.k} samples, {self._batch.published} '
@@ -172,7 +174,7 @@ class FastLoopHost:
             (core.fault_reason if core is not None else '')
 
     # ------------------------------------------------------------ on the executor
-    def publish_batches(self) -> None:
+    def publish_batches(self, final: bool = False) -> None:
         fast = self.fast
         if isinstance(fast, LoopProcess):
             self._log_events(fast.poll_events())
@@ -180,7 +182,7 @@ class FastLoopHost:
                 self._loop_process_died()
                 return
         if self._batch is not None:
-            self._batch.publish()
+            self._batch.publish(final)
         while fast is not None and fast.learning_reports:
             report = fast.learning_reports.popleft()
             if self._on_learning_report is not None:
