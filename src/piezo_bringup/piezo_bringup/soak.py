@@ -65,11 +65,10 @@ class RssGrowth:
     or native memory (the middleware, the allocator). It slows every allocation down."""
 
     def __init__(self, python_heap: bool = False) -> None:
-        self.first: tuple[float, float] | None = None      # (elapsed s, RSS MB)
-        # the last report's: the summary comes after the nodes were closed, which frees (or
-        # allocates) memory of its own; the growth is the run's, up to its last report
-        self.last: tuple[float, float] | None = None
-        self.reports: list[tuple[float, float]] = []    # every report's (s, MB): ~60 an hour
+        # every report's (elapsed s, RSS MB), ~60 an hour. The growth runs from the first to
+        # the last: the summary comes after the nodes were closed, which frees (or
+        # allocates) memory of its own, so the growth is the run's, up to its last report
+        self.reports: list[tuple[float, float]] = []
         self._heap_last_bytes = 0
         self._heap0 = None                  # tracemalloc snapshot at the first report
         self._heap0_bytes = 0
@@ -78,22 +77,19 @@ class RssGrowth:
             tracemalloc.start(4)
 
     def sample(self, elapsed_s: float, rss_now_mb: float | None = None) -> None:
-        self.last = (elapsed_s, rss_mb() if rss_now_mb is None else rss_now_mb)
-        self.reports.append(self.last)
+        self.reports.append((elapsed_s, rss_mb() if rss_now_mb is None else rss_now_mb))
         if self.python_heap:
             self._heap_last_bytes = tracemalloc.get_traced_memory()[0]
-        if self.first is None:
-            self.first = self.last
-            if self.python_heap:
+            if len(self.reports) == 1:
                 self._heap0 = tracemalloc.take_snapshot()
                 self._heap0_bytes = self._heap_last_bytes
 
     def text(self) -> str:
         """', +x MB/min after t s': from the first report to the last (the run's last
         moment before its nodes were closed), or '' under a minute apart."""
-        if self.first is None or self.last is None or self.last[0] - self.first[0] < 60.0:
+        if not self.reports or self.reports[-1][0] - self.reports[0][0] < 60.0:
             return ''
-        (t1, r1), (t2, r2) = self.first, self.last
+        (t1, r1), (t2, r2) = self.reports[0], self.reports[-1]
         per_min = (t2 - t1) / 60.0
         out = f', {(r2 - r1) / per_min:+.3f} MB/min from {t1:.0f} to {t2:.0f} s'
         half = next((r for r in self.reports if r[0] >= (t1 + t2) / 2.0), None)
