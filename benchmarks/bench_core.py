@@ -40,13 +40,14 @@ def per_call_us(fn, args_seq):
     return (time.perf_counter() - t0) / len(args_seq) * 1e6
 
 
-def _loop(two_dof, lead=False, lag=False):
+def _loop(two_dof, lead=False, lag=False, trim=False):
     """A control loop with the notch on (and the paper model's 2-DOF inverse, the lead
-    section, the lag section, if asked)."""
+    section, the lag section, the gain trim, if asked)."""
     values = default_values()
     values.update({'notch.enabled': True, 'notch.f0_hz': 1878.0, 'pi.kp': 0.2, 'pi.ki': 1e3,
                    'lead.enabled': lead, 'lead.zero_hz': 1600.0, 'lead.pole_hz': 4800.0,
-                   'lag.enabled': lag, 'lag.zero_hz': 30.0, 'lag.pole_hz': 1.0})
+                   'lag.enabled': lag, 'lag.zero_hz': 30.0, 'lag.pole_hz': 1.0,
+                   'gain_trim.enabled': trim})
     if two_dof:
         values.update({'two_dof.enabled': True,
                        'two_dof.fir_taps': list(design_inverse_fir(paper_model(), RATE,
@@ -80,6 +81,10 @@ def main():
     loop = _loop(True, lead=True, lag=True)
     loop.start_trajectory(TrajectorySpec('table', samples=tuple(ref)))
     rows.append(('ControlLoop.step on a 2-DOF run, lag + PI + lead + notch',
+                 per_call_us(loop.step, [(k, m) for k, (_, m) in enumerate(pairs)])))
+    loop = _loop(True, lead=True, lag=True, trim=True)
+    loop.start_trajectory(TrajectorySpec('table', samples=tuple(ref)))
+    rows.append(('ControlLoop.step on a 2-DOF run, the same + gain trim',
                  per_call_us(loop.step, [(k, m) for k, (_, m) in enumerate(pairs)])))
     loop = _loop(True)
     run = loop.start_trajectory(TrajectorySpec('sine', amplitude=20e-6, offset=30e-6,

@@ -8,6 +8,12 @@ way (``design.scaled_model``), and first-sight e_rms of the 60 um sines at 1, 10
 100 Hz (held at the sine's offset first, as the main job's runs start; the first 20 % of
 two periods left out, as in Table 2).
 
+Then the same with the gain trim on (``gain_trim.enabled``, ``core/gain_trim.py``), after a
+second of other motion (WARM_UP: a 7 Hz, 30 um peak-to-peak sine at the offset), from which
+it reads the stage's gain; its estimate is printed beside the figures. Without it the 50 and
+100 Hz figures follow the gain error times |S| there, which no feedback within the
+resonance's gain margin makes small.
+
     .venv/bin/python benchmarks/bench_robustness.py [--results results]
 """
 
@@ -32,6 +38,8 @@ from piezo_sim.plant import PiezoStagePlant, PlantParams
 RATE_HZ = 20000.0
 AMPLITUDE_M, OFFSET_M = 30e-6, 37.5e-6
 FREQS_HZ = (1.0, 10.0, 50.0, 100.0)
+WARM_UP = TrajectorySpec('sine', amplitude=15e-6, offset=OFFSET_M, frequency_hz=7.0,
+                         duration_s=1.0)
 VARIANTS = (('nominal', 1.0, 1.0), ('gain -10 %', 0.9, 1.0), ('gain +10 %', 1.1, 1.0),
             ('modes -3 %', 1.0, 0.97), ('modes +3 %', 1.0, 1.03))
 
@@ -54,23 +62,29 @@ def values_of(results: str) -> tuple[dict, dict]:
     return v, best
 
 
-def first_sight_pct(values: dict, f_hz: float, gain: float, freq: float) -> tuple[float, bool]:
+def first_sight_pct(values: dict, f_hz: float, gain: float, freq: float,
+                    trim: bool = False) -> tuple[float, bool, float]:
     """(e_rms [%], whether the voltage reached its upper limit: the stage too weak to
-    reach the sine's top, which no feedback can help)."""
+    reach the sine's top, which no feedback can help; the trim's gain at the end, NaN
+    without). With ``trim`` the gain trim is on and WARM_UP runs before the sine."""
     plant = PiezoStagePlant(dataclasses.replace(PlantParams(rate_hz=RATE_HZ),
                                                 vibration_gain_scale=gain,
                                                 vibration_frequency_scale=freq))
-    st = OfflineStage(plant, ControlLoop(settings_from_values(values)))
+    st = OfflineStage(plant, ControlLoop(settings_from_values(
+        {**values, 'gain_trim.enabled': trim})))
     st.run_trajectory(TrajectorySpec('steps', levels=(OFFSET_M,), step_period_s=0.3,
                                      duration_s=0.3))
+    if trim:
+        st.run_trajectory(WARM_UP)
     dur = max(2.0 / f_hz, 0.1)
     rec = st.run_trajectory(TrajectorySpec('sine', amplitude=AMPLITUDE_M, offset=OFFSET_M,
                                            frequency_hz=f_hz, duration_s=dur))
     i0 = int(0.2 * len(rec.reference_m))
     if rec.fault.any():
-        return float('nan'), False
+        return float('nan'), False, float('nan')
     top = rec.voltage_v.max() >= values['limits.voltage_max_v'] - 1e-6
-    return metrics.e_rms_pct(rec.measured_m[i0:], rec.reference_m[i0:]), bool(top)
+    return (metrics.e_rms_pct(rec.measured_m[i0:], rec.reference_m[i0:]), bool(top),
+            st.loop.gain_trim)
 
 
 def main() -> None:
@@ -99,15 +113,33 @@ def main() -> None:
     for name, gain, freq in VARIANTS:
         fig = design.loop_figures(design.scaled_model(model, gain, freq), s.kp, s.ki, notch,
                                   RATE_HZ, lead_params=lead, lag_params=lag)
-        runs = [first_sight_pct(values, f, gain, freq) for f in FREQS_HZ]
-        e = [x for x, _ in runs]
+        e, short, _ = _row(values, gain, freq, False)
         nominal = nominal or e
-        ratio = f'x{e[2] / nominal[2]:.2f} / x{e[3] / nominal[3]:.2f}'
-        short = ' (the voltage at its limit: the stroke falls short of the top)' \
-            if any(t for _, t in runs) else ''
         print(f'{name:12s} {fig.gain_margin_db:6.2f} {fig.phase_margin_deg:6.1f} '
               f"{'yes' if fig.stable else 'NO':>6s} " + ' '.join(f'{x:10.4f}' for x in e) +
-              f'   {ratio}{short}', flush=True)
+              f'   {_ratio(e, nominal)}{short}', flush=True)
+    print('with the gain trim on, after WARM_UP (1 s of a 7 Hz, 30 um p-p sine); ratios to '
+          'the nominal plant without it')
+    print(f"{'plant':12s} {'trim':>20s} " + ' '.join(f'{f:>7g} Hz' for f in FREQS_HZ) +
+          '   50 / 100 Hz vs nominal')
+    for name, gain, freq in VARIANTS:
+        e, short, g = _row(values, gain, freq, True)
+        print(f'{name:12s} {min(g):8.4f} .. {max(g):8.4f} ' +
+              ' '.join(f'{x:10.4f}' for x in e) + f'   {_ratio(e, nominal)}{short}',
+              flush=True)
+
+
+def _row(values: dict, gain: float, freq: float, trim: bool
+         ) -> tuple[list[float], str, list[float]]:
+    """e_rms at FREQS_HZ, the note when the stroke fell short, the trim's estimates."""
+    runs = [first_sight_pct(values, f, gain, freq, trim) for f in FREQS_HZ]
+    short = ' (the voltage at its limit: the stroke falls short of the top)' \
+        if any(t for _, t, _ in runs) else ''
+    return [x for x, _, _ in runs], short, [g for _, _, g in runs]
+
+
+def _ratio(e: list[float], nominal: list[float]) -> str:
+    return f'x{e[2] / nominal[2]:.2f} / x{e[3] / nominal[3]:.2f}'
 
 
 if __name__ == '__main__':

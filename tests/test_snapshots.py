@@ -31,7 +31,8 @@ def values():
               'notch.f0_hz': 1878.0, 'notch.zeta1': 0.0426, 'lead.enabled': True,
               'lead.zero_hz': 1600.0, 'lead.pole_hz': 4000.0, 'lag.enabled': True,
               'lag.zero_hz': 30.0, 'lag.pole_hz': 1.0, 'two_dof.enabled': True,
-              'two_dof.fir_taps': list(taps), 'learning.cutoff_hz': 1400.0})
+              'gain_trim.enabled': True, 'two_dof.fir_taps': list(taps),
+              'learning.cutoff_hz': 1400.0})
     return v
 
 

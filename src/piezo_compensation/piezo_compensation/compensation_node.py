@@ -9,6 +9,7 @@ updates into a validated ``LoopSettings`` the loop takes at the next sample boun
 owns what needs a clock: the stream watchdog and ``/diagnostics``.
 """
 
+import math
 import time
 from collections.abc import Callable
 
@@ -376,6 +377,9 @@ class CompensationNode(Node):
                       incompatible_qos_events=self.qos_watch.events,
                       references_outside_identified_range=self.outside_identified_range,
                       fault_latched=loop.fault, fault_reason=loop.fault_reason)
+        trim = loop.gain_trim
+        if not math.isnan(trim):
+            values['gain_trim'] = trim
         if self._schedule is not None:
             l50, l99, lmax = self._schedule.lateness.percentiles()
             values.update(missed_samples=n.missed_samples + self._schedule.missed(now),

@@ -116,6 +116,7 @@ class _Server:
         for f in LOOP_COUNTERS:
             st[i] = getattr(c, f)
             i += 1
+        st[i] = loop.gain_trim
         faults = (core.fault, loop.fault)
         if faults != self._faults:
             for source, was, now, reason in (('driver', self._faults[0], faults[0],

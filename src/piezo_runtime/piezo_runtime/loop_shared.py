@@ -24,7 +24,8 @@ LATENESS_BINS = 10_000            # of LATENESS_BIN_S: 0..1 ms, the last bin is 
 LOAD_STATUS = ('cpu_share', 'cpu_share_max', 'tick_cost_mean_s', 'tick_cost_max_s')
 STATUS = ('k', 'missed', 'bursts', 'exceptions', 'voltage_v', 'driver_fault', 'loop_fault',
           'lateness_max_s', *LOAD_STATUS, 'overruns',
-          *(f'driver.{f}' for f in DRIVER_COUNTERS), *(f'loop.{f}' for f in LOOP_COUNTERS))
+          *(f'driver.{f}' for f in DRIVER_COUNTERS), *(f'loop.{f}' for f in LOOP_COUNTERS),
+          'gain_trim')
 SLOT = {name: i for i, name in enumerate(STATUS)}
 
 

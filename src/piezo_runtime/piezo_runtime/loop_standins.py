@@ -112,6 +112,10 @@ class RemoteControlLoop(_Remote):
             setattr(c, f, int(self._proc.status(f'loop.{f}')))
         return c
 
+    @property
+    def gain_trim(self) -> float:
+        return self._proc.status('gain_trim')
+
     def request(self, settings: LoopSettings) -> None:
         self._proc.call(SetSettings(settings))       # raises if refused there
         self._settings = settings

@@ -9,7 +9,10 @@ bandwidth, tuned by ``design.autotune_lead``); ``lag_enabled`` on puts the phase
 placed by ``design.autotune_lag``; bypassed during learning runs, ``bypass_lag``);
 ``notch_enabled`` off bypasses the
 notch; ``feedforward_enabled`` off replaces the inverse P-I with the linear map
-v = voltage_scale_v * y / position_scale_m (the paper's uncompensated open loop, Fig. 8).
+v = voltage_scale_v * y / position_scale_m (the paper's uncompensated open loop, Fig. 8);
+``gain_trim.enabled`` on divides the command the inverse P-I gets by the stage's gain as
+estimated online against the model (``gain_trim.py``; not in the paper; frozen during
+learning runs).
 
 The configuration is an immutable ``ChainConfig``; ``apply()`` swaps it in between two
 samples, so a step never sees half of an update (C5), and PI gain changes are bumpless.
@@ -23,6 +26,7 @@ from typing import Any
 
 from piezo_common.limits import OutputLimiter, VoltageLimits
 
+from .gain_trim import GainTrim, GainTrimParams
 from .hysteresis import HysteresisParams, ModifiedPrandtlIshlinskii, monotonic_input_limit_m
 from .lag import LagParams, lag_biquad_coefficients
 from .lead import LeadParams, lead_biquad_coefficients
@@ -44,6 +48,7 @@ class ChainConfig:
     lead: LeadParams = field(default_factory=LeadParams)
     lag_enabled: bool = False
     lag: LagParams = field(default_factory=LagParams)
+    gain_trim: GainTrimParams = field(default_factory=GainTrimParams)
     kp: float = 0.1
     ki: float = 100.0
     limits: VoltageLimits = field(default_factory=VoltageLimits)
@@ -61,6 +66,7 @@ class ChainConfig:
             self.lead.validated(self.rate_hz)
         if self.lag_enabled:
             self.lag.validated(self.rate_hz)
+        self.gain_trim.validated()
         self.limits.validated()
         for name in ('kp', 'ki'):
             g = getattr(self, name)
@@ -89,6 +95,8 @@ class CompensationChain:
         self.lead = Biquad(_lead_coefficients(config))
         self.lag = Biquad(_lag_coefficients(config))
         self.lag_bypassed = False
+        self.trim = GainTrim(config.gain_trim, config.rate_hz)
+        self._trimmed_command_m = 0.0      # what the inverse P-I was given, after the trim
         self.pi = PIController(config.kp, config.ki, self.ts)
         self.limiter = OutputLimiter(config.limits, self.ts, initial_voltage_v)
         self._set_integral_bounds(config)
@@ -125,6 +133,11 @@ class CompensationChain:
         if config.hysteresis != old.hysteresis:
             self.inverse.set_params(config.hysteresis)
             self._inverse_limit_m = self._inverse_input_limit(config)
+            self.trim.reset()              # its gain was against the old model
+        if config.gain_trim != old.gain_trim:
+            self.trim.set_time_constant(config.gain_trim.time_constant_s)
+            if config.gain_trim.enabled and not old.gain_trim.enabled:
+                self.trim.reset()          # an estimate from before may be stale
         self._apply_sections(config, old)
         if (config.kp, config.ki) != (old.kp, old.ki):
             self.pi.set_gains(config.kp, config.ki)
@@ -160,7 +173,8 @@ class CompensationChain:
                           (self.reference_m, self.error_m, self.pi_output_m,
                            self.notch_output_m, self.voltage_v),
                           self.position_limited, self.fault_reason, self.fault,
-                          self._ff_active, self._ff_last, self.inverse_clamped)
+                          self._ff_active, self._ff_last, self.inverse_clamped,
+                          self.trim.state(), self._trimmed_command_m)
 
     def restore(self, s: ChainState) -> None:
         """The state of ``snapshot`` on a chain built from the same configuration."""
@@ -180,6 +194,8 @@ class CompensationChain:
             s.position_limited, s.fault_reason, s.fault
         self._ff_active, self._ff_last, self.inverse_clamped = \
             s.ff_active, s.ff_last_m, s.inverse_clamped
+        self.trim.restore(s.gain_trim)
+        self._trimmed_command_m = s.trimmed_command_m
 
     def bypass_lag(self, bypassed: bool) -> None:
         """Run the PI on the plain error (True) or through the lag, when it is on (False);
@@ -210,6 +226,7 @@ class CompensationChain:
         self.lead.reset_to(0.0)
         self.lag.reset_to(0.0)
         self.notch.reset_to(0.0)
+        self.trim.restart()                # the stage's gain did not change; the signals did
 
     def _inverse_step(self, u: float) -> float:
         """The inverse P-I on ``u`` clamped inside its increasing range (noted for the
@@ -229,6 +246,7 @@ class CompensationChain:
             voltage_v = self.config.safe_voltage_v
         self.reference_m = self.error_m = self.pi_output_m = self.notch_output_m = 0.0
         self.position_limited = False
+        self.trim.restart()                # this sample is not the model's: nothing learned
         self.voltage_v = self.limiter.step(voltage_v)
         return self.voltage_v
 
@@ -260,6 +278,17 @@ class CompensationChain:
         self.notch.reset_to(self.pi_output_m + shift)
         self._ff_active = feedforward_m is not None
 
+    def _within_position_limits(self, c: ChainConfig, r: float) -> float:
+        """The user's reference clamped to the position limits (noted for the record)."""
+        if r > c.position_max_m:
+            self.position_limited = True
+            return c.position_max_m
+        if r < c.position_min_m:
+            self.position_limited = True
+            return c.position_min_m
+        self.position_limited = False
+        return r
+
     def step(self, reference_m: float, measured_m: float, feedforward_m: float | None = None,
              correction_m: float = 0.0) -> float:
         """One sample: returns the voltage [V] for the DAC (always finite, within limits).
@@ -280,14 +309,12 @@ class CompensationChain:
         if self.fault:
             self.voltage_v = lim.step(c.safe_voltage_v)
             return self.voltage_v
-        r = reference_m
-        self.position_limited = r > c.position_max_m or r < c.position_min_m
-        if r > c.position_max_m:
-            r = c.position_max_m
-        elif r < c.position_min_m:
-            r = c.position_min_m
-        r += correction_m
+        r = self._within_position_limits(c, reference_m) + correction_m
         self.reference_m = r
+        if c.gain_trim.enabled:
+            self.trim.update(self._trimmed_command_m, measured_m,
+                             lim.saturated_high or lim.saturated_low or lim.slew_limited
+                             or self.inverse_clamped != 0)
         ff = feedforward_m
         if (ff is not None) != self._ff_active and c.feedback_enabled:
             self._switch_feedforward(ff)
@@ -301,6 +328,9 @@ class CompensationChain:
         if ff is not None:
             self._ff_last = ff
             u = ff + u if c.feedback_enabled else ff
+        if c.gain_trim.enabled:
+            u *= self.trim.inverse_gain
+            self._trimmed_command_m = u
         if c.feedforward_enabled:
             v = self._inverse_step(u)
         else:

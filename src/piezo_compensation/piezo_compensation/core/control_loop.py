@@ -19,6 +19,7 @@ to the safe voltage) until ``reset_fault()``. The record's ``new_fault`` says th
 latched one, so the caller can log it once.
 """
 
+import math
 from collections import deque
 from dataclasses import dataclass, field, replace
 from typing import Any
@@ -429,6 +430,11 @@ class ControlLoop:
     def fault_reason(self) -> str:
         return self.chain.fault_reason
 
+    @property
+    def gain_trim(self) -> float:
+        """The stage's gain against the model as the trim estimates it; NaN while off."""
+        return self.chain.trim.gain if self.chain.config.gain_trim.enabled else math.nan
+
     # ------------------------------------------------------------ the hot path
     def step(self, k: int, measured_m: float, adc_saturated: bool = False) -> StepRecord | None:
         """One sample: measurement ``measured_m`` [m] of sample ``k`` in, the record out
@@ -527,6 +533,7 @@ class ControlLoop:
         learning = run is not None and run.learner is not None
         if learning is not self.chain.lag_bypassed:
             self.chain.bypass_lag(learning)
+            self.chain.trim.frozen = learning      # learning cancels a gain error itself
         return run
 
     def _control(self, run: TrajectoryRun | None, k: int, y: float) -> float:

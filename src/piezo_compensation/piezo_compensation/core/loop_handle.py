@@ -76,6 +76,9 @@ class ControlLoopHandle(FaultOwner, Protocol):
     def counters(self) -> 'LoopCounters': ...
 
     @property
+    def gain_trim(self) -> float: ...            # NaN while the trim is off
+
+    @property
     def learning_store(self) -> TablesHandle: ...
 
     def request(self, settings: Any) -> None: ...

@@ -18,6 +18,7 @@ from piezo_common.limits import VoltageLimits
 from .chain import ChainConfig
 from .control_loop import LoopSettings
 from .feedforward import validate_taps
+from .gain_trim import GainTrimParams
 from .hysteresis import HysteresisParams
 from .lag import LagParams
 from .lead import LeadParams
@@ -63,6 +64,11 @@ SPECS = (
     ParamSpec('lag.zero_hz', _D.lag.zero_hz, 'lag zero [Hz], > lag.pole_hz, < 0.45 rate_hz'),
     ParamSpec('lag.pole_hz', _D.lag.pole_hz,
               'lag pole [Hz], > 0; zero_hz / pole_hz is its low-frequency gain'),
+    ParamSpec('gain_trim.enabled', _D.gain_trim.enabled,
+              "divide the command by the stage's gain as estimated online against the "
+              'model (not in the paper; off: the model as identified)'),
+    ParamSpec('gain_trim.time_constant_s', _D.gain_trim.time_constant_s,
+              "forgetting time of the gain trim's estimate [s], 0.01-3600"),
     ParamSpec('hysteresis.p1', _D.hysteresis.p1, 'cubic coefficient of g(y) (eq. 2) [-]'),
     ParamSpec('hysteresis.p2', _D.hysteresis.p2, 'linear coefficient of g(y) (eq. 2) [-]'),
     ParamSpec('hysteresis.weights', list(_D.hysteresis.weights),
@@ -139,7 +145,7 @@ SPECS = (
 )
 SPEC_BY_NAME = {s.name: s for s in SPECS}
 _BOOL = {'feedforward.enabled', 'notch.enabled', 'feedback.enabled', 'lead.enabled', 'lag.enabled',
-         'lockstep',
+         'gain_trim.enabled', 'lockstep',
          'fast_loop.enabled',
          'two_dof.enabled', 'two_dof.stream_preview', 'learning.enabled'}
 _ARRAYS = {'hysteresis.weights', 'hysteresis.thresholds', 'two_dof.fir_taps',
@@ -199,6 +205,8 @@ def config_from_values(values: ParamValues) -> ChainConfig:
                         _number(values, 'lead.lowpass_hz')),
         lag_enabled=values['lag.enabled'],
         lag=LagParams(_number(values, 'lag.zero_hz'), _number(values, 'lag.pole_hz')),
+        gain_trim=GainTrimParams(values['gain_trim.enabled'],
+                                 _number(values, 'gain_trim.time_constant_s')),
         kp=_number(values, 'pi.kp'), ki=_number(values, 'pi.ki'),
         limits=VoltageLimits(_number(values, 'limits.voltage_min_v'),
                              _number(values, 'limits.voltage_max_v'),

@@ -34,6 +34,8 @@ class ChainState:
     ff_active: bool
     ff_last_m: float
     inverse_clamped: int
+    gain_trim: tuple                         # GainTrim.state()
+    trimmed_command_m: float
 
 
 @dataclass(frozen=True)
