@@ -9,10 +9,12 @@ way (``design.scaled_model``), and first-sight e_rms of the 60 um sines at 1, 10
 two periods left out, as in Table 2).
 
 Then the same with the gain trim on (``gain_trim.enabled``, ``core/gain_trim.py``), after a
-second of other motion (WARM_UP: a 7 Hz, 30 um peak-to-peak sine at the offset), from which
-it reads the stage's gain; its estimate is printed beside the figures. Without it the 50 and
-100 Hz figures follow the gain error times |S| there, which no feedback within the
-resonance's gain margin makes small.
+second of other motion at the offset (WARM_UPS: a 7 Hz sine of 30 um and one of 60 um peak
+to peak), from which it reads the stage's gain; its estimates are printed beside the
+figures. Without it the 50 and 100 Hz figures follow the gain error times |S| there, which
+no feedback within the resonance's gain margin makes small. Two warm-ups because the
+estimate also holds the P-I model's own error on the motion it saw, which depends on the
+amplitude (on the simulated stage ~5 % at 30 um peak to peak, ~1 % at 60 um).
 
     .venv/bin/python benchmarks/bench_robustness.py [--results results]
 """
@@ -38,8 +40,9 @@ from piezo_sim.plant import PiezoStagePlant, PlantParams
 RATE_HZ = 20000.0
 AMPLITUDE_M, OFFSET_M = 30e-6, 37.5e-6
 FREQS_HZ = (1.0, 10.0, 50.0, 100.0)
-WARM_UP = TrajectorySpec('sine', amplitude=15e-6, offset=OFFSET_M, frequency_hz=7.0,
-                         duration_s=1.0)
+WARM_UPS = {f'{2 * a * 1e6:g} um p-p': TrajectorySpec('sine', amplitude=a, offset=OFFSET_M,
+                                                     frequency_hz=7.0, duration_s=1.0)
+            for a in (15e-6, 30e-6)}
 VARIANTS = (('nominal', 1.0, 1.0), ('gain -10 %', 0.9, 1.0), ('gain +10 %', 1.1, 1.0),
             ('modes -3 %', 1.0, 0.97), ('modes +3 %', 1.0, 1.03))
 
@@ -63,19 +66,19 @@ def values_of(results: str) -> tuple[dict, dict]:
 
 
 def first_sight_pct(values: dict, f_hz: float, gain: float, freq: float,
-                    trim: bool = False) -> tuple[float, bool, float]:
+                    warm_up: TrajectorySpec | None = None) -> tuple[float, bool, float]:
     """(e_rms [%], whether the voltage reached its upper limit: the stage too weak to
     reach the sine's top, which no feedback can help; the trim's gain at the end, NaN
-    without). With ``trim`` the gain trim is on and WARM_UP runs before the sine."""
+    without). With ``warm_up`` the gain trim is on and that motion runs before the sine."""
     plant = PiezoStagePlant(dataclasses.replace(PlantParams(rate_hz=RATE_HZ),
                                                 vibration_gain_scale=gain,
                                                 vibration_frequency_scale=freq))
     st = OfflineStage(plant, ControlLoop(settings_from_values(
-        {**values, 'gain_trim.enabled': trim})))
+        {**values, 'gain_trim.enabled': warm_up is not None})))
     st.run_trajectory(TrajectorySpec('steps', levels=(OFFSET_M,), step_period_s=0.3,
                                      duration_s=0.3))
-    if trim:
-        st.run_trajectory(WARM_UP)
+    if warm_up is not None:
+        st.run_trajectory(warm_up)
     dur = max(2.0 / f_hz, 0.1)
     rec = st.run_trajectory(TrajectorySpec('sine', amplitude=AMPLITUDE_M, offset=OFFSET_M,
                                            frequency_hz=f_hz, duration_s=dur))
@@ -102,37 +105,41 @@ def main() -> None:
     model = load_model(os.path.join(a.results, 'params', 'vibration_model.yaml'))
     s = settings_from_values(values).chain
     lead = LeadParams(**best['lead']) if best.get('lead') else None
-    lag = LagParams(**best['lag']) if best.get('lag') else None
+    lag = LagParams(best['lag']['zero_hz'], best['lag']['pole_hz']) if best.get('lag') else None
+    kp, ki = s.pi_gains(True)          # the loop a run seen once plays (the lag's gains)
     notch = NotchParams(s.notch.f0_hz, s.notch.zeta1, s.notch.zeta2) \
         if best['notch_enabled'] else None
-    print(f"best feedback {best['structure']}: kp {best['kp']:.3g}, ki {best['ki']:.4g}; "
+    print(f"best feedback {best['structure']}: kp {kp:.3g}, ki {ki:.4g}; "
           f'first-sight e_rms [%] of the 60 um sines, offline at {RATE_HZ:g} Hz')
     print(f"{'plant':12s} {'GM dB':>6s} {'PM deg':>6s} {'stable':>6s} " +
           ' '.join(f'{f:>7g} Hz' for f in FREQS_HZ) + '   50 / 100 Hz vs nominal')
     nominal = None
     for name, gain, freq in VARIANTS:
-        fig = design.loop_figures(design.scaled_model(model, gain, freq), s.kp, s.ki, notch,
+        fig = design.loop_figures(design.scaled_model(model, gain, freq), kp, ki, notch,
                                   RATE_HZ, lead_params=lead, lag_params=lag)
-        e, short, _ = _row(values, gain, freq, False)
+        e, short, _ = _row(values, gain, freq, None)
         nominal = nominal or e
         print(f'{name:12s} {fig.gain_margin_db:6.2f} {fig.phase_margin_deg:6.1f} '
               f"{'yes' if fig.stable else 'NO':>6s} " + ' '.join(f'{x:10.4f}' for x in e) +
               f'   {_ratio(e, nominal)}{short}', flush=True)
-    print('with the gain trim on, after WARM_UP (1 s of a 7 Hz, 30 um p-p sine); ratios to '
-          'the nominal plant without it')
-    print(f"{'plant':12s} {'trim':>20s} " + ' '.join(f'{f:>7g} Hz' for f in FREQS_HZ) +
-          '   50 / 100 Hz vs nominal')
-    for name, gain, freq in VARIANTS:
-        e, short, g = _row(values, gain, freq, True)
-        print(f'{name:12s} {min(g):8.4f} .. {max(g):8.4f} ' +
-              ' '.join(f'{x:10.4f}' for x in e) + f'   {_ratio(e, nominal)}{short}',
-              flush=True)
+    for label, warm_up in WARM_UPS.items():
+        print(f'with the gain trim on, after 1 s of a 7 Hz, {label} sine; ratios to the '
+              'nominal plant without it, and to the nominal plant with it')
+        print(f"{'plant':12s} {'trim':>20s} " + ' '.join(f'{f:>7g} Hz' for f in FREQS_HZ) +
+              '   50 / 100 Hz vs nominal  (trim on)')
+        trimmed = None
+        for name, gain, freq in VARIANTS:
+            e, short, g = _row(values, gain, freq, warm_up)
+            trimmed = trimmed or e
+            print(f'{name:12s} {min(g):8.4f} .. {max(g):8.4f} ' +
+                  ' '.join(f'{x:10.4f}' for x in e) +
+                  f'   {_ratio(e, nominal)}  ({_ratio(e, trimmed)}){short}', flush=True)
 
 
-def _row(values: dict, gain: float, freq: float, trim: bool
+def _row(values: dict, gain: float, freq: float, warm_up: TrajectorySpec | None
          ) -> tuple[list[float], str, list[float]]:
     """e_rms at FREQS_HZ, the note when the stroke fell short, the trim's estimates."""
-    runs = [first_sight_pct(values, f, gain, freq, trim) for f in FREQS_HZ]
+    runs = [first_sight_pct(values, f, gain, freq, warm_up) for f in FREQS_HZ]
     short = ' (the voltage at its limit: the stroke falls short of the top)' \
         if any(t for _, t, _ in runs) else ''
     return [x for x, _, _ in runs], short, [g for _, _, g in runs]

@@ -138,3 +138,41 @@ def test_a_learning_run_plays_without_the_lag_and_the_lag_returns_after_it():
                                          frequency_hz=100.0, duration_s=0.02))
     st.run(100)
     assert not loop.chain.lag_bypassed
+
+
+def test_the_lag_has_its_own_pi_gains_and_learning_runs_go_back_to_pi_gains():
+    """lag.kp / lag.ki while the lag is in the loop (the design tunes that loop to 6 dB);
+    pi.kp / pi.ki while it is bypassed (learning runs, 7 dB) or off; < 0 means pi.*. The
+    switch is bumpless: the PI's output for its last error does not jump."""
+    from piezo_compensation.core.control_loop import ControlLoop, TrajectorySpec
+    from piezo_sim.offline import OfflineStage
+    from piezo_sim.plant import PiezoStagePlant, PlantParams
+    v = default_values()
+    v.update({'pi.kp': 0.2, 'pi.ki': 1500.0, 'lag.enabled': True, 'lag.zero_hz': 30.0,
+              'lag.pole_hz': 1.0, 'lag.kp': 0.25, 'lag.ki': 1800.0})
+    s = settings_from_values(v)
+    assert s.chain.pi_gains(True) == (0.25, 1800.0) and s.chain.pi_gains(False) == (0.2, 1500.0)
+    assert settings_from_values({**v, 'lag.kp': -1.0}).chain.pi_gains(True) == (0.2, 1800.0)
+    assert settings_from_values({**v, 'lag.enabled': False}).chain.pi_gains(True) == \
+        (0.2, 1500.0)
+    loop = ControlLoop(s)
+    st = OfflineStage(PiezoStagePlant(PlantParams()), loop)
+    loop.set_setpoint(30e-6)
+    st.run(300)
+    pi = loop.chain.pi
+    assert (pi.kp, pi.ki) == (0.25, 1800.0)
+    spec = TrajectorySpec('sine', amplitude=5e-6, offset=30e-6, frequency_hz=100.0)
+    run = loop.start_trajectory(spec, learn=True, periods=3)
+    st.run(run.n_samples // 2)
+    assert loop.chain.lag_bypassed and (pi.kp, pi.ki) == (0.2, 1500.0)
+    st.run(run.n_samples)
+    assert not loop.chain.lag_bypassed and (pi.kp, pi.ki) == (0.25, 1800.0)
+    # bumpless: at the switch the PI's output for the same error is the same
+    chain = CompensationChain(s.chain)
+    for _ in range(200):
+        chain.step(20e-6, 19.5e-6)
+    before = chain.pi.kp * chain.pi._last_error + chain.pi.integral
+    chain.bypass_lag(True)
+    assert chain.pi.kp * chain.pi._last_error + chain.pi.integral == pytest.approx(before)
+    with pytest.raises(ValueError, match='lag.ki'):
+        settings_from_values({**v, 'lag.ki': math.nan})

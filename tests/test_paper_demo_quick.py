@@ -93,7 +93,7 @@ def test_numbers_are_plausible(report):
     for f in ('50', '100'):                             # 2-DOF beats feedback alone
         assert r['sine'][f]['two_dof_erms_pct'] < r['sine'][f]['with_vc_erms_pct']
     # the best feedback is the widest of the candidates, at the paper configuration's margins,
-    # then a lag a decade below its crossover, the PI tuned again with it to the same margins
+    # then a lag a decade below its crossover, the PI tuned again with it
     b = r['design']['best']
     widest = {k: v for k, v in b['candidates'].items() if not k.endswith('+ lag')}
     assert b['lag_enabled'] and b['structure'].endswith(' + lag')
@@ -102,7 +102,10 @@ def test_numbers_are_plausible(report):
     assert b['lag']['zero_hz'] == pytest.approx(0.1 * b['lag_crossover_hz'])
     assert b['s_at_hz']['1'] < b['without_lag']['s_at_hz']['1'] / 5
     assert b['s_at_hz']['10'] < b['without_lag']['s_at_hz']['10']
-    assert b['gain_margin_db'] >= 7.0 and b['phase_margin_deg'] >= 45.0
+    # with the lag the loop is tuned to the targets' 6 dB; without it (learning runs) 7 dB
+    assert b['gain_margin_db'] >= 6.0 and b['phase_margin_deg'] >= 45.0
+    assert b['without_lag']['gain_margin_db'] >= 7.0
+    assert b['kp'] == b['without_lag']['kp'] and b['lag']['kp'] >= b['kp']
     # the operator count tracked with is the one of lowest error on the validation record
     rows = r['identification']['hysteresis']['by_operators']
     ok = {n: x['validation_erms_pct'] for n, x in rows.items()

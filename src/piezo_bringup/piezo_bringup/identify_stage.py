@@ -46,7 +46,8 @@ TOUCHED = ('feedforward.enabled', 'feedback.enabled', 'notch.enabled', 'two_dof.
            'hysteresis.identified_min_m', 'hysteresis.identified_max_m',
            'notch.f0_hz', 'notch.zeta1', 'notch.zeta2', 'pi.kp', 'pi.ki', 'two_dof.fir_taps',
            'learning.cutoff_hz', 'learning.plant_taps', 'lead.enabled', 'lead.zero_hz',
-           'lead.pole_hz', 'lead.lowpass_hz', 'lag.enabled', 'lag.zero_hz', 'lag.pole_hz')
+           'lead.pole_hz', 'lead.lowpass_hz', 'lag.enabled', 'lag.zero_hz', 'lag.pole_hz',
+           'lag.kp', 'lag.ki')
 
 
 VOLTAGE_MARGIN_V = 2.0      # the largest triangle's peak under limits.voltage_max_v
@@ -131,10 +132,14 @@ def identify(c, a, t0):
     gm = dj['discrete']['gain_margin_db']
     with_notch = '' if gm['plant_with_notch'] is None else \
         f' (with notch {gm["plant_with_notch"]:.2f} dB)'
-    _say(t0, f'    {why}; plant GM {gm["plant"]:.2f} dB{with_notch}; PI kp {d["kp"]:g} ki '
-             f'{d["ki"]:g}: GM {d["gain_margin_db"]:.2f} dB, PM {d["phase_margin_deg"]:.1f} '
-             f'deg, bandwidth {d["bandwidth_hz"]:.0f} Hz, |S| < -3 dB to '
-             f'{d["tracking_bandwidth_hz"]:.0f} Hz, |S(1 Hz)| <= {d["s_at_1hz_max"]:g}')
+    lag = d.get('lag') or {}
+    gains = (f'PI kp {d["kp"]:g} ki {d["ki"]:g}' if 'kp' not in lag else
+             f'PI kp {lag["kp"]:g} ki {lag["ki"]:g} with the lag (kp {d["kp"]:g} ki '
+             f'{d["ki"]:g} without it: learning runs)')
+    _say(t0, f'    {why}; plant GM {gm["plant"]:.2f} dB{with_notch}; {gains}: GM '
+             f'{d["gain_margin_db"]:.2f} dB, PM {d["phase_margin_deg"]:.1f} deg, bandwidth '
+             f'{d["bandwidth_hz"]:.0f} Hz, |S| < -3 dB to {d["tracking_bandwidth_hz"]:.0f} Hz, '
+             f'|S(1 Hz)| <= {d["s_at_1hz_max"]:g}')
     ln = dj['learning']
     _say(t0, f"    learning: up to {ln['cutoff_hz']:.0f} Hz ({ln['limited_by']})")
     values = dict(hparams, **values)

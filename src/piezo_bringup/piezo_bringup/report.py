@@ -117,7 +117,8 @@ def _best_structure(b: Mapping) -> str:
                                   if lead['lowpass_hz'] else '') + ')')
     lag = b.get('lag')
     if lag:
-        sec += f" (lag zero {lag['zero_hz']:.1f} Hz, pole {lag['pole_hz']:.2f} Hz)"
+        sec += (f" (lag zero {lag['zero_hz']:.1f} Hz, pole {lag['pole_hz']:.2f} Hz, with kp "
+                f"{lag['kp']:.3g}, ki {lag['ki']:.4g}; learning runs bypass it)")
     return f"{b['structure']}{sec}, kp {b['kp']:.3g}, ki {b['ki']:.4g}"
 
 
@@ -516,9 +517,13 @@ def _wall_clock_md(R: Mapping) -> list[str]:
                  f"exit code {st.get('exit_code', '?')}.")
     if 'identification' in w:
         i, d = w['identification'], w['identification']['design']
+        lag = d.get('lag') or {}
+        gains = f"kp {d['kp']:.3f} ki {d['ki']:.1f}" if 'kp' not in lag else (
+            f"kp {lag['kp']:.3f} ki {lag['ki']:.1f} with the lag (kp {d['kp']:.3f} ki "
+            f"{d['ki']:.1f} in learning runs, which bypass it)")
         lines.append(f"Identified there: sigma_h {i['sigma_h_pct']:.3f} %, vibration fit "
-                     f"{i['vibration_fit_error_pct']:.2f} %; {i['feedback']}; kp "
-                     f"{d['kp']:.3f} ki {d['ki']:.1f}, |S| < -3 dB to "
+                     f"{i['vibration_fit_error_pct']:.2f} %; {i['feedback']}; {gains}, GM "
+                     f"{d['gain_margin_db']:.2f} dB, |S| < -3 dB to "
                      f"{d['tracking_bandwidth_hz']:.0f} Hz.")
     if 'error' in w:
         lines.append(f"Not complete: {w['error']}")

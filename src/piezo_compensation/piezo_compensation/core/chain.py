@@ -6,7 +6,8 @@ means the PI is bypassed (its output is the reference: open-loop); ``lead_enable
 the phase-lead section of ``lead.py`` after the PI (not in the paper: a feedback that buys
 bandwidth, tuned by ``design.autotune_lead``); ``lag_enabled`` on puts the phase-lag of
 ``lag.py`` on the error before the PI (not in the paper: loop gain below a few tens of hertz,
-placed by ``design.autotune_lag``; bypassed during learning runs, ``bypass_lag``);
+placed by ``design.autotune_lag``, with its own PI gains ``lag_kp``, ``lag_ki``; bypassed,
+with the PI back on ``kp``, ``ki``, during learning runs: ``bypass_lag``);
 ``notch_enabled`` off bypasses the
 notch; ``feedforward_enabled`` off replaces the inverse P-I with the linear map
 v = voltage_scale_v * y / position_scale_m (the paper's uncompensated open loop, Fig. 8);
@@ -51,6 +52,11 @@ class ChainConfig:
     gain_trim: GainTrimParams = field(default_factory=GainTrimParams)
     kp: float = 0.1
     ki: float = 100.0
+    # The PI's gains while the lag is in the loop (< 0: kp, ki): the loop with the lag is
+    # tuned on its own (design_controller: to the tracking targets' gain margin, 6 dB); the
+    # one without it, which learning runs play, keeps the margin learning needs (7 dB).
+    lag_kp: float = -1.0
+    lag_ki: float = -1.0
     limits: VoltageLimits = field(default_factory=VoltageLimits)
     position_min_m: float = 0.0
     position_max_m: float = 75e-6
@@ -72,6 +78,9 @@ class ChainConfig:
             g = getattr(self, name)
             if not math.isfinite(g) or g < 0:
                 raise ValueError(f'pi.{name} = {g!r} must be a finite number >= 0')
+            g = getattr(self, f'lag_{name}')
+            if not math.isfinite(g):
+                raise ValueError(f'lag.{name} = {g!r} must be finite (< 0: pi.{name})')
         if not (math.isfinite(self.position_min_m) and math.isfinite(self.position_max_m)
                 and self.position_min_m < self.position_max_m):
             raise ValueError('limits.position_min_m must be < limits.position_max_m, finite')
@@ -81,6 +90,13 @@ class ChainConfig:
 
     def with_(self, **changes: Any) -> 'ChainConfig':
         return replace(self, **changes)
+
+    def pi_gains(self, lag_in_loop: bool) -> tuple[float, float]:
+        """(kp, ki) the PI runs with, the lag in the loop (on, not bypassed) or not."""
+        if lag_in_loop and self.lag_enabled:
+            return (self.kp if self.lag_kp < 0 else self.lag_kp,
+                    self.ki if self.lag_ki < 0 else self.lag_ki)
+        return self.kp, self.ki
 
 
 class CompensationChain:
@@ -97,7 +113,7 @@ class CompensationChain:
         self.lag_bypassed = False
         self.trim = GainTrim(config.gain_trim, config.rate_hz)
         self._trimmed_command_m = 0.0      # what the inverse P-I was given, after the trim
-        self.pi = PIController(config.kp, config.ki, self.ts)
+        self.pi = PIController(*config.pi_gains(True), self.ts)
         self.limiter = OutputLimiter(config.limits, self.ts, initial_voltage_v)
         self._set_integral_bounds(config)
         self.fault = False
@@ -139,8 +155,9 @@ class CompensationChain:
             if config.gain_trim.enabled and not old.gain_trim.enabled:
                 self.trim.reset()          # an estimate from before may be stale
         self._apply_sections(config, old)
-        if (config.kp, config.ki) != (old.kp, old.ki):
-            self.pi.set_gains(config.kp, config.ki)
+        gains = config.pi_gains(not self.lag_bypassed)
+        if gains != old.pi_gains(not self.lag_bypassed):
+            self.pi.set_gains(*gains)
         if config.limits != old.limits:
             self.limiter.set_limits(config.limits, self.ts)
         if config.feedback_enabled and not old.feedback_enabled:
@@ -186,6 +203,7 @@ class CompensationChain:
         self.lead.s1, self.lead.s2 = s.lead
         self.lag.s1, self.lag.s2 = s.lag
         self.lag_bypassed = s.lag_bypassed
+        self.pi.kp, self.pi.ki = self.config.pi_gains(not s.lag_bypassed)
         self.pi.restore(s.pi)
         self.limiter.restore(s.limiter)
         (self.reference_m, self.error_m, self.pi_output_m, self.notch_output_m,
@@ -204,10 +222,15 @@ class CompensationChain:
         Why: a learning run cancels the periodic error itself, and with the lag in the
         loop it did worse (offline, 10 kHz, 20 um at 100 Hz, 20 periods: 0.12 % against
         0.030 % without, the rest at the 7th-10th harmonics; at 5 kHz with the plant's
-        gain 10 % off it froze at 1.3 %). ``ControlLoop`` bypasses it for learning runs."""
+        gain 10 % off it froze at 1.3 %). ``ControlLoop`` bypasses it for learning runs.
+        The PI changes to the gains of the loop it is now in (``ChainConfig.pi_gains``),
+        bumplessly."""
         if bypassed != self.lag_bypassed:
             self.lag_bypassed = bypassed
             self.lag.reset_to(0.0)
+            gains = self.config.pi_gains(not bypassed)
+            if gains != (self.pi.kp, self.pi.ki):
+                self.pi.set_gains(*gains)       # bumpless
 
     def latch_fault(self, reason: str) -> None:
         """Safe state: integrator frozen, output ramps to the safe voltage."""

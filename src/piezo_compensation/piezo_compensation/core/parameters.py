@@ -64,6 +64,11 @@ SPECS = (
     ParamSpec('lag.zero_hz', _D.lag.zero_hz, 'lag zero [Hz], > lag.pole_hz, < 0.45 rate_hz'),
     ParamSpec('lag.pole_hz', _D.lag.pole_hz,
               'lag pole [Hz], > 0; zero_hz / pole_hz is its low-frequency gain'),
+    ParamSpec('lag.kp', _D.lag_kp,
+              'PI proportional gain while the lag is in the loop [-]; < 0: pi.kp (learning '
+              'runs bypass the lag and use pi.kp)'),
+    ParamSpec('lag.ki', _D.lag_ki,
+              'PI integral gain while the lag is in the loop [1/s]; < 0: pi.ki'),
     ParamSpec('gain_trim.enabled', _D.gain_trim.enabled,
               "divide the command by the stage's gain as estimated online against the "
               'model (not in the paper; off: the model as identified)'),
@@ -208,6 +213,7 @@ def config_from_values(values: ParamValues) -> ChainConfig:
         gain_trim=GainTrimParams(values['gain_trim.enabled'],
                                  _number(values, 'gain_trim.time_constant_s')),
         kp=_number(values, 'pi.kp'), ki=_number(values, 'pi.ki'),
+        lag_kp=_number(values, 'lag.kp'), lag_ki=_number(values, 'lag.ki'),
         limits=VoltageLimits(_number(values, 'limits.voltage_min_v'),
                              _number(values, 'limits.voltage_max_v'),
                              _number(values, 'limits.slew_rate_v_per_s')),

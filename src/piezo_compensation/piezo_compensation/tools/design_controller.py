@@ -22,7 +22,6 @@ import json
 import sys
 
 from ..core import design, feedforward
-from ..core.lag import LagParams
 from ..core.lead import LeadParams
 from ..core.models import load_model
 from ..core.notch import NotchParams
@@ -114,13 +113,28 @@ def run_design(model, rate_hz, gm_min_db=7.0, pm_min_deg=45.0, notch_width=None)
     return notch, out
 
 
-def best_feedback(model, notch, rate_hz, discrete, gm_min_db, pm_min_deg):
+# the gain margin the loop with the lag is tuned to (best_feedback: why it differs)
+LAG_GM_MIN_DB = 6.0
+
+
+def best_feedback(model, notch, rate_hz, discrete, gm_min_db, pm_min_deg,
+                  lag_gm_min_db=LAG_GM_MIN_DB):
     """The best feedback on the discrete loop at the same margins: of PI and PI + notch as
     tuned in ``discrete``, PI + lead and PI + lead + notch tuned here
     (``design.autotune_lead``), the one of largest tracking bandwidth; then a lag on its
     error placed a decade below its crossover and the PI tuned again with it
-    (``design.autotune_lag``), kept when gains meet the margins. Returns the pick with every
-    candidate's bandwidth, and what the lag changed (``without_lag``, ``s_at_hz``).
+    (``design.autotune_lag``) to ``lag_gm_min_db``, kept when gains meet the margins.
+    Returns the pick with every candidate's bandwidth, and what the lag changed
+    (``without_lag``, ``s_at_hz``). ``kp``, ``ki`` are the PI's gains without the lag
+    (``pi.*``: what learning runs play, at ``gm_min_db``); ``lag`` holds the section and the
+    gains with it (``lag.*``); the margins and bandwidths are those of the loop with it.
+
+    Why two margins: learning runs bypass the lag, and learning with the plant's gain 10 %
+    off needs GM 7 dB (at 6 dB a 5 kHz 100 Hz scan converged to 0.31 % only, against 0.15 %);
+    a run seen once needs the bandwidth, and the tracking targets ask GM >= 6 dB. On the
+    simulated stage at 20 kHz: PI + lead + lag at 7 dB 185 Hz, first sight 0.0061 / 0.034 /
+    0.207 / 0.396 % at 1 / 10 / 50 / 100 Hz; at 6 dB 205 Hz, 0.0063 / 0.031 / 0.189 /
+    0.370 % (offline).
 
     The lag is not chosen by bandwidth: the |S| < -3 dB point only falls with it (204 ->
     185 Hz on the simulated stage's identified model at 20 kHz), while |S| falls 18x at
@@ -152,7 +166,7 @@ def best_feedback(model, notch, rate_hz, discrete, gm_min_db, pm_min_deg):
                                    rate_hz, LAG_REPORT_HZ)
     try:
         lg = design.autotune_lag(model, used_notch, lead_p, rate_hz, tuned['kp'], tuned['ki'],
-                                 gm_min_db, pm_min_deg)
+                                 lag_gm_min_db, pm_min_deg)
     except ValueError as exc:
         best['lag_refused'] = str(exc)
         return best
@@ -162,9 +176,11 @@ def best_feedback(model, notch, rate_hz, discrete, gm_min_db, pm_min_deg):
     best['candidates'][f'{name} + lag'] = with_lag['tracking_bandwidth_hz']
     best['without_lag'] = {**{k: tuned[k] for k in keep},
                            's_at_hz': dict(zip(LAG_REPORT_KEYS, map(float, before)))}
-    best.update({k: with_lag[k] for k in keep}, structure=f'{name} + lag', lag_enabled=True,
-                lag={'zero_hz': lg.lag.zero_hz, 'pole_hz': lg.lag.pole_hz},
-                lag_crossover_hz=lg.crossover_hz,
+    best.update({k: with_lag[k] for k in keep if k not in ('kp', 'ki')},
+                structure=f'{name} + lag', lag_enabled=True,
+                lag={'zero_hz': lg.lag.zero_hz, 'pole_hz': lg.lag.pole_hz,
+                     'kp': lg.pi.kp, 'ki': lg.pi.ki},
+                lag_gm_min_db=lag_gm_min_db, lag_crossover_hz=lg.crossover_hz,
                 s_at_hz=dict(zip(LAG_REPORT_KEYS, map(float, after))))
     return best
 
@@ -185,11 +201,11 @@ def run_learning(model, rate_hz, d, notch, learning_gain):
     """The learning's loop model for the feedback ``d``: the plant as taps (the identified
     delay in them) and the cut-off where the update converges for the robustness set
     (``design.learning_cutoff``). Returns (plant taps, report dict)."""
-    lead, lag = d.get('lead'), d.get('lag')
+    lead = d.get('lead')
+    # the loop learning runs play: the lag bypassed, the PI on its own gains (kp, ki)
     cut = design.learning_cutoff(model, d['kp'], d['ki'], notch,
                                  None if lead is None else LeadParams(**lead), rate_hz,
-                                 learning_gain,
-                                 lag_params=None if lag is None else LagParams(**lag))
+                                 learning_gain)
     taps, err = design.plant_taps(model, rate_hz)
     return taps, {'cutoff_hz': cut.cutoff_hz, 'limited_by': cut.limited_by,
                   'worst_contraction': cut.worst_contraction, 'learning_gain': learning_gain,
@@ -203,6 +219,9 @@ def main(argv=None):
     ap.add_argument('--rate-hz', type=float, default=20000.0)
     ap.add_argument('--gm-min-db', type=float, default=7.0)
     ap.add_argument('--pm-min-deg', type=float, default=45.0)
+    ap.add_argument('--lag-gm-min-db', type=float, default=LAG_GM_MIN_DB,
+                    help='gain margin of the loop with the lag (--feedback best); learning '
+                         'runs bypass the lag and keep --gm-min-db')
     ap.add_argument('--preview-samples', type=int, default=80,
                     help='2-DOF inverse: preview P (taps at lags -P..P)')
     ap.add_argument('--ff-cutoff-hz', type=float, default=1000.0,
@@ -228,7 +247,7 @@ def main(argv=None):
         out['discrete_plant'] = (f'as identified, its {model.delay_s * 1e6:.1f} us delay included'
                                  if model.delay_s > 0 else 'ZOH + 1 sample delay')
         out['discrete']['best'] = best_feedback(model, notch, a.rate_hz, out['discrete'],
-                                                a.gm_min_db, a.pm_min_deg)
+                                                a.gm_min_db, a.pm_min_deg, a.lag_gm_min_db)
         d = out['discrete']['with_notch' if notch is not None else 'without_notch']
         used_notch = notch
         if a.feedback == 'best':
@@ -322,7 +341,10 @@ def _print_summary(a, notch, out):
         f", lead zero {b['lead']['zero_hz']:.0f} Hz, pole {b['lead']['pole_hz']:.0f} Hz"
         + (f", low-pass {b['lead']['lowpass_hz']:.0f} Hz" if b['lead']['lowpass_hz'] else ''))
     if b.get('lag'):
-        lead += f", lag zero {b['lag']['zero_hz']:.1f} Hz, pole {b['lag']['pole_hz']:.2f} Hz"
+        lead += (f", lag zero {b['lag']['zero_hz']:.1f} Hz, pole {b['lag']['pole_hz']:.2f} Hz"
+                 f" with kp {b['lag']['kp']:.3f}, ki {b['lag']['ki']:.1f} (GM >= "
+                 f"{b['lag_gm_min_db']:g} dB; without it, in learning runs, the kp and ki "
+                 'before)')
     print(f"best feedback at the same margins: {b['structure']}: kp {b['kp']:.3f}, ki "
           f"{b['ki']:.1f}{lead}; GM {b['gain_margin_db']:.2f} dB, PM "
           f"{b['phase_margin_deg']:.1f} deg, |S| < -3 dB to {b['tracking_bandwidth_hz']:.1f} Hz"
