@@ -119,3 +119,66 @@ def test_a_reference_beyond_the_identified_stroke_is_flagged(graph):
     pub.publish(Setpoint(position_m=65e-6))
     assert graph.spin_until(lambda: graph.comp.outside_identified_range == 2, 10)
     assert graph.comp.loop.setpoint_m == 65e-6             # flagged, not refused
+
+
+def _identified_hysteresis():
+    """The simulated stage's inverse P-I as identify_stage fits it (offline, 20 kHz)."""
+    import numpy as np
+
+    from piezo_compensation.core.control_loop import ControlLoop, TrajectorySpec
+    from piezo_compensation.core.identification import fit_inverse
+    from piezo_compensation.core.parameters import (
+        default_values,
+        hysteresis_values,
+        settings_from_values,
+    )
+    from piezo_sim.offline import OfflineStage
+    from piezo_sim.plant import PiezoStagePlant, PlantParams
+    n = 4000
+    ph = np.arange(n) / n
+    volts = np.concatenate([p * np.where(ph < 0.5, 2 * ph, 2 - 2 * ph)
+                            for p in (148.0, 113.8, 79.7, 45.5)])
+    rec = OfflineStage(PiezoStagePlant(PlantParams()), ControlLoop(settings_from_values(
+        default_values()))).run_trajectory(
+            TrajectorySpec('table', samples=tuple(volts.tolist()), open_loop_voltage=True))
+    fit = fit_inverse(rec.measured_m[1:], rec.voltage_v[:-1], 'lsq', 10)
+    return list(hysteresis_values(fit.params).items())
+
+
+def _trim_after_motion(rclpy_context, gain_scale, hysteresis):
+    """The compensation node's gain trim, switched on by a parameter, as /diagnostics shows
+    it after a 7 Hz sine run on a simulated stage of this vibration gain."""
+    from diagnostic_msgs.msg import DiagnosticArray
+
+    from graph_util import Graph
+    g = Graph(rclpy_context, params=[('vibration.gain_scale', gain_scale), *hysteresis])
+    try:
+        assert g.spin_until(lambda: len(g.states) > 100)
+        assert _set(g, _param('gain_trim.enabled', True)).successful
+        seen = []
+
+        def on_diag(msg):
+            for st in msg.status:
+                kv = {v.key: v.value for v in st.values}
+                if st.name.endswith('controller') and 'gain_trim' in kv:
+                    seen.append((g.states[-1].sample_index, float(kv['gain_trim'])))
+        g.probe.create_subscription(DiagnosticArray, '/diagnostics', on_diag, 10)
+        r = g.start_trajectory(kind='sine', amplitude=15e-6, offset=37.5e-6,
+                               frequency_hz=7.0, duration_s=0.6)
+        assert r.success, r.message
+        end = r.start_sample_index + int(0.6 * 20000)
+        assert g.spin_until(lambda: seen and seen[-1][0] > end, 60), seen[-3:]
+        assert g.comp.loop.gain_trim == pytest.approx(seen[-1][1], rel=1e-5)
+        return seen[-1][1]
+    finally:
+        g.close()
+
+
+def test_the_gain_trim_reads_a_stronger_stage_through_the_graph(rclpy_context):
+    """With the stage's identified model loaded, a stage 10 % stronger reads 10 % more (the
+    model's own error on this motion is in both: 1.056 and 1.162 here)."""
+    hysteresis = _identified_hysteresis()
+    nominal = _trim_after_motion(rclpy_context, 1.0, hysteresis)
+    stronger = _trim_after_motion(rclpy_context, 1.1, hysteresis)
+    assert 0.97 < nominal < 1.08
+    assert stronger / nominal == pytest.approx(1.1, abs=0.015)
