@@ -133,7 +133,9 @@ def main() -> None:
             d = dj['discrete']['best' if a.feedback == 'best' else 'with_notch']
             print(f"--- {rate:g} Hz: sigma_h {dj['sigma_h_pct']:.3f} %, vibration fit error "
                   f"{dj['vibration_fit_error_pct']:.2f} %; {a.feedback} feedback kp "
-                  f"{d['kp']:.3f} ki {d['ki']:.1f}, |S| < -3 dB to "
+                  f"{d['kp']:.3f} ki {d['ki']:.1f} (learning runs play these)"
+                  + (f", with the lag kp {d['lag']['kp']:.3f} ki {d['lag']['ki']:.1f}"
+                     if d.get('lag') else '') + ", |S| < -3 dB to "
                   f"{d['tracking_bandwidth_hz']:.0f} Hz; learning.cutoff_hz "
                   f"{dj['learning']['cutoff_hz']:.0f} ({dj['learning']['limited_by']})",
                   flush=True)
