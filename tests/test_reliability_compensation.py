@@ -225,7 +225,13 @@ def test_a5_setpoint_flood_latest_wins_and_the_loop_keeps_its_pace(rclpy_context
         k1, t1 = g.states[-1].sample_index, time.monotonic()
         g.spin_until(lambda: False, 1.5)
         flood_rate = (g.states[-1].sample_index - k1) / (time.monotonic() - t1)
-        assert g.spin_until(lambda: g.states[-1].reference_m == 33e-6, 20)
+        if not g.spin_until(lambda: g.states[-1].reference_m == 33e-6, 20):
+            # seen once in a full CI run (not again in 13 runs alone or under load): say
+            # what the loop and the flood did, for the next time
+            out = flood.communicate(timeout=20)[0] if flood.poll() is not None else 'running'
+            pytest.fail(f'the last setpoint (33 um) was not taken: reference '
+                        f'{g.states[-1].reference_m!r}, sample {k1} -> '
+                        f'{g.states[-1].sample_index}, flood rc {flood.poll()}: {out!r}')
         flood.communicate(timeout=20)
         assert g.comp.loop.counters.rejected_setpoints == 0
         # The loop takes the newest setpoint once a sample (ros/polled_reader.py): the flood
