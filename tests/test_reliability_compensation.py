@@ -209,6 +209,10 @@ msg.position_m = 33e-6
 for _ in range(20):
     pub.publish(msg)
     time.sleep(0.05)
+# Stay up past Fast DDS's 3 s heartbeat: a reliable reader delivers in order, so a sample
+# the flood lost on the way holds the later ones back until the writer's heartbeat lets
+# the reader learn it is gone. A writer that exits first takes its last samples with it.
+time.sleep(4.0)
 print(f'{n} {rate:.0f}')
 '''
 
@@ -226,8 +230,8 @@ def test_a5_setpoint_flood_latest_wins_and_the_loop_keeps_its_pace(rclpy_context
         g.spin_until(lambda: False, 1.5)
         flood_rate = (g.states[-1].sample_index - k1) / (time.monotonic() - t1)
         if not g.spin_until(lambda: g.states[-1].reference_m == 33e-6, 20):
-            # seen once in a full CI run (not again in 13 runs alone or under load): say
-            # what the loop and the flood did, for the next time
+            # seen once in a full CI run before the flood stayed up past the heartbeat (not
+            # again in 13 runs alone or under load): say what the loop and the flood did
             out = flood.communicate(timeout=20)[0] if flood.poll() is not None else 'running'
             pytest.fail(f'the last setpoint (33 um) was not taken: reference '
                         f'{g.states[-1].reference_m!r}, sample {k1} -> '
