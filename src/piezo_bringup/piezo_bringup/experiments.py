@@ -99,6 +99,17 @@ def learned(name: str, trajectory: Mapping[str, object], periods: int, quick: bo
                       (p - 1) * period_s, group)
 
 
+def feedback_gains_text(design: Mapping) -> str:
+    """'kp 0.2 ki 1585' of a designed feedback, or with a lag that has gains of its own
+    (``design_controller``'s best), both sets: the lag's, then those of learning runs."""
+    lag = design.get('lag') or {}
+    plain = f"kp {design['kp']:.3g} ki {design['ki']:.4g}"
+    if 'kp' not in lag:
+        return plain
+    return (f"kp {lag['kp']:.3g} ki {lag['ki']:.4g} with the lag ({plain} in learning runs, "
+            'which bypass it)')
+
+
 def gain_sets(discrete_design: Mapping[str, Mapping[str, float]],
               hysteresis_scale: Mapping[str, float]) -> dict[str, dict[str, object]]:
     """The parameter sets the experiments name, from the design for the loop's rate.

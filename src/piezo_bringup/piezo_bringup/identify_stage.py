@@ -37,6 +37,7 @@ from piezo_interfaces.srv import StopTrajectory
 
 from . import stage_identification as sid
 from .discovery import default_discovery
+from .experiments import feedback_gains_text
 from .graph_client import GraphClient
 
 # what the steps may change; the originals are read first and restored unless --load
@@ -132,11 +133,8 @@ def identify(c, a, t0):
     gm = dj['discrete']['gain_margin_db']
     with_notch = '' if gm['plant_with_notch'] is None else \
         f' (with notch {gm["plant_with_notch"]:.2f} dB)'
-    lag = d.get('lag') or {}
-    gains = (f'PI kp {d["kp"]:g} ki {d["ki"]:g}' if 'kp' not in lag else
-             f'PI kp {lag["kp"]:g} ki {lag["ki"]:g} with the lag (kp {d["kp"]:g} ki '
-             f'{d["ki"]:g} without it: learning runs)')
-    _say(t0, f'    {why}; plant GM {gm["plant"]:.2f} dB{with_notch}; {gains}: GM '
+    _say(t0, f'    {why}; plant GM {gm["plant"]:.2f} dB{with_notch}; PI '
+             f'{feedback_gains_text(d)}: GM '
              f'{d["gain_margin_db"]:.2f} dB, PM {d["phase_margin_deg"]:.1f} deg, bandwidth '
              f'{d["bandwidth_hz"]:.0f} Hz, |S| < -3 dB to {d["tracking_bandwidth_hz"]:.0f} Hz, '
              f'|S(1 Hz)| <= {d["s_at_1hz_max"]:g}')

@@ -25,7 +25,12 @@ from piezo_compensation.core.models import load_model, paper_model  # noqa: E402
 from piezo_compensation.core.notch import NotchParams  # noqa: E402
 from piezo_compensation.core.vibration_id import frequency_response  # noqa: E402
 
-from .experiments import SINE_FREQS_HZ, TRACKING, Experiment  # noqa: E402
+from .experiments import (  # noqa: E402
+    SINE_FREQS_HZ,
+    TRACKING,
+    Experiment,
+    feedback_gains_text,
+)
 
 # Table 2 of the paper: e_rms [%] without / with vibration compensation.
 PAPER_SINE = {'1': (0.23, 0.0071), '10': (2.34, 0.040), '50': (10.07, 0.32),
@@ -517,12 +522,9 @@ def _wall_clock_md(R: Mapping) -> list[str]:
                  f"exit code {st.get('exit_code', '?')}.")
     if 'identification' in w:
         i, d = w['identification'], w['identification']['design']
-        lag = d.get('lag') or {}
-        gains = f"kp {d['kp']:.3f} ki {d['ki']:.1f}" if 'kp' not in lag else (
-            f"kp {lag['kp']:.3f} ki {lag['ki']:.1f} with the lag (kp {d['kp']:.3f} ki "
-            f"{d['ki']:.1f} in learning runs, which bypass it)")
         lines.append(f"Identified there: sigma_h {i['sigma_h_pct']:.3f} %, vibration fit "
-                     f"{i['vibration_fit_error_pct']:.2f} %; {i['feedback']}; {gains}, GM "
+                     f"{i['vibration_fit_error_pct']:.2f} %; {i['feedback']}; "
+                     f"{feedback_gains_text(d)}, GM "
                      f"{d['gain_margin_db']:.2f} dB, |S| < -3 dB to "
                      f"{d['tracking_bandwidth_hz']:.0f} Hz.")
     if 'error' in w:

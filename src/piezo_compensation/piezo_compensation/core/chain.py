@@ -232,6 +232,13 @@ class CompensationChain:
             if gains != (self.pi.kp, self.pi.ki):
                 self.pi.set_gains(*gains)       # bumpless
 
+    def set_learning_run(self, learning: bool) -> None:
+        """A learning run starts (True) or ends: the lag bypassed (``bypass_lag``) and the
+        gain trim frozen while it plays; the learner cancels the periodic error, a gain
+        error included, against a plant that must not move under it."""
+        self.bypass_lag(learning)
+        self.trim.frozen = learning
+
     def latch_fault(self, reason: str) -> None:
         """Safe state: integrator frozen, output ramps to the safe voltage."""
         if not self.fault:

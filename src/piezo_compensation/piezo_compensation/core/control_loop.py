@@ -532,8 +532,7 @@ class ControlLoop:
                 self._preview.reset(self.setpoint_m)
         learning = run is not None and run.learner is not None
         if learning is not self.chain.lag_bypassed:
-            self.chain.bypass_lag(learning)
-            self.chain.trim.frozen = learning      # learning cancels a gain error itself
+            self.chain.set_learning_run(learning)
         return run
 
     def _control(self, run: TrajectoryRun | None, k: int, y: float) -> float:

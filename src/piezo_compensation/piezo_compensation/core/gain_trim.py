@@ -10,7 +10,8 @@ resonance's gain margin can win that back; knowing the gain can.
 What it estimates: the ratio g of the measured displacement y to the command u the inverse
 P-I was given (after the trim: what the stage was asked to do, in metres), as a least-squares
 fit y ~ g u with exponential forgetting (time constant ``time_constant_s``). Both signals go
-through the same band-pass first (first-order, BAND_LOW_HZ to BAND_HIGH_HZ): below it live
+through the same band-pass first (a first-order high-pass at BAND_LOW_HZ times a first-order
+low-pass at BAND_HIGH_HZ, one Tustin ``sections.Biquad`` per signal): below it live
 creep, drift and the integrator's static share, which are not gain; above it the resonance,
 the delay's phase and the sensor noise. The chain then divides its command by g, so the
 loop, the feedforward and the learning filter see the plant they were designed on.
@@ -32,6 +33,8 @@ wrong hysteresis loop stay what they were.
 
 import math
 from dataclasses import dataclass
+
+from .sections import Biquad, tustin_coefficients
 
 BAND_LOW_HZ = 2.0           # high-pass on command and measurement [Hz]
 BAND_HIGH_HZ = 100.0        # low-pass on both [Hz]
@@ -56,15 +59,16 @@ class GainTrimParams:
 class GainTrim:
     """The estimator's state; ``update`` once a sample, ``inverse_gain`` to scale by."""
 
-    __slots__ = ('rate_hz', 'gain', 'inverse_gain', 'frozen', '_a_hp', '_a_lp', '_a_mean',
-                 '_hold_samples', '_hold', '_fresh', '_u1', '_y1', '_hu', '_hy', '_lu', '_ly',
-                 '_uu', '_uy', '_min_uu')
+    # inverse_gain is 1 / gain, kept so that the per-sample path multiplies, not divides
+    __slots__ = ('rate_hz', 'gain', 'inverse_gain', 'frozen', '_band_u', '_band_y', '_a_mean',
+                 '_hold_samples', '_hold', '_fresh', '_uu', '_uy', '_min_uu')
 
     def __init__(self, params: GainTrimParams, rate_hz: float) -> None:
         self.rate_hz = rate_hz
-        ts = 1.0 / rate_hz
-        self._a_hp = math.exp(-2.0 * math.pi * BAND_LOW_HZ * ts)
-        self._a_lp = 1.0 - math.exp(-2.0 * math.pi * BAND_HIGH_HZ * ts)
+        wl, wh = 2.0 * math.pi * BAND_LOW_HZ, 2.0 * math.pi * BAND_HIGH_HZ
+        # s / (s + wl) * wh / (s + wh): the same section on command and measurement
+        band = tustin_coefficients([wh, 0.0], [1.0, wl + wh, wl * wh], rate_hz)
+        self._band_u, self._band_y = Biquad(band), Biquad(band)
         self._hold_samples = int(round(HOLD_S * rate_hz))
         self._min_uu = MIN_EXCITATION_M * MIN_EXCITATION_M
         self.frozen = False
@@ -78,7 +82,8 @@ class GainTrim:
         """Back to the model's gain (1), statistics cleared: a new model, or switched on."""
         self.gain = self.inverse_gain = 1.0
         self._uu = self._uy = 0.0
-        self._u1 = self._y1 = self._hu = self._hy = self._lu = self._ly = 0.0
+        self._band_u.reset_to(0.0)
+        self._band_y.reset_to(0.0)
         self._hold = self._hold_samples
         self.restart()
 
@@ -91,19 +96,13 @@ class GainTrim:
         """One sample: ``command_m`` the last sample's trimmed command [m] (the stage has at
         least a sample of delay), ``measured_m`` this one's, ``clamped`` whether the last
         sample's output was clamped or slew-limited."""
-        if self._fresh:
+        if self._fresh:                     # as if both had held these values forever
             self._fresh = False
-            self._u1, self._y1 = command_m, measured_m
-            self._hu = self._hy = self._lu = self._ly = 0.0
+            self._band_u.reset_to(command_m)
+            self._band_y.reset_to(measured_m)
             self._hold = self._hold_samples
-        a = self._a_hp
-        hu = a * (self._hu + command_m - self._u1)
-        hy = a * (self._hy + measured_m - self._y1)
-        self._hu, self._hy, self._u1, self._y1 = hu, hy, command_m, measured_m
-        b = self._a_lp
-        lu = self._lu + b * (hu - self._lu)
-        ly = self._ly + b * (hy - self._ly)
-        self._lu, self._ly = lu, ly
+        lu = self._band_u.step(command_m)
+        ly = self._band_y.step(measured_m)
         if clamped:
             self._hold = self._hold_samples
             return
@@ -129,10 +128,10 @@ class GainTrim:
         return math.sqrt(self._uu)
 
     def state(self) -> tuple:
-        return (self.gain, self.frozen, self._fresh, self._hold, self._u1, self._y1, self._hu,
-                self._hy, self._lu, self._ly, self._uu, self._uy)
+        return (self.gain, self.frozen, self._fresh, self._hold, self._band_u.state,
+                self._band_y.state, self._uu, self._uy)
 
     def restore(self, s: tuple) -> None:
-        (self.gain, self.frozen, self._fresh, self._hold, self._u1, self._y1, self._hu,
-         self._hy, self._lu, self._ly, self._uu, self._uy) = s
+        (self.gain, self.frozen, self._fresh, self._hold, (self._band_u.s1, self._band_u.s2),
+         (self._band_y.s1, self._band_y.s2), self._uu, self._uy) = s
         self.inverse_gain = 1.0 / self.gain
