@@ -24,7 +24,7 @@ learning runs, which cancel the periodic error themselves against a fixed plant)
 estimate stays within GAIN_MIN..GAIN_MAX: beyond that the model is wrong, not drifted, and
 the stage needs identifying again.
 
-What it costs and cannot do: ~1 us a sample (plain floats). A P-I model whose error depends
+What it costs and cannot do: 0.24-0.47 us a sample (bench_core). A P-I model whose error depends
 on the amplitude gives an estimate that does too: on the simulated stage a nominal plant
 reads 1.005-1.03 after other motion, so a trim is a trade for a stage whose gain moves, off
 by default (``gain_trim.enabled``). It corrects a gain, not a shape: a shifted resonance or a
