@@ -47,8 +47,17 @@ def close_hardware_nodes(ex, driver, comp):
 
 
 def read_code(root, name='out_voltage0_raw'):
-    with open(os.path.join(root, name)) as f:
-        return int(f.read())
+    """The code in a fake sysfs attribute, read as the backend reads: one pread at offset 0.
+
+    A regular file is not sysfs: a loop process rewriting it (pwrite, then truncate) while
+    ``open().read()`` read it in two calls once gave '0\n81\n' (the old '0\n', then the
+    rest of a new '1081\n'). One pread sees the new value first, perhaps with the stale
+    tail of a longer old one before the truncate: the first line is the value."""
+    fd = os.open(os.path.join(root, name), os.O_RDONLY)
+    try:
+        return int(os.pread(fd, 64, 0).split(b'\n', 1)[0])
+    finally:
+        os.close(fd)
 
 
 def check_invariants(log, gain=15.0, vmin=0.0, vmax=150.0, slew_v_per_s=2e5, rate_hz=2000.0,
