@@ -251,7 +251,17 @@ class PiezoStagePlant:
         floats and locals, the arithmetic in the order of the straightforward formulation
         (``tests/test_plant_speed.py`` checks the numbers against it)."""
         v = self.piezo_voltage(command_v)
-        y = self._linear(self.hysteresis(v), self._creep, self._x)
+        return self.sense(self._linear(self.hysteresis(v), self._creep, self._x), v)
+
+    def move(self, command_v):
+        """The mechanics alone: (displacement [m] at t_k, piezo voltage [V]); advances the
+        states as ``step`` does but takes no sensor sample. A stage of several axes
+        (``stage_plant``) adds the cross-coupling between ``move`` and ``sense``."""
+        v = self.piezo_voltage(command_v)
+        return self._linear(self.hysteresis(v), self._creep, self._x), v
+
+    def sense(self, y, piezo_v):
+        """The strain gauge and ADC on displacement ``y`` [m]: the measured sample."""
         self.true_position_m = y
         i = self._noise_i
         if i >= len(self._noise):
@@ -266,7 +276,7 @@ class PiezoStagePlant:
         code = 0 if code < 0 else top if code > top else code
         meas_v = code * lsb
         self.k += 1
-        return PlantOutput(meas_v * self._sensor_gain, meas_v, saturated, v)
+        return PlantOutput(meas_v * self._sensor_gain, meas_v, saturated, piezo_v)
 
     def run(self, commands_v):
         """Batch: measured positions [m] for a whole command array (a loop of step)."""
