@@ -17,33 +17,18 @@ run, the periods left to settle after each update and the harmonics learned.
 """
 
 import argparse
-import contextlib
-import dataclasses
-import io
 import json
-import os
 import sys
 import tempfile
 import time
 
 import numpy as np
-import yaml
 
-from piezo_bringup import stage_identification as sid
-from piezo_bringup.paper_demo import HYSTERESIS_PEAKS_V
+from piezo_bringup.offline_identification import identify_axis, offline_stage
 from piezo_compensation.core import learning_design
-from piezo_compensation.core.control_loop import ControlLoop, TrajectorySpec, learning_chain
-from piezo_compensation.core.identification import fit_inverse
-from piezo_compensation.core.parameters import (
-    default_values,
-    hysteresis_values,
-    settings_from_values,
-)
-from piezo_compensation.core.vibration_id import identify_vibration
-from piezo_compensation.tools import design_controller
-from piezo_compensation.tools.param_files import read_parameter_file
+from piezo_compensation.core.control_loop import TrajectorySpec, learning_chain
 from piezo_sim.offline import OfflineStage
-from piezo_sim.plant import PiezoStagePlant, PlantParams
+from piezo_sim.plant import PlantParams
 
 AMPLITUDE_M, OFFSET_M = 30e-6, 37.5e-6          # the paper's 60 um sines (main job)
 PERIODS = {1.0: 8, 10.0: 20, 50.0: 20, 100.0: 20}
@@ -61,42 +46,13 @@ def raster_line(rate_hz: float) -> tuple[float, ...]:
 
 
 def stage(values: dict, rate_hz: float) -> OfflineStage:
-    st = OfflineStage(PiezoStagePlant(PlantParams(rate_hz=rate_hz)),
-                      ControlLoop(settings_from_values(values)))
-    st.run(int(0.01 * rate_hz))
-    return st
+    return offline_stage(values, PlantParams(rate_hz=rate_hz))
 
 
 def identify(rate_hz: float, folder: str, feedback: str) -> tuple[dict, dict]:
     """(parameter values to run with, design JSON) for ``rate_hz``, as identify_stage would
     find them through the graph."""
-    v = {**default_values(), 'rate_hz': rate_hz}
-    volts = sid.voltage_triangles(rate_hz, 5.0, HYSTERESIS_PEAKS_V)
-    st = stage({**v, 'feedback.enabled': False}, rate_hz)
-    rec = st.run_trajectory(TrajectorySpec('table', samples=tuple(volts.tolist()),
-                                           open_loop_voltage=True))
-    fit = fit_inverse(rec.measured_m[1:], rec.voltage_v[:-1], 'lsq', 10)
-    v.update(hysteresis_values(fit.params))
-    st = stage({**v, 'feedback.enabled': False, 'notch.enabled': False}, rate_hz)
-    rec = st.run_trajectory(TrajectorySpec('noise', offset=30e-6, amplitude=1e-6,
-                                           frequency_hz=sid.noise_band_hz(rate_hz),
-                                           duration_s=3.0, seed=7))
-    order, band = sid.default_order(rate_hz), sid.fit_band_hz(rate_hz)
-    vib = identify_vibration(rec.reference_m, rec.measured_m, rate_hz, order, order, band)
-    model_path = os.path.join(folder, f'model_{rate_hz:g}.yaml')
-    with open(model_path, 'w') as f:
-        yaml.safe_dump(dataclasses.replace(vib.model, valid_max_hz=band).to_dict(), f)
-    out = os.path.join(folder, f'design_{rate_hz:g}.yaml')
-    text = io.StringIO()
-    cut, stop = sid.ff_band_hz(rate_hz)
-    with contextlib.redirect_stdout(text):
-        design_controller.main(['--model', model_path, '--out', out, '--rate-hz', repr(rate_hz),
-                                '--ff-cutoff-hz', repr(cut), '--ff-stop-hz', repr(stop),
-                                '--feedback', feedback, '--json'])
-    v.update(read_parameter_file(out))
-    v['two_dof.enabled'] = True
-    return v, {**json.loads(text.getvalue()), 'vibration_fit_error_pct': vib.fit_error_pct,
-               'sigma_h_pct': fit.sigma_h_pct}
+    return identify_axis(PlantParams(rate_hz=rate_hz), folder, feedback)
 
 
 def learn(values: dict, rate_hz: float, spec: TrajectorySpec, periods: int) -> dict:

@@ -31,10 +31,6 @@ from .discovery import default_discovery
 from .graph_client import GraphClient
 
 RATE_HZ = 20000.0
-# Open-loop triangles up to 148 V (2 V under limits.voltage_max_v), others at 77/54/31 % of
-# it: the 60 um sines around 37.5 um reach 67.5 um, which 130 V (61 um) left to the fit's
-# extrapolation at the top reversal.
-HYSTERESIS_PEAKS_V = (148.0, 148.0 * 100 / 130, 148.0 * 70 / 130, 148.0 * 40 / 130)
 OPERATOR_COUNTS = (10, 15, 20, 30)      # the paper's 10 first
 POSITION_MAX_M = 75e-6                  # limits.position_max_m of the compensation node
 
@@ -71,7 +67,7 @@ class MainJob:
         c = self.client
         self.progress.step('hysteresis identification: open-loop triangular voltage (§3.2)')
         volts = stage_identification.voltage_triangles(RATE_HZ, 20.0 if self.quick else 5.0,
-                                                       HYSTERESIS_PEAKS_V)
+                                                       stage_identification.HYSTERESIS_PEAKS_V)
         self.runs['hyst_id'], hj, self.hysteresis_params = \
             stage_identification.identify_hysteresis(c, volts)
         self.report['identification'] = {'hysteresis': {

@@ -27,6 +27,10 @@ FIT_BAND_HZ, FIT_BAND_PER_RATE = 3500.0, 0.4
 FF_CUTOFF_HZ, FF_CUTOFF_PER_RATE = 1000.0, 0.2
 FF_STOP_PER_CUTOFF = 1.5
 NOTCH_MAX_PER_RATE = 0.45       # the compensation node's own limit on notch.f0_hz
+# The main job's open-loop triangles up to 148 V (2 V under limits.voltage_max_v), others at
+# 77/54/31 % of it: the 60 um sines around 37.5 um reach 67.5 um, which 130 V (61 um) left to
+# the fit's extrapolation at the top reversal.
+HYSTERESIS_PEAKS_V = (148.0, 148.0 * 100 / 130, 148.0 * 70 / 130, 148.0 * 40 / 130)
 
 
 def ff_band_hz(rate_hz):

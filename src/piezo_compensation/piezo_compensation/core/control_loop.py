@@ -97,6 +97,10 @@ class PreparedRun:
     learn: bool = False
     periods: int = 0                 # learning: periods to play (0: learning.max_periods)
     design: Any = None               # learning_design.LearningDesign of a learning run
+    # What the feedforward tracks instead of ``values`` (same length; the feedback still
+    # compares the measurement with ``values``): a stage's decoupling (``coupling.py``)
+    # takes the other axes' motion off it. None: the run's own values.
+    feedforward_reference_m: Any = None
 
 
 def learning_chain(chain: ChainConfig) -> ChainConfig:
@@ -324,21 +328,34 @@ class ControlLoop:
         """
         return self.start_prepared(prepare_run(self.latest_settings, spec, learn, periods))
 
-    def start_prepared(self, prepared: PreparedRun) -> TrajectoryRun:
+    def start_prepared(self, prepared: PreparedRun, delay_samples: int = 0) -> TrajectoryRun:
         """``start_trajectory`` of a run prepared elsewhere (``prepare_run`` with the settings
-        this loop will run with): numpy only, no waveform generation, no scipy."""
+        this loop will run with): numpy only, no waveform generation, no scipy.
+        ``delay_samples``: the run starts that many samples after the next one (a stage's
+        axes that start together while others play a lead-in: ``stage_loop``)."""
         s = self.latest_settings
         values = np.asarray(prepared.values, float)
         if prepared.learn:
-            return self._queue(self._learning_run(prepared, values, s))
+            run = self._learning_run(prepared, values, s)
+            run.start_k += delay_samples
+            return self._queue(run)
         ff = None
+        source = prepared.feedforward_reference_m
+        if source is not None and (prepared.spec.open_loop_voltage or not s.two_dof_enabled
+                                   or len(source) != len(values)):
+            raise ValueError('a feedforward reference (decoupling) acts through the 2-DOF '
+                             'feedforward: it needs two_dof.enabled and a closed-loop run of '
+                             'its length')
         if s.two_dof_enabled and not prepared.spec.open_loop_voltage:
             c = s.chain
-            clamped = values.clip(c.position_min_m, c.position_max_m)
+            clamped = np.asarray(values if source is None else source, float).clip(
+                c.position_min_m, c.position_max_m)
+            # before the run: the present reference, shifted as the source shifts the run
+            shift = 0.0 if source is None else float(source[0]) - float(values[0])
             ff = feedforward.apply(s.two_dof_taps, clamped,
-                                   before_m=self.chain.reference_m).tolist()
+                                   before_m=self.chain.reference_m + shift).tolist()
         return self._queue(TrajectoryRun(self._next_run_id, prepared.spec, values.tolist(),
-                                          self.last_k + 1, ff))
+                                          self.last_k + 1 + delay_samples, ff))
 
     def _queue(self, run: TrajectoryRun) -> TrajectoryRun:
         self._next_run_id += 1

@@ -1,0 +1,358 @@
+"""The main job's two-axis part: a simulated XY stage identified axis by axis with its
+cross-coupling, then rasters and a Lissajous scan, the scans as images (offline).
+
+Offline, in lockstep timing: the stage's plant (``piezo_sim.stage_plant``) and its
+controller (``core.stage_loop.StageLoop``, one ``ControlLoop`` per axis on one sample index)
+stepped in the graph's order, without ROS. For one axis the project holds the graph to the
+offline run to 1e-9 (``tests/test_graph_lockstep.py``); a graph of several axes in one
+lockstep loop is not built yet, so these figures are the offline ones and the report says so
+(``raster.run_through``).
+
+Steps:
+1. every axis identified and designed as ``identify_stage`` does (``offline_identification``:
+   open-loop triangles, white noise, ``design_controller --feedback best``);
+2. the coupling: each axis' white-noise run (open loop through its inverse P-I) with the
+   others held, every sensor recorded (``core.coupling.identify``: the static matrix and a
+   frequency response per pair), held against the simulated matrix;
+3. rasters of ``SPAN_M`` square, ``LINES`` lines, the fast axis at ``LINE_RATES_HZ`` (one
+   trace and one retrace a period) for the open loop (the nominal linear map), the paper's
+   chain (inverse P-I + notch + PI), the best first-sight loop (2-DOF, best feedback) without
+   and with the decoupling (static; dynamic too), and learned (the fast axis learns per line
+   pair, the slow axis plays its staircase with the decoupling);
+4. the slow axis' error from coupling: its measured motion minus that of the same run on the
+   same stage with the coupling set to zero (the same noise, the same everything else);
+5. a Lissajous scan at first sight and learned;
+6. the images: a 3 um calibration grating read at the stage's true positions beside the
+   same read at the commanded ones.
+
+    python -m piezo_bringup.stage_scans --out results [--stage-file xy_stage_sim.yaml]
+"""
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import tempfile
+import time
+from collections.abc import Callable, Mapping
+
+import numpy as np
+
+from piezo_compensation.core import metrics
+from piezo_compensation.core.control_loop import ControlLoop
+from piezo_compensation.core.coupling import CouplingModel, identify
+from piezo_compensation.core.parameters import settings_from_values
+from piezo_compensation.core.scan_image import image_error_pct, raster_image
+from piezo_compensation.core.scans import LissajousScan, RasterScan
+from piezo_compensation.core.stage_loop import StageLoop, StageRun
+from piezo_compensation.core.trajectories import generate
+from piezo_compensation.tools.param_files import read_parameter_file
+from piezo_sim.offline import OfflineRecord, OfflineStageOfAxes
+from piezo_sim.stage_plant import StageParams, StagePlant, stage_params_from_values
+
+from . import stage_identification as sid
+from .experiments import gain_sets
+from .offline_identification import identify_axis
+
+RATE_HZ = 20000.0
+SPAN_M, CENTRE_M = 30e-6, 37.5e-6          # 30 x 30 um around mid-stroke
+LINES = 100
+LINE_RATES_HZ = (50.0, 100.0)
+LEARN_PERIOD = 20                            # the learned figure: line pair 20 (Table 2's rule)
+LISSAJOUS = LissajousScan(('x', 'y'), (SPAN_M, SPAN_M), (CENTRE_M, CENTRE_M), (50.0, 45.0),
+                          (0.0, math.pi / 2.0), periods=10)
+PITCH_M = 3e-6
+HOLD_S = 0.3                                 # at the scan's first point before it starts
+COUPLING_NOISE = dict(offset=30e-6, amplitude=1e-6, duration_s=3.0)
+# (label, gain set of experiments.gain_sets, decoupling, learn)
+CONFIGS = (('open_loop', 'open_loop_linear', '', False),
+           ('paper', 'with_vc', '', False),
+           ('best_without_decoupling', 'two_dof_best', '', False),
+           ('best', 'two_dof_best', 'static', False),
+           ('best_dynamic_decoupling', 'two_dof_best', 'dynamic', False),
+           ('learned', 'two_dof_best', 'static', True))
+IMAGE_CONFIGS = ('open_loop', 'paper', 'best', 'learned')
+
+
+def default_stage_file() -> str:
+    """The installed ``config/xy_stage_sim.yaml`` (or the source tree's)."""
+    try:
+        from ament_index_python.packages import get_package_share_directory
+        share = get_package_share_directory('piezo_bringup')
+        return os.path.join(share, 'config', 'xy_stage_sim.yaml')
+    except Exception:  # noqa: BLE001 - no ament index: the source tree
+        here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+        return os.path.join(here, 'config', 'xy_stage_sim.yaml')
+
+
+@dataclasses.dataclass
+class AxisDesign:
+    values: dict                 # parameter values as identified and designed
+    design: dict                 # design_controller's JSON (and the fit figures)
+
+    def run_values(self, gain_set: str) -> dict:
+        """The values of one of the main job's gain sets on this axis' identification."""
+        sets = gain_sets(self.design['discrete'], {})
+        v = {**self.values, **sets[gain_set]}
+        notch = self.design.get('notch')
+        if v.get('notch.enabled') and notch:
+            v.update({f'notch.{k}': x for k, x in notch.items()})
+        return v
+
+
+class StageScans:
+    """The steps of the module docstring on one simulated stage."""
+
+    def __init__(self, params: StageParams, out: str,
+                 progress: Callable[[str], None] = print) -> None:
+        if params.rate_hz != RATE_HZ:
+            params = dataclasses.replace(params, plants=tuple(
+                dataclasses.replace(p, rate_hz=RATE_HZ) for p in params.plants))
+        self.params = params
+        self.axes = params.axes
+        self.out = out
+        self.progress = progress
+        self.designs: dict[str, AxisDesign] = {}
+        self.coupling: CouplingModel | None = None
+        self.records: dict[tuple, dict[str, OfflineRecord]] = {}
+
+    # ------------------------------------------------------------ identification
+    def identify_axes(self) -> dict:
+        out = {}
+        with tempfile.TemporaryDirectory() as folder:
+            for a, plant in zip(self.axes, self.params.plants):
+                t0 = time.monotonic()
+                values, design = identify_axis(plant, folder, 'best', a)
+                self.designs[a] = AxisDesign(values, design)
+                b = design['discrete']['best']
+                lag = b.get('lag') or {}
+                out[a] = {'sigma_h_pct': design['sigma_h_pct'],
+                          'vibration_fit_error_pct': design['vibration_fit_error_pct'],
+                          'structure': b['structure'], 'kp': lag.get('kp', b['kp']),
+                          'ki': lag.get('ki', b['ki']),
+                          'gain_margin_db': b['gain_margin_db'],
+                          'phase_margin_deg': b['phase_margin_deg'],
+                          'tracking_bandwidth_hz': b['tracking_bandwidth_hz'],
+                          'wall_s': time.monotonic() - t0}
+                self.progress(f'axis {a}: sigma_h {design["sigma_h_pct"]:.3f} %, '
+                              f'{b["structure"]}, GM {b["gain_margin_db"]:.2f} dB, '
+                              f'{b["tracking_bandwidth_hz"]:.0f} Hz')
+        return out
+
+    def stage(self, gain_set: str, coupled: bool = True, extra: Mapping | None = None
+              ) -> OfflineStageOfAxes:
+        params = self.params if coupled else dataclasses.replace(
+            self.params, static=_zeros(len(self.axes)), dynamic=_zeros(len(self.axes)))
+        loops = [ControlLoop(settings_from_values({**self.designs[a].run_values(gain_set),
+                                                   **(extra or {})})) for a in self.axes]
+        return OfflineStageOfAxes(StagePlant(params), StageLoop(self.axes, loops))
+
+    def identify_coupling(self) -> dict:
+        """Each axis excited with white noise, the others held; the model and the figures."""
+        runs = {}
+        n_noise = int(COUPLING_NOISE['duration_s'] * RATE_HZ)
+        for j, src in enumerate(self.axes):
+            st = self.stage('feedforward', extra={'notch.enabled': False})
+            hold = {a: COUPLING_NOISE['offset'] for a in self.axes}
+            self._hold(st, hold)
+            noise = generate('noise', RATE_HZ, COUPLING_NOISE['duration_s'],
+                             COUPLING_NOISE['amplitude'], COUPLING_NOISE['offset'],
+                             sid.noise_band_hz(RATE_HZ), seed=7 + j)
+            tables = {a: noise if a == src else np.full(n_noise, hold[a]) for a in self.axes}
+            rec = st.run_stage(StageRun(tables))
+            runs[src] = {a: rec[a].measured_m for a in self.axes}
+        self.coupling = model = identify(self.axes, runs, RATE_HZ)
+        simulated = StagePlant(self.params).coupling_matrix()
+        peaks = {f'{p.source}->{p.target}': _peak(p) for p in model.pairs}
+        self.progress('coupling identified: ' + ', '.join(
+            f'{self.axes[i]}<-{self.axes[j]} {model.static[i][j] * 100:.3f} % (simulated '
+            f'{simulated[i][j] * 100:.3f} %)' for i in range(len(self.axes))
+            for j in range(len(self.axes)) if i != j))
+        return {'axes': list(self.axes), 'identified': [list(r) for r in model.static],
+                'simulated': simulated, 'dynamic_peaks': peaks,
+                'simulated_dynamic': [list(r) for r in self.params.dynamic]}
+
+    # ------------------------------------------------------------ runs
+    def _hold(self, st: OfflineStageOfAxes, positions: Mapping[str, float]) -> None:
+        reason = st.stage.set_setpoints(positions)
+        if reason:
+            raise RuntimeError(reason)
+        st.run(int(HOLD_S * RATE_HZ))
+
+    def run_raster(self, scan: RasterScan, gain_set: str, decoupling: str, learn: bool,
+                   coupled: bool = True) -> tuple[dict[str, OfflineRecord], list]:
+        tables = scan.generate(RATE_HZ)
+        st = self.stage(gain_set, coupled, {'learning.enabled': True} if learn else None)
+        self._hold(st, {a: float(t[0]) for a, t in tables.items()})
+        run = StageRun(tables, decoupling=self.coupling if decoupling else None,
+                       dynamic_decoupling=decoupling == 'dynamic',
+                       line_rate_hz=scan.line_rate_hz, name='raster',
+                       learn_axes=(scan.fast_axis,) if learn else (),
+                       periods=scan.lines if learn else 0,
+                       learn_tables={scan.fast_axis: scan.one_period(RATE_HZ)} if learn else {})
+        rec = st.run_stage(run)
+        return rec, [r.erms_pct for r in st.learning_reports[scan.fast_axis]]
+
+    def raster_section(self, f_hz: float) -> dict:
+        scan = RasterScan('x', 'y', SPAN_M, SPAN_M, CENTRE_M, CENTRE_M, LINES, f_hz)
+        tables = scan.generate(RATE_HZ)
+        n = scan.period_samples(RATE_HZ)
+        linear = scan.linear_mask(RATE_HZ)
+        reference, _ = self.run_raster(scan, 'two_dof_best', '', False, coupled=False)
+        ref_ld, _ = self.run_raster(scan, 'two_dof_best', 'static', True, coupled=False)
+        section: dict = {'fast': {}, 'slow': {}, 'configs': {}}
+        for label, gain_set, dec, learn in CONFIGS:
+            rec, periods = self.run_raster(scan, gain_set, dec, learn)
+            self.records[(f_hz, label)] = rec
+            row = {}
+            for role, a in (('fast', scan.fast_axis), ('slow', scan.slow_axis)):
+                e = rec[a].measured_m - tables[a]
+                lines = _per_line(e, n)
+                base = (ref_ld if learn else reference)[a].measured_m
+                row[role] = {'erms_pct': _pct(e), 'linear_erms_pct': _pct(e[linear]),
+                             'per_line_erms_pct': lines,
+                             'coupling_erms_pct': _pct(rec[a].measured_m - base)}
+                if learn:
+                    row[role]['learned_erms_pct'] = lines[LEARN_PERIOD - 1]
+                    row[role]['learned_linear_erms_pct'] = _pct(
+                        e[(LEARN_PERIOD - 1) * n:LEARN_PERIOD * n][
+                            linear[(LEARN_PERIOD - 1) * n:LEARN_PERIOD * n]])
+            if learn:
+                row['fast']['erms_pct_per_period'] = periods
+            row['fault'] = any(bool(r.fault.any()) for r in rec.values())
+            section['configs'][label] = row
+        c = section['configs']
+        for role in ('fast', 'slow'):
+            section[role] = {
+                'first_sight_erms_pct': c['best'][role]['erms_pct'],
+                'first_sight_linear_erms_pct': c['best'][role]['linear_erms_pct'],
+                'paper_erms_pct': c['paper'][role]['erms_pct'],
+                'open_loop_erms_pct': c['open_loop'][role]['erms_pct'],
+                'learned_erms_pct': c['learned'][role]['learned_erms_pct'],
+                'learned_linear_erms_pct': c['learned'][role]['learned_linear_erms_pct']}
+        section['slow']['coupling_erms_pct'] = {
+            'without_decoupling': c['best_without_decoupling']['slow']['coupling_erms_pct'],
+            'with_decoupling': c['best']['slow']['coupling_erms_pct'],
+            'with_dynamic_decoupling': c['best_dynamic_decoupling']['slow']['coupling_erms_pct']}
+        section['images'] = self.images(scan, f_hz)
+        section['scan'] = {'fast_axis': 'x', 'slow_axis': 'y', 'span_um': SPAN_M * 1e6,
+                           'centre_um': CENTRE_M * 1e6, 'lines': LINES, 'line_rate_hz': f_hz,
+                           'fast_shape': scan.fast_shape, 'slow_shape': scan.slow_shape,
+                           'linear_fraction': scan.linear_fraction}
+        s = section
+        self.progress(
+            f'raster {f_hz:g} Hz: fast {s["fast"]["first_sight_erms_pct"]:.4f} % (linear part '
+            f'{s["fast"]["first_sight_linear_erms_pct"]:.4f} %), slow from coupling '
+            f'{s["slow"]["coupling_erms_pct"]["without_decoupling"]:.4f} -> '
+            f'{s["slow"]["coupling_erms_pct"]["with_decoupling"]:.4f} % with decoupling; '
+            f'learned (line pair {LEARN_PERIOD}) fast {s["fast"]["learned_erms_pct"]:.4f} %, '
+            f'slow {s["slow"]["learned_erms_pct"]:.4f} %')
+        return section
+
+    def images(self, scan: RasterScan, f_hz: float) -> dict:
+        """Per configuration the image at the true positions and its wrong pixels [%]."""
+        tables = scan.generate(RATE_HZ)
+        ideal = raster_image(scan, RATE_HZ, tables, pitch_m=PITCH_M)
+        out = {'ideal': ideal}
+        for label in IMAGE_CONFIGS:
+            rec = self.records[(f_hz, label)]
+            out[label] = raster_image(scan, RATE_HZ, {a: r.true_position_m
+                                                      for a, r in rec.items()},
+                                      pitch_m=PITCH_M)
+        return {'arrays': out, 'wrong_pixels_pct': {
+            label: image_error_pct(out[label], ideal) for label in IMAGE_CONFIGS}}
+
+    def lissajous_section(self) -> dict:
+        scan = LISSAJOUS
+        tables = scan.generate(RATE_HZ)
+        n = scan.period_samples(RATE_HZ)
+        out: dict = {'scan': {'axes': list(scan.axes), 'frequencies_hz': list(
+            scan.frequencies_hz), 'span_um': SPAN_M * 1e6, 'periods': scan.periods}}
+        st = self.stage('two_dof_best')
+        self._hold(st, {a: float(t[0]) for a, t in tables.items()})
+        rec = st.run_stage(StageRun(tables, decoupling=self.coupling, name='lissajous'))
+        self.records[('lissajous', 'best')] = rec
+        for a in scan.axes:
+            e = rec[a].measured_m - tables[a]
+            out[a] = {'first_sight_erms_pct': _pct(e[n:]), 'per_period_erms_pct':
+                      _per_line(e, n)}
+        st = self.stage('two_dof_best', extra={'learning.enabled': True})
+        self._hold(st, {a: float(t[0]) for a, t in tables.items()})
+        st.run_stage(StageRun(tables, learn_axes=scan.axes, periods=scan.periods,
+                              learn_tables=scan.one_period(RATE_HZ), name='lissajous'))
+        for a in scan.axes:
+            per = [r.erms_pct for r in st.learning_reports[a]]
+            out[a]['learned_erms_pct_per_period'] = per
+            out[a]['learned_erms_pct'] = per[-1]
+        self.progress('Lissajous ' + ', '.join(
+            f'{a} first sight {out[a]["first_sight_erms_pct"]:.4f} %, learned '
+            f'{out[a]["learned_erms_pct"]:.4f} %' for a in scan.axes))
+        return out
+
+    # ------------------------------------------------------------ all of it
+    def run(self) -> dict:
+        t0 = time.monotonic()
+        report: dict = {'run_through': 'offline (the lockstep order, no ROS graph)',
+                        'axes': list(self.axes), 'rate_hz': RATE_HZ}
+        report['identification'] = self.identify_axes()
+        report['coupling'] = self.identify_coupling()
+        report['raster'] = {}
+        for f in LINE_RATES_HZ:
+            report['raster'][f'{f:g}'] = {'lockstep': self.raster_section(f)}
+        report['lissajous'] = {'lockstep': self.lissajous_section()}
+        report['wall_s'] = time.monotonic() - t0
+        return report
+
+
+def _zeros(n: int) -> tuple[tuple[float, ...], ...]:
+    return tuple(tuple(0.0 for _ in range(n)) for _ in range(n))
+
+
+def _pct(e: np.ndarray) -> float:
+    return 100.0 * float(np.sqrt(np.mean(np.asarray(e) ** 2))) / SPAN_M
+
+
+def _per_line(e: np.ndarray, n: int) -> list[float]:
+    k = len(e) // n
+    return [_pct(e[i * n:(i + 1) * n]) for i in range(k)]
+
+
+def _peak(p) -> dict:
+    h = np.abs(np.asarray(p.response))
+    f = np.asarray(p.frequencies_hz)
+    i = int(np.argmax(h[1:])) + 1
+    return {'f_hz': float(f[i]), 'share': float(h[i]), 'coherence': float(p.coherence[i])}
+
+
+def strip_arrays(report: dict) -> dict:
+    """The report without the image arrays (JSON)."""
+    out = json.loads(json.dumps(report, default=lambda o: None))
+    for f in out.get('raster', {}).values():
+        for mode in f.values():
+            mode.get('images', {}).pop('arrays', None)
+    return out
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument('--out', default='results')
+    ap.add_argument('--stage-file', default=None,
+                    help='a sim parameter file with axes and coupling (default: the installed '
+                         'config/xy_stage_sim.yaml)')
+    a = ap.parse_args(argv)
+    params = stage_params_from_values(read_parameter_file(a.stage_file or default_stage_file()))
+    os.makedirs(os.path.join(a.out, 'figures'), exist_ok=True)
+    t0 = time.monotonic()
+    scans = StageScans(params, a.out,
+                       lambda s: print(f'[stage {time.monotonic() - t0:6.1f} s] {s}',
+                                       flush=True))
+    report = scans.run()
+    from .stage_figures import write_figures
+    write_figures(scans, report, a.out)
+    with open(os.path.join(a.out, 'stage_scans.json'), 'w') as f:
+        json.dump(strip_arrays(report), f, indent=1)
+
+
+if __name__ == '__main__':
+    main()

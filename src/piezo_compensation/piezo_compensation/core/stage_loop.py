@@ -1,0 +1,217 @@
+"""The controller of a stage of several axes: one :class:`~.control_loop.ControlLoop` per
+axis, stepped on one sample index, with one fault for the whole stage; without ROS.
+
+Why one object and not N loops side by side: a raster needs its axes to start on the same
+sample and to stay on it, a stage setpoint must reach every axis in the same sample (never
+x of one vector with y of the other), and a fault on one axis must stop every axis: the
+other axes' controllers would otherwise go on driving a stage whose one axis is ramping
+down, and a scan would carry on with a hole in it.
+
+- ``step(k, measured_m, saturated)``: every axis' loop with the same ``k``; then, if any
+  axis latched a fault in this step, every other axis latches it too, its reason naming
+  the axis it came from ("axis y: ..."). An axis latched this way computes its output for
+  this sample as before and ramps from the next one (one sample later than the axis that
+  faulted: the step of an axis cannot see the steps after it).
+- ``set_setpoints({axis: m})``: all or nothing; checked for every axis first.
+- ``start(StageRun)``: every axis' run queued at the same next sample index.
+- ``reset_fault()``: one reset for the stage; every axis resumes.
+
+The per-sample cost is the axes' steps plus one check of their fault flags (``step``).
+"""
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy import ndarray
+
+from .control_loop import ControlLoop, PreparedRun, StepRecord, TrajectorySpec, prepare_run
+from .coupling import CouplingModel, decoupled_references
+from .scans import check_slew, check_tables
+
+
+@dataclass(frozen=True)
+class StageRun:
+    """A trajectory of the stage: per axis a table [m] of one common length; an axis that
+    learns plays ``learn_tables[axis]`` (one period) ``periods`` times, which must make the
+    same length. A scan gives its ``line_rate_hz``: its tables are then checked against the
+    slew limit (a refusal names the highest line rate that fits); a plain table is not (its
+    edges may be meant, as a step's are; the last stage limits the slew all the same)."""
+
+    tables: Mapping[str, ndarray]
+    learn_axes: tuple[str, ...] = ()
+    periods: int = 0
+    decoupling: CouplingModel | None = None
+    dynamic_decoupling: bool = False
+    line_rate_hz: float = 0.0
+    name: str = 'table'
+    learn_tables: Mapping[str, ndarray] = field(default_factory=dict)
+
+
+class StageLoop:
+    """N axes' loops on one sample index and one fault (module docstring)."""
+
+    def __init__(self, axes: Sequence[str], loops: Sequence[ControlLoop]) -> None:
+        if len(axes) != len(loops) or not axes:
+            raise ValueError(f'{len(loops)} loops for axes {list(axes)}')
+        if len({loop.rate_hz for loop in loops}) != 1:
+            raise ValueError('every axis of a stage runs at one rate')
+        self.axes = tuple(axes)
+        self.loops = list(loops)
+        self.rate_hz = loops[0].rate_hz
+        self.records: list[StepRecord | None] = [None] * len(loops)
+        self.fault_reason = ''           # the stage's one fault: '' or "axis a: reason"
+        self.faults = 0
+
+    def loop(self, axis: str) -> ControlLoop:
+        return self.loops[self._index(axis)]
+
+    def _index(self, axis: str) -> int:
+        try:
+            return self.axes.index(axis)
+        except ValueError:
+            raise ValueError(f'unknown axis {axis!r}: the stage has '
+                             f'{", ".join(self.axes)}') from None
+
+    # ------------------------------------------------------------ the hot path
+    def step(self, k: int, measured_m: Sequence[float], saturated: Sequence[bool]
+             ) -> list[StepRecord | None]:
+        """Sample ``k`` of every axis; the records in axis order (valid until the next
+        step; None for an axis that saw ``k`` already, lockstep)."""
+        recs = self.records
+        any_fault = False
+        for i, loop in enumerate(self.loops):
+            rec = loop.step(k, measured_m[i], saturated[i])
+            recs[i] = rec
+            if loop.chain.fault:
+                any_fault = True
+        if any_fault and not self.fault_reason:
+            self._spread_fault()
+        return recs
+
+    def _spread_fault(self) -> None:
+        """The first axis with a fault names the stage's; every other axis latches it."""
+        first = next(i for i, loop in enumerate(self.loops) if loop.chain.fault)
+        self.fault_reason = f'axis {self.axes[first]}: {self.loops[first].fault_reason}'
+        self.faults += 1
+        for i, loop in enumerate(self.loops):
+            if i != first and not loop.chain.fault:
+                loop.latch_fault(self.fault_reason)
+
+    # ------------------------------------------------------------ between samples
+    @property
+    def fault(self) -> bool:
+        return bool(self.fault_reason)
+
+    def latch_fault(self, axis: str, reason: str) -> None:
+        """A fault from outside (an axis' DAC, its stream watchdog): the whole stage."""
+        self.loops[self._index(axis)].latch_fault(reason)
+        if not self.fault_reason:
+            self._spread_fault()
+
+    def reset_fault(self) -> str:
+        """One reset for the stage; returns the reason it had ('' if none)."""
+        reason = self.fault_reason
+        for loop in self.loops:
+            loop.reset_fault()
+        self.fault_reason = ''
+        return reason
+
+    def set_setpoints(self, positions_m: Mapping[str, float]) -> str:
+        """Every axis' setpoint for the next sample, or none: '' or why not. Every axis
+        must be named once; positions finite and within each axis' position limits."""
+        names = list(positions_m)
+        missing = [a for a in self.axes if a not in positions_m]
+        unknown = [a for a in names if a not in self.axes]
+        if unknown or missing:
+            return ('stage setpoint refused: ' +
+                    (f'unknown axis {", ".join(unknown)}; ' if unknown else '') +
+                    (f'no position for {", ".join(missing)}; ' if missing else '') +
+                    f'the stage has {", ".join(self.axes)}')
+        for a in self.axes:
+            p = positions_m[a]
+            c = self.loop(a).settings.chain
+            if not (isinstance(p, (int, float)) and math.isfinite(p)):
+                return f'stage setpoint refused: axis {a}: {p!r} is not a finite position'
+            if not c.position_min_m <= p <= c.position_max_m:
+                return (f'stage setpoint refused: axis {a}: {p:g} m outside '
+                        f'{c.position_min_m:g}..{c.position_max_m:g} m')
+        for a in self.axes:
+            reason = self.loop(a).set_setpoint(float(positions_m[a]))
+            if reason:                      # cannot happen after the checks above
+                raise RuntimeError(reason)
+        return ''
+
+    def lead_in_samples(self) -> int:
+        """Samples a stage run holds its first point before the scan proper: the longest
+        preview of the axes' 2-DOF inverses (its taps before the centre). Without them the
+        feedforward cannot act before the first sample, and the stage's non-minimum-phase
+        response makes a scan that starts at speed first move the wrong way (the simulated
+        stage: -1.5 um at the start of a 100 Hz raster)."""
+        lead = 0
+        for loop in self.loops:
+            s = loop.latest_settings
+            if s.two_dof_enabled:
+                lead = max(lead, (len(s.two_dof_taps) - 1) // 2)
+        return lead
+
+    def prepare(self, run: StageRun) -> tuple[dict[str, PreparedRun], int]:
+        """Every axis' prepared run and the lead-in (``lead_in_samples``), checked: unknown
+        axes, tables of different lengths, slew, a learning axis whose periods do not make
+        the tables' length. ValueError, nothing queued."""
+        n = check_tables(run.tables, self.axes)
+        for a in run.learn_axes:
+            if a not in run.tables:
+                raise ValueError(f'learn axis {a!r} has no table')
+            one = run.learn_tables.get(a)
+            if one is None or len(one) * max(run.periods, 1) != n:
+                raise ValueError(f'axis {a}: a learning axis needs one period whose '
+                                 f'{max(run.periods, 1)} repeats make the {n} samples')
+        for a, table in run.tables.items():
+            c = self.loop(a).settings.chain
+            h = c.hysteresis
+            if run.line_rate_hz > 0.0:        # a scan: it must be followable, not cut
+                check_slew(a, np.asarray(table, float), self.rate_hz,
+                           h.voltage_scale_v / h.position_scale_m,
+                           c.limits.slew_rate_v_per_s, run.line_rate_hz)
+        ff_refs: dict[str, ndarray] = {}
+        if run.decoupling is not None:
+            ff_refs = decoupled_references({a: np.asarray(t, float)
+                                            for a, t in run.tables.items()},
+                                           run.decoupling, self.rate_hz,
+                                           run.dynamic_decoupling)
+        lead = self.lead_in_samples()
+        prepared = {}
+        for a, table in run.tables.items():
+            loop = self.loop(a)
+            if a in run.learn_axes:
+                spec = TrajectorySpec('table', samples=tuple(
+                    float(x) for x in run.learn_tables[a]))
+                prepared[a] = prepare_run(loop.latest_settings, spec, True, run.periods)
+                continue
+            values = _with_lead_in(np.asarray(table, float), lead)
+            spec = TrajectorySpec('table', samples=tuple(values.tolist()))
+            p = prepare_run(loop.latest_settings, spec)
+            if a in ff_refs:
+                p = PreparedRun(p.spec, p.values,
+                                feedforward_reference_m=_with_lead_in(ff_refs[a], lead))
+            prepared[a] = p
+        return prepared, lead
+
+    def start(self, run: StageRun) -> int:
+        """Queue every axis' run; returns the sample index of the scan's first sample, the
+        same on every axis (after the lead-in, which axes that learn spend holding their
+        first point). Axes without a table keep their setpoint."""
+        prepared, lead = self.prepare(run)
+        for a in run.learn_axes:
+            self.loop(a).set_setpoint(float(run.learn_tables[a][0]))
+        starts = {a: self.loop(a).start_prepared(p, lead if p.learn else 0).start_k +
+                  (0 if p.learn else lead) for a, p in prepared.items()}
+        if len(set(starts.values())) != 1:       # the loops stepped apart: a defect
+            raise RuntimeError(f'axes would start on different samples: {starts}')
+        return next(iter(starts.values()))
+
+
+def _with_lead_in(table: ndarray, lead: int) -> ndarray:
+    return np.concatenate([np.full(lead, table[0]), table]) if lead else table
