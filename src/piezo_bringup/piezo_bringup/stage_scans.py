@@ -39,7 +39,6 @@ from collections.abc import Callable, Mapping
 
 import numpy as np
 
-from piezo_compensation.core import metrics
 from piezo_compensation.core.control_loop import ControlLoop
 from piezo_compensation.core.coupling import CouplingModel, identify
 from piezo_compensation.core.parameters import settings_from_values

@@ -84,7 +84,7 @@ def static_share(source_m: ndarray, target_m: ndarray, rate_hz: float,
                  band_hz: tuple[float, float] = STATIC_BAND_HZ) -> float:
     """Least-squares share of ``source_m`` in ``target_m`` beside an offset and a drift,
     both band-passed to ``band_hz`` first (zero phase; see ``STATIC_BAND_HZ``)."""
-    from scipy import signal            # identification only: never the per-sample side
+    from scipy import signal  # identification only: never the per-sample side
     sos = signal.butter(4, band_hz, btype='bandpass', fs=rate_hz, output='sos')
     y = signal.sosfiltfilt(sos, np.asarray(target_m, float))
     x = signal.sosfiltfilt(sos, np.asarray(source_m, float))
