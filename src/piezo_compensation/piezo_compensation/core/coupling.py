@@ -76,22 +76,23 @@ class CouplingModel:
 # (both axes creep alike after a step, and the held axis' creep then correlates with the
 # excited one's), below the modes (broadband noise also drives the coupling's resonant
 # part). Fitted over the whole band the simulated stage's 2.2 % read 2.67 %, low-passed
-# alone 2.83 %.
-STATIC_BAND_HZ = (5.0, 200.0)
+# alone 2.83 %. The filter's own start and end (EDGE_S each) are left out of the fit.
+STATIC_BAND_HZ = (10.0, 200.0)
+EDGE_S = 0.1
 
 
 def static_share(source_m: ndarray, target_m: ndarray, rate_hz: float,
                  band_hz: tuple[float, float] = STATIC_BAND_HZ) -> float:
-    """Least-squares share of ``source_m`` in ``target_m`` beside an offset and a drift,
-    both band-passed to ``band_hz`` first (zero phase; see ``STATIC_BAND_HZ``)."""
+    """Least-squares share of ``source_m`` in ``target_m``, both band-passed to ``band_hz``
+    first (zero phase; see ``STATIC_BAND_HZ``); the record must be longer than 0.5 s."""
     from scipy import signal  # identification only: never the per-sample side
+    edge = int(EDGE_S * rate_hz)
+    if len(source_m) != len(target_m) or len(source_m) < 5 * edge:
+        raise ValueError(f'two records of one length, at least {5 * edge} samples, are needed')
     sos = signal.butter(4, band_hz, btype='bandpass', fs=rate_hz, output='sos')
-    y = signal.sosfiltfilt(sos, np.asarray(target_m, float))
-    x = signal.sosfiltfilt(sos, np.asarray(source_m, float))
-    t = np.arange(len(y)) / rate_hz
-    a = np.column_stack([x - x.mean(), np.ones_like(t), t - t.mean()])
-    coef, *_ = np.linalg.lstsq(a, y, rcond=None)
-    return float(coef[0])
+    y = signal.sosfiltfilt(sos, np.asarray(target_m, float))[edge:-edge]
+    x = signal.sosfiltfilt(sos, np.asarray(source_m, float))[edge:-edge]
+    return float(np.dot(x, y) / np.dot(x, x))
 
 
 def pair_response(source: str, target: str, source_m: ndarray, target_m: ndarray,

@@ -114,9 +114,9 @@ class RasterScan:
         pitch = self.slow_span_m / max(self.lines - 1, 1)
         if self.slow_shape == 'ramp':
             return low + self.slow_span_m * (line + phase) / self.lines
-        # each step a half cosine over the first half of the turnaround at the line's start
-        # (the fast axis is at its low end there: nothing of the trace is imaged)
-        blend = 0.25 * (1.0 - self.linear_fraction)
+        # each step a half cosine inside the turnaround at the line's start, done a fifth of
+        # it before the trace's linear part (nothing of the trace moves the slow axis)
+        blend = 0.2 * (1.0 - self.linear_fraction)
         s = np.clip(phase / blend, 0.0, 1.0)
         step = 0.5 * (1.0 - np.cos(np.pi * s))
         return low + pitch * np.maximum(line - 1 + step, 0.0)
