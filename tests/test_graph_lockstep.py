@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from rclpy.parameter import Parameter
 
+from conftest import spin_until
 from graph_util import Graph
 from piezo_compensation.core.control_loop import ControlLoop, TrajectorySpec
 from piezo_compensation.core.identification import fit_inverse
@@ -84,3 +85,55 @@ def test_graph_equals_offline_over_10000_samples(rclpy_context, case):
     assert np.max(np.abs(refs - off.reference_m)) == 0.0
     assert np.ptp(volt) > 50.0, 'the run must move the stage'
     assert sim.missed_commands == 0 and sim.stale_commands == 0
+
+
+def test_the_sim_waits_for_a_slow_compensation_node_and_stops_time_when_it_is_gone(
+        rclpy_context):
+    """A compensation node that is late (here: one command comes 0.5 s late, past
+    ``lockstep.command_timeout_s``) is waited for: no command is held in place of a computed
+    one, no sample is skipped; one that is gone stops the simulated time, with the reason in
+    the sim's ``peer_lost``, until a command comes again."""
+    import time
+
+    import rclpy
+    graph = Graph(rclpy_context, params=[('lockstep.command_timeout_s', 0.2)])
+    try:
+        assert graph.spin_until(lambda: len(graph.states) > 200, 60)
+        sim, comp = graph.sim, graph.comp
+        control = comp._control
+        slow = {'left': 1}
+
+        def slow_once(msg):
+            if not slow['left']:
+                control(msg)
+                return
+            slow['left'] = 0                      # one step 0.5 s late, as on a loaded
+            timer = None                          # machine: its command comes from a timer
+
+            def late():
+                timer.cancel()
+                control(msg)
+            steady = rclpy.clock.Clock(clock_type=rclpy.clock.ClockType.STEADY_TIME)
+            timer = comp.create_timer(0.5, late, clock=steady)   # not sim time: it stopped
+
+        comp._control = slow_once
+        n0 = len(graph.states)
+        assert graph.spin_until(lambda: len(graph.states) > n0 + 400, 60)
+        assert slow['left'] == 0
+        ks = [s.sample_index for s in graph.states]
+        assert ks == list(range(ks[0], ks[0] + len(ks))), 'a sample was skipped or doubled'
+        assert sim.late_commands == 1, sim.late_commands
+        assert sim.missed_commands == 0 and sim.stale_commands == 0 and not sim.peer_lost
+        graph.ex.remove_node(comp)
+        t_drain = time.monotonic() + 0.3          # events queued for it drain first (soak)
+        spin_until(graph.ex, lambda: time.monotonic() > t_drain, 5.0)
+        comp.destroy_node()                       # gone: no command_voltage publisher left
+        graph.comp = None
+        assert spin_until(graph.ex, lambda: bool(sim.peer_lost), 10.0)
+        assert 'compensation node is gone' in sim.peer_lost
+        k_stopped = sim.k
+        t_end = time.monotonic() + 0.5            # time stays stopped: nothing to wait for
+        spin_until(graph.ex, lambda: time.monotonic() > t_end, 5.0)
+        assert sim.k == k_stopped and sim.missed_commands == 0
+    finally:
+        graph.close()

@@ -3,8 +3,12 @@
 Lockstep (default): this node owns /clock. It publishes displacement(t_k), waits for the
 command stamped with sample k, steps the plant (the command acts from t_{k+1}) and only
 then advances time. A command that does not arrive within ``lockstep.command_timeout_s``
-(wall clock) is reported in the log and /diagnostics and the last command is held, as a
-DAC would hold it: the simulation never hangs silently.
+(wall clock) is waited for as long as a compensation node publishes ``command_voltage`` (a
+loaded machine makes it slow, and a held command would make the run differ from the offline
+one), counted as late and warned about; with no publisher left, time stops and the sim
+reports why in the log and /diagnostics (the DAC holds its value) until a command comes
+again. A sample a fault hook kept from being sent is advanced past with the command held.
+The simulation never hangs silently.
 
 Free-running (``lockstep: false``): a wall-clock timer at rate_hz with the latest command
 held, a stand-in for the hardware driver.
@@ -32,7 +36,7 @@ PARAMS = (
     ('rate_hz', _P.rate_hz, 'simulation sample rate [Hz]'),
     ('lockstep', True, 'own /clock and advance only when the command for a sample arrives'),
     ('lockstep.command_timeout_s', 1.0, 'wall-clock wait for a command before it is '
-     'reported missing and the last one held [s]'),
+     'reported late (and time stops if no compensation node is left) [s]'),
     ('lockstep.wait_for_peers', True, 'start the clock only once displacement has a '
      'subscriber and command_voltage a publisher'),
     ('clock.publish_every_samples', 10, '/clock is published on every n-th sample (sample '
@@ -114,8 +118,12 @@ class SimNode(Node):
         self.command_v = 0.0            # the DAC holds 0 V until the first command
         self.rejected_commands = 0
         self.clamped_commands = 0
-        self.missed_commands = 0
+        self.missed_commands = 0         # samples advanced without a command (not sent)
+        self.late_commands = 0           # samples whose command came after the timeout
         self.stale_commands = 0
+        self.peer_lost = ''              # why time stopped: the compensation node is gone
+        self._dropped = False
+        self._late_sample = -1
         self._started = False
         self._waiting_since = None
         self._msg = Displacement()
@@ -156,7 +164,8 @@ class SimNode(Node):
         if hooks.pin_adc_samples > 0:
             hooks.pin_adc_samples -= 1
             m.adc_saturated = True
-        if not hooks.drop_displacement:
+        self._dropped = hooks.drop_displacement
+        if not self._dropped:
             self.pub_disp.publish(m)
         self._waiting_since = time.monotonic()
 
@@ -183,6 +192,9 @@ class SimNode(Node):
             self.stale_commands += 1            # late duplicate, or for another sample
             return
         self.command_v = v
+        if self.peer_lost:
+            self.get_logger().info(f'a command again: resuming at sample {self.k}')
+            self.peer_lost = ''
         self._advance()
 
     def _on_lockstep_supervisor(self):
@@ -196,24 +208,45 @@ class SimNode(Node):
             self.get_logger().info('peers present: starting the lockstep clock')
             self._advance()
             return
-        if now - self._waiting_since > self.values['lockstep.command_timeout_s']:
+        if now - self._waiting_since <= self.values['lockstep.command_timeout_s']:
+            return
+        if self._dropped:
+            # the sample was never sent (a fault hook): no command can come for it
             self.missed_commands += 1
             self.get_logger().warn(
-                f'no command for sample {self.k - 1} within '
-                f"{self.values['lockstep.command_timeout_s']:g} s; holding "
-                f'{self.command_v:.3f} V and advancing', throttle_duration_sec=5.0)
+                f'sample {self.k - 1} was not sent; holding {self.command_v:.3f} V and '
+                'advancing', throttle_duration_sec=5.0)
             self._advance()
+        elif self.count_publishers('command_voltage') == 0:
+            # the compensation node is gone: a fault with its reason, not a held command
+            if not self.peer_lost:
+                self.peer_lost = ('no command_voltage publisher: the compensation node is '
+                                  f'gone; time stopped at sample {self.k - 1}, the DAC holds '
+                                  f'{self.command_v:.3f} V')
+                self.get_logger().error(self.peer_lost)
+        else:
+            # A slow peer (a loaded machine) is waited for: a held command would replace a
+            # computed one and the run would no longer be the offline one.
+            if self._late_sample != self.k - 1:
+                self._late_sample = self.k - 1
+                self.late_commands += 1
+            self.get_logger().warn(
+                f'no command for sample {self.k - 1} after '
+                f"{now - self._waiting_since:.1f} s; waiting for the compensation node "
+                '(it is alive)', throttle_duration_sec=5.0)
 
     def _on_free_run(self):
         self._advance()
 
     def _publish_diagnostics(self):
         rate = self._rate.rate(time.monotonic(), self.k)
-        ok = self.missed_commands == 0
+        ok = self.missed_commands == 0 and not self.peer_lost
         self.pub_diag.publish(diagnostic_array(
-            self, 'simulated stage', ok, 'lockstep' if self.lockstep else 'free-running',
+            self, 'simulated stage', ok, self.peer_lost or
+            ('lockstep' if self.lockstep else 'free-running'),
             {'samples': self.k, 'steps_per_s_wall': rate, 'sim_time_s': self.k / self.rate_hz,
-             'missed_commands': self.missed_commands, 'stale_commands': self.stale_commands,
+             'missed_commands': self.missed_commands, 'late_commands': self.late_commands,
+             'stale_commands': self.stale_commands,
              'rejected_commands': self.rejected_commands,
              'clamped_commands': self.clamped_commands, 'command_v': self.command_v,
              'incompatible_qos_events': self.qos_watch.events}))
