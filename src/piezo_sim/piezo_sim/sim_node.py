@@ -232,7 +232,7 @@ class SimNode(Node):
                 self.late_commands += 1
             self.get_logger().warn(
                 f'no command for sample {self.k - 1} after '
-                f"{now - self._waiting_since:.1f} s; waiting for the compensation node "
+                f'{now - self._waiting_since:.1f} s; waiting for the compensation node '
                 '(it is alive)', throttle_duration_sec=5.0)
 
     def _on_free_run(self):
