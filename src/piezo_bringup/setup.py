@@ -31,6 +31,7 @@ setup(
             'paper_demo = piezo_bringup.paper_demo:main',
             'identify_stage = piezo_bringup.identify_stage:main',
             'learn_scan = piezo_bringup.learn_scan:main',
+            'stage_scan = piezo_bringup.stage_scan:main',
         ],
     },
 )

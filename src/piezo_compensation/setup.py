@@ -19,6 +19,7 @@ setup(
     entry_points={
         'console_scripts': [
             'compensation_node = piezo_compensation.compensation_node:main',
+            'stage_node = piezo_compensation.stage_node:main',
             'design_controller = piezo_compensation.tools.design_controller:main',
             'identify_hysteresis = piezo_compensation.tools.identify_hysteresis:main',
             'identify_vibration = piezo_compensation.tools.identify_vibration:main',

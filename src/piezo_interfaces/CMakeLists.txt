@@ -14,9 +14,12 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/DisplacementBatch.msg"
   "msg/CommandVoltageBatch.msg"
   "msg/ControllerStateBatch.msg"
+  "msg/StageSetpoint.msg"
+  "msg/StageStateBatch.msg"
   "srv/StartTrajectory.srv"
   "srv/StopTrajectory.srv"
   "srv/LearningTables.srv"
+  "srv/StartScan.srv"
   DEPENDENCIES std_msgs
 )
 

@@ -19,6 +19,7 @@ setup(
     entry_points={
         'console_scripts': [
             'sim_node = piezo_sim.sim_node:main',
+            'stage_sim_node = piezo_sim.stage_sim_node:main',
         ],
         # the simulated plant as the driver's `backend: sim` (piezo_stage_driver.backends)
         'piezo_stage_driver.backends': [

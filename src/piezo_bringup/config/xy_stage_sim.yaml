@@ -2,10 +2,10 @@
 # shared or under the axis' name; the coupling rows are the axis that sees the motion.
 /**/sim:
   ros__parameters:
-    axes: [x, y]
+    axes: ['x', 'y']
     rate_hz: 20000.0
-    x.seed: 1.0                          # sensor noise seed of x
-    y.seed: 2.0                          # sensor noise seed of y
+    x.seed: 1                            # sensor noise seed of x
+    y.seed: 2                            # sensor noise seed of y
     y.vibration.frequency_scale: 0.8     # y carries x: its modes 20 % lower (main one 1502 Hz)
     y.hysteresis.width: 0.24             # [-] y's loops a little wider than x's (0.22)
     y.hysteresis.quadratic: 0.25         # [-] and less asymmetric (x: 0.28)

@@ -27,7 +27,9 @@ KNOWN = {'setpoint': (pm.Setpoint, 'piezo_interfaces/msg/Setpoint'),
          'command_voltage_batch': (pm.CommandVoltageBatch,
                                    'piezo_interfaces/msg/CommandVoltageBatch'),
          'controller_state_batch': (pm.ControllerStateBatch,
-                                    'piezo_interfaces/msg/ControllerStateBatch')}
+                                    'piezo_interfaces/msg/ControllerStateBatch'),
+         # a stage of several axes (stage_node): every axis' samples on one index
+         'state_batch': (pm.StageStateBatch, 'piezo_interfaces/msg/StageStateBatch')}
 
 
 def main(argv: list[str] | None = None) -> None:

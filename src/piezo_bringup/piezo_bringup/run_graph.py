@@ -8,6 +8,13 @@ through the middleware, so every topic can be echoed and recorded from outside.
 
     ros2 run piezo_bringup run_graph --params-file config/sim.yaml
     ros2 run piezo_bringup run_graph --namespace /x --namespace /y --namespace /z
+    ros2 run piezo_bringup run_graph --axes x,y       # one stage of two axes, /stage/...
+
+``--axes``: one stage of several axes in one lockstep loop (``stage_sim_node`` and
+``stage_node`` with its axis nodes) under ``--namespace`` (default ``/stage``), on the
+installed ``config/xy_stage_sim.yaml`` and ``config/xy_stage.yaml`` for ``x,y`` (coupled as
+that file says), or an uncoupled stage of the default plant for other axes, unless
+``--params-file`` gives the stage.
 """
 
 import argparse
@@ -64,14 +71,45 @@ def make_stages(namespaces, params_files=(), context=None):
     return nodes
 
 
+def make_stage_of_axes(axes, namespace, params_files=()):
+    """The stage sim and the stage node with its axis nodes, for ``axes``."""
+    from piezo_compensation.stage_node import make_stage_nodes
+    from piezo_sim.stage_sim_node import StageSimNode
+    files = list(params_files)
+    if not files:
+        files = [installed_config('xy_stage.yaml')]
+        if list(axes) == ['x', 'y']:
+            files.insert(0, installed_config('xy_stage_sim.yaml'))
+    names = ','.join(f"'{a}'" for a in axes)     # quoted: YAML reads a bare y as a bool
+    args = ros_args(files, namespace or '/stage', extra=['-p', f'axes:=[{names}]'])
+    return [StageSimNode(cli_args=args), *make_stage_nodes(args)]
+
+
+def parse_axes(text):
+    axes = [a.strip() for a in text.split(',') if a.strip()]
+    if not axes:
+        raise argparse.ArgumentTypeError('give axis names, e.g. x,y')
+    return axes
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('--params-file', action='append', default=[])
     parser.add_argument('--namespace', action='append', default=[],
                         help='stage namespace, e.g. /x; repeat for several stages')
+    parser.add_argument('--axes', type=parse_axes, default=None,
+                        help='one stage of these axes in one loop, e.g. x,y (namespace '
+                             '/stage unless --namespace gives one)')
     args, rest = parser.parse_known_args(argv)
     default_discovery()
     existing_params_files(args.params_file)
+    if args.axes is not None:
+        if len(args.namespace) > 1:
+            parser.error('--axes makes one stage: give at most one --namespace')
+        ns = args.namespace[0] if args.namespace else '/stage'
+        run_nodes(lambda: make_stage_of_axes(args.axes, ns, args.params_file), 'run_graph',
+                  ['run_graph', *rest])
+        return
     run_nodes(lambda: make_stages(args.namespace, args.params_file), 'run_graph',
               ['run_graph', *rest])
 

@@ -60,8 +60,18 @@ def trajectory_spec(req: StartTrajectory.Request) -> TrajectorySpec:
 
 
 class CompensationNode(Node):
-    def __init__(self, **kwargs: object) -> None:
+    """``stage_axis``: this node is one axis of a stage (``stage_node``), which subscribes to
+    its ``displacement``, steps its loop with the other axes' and hands the record back
+    (``take_setpoint``, ``after_step``); the node keeps its parameters, services, setpoint
+    topic, outputs and diagnostics. ``on_reset`` and ``on_fault`` are then the stage's:
+    a reset of one axis resets the stage, a fault latched here (the watchdog) is the
+    stage's."""
+
+    def __init__(self, stage_axis: str = '', **kwargs: object) -> None:
         super().__init__('compensation', **kwargs)
+        self.stage_axis = stage_axis
+        self.on_reset: Callable[[], str] | None = None
+        self.on_fault: Callable[[str], None] | None = None
         self._values = {s.name: declare(self, s.name, s.default, s.description, s.read_only)
                         for s in SPECS}
         # external: the driver's fast loop in this process steps self.loop (run_hardware)
@@ -80,8 +90,10 @@ class CompensationNode(Node):
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', DIAG_QOS)
         self.pub_learning = self.create_publisher(LearningPeriod, '~/learning', STATE_QOS)
         self.qos_watch = QosWatch(self)
-        self.create_subscription(Displacement, 'displacement', self._on_displacement, DATA_QOS,
-                                 event_callbacks=self.qos_watch.callbacks('displacement'))
+        if not stage_axis:                # a stage's node subscribes for all its axes
+            self.create_subscription(Displacement, 'displacement', self._on_displacement,
+                                     DATA_QOS,
+                                     event_callbacks=self.qos_watch.callbacks('displacement'))
         # Stepped here (lockstep, timer): the loop takes the newest setpoint once a sample,
         # so a flood of setpoints cannot queue callbacks in front of the samples
         # (ros/polled_reader.py). Stepped by the fast loop: a callback that writes the
@@ -136,7 +148,8 @@ class CompensationNode(Node):
             self._schedule = PeriodicSchedule(self.loop.ts, time.monotonic() + self.loop.ts)
             self.create_timer(self.loop.ts, self._on_timer, clock=steady)
         mode = ("stepped by the driver's fast loop" if self.external else
-                'lockstep on displacement' if lockstep else 'wall-clock timer')
+                f'axis {stage_axis} of a stage, stepped with its other axes' if stage_axis
+                else 'lockstep on displacement' if lockstep else 'wall-clock timer')
         self.get_logger().info(f"compensation at {self._values['rate_hz']:g} Hz, {mode}")
 
     # ---------------------------------------------------------------- parameters
@@ -211,7 +224,7 @@ class CompensationNode(Node):
         return resp
 
     def _on_reset(self, req: Trigger.Request, resp: Trigger.Response) -> Trigger.Response:
-        reason = self.loop.reset_fault()
+        reason = self.on_reset() if self.on_reset is not None else self.loop.reset_fault()
         resp.success = True
         resp.message = f'fault cleared ({reason})' if reason else 'no fault was latched'
         if self._driver_fault and not self.external and self._driver_reset.service_is_ready():
@@ -259,10 +272,19 @@ class CompensationNode(Node):
 
     def _control(self, msg: Displacement) -> None:
         t0 = time.perf_counter()
-        setpoint = self._setpoints.take()
+        self.take_setpoint()
+        rec = self.loop.step(msg.sample_index, msg.position_m, msg.adc_saturated)
+        self.after_step(msg, rec, t0)
+
+    def take_setpoint(self) -> None:
+        """The newest setpoint message, if one came since the last sample, into the loop."""
+        setpoint = self._setpoints.take() if self._setpoints is not None else None
         if setpoint is not None:
             self._on_setpoint(setpoint)
-        rec = self.loop.step(msg.sample_index, msg.position_m, msg.adc_saturated)
+
+    def after_step(self, msg: Displacement, rec: StepRecord | None, t0: float) -> None:
+        """What follows a step of this node's loop (``t0``: when the step began, for the
+        compute figures): the outputs, the fault's log line, the learning between samples."""
         if rec is not None:
             self._stream.sample(time.monotonic())
             self._publish(msg, rec)
@@ -364,6 +386,8 @@ class CompensationNode(Node):
                 # the reason given, not read back: a loop in another process reports its
                 # fault state a few ticks later
                 self._log_fault(why)
+                if self.on_fault is not None:
+                    self.on_fault(why)
 
     def _publish_diagnostics(self) -> None:
         now = time.monotonic()

@@ -29,13 +29,12 @@ from dataclasses import dataclass
 from typing import Any
 
 from piezo_compensation.core.sections import Biquad, tustin_coefficients
+from piezo_compensation.core.stage_loop import check_axis_names
 
 from .plant import PiezoStagePlant, PlantOutput, PlantParams
 
 MAIN_RESONANCE_HZ = 1878.0        # eq. 8's lightly damped pair (docs/design.md, the stage)
 MAIN_RESONANCE_ZETA = 0.043
-MAX_AXES = 3
-AXIS_NAME_CHARS = set('abcdefghijklmnopqrstuvwxyz0123456789_')
 
 
 @dataclass(frozen=True)
@@ -67,18 +66,6 @@ class StageParams:
     @property
     def rate_hz(self) -> float:
         return self.plants[0].rate_hz
-
-
-def check_axis_names(axes: Sequence[str]) -> None:
-    """1 to 3 distinct names of lower-case letters, digits and '_' (ROS name tokens)."""
-    if not 1 <= len(axes) <= MAX_AXES:
-        raise ValueError(f'a stage has 1 to {MAX_AXES} axes, not {len(axes)}: {list(axes)}')
-    if len(set(axes)) != len(axes):
-        raise ValueError(f'axis names must differ: {list(axes)}')
-    for a in axes:
-        if not a or not set(a) <= AXIS_NAME_CHARS or a[0].isdigit():
-            raise ValueError(f'axis name {a!r}: lower-case letters, digits and _, '
-                             'not starting with a digit')
 
 
 def _band_pass(params: PlantParams) -> Biquad:

@@ -30,6 +30,21 @@ from .control_loop import ControlLoop, PreparedRun, StepRecord, TrajectorySpec, 
 from .coupling import CouplingModel, decoupled_references
 from .scans import check_slew, check_tables
 
+MAX_AXES = 3
+AXIS_NAME_CHARS = set('abcdefghijklmnopqrstuvwxyz0123456789_')
+
+
+def check_axis_names(axes: Sequence[str]) -> None:
+    """1 to 3 distinct names of lower-case letters, digits and '_' (ROS name tokens)."""
+    if not 1 <= len(axes) <= MAX_AXES:
+        raise ValueError(f'a stage has 1 to {MAX_AXES} axes, not {len(axes)}: {list(axes)}')
+    if len(set(axes)) != len(axes):
+        raise ValueError(f'axis names must differ: {list(axes)}')
+    for a in axes:
+        if not a or not set(a) <= AXIS_NAME_CHARS or a[0].isdigit():
+            raise ValueError(f'axis name {a!r}: lower-case letters, digits and _, '
+                             'not starting with a digit')
+
 
 @dataclass(frozen=True)
 class StageRun:
@@ -53,7 +68,8 @@ class StageLoop:
     """N axes' loops on one sample index and one fault (module docstring)."""
 
     def __init__(self, axes: Sequence[str], loops: Sequence[ControlLoop]) -> None:
-        if len(axes) != len(loops) or not axes:
+        check_axis_names(axes)
+        if len(axes) != len(loops):
             raise ValueError(f'{len(loops)} loops for axes {list(axes)}')
         if len({loop.rate_hz for loop in loops}) != 1:
             raise ValueError('every axis of a stage runs at one rate')

@@ -15,7 +15,7 @@ from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 OUR_MESSAGES = ('Setpoint', 'CommandVoltage', 'Displacement', 'ControllerState',
                 'LearningPeriod', 'DisplacementBatch', 'CommandVoltageBatch',
-                'ControllerStateBatch')
+                'ControllerStateBatch', 'StageSetpoint', 'StageStateBatch')
 
 
 def _msg_dir():

@@ -1,0 +1,218 @@
+"""stage_scan: run a raster or a Lissajous scan on a running stage of several axes, record
+every axis' samples and print what each axis tracked.
+
+    ros2 run piezo_bringup stage_scan raster --fast x --slow y --span-um 20 20 \\
+        --centre-um 37.5 37.5 --lines 20 --line-rate-hz 50 --out scan1
+    ros2 run piezo_bringup stage_scan lissajous --axes x y --span-um 20 20 \\
+        --frequency-hz 50 45 --periods 4 --learn
+
+Asks the stage node (``<namespace>/compensation``, default ``/stage``) to start the scan on
+every axis on one sample (``~/start_scan``), records ``state_batch`` (every axis, one sample
+index) into the bag ``--out`` (MCAP) until the scan's last sample, and prints per axis the
+e_rms over the scan in % of that axis' span (and, for a raster, over each trace's linear
+part) and per line pair. A refused scan (an unknown axis, a line rate beyond the slew limit,
+...) prints the node's reason and exits 1; nothing moves.
+"""
+
+import argparse
+import math
+import sys
+
+import numpy as np
+import rclpy
+from piezo_common.flags import FAULT
+from piezo_common.ros.qos import STATE_QOS
+from piezo_common.ros.runner import init_with_stop_signals, spin_until
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.utilities import remove_ros_args
+
+from piezo_compensation.core.scans import RasterScan
+from piezo_interfaces import msg as pm
+from piezo_interfaces.srv import StartScan
+
+from .discovery import default_discovery
+from .recorder import BagRecorder
+
+SERVICE_TIMEOUT_S = 10.0
+
+
+def parse_args(argv: list[str]) -> argparse.Namespace:
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument('--namespace', default='/stage', help='namespace of the stage')
+    common.add_argument('--out', default='', help='bag directory to write (none if empty)')
+    common.add_argument('--learn', action='store_true',
+                        help='learn the periodic part (raster: the fast axis per line pair)')
+    common.add_argument('--decoupling', action='store_true',
+                        help="take the stage node's coupling.static off the feedforward")
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = ap.add_subparsers(dest='kind', required=True)
+    r = sub.add_parser('raster', parents=[common])
+    r.add_argument('--fast', required=True)
+    r.add_argument('--slow', required=True)
+    r.add_argument('--span-um', type=float, nargs=2, required=True, metavar=('FAST', 'SLOW'))
+    r.add_argument('--centre-um', type=float, nargs=2, default=(37.5, 37.5),
+                   metavar=('FAST', 'SLOW'))
+    r.add_argument('--lines', type=int, default=20)
+    r.add_argument('--line-rate-hz', type=float, default=50.0)
+    r.add_argument('--fast-shape', choices=('triangle', 'sine'), default='triangle')
+    r.add_argument('--slow-shape', choices=('staircase', 'ramp'), default='staircase')
+    r.add_argument('--linear-fraction', type=float, default=0.8)
+    lj = sub.add_parser('lissajous', parents=[common])
+    lj.add_argument('--axes', nargs=2, required=True)
+    lj.add_argument('--span-um', type=float, nargs=2, required=True)
+    lj.add_argument('--centre-um', type=float, nargs=2, default=(37.5, 37.5))
+    lj.add_argument('--frequency-hz', type=float, nargs=2, required=True)
+    lj.add_argument('--phase-deg', type=float, nargs=2, default=(0.0, 90.0))
+    lj.add_argument('--periods', type=int, default=4)
+    return ap.parse_args(argv)
+
+
+def request(a: argparse.Namespace) -> StartScan.Request:
+    req = StartScan.Request(kind=a.kind, learn=a.learn, decoupling=a.decoupling)
+    if a.kind == 'raster':
+        req.fast_axis, req.slow_axis = a.fast, a.slow
+        req.fast_span_m, req.slow_span_m = (x * 1e-6 for x in a.span_um)
+        req.fast_centre_m, req.slow_centre_m = (x * 1e-6 for x in a.centre_um)
+        req.lines, req.line_rate_hz = a.lines, a.line_rate_hz
+        req.fast_shape, req.slow_shape = a.fast_shape, a.slow_shape
+        req.linear_fraction = a.linear_fraction
+    else:
+        req.axes = list(a.axes)
+        req.spans_m = [x * 1e-6 for x in a.span_um]
+        req.centres_m = [x * 1e-6 for x in a.centre_um]
+        req.frequencies_hz = list(a.frequency_hz)
+        req.phases_rad = [math.radians(x) for x in a.phase_deg]
+        req.periods = a.periods
+    return req
+
+
+class Samples:
+    """Every axis' reference and measurement of the scan, from ``state_batch``."""
+
+    def __init__(self, first: int, n: int) -> None:
+        self.first, self.n = first, n
+        self.axes: list[str] = []
+        self.ref: dict[str, np.ndarray] = {}
+        self.meas: dict[str, np.ndarray] = {}
+        self.seen = np.zeros(n, bool)
+        self.faults = 0
+
+    def add(self, m: pm.StageStateBatch) -> None:
+        if not self.axes:
+            self.axes = list(m.axes)
+            self.ref = {a: np.full(self.n, np.nan) for a in self.axes}
+            self.meas = {a: np.full(self.n, np.nan) for a in self.axes}
+        k = m.samples_per_axis
+        lo = int(m.first_sample_index) - self.first
+        i0, i1 = max(lo, 0), min(lo + k, self.n)
+        if i1 <= i0:
+            return
+        flags = np.asarray(m.flags).reshape(len(self.axes), k)
+        self.faults += int(np.count_nonzero(flags[:, i0 - lo:i1 - lo] & FAULT))
+        ref = np.asarray(m.reference_m).reshape(len(self.axes), k)
+        meas = np.asarray(m.measured_m).reshape(len(self.axes), k)
+        for j, a in enumerate(self.axes):
+            self.ref[a][i0:i1] = ref[j, i0 - lo:i1 - lo]
+            self.meas[a][i0:i1] = meas[j, i0 - lo:i1 - lo]
+        self.seen[i0:i1] = True
+
+    @property
+    def complete(self) -> bool:
+        return bool(self.seen.all())
+
+
+def summary(s: Samples, a: argparse.Namespace, rate_hz: float) -> list[str]:
+    lines = []
+    for ax in s.axes:
+        ref, e = s.ref[ax], s.meas[ax] - s.ref[ax]
+        span = float(np.nanmax(ref) - np.nanmin(ref))
+        if not span > 0:
+            continue
+        text = f'axis {ax}: e_rms {100 * np.sqrt(np.nanmean(e ** 2)) / span:.4f} % of its ' \
+               f'{span * 1e6:.2f} um span'
+        if a.kind == 'raster':
+            scan = RasterScan(a.fast, a.slow, *(x * 1e-6 for x in a.span_um),
+                              *(x * 1e-6 for x in a.centre_um), a.lines, a.line_rate_hz,
+                              a.fast_shape, a.slow_shape, a.linear_fraction)
+            m = scan.linear_mask(rate_hz)
+            n = scan.period_samples(rate_hz)
+            if len(m) == len(e):
+                text += f', over the linear part {100 * np.sqrt(np.nanmean(e[m] ** 2)) / span:.4f} %'
+                per = [100 * np.sqrt(np.nanmean(e[i * n:(i + 1) * n] ** 2)) / span
+                       for i in range(len(e) // n)]
+                text += '; per line pair ' + ' '.join(f'{x:.4f}' for x in per[:10]) + \
+                    (' ...' if len(per) > 10 else '')
+        lines.append(text)
+    return lines
+
+
+def run(a: argparse.Namespace, stopped) -> int:
+    node = rclpy.create_node('stage_scan')
+    ex = SingleThreadedExecutor()
+    ex.add_node(node)
+    ns = a.namespace.rstrip('/')
+    cli = node.create_client(StartScan, f'{ns}/compensation/start_scan')
+    batches: list[pm.StageStateBatch] = []
+    node.create_subscription(pm.StageStateBatch, f'{ns}/state_batch', batches.append,
+                             STATE_QOS)
+    recorder = None
+    if a.out:
+        recorder = BagRecorder(node, [(f'{ns}/state_batch', pm.StageStateBatch,
+                                       'piezo_interfaces/msg/StageStateBatch')], STATE_QOS)
+    try:
+        if not cli.wait_for_service(timeout_sec=SERVICE_TIMEOUT_S):
+            print(f'stage_scan: {cli.srv_name} not available: is a stage running (and under '
+                  'this --namespace)?', file=sys.stderr)
+            return 1
+        # the batches reach us before the scan starts: no sample of it is missed
+        spin_until(ex, lambda: bool(batches), SERVICE_TIMEOUT_S)
+        if recorder is not None:
+            recorder.start(a.out)
+        fut = cli.call_async(request(a))
+        if not spin_until(ex, fut.done, SERVICE_TIMEOUT_S):
+            print(f'stage_scan: no answer from {cli.srv_name}', file=sys.stderr)
+            return 1
+        resp = fut.result()
+        print(resp.message, flush=True)
+        if not resp.success:
+            return 1
+        s = Samples(int(resp.start_sample_index), int(resp.n_samples))
+        rate = 1.0 / batches[-1].period_s
+        budget = 30.0 + 20.0 * resp.n_samples / rate
+
+        def progress() -> bool:
+            while batches:
+                s.add(batches.pop(0))
+            return s.complete or stopped()
+        done = spin_until(ex, progress, budget)
+        if not s.complete:
+            print(f'stage_scan: {int(s.seen.sum())} of {s.n} samples seen '
+                  f'{"(stopped)" if stopped() else f"in {budget:.0f} s"}', file=sys.stderr)
+        for line in summary(s, a, rate):
+            print(line, flush=True)
+        if s.faults:
+            print(f'stage_scan: {s.faults} samples flagged FAULT (the stage node logs why; '
+                  f'{ns}/compensation/reset_fault resumes)', file=sys.stderr)
+        return 0 if done and s.complete and not s.faults else 1
+    finally:
+        if recorder is not None:
+            counts = recorder.stop()
+            print(f'wrote {a.out}: ' + ', '.join(f'{t} {n}' for t, n in counts.items()),
+                  flush=True)
+        node.destroy_node()
+
+
+def main(argv: list[str] | None = None) -> None:
+    argv = sys.argv[1:] if argv is None else argv
+    a = parse_args(remove_ros_args(['stage_scan', *argv])[1:])
+    default_discovery()
+    stopped = init_with_stop_signals(argv)
+    try:
+        code = run(a, stopped)
+    finally:
+        rclpy.try_shutdown()
+    sys.exit(code)
+
+
+if __name__ == '__main__':
+    main()
