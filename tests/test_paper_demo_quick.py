@@ -141,3 +141,29 @@ def test_bags_read_back_with_the_reported_counts(report):
         r['sine']['50']['learned_erms_pct'], rel=1e-9)
     assert os.path.getsize(out / 'report.md') > 1000
     assert len(os.listdir(out / 'figures')) >= 10
+
+
+def test_the_two_axis_stage_is_in_the_report_with_its_figures(report):
+    out, r = report
+    c = r['coupling']
+    assert c['axes'] == ['x', 'y']
+    for i in range(2):
+        for j in range(2):
+            want = c['simulated'][i][j]
+            assert abs(c['identified'][i][j] - want) <= 0.05 * abs(want) + 1e-12, (i, j)
+    s = r['raster']['100']['lockstep']
+    for role in ('fast', 'slow'):
+        assert {'first_sight_erms_pct', 'learned_erms_pct'} <= set(s[role])
+        assert _finite(s[role])
+    cpl = s['slow']['coupling_erms_pct']
+    assert cpl['with_decoupling'] * 5 < cpl['without_decoupling']
+    assert s['fast']['learned_erms_pct'] < s['fast']['first_sight_erms_pct']
+    assert not any(row['fault'] for row in s['configs'].values())
+    wrong = s['images']['wrong_pixels_pct']
+    assert wrong['best'] < wrong['paper'] < wrong['open_loop']
+    for a in ('x', 'y'):
+        assert 0 < r['lissajous']['lockstep'][a]['first_sight_erms_pct'] < 1.0
+    figures = set(os.listdir(out / 'figures'))
+    assert {'raster_image_100hz.png', 'raster_path_100hz.png', 'raster_lissajous.png'} <= \
+        figures
+    assert 'A two-axis stage' in (out / 'report.md').read_text()

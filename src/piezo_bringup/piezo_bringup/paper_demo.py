@@ -17,6 +17,8 @@ hardware.yaml, identify_stage on it, first-sight and learned runs.
 import argparse
 import json
 import os
+import subprocess
+import sys
 import time
 
 import rclpy
@@ -166,6 +168,19 @@ def loop_throughput(client: GraphClient, sim: SimNode, comp: CompensationNode) -
             'missed_steps': int(sim.missed_commands + comp.loop.counters.missed_samples)}
 
 
+def stage_results(proc: subprocess.Popen, out: str) -> dict:
+    """The two-axis part's report sections, once its process ended (``stage_scans``)."""
+    print(f'[stage] waiting for the two-axis runs (pid {proc.pid})', flush=True)
+    code = proc.wait()
+    path = os.path.join(out, 'stage_scans.json')
+    if code != 0 or not os.path.exists(path):
+        return {'stage': {'error': f'stage_scans exited with {code}'}}
+    with open(path) as f:
+        r = json.load(f)
+    return {'raster': r.pop('raster'), 'lissajous': r.pop('lissajous'),
+            'coupling': r.pop('coupling'), 'stage': r}
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--out', default='results')
@@ -173,8 +188,16 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument('--no-wall-clock', action='store_true',
                     help='skip Table 2 on the wall clock (run_hardware with the simulated '
                          'stage at the rate of hardware.yaml; about 2 minutes)')
+    ap.add_argument('--no-stage', action='store_true',
+                    help='skip the two-axis stage (rasters, Lissajous, coupling: offline, '
+                         'beside the lockstep graph, about a minute of the other core)')
     a = ap.parse_args(argv)
     default_discovery()
+    # the two-axis part runs offline in a process of its own beside the lockstep graph
+    # (which uses one core), and ends before the wall-clock part starts
+    stage = None if a.no_stage else subprocess.Popen(
+        [sys.executable, '-u', '-m', 'piezo_bringup.stage_scans', '--out', a.out]
+        + (['--quick'] if a.quick else []))
     rclpy.init(args=[])
     args = ['--ros-args', '-p', 'use_sim_time:=true']
     sim, comp = SimNode(cli_args=args), CompensationNode(cli_args=args)
@@ -186,6 +209,10 @@ def main(argv: list[str] | None = None) -> None:
     finally:
         client.close()
         rclpy.shutdown()
+        if stage is not None and sys.exc_info()[0] is not None:
+            stage.terminate()
+    if stage is not None:
+        result.update(stage_results(stage, a.out))
     if not (a.quick or a.no_wall_clock):
         print(f'[wall clock] {time.monotonic() - t_start:6.1f} s  Table 2 on the hardware path: '
               'run_hardware (backend sim) + identify_stage --feedback best --load', flush=True)

@@ -31,6 +31,7 @@ from .experiments import (  # noqa: E402
     Experiment,
     feedback_gains_text,
 )
+from .stage_report import stage_md, stage_summary  # noqa: E402
 
 # Table 2 of the paper: e_rms [%] without / with vibration compensation.
 PAPER_SINE = {'1': (0.23, 0.0071), '10': (2.34, 0.040), '50': (10.07, 0.32),
@@ -166,6 +167,10 @@ def print_summary(R: Mapping) -> None:
         print(f"wall clock ({rate:g} Hz, first sight / learned e_rms %): {cells or 'none'}"
               + (f"; NOT COMPLETE: {w['error']}" if 'error' in w else '')
               + f"; {w['wall_s']:.0f} s")
+    for line in stage_summary(R):
+        print(line)
+    if 'error' in R.get('stage', {}):
+        print(f"two-axis stage: NOT COMPLETE: {R['stage']['error']}")
 
 
 # ---------------------------------------------------------------- figures, one each
@@ -563,6 +568,7 @@ def _write_md(out: str, R: Mapping) -> None:
     lines.append('| 50 Hz triangle | ' + ' | '.join(_fmt(t[f'{x}_erms_pct']) for x in COLUMNS)
                  + f" | {_fmt(t['best_first_sight_erms_pct'])} | - | - |")
     lines += _wall_clock_md(R)
+    lines += stage_md(R)
     lp = R['loop']
     peak_db, peak_hz = _resonance_peak(out, R['sample_rate_hz'])
     lines += ['', f"Graph: {lp['steps']} samples in {lp['wall_s']:.1f} s "

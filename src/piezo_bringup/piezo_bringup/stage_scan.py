@@ -137,7 +137,8 @@ def summary(s: Samples, a: argparse.Namespace, rate_hz: float) -> list[str]:
             m = scan.linear_mask(rate_hz)
             n = scan.period_samples(rate_hz)
             if len(m) == len(e):
-                text += f', over the linear part {100 * np.sqrt(np.nanmean(e[m] ** 2)) / span:.4f} %'
+                lin = 100 * np.sqrt(np.nanmean(e[m] ** 2)) / span
+                text += f', over the linear part {lin:.4f} %'
                 per = [100 * np.sqrt(np.nanmean(e[i * n:(i + 1) * n] ** 2)) / span
                        for i in range(len(e) // n)]
                 text += '; per line pair ' + ' '.join(f'{x:.4f}' for x in per[:10]) + \
@@ -146,60 +147,79 @@ def summary(s: Samples, a: argparse.Namespace, rate_hz: float) -> list[str]:
     return lines
 
 
-def run(a: argparse.Namespace, stopped) -> int:
-    node = rclpy.create_node('stage_scan')
-    ex = SingleThreadedExecutor()
-    ex.add_node(node)
-    ns = a.namespace.rstrip('/')
-    cli = node.create_client(StartScan, f'{ns}/compensation/start_scan')
-    batches: list[pm.StageStateBatch] = []
-    node.create_subscription(pm.StageStateBatch, f'{ns}/state_batch', batches.append,
-                             STATE_QOS)
-    recorder = None
-    if a.out:
-        recorder = BagRecorder(node, [(f'{ns}/state_batch', pm.StageStateBatch,
-                                       'piezo_interfaces/msg/StageStateBatch')], STATE_QOS)
-    try:
-        if not cli.wait_for_service(timeout_sec=SERVICE_TIMEOUT_S):
-            print(f'stage_scan: {cli.srv_name} not available: is a stage running (and under '
-                  'this --namespace)?', file=sys.stderr)
-            return 1
+class Client:
+    """The node, its executor, the stage's service, the batches and the recorder."""
+
+    def __init__(self, a: argparse.Namespace) -> None:
+        self.node = rclpy.create_node('stage_scan')
+        self.ex = SingleThreadedExecutor()
+        self.ex.add_node(self.node)
+        self.ns = a.namespace.rstrip('/')
+        self.cli = self.node.create_client(StartScan, f'{self.ns}/compensation/start_scan')
+        self.batches: list[pm.StageStateBatch] = []
+        self.node.create_subscription(pm.StageStateBatch, f'{self.ns}/state_batch',
+                                      self.batches.append, STATE_QOS)
+        self.recorder = None if not a.out else BagRecorder(
+            self.node, [(f'{self.ns}/state_batch', pm.StageStateBatch,
+                         'piezo_interfaces/msg/StageStateBatch')], STATE_QOS)
+
+    def start(self, a: argparse.Namespace) -> StartScan.Response | None:
+        """The scan started (the response), or None with the reason printed."""
+        if not self.cli.wait_for_service(timeout_sec=SERVICE_TIMEOUT_S):
+            print(f'stage_scan: {self.cli.srv_name} not available: is a stage running (and '
+                  'under this --namespace)?', file=sys.stderr)
+            return None
         # the batches reach us before the scan starts: no sample of it is missed
-        spin_until(ex, lambda: bool(batches), SERVICE_TIMEOUT_S)
-        if recorder is not None:
-            recorder.start(a.out)
-        fut = cli.call_async(request(a))
-        if not spin_until(ex, fut.done, SERVICE_TIMEOUT_S):
-            print(f'stage_scan: no answer from {cli.srv_name}', file=sys.stderr)
-            return 1
+        spin_until(self.ex, lambda: bool(self.batches), SERVICE_TIMEOUT_S)
+        if self.recorder is not None:
+            self.recorder.start(a.out)
+        fut = self.cli.call_async(request(a))
+        if not spin_until(self.ex, fut.done, SERVICE_TIMEOUT_S):
+            print(f'stage_scan: no answer from {self.cli.srv_name}', file=sys.stderr)
+            return None
         resp = fut.result()
         print(resp.message, flush=True)
-        if not resp.success:
-            return 1
-        s = Samples(int(resp.start_sample_index), int(resp.n_samples))
-        rate = 1.0 / batches[-1].period_s
-        budget = 30.0 + 20.0 * resp.n_samples / rate
+        return resp if resp.success else None
+
+    def collect(self, s: Samples, rate_hz: float, stopped) -> bool:
+        """Spin until every sample of the scan came (True), or a stop or the budget."""
+        budget = 30.0 + 20.0 * s.n / rate_hz
 
         def progress() -> bool:
-            while batches:
-                s.add(batches.pop(0))
+            while self.batches:
+                s.add(self.batches.pop(0))
             return s.complete or stopped()
-        done = spin_until(ex, progress, budget)
+        spin_until(self.ex, progress, budget)
         if not s.complete:
             print(f'stage_scan: {int(s.seen.sum())} of {s.n} samples seen '
                   f'{"(stopped)" if stopped() else f"in {budget:.0f} s"}', file=sys.stderr)
+        return s.complete
+
+    def close(self, out: str) -> None:
+        if self.recorder is not None:
+            counts = self.recorder.stop()
+            print(f'wrote {out}: ' + ', '.join(f'{t} {n}' for t, n in counts.items()),
+                  flush=True)
+        self.node.destroy_node()
+
+
+def run(a: argparse.Namespace, stopped) -> int:
+    c = Client(a)
+    try:
+        resp = c.start(a)
+        if resp is None:
+            return 1
+        s = Samples(int(resp.start_sample_index), int(resp.n_samples))
+        rate = 1.0 / c.batches[-1].period_s if c.batches else 0.0
+        complete = rate > 0 and c.collect(s, rate, stopped)
         for line in summary(s, a, rate):
             print(line, flush=True)
         if s.faults:
             print(f'stage_scan: {s.faults} samples flagged FAULT (the stage node logs why; '
-                  f'{ns}/compensation/reset_fault resumes)', file=sys.stderr)
-        return 0 if done and s.complete and not s.faults else 1
+                  f'{c.ns}/compensation/reset_fault resumes)', file=sys.stderr)
+        return 0 if complete and not s.faults else 1
     finally:
-        if recorder is not None:
-            counts = recorder.stop()
-            print(f'wrote {a.out}: ' + ', '.join(f'{t} {n}' for t, n in counts.items()),
-                  flush=True)
-        node.destroy_node()
+        c.close(a.out)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -62,6 +62,9 @@ LEARN_PERIOD = 20                            # the learned figure: line pair 20 
 LISSAJOUS = LissajousScan(('x', 'y'), (SPAN_M, SPAN_M), (CENTRE_M, CENTRE_M), (50.0, 45.0),
                           (0.0, math.pi / 2.0), periods=10)
 PITCH_M = 3e-6
+RUN_THROUGH = ('offline, in the lockstep order: the stage graph (stage_sim_node + stage_node) '
+               'gives the same samples to 1e-15 m (tests/test_stage_graph.py) at ~3000 '
+               'samples/s, too slow for these runs within the main job')
 HOLD_S = 0.3                                 # at the scan's first point before it starts
 COUPLING_NOISE = dict(offset=30e-6, amplitude=1e-6, duration_s=3.0)
 # (label, gain set of experiments.gain_sets, decoupling, learn)
@@ -104,7 +107,14 @@ class StageScans:
     """The steps of the module docstring on one simulated stage."""
 
     def __init__(self, params: StageParams, out: str,
-                 progress: Callable[[str], None] = print) -> None:
+                 progress: Callable[[str], None] = print, quick: bool = False) -> None:
+        """``quick``: 10 lines at 100 Hz only, a Lissajous scan of 4 periods, a coupling
+        run of 1.5 s (the test suite's main job)."""
+        self.lines = 10 if quick else LINES
+        self.line_rates_hz = (100.0,) if quick else LINE_RATES_HZ
+        self.lissajous = dataclasses.replace(LISSAJOUS, periods=4) if quick else LISSAJOUS
+        self.coupling_s = 1.5 if quick else COUPLING_NOISE['duration_s']
+        self.learn_period = min(LEARN_PERIOD, self.lines)
         if params.rate_hz != RATE_HZ:
             params = dataclasses.replace(params, plants=tuple(
                 dataclasses.replace(p, rate_hz=RATE_HZ) for p in params.plants))
@@ -150,12 +160,12 @@ class StageScans:
     def identify_coupling(self) -> dict:
         """Each axis excited with white noise, the others held; the model and the figures."""
         runs = {}
-        n_noise = int(COUPLING_NOISE['duration_s'] * RATE_HZ)
+        n_noise = int(self.coupling_s * RATE_HZ)
         for j, src in enumerate(self.axes):
             st = self.stage('feedforward', extra={'notch.enabled': False})
             hold = {a: COUPLING_NOISE['offset'] for a in self.axes}
             self._hold(st, hold)
-            noise = generate('noise', RATE_HZ, COUPLING_NOISE['duration_s'],
+            noise = generate('noise', RATE_HZ, self.coupling_s,
                              COUPLING_NOISE['amplitude'], COUPLING_NOISE['offset'],
                              sid.noise_band_hz(RATE_HZ), seed=7 + j)
             tables = {a: noise if a == src else np.full(n_noise, hold[a]) for a in self.axes}
@@ -194,12 +204,15 @@ class StageScans:
         return rec, [r.erms_pct for r in st.learning_reports[scan.fast_axis]]
 
     def raster_section(self, f_hz: float) -> dict:
-        scan = RasterScan('x', 'y', SPAN_M, SPAN_M, CENTRE_M, CENTRE_M, LINES, f_hz)
+        scan = RasterScan('x', 'y', SPAN_M, SPAN_M, CENTRE_M, CENTRE_M, self.lines, f_hz)
         tables = scan.generate(RATE_HZ)
         n = scan.period_samples(RATE_HZ)
         linear = scan.linear_mask(RATE_HZ)
+        # the same runs on the stage without coupling (and without decoupling, which would
+        # then add the error it takes off): what the slow axis' error owes to coupling is
+        # the difference
         reference, _ = self.run_raster(scan, 'two_dof_best', '', False, coupled=False)
-        ref_ld, _ = self.run_raster(scan, 'two_dof_best', 'static', True, coupled=False)
+        ref_ld, _ = self.run_raster(scan, 'two_dof_best', '', True, coupled=False)
         section: dict = {'fast': {}, 'slow': {}, 'configs': {}}
         for label, gain_set, dec, learn in CONFIGS:
             rec, periods = self.run_raster(scan, gain_set, dec, learn)
@@ -213,10 +226,10 @@ class StageScans:
                              'per_line_erms_pct': lines,
                              'coupling_erms_pct': _pct(rec[a].measured_m - base)}
                 if learn:
-                    row[role]['learned_erms_pct'] = lines[LEARN_PERIOD - 1]
+                    p = self.learn_period
+                    row[role]['learned_erms_pct'] = lines[p - 1]
                     row[role]['learned_linear_erms_pct'] = _pct(
-                        e[(LEARN_PERIOD - 1) * n:LEARN_PERIOD * n][
-                            linear[(LEARN_PERIOD - 1) * n:LEARN_PERIOD * n]])
+                        e[(p - 1) * n:p * n][linear[(p - 1) * n:p * n]])
             if learn:
                 row['fast']['erms_pct_per_period'] = periods
             row['fault'] = any(bool(r.fault.any()) for r in rec.values())
@@ -234,9 +247,11 @@ class StageScans:
             'without_decoupling': c['best_without_decoupling']['slow']['coupling_erms_pct'],
             'with_decoupling': c['best']['slow']['coupling_erms_pct'],
             'with_dynamic_decoupling': c['best_dynamic_decoupling']['slow']['coupling_erms_pct']}
+        section['learned_line_pair'] = self.learn_period
         section['images'] = self.images(scan, f_hz)
         section['scan'] = {'fast_axis': 'x', 'slow_axis': 'y', 'span_um': SPAN_M * 1e6,
-                           'centre_um': CENTRE_M * 1e6, 'lines': LINES, 'line_rate_hz': f_hz,
+                           'centre_um': CENTRE_M * 1e6, 'lines': self.lines,
+                           'line_rate_hz': f_hz,
                            'fast_shape': scan.fast_shape, 'slow_shape': scan.slow_shape,
                            'linear_fraction': scan.linear_fraction}
         s = section
@@ -245,7 +260,8 @@ class StageScans:
             f'{s["fast"]["first_sight_linear_erms_pct"]:.4f} %), slow from coupling '
             f'{s["slow"]["coupling_erms_pct"]["without_decoupling"]:.4f} -> '
             f'{s["slow"]["coupling_erms_pct"]["with_decoupling"]:.4f} % with decoupling; '
-            f'learned (line pair {LEARN_PERIOD}) fast {s["fast"]["learned_erms_pct"]:.4f} %, '
+            f'learned (line pair {self.learn_period}) fast '
+            f'{s["fast"]["learned_erms_pct"]:.4f} %, '
             f'slow {s["slow"]["learned_erms_pct"]:.4f} %')
         return section
 
@@ -263,7 +279,7 @@ class StageScans:
             label: image_error_pct(out[label], ideal) for label in IMAGE_CONFIGS}}
 
     def lissajous_section(self) -> dict:
-        scan = LISSAJOUS
+        scan = self.lissajous
         tables = scan.generate(RATE_HZ)
         n = scan.period_samples(RATE_HZ)
         out: dict = {'scan': {'axes': list(scan.axes), 'frequencies_hz': list(
@@ -292,12 +308,12 @@ class StageScans:
     # ------------------------------------------------------------ all of it
     def run(self) -> dict:
         t0 = time.monotonic()
-        report: dict = {'run_through': 'offline (the lockstep order, no ROS graph)',
-                        'axes': list(self.axes), 'rate_hz': RATE_HZ}
+        report: dict = {'run_through': RUN_THROUGH, 'axes': list(self.axes),
+                        'rate_hz': RATE_HZ}
         report['identification'] = self.identify_axes()
         report['coupling'] = self.identify_coupling()
         report['raster'] = {}
-        for f in LINE_RATES_HZ:
+        for f in self.line_rates_hz:
             report['raster'][f'{f:g}'] = {'lockstep': self.raster_section(f)}
         report['lissajous'] = {'lockstep': self.lissajous_section()}
         report['wall_s'] = time.monotonic() - t0
@@ -336,6 +352,7 @@ def strip_arrays(report: dict) -> dict:
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--out', default='results')
+    ap.add_argument('--quick', action='store_true', help='short runs (the test suite)')
     ap.add_argument('--stage-file', default=None,
                     help='a sim parameter file with axes and coupling (default: the installed '
                          'config/xy_stage_sim.yaml)')
@@ -345,7 +362,7 @@ def main(argv: list[str] | None = None) -> None:
     t0 = time.monotonic()
     scans = StageScans(params, a.out,
                        lambda s: print(f'[stage {time.monotonic() - t0:6.1f} s] {s}',
-                                       flush=True))
+                                       flush=True), a.quick)
     report = scans.run()
     from .stage_figures import write_figures
     write_figures(scans, report, a.out)

@@ -230,7 +230,7 @@ class StageNode(Node):
                            periods if req.learn else 0, dec, name='table',
                            learn_tables=one if req.learn else {})
         else:
-            raise ValueError(f"kind {req.kind!r}: one of raster, lissajous, table")
+            raise ValueError(f'kind {req.kind!r}: one of raster, lissajous, table')
         return run, len(next(iter(run.tables.values())))
 
     # ---------------------------------------------------------------- diagnostics
