@@ -24,6 +24,7 @@ from piezo_compensation.core.notch import NotchParams, biquad_coefficients
 from piezo_compensation.core.parameters import default_values, settings_from_values
 from piezo_compensation.core.pi_controller import PIController
 from piezo_compensation.core.sections import Biquad
+from piezo_compensation.core.stage_loop import StageLoop, StageRun
 from piezo_sim.offline import run_closed_loop
 from piezo_sim.plant import PiezoStagePlant, PlantParams
 from piezo_stage_driver.backends.fake import FakeBackend
@@ -55,6 +56,25 @@ def _loop(two_dof, lead=False, lag=False, trim=False):
     loop = ControlLoop(settings_from_values(values))
     loop.set_setpoint(30e-6)
     return loop
+
+
+def stage_rows(pairs):
+    """StageLoop.step of 1, 2 and 3 axes on 2-DOF runs (lag + PI + lead + notch each), and
+    what each axis adds beyond one: the stage's own cost is one fault check a step."""
+    rows = []
+    one = None
+    for n in (1, 2, 3):
+        axes = ('x', 'y', 'z')[:n]
+        loops = [_loop(True, lead=True, lag=True) for _ in axes]
+        stage = StageLoop(axes, loops)
+        stage.start(StageRun({a: np.array([r for r, _ in pairs]) for a in axes}))
+        sats = [False] * n
+        us = per_call_us(stage.step, [(k, [m] * n, sats) for k, (_, m) in enumerate(pairs)])
+        one = one or us
+        rows.append((f'StageLoop.step, {n} axes (2-DOF, lag + PI + lead + notch each)', us))
+        if n > 1:
+            rows.append((f'  per axis beyond the first ({n} axes)', (us - one) / (n - 1)))
+    return rows
 
 
 def main():
@@ -121,6 +141,7 @@ def main():
                  per_call_us(core.tick, [(0.0,)] * (N // 10))))
     plant = PiezoStagePlant(PlantParams())
     rows.append(('sim plant step', per_call_us(plant.step, [(r * 2e6,) for r in ref[:N // 4]])))
+    rows += stage_rows(pairs)
 
     print(f'per-sample cost at {RATE:g} Hz (budget 50 us), {N} calls each:')
     for name, us in rows:

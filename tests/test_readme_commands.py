@@ -70,8 +70,12 @@ def test_every_readme_command_block_runs_as_written(tmp_path):
                      's] loaded; 10 Hz sine',                    # identify, design, load
                      'e_rms first',                              # learn_scan
                      'run_hardware: parameters from',            # the installed hardware.yaml
-                     'written directly to the device'):          # run_hardware's exit
+                     'written directly to the device',           # run_hardware's exit
+                     'attached to /stage/y/compensation',        # one axis of a stage
+                     'raster on x, y: 8000 samples from',        # stage_scan
+                     'axis y: e_rms'):
         assert expected in out, expected + '\n' + out[-6000:]
     for made in ('bag1', 'my_stage/stage.yaml', 'my_stage/learned.json', 'hysteresis.yaml',
-                 'model.yaml', 'design.yaml'):
+                 'model.yaml', 'design.yaml', 'x_stage/stage.yaml', 'y_stage/stage.yaml',
+                 'scan1'):
         assert (work / made).exists(), made

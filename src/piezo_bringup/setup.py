@@ -32,6 +32,7 @@ setup(
             'identify_stage = piezo_bringup.identify_stage:main',
             'learn_scan = piezo_bringup.learn_scan:main',
             'stage_scan = piezo_bringup.stage_scan:main',
+            'identify_coupling = piezo_bringup.identify_coupling:main',
         ],
     },
 )

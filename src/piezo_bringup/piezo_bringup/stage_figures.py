@@ -51,8 +51,8 @@ def _path_figure(scans, f_hz: float, section: dict, folder: str) -> str:
     ax[0].set_title(f'first 6 line pairs of the {f_hz:g} Hz raster (best first sight)')
     ax[0].legend(loc='upper right')
     t = np.arange(k) / RATE_HZ * 1e3
-    for label, style in (('best_without_decoupling', 'C3-'), ('best', 'C0-'),
-                         ('learned', 'C2-')):
+    for label, style in (('best_without_decoupling', 'C3-'), ('learned', 'C2-'),
+                         ('best', 'C0-')):
         r = scans.records[(f_hz, label)]
         for a, lw in (('x', 0.6), ('y', 1.2)):
             e = (r[a].measured_m[:k] - r[a].reference_m[:k]) * 1e9
@@ -62,8 +62,8 @@ def _path_figure(scans, f_hz: float, section: dict, folder: str) -> str:
     ax[1].set_xlabel('time from the scan start [ms]')
     ax[1].set_ylabel('measured - commanded [nm]')
     c = section['slow']['coupling_erms_pct']
-    ax[1].set_title(f'slow axis from coupling {c["without_decoupling"]:.3f} % -> '
-                    f'{c["with_decoupling"]:.4f} % of its span with decoupling')
+    ax[1].set_title(f'slow axis, from coupling: {c["without_decoupling"]:.3f} % -> '
+                    f'{c["with_decoupling"]:.4f} % decoupled', fontsize=10)
     ax[1].legend(fontsize=7, loc='lower right')
     return _save(fig, os.path.join(folder, f'raster_path_{f_hz:g}hz.png'))
 
