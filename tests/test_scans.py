@@ -30,7 +30,10 @@ def test_raster_covers_its_area_one_trace_and_retrace_per_period() -> None:
     n = r.period_samples(RATE)
     assert n == 400 and len(t['x']) == len(t['y']) == 10 * n
     assert t['x'].min() == pytest.approx(22.5e-6) and t['x'].max() == pytest.approx(52.5e-6)
-    assert t['y'][0] == pytest.approx(20e-6) and t['y'][-1] == pytest.approx(40e-6)
+    # the slow axis steps into every line, the first one too (from a pitch below)
+    first_linear = int(np.argmax(r.linear_mask(RATE)))
+    assert t['y'][first_linear] == pytest.approx(20e-6) and t['y'][-1] == pytest.approx(40e-6)
+    assert t['y'][0] == pytest.approx(20e-6 - 20e-6 / 9)
     # one maximum of the fast axis per line pair, at its middle
     assert [int(np.argmax(t['x'][i * n:(i + 1) * n])) for i in range(10)] == [n // 2] * 10
 
@@ -64,6 +67,16 @@ def test_the_staircase_steps_only_inside_the_turnaround() -> None:
     assert not np.any(moving & r.linear_mask(RATE))
     levels = np.unique(np.round(t['y'][r.linear_mask(RATE)] * 1e12))
     assert len(levels) == 10
+
+
+@pytest.mark.parametrize('shape', ['staircase', 'ramp'])
+def test_the_slow_axis_is_its_period_on_a_ramp(shape: str) -> None:
+    r = _raster(slow_shape=shape)
+    y = r.generate(RATE)['y']
+    one, drift = r.slow_period(RATE)
+    n = r.period_samples(RATE)
+    np.testing.assert_allclose(np.tile(one, 10) + drift * np.arange(10 * n), y, rtol=0,
+                               atol=1e-15)
 
 
 def test_ramp_climbs_through_its_span() -> None:

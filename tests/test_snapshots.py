@@ -79,3 +79,34 @@ def test_a_snapshot_after_a_fault_rebuilds_the_fault(values):
     assert twin.fault and twin.fault_reason == 'a test fault'
     assert twin.chain.limiter.last_v == loop.chain.limiter.last_v
     assert twin.counters.as_dict() == loop.counters.as_dict()
+
+
+def test_a_learning_run_on_a_ramp_rebuilt_mid_run_steps_as_the_original(values):
+    """A raster's slow axis as a learning run: a 200-sample period (a step up) on a ramp of
+    one step a period (``PreparedRun.drift_m_per_sample``). Snapshot mid-run, rebuild: the
+    same samples; and the run learns (its last periods below its second)."""
+    from piezo_compensation.core.control_loop import prepare_run
+    from piezo_compensation.core.scans import RasterScan
+    scan = RasterScan('x', 'y', 10e-6, 10e-6, 30e-6, 30e-6, 30, 50.0)
+    one, drift = scan.slow_period(RATE)
+    loop = ControlLoop(settings_from_values(dict(values, **{'learning.enabled': True})))
+    stage = OfflineStage(PiezoStagePlant(PlantParams(rate_hz=RATE)), loop)
+    loop.set_setpoint(float(one[0]))
+    stage.run(3000)
+    prepared = prepare_run(loop.latest_settings, TrajectorySpec('table', samples=tuple(one)),
+                           True, 30)
+    from dataclasses import replace
+    run = loop.start_prepared(replace(prepared, drift_m_per_sample=drift, range_m=10e-6))
+    stage.run(2345)
+    twin = OfflineStage(PiezoStagePlant(PlantParams(rate_hz=RATE)),
+                        ControlLoop.from_snapshot(pickle.loads(pickle.dumps(loop.snapshot()))))
+    twin.plant, twin.k, twin._y = copy.deepcopy(stage.plant), stage.k, copy.deepcopy(stage._y)
+    m = run.n_samples - 2345
+    ours, theirs = _columns(stage, m), _columns(twin, m)
+    assert np.max(np.abs(ours - theirs)) <= 1e-12
+    table = scan.generate(RATE)['y']
+    np.testing.assert_allclose(ours[-len(one):, 1], table[-len(one):], atol=1e-15)
+    e = [r.erms_pct for r in stage.learning_reports]
+    assert len(e) == 30 and max(e[-3:]) < 0.5 * e[1], e
+    stage.run(1)                                   # the run has ended: its end is held
+    assert loop.setpoint_m == pytest.approx(table[-1], abs=1e-15)

@@ -243,7 +243,7 @@ def test_decoupling_takes_the_coupling_off_the_slow_axis_of_a_raster(tracking_va
     decoupling (the decoupling takes the fast axis' reference for its motion: the better the
     fast axis tracks, the more it takes off)."""
     params = _stage_params(0.02)
-    scan = RasterScan('x', 'y', 20e-6, 10e-6, 35e-6, 30e-6, 4, 10.0)
+    scan = RasterScan('x', 'y', 20e-6, 10e-6, 35e-6, 30e-6, 4, 10.0, slow_shape='ramp')
     tables = scan.generate(RATE)
     model = CouplingModel(AXES, tuple(tuple(r) for r in StagePlant(params).coupling_matrix()))
     slow = {}

@@ -13,7 +13,7 @@ LABELS = {'open_loop': 'open loop (linear map)', 'paper': "the paper's chain (PI
           'best_without_decoupling': 'best first sight, no decoupling',
           'best': 'best first sight, static decoupling',
           'best_dynamic_decoupling': 'best first sight, dynamic decoupling',
-          'learned': 'learned (fast axis per line pair), static decoupling'}
+          'learned': 'learned (both axes per line pair)'}
 
 
 def _f(x: object, digits: int = 4) -> str:

@@ -41,7 +41,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     common.add_argument('--namespace', default='/stage', help='namespace of the stage')
     common.add_argument('--out', default='', help='bag directory to write (none if empty)')
     common.add_argument('--learn', action='store_true',
-                        help='learn the periodic part (raster: the fast axis per line pair)')
+                        help='learn the periodic part (raster: both axes per line pair)')
     common.add_argument('--decoupling', action='store_true',
                         help="take the stage node's coupling.static off the feedforward")
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])

@@ -17,8 +17,8 @@ Steps:
 3. rasters of ``SPAN_M`` square, ``LINES`` lines, the fast axis at ``LINE_RATES_HZ`` (one
    trace and one retrace a period) for the open loop (the nominal linear map), the paper's
    chain (inverse P-I + notch + PI), the best first-sight loop (2-DOF, best feedback) without
-   and with the decoupling (static; dynamic too), and learned (the fast axis learns per line
-   pair, the slow axis plays its staircase with the decoupling);
+   and with the decoupling (static; dynamic too), and learned (both axes learn per line pair,
+   the slow one its line step on the ramp of one pitch a period);
 4. the slow axis' error from coupling: its measured motion minus that of the same run on the
    same stage with the coupling set to zero (the same noise, the same everything else);
 5. a Lissajous scan at first sight and learned;
@@ -73,7 +73,7 @@ CONFIGS = (('open_loop', 'open_loop_linear', '', False),
            ('best_without_decoupling', 'two_dof_best', '', False),
            ('best', 'two_dof_best', 'static', False),
            ('best_dynamic_decoupling', 'two_dof_best', 'dynamic', False),
-           ('learned', 'two_dof_best', 'static', True))
+           ('learned', 'two_dof_best', '', True))
 IMAGE_CONFIGS = ('open_loop', 'paper', 'best', 'learned')
 
 
@@ -196,10 +196,13 @@ class StageScans:
         self._hold(st, {a: float(t[0]) for a, t in tables.items()})
         run = StageRun(tables, decoupling=self.coupling if decoupling else None,
                        dynamic_decoupling=decoupling == 'dynamic',
-                       line_rate_hz=scan.line_rate_hz, name='raster',
-                       learn_axes=(scan.fast_axis,) if learn else (),
-                       periods=scan.lines if learn else 0,
-                       learn_tables={scan.fast_axis: scan.one_period(RATE_HZ)} if learn else {})
+                       line_rate_hz=scan.line_rate_hz, name='raster')
+        if learn:
+            slow, drift = scan.slow_period(RATE_HZ)
+            run = dataclasses.replace(
+                run, learn_axes=(scan.fast_axis, scan.slow_axis), periods=scan.lines,
+                learn_tables={scan.fast_axis: scan.one_period(RATE_HZ), scan.slow_axis: slow},
+                learn_drift={scan.slow_axis: drift})
         rec = st.run_stage(run)
         return rec, [r.erms_pct for r in st.learning_reports[scan.fast_axis]]
 
@@ -213,6 +216,8 @@ class StageScans:
         # the difference
         reference, _ = self.run_raster(scan, 'two_dof_best', '', False, coupled=False)
         ref_ld, _ = self.run_raster(scan, 'two_dof_best', '', True, coupled=False)
+        # (learned: both axes learn their line pair, the slow one on its ramp of one pitch
+        # a period; what the coupling leaves is learned away with the rest)
         section: dict = {'fast': {}, 'slow': {}, 'configs': {}}
         for label, gain_set, dec, learn in CONFIGS:
             rec, periods = self.run_raster(scan, gain_set, dec, learn)

@@ -202,9 +202,15 @@ class StageNode(Node):
                               req.line_rate_hz, req.fast_shape or 'triangle',
                               req.slow_shape or 'staircase', req.linear_fraction or 0.8)
             tables = scan.generate(rate)
-            learn = {scan.fast_axis: scan.one_period(rate)} if req.learn else {}
+            learn: dict = {}
+            drift: dict = {}
+            if req.learn:          # both axes per line pair, the slow one on its ramp
+                slow, d = scan.slow_period(rate)
+                learn = {scan.fast_axis: scan.one_period(rate), scan.slow_axis: slow}
+                drift = {scan.slow_axis: d}
             run = StageRun(tables, tuple(learn), scan.lines if req.learn else 0, dec,
-                           line_rate_hz=scan.line_rate_hz, name='raster', learn_tables=learn)
+                           line_rate_hz=scan.line_rate_hz, name='raster', learn_tables=learn,
+                           learn_drift=drift)
         elif req.kind == 'lissajous':
             if not (len(req.axes) == len(req.spans_m) == len(req.centres_m)
                     == len(req.frequencies_hz) == 2):

@@ -101,6 +101,10 @@ class PreparedRun:
     # compares the measurement with ``values``): a stage's decoupling (``coupling.py``)
     # takes the other axes' motion off it. None: the run's own values.
     feedforward_reference_m: Any = None
+    # A learning run whose desired trajectory is its period repeated plus a ramp of this
+    # slope (``PeriodicLearner``: a raster's slow axis), and the range its e_rms % is of.
+    drift_m_per_sample: float = 0.0
+    range_m: float = 0.0
 
 
 def learning_chain(chain: ChainConfig) -> ChainConfig:
@@ -384,7 +388,8 @@ class ControlLoop:
         learner = PeriodicLearner(self._next_run_id, key, one, ld.filter, s.learning, initial,
                                   taps, first_ff, (c.position_min_m, c.position_max_m),
                                   stored.periods if stored is not None else 0,
-                                  ld.settle_periods)
+                                  ld.settle_periods, prepared.drift_m_per_sample,
+                                  prepared.range_m)
         total = (prepared.periods or s.learning.max_periods) * n
         return TrajectoryRun(self._next_run_id, spec, one.tolist(), self.last_k + 1, None,
                              n_samples=total, learner=learner)
@@ -540,8 +545,9 @@ class ControlLoop:
             self.run, self._pending_run = pending, None
         run = self.run
         if run is not None and k - run.start_k >= run.n_samples:
-            if not run.open_loop:
-                self.setpoint_m = run.values[-1]       # the run's end is the new setpoint
+            if not run.open_loop:                      # the run's end is the new setpoint
+                self.setpoint_m = run.values[-1] if run.learner is None else \
+                    run.learner.desired_m              # the same, plus a drift's ramp
             if run.learner is not None:
                 self._ended_learner = run.learner
             self.run = run = None

@@ -212,6 +212,13 @@ class PeriodReport:
     state: str                     # 'learning', 'replay', 'frozen: ...', 'discarded: ...'
 
 
+def ramp_shift_samples(taps: tuple[float, ...]) -> float:
+    """What the 2-DOF inverse adds to a ramp of unit slope (per sample): F(k) = k + shift."""
+    x = np.arange(4 * len(taps), dtype=float)
+    mid = len(x) // 2
+    return float(feedforward.apply(taps, x)[mid] - x[mid])
+
+
 class PeriodicLearner:
     """The learning state of one run; :meth:`step` is the per-sample part.
 
@@ -225,7 +232,12 @@ class PeriodicLearner:
                  settings: LearningSettings, initial_m: ndarray | None,
                  ff_taps: tuple[float, ...] | None, first_ff_m: list[float] | None,
                  position_range_m: tuple[float, float], stored_periods: int = 0,
-                 settle_periods: int = 0) -> None:
+                 settle_periods: int = 0, drift_m_per_sample: float = 0.0,
+                 range_m: float = 0.0) -> None:
+        """``drift_m_per_sample``: the desired trajectory is ``reference_m`` repeated plus a
+        ramp of this slope over the whole run (a raster's slow axis: one line higher each
+        period); what repeats, and is learned, is the rest. ``range_m``: the range e_rms is
+        given in % of (default: that of ``reference_m``)."""
         self.run_id, self.key = run_id, key
         self.n = len(reference_m)
         self.r = np.asarray(reference_m, float)
@@ -236,7 +248,12 @@ class PeriodicLearner:
         self.ff_taps = ff_taps
         self._taps_f = None if ff_taps is None else \
             feedforward.periodic_response(ff_taps, self.n)
-        self.range_m = float(self.r.max() - self.r.min()) or 1.0
+        self.range_m = range_m or float(self.r.max() - self.r.min()) or 1.0
+        self.drift = float(drift_m_per_sample)
+        self.base_m = 0.0              # the ramp at this period's first sample
+        # the 2-DOF inverse of a ramp is the ramp shifted by its taps' first moment
+        self._ff_ramp = 0.0 if ff_taps is None or not self.drift else \
+            self.drift * ramp_shift_samples(ff_taps)
         self.lo, self.hi = position_range_m
         self.stored_periods = stored_periods   # periods the initial table was learned over
         self.stored = False            # the best table went to the store
@@ -266,7 +283,8 @@ class PeriodicLearner:
             tuple(self._u_list), None if self.ff_table is None else tuple(self.ff_table),
             self.i, tuple(self.e), self.tainted, self.due, self.desired_m, self.correction_m,
             self.period, tuple(self.history), self.best_erms, tuple(self.best_u.tolist()),
-            self.rising, self.frozen, self.settle_left, self.last_learned_erms, self.stored)
+            self.rising, self.frozen, self.settle_left, self.last_learned_erms, self.stored,
+            self.drift, self.base_m, self.range_m)
 
     @classmethod
     def from_snapshot(cls, s: LearnerState) -> 'PeriodicLearner':
@@ -274,7 +292,8 @@ class PeriodicLearner:
                  np.asarray(s.learning_filter, complex), s.settings,
                  np.asarray(s.correction_m, float), s.ff_taps,
                  None if s.ff_table_m is None else list(s.ff_table_m), s.position_range_m,
-                 s.stored_periods, s.settle_periods)
+                 s.stored_periods, s.settle_periods, s.drift_m_per_sample, s.range_m)
+        lr.base_m = s.base_m
         lr.i, lr.e, lr.tainted, lr.due = s.index, list(s.errors_m), s.tainted, s.due
         lr.desired_m, lr.correction_m, lr.period = s.desired_m, s.correction_now_m, s.period
         lr.history, lr.best_erms = list(s.history), s.best_erms_m
@@ -302,7 +321,8 @@ class PeriodicLearner:
         """Record this sample's error; set ``desired_m`` and ``correction_m`` (the chain's
         reference and correction) and return the feedforward (None without 2-DOF)."""
         i = self.i
-        r = self.r_list[i]
+        ramp = self.base_m + self.drift * i       # 0.0 on a periodic run: r unchanged
+        r = self.r_list[i] + ramp
         self.desired_m = r
         self.correction_m = self._u_list[i]
         self.e[i] = r - measured_m
@@ -312,7 +332,7 @@ class PeriodicLearner:
         else:
             self.i = 0
             self.due = True
-        return ff[i] if ff is not None else None
+        return ff[i] + ramp + self._ff_ramp if ff is not None else None
 
     # ------------------------------------------------------------ between periods
     def finish_period(self) -> PeriodReport:
@@ -330,6 +350,7 @@ class PeriodicLearner:
         report = PeriodReport(self.run_id, self.period, erms, 100.0 * erms / self.range_m,
                               updated, state)
         self.period += 1
+        self.base_m += self.drift * self.n
         self.tainted = ''
         return report
 

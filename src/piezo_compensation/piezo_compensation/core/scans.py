@@ -12,8 +12,8 @@ position is continuous with its first derivative, and the middle ``linear_fracti
 every trace and retrace is exactly linear (``RasterScan.linear_mask``: the part an image is
 taken from). A sine fast axis has no linear part in that sense: its mask is the same middle
 share of each half period. The slow axis either steps (``staircase``, each step a half
-cosine inside the turnaround at the start of the line, so it never moves during a trace) or
-climbs continuously (``ramp``).
+cosine inside the turnaround at the start of the line, so it never moves during a trace; the
+first line's step comes from a pitch below the area) or climbs continuously (``ramp``).
 """
 
 import math
@@ -111,15 +111,34 @@ class RasterScan:
 
     def _slow(self, phase: ndarray, line: ndarray) -> ndarray:
         low = self.slow_centre_m - 0.5 * self.slow_span_m
-        pitch = self.slow_span_m / max(self.lines - 1, 1)
         if self.slow_shape == 'ramp':
             return low + self.slow_span_m * (line + phase) / self.lines
-        # each step a half cosine inside the turnaround at the line's start, done a fifth of
-        # it before the trace's linear part (nothing of the trace moves the slow axis)
+        # Each line begins with a step up, the first one too (from a pitch below the area):
+        # every line pair is then the same step on a ramp of one pitch a period, which a
+        # learning run of the slow axis learns as a period and a drift (``slow_period``).
+        # Each step is a half cosine inside the turnaround at the line's start, done a fifth
+        # of it before the trace's linear part (nothing of the trace moves the slow axis).
+        pitch = self._pitch_m()
+        return low + pitch * (line - 1 + self._step(phase))
+
+    def _pitch_m(self) -> float:
+        return self.slow_span_m / max(self.lines - 1, 1)
+
+    def _step(self, phase: ndarray) -> ndarray:
         blend = 0.2 * (1.0 - self.linear_fraction)
-        s = np.clip(phase / blend, 0.0, 1.0)
-        step = 0.5 * (1.0 - np.cos(np.pi * s))
-        return low + pitch * np.maximum(line - 1 + step, 0.0)
+        return 0.5 * (1.0 - np.cos(np.pi * np.clip(phase / blend, 0.0, 1.0)))
+
+    def slow_period(self, rate_hz: float) -> tuple[ndarray, float]:
+        """The slow axis as a learning run plays it: one period [m] and the drift
+        [m/sample] under it, so that period k of the table is ``one + drift * (k n + i)``."""
+        n = self.period_samples(rate_hz)
+        phase = np.arange(n) / n
+        low = self.slow_centre_m - 0.5 * self.slow_span_m
+        if self.slow_shape == 'ramp':
+            return np.full(n, low), self.slow_span_m / (self.lines * n)
+        pitch = self._pitch_m()
+        drift = pitch / n
+        return low + pitch * (self._step(phase) - 1.0) - drift * np.arange(n), drift
 
     def linear_mask(self, rate_hz: float) -> ndarray:
         """True on the samples of the middle ``linear_fraction`` of every trace and retrace."""

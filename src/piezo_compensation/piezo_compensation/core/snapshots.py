@@ -67,6 +67,9 @@ class LearnerState:
     settle_left: int
     last_learned_erms_m: float
     stored: bool
+    drift_m_per_sample: float = 0.0          # the ramp under the repeated period [m/sample]
+    base_m: float = 0.0                      # the ramp at this period's first sample
+    range_m: float = 0.0                     # what e_rms % is of (0: the period's range)
 
 
 @dataclass(frozen=True)

@@ -21,7 +21,7 @@ The per-sample cost is the axes' steps plus one check of their fault flags (``st
 
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy import ndarray
@@ -62,6 +62,9 @@ class StageRun:
     line_rate_hz: float = 0.0
     name: str = 'table'
     learn_tables: Mapping[str, ndarray] = field(default_factory=dict)
+    # a learning axis whose table is its period repeated on a ramp (a raster's slow axis:
+    # ``RasterScan.slow_period``): the ramp's slope [m/sample]
+    learn_drift: Mapping[str, float] = field(default_factory=dict)
 
 
 class StageLoop:
@@ -178,12 +181,7 @@ class StageLoop:
         the tables' length. ValueError, nothing queued."""
         n = check_tables(run.tables, self.axes)
         for a in run.learn_axes:
-            if a not in run.tables:
-                raise ValueError(f'learn axis {a!r} has no table')
-            one = run.learn_tables.get(a)
-            if one is None or len(one) * max(run.periods, 1) != n:
-                raise ValueError(f'axis {a}: a learning axis needs one period whose '
-                                 f'{max(run.periods, 1)} repeats make the {n} samples')
+            self._check_learning_axis(run, a, n)
         for a, table in run.tables.items():
             c = self.loop(a).settings.chain
             h = c.hysteresis
@@ -204,7 +202,10 @@ class StageLoop:
             if a in run.learn_axes:
                 spec = TrajectorySpec('table', samples=tuple(
                     float(x) for x in run.learn_tables[a]))
-                prepared[a] = prepare_run(loop.latest_settings, spec, True, run.periods)
+                p = prepare_run(loop.latest_settings, spec, True, run.periods)
+                t = np.asarray(table, float)
+                prepared[a] = replace(p, drift_m_per_sample=float(run.learn_drift.get(a, 0.0)),
+                                      range_m=float(t.max() - t.min()))
                 continue
             values = _with_lead_in(np.asarray(table, float), lead)
             spec = TrajectorySpec('table', samples=tuple(values.tolist()))
@@ -214,6 +215,25 @@ class StageLoop:
                                 feedforward_reference_m=_with_lead_in(ff_refs[a], lead))
             prepared[a] = p
         return prepared, lead
+
+    @staticmethod
+    def _check_learning_axis(run: StageRun, a: str, n: int) -> None:
+        """A learning axis plays its period (on its drift's ramp): that must be its table."""
+        if a not in run.tables:
+            raise ValueError(f'learn axis {a!r} has no table')
+        one = run.learn_tables.get(a)
+        periods = max(run.periods, 1)
+        if one is None or len(one) * periods != n:
+            raise ValueError(f'axis {a}: a learning axis needs one period whose '
+                             f'{periods} repeats make the {n} samples')
+        played = np.tile(np.asarray(one, float), periods) + \
+            float(run.learn_drift.get(a, 0.0)) * np.arange(n)
+        table = np.asarray(run.tables[a], float)
+        if not np.allclose(played, table, rtol=0.0, atol=1e-12):
+            k = int(np.argmax(np.abs(played - table)))
+            raise ValueError(f'axis {a}: its table is not its period repeated (on its drift): '
+                             f'sample {k} is {table[k]:.6g} m, the learning run would play '
+                             f'{played[k]:.6g} m')
 
     def start(self, run: StageRun) -> int:
         """Queue every axis' run; returns the sample index of the scan's first sample, the
