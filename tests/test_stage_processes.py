@@ -27,7 +27,7 @@ def _run(exe, *args, timeout_s=300):
 
 def test_the_coupling_identified_through_the_stage_and_a_decoupled_raster(xy_stage, tmp_path):
     out = tmp_path / 'coupling.yaml'
-    code, text = _run('identify_coupling', '--noise-s', '1.5', '--load', '--out', str(out))
+    code, text = _run('identify_coupling', '--noise-s', '1', '--load', '--out', str(out))
     assert code == 0, text[-3000:]
     assert 'loaded into /stage/compensation coupling.static' in text
     m = read_parameter_file(str(out))['coupling.static']
