@@ -18,7 +18,6 @@ take off the feedforward; ``--out`` writes it as a parameter file for ``ros2 par
 import argparse
 import sys
 
-import numpy as np
 import rclpy
 from piezo_common.ros.qos import SETPOINT_QOS, STATE_QOS
 from piezo_common.ros.runner import init_with_stop_signals, spin_until
@@ -170,10 +169,9 @@ def run(st: Stage, a: argparse.Namespace) -> int:
     for i, ax in enumerate(axes):
         print(f'  {ax}: ' + '  '.join(f'{x * 100:8.3f} %' for x in model.static[i]), flush=True)
     for p in model.pairs:
-        h = np.abs(np.asarray(p.response))
-        k = int(np.argmax(h[1:])) + 1
-        print(f'  {p.source} -> {p.target}: peak {h[k] * 100:.2f} % at '
-              f'{p.frequencies_hz[k]:.0f} Hz', flush=True)
+        f, h, c = p.peak(sid.noise_band_hz(rate))
+        print(f'  {p.source} -> {p.target}: largest {h * 100:.2f} % at {f:.0f} Hz (coherence '
+              f'{c:.2f}; within the noise band, where the coherence is >= 0.5)', flush=True)
     flat = [float(x) for row in model.static for x in row]
     if a.load:
         st.set(comp, {'coupling.static': flat})

@@ -7,11 +7,12 @@ every axis' samples and print what each axis tracked.
         --frequency-hz 50 45 --periods 4 --learn
 
 Asks the stage node (``<namespace>/compensation``, default ``/stage``) to start the scan on
-every axis on one sample (``~/start_scan``), records ``state_batch`` (every axis, one sample
-index) into the bag ``--out`` (MCAP) until the scan's last sample, and prints per axis the
-e_rms over the scan in % of that axis' span (and, for a raster, over each trace's linear
-part) and per line pair. A refused scan (an unknown axis, a line rate beyond the slew limit,
-...) prints the node's reason and exits 1; nothing moves.
+every axis on one sample (``~/start_scan``), after moving the stage to the scan's first
+point (a stage setpoint, held ``SETTLE_S`` of the stage's time); records ``state_batch``
+(every axis, one sample index) into the bag ``--out`` (MCAP) until the scan's last sample;
+and prints per axis the e_rms over the scan in % of that axis' span (and, for a raster,
+over each trace's linear part) and per line pair. A refused scan (an unknown axis, a line
+rate beyond the slew limit, ...) prints the node's reason and exits 1; nothing moves.
 """
 
 import argparse
@@ -21,12 +22,12 @@ import sys
 import numpy as np
 import rclpy
 from piezo_common.flags import FAULT
-from piezo_common.ros.qos import STATE_QOS
+from piezo_common.ros.qos import SETPOINT_QOS, STATE_QOS
 from piezo_common.ros.runner import init_with_stop_signals, spin_until
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.utilities import remove_ros_args
 
-from piezo_compensation.core.scans import RasterScan
+from piezo_compensation.core.scans import LissajousScan, RasterScan
 from piezo_interfaces import msg as pm
 from piezo_interfaces.srv import StartScan
 
@@ -34,6 +35,7 @@ from .discovery import default_discovery
 from .recorder import BagRecorder
 
 SERVICE_TIMEOUT_S = 10.0
+SETTLE_S = 0.2                  # held at the scan's first point before it starts [s]
 
 
 def parse_args(argv: list[str]) -> argparse.Namespace:
@@ -84,6 +86,19 @@ def request(a: argparse.Namespace) -> StartScan.Request:
         req.phases_rad = [math.radians(x) for x in a.phase_deg]
         req.periods = a.periods
     return req
+
+
+def first_point(a: argparse.Namespace, rate_hz: float) -> dict[str, float]:
+    """Every scanned axis' first position [m] (ValueError for a scan the node refuses)."""
+    if a.kind == 'raster':
+        scan = RasterScan(a.fast, a.slow, *(x * 1e-6 for x in a.span_um),
+                          *(x * 1e-6 for x in a.centre_um), a.lines, a.line_rate_hz,
+                          a.fast_shape, a.slow_shape, a.linear_fraction)
+        return {k: float(v[0]) for k, v in scan.generate(rate_hz).items()}
+    lis = LissajousScan(tuple(a.axes), tuple(x * 1e-6 for x in a.span_um),
+                        tuple(x * 1e-6 for x in a.centre_um), tuple(a.frequency_hz),
+                        tuple(math.radians(x) for x in a.phase_deg), 1)
+    return {k: float(v[0]) for k, v in lis.one_period(rate_hz).items()}
 
 
 class Samples:
@@ -159,6 +174,8 @@ class Client:
         self.batches: list[pm.StageStateBatch] = []
         self.node.create_subscription(pm.StageStateBatch, f'{self.ns}/state_batch',
                                       self.batches.append, STATE_QOS)
+        self.pub = self.node.create_publisher(pm.StageSetpoint, f'{self.ns}/setpoint',
+                                              SETPOINT_QOS)
         self.recorder = None if not a.out else BagRecorder(
             self.node, [(f'{self.ns}/state_batch', pm.StageStateBatch,
                          'piezo_interfaces/msg/StageStateBatch')], STATE_QOS)
@@ -171,6 +188,7 @@ class Client:
             return None
         # the batches reach us before the scan starts: no sample of it is missed
         spin_until(self.ex, lambda: bool(self.batches), SERVICE_TIMEOUT_S)
+        self.go_to_first_point(a)
         if self.recorder is not None:
             self.recorder.start(a.out)
         fut = self.cli.call_async(request(a))
@@ -180,6 +198,29 @@ class Client:
         resp = fut.result()
         print(resp.message, flush=True)
         return resp if resp.success else None
+
+    def go_to_first_point(self, a: argparse.Namespace) -> None:
+        """The stage to the scan's first point, held there for ``SETTLE_S`` of its time: the
+        scan starts from where the stage is, and its first line would hold the move."""
+        b = self.batches[-1]
+        rate = 1.0 / b.period_s
+        try:
+            first = first_point(a, rate)
+        except ValueError:
+            return                          # the node will refuse the scan and say why
+        axes = list(b.axes)
+        pos = [first.get(ax, float(b.reference_m[i * b.samples_per_axis]))
+               for i, ax in enumerate(axes)]
+        spin_until(self.ex, lambda: self.pub.get_subscription_count() > 0, SERVICE_TIMEOUT_S)
+        self.pub.publish(pm.StageSetpoint(axes=axes, positions_m=pos))
+        k0 = int(b.first_sample_index)
+
+        def settled() -> bool:
+            last = self.batches[-1]
+            return int(last.first_sample_index) > k0 + SETTLE_S * rate
+        spin_until(self.ex, settled, SERVICE_TIMEOUT_S + 60.0 * SETTLE_S)
+        self.batches.clear()
+        spin_until(self.ex, lambda: bool(self.batches), SERVICE_TIMEOUT_S)
 
     def collect(self, s: Samples, rate_hz: float, stopped) -> bool:
         """Spin until every sample of the scan came (True), or a stop or the budget."""

@@ -339,10 +339,8 @@ def _per_line(e: np.ndarray, n: int) -> list[float]:
 
 
 def _peak(p) -> dict:
-    h = np.abs(np.asarray(p.response))
-    f = np.asarray(p.frequencies_hz)
-    i = int(np.argmax(h[1:])) + 1
-    return {'f_hz': float(f[i]), 'share': float(h[i]), 'coherence': float(p.coherence[i])}
+    f, h, c = p.peak(sid.noise_band_hz(RATE_HZ))
+    return {'f_hz': f, 'share': h, 'coherence': c}
 
 
 def strip_arrays(report: dict) -> dict:

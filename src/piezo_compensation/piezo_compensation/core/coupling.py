@@ -38,6 +38,20 @@ class PairResponse:
     response: tuple[complex, ...]
     coherence: tuple[float, ...]
 
+    def peak(self, max_hz: float, min_coherence: float = 0.5) -> tuple[float, float, float]:
+        """(frequency [Hz], |response|, coherence) of the largest response below ``max_hz``
+        (the excitation's band) where the coherence is at least ``min_coherence``: above the
+        band, or where the other axis' motion is lost in its sensor noise, the estimate
+        is noise (it read 28 % at 7.6 kHz for a 5 kHz excitation)."""
+        f = np.asarray(self.frequencies_hz)
+        h = np.abs(np.asarray(self.response))
+        c = np.asarray(self.coherence)
+        ok = (f > 0) & (f <= max_hz) & (c >= min_coherence)
+        if not ok.any():
+            return float('nan'), float('nan'), float('nan')
+        i = int(np.flatnonzero(ok)[np.argmax(h[ok])])
+        return float(f[i]), float(h[i]), float(c[i])
+
     def at(self, f_hz: ndarray) -> ndarray:
         """The response interpolated at ``f_hz`` (real and imaginary parts apart); beyond the
         measured band, its last value."""
