@@ -21,9 +21,10 @@ def write_figures(scans, report: dict, out: str) -> list[str]:
     for f_key, modes in report['raster'].items():
         section = modes['lockstep']
         f_hz = float(f_key)
-        paths.append(_path_figure(scans, f_hz, section, folder))
+        paths.append(_path_figure(scans, f_hz, section, folder, report['rate_hz']))
         paths.append(_image_figure(f_hz, section, folder))
-    paths.append(_lissajous_figure(scans, report['lissajous']['lockstep'], folder))
+    paths.append(_lissajous_figure(scans, report['lissajous']['lockstep'], folder,
+                                   report['rate_hz']))
     return paths
 
 
@@ -34,11 +35,10 @@ def _save(fig, path: str) -> str:
     return path
 
 
-def _path_figure(scans, f_hz: float, section: dict, folder: str) -> str:
-    """Top: the first lines' path in the plane, commanded and measured (best first sight);
-    bottom: each axis' error over the first line pairs, without and with decoupling."""
-    from .stage_scans import RATE_HZ
-    n = int(round(RATE_HZ / f_hz))
+def _path_figure(scans, f_hz: float, section: dict, folder: str, rate_hz: float) -> str:
+    """Left: the first lines' path in the plane, commanded and measured (best first sight);
+    right: the slow axis' error over the first line pairs, without and with decoupling."""
+    n = int(round(rate_hz / f_hz))
     fig, ax = plt.subplots(1, 2, figsize=(11, 4.4))
     rec = scans.records[(f_hz, 'best')]
     k = 6 * n
@@ -50,7 +50,7 @@ def _path_figure(scans, f_hz: float, section: dict, folder: str) -> str:
     ax[0].set_ylabel('y [um]')
     ax[0].set_title(f'first 6 line pairs of the {f_hz:g} Hz raster (best first sight)')
     ax[0].legend(loc='upper right')
-    t = np.arange(k) / RATE_HZ * 1e3
+    t = np.arange(k) / rate_hz * 1e3
     for label, style in (('best_without_decoupling', 'C3-'), ('learned', 'C2-'),
                          ('best', 'C0-')):
         r = scans.records[(f_hz, label)]
@@ -89,8 +89,7 @@ def _image_figure(f_hz: float, section: dict, folder: str) -> str:
     return _save(fig, os.path.join(folder, f'raster_image_{f_hz:g}hz.png'))
 
 
-def _lissajous_figure(scans, section: dict, folder: str) -> str:
-    from .stage_scans import RATE_HZ
+def _lissajous_figure(scans, section: dict, folder: str, rate_hz: float) -> str:
     rec = scans.records[('lissajous', 'best')]
     fig, ax = plt.subplots(1, 2, figsize=(10, 4.2))
     x, y = rec['x'], rec['y']
@@ -102,7 +101,7 @@ def _lissajous_figure(scans, section: dict, folder: str) -> str:
     ax[0].legend(loc='upper right')
     f = section['scan']['frequencies_hz']
     ax[0].set_title(f'Lissajous {f[0]:g} / {f[1]:g} Hz, best first sight')
-    t = np.arange(len(x.measured_m)) / RATE_HZ
+    t = np.arange(len(x.measured_m)) / rate_hz
     for a, r in (('x', x), ('y', y)):
         ax[1].plot(t, (r.measured_m - r.reference_m) * 1e9, lw=0.5, label=a)
     ax[1].set_xlabel('time [s]')
