@@ -195,10 +195,12 @@ def main(argv: list[str] | None = None) -> None:
     default_discovery()
     # the two-axis part runs offline in a process of its own beside the lockstep graph
     # (which uses one core), and ends before the wall-clock part starts
-    # at the lowest CPU priority: it takes the core the graph leaves, and the graph its pace
+    # at the ordinary CPU priority: at nice 19 it starved beside two busy loops (the quick
+    # job's test waited for it past its 10-minute limit); beside the graph alone it costs
+    # the graph ~20 s of its pace
     stage = None if a.no_stage else subprocess.Popen(
         [sys.executable, '-u', '-m', 'piezo_bringup.stage_scans', '--out', a.out]
-        + (['--quick'] if a.quick else []), preexec_fn=lambda: os.nice(19))
+        + (['--quick'] if a.quick else []))
     rclpy.init(args=[])
     args = ['--ros-args', '-p', 'use_sim_time:=true']
     sim, comp = SimNode(cli_args=args), CompensationNode(cli_args=args)
