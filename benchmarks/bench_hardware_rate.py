@@ -16,6 +16,10 @@ of one ADC read + one DAC write there.
 
     .venv/bin/python benchmarks/bench_hardware_rate.py --backend fake --rates 5000 10000 20000 \\
         --seconds 10 --json
+
+``--axes 1 2 3``: the fast loop of a stage of that many axes instead (``stage_rate.py``: one
+loop, every axis read, stepped and written in each tick, a recorder draining every ring),
+each beside a bare loop's run of the same length; its lines carry ``axes``.
 """
 
 import argparse
@@ -186,6 +190,41 @@ def line(x, bare):
     return text
 
 
+def stage_rates(a):
+    """``--axes``: per rate and axis count the stage's loop, then a bare loop as long."""
+    import stage_rate
+    if a.backend == 'iio':
+        raise SystemExit('--axes runs the fake or the sim backend')
+    for r in a.rates:
+        one = None
+        for n in a.axes:
+            x = stage_rate.run(n, r, a.seconds, a.backend, 80, a.cpu)
+            bare = None if a.no_bare else bare_loop(r, a.seconds, 80, a.cpu)
+            if n == 1:
+                one = x
+            if bare is not None:
+                x['bare'] = bare
+            if one is not None and n > 1:
+                x['tick_cost_per_added_axis_us'] = \
+                    (x['tick_cost_mean_us'] - one['tick_cost_mean_us']) / (n - 1)
+            print(json.dumps(x) if a.json else stage_line(x, bare), flush=True)
+
+
+def stage_line(x, bare):
+    text = (f"{x['backend']:5s} {x['axes']} axes {x['rate_hz']:8.0f} Hz: missed "
+            f"{x['missed_pct']:6.3f} %, late p99/max {x['lateness_p99_us']:.1f}/"
+            f"{x['lateness_max_us']:.0f} us, tick {x['tick_cost_mean_us']:.1f} us"
+            + (f" (+{x['tick_cost_per_added_axis_us']:.1f} us an added axis)"
+               if 'tick_cost_per_added_axis_us' in x else '') +
+            f", CPU {x['loop_cpu_pct']:.0f} %, recorded {x['recorded_samples']} lost "
+            f"{x['recorded_samples_lost']}, faults {sum(bool(f) for f in x['faults'])}"
+            + (f", refused: {x['refused']}" if x['refused'] else ''))
+    if bare is not None:
+        ratio = x['missed_pct'] / bare['missed_pct'] if bare['missed_pct'] > 0 else math.inf
+        text += f" | bare loop: missed {bare['missed_pct']:.3f} % -> missed x{ratio:.1f}"
+    return text
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--backend', choices=('fake', 'sim', 'iio'), default='fake')
@@ -200,7 +239,11 @@ def main():
     ap.add_argument('--cpu', type=int, default=-1,
                     help='fast_loop.cpu for the loop (and the bare loop): -1 no pinning')
     ap.add_argument('--no-bare', action='store_true', help='skip the bare loop')
+    ap.add_argument('--axes', type=int, nargs='+', default=None,
+                    help='stage loops of these axis counts (fake or sim backend), no nodes')
     a = ap.parse_args()
+    if a.axes:
+        return stage_rates(a)
     default_discovery()
     extra = [*a.params, f'fast_loop.cpu:={a.cpu}']
     with tempfile.TemporaryDirectory(dir='/dev/shm' if os.path.isdir('/dev/shm') else None) \

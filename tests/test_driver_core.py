@@ -4,6 +4,7 @@ No ROS here: DriverCore is the whole safety logic of the driver node.
 """
 
 import math
+import os
 
 import pytest
 from piezo_common.limits import VoltageLimits
@@ -73,6 +74,30 @@ def test_iio_adc_code_becomes_metres(tmp_path):
     with open(f'{root}/in_voltage0_raw', 'w') as f:
         f.write('65535\n')
     assert core.tick(clock.t).saturated
+
+
+def test_iio_dac_and_adc_on_two_devices_each_with_its_own_channel_and_scale(tmp_path):
+    """Most boards: the DAC one chip, the ADC another, two IIO devices."""
+    dac = make_iio_tree(str(tmp_path / 'iio:device0'))
+    adc = make_iio_tree(str(tmp_path / 'iio:device1'), scale=False)
+    os.rename(f'{adc}/in_voltage0_raw', f'{adc}/in_voltage2_raw')
+    with open(f'{adc}/in_voltage2_raw', 'w') as f:
+        f.write('13107\n')
+    with open(f'{dac}/in_voltage0_raw', 'w') as f:      # must not be read
+        f.write('1\n')
+    with open(f'{adc}/in_voltage_scale', 'w') as f:      # 5 V full scale on the ADC chip
+        f.write(f'{5000 / 65536!r}\n')
+    be = IioBackend(dac, 0, 2, 16, 10.0, 16, 10.0, adc_device_path=adc)
+    core, _, clock = make_core(be, limits=VoltageLimits(slew_rate_v_per_s=1e9))
+    core.configure()
+    core.activate()
+    run(core, clock, [75.0])
+    assert read_code(dac) == 32768                       # written on the DAC's device
+    clock.t += core.ts
+    assert core.tick(clock.t).adc_v == pytest.approx(13107 * 5.0 / 65536, rel=1e-12)
+    with pytest.raises(BackendError, match='does not exist'):
+        IioBackend(dac, 0, 2, 16, 10.0, 16, 10.0, adc_device_path=str(tmp_path / 'no')).open()
+    core.cleanup()
 
 
 def test_iio_missing_device_or_channel_is_a_clear_error(tmp_path):

@@ -163,6 +163,18 @@ def test_the_two_axis_stage_is_in_the_report_with_its_figures(report):
     assert wrong['best'] < wrong['paper'] < wrong['open_loop']
     for a in ('x', 'y'):
         assert 0 < r['lissajous']['lockstep'][a]['first_sight_erms_pct'] < 1.0
+    # the same raster on the wall-clock fast loop of both axes (10 kHz): complete, no
+    # fault, the decoupling working (its samples equal lockstep's: test_stage_fast_loop)
+    w = r['raster']['100']['wall_clock']
+    assert _finite(w['fast']) and _finite(w['slow'])
+    assert not any(row['fault'] for row in w['configs'].values())
+    assert w['slow']['coupling_erms_pct']['with_decoupling'] * 5 < \
+        w['slow']['coupling_erms_pct']['without_decoupling']
+    assert 0 < w['fast']['first_sight_erms_pct'] < 2.0
+    timing = r['stage']['wall_clock']['timing']
+    assert timing['exceptions'] == 0 and timing['run_ticks'] > 10_000
+    for a in ('x', 'y'):
+        assert 0 < r['lissajous']['wall_clock'][a]['first_sight_erms_pct'] < 1.0
     figures = set(os.listdir(out / 'figures'))
     assert {'raster_image_100hz.png', 'raster_path_100hz.png', 'raster_lissajous.png'} <= \
         figures

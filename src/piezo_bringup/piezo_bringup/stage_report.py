@@ -61,13 +61,44 @@ def stage_md(R: Mapping) -> list[str]:
     lj = R['lissajous']['lockstep']
     sc = lj['scan']
     lines += ['', f"### Lissajous {sc['frequencies_hz'][0]:g} / {sc['frequencies_hz'][1]:g} Hz, "
-              f"{sc['span_um']:g} um, {sc['periods']} periods, lockstep", '',
-              '| axis | first sight | learned, last period |', '|---|---|---|']
-    for a in sc['axes']:
-        lines.append(f"| {a} | {_f(lj[a]['first_sight_erms_pct'])} | "
-                     f"{_f(lj[a]['learned_erms_pct'])} |")
-    lines += ['', 'Not yet: the raster on the wall-clock fast loop (the fast loop drives one '
-              'axis).']
+              f"{sc['span_um']:g} um, {sc['periods']} periods", '',
+              '| axis | mode | first sight | learned, last period |', '|---|---|---|---|']
+    for mode, lm in R['lissajous'].items():
+        for a in sc['axes']:
+            lines.append(f"| {a} | {mode} | {_f(lm[a]['first_sight_erms_pct'])} | "
+                         f"{_f(lm[a]['learned_erms_pct'])} |")
+    return lines + wall_clock_md(R)
+
+
+def wall_clock_md(R: Mapping) -> list[str]:
+    """The raster on the wall-clock fast loop beside lockstep, and the loop's timing."""
+    wc = R.get('stage', {}).get('wall_clock')
+    if not wc:
+        return []
+    lines = ['', '### The raster on the wall-clock fast loop', '']
+    if 'error' in wc:
+        return lines + [f"Not complete: {wc['error']}."]
+    t = wc['timing']
+    lines += [f"{wc['run_through']}; {wc['rate_hz']:g} Hz (lockstep: "
+              f"{R['stage'].get('rate_hz', 20000):g} Hz). During the runs the loop missed "
+              f"{t['run_missed_pct']:.2f} % of its ticks (a missed tick delays the simulated "
+              f"stage, it does not change its samples); tick {t['tick_cost_mean_us']:.1f} us "
+              f"mean, {t['tick_cost_max_us']:.0f} us max; {t['exceptions']} exceptions.", '',
+              '| line rate | axis | lockstep first sight | wall clock first sight | ratio | '
+              'lockstep learned | wall clock learned | slow from coupling, wall clock, '
+              'without -> with decoupling |', '|---|---|---|---|---|---|---|---|']
+    for f, modes in R['raster'].items():
+        if 'wall_clock' not in modes:
+            continue
+        ls, w = modes['lockstep'], modes['wall_clock']
+        for role in ('fast', 'slow'):
+            a, b = ls[role]['first_sight_erms_pct'], w[role]['first_sight_erms_pct']
+            cpl = w['slow']['coupling_erms_pct']
+            lines.append(f"| {f} Hz | {role} | {_f(a)} | {_f(b)} | {b / a:.2f} | "
+                         f"{_f(ls[role]['learned_erms_pct'])} | "
+                         f"{_f(w[role]['learned_erms_pct'])} | " +
+                         (f"{_f(cpl['without_decoupling'])} -> {_f(cpl['with_decoupling'])}"
+                          if role == 'slow' else '') + ' |')
     return lines
 
 
@@ -103,8 +134,23 @@ def stage_summary(R: Mapping) -> list[str]:
                    f"coupling {_f(cpl['without_decoupling'])} -> {_f(cpl['with_decoupling'])} "
                    f"%, learned fast {_f(s['fast']['learned_erms_pct'])} / slow "
                    f"{_f(s['slow']['learned_erms_pct'])} %")
-    lj = R['lissajous']['lockstep']
-    out.append('Lissajous (lockstep): ' + ', '.join(
-        f"{a} {_f(lj[a]['first_sight_erms_pct'])} -> {_f(lj[a]['learned_erms_pct'])} %"
-        for a in lj['scan']['axes']))
+        w = modes.get('wall_clock')
+        if w:
+            out.append(f"raster {f} Hz (wall clock, "
+                       f"{R['stage']['wall_clock']['rate_hz']:g} Hz): fast "
+                       f"{_f(w['fast']['first_sight_erms_pct'])} %, slow from coupling "
+                       f"{_f(w['slow']['coupling_erms_pct']['without_decoupling'])} -> "
+                       f"{_f(w['slow']['coupling_erms_pct']['with_decoupling'])} %, learned "
+                       f"fast {_f(w['fast']['learned_erms_pct'])} / slow "
+                       f"{_f(w['slow']['learned_erms_pct'])} %")
+    for mode, lj in R['lissajous'].items():
+        out.append(f'Lissajous ({mode}): ' + ', '.join(
+            f"{a} {_f(lj[a]['first_sight_erms_pct'])} -> {_f(lj[a]['learned_erms_pct'])} %"
+            for a in R['lissajous']['lockstep']['scan']['axes']))
+    wc = R.get('stage', {}).get('wall_clock', {})
+    if 'timing' in wc:
+        out.append(f"wall-clock stage loop: {wc['timing']['run_missed_pct']:.2f} % of its ticks "
+                   f"missed during the runs, tick {wc['timing']['tick_cost_mean_us']:.1f} us")
+    elif 'error' in wc:
+        out.append(f"wall-clock stage loop: not complete: {wc['error']}")
     return out

@@ -36,6 +36,7 @@ import os
 import tempfile
 import time
 from collections.abc import Callable, Mapping
+from typing import Any
 
 import numpy as np
 
@@ -55,6 +56,13 @@ from .experiments import gain_sets
 from .offline_identification import identify_axis
 
 RATE_HZ = 20000.0
+WALL_CLOCK_RATE_HZ = 10000.0                 # hardware.yaml's rate_hz
+MODES = {'lockstep': RATE_HZ, 'wall_clock': WALL_CLOCK_RATE_HZ}
+WALL_CLOCK_THROUGH = ('the wall-clock fast loop of both axes (piezo_runtime.fast_loop, one '
+                      'tick reads every ADC, steps every axis and writes every DAC) through '
+                      'one DriverCore per axis on the channels of one simulated stage, in a '
+                      'process of its own without ROS nodes (stage_wall_clock); the axes '
+                      'identified offline at its rate, the coupling on the wall clock')
 SPAN_M, CENTRE_M = 30e-6, 37.5e-6          # 30 x 30 um around mid-stroke
 LINES = 100
 LINE_RATES_HZ = (50.0, 100.0)
@@ -107,17 +115,24 @@ class StageScans:
     """The steps of the module docstring on one simulated stage."""
 
     def __init__(self, params: StageParams, out: str,
-                 progress: Callable[[str], None] = print, quick: bool = False) -> None:
+                 progress: Callable[[str], None] = print, quick: bool = False,
+                 mode: str = 'lockstep') -> None:
         """``quick``: 10 lines at 100 Hz only, a Lissajous scan of 4 periods, a coupling
-        run of 1.5 s (the test suite's main job)."""
+        run of 1.5 s (the test suite's main job). ``mode``: 'lockstep' (offline, in the
+        graph's order, 20 kHz) or 'wall_clock' (the fast loop of every axis against the
+        simulated stage, at hardware.yaml's rate: ``stage_wall_clock``)."""
         self.lines = 10 if quick else LINES
         self.line_rates_hz = (100.0,) if quick else LINE_RATES_HZ
         self.lissajous = dataclasses.replace(LISSAJOUS, periods=4) if quick else LISSAJOUS
         self.coupling_s = 1.5 if quick else COUPLING_NOISE['duration_s']
         self.learn_period = min(LEARN_PERIOD, self.lines)
-        if params.rate_hz != RATE_HZ:
+        if mode not in MODES:
+            raise ValueError(f'mode {mode!r}: one of {", ".join(MODES)}')
+        self.mode = mode
+        self.rate_hz = rate = MODES[mode]
+        if params.rate_hz != rate:
             params = dataclasses.replace(params, plants=tuple(
-                dataclasses.replace(p, rate_hz=RATE_HZ) for p in params.plants))
+                dataclasses.replace(p, rate_hz=rate) for p in params.plants))
         self.params = params
         self.axes = params.axes
         self.out = out
@@ -125,6 +140,8 @@ class StageScans:
         self.designs: dict[str, AxisDesign] = {}
         self.coupling: CouplingModel | None = None
         self.records: dict[tuple, dict[str, OfflineRecord]] = {}
+        self._wall_clock: Any = None                 # the WallClockStage in use
+        self.wall_clock_timing: list[dict] = []      # of every one closed
 
     # ------------------------------------------------------------ identification
     def identify_axes(self) -> dict:
@@ -150,28 +167,45 @@ class StageScans:
         return out
 
     def stage(self, gain_set: str, coupled: bool = True, extra: Mapping | None = None
-              ) -> OfflineStageOfAxes:
+              ) -> Any:
+        """The stage and its controller of ``gain_set``: offline (lockstep) or on the wall
+        clock (a ``WallClockStage``, to be closed: ``with``)."""
         params = self.params if coupled else dataclasses.replace(
             self.params, static=_zeros(len(self.axes)), dynamic=_zeros(len(self.axes)))
+        self.close_wall_clock()
+        if self.mode == 'lockstep':
+            loops = [ControlLoop(settings_from_values({**self.designs[a].run_values(gain_set),
+                                                       **(extra or {})})) for a in self.axes]
+            return OfflineStageOfAxes(StagePlant(params), StageLoop(self.axes, loops))
+        from .stage_wall_clock import WallClockStage
         loops = [ControlLoop(settings_from_values({**self.designs[a].run_values(gain_set),
-                                                   **(extra or {})})) for a in self.axes]
-        return OfflineStageOfAxes(StagePlant(params), StageLoop(self.axes, loops))
+                                                   **(extra or {}), 'lockstep': False}),
+                             lockstep=False) for a in self.axes]
+        self._wall_clock = WallClockStage(params, StageLoop(self.axes, loops))
+        return self._wall_clock
+
+    def close_wall_clock(self) -> None:
+        """Stop the wall-clock stage in use (one loop at a time); keep its timing."""
+        wc, self._wall_clock = self._wall_clock, None
+        if wc is not None:
+            wc.close()
+            self.wall_clock_timing.append(wc.timing())
 
     def identify_coupling(self) -> dict:
         """Each axis excited with white noise, the others held; the model and the figures."""
         runs = {}
-        n_noise = int(self.coupling_s * RATE_HZ)
+        n_noise = int(self.coupling_s * self.rate_hz)
         for j, src in enumerate(self.axes):
             st = self.stage('feedforward', extra={'notch.enabled': False})
             hold = {a: COUPLING_NOISE['offset'] for a in self.axes}
             self._hold(st, hold)
-            noise = generate('noise', RATE_HZ, self.coupling_s,
+            noise = generate('noise', self.rate_hz, self.coupling_s,
                              COUPLING_NOISE['amplitude'], COUPLING_NOISE['offset'],
-                             sid.noise_band_hz(RATE_HZ), seed=7 + j)
+                             sid.noise_band_hz(self.rate_hz), seed=7 + j)
             tables = {a: noise if a == src else np.full(n_noise, hold[a]) for a in self.axes}
             rec = st.run_stage(StageRun(tables))
             runs[src] = {a: rec[a].measured_m for a in self.axes}
-        self.coupling = model = identify(self.axes, runs, RATE_HZ)
+        self.coupling = model = identify(self.axes, runs, self.rate_hz)
         simulated = StagePlant(self.params).coupling_matrix()
         peaks = {f'{p.source}->{p.target}': _peak(p) for p in model.pairs}
         self.progress('coupling identified: ' + ', '.join(
@@ -183,34 +217,34 @@ class StageScans:
                 'simulated_dynamic': [list(r) for r in self.params.dynamic]}
 
     # ------------------------------------------------------------ runs
-    def _hold(self, st: OfflineStageOfAxes, positions: Mapping[str, float]) -> None:
+    def _hold(self, st: Any, positions: Mapping[str, float]) -> None:
         reason = st.stage.set_setpoints(positions)
         if reason:
             raise RuntimeError(reason)
-        st.run(int(HOLD_S * RATE_HZ))
+        st.run(int(HOLD_S * self.rate_hz))
 
     def run_raster(self, scan: RasterScan, gain_set: str, decoupling: str, learn: bool,
                    coupled: bool = True) -> tuple[dict[str, OfflineRecord], list]:
-        tables = scan.generate(RATE_HZ)
+        tables = scan.generate(self.rate_hz)
         st = self.stage(gain_set, coupled, {'learning.enabled': True} if learn else None)
         self._hold(st, {a: float(t[0]) for a, t in tables.items()})
         run = StageRun(tables, decoupling=self.coupling if decoupling else None,
                        dynamic_decoupling=decoupling == 'dynamic',
                        line_rate_hz=scan.line_rate_hz, name='raster')
         if learn:
-            slow, drift = scan.slow_period(RATE_HZ)
+            slow, drift = scan.slow_period(self.rate_hz)
             run = dataclasses.replace(
                 run, learn_axes=(scan.fast_axis, scan.slow_axis), periods=scan.lines,
-                learn_tables={scan.fast_axis: scan.one_period(RATE_HZ), scan.slow_axis: slow},
+                learn_tables={scan.fast_axis: scan.one_period(self.rate_hz), scan.slow_axis: slow},
                 learn_drift={scan.slow_axis: drift})
         rec = st.run_stage(run)
         return rec, [r.erms_pct for r in st.learning_reports[scan.fast_axis]]
 
     def raster_section(self, f_hz: float) -> dict:
         scan = RasterScan('x', 'y', SPAN_M, SPAN_M, CENTRE_M, CENTRE_M, self.lines, f_hz)
-        tables = scan.generate(RATE_HZ)
-        n = scan.period_samples(RATE_HZ)
-        linear = scan.linear_mask(RATE_HZ)
+        tables = scan.generate(self.rate_hz)
+        n = scan.period_samples(self.rate_hz)
+        linear = scan.linear_mask(self.rate_hz)
         # the same runs on the stage without coupling (and without decoupling, which would
         # then add the error it takes off): what the slow axis' error owes to coupling is
         # the difference
@@ -272,12 +306,12 @@ class StageScans:
 
     def images(self, scan: RasterScan, f_hz: float) -> dict:
         """Per configuration the image at the true positions and its wrong pixels [%]."""
-        tables = scan.generate(RATE_HZ)
-        ideal = raster_image(scan, RATE_HZ, tables, pitch_m=PITCH_M)
+        tables = scan.generate(self.rate_hz)
+        ideal = raster_image(scan, self.rate_hz, tables, pitch_m=PITCH_M)
         out = {'ideal': ideal}
         for label in IMAGE_CONFIGS:
             rec = self.records[(f_hz, label)]
-            out[label] = raster_image(scan, RATE_HZ, {a: r.true_position_m
+            out[label] = raster_image(scan, self.rate_hz, {a: r.true_position_m
                                                       for a, r in rec.items()},
                                       pitch_m=PITCH_M)
         return {'arrays': out, 'wrong_pixels_pct': {
@@ -285,8 +319,8 @@ class StageScans:
 
     def lissajous_section(self) -> dict:
         scan = self.lissajous
-        tables = scan.generate(RATE_HZ)
-        n = scan.period_samples(RATE_HZ)
+        tables = scan.generate(self.rate_hz)
+        n = scan.period_samples(self.rate_hz)
         out: dict = {'scan': {'axes': list(scan.axes), 'frequencies_hz': list(
             scan.frequencies_hz), 'span_um': SPAN_M * 1e6, 'periods': scan.periods}}
         st = self.stage('two_dof_best')
@@ -300,7 +334,7 @@ class StageScans:
         st = self.stage('two_dof_best', extra={'learning.enabled': True})
         self._hold(st, {a: float(t[0]) for a, t in tables.items()})
         st.run_stage(StageRun(tables, learn_axes=scan.axes, periods=scan.periods,
-                              learn_tables=scan.one_period(RATE_HZ), name='lissajous'))
+                              learn_tables=scan.one_period(self.rate_hz), name='lissajous'))
         for a in scan.axes:
             per = [r.erms_pct for r in st.learning_reports[a]]
             out[a]['learned_erms_pct_per_period'] = per
@@ -314,15 +348,39 @@ class StageScans:
     def run(self) -> dict:
         t0 = time.monotonic()
         report: dict = {'run_through': RUN_THROUGH, 'axes': list(self.axes),
-                        'rate_hz': RATE_HZ}
+                        'rate_hz': self.rate_hz}
         report['identification'] = self.identify_axes()
         report['coupling'] = self.identify_coupling()
         report['raster'] = {}
         for f in self.line_rates_hz:
-            report['raster'][f'{f:g}'] = {'lockstep': self.raster_section(f)}
-        report['lissajous'] = {'lockstep': self.lissajous_section()}
+            report['raster'][f'{f:g}'] = {self.mode: self.raster_section(f)}
+        report['lissajous'] = {self.mode: self.lissajous_section()}
+        self.close_wall_clock()
+        if self.mode == 'wall_clock':
+            report['run_through'] = WALL_CLOCK_THROUGH
+            report['timing'] = _timing(self.wall_clock_timing)
         report['wall_s'] = time.monotonic() - t0
         return report
+
+
+def _timing(stages: list[dict]) -> dict:
+    """The wall-clock loops' ticks, missed grid points and worst tick over every run."""
+    ticks = sum(t['ticks'] for t in stages)
+    missed = sum(t['missed'] for t in stages)
+    run_ticks = sum(t['run_ticks'] for t in stages)
+    run_missed = sum(t['run_missed'] for t in stages)
+    return {'loops': len(stages), 'ticks': ticks, 'missed': missed,
+            'missed_pct': 100.0 * missed / max(1, ticks + missed),
+            'run_ticks': run_ticks, 'run_missed': run_missed,
+            'run_missed_pct': 100.0 * run_missed / max(1, run_ticks + run_missed),
+            'overruns': sum(t['overruns'] for t in stages),
+            'exceptions': sum(t['exceptions'] for t in stages),
+            'tick_cost_max_us': max((t.get('tick_cost_max_us', 0.0) for t in stages),
+                                    default=0.0),
+            'tick_cost_mean_us': float(np.mean([t.get('tick_cost_mean_us', math.nan)
+                                                for t in stages])) if stages else 0.0,
+            'loop_cpu_max_pct': max((t.get('loop_cpu_max_pct', 0.0) for t in stages),
+                                    default=0.0)}
 
 
 def _zeros(n: int) -> tuple[tuple[float, ...], ...]:
@@ -352,6 +410,20 @@ def strip_arrays(report: dict) -> dict:
     return out
 
 
+def wall_clock_part(params: StageParams, out: str, t0: float, quick: bool) -> dict:
+    """The same experiments on the wall-clock fast loop (``stage_wall_clock``), at
+    hardware.yaml's rate; a failure is reported, never a reason to lose the lockstep part."""
+    scans = StageScans(params, out, lambda s: print(
+        f'[stage {time.monotonic() - t0:6.1f} s] wall clock: {s}', flush=True), quick,
+        mode='wall_clock')
+    try:
+        return scans.run()
+    except Exception as exc:  # noqa: BLE001 - the report says why the rows are missing
+        scans.close_wall_clock()
+        print(f'[stage] wall clock: failed: {exc!r}', flush=True)
+        return {'error': repr(exc)}
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--out', default='results')
@@ -359,6 +431,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument('--stage-file', default=None,
                     help='a sim parameter file with axes and coupling (default: the installed '
                          'config/xy_stage_sim.yaml)')
+    ap.add_argument('--no-wall-clock', action='store_true',
+                    help='the lockstep runs only (not the wall-clock fast loop)')
     a = ap.parse_args(argv)
     params = stage_params_from_values(read_parameter_file(a.stage_file or default_stage_file()))
     os.makedirs(os.path.join(a.out, 'figures'), exist_ok=True)
@@ -367,6 +441,11 @@ def main(argv: list[str] | None = None) -> None:
                        lambda s: print(f'[stage {time.monotonic() - t0:6.1f} s] {s}',
                                        flush=True), a.quick)
     report = scans.run()
+    if not a.no_wall_clock:
+        report['wall_clock'] = wall_clock_part(params, a.out, t0, a.quick)
+        for f, section in report['wall_clock'].pop('raster', {}).items():
+            report['raster'].setdefault(f, {}).update(section)
+        report['lissajous'].update(report['wall_clock'].pop('lissajous', {}))
     from .stage_figures import write_figures
     write_figures(scans, report, a.out)
     with open(os.path.join(a.out, 'stage_scans.json'), 'w') as f:

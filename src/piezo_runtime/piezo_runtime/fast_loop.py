@@ -33,7 +33,7 @@ import threading
 import time
 from array import array
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any, Protocol
 
 from piezo_common.flags import FAULT
@@ -192,19 +192,36 @@ def keep_off_cpu(cpu: int) -> str:
 class FastLoop:
     """read -> control -> write at ``rate_hz`` in a thread of its own (module docstring)."""
 
-    def __init__(self, core: DriverCore, controller: Controller, rate_hz: float,
-                 ring: SampleRing | None = None, spin_s: float = 10e-6, priority: int = 0,
-                 lock_memory: bool = False, gil_switch_interval_s: float = 20e-6,
-                 clock: Callable[[], float] = time.monotonic) -> None:
-        self.core, self.controller = core, controller
+    def __init__(self, core: DriverCore | Sequence[DriverCore],
+                 controller: Controller | Sequence[Controller], rate_hz: float,
+                 ring: SampleRing | Sequence[SampleRing] | None = None, spin_s: float = 10e-6,
+                 priority: int = 0, lock_memory: bool = False,
+                 gil_switch_interval_s: float = 20e-6,
+                 clock: Callable[[], float] = time.monotonic,
+                 axes: Sequence[str] = ()) -> None:
+        """One axis: a core, a controller and a ring. A stage: a sequence of each, one per
+        axis in the order of ``axes`` (their names, for the fault reasons)."""
+        self.cores = list(core) if isinstance(core, Sequence) else [core]
+        self.controllers = list(controller) if isinstance(controller, Sequence) \
+            else [controller]
+        n = len(self.cores)
+        if isinstance(ring, SampleRing):
+            ring = [ring]
+        self.rings = list(ring) if ring is not None else [SampleRing() for _ in range(n)]
+        self.axes = tuple(axes) or tuple(f'axis{i}' for i in range(n))
+        if not len(self.controllers) == len(self.rings) == len(self.axes) == n >= 1:
+            raise ValueError(f'{n} cores, {len(self.controllers)} controllers, '
+                             f'{len(self.rings)} rings for axes {list(self.axes)}')
+        self.core, self.controller, self.ring = self.cores[0], self.controllers[0], self.rings[0]
         self.period_s = 1.0 / rate_hz
-        self.ring = ring or SampleRing()
         self.spin_s = spin_s
         self.priority, self.lock_memory = priority, lock_memory
         self.gil_switch_interval_s = gil_switch_interval_s
         self.clock = clock
         self.schedule: PeriodicSchedule | None = None
-        self.learning_reports: deque[Any] = deque(maxlen=1000)
+        # the learning periods each axis finished (``learning_reports``: the first axis')
+        self.axis_learning_reports: list[deque[Any]] = [deque(maxlen=1000) for _ in range(n)]
+        self.learning_reports = self.axis_learning_reports[0]
         self.realtime_report: list[str] = []
         self.exceptions = 0
         self.lateness_max_s = 0.0        # with a lateness histogram only (run_here)
@@ -212,9 +229,16 @@ class FastLoop:
         self.deadline = math.inf         # monotonic time of the next tick
         self.load: LoopLoad | None = None    # the loop's CPU share (run_here)
         self.refusal = ''                    # why the rate did not fit ('' : it fits)
+        # refuse a rate that does not fit (stop at the first load window); False: report it
+        # in ``overloaded`` and go on (a SCHED_OTHER loop the kernel never throttles, whose
+        # samples do not depend on its timing: the simulated stage of stage_wall_clock)
+        self.enforce_fit = True
         self.overloaded = ''                 # the last window's overload, or ''
         self.overruns = 0                    # ticks after which min_idle was slept anyway
-        self._faults = (False, False)        # (driver, controller) latched at the last tick
+        # per axis: core, controller, ring, this tick's reading and record, the faults
+        # latched at the last tick (``_one_fault``)
+        self._io = [_AxisIO(c, ctl, r, q) for c, ctl, r, q in zip(
+            self.cores, self.controllers, self.rings, self.axis_learning_reports)]
         self.calibrated = threading.Event()  # the first CPU-share window has closed
         # A plain flag, not a threading.Event: the loop process sets it from its SIGTERM
         # handler, and Event.set takes a lock that a second signal arriving inside the
@@ -366,6 +390,8 @@ class FastLoop:
         loop itself keeps its idle share and skips ticks rather than being throttled)."""
         if load.windows == 1:
             self.refusal = load.start_refusal()
+            if self.refusal and not self.enforce_fit:
+                self.overloaded, self.refusal = self.refusal, ''
             if self.refusal:
                 self._stop_requested = True
             if on_calibrated is not None:
@@ -375,82 +401,126 @@ class FastLoop:
         self.overloaded = load.overload()
 
     def _after_exception(self, exc: Exception, now: float) -> None:
-        """Fault latched (the driver ramps to the safe voltage), this tick's DAC write
+        """Fault latched (every axis ramps to its safe voltage), this tick's DAC writes
         still done: the ramp must not wait for a tick that works. The sample is recorded
-        (NaN, fault flag) so the ring's index stays the controller's sample index."""
+        (NaN, fault flag) so every ring's index stays the controller's sample index."""
         self.exceptions += 1
         core = self.core
         if not core.fault:
             core.latch_fault(f'exception in the fast loop: {exc!r}')
-        try:
-            core.write_command(now)
-        except Exception:  # noqa: BLE001 - the DAC itself failed: its own counters say so
-            pass
-        if self.ring.written < self.k:
-            self._record(now, math.nan, math.nan, False, None)
+        for i, c in enumerate(self.cores):
+            try:
+                c.write_command(now)
+            except Exception:  # noqa: BLE001 - the DAC itself failed: its own counters say so
+                pass
+            a = self._io[i]
+            if a.ring.written < self.k:
+                a.sample = a.rec = None
+                _record(a, now)
 
     def _tick(self, now: float) -> None:
-        core = self.core
+        """Every axis' ADC read, then every axis' controller stepped on the same sample
+        index, then every DAC written: the axes are sampled and driven together."""
         k = self.k
         self.k = k + 1                            # a failing step does not stall the index
-        if (core.fault_reason != '') != self._faults[0] or \
-                self.controller.fault != self._faults[1]:
+        io = self._io
+        changed = False
+        for a in io:
+            core = a.core
+            if (core.fault_reason != '') != a.core_latched or a.ctl.fault != a.ctl_latched:
+                changed = True                    # a fault latched or reset anywhere
+            a.sample = core.read_sample()
+        if changed:
             self._one_fault()
-        s = core.read_sample()
-        if s is not None:
-            rec = self.controller.step(k, s.position_m, s.saturated)
-            y, adc_v, sat = s.position_m, s.adc_v, s.saturated
-        else:                                     # rejected reading: the loop holds y
-            rec = self.controller.step(k, math.nan, False)
-            y, adc_v, sat = math.nan, math.nan, False
-        if rec is not None:
-            core.on_command(rec.voltage_v, now)
-        core.write_command(now)
-        self._record(now, y, adc_v, sat, rec)
-        report = self.controller.service_learning()
-        if report is not None:
-            self.learning_reports.append(report)
+        for a in io:
+            s = a.sample
+            rec = a.rec = a.ctl.step(k, s.position_m, s.saturated) if s is not None else \
+                a.ctl.step(k, math.nan, False)    # rejected reading: the loop holds y
+            if rec is not None:
+                a.core.on_command(rec.voltage_v, now)
+        for a in io:
+            a.core.write_command(now)
+        for a in io:
+            _record(a, now)
+            report = a.ctl.service_learning()
+            if report is not None:
+                a.learning_reports.append(report)
 
     def _one_fault(self) -> None:
-        """One fault for the stage (rare path: a fault latched or reset on either side).
+        """One fault for the stage (rare path: a fault latched or reset anywhere).
 
-        A fault of the driver latches the controller (integrator frozen, no learning
-        update against a DAC it no longer drives) and a fault of the controller latches the
-        driver (the DAC ramps to the safe voltage); a reset of either, through its node's
-        ``~/reset_fault``, clears the other."""
-        core, ctl = self.core, self.controller
-        was_core, was_ctl = self._faults
-        now_core, now_ctl = core.fault_reason != '', ctl.fault
-        if was_core and not now_core and now_ctl:            # the driver was reset
-            ctl.reset_fault()
-        elif was_ctl and not now_ctl and now_core:           # the controller was reset
-            core.reset_fault()
-        elif now_core and not now_ctl:
-            ctl.latch_fault(f'driver: {core.fault_reason}')
-        elif now_ctl and not now_core:
-            core.latch_fault(f'compensation: {ctl.fault_reason}')
-        self._faults = (core.fault_reason != '', ctl.fault)
+        The driver and the controller of every axis are owners of the stage's one fault:
+        when one latches, every other latches too, the reason naming where it came from
+        ("driver: ..." / "compensation: ...", with "axis <name>: " first on a stage of
+        several axes): the DACs ramp to their safe voltages, the integrators freeze, no
+        learning update runs against a DAC no longer driven. A reset of any owner (its
+        node's ``~/reset_fault``) clears them all."""
+        n = len(self.cores)
+        owners: list[Any] = []
+        for core, ctl in zip(self.cores, self.controllers):
+            owners += [core, ctl]
+        was = [x for a in self._io for x in (a.core_latched, a.ctl_latched)]
+        now = [self._latched(o) for o in owners]
+        if any(w and not x for w, x in zip(was, now)) and any(now):
+            for o, x in zip(owners, now):         # one owner was reset: the whole stage
+                if x:
+                    o.reset_fault()
+        elif any(x and not w for w, x in zip(was, now)):
+            j = next(j for j, (w, x) in enumerate(zip(was, now)) if x and not w)
+            source = 'driver' if j % 2 == 0 else 'compensation'
+            prefix = f'axis {self.axes[j // 2]}: ' if n > 1 else ''
+            reason = f'{prefix}{source}: {owners[j].fault_reason}'
+            for o, x in zip(owners, now):
+                if not x:
+                    o.latch_fault(reason)
+        for a in self._io:
+            a.core_latched, a.ctl_latched = self._latched(a.core), self._latched(a.ctl)
 
-    def _record(self, now: float, y: float, adc_v: float, sat: bool, rec: Any) -> None:
-        core = self.core
-        ring = self.ring
-        i = ring.written % ring.size
-        c = ring.cols
-        c['t_s'][i] = now
-        c['position_m'][i] = y
-        c['adc_v'][i] = adc_v
-        c['adc_saturated'][i] = 1 if sat else 0
-        c['voltage_v'][i] = core.voltage_v
-        if rec is not None:
-            c['reference_m'][i] = rec.reference_m
-            c['error_m'][i] = rec.error_m
-            c['learned_m'][i] = rec.learned_m
-            c['pi_output_m'][i] = rec.pi_output_m
-            c['notch_output_m'][i] = rec.notch_output_m
-            c['run_id'][i] = rec.run_id
-            c['flags'][i] = rec.flags() | (FAULT if core.fault else 0)
-        else:
-            for f in ('reference_m', 'error_m', 'learned_m', 'pi_output_m', 'notch_output_m'):
-                c[f][i] = math.nan
-            c['flags'][i] = FAULT if core.fault else 0
-        ring.written += 1
+    @staticmethod
+    def _latched(owner: Any) -> bool:
+        return owner.fault_reason != '' if isinstance(owner, DriverCore) else bool(owner.fault)
+
+
+class _AxisIO:
+    """One axis of the loop: its core, controller and ring, and this tick's reading and
+    step record (slots: the tick reads and writes them per axis without a dict)."""
+
+    __slots__ = ('core', 'ctl', 'ring', 'sample', 'rec', 'core_latched', 'ctl_latched',
+                 'learning_reports')
+
+    def __init__(self, core: Any, ctl: Any, ring: SampleRing, reports: deque[Any]) -> None:
+        self.core, self.ctl, self.ring = core, ctl, ring
+        self.sample: Any = None
+        self.rec: Any = None
+        self.core_latched = self.ctl_latched = False
+        self.learning_reports = reports
+
+
+def _record(a: _AxisIO, now: float) -> None:
+    """Axis ``a``'s sample into its ring: this tick's reading (None: rejected, NaN
+    recorded) and step record (None: no step)."""
+    core, ring, s, rec = a.core, a.ring, a.sample, a.rec
+    i = ring.written % ring.size
+    c = ring.cols
+    c['t_s'][i] = now
+    if s is not None:
+        c['position_m'][i] = s.position_m
+        c['adc_v'][i] = s.adc_v
+        c['adc_saturated'][i] = 1 if s.saturated else 0
+    else:
+        c['position_m'][i] = c['adc_v'][i] = math.nan
+        c['adc_saturated'][i] = 0
+    c['voltage_v'][i] = core.voltage_v
+    if rec is not None:
+        c['reference_m'][i] = rec.reference_m
+        c['error_m'][i] = rec.error_m
+        c['learned_m'][i] = rec.learned_m
+        c['pi_output_m'][i] = rec.pi_output_m
+        c['notch_output_m'][i] = rec.notch_output_m
+        c['run_id'][i] = rec.run_id
+        c['flags'][i] = rec.flags() | (FAULT if core.fault else 0)
+    else:
+        for f in ('reference_m', 'error_m', 'learned_m', 'pi_output_m', 'notch_output_m'):
+            c[f][i] = math.nan
+        c['flags'][i] = FAULT if core.fault else 0
+    ring.written += 1

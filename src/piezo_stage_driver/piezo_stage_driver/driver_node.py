@@ -48,6 +48,8 @@ PARAMS = (
     ('iio.device_path', '/sys/bus/iio/devices/iio:device0', 'IIO device folder in sysfs'),
     ('iio.dac_channel', 0, 'N of out_voltageN_raw'),
     ('iio.adc_channel', 0, 'M of in_voltageM_raw'),
+    ('iio.adc_device_path', '', 'IIO device folder of the ADC when it is another chip than '
+     "the DAC's ('': iio.device_path)"),
     ('rate_hz', _D.rate_hz, 'sample rate of the ADC/DAC loop on the steady clock [Hz]'),
     ('dac.bits', 16, 'DAC resolution [bit]'),
     ('dac.full_scale_v', 10.0, 'DAC full scale, used when sysfs gives no scale [V]'),

@@ -239,7 +239,13 @@ class StageLoop:
         """Queue every axis' run; returns the sample index of the scan's first sample, the
         same on every axis (after the lead-in, which axes that learn spend holding their
         first point). Axes without a table keep their setpoint."""
-        prepared, lead = self.prepare(run)
+        return self.start_prepared(run, *self.prepare(run))
+
+    def start_prepared(self, run: StageRun, prepared: Mapping[str, PreparedRun], lead: int
+                       ) -> int:
+        """``start`` of a run prepared elsewhere (``prepare``: scipy-free but slow, kept out
+        of a real-time loop's thread); called between two samples: every axis is queued
+        against the same last sample index."""
         for a in run.learn_axes:
             self.loop(a).set_setpoint(float(run.learn_tables[a][0]))
         starts = {a: self.loop(a).start_prepared(p, lead if p.learn else 0).start_k +

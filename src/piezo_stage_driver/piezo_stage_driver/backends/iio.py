@@ -3,7 +3,9 @@
 Expects, under ``iio.device_path`` (e.g. ``/sys/bus/iio/devices/iio:device0``):
 
 - ``out_voltage<N>_raw`` (read/write): the DAC code of channel N = ``iio.dac_channel``;
-- ``in_voltage<M>_raw`` (read): the ADC code of channel M = ``iio.adc_channel``;
+- ``in_voltage<M>_raw`` (read): the ADC code of channel M = ``iio.adc_channel``, under
+  ``iio.adc_device_path`` when it is set: on most boards the DAC and the ADC are two chips,
+  two IIO devices (empty, the default: the same device as the DAC);
 - optionally ``..._scale`` (mV per LSB) and ``..._offset`` (LSB), per channel or shared
   (``out_voltage_scale``); without them the ``dac.*`` / ``adc.*`` parameters define the scale.
 
@@ -27,8 +29,10 @@ def _read_number(path: str) -> float:
 
 class IioBackend(Backend):
     def __init__(self, device_path: str, dac_channel: int, adc_channel: int, dac_bits: int,
-                 dac_full_scale_v: float, adc_bits: int, adc_full_scale_v: float) -> None:
+                 dac_full_scale_v: float, adc_bits: int, adc_full_scale_v: float,
+                 adc_device_path: str = '') -> None:
         self.device_path = device_path
+        self.adc_device_path = adc_device_path or device_path
         self.dac_channel, self.adc_channel = int(dac_channel), int(adc_channel)
         self._dac_default = (int(dac_bits), float(dac_full_scale_v))
         self._adc_default = (int(adc_bits), float(adc_full_scale_v))
@@ -38,13 +42,16 @@ class IioBackend(Backend):
         self._args = dict(device_path=device_path, dac_channel=self.dac_channel,
                           adc_channel=self.adc_channel, dac_bits=int(dac_bits),
                           dac_full_scale_v=float(dac_full_scale_v), adc_bits=int(adc_bits),
-                          adc_full_scale_v=float(adc_full_scale_v))
+                          adc_full_scale_v=float(adc_full_scale_v),
+                          adc_device_path=adc_device_path)
 
     def _converter(self, direction: str, channel: int, bits: int, full_scale_v: float
                    ) -> LinearConverter:
+        folder = self.device_path if direction == 'out' else self.adc_device_path
+
         def attr(name: str) -> float | None:
             for p in (f'{direction}_voltage{channel}_{name}', f'{direction}_voltage_{name}'):
-                path = os.path.join(self.device_path, p)
+                path = os.path.join(folder, p)
                 if os.path.exists(path):
                     return _read_number(path)
             return None
@@ -54,10 +61,11 @@ class IioBackend(Backend):
         return LinearConverter.from_iio(bits, scale, offset or 0.0)
 
     def open(self) -> None:
-        if not os.path.isdir(self.device_path):
-            raise BackendError(f'IIO device {self.device_path!r} does not exist')
+        for folder in {self.device_path, self.adc_device_path}:
+            if not os.path.isdir(folder):
+                raise BackendError(f'IIO device {folder!r} does not exist')
         out = os.path.join(self.device_path, f'out_voltage{self.dac_channel}_raw')
-        inp = os.path.join(self.device_path, f'in_voltage{self.adc_channel}_raw')
+        inp = os.path.join(self.adc_device_path, f'in_voltage{self.adc_channel}_raw')
         for path in (out, inp):
             if not os.path.exists(path):
                 raise BackendError(f'IIO attribute {path!r} missing (wrong channel?)')
@@ -116,7 +124,8 @@ class IioBackend(Backend):
 
 def _factory(p: Mapping[str, Any]) -> IioBackend:
     return IioBackend(p['iio.device_path'], p['iio.dac_channel'], p['iio.adc_channel'],
-                      p['dac.bits'], p['dac.full_scale_v'], p['adc.bits'], p['adc.full_scale_v'])
+                      p['dac.bits'], p['dac.full_scale_v'], p['adc.bits'], p['adc.full_scale_v'],
+                      p.get('iio.adc_device_path', ''))
 
 
 register('iio', _factory)
