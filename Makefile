@@ -81,9 +81,9 @@ bench: build
 	@for b in fake sim iio; do $(RUN) $(VPY) benchmarks/bench_hardware_rate.py --backend $$b \
 		--rates 1000 5000 10000 20000 --seconds 10 --json 2>&1 \
 		| grep -v '^\[\(INFO\|WARN\|ERROR\)\]'; done
-	@echo '[bench] the fast loop of a stage of 1, 2 and 3 axes at 10 kHz, each beside a bare loop'
+	@echo '[bench] the fast loop of a stage of 1, 2 and 3 axes at 10 kHz (stage setpoints alternating at 10 kHz), each beside a bare loop'
 	@for b in fake sim; do $(RUN) $(VPY) benchmarks/bench_hardware_rate.py --backend $$b \
-		--axes 1 2 3 --rates 10000 --seconds 15; done
+		--axes 1 2 3 --rates 10000 --seconds 15 --stage-setpoints-hz 10000; done
 
 SOAK_S ?= 3600
 # Not part of `make test`: SOAK_S seconds each, a fault every 5 s: the lockstep graph and the

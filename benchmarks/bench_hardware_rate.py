@@ -198,7 +198,7 @@ def stage_rates(a):
     for r in a.rates:
         one = None
         for n in a.axes:
-            x = stage_rate.run(n, r, a.seconds, a.backend, 80, a.cpu)
+            x = stage_rate.run(n, r, a.seconds, a.backend, 80, a.cpu, a.stage_setpoints_hz)
             bare = None if a.no_bare else bare_loop(r, a.seconds, 80, a.cpu)
             if n == 1:
                 one = x
@@ -218,6 +218,9 @@ def stage_line(x, bare):
                if 'tick_cost_per_added_axis_us' in x else '') +
             f", CPU {x['loop_cpu_pct']:.0f} %, recorded {x['recorded_samples']} lost "
             f"{x['recorded_samples_lost']}, faults {sum(bool(f) for f in x['faults'])}"
+            + (f", stage setpoints {x['stage_setpoints_written']} written / "
+               f"{x['stage_setpoints_taken']} taken, {x['torn_samples']} samples torn"
+               if x['stage_setpoints_written'] else '')
             + (f", refused: {x['refused']}" if x['refused'] else ''))
     if bare is not None:
         ratio = x['missed_pct'] / bare['missed_pct'] if bare['missed_pct'] > 0 else math.inf
@@ -241,6 +244,9 @@ def main():
     ap.add_argument('--no-bare', action='store_true', help='skip the bare loop')
     ap.add_argument('--axes', type=int, nargs='+', default=None,
                     help='stage loops of these axis counts (fake or sim backend), no nodes')
+    ap.add_argument('--stage-setpoints-hz', type=float, default=0.0,
+                    help='with --axes: stage setpoints alternating between two vectors at '
+                         'this rate, every recorded sample checked to be one whole vector')
     a = ap.parse_args()
     if a.axes:
         return stage_rates(a)

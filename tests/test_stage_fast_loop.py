@@ -185,3 +185,52 @@ def test_the_wall_clock_stage_gives_the_figures_of_the_lockstep_run():
         assert math.isfinite(e_wall) and e_wall == pytest.approx(e_lock, rel=0.02)
         # the image is read at the true positions: they follow the measured ones
         assert np.abs(wall[a].true_position_m - wall[a].measured_m).max() < 50e-9
+
+
+def test_m4_a_stage_setpoint_from_another_process_is_never_taken_torn():
+    """A process writes two alternating vectors as fast as it can into a seqlock slot in
+    shared memory; the fast loop takes the latest whole one between ticks: every sample's
+    references are one of the two vectors, never x of one with y of the other."""
+    import mmap
+    import os
+
+    from piezo_runtime.loop_shared import SeqlockVector
+    vectors = ((20e-6, 40e-6), (30e-6, 25e-6))
+    buf = mmap.mmap(-1, SeqlockVector.nbytes(2))
+    pid = os.fork()
+    if pid == 0:                                    # the writer: ~2 s of alternations
+        try:
+            slot = SeqlockVector(buf, 2)
+            t_end = time.monotonic() + 2.0
+            i = 0
+            while time.monotonic() < t_end:
+                slot.write(vectors[i & 1])
+                i += 1
+        finally:
+            os._exit(0)
+    _, cores = _fake_stage()
+    stage = StageLoop(AXES, _loops(setpoints=vectors[0]))
+    slot = SeqlockVector(buf, 2)
+    taken = [0]
+
+    def idle(budget_s):
+        if slot.take():
+            taken[0] += 1
+            assert stage.set_setpoint_vector(slot.out) == ''
+    fl = FastLoop(cores, stage.loops, RATE, ring=[SampleRing(1 << 14) for _ in AXES],
+                  axes=AXES)
+    import threading
+    t = threading.Thread(target=fl.run_here, kwargs={'on_idle': idle}, daemon=True)
+    t.start()
+    os.waitpid(pid, 0)
+    fl.request_stop()
+    t.join(5.0)
+    n = fl.k
+    refs = np.column_stack([np.asarray(r.read(0, n)[2]['reference_m']) for r in fl.rings])
+    whole = np.zeros(n, bool)
+    for v in vectors:
+        whole |= np.all(refs == np.asarray(v), axis=1)
+    # a writer that never pauses is mid-write at many ticks (they skip, the next takes it)
+    assert n > 2000 and taken[0] > n / 20, (n, taken[0])
+    assert whole.all(), f'{int((~whole).sum())} of {n} samples torn: {refs[~whole][:3]}'
+    assert len({tuple(r) for r in refs}) == 2, 'both vectors were taken'

@@ -39,6 +39,53 @@ class LoopOptions:
     cpu: int = -1                    # the CPU the loop process runs on (-1: any)
 
 
+class SeqlockVector:
+    """N floats that one writer updates and one reader takes whole, never torn, across a
+    process boundary (a stage setpoint: one position per axis, taken in one tick).
+
+    Layout: ``seq`` (int64), then the N values. The writer makes ``seq`` odd, writes the
+    values, makes it even again; the reader reads ``seq``, the values, ``seq`` again, and
+    keeps the values only if both reads were the same even number (else the writer was in
+    the middle: it tries again at its next tick, and the latest vector wins). Like the
+    ring, it relies on x86-64 keeping stores (and loads) in program order.
+    """
+
+    def __init__(self, buf: Any, n: int) -> None:
+        view = memoryview(buf)
+        self.n = n
+        self._seq = view[:8].cast('q')
+        self._values = view[8:8 + 8 * n].cast('d')
+        self.taken = 0                      # the reader's: the last sequence number taken
+        self.out = [0.0] * n                # the reader's copy, filled in place
+
+    @staticmethod
+    def nbytes(n: int) -> int:
+        return 8 + 8 * n
+
+    def write(self, values: Any) -> None:
+        """The writer's side: every value, then visible at once."""
+        seq = self._seq
+        seq[0] = seq[0] + 1                 # odd: being written
+        v = self._values
+        for i in range(self.n):
+            v[i] = values[i]
+        seq[0] = seq[0] + 1                 # even: complete
+
+    def take(self) -> bool:
+        """The reader's side: True if a new, whole vector is in ``out``."""
+        seq = self._seq
+        s1 = seq[0]
+        if s1 == self.taken or s1 & 1:
+            return False
+        v, out = self._values, self.out
+        for i in range(self.n):
+            out[i] = v[i]
+        if seq[0] != s1:
+            return False                    # written meanwhile: the next tick takes it
+        self.taken = s1
+        return True
+
+
 class Shared:
     """The mapping's layout: doorbell and latest setpoint (node -> loop), status and the
     lateness histogram (loop -> node), the ring."""

@@ -149,17 +149,35 @@ class StageLoop:
                     (f'no position for {", ".join(missing)}; ' if missing else '') +
                     f'the stage has {", ".join(self.axes)}')
         for a in self.axes:
-            p = positions_m[a]
-            c = self.loop(a).settings.chain
-            if not (isinstance(p, (int, float)) and math.isfinite(p)):
-                return f'stage setpoint refused: axis {a}: {p!r} is not a finite position'
+            if not isinstance(positions_m[a], (int, float)):
+                return (f'stage setpoint refused: axis {a}: {positions_m[a]!r} is not a '
+                        'finite position')
+        return self.set_setpoint_vector([float(positions_m[a]) for a in self.axes])
+
+    def set_setpoint_vector(self, positions_m: Sequence[float]) -> str:
+        """``set_setpoints`` with one position per axis in axis order (what a stage
+        setpoint across a process boundary carries: ``loop_shared.SeqlockVector``): all or
+        nothing; '' or why not. No allocation on success."""
+        if len(positions_m) != len(self.loops):
+            return (f'stage setpoint refused: {len(self.loops)} axes and '
+                    f'{len(positions_m)} positions')
+        i = 0
+        for loop in self.loops:
+            p = positions_m[i]
+            c = loop.settings.chain
+            if not math.isfinite(p):
+                return (f'stage setpoint refused: axis {self.axes[i]}: {p!r} is not a finite '
+                        'position')
             if not c.position_min_m <= p <= c.position_max_m:
-                return (f'stage setpoint refused: axis {a}: {p:g} m outside '
+                return (f'stage setpoint refused: axis {self.axes[i]}: {p:g} m outside '
                         f'{c.position_min_m:g}..{c.position_max_m:g} m')
-        for a in self.axes:
-            reason = self.loop(a).set_setpoint(float(positions_m[a]))
+            i += 1
+        i = 0
+        for loop in self.loops:
+            reason = loop.set_setpoint(positions_m[i])
             if reason:                      # cannot happen after the checks above
                 raise RuntimeError(reason)
+            i += 1
         return ''
 
     def lead_in_samples(self) -> int:
