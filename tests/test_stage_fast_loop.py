@@ -188,9 +188,10 @@ def test_the_wall_clock_stage_gives_the_figures_of_the_lockstep_run():
 
 
 def test_m4_a_stage_setpoint_from_another_process_is_never_taken_torn():
-    """A process writes two alternating vectors as fast as it can into a seqlock slot in
-    shared memory; the fast loop takes the latest whole one between ticks: every sample's
-    references are one of the two vectors, never x of one with y of the other."""
+    """A process writes two alternating vectors at ~10 kHz (5 a tick of this 2 kHz loop)
+    into a seqlock slot in shared memory; the fast loop takes the latest whole one between
+    ticks: every sample's references are one of the two vectors, never x of one with y of
+    the other."""
     import mmap
     import os
 
@@ -206,6 +207,7 @@ def test_m4_a_stage_setpoint_from_another_process_is_never_taken_torn():
             while time.monotonic() < t_end:
                 slot.write(vectors[i & 1])
                 i += 1
+                time.sleep(50e-6)
         finally:
             os._exit(0)
     _, cores = _fake_stage()
@@ -230,7 +232,7 @@ def test_m4_a_stage_setpoint_from_another_process_is_never_taken_torn():
     whole = np.zeros(n, bool)
     for v in vectors:
         whole |= np.all(refs == np.asarray(v), axis=1)
-    # a writer that never pauses is mid-write at many ticks (they skip, the next takes it)
-    assert n > 2000 and taken[0] > n / 20, (n, taken[0])
+    # a tick that finds the writer mid-write skips; the next takes the latest
+    assert n > 2000 and taken[0] > n / 4, (n, taken[0])
     assert whole.all(), f'{int((~whole).sum())} of {n} samples torn: {refs[~whole][:3]}'
     assert len({tuple(r) for r in refs}) == 2, 'both vectors were taken'
