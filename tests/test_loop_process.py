@@ -19,8 +19,10 @@ from piezo_compensation.core.control_loop import ControlLoop, TrajectorySpec
 from piezo_compensation.core.parameters import default_values, settings_from_values
 from piezo_runtime.loop_process import LoopOptions, LoopProcess
 from piezo_runtime.loop_requests import (
+    FaultLatched,
     InjectBackendFaults,
     LoopProcessError,
+    LoopWarning,
     ReadFaultReason,
     ReadLoadedModules,
     ReadSettings,
@@ -108,8 +110,8 @@ def test_refusals_and_answers_cross_the_process_boundary():
         with pytest.raises(ValueError, match='exclude the present output'):
             loop.request(settings_from_values(_values(**{'limits.voltage_max_v': 5.0})))
         loop.set_setpoint(float('nan'))           # one-way: the refusal comes as an event
-        assert _wait(lambda: any('rejected' in e[1] for e in proc.poll_events()
-                                 if e[0] == 'warn'))
+        assert _wait(lambda: any('rejected' in e.text for e in proc.poll_events()
+                                 if isinstance(e, LoopWarning)))
         run = loop.start_trajectory(TrajectorySpec(kind='sine', duration_s=0.2,
                                                    amplitude=5e-6, offset=30e-6,
                                                    frequency_hz=10.0))
@@ -118,7 +120,9 @@ def test_refusals_and_answers_cross_the_process_boundary():
         assert loop.latch_fault('test fault') is True
         assert _wait(lambda: core.voltage_v == 0.0 and loop.fault)
         assert loop.fault_reason == 'test fault'
-        assert ('fault', 'compensation', 'test fault') in proc.poll_events()
+        assert FaultLatched('compensation', 'test fault') in proc.poll_events()
+        st = proc.read_status()
+        assert st.loop_fault and st.driver_fault and st.voltage_v == 0.0 and st.k > 0
         assert loop.reset_fault() == 'test fault'
         assert _wait(lambda: not loop.fault), 'the status block follows within a few ticks'
     finally:
@@ -310,3 +314,19 @@ def test_a_killed_parent_leaves_the_dac_at_the_safe_voltage(tmp_path):
     finally:
         if parent.poll() is None:
             parent.kill()
+
+
+def test_the_status_block_is_generated_from_one_typed_list():
+    """Every slot named once (LoopStatus, then the counters' own dataclasses); read back
+    typed."""
+    from array import array
+
+    from piezo_runtime.loop_shared import SLOT, STATUS, STATUS_FIELDS, LoopStatus, read_status
+    assert len(set(STATUS)) == len(STATUS) == len(SLOT)
+    assert STATUS[:len(STATUS_FIELDS)] == STATUS_FIELDS
+    block = array('d', [0.0] * len(STATUS))
+    block[SLOT['k']], block[SLOT['loop_fault']], block[SLOT['voltage_v']] = 12.0, 1.0, 3.5
+    st = read_status(block)
+    assert isinstance(st, LoopStatus)
+    assert (st.k, st.loop_fault, st.driver_fault, st.voltage_v) == (12, True, False, 3.5)
+    assert isinstance(st.k, int) and isinstance(st.loop_fault, bool)

@@ -29,6 +29,7 @@ from piezo_stage_driver.loop_host import LoopHost
 from .batch_publisher import BatchPublisher, BatchTopics
 from .fast_loop import FastLoop, keep_off_cpu
 from .loop_process import LoopOptions, LoopProcess
+from .loop_requests import FaultLatched, LoopWarning
 from .loop_standins import RemoteControlLoop, RemoteDriverCore
 
 
@@ -195,12 +196,12 @@ class FastLoopHost:
                 not fast.status('driver_fault') and not fast.status('loop_fault'):
             self._fault_reasons.clear()                  # reset since the last call
         for ev in events:
-            if ev[0] == 'fault':
-                self._fault_reasons[ev[1]] = ev[2]
-                log.error(f'fault latched ({ev[1]}, in the loop process): {ev[2]}; ramping to '
-                          'the safe voltage, call ~/reset_fault to resume')
-            else:
-                log.warn(f'loop process: {ev[1]}', throttle_duration_sec=1.0)
+            if isinstance(ev, FaultLatched):
+                self._fault_reasons[ev.source] = ev.reason
+                log.error(f'fault latched ({ev.source}, in the loop process): {ev.reason}; '
+                          'ramping to the safe voltage, call ~/reset_fault to resume')
+            elif isinstance(ev, LoopWarning):
+                log.warn(f'loop process: {ev.text}', throttle_duration_sec=1.0)
 
     def _loop_process_died(self) -> None:
         """The loop process ended by itself (killed, crashed): take the device back, latch

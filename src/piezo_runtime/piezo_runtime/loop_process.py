@@ -46,8 +46,8 @@ from piezo_stage_driver.driver_core import DriverCore
 
 from .fast_loop import LATENESS_BIN_S
 from .loop_load import load_figures
-from .loop_requests import LoopProcessError, Request, Stop
-from .loop_shared import LOAD_STATUS, SLOT, LoopOptions, Shared
+from .loop_requests import LearningPeriod, LoopEvent, LoopProcessError, Request, Stop
+from .loop_shared import LOAD_STATUS, SLOT, LoopOptions, LoopStatus, Shared, read_status
 
 __all__ = ['LoopOptions', 'LoopProcess', 'LoopProcessError']
 
@@ -109,7 +109,7 @@ class LoopProcess:
         self.opts = opts
         self.period_s = 1.0 / opts.rate_hz
         self.learning_reports: deque[Any] = deque(maxlen=1000)
-        self.events: deque[tuple] = deque(maxlen=1000)   # ('fault'|'warn', ...) for the node
+        self.events: deque[LoopEvent] = deque(maxlen=1000)   # faults, warnings: for the node
         self.returned: tuple[DriverCore, ControlLoop] | None = None
         self._stopped = False
         self._lock = threading.Lock()
@@ -153,6 +153,10 @@ class LoopProcess:
     def status(self, name: str) -> float:
         return self._shared.status[SLOT[name]]
 
+    def read_status(self) -> LoopStatus:
+        """The status block's own fields, typed (the counters: ``status('driver.<f>')``)."""
+        return read_status(self._shared.status)
+
     @property
     def k(self) -> int:
         return int(self.status('k'))
@@ -180,7 +184,7 @@ class LoopProcess:
     def wait_quiet(self, budget_s: float) -> None:
         """Nothing to wait for: the loop has a GIL of its own."""
 
-    def poll_events(self) -> list[tuple]:
+    def poll_events(self) -> list[LoopEvent]:
         """Events the loop process sent since the last call (learning reports go to
         ``learning_reports``); never blocks."""
         with self._lock:
@@ -262,10 +266,10 @@ class LoopProcess:
             self._dispatch(msg)
 
     def _dispatch(self, msg: tuple) -> None:
-        if msg[0] == 'event' and msg[1] == 'learning':
-            self.learning_reports.append(msg[2])
+        if msg[0] == 'event' and isinstance(msg[1], LearningPeriod):
+            self.learning_reports.append(msg[1].report)
         elif msg[0] == 'event':
-            self.events.append(msg[1:])
+            self.events.append(msg[1])
         elif msg[0] == 'stopped':
             self._take_back(msg)
 

@@ -121,6 +121,31 @@ class RunSummary:
     span_m: tuple[float, float] = (0.0, 0.0)
 
 
+@dataclass(frozen=True)
+class LoopEvent:
+    """Base of what the loop process tells the node unasked (carried pickled, in order;
+    the node reads them on its executor: ``LoopProcess.poll_events``)."""
+
+
+@dataclass(frozen=True)
+class FaultLatched(LoopEvent):
+    source: str                      # whose latch came first: 'driver' or 'compensation'
+    reason: str
+
+
+@dataclass(frozen=True)
+class LoopWarning(LoopEvent):
+    """A refused setpoint (at most every ``WARN_EVERY_TICKS``), an overload, a request
+    the node's stand-in could not carry (added on the node's side)."""
+    text: str
+
+
+@dataclass(frozen=True)
+class LearningPeriod(LoopEvent):
+    """A learning period finished (``PeriodReport``): to the node's learning topics."""
+    report: Any
+
+
 @runtime_checkable
 class FaultInjecting(Protocol):
     """A backend that plays injected faults (``InjectBackendFaults``)."""

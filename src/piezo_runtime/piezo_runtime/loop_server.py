@@ -30,12 +30,16 @@ from .fast_loop import FastLoop, _libc, pin_to_cpu, request_realtime
 from .loop_requests import (
     BackendFaultsLeft,
     FaultInjecting,
+    FaultLatched,
     FaultTarget,
     InjectBackendFaults,
     LatchFault,
     LearnerSummary,
+    LearningPeriod,
     LoadLearningTables,
+    LoopEvent,
     LoopProcessError,
+    LoopWarning,
     ReadFaultReason,
     ReadLoadedModules,
     ReadSettings,
@@ -48,7 +52,7 @@ from .loop_requests import (
     Stop,
     StopTrajectory,
 )
-from .loop_shared import DRIVER_COUNTERS, LOOP_COUNTERS, STATUS_EVERY, Shared
+from .loop_shared import DRIVER_COUNTERS, LOOP_COUNTERS, SLOT, STATUS_EVERY, Shared
 
 REQUEST_BUDGET_S = 25e-6          # a request is answered only with this much left in a period
 REQUEST_MAX_WAIT_TICKS = 64       # ... or once it has waited this long (a loop with no slack)
@@ -79,7 +83,7 @@ class _Server:
             why = self.loop.set_setpoint(sp[1], sp[2])
             if why and self.ticks - self._warned_tick > WARN_EVERY_TICKS:
                 self._warned_tick = self.ticks
-                self.event('warn', why)
+                self.event(LoopWarning(why))
         if self.ticks % STATUS_EVERY == 0:
             self.write_status()
         if self.shared.doorbell[0] > self.handled:
@@ -92,31 +96,27 @@ class _Server:
                 self.handle(self.conn.recv())
 
     def write_status(self) -> None:
+        """Refresh every slot of the status block by its name (``loop_shared.STATUS``), and
+        send what changed as events (faults latched, learning periods, overload)."""
         st, core, loop, fast = self.shared.status, self.core, self.loop, self.fast
-        st[0] = fast.k
-        st[1] = fast.missed(fast.clock())
-        st[2] = fast.schedule.bursts if fast.schedule is not None else 0
-        st[3] = fast.exceptions
-        st[4] = core.voltage_v
-        st[5] = 1.0 if core.fault else 0.0
-        st[6] = 1.0 if loop.fault else 0.0
-        st[7] = fast.lateness_max_s
         load = fast.load
-        st[8] = load.share if load is not None else math.nan
-        st[9] = load.share_max if load is not None else math.nan
-        st[10] = load.tick_cost_mean_s if load is not None else math.nan
-        st[11] = load.tick_cost_max_s if load is not None else math.nan
-        st[12] = fast.overruns
-        i = 13
-        n = core.n
+        own = (('k', fast.k), ('missed', fast.missed(fast.clock())),
+               ('bursts', fast.schedule.bursts if fast.schedule is not None else 0),
+               ('exceptions', fast.exceptions), ('voltage_v', core.voltage_v),
+               ('driver_fault', 1.0 if core.fault else 0.0),
+               ('loop_fault', 1.0 if loop.fault else 0.0),
+               ('lateness_max_s', fast.lateness_max_s),
+               ('cpu_share', load.share if load is not None else math.nan),
+               ('cpu_share_max', load.share_max if load is not None else math.nan),
+               ('tick_cost_mean_s', load.tick_cost_mean_s if load is not None else math.nan),
+               ('tick_cost_max_s', load.tick_cost_max_s if load is not None else math.nan),
+               ('overruns', fast.overruns), ('gain_trim', loop.gain_trim))
+        for name, value in own:
+            st[SLOT[name]] = value
         for f in DRIVER_COUNTERS:
-            st[i] = getattr(n, f)
-            i += 1
-        c = loop.counters
+            st[SLOT[f'driver.{f}']] = getattr(core.n, f)
         for f in LOOP_COUNTERS:
-            st[i] = getattr(c, f)
-            i += 1
-        st[i] = loop.gain_trim
+            st[SLOT[f'loop.{f}']] = getattr(loop.counters, f)
         faults = (core.fault, loop.fault)
         if faults != self._faults:
             for source, was, now, reason in (('driver', self._faults[0], faults[0],
@@ -124,17 +124,17 @@ class _Server:
                                              ('compensation', self._faults[1], faults[1],
                                               loop.fault_reason)):
                 if now and not was:
-                    self.event('fault', source, reason)
+                    self.event(FaultLatched(source, reason))
             self._faults = faults
         while fast.learning_reports:
-            self.event('learning', fast.learning_reports.popleft())
+            self.event(LearningPeriod(fast.learning_reports.popleft()))
         if fast.overloaded and self.ticks - self._overload_tick > OVERLOAD_WARN_EVERY_TICKS:
             self._overload_tick = self.ticks
-            self.event('warn', fast.overloaded)
+            self.event(LoopWarning(fast.overloaded))
 
-    def event(self, *payload: Any) -> None:
+    def event(self, ev: LoopEvent) -> None:
         try:
-            self.conn.send(('event', *payload))
+            self.conn.send(('event', ev))
         except OSError:
             pass                               # the node is gone: the loop stops anyway
 

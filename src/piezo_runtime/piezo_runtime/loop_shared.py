@@ -9,7 +9,8 @@ and nowhere else; the counter names come from their owners (``LoopCounters``,
 ``DriverCounters``).
 """
 
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, fields
 from typing import Any
 
 from piezo_compensation.core.control_loop import LoopCounters
@@ -22,11 +23,46 @@ LOOP_COUNTERS = LoopCounters.__slots__   # named once, in the control loop
 DRIVER_COUNTERS = tuple(DriverCounters.__dataclass_fields__)
 LATENESS_BINS = 10_000            # of LATENESS_BIN_S: 0..1 ms, the last bin is "beyond"
 LOAD_STATUS = ('cpu_share', 'cpu_share_max', 'tick_cost_mean_s', 'tick_cost_max_s')
-STATUS = ('k', 'missed', 'bursts', 'exceptions', 'voltage_v', 'driver_fault', 'loop_fault',
-          'lateness_max_s', *LOAD_STATUS, 'overruns',
-          *(f'driver.{f}' for f in DRIVER_COUNTERS), *(f'loop.{f}' for f in LOOP_COUNTERS),
-          'gain_trim')
+
+
+@dataclass(frozen=True)
+class LoopStatus:
+    """The status block's own fields (the one list: the block's slots are generated from
+    these, then the driver's and the loop's counters as ``driver.<f>`` / ``loop.<f>``).
+    Every value is stored as a float64; the loop process refreshes them every
+    ``STATUS_EVERY`` ticks (``loop_server.write_status``), the node reads them by name
+    (``LoopProcess.status``) or whole (``read_status``)."""
+
+    k: int = 0                        # samples stepped
+    missed: int = 0                   # grid points missed (``PeriodicSchedule``)
+    bursts: int = 0
+    exceptions: int = 0               # exceptions caught at the tick boundary
+    voltage_v: float = math.nan       # what the DAC holds [piezo V]
+    driver_fault: bool = False
+    loop_fault: bool = False
+    lateness_max_s: float = 0.0
+    cpu_share: float = math.nan       # the four of LOAD_STATUS: the loop's CPU share and
+    cpu_share_max: float = math.nan   # tick cost over its last window (``loop_load``)
+    tick_cost_mean_s: float = math.nan
+    tick_cost_max_s: float = math.nan
+    overruns: int = 0
+    gain_trim: float = 1.0
+
+
+STATUS_FIELDS = tuple(f.name for f in fields(LoopStatus))
+STATUS = (*STATUS_FIELDS, *(f'driver.{f}' for f in DRIVER_COUNTERS),
+          *(f'loop.{f}' for f in LOOP_COUNTERS))
 SLOT = {name: i for i, name in enumerate(STATUS)}
+_STATUS_TYPES = {f.name: f.type for f in fields(LoopStatus)}
+
+
+def read_status(block: Any) -> LoopStatus:
+    """The block's own fields as a :class:`LoopStatus` (ints and bools as such)."""
+    def typed(name: str) -> Any:
+        v = block[SLOT[name]]
+        t = _STATUS_TYPES[name]
+        return int(v) if t in (int, 'int') else v > 0.0 if t in (bool, 'bool') else v
+    return LoopStatus(**{name: typed(name) for name in STATUS_FIELDS})
 
 
 @dataclass(frozen=True)

@@ -20,6 +20,7 @@ from .loop_requests import (
     LatchFault,
     LoadLearningTables,
     LoopProcessError,
+    LoopWarning,
     ReadFaultReason,
     Request,
     ResetFault,
@@ -44,7 +45,7 @@ class _Remote:
         try:
             return self._proc.call(request)
         except LoopProcessError as exc:
-            self._proc.events.append(('warn', str(exc)))
+            self._proc.events.append(LoopWarning(str(exc)))
             return default
 
     @property
