@@ -13,12 +13,12 @@ not know by itself is asked for: the driver never imports piezo_sim, and startin
 real hardware never loads the plant or scipy.
 """
 
-import math
 from collections.abc import Mapping
 from typing import Any
 
-from piezo_stage_driver.backends.base import BackendError, FullScaleBackend
+from piezo_stage_driver.backends.base import FullScaleBackend
 
+from .injected_faults import InjectedFaults
 from .plant import PiezoStagePlant, PlantOutput, PlantParams
 
 
@@ -42,56 +42,27 @@ class SimBackend(FullScaleBackend):
         self._gain = amplifier_gain
         self.held_dac_v = 0.0
         self._out = self.plant.step(0.0)
-        self._write_failures = 0          # injected faults (``inject``): writes left to fail
-        self._adc_mode, self._adc_left = 'normal', 0
+        self.faults = InjectedFaults()    # the soak's test hook (``inject``)
 
     def inject(self, write_failures: int = 0, adc_mode: str = 'normal',
                adc_samples: int = 0) -> str:
-        """Test hook (the soak, through the loop process): the next ``write_failures``
-        writes raise (a DAC that stops answering: many), the next ``adc_samples`` reads are
-        ``adc_mode`` ('nan', 'pinned_high', 'pinned_low', 'frozen'); what was set."""
-        if adc_mode not in ('normal', 'nan', 'pinned_high', 'pinned_low', 'frozen'):
-            raise ValueError(f'unknown adc_mode {adc_mode!r}')
-        self._write_failures = int(write_failures)
-        self._adc_mode, self._adc_left = adc_mode, int(adc_samples)
-        return f'{write_failures} write failures, {adc_samples} reads {adc_mode}'
+        """Test hook (the soak, through the loop process): ``InjectedFaults.set``."""
+        return self.faults.set(write_failures, adc_mode, adc_samples)
 
     def injected_left(self) -> tuple[int, int]:
         """(writes, reads) of the injected faults still to come."""
-        return self._write_failures, self._adc_left
+        return self.faults.left()
 
     def write_voltage(self, dac_v: float) -> tuple[int, bool]:
         code, clamped = self._code(dac_v)
-        if self._write_failures:
-            self._write_failures -= 1
-            raise BackendError('injected DAC write failure')
+        self.faults.check_write()
         self.held_dac_v = self.dac.volts(code)
         self._out = self.plant.step(self.held_dac_v * self._gain)
         return code, clamped
 
     def read_voltage(self) -> tuple[float, int]:
-        out = self._out
-        if self._adc_left:
-            self._adc_left -= 1
-            reading = self._injected_reading()
-            if reading is not None:
-                return reading
-        code, _ = self.adc.code(out.sensor_voltage_v)
-        reading = self.adc.volts(code), code
-        self._last_reading = reading
-        return reading
-
-    def _injected_reading(self) -> tuple[float, int] | None:
-        mode = self._adc_mode
-        if mode == 'nan':
-            return math.nan, -1
-        if mode == 'pinned_high':
-            return self.adc.volts(self.adc.max_code), self.adc.max_code
-        if mode == 'pinned_low':
-            return self.adc.volts(0), 0
-        if mode == 'frozen':
-            return getattr(self, '_last_reading', None)
-        return None
+        code, _ = self.adc.code(self._out.sensor_voltage_v)
+        return self.faults.reading(self.adc, (self.adc.volts(code), code))
 
     def read_back_voltage(self) -> float:
         return self.held_dac_v
@@ -105,16 +76,13 @@ class SimBackend(FullScaleBackend):
         o = self._out
         return (self.plant.state(), self.held_dac_v,
                 (o.position_m, o.sensor_voltage_v, o.adc_saturated, o.piezo_voltage_v),
-                self._write_failures, self._adc_mode, self._adc_left,
-                getattr(self, '_last_reading', None))
+                self.faults.state())
 
     def restore(self, state: tuple) -> None:
-        plant, self.held_dac_v, out, self._write_failures, self._adc_mode, self._adc_left, \
-            last = state
+        plant, self.held_dac_v, out, faults = state
         self.plant.restore(plant)
         self._out = PlantOutput(*out)
-        if last is not None:
-            self._last_reading = last
+        self.faults.restore(faults)
 
 
 def create_backend(p: Mapping[str, Any]) -> SimBackend:

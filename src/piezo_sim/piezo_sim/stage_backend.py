@@ -18,6 +18,7 @@ from typing import Any
 
 from piezo_stage_driver.backends.base import BackendError, FullScaleBackend
 
+from .injected_faults import InjectedFaults
 from .plant import PlantOutput
 from .stage_plant import StageParams, StagePlant
 
@@ -63,11 +64,17 @@ class SimStageChannel(FullScaleBackend):
         self._gain = p.amplifier_gain
         self.held_dac_v = 0.0
         self.reads = 0
+        self.faults = InjectedFaults()         # the soak's test hook (``inject``)
         # called with the read's count at every read (a runner logs the true position)
         self.on_read: Callable[[int], None] | None = None
 
     def write_voltage(self, dac_v: float) -> tuple[int, bool]:
         code, clamped = self._code(dac_v)
+        try:
+            self.faults.check_write()
+        except BackendError:          # the DAC keeps what it held; the stage moves on
+            self.stage.write(self.index, self.held_dac_v * self._gain)
+            raise
         self.held_dac_v = self.dac.volts(code)
         self.stage.write(self.index, self.held_dac_v * self._gain)
         return code, clamped
@@ -79,7 +86,15 @@ class SimStageChannel(FullScaleBackend):
         if self.on_read is not None:
             self.on_read(self.reads)
         self.reads += 1
-        return self.adc.volts(code), code
+        return self.faults.reading(self.adc, (self.adc.volts(code), code))
+
+    def inject(self, write_failures: int = 0, adc_mode: str = 'normal',
+               adc_samples: int = 0) -> str:
+        """Test hook (the stage soak): ``InjectedFaults.set`` on this axis."""
+        return self.faults.set(write_failures, adc_mode, adc_samples)
+
+    def injected_left(self) -> tuple[int, int]:
+        return self.faults.left()
 
     def read_back_voltage(self) -> float:
         return self.held_dac_v

@@ -1,0 +1,233 @@
+"""The stage soak: a two-axis simulated stage on the wall-clock fast loop of both axes at
+hardware.yaml's rate, a fault on one axis every few seconds, x and y in turn.
+
+What runs: ``stage_wall_clock.WallClockStage`` (one tick reads both ADCs, steps both axes'
+``ControlLoop`` on one sample index, writes both DACs, through one ``DriverCore`` per axis on
+the channels of the coupled simulated stage), the stage holding a setpoint or scanning a
+short raster between faults. Each fault is played by one axis' backend (``InjectedFaults``):
+DAC writes that fail, ADC readings NaN, pinned at the top rail or frozen. For each:
+
+- detected: the stage's one fault latched on every axis within 2 s, the other axis' reason
+  naming the faulty one ("axis y: ..."), and every DAC at its safe voltage;
+- recovered: once the injected readings or writes have run out, one reset (of the other
+  axis' controller: any owner's reset is the stage's) and both axes back within 1 % of their
+  setpoints within 5 s.
+
+Meanwhile every recorded sample of both axes is checked (``StageInvariants``): the DAC voltage
+finite, within the limits and within the slew limit of the sample before, the sample indices
+without a gap. A summary line every ``--report-every-s`` and at the end (``SOAK SUMMARY
+(stage)``), with the figures of the other soaks' bookkeeping (``soak.run_schedule``).
+
+    python -m piezo_bringup.soak_stage --duration-s 300
+"""
+
+import argparse
+import dataclasses
+import math
+import time
+
+import numpy as np
+
+from piezo_compensation.core.control_loop import ControlLoop
+from piezo_compensation.core.parameters import default_values, settings_from_values
+from piezo_compensation.core.scans import RasterScan
+from piezo_compensation.core.stage_loop import StageLoop, StageRun
+from piezo_compensation.tools.param_files import read_parameter_file
+from piezo_sim.stage_plant import stage_params_from_values
+
+from .soak import RssGrowth, rss_mb, run_schedule
+from .stage_scans import WALL_CLOCK_RATE_HZ, default_stage_file
+from .stage_wall_clock import WallClockStage
+
+FAULTS = ('dac_errors', 'adc_nan', 'adc_pinned', 'adc_frozen')
+HOLD_M = {'x': 30e-6, 'y': 40e-6}
+DETECT_S, RECOVER_S = 2.0, 5.0
+CHECK_EVERY_S = 0.5                # the rings hold 26 s at 10 kHz
+
+
+class StageInvariants:
+    """Every recorded sample of every axis, read from the loop's rings as they fill."""
+
+    def __init__(self, st: WallClockStage) -> None:
+        self.st = st
+        self.next = [0] * len(st.axes)
+        self.prev_v = [math.nan] * len(st.axes)
+        lim = st.stage.loops[0].settings.chain.limits
+        self.v_min, self.v_max = lim.voltage_min_v, lim.voltage_max_v
+        self.max_step = lim.slew_rate_v_per_s / st.stage.rate_hz * (1 + 1e-9) + 1e-9
+        self.samples = self.breaks = self.index_gaps = 0
+        self.notes: list[str] = []
+
+    def check(self) -> None:
+        for i, ring in enumerate(self.st.fast.rings):
+            first, lost, cols = ring.read(self.next[i], ring.size)
+            if lost:
+                self.index_gaps += 1
+                self.notes.append(f'axis {self.st.axes[i]}: {lost} samples lost at {first}')
+            v = np.asarray(cols['voltage_v'])
+            if len(v) == 0:
+                continue
+            steps = np.abs(np.diff(np.concatenate([[self.prev_v[i]], v])))
+            bad = ~np.isfinite(v) | (v < self.v_min) | (v > self.v_max) | \
+                (np.nan_to_num(steps, nan=0.0) > self.max_step)
+            if bad.any():
+                self.breaks += int(bad.sum())
+                self.notes.append(f'axis {self.st.axes[i]}: {int(bad.sum())} samples break '
+                                  f'the voltage invariants from {first + int(np.argmax(bad))}')
+            self.samples += len(v)
+            self.prev_v[i] = float(v[-1])
+            self.next[i] = first + len(v)
+
+
+class StageSoak:
+    def __init__(self) -> None:
+        params = stage_params_from_values(read_parameter_file(default_stage_file()))
+        self.rate = WALL_CLOCK_RATE_HZ
+        params = dataclasses.replace(params, plants=tuple(
+            dataclasses.replace(p, rate_hz=self.rate) for p in params.plants))
+        v = default_values()
+        v.update({'rate_hz': self.rate, 'lockstep': False})
+        loops = [ControlLoop(settings_from_values(v), lockstep=False) for _ in params.axes]
+        self.st = WallClockStage(params, StageLoop(params.axes, loops))
+        self.axes = self.st.axes
+        self.mon = StageInvariants(self.st)
+        self.injected = self.detected = self.recovered = 0
+        self.failures: list[str] = []
+        self._next_check = 0.0
+        self._hold()
+
+    def _hold(self) -> None:
+        why = self.st.call(lambda: self.st.stage.set_setpoints(HOLD_M))
+        if why:
+            raise RuntimeError(why)
+
+    def _wait(self, condition, timeout_s: float) -> bool:
+        """Poll ``condition`` every 10 ms (the rings checked every ``CHECK_EVERY_S``: each
+        check holds the GIL the loop's thread needs)."""
+        t_end = time.monotonic() + timeout_s
+        while not condition():
+            now = time.monotonic()
+            if now > t_end:
+                return False
+            if now >= self._next_check:
+                self._next_check = now + CHECK_EVERY_S
+                self.mon.check()
+            time.sleep(0.01)
+        return True
+
+    def tracking(self) -> bool:
+        st = self.st
+        ok = not any(c.fault for c in st.cores) and not any(lp.fault for lp in st.stage.loops)
+        for a, ring in zip(self.axes, st.fast.rings):
+            if ring.written == 0:
+                return False
+            y = ring.cols['position_m'][(ring.written - 1) % ring.size]
+            ok = ok and abs(y - HOLD_M[a]) < 0.01 * HOLD_M[a]
+        return ok
+
+    def spin(self, timeout_s: float, condition=None) -> bool:
+        return self._wait(condition or (lambda: False), timeout_s)
+
+    def inject(self, i: int, faults: tuple[str, ...]) -> None:
+        """Fault ``i``: its kind in turn, on x and y in turn."""
+        name = faults[i % len(faults)]
+        axis = self.axes[(i // len(faults) + i) % len(self.axes)]
+        other = next(a for a in self.axes if a != axis)
+        self.injected += 1
+        if i % 3 == 2:                          # a short raster scanning meanwhile
+            self._scan()
+        ch = self.st.channels[self.axes.index(axis)]
+        kind = {'dac_errors': dict(write_failures=20),
+                'adc_nan': dict(adc_mode='nan', adc_samples=200),
+                'adc_pinned': dict(adc_mode='pinned_high', adc_samples=200),
+                'adc_frozen': dict(adc_mode='frozen', adc_samples=int(0.2 * self.rate))}[name]
+        self.st.call(lambda: ch.inject(**kind))
+        st = self.st
+        other_i = self.axes.index(other)
+        breaks = self.mon.breaks
+        if name == 'adc_frozen':
+            # a reading stuck at its last value (0.2 s): no detector of its own, as on one
+            # axis (the loop holds the stage where the reading says); detected = no
+            # invariant break while it lasts and the stage tracks again afterwards
+            ok = self._wait(lambda: ch.injected_left() == (0, 0), 5.0) and \
+                self.mon.check() is None and self.mon.breaks == breaks
+        else:
+            ok = self._wait(lambda: all(c.fault for c in st.cores) and all(
+                c.voltage_v == c.cfg.safe_voltage_v for c in st.cores), DETECT_S) and \
+                st.stage.loops[other_i].fault_reason.startswith(f'axis {axis}: ')
+        if ok:
+            self.detected += 1
+        else:
+            self.failures.append(f'{name} on {axis}: not detected within {DETECT_S:g} s '
+                                 f'({self._state()})')
+        self._wait(lambda: ch.injected_left() == (0, 0), 5.0)
+        st.call(lambda: st.stage.loops[other_i].reset_fault())
+        self._hold()
+        if self._wait(self.tracking, RECOVER_S):
+            self.recovered += 1
+        else:
+            self.failures.append(f'{name} on {axis}: not recovered within {RECOVER_S:g} s of '
+                                 f'the reset ({self._state()})')
+
+    def _scan(self) -> None:
+        scan = RasterScan('x', 'y', 10e-6, 10e-6, 35e-6, 35e-6, 4, 20.0)
+        tables = scan.generate(self.rate)
+        self.st.call(lambda: self.st.stage.set_setpoints(
+            {a: float(t[0]) for a, t in tables.items()}))
+        self.st.run_stage(StageRun(tables, line_rate_hz=scan.line_rate_hz))
+        self._hold()
+
+    def _state(self) -> str:
+        st = self.st
+        return '; '.join(f'{a}: DAC {c.voltage_v:.2f} V, driver {c.fault_reason!r}, '
+                         f'controller {lp.fault_reason!r}'
+                         for a, c, lp in zip(self.axes, st.cores, st.stage.loops))
+
+    def line(self, elapsed: float, rss0: float) -> str:
+        m = self.mon
+        t = self.st.timing()
+        return (f'{elapsed:7.0f} s  samples checked {m.samples}  faults injected '
+                f'{self.injected} detected {self.detected} recovered {self.recovered}  '
+                f'invariant breaks {m.breaks}  index gaps {m.index_gaps}  missed ticks '
+                f"{t['missed_pct']:.2f} %  RSS {rss0:.1f} -> {rss_mb():.1f} MB")
+
+    def close(self) -> None:
+        self.mon.check()
+        self.st.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument('--duration-s', type=float, default=3600.0)
+    parser.add_argument('--fault-every-s', type=float, default=5.0)
+    parser.add_argument('--report-every-s', type=float, default=60.0)
+    parser.add_argument('--faults', nargs='+', choices=FAULTS, default=FAULTS)
+    parser.add_argument('--max-faults', type=int, default=1 << 30,
+                        help='stop after this many injected faults (or --duration-s)')
+    parser.add_argument('--python-heap', action='store_true',
+                        help='follow the Python heap too (tracemalloc; slower)')
+    a = parser.parse_args(argv)
+    soak = StageSoak()
+    rss0 = rss_mb()
+    print(f'soak_stage: {a.duration_s:g} s, axes {", ".join(soak.axes)} at {soak.rate:g} Hz '
+          f'on the wall-clock fast loop, a fault every {a.fault_every_s:g} s on one axis '
+          f'({", ".join(a.faults)})', flush=True)
+    growth = RssGrowth(a.python_heap)
+
+    def report(elapsed_s: float) -> None:
+        growth.sample(elapsed_s)
+        print(soak.line(elapsed_s, rss0), flush=True)
+    t0 = run_schedule(a, lambda i: soak.inject(i, tuple(a.faults)), soak.tracking, soak.spin,
+                      report, soak.close, lambda: False)
+    for f in soak.failures + soak.mon.notes[:20] + growth.top():
+        print('  ' + f)
+    print(f'SOAK SUMMARY (stage) {soak.line(time.monotonic() - t0, rss0).strip()}'
+          f'{growth.text()}', flush=True)
+    m = soak.mon
+    ok = (m.breaks == 0 and m.index_gaps == 0 and not soak.failures and m.samples > 0
+          and soak.injected == soak.detected == soak.recovered)
+    return 0 if ok else 1
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
