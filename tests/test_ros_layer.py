@@ -88,3 +88,14 @@ def test_an_executable_stops_when_the_process_that_started_it_ends(tmp_path):
         os.kill(child, signal.SIGKILL)
     assert not alive, f'run_graph (pid {child}) still ran 30 s after its parent died:\n' \
                       + text()[-2000:]
+
+
+def test_the_state_flags_of_the_code_are_the_messages_constants():
+    """One meaning for each bit: piezo_common.flags (what the loops write, without ROS)
+    and the constants of ControllerStateBatch (what a subscriber reads)."""
+    from piezo_common import flags
+    from piezo_interfaces.msg import ControllerStateBatch
+    consts = {name: getattr(ControllerStateBatch, name) for name in dir(ControllerStateBatch)
+              if name.isupper() and isinstance(getattr(ControllerStateBatch, name), int)}
+    assert consts == {name.upper(): bit for name, bit in flags.FLAG_BITS.items()}
+    assert all(getattr(flags, name) == bit for name, bit in consts.items())
