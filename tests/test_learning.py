@@ -181,7 +181,11 @@ def test_the_next_run_starts_from_the_stored_table_and_replay_keeps_it(taps, tmp
     st2.run(run.n_samples)
     st2.loop.service_learning()
     replay = _erms(st2)
-    assert [r.state for r in st2.learning_reports] == ['replay'] * 3
+    # period 0 fades in from the stage at rest (0 m): touching 0 V it may hit the lower
+    # limit (discarded: it is never learned from anyway); then the stored table replays
+    states = [r.state for r in st2.learning_reports]
+    assert states[1:] == ['replay'] * 2 and states[0] in ('replay',
+                                                          'discarded: the voltage limit was hit')
     assert replay[1] < 0.3 * first[1]          # far better than 2-DOF alone at once
     assert st2.loop.learning_store.get(key) == table        # replay changes nothing
 
@@ -360,3 +364,30 @@ def test_the_designed_learning_model_is_the_identified_closed_loop(designed_5khz
     np.testing.assert_allclose(
         lrd.loop_response(s.chain, s.two_dof_taps, True, f, s.learning.plant_taps),
         g * (c + fi) / (1 + g * c), rtol=2e-3)
+
+
+def test_a_learning_run_starts_no_worse_than_first_sight(taps):
+    """Period 0 fades in from the held point (``fade_in_weights``): no start transient, so
+    the first periods of a learning run are about as good as the same loop at first sight
+    once its own start transient has passed, and later ones better (without the fade the
+    first period is the first-sight run's own first period, 1.77 % here)."""
+    first_point = float(SINE_50.generate(RATE)[0])
+    n = int(RATE / SINE_50.frequency_hz)
+
+    def held():
+        st = _stage(taps)
+        st.loop.set_setpoint(first_point)
+        st.run(4000)
+        return st
+    st = held()
+    rec = st.run_trajectory(dataclasses.replace(SINE_50, duration_s=6 / 50.0))
+    e = rec.measured_m - rec.reference_m
+    sight = [100 * np.sqrt(np.mean(e[i * n:(i + 1) * n] ** 2)) / 40e-6 for i in range(6)]
+    steady = max(sight[1:5])                      # first sight after its start transient
+    assert sight[0] > 1.3 * steady                # the kick a run from rest gives
+    st = held()
+    st.run_trajectory(SINE_50, learn=True, periods=12)
+    learned = _erms(st)
+    # measured 1.104 / 1.212 % beside 1.159 % (the lag-free learning loop: PI + notch)
+    assert max(learned[:2]) < 1.15 * steady, (learned[:3], steady)
+    assert max(learned[2:]) < steady and learned[-1] < 0.3 * steady, learned

@@ -41,10 +41,11 @@ def _columns(stage, n):
     return np.column_stack([rec.voltage_v, rec.reference_m, rec.measured_m])
 
 
-@pytest.mark.parametrize('n_before', [1234, 4567])
+@pytest.mark.parametrize('n_before', [123, 1234, 4567])
 def test_a_loop_rebuilt_from_its_snapshot_steps_as_the_original(values, n_before):
-    """N samples into a learning run (mid-period, after updates), snapshot, rebuild; the
-    next M samples of the rebuilt loop, on a copy of the plant, equal the original's."""
+    """N samples into a learning run (mid-period, after updates; 123: inside period 0,
+    which fades in), snapshot, rebuild; the next M samples of the rebuilt loop, on a copy
+    of the plant, equal the original's."""
     loop = ControlLoop(settings_from_values(values))
     stage = OfflineStage(PiezoStagePlant(PlantParams(rate_hz=RATE)), loop)
     stage.run(300)

@@ -15,6 +15,7 @@ from piezo_compensation.core.coupling import (
     identify,
     static_share,
 )
+from piezo_compensation.core.learning import fade_in_weights, faded
 from piezo_compensation.core.parameters import default_values, settings_from_values
 from piezo_compensation.core.scans import RasterScan
 from piezo_compensation.core.stage_loop import StageLoop, StageRun
@@ -163,7 +164,13 @@ def test_m6_a_learning_axis_and_a_playing_axis_start_together() -> None:
     assert y._pending_run.start_k == first - 1          # its one-sample lead-in
     recs = st.run(1 + len(tables['x']))
     k = recs['x'].sample_index.tolist().index(first)
-    np.testing.assert_allclose(recs['x'].reference_m[k:], tables['x'], atol=1e-15)
+    # the learning axis' first period fades in from its held point (learning.fade_in_weights),
+    # then plays its table
+    n = scan.period_samples(RATE)
+    one = scan.one_period(RATE)
+    np.testing.assert_allclose(recs['x'].reference_m[k:k + n],
+                               faded(one, fade_in_weights(n), tables['x'][0]), atol=1e-15)
+    np.testing.assert_allclose(recs['x'].reference_m[k + n:], tables['x'][n:], atol=1e-15)
     np.testing.assert_array_equal(recs['y'].reference_m[k:], tables['y'])
 
 

@@ -379,17 +379,20 @@ class ControlLoop:
         taps = s.two_dof_taps if s.two_dof_enabled else None
         first_ff = None
         if taps is not None:
-            # period 0 from the present reference (exact preview); periodic afterwards
-            r0 = one.clip(c.position_min_m, c.position_max_m)
-            if initial is not None:
-                r0 = r0 + initial.clip(-s.learning.max_correction_m, s.learning.max_correction_m)
-            first_ff = feedforward.apply(taps, np.concatenate([r0, r0]),
+            # period 0 (faded in: ``learning.fade_in_weights``) from the present reference,
+            # with the exact preview of the full period after it; periodic afterwards
+            w = learning.fade_in_weights(n)
+            r = one.clip(c.position_min_m, c.position_max_m)
+            u = np.zeros(n) if initial is None else \
+                initial.clip(-s.learning.max_correction_m, s.learning.max_correction_m)
+            r0 = learning.faded(r, w, self.chain.reference_m) + w * u
+            first_ff = feedforward.apply(taps, np.concatenate([r0, r + u]),
                                          before_m=self.chain.reference_m)[:n].tolist()
         learner = PeriodicLearner(self._next_run_id, key, one, ld.filter, s.learning, initial,
                                   taps, first_ff, (c.position_min_m, c.position_max_m),
                                   stored.periods if stored is not None else 0,
                                   ld.settle_periods, prepared.drift_m_per_sample,
-                                  prepared.range_m)
+                                  prepared.range_m, fade_from_m=self.chain.reference_m)
         total = (prepared.periods or s.learning.max_periods) * n
         return TrajectoryRun(self._next_run_id, spec, one.tolist(), self.last_k + 1, None,
                              n_samples=total, learner=learner)

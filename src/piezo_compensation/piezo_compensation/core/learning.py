@@ -212,6 +212,23 @@ class PeriodReport:
     state: str                     # 'learning', 'replay', 'frozen: ...', 'discarded: ...'
 
 
+def fade_in_weights(n: int) -> ndarray:
+    """The weights of a learning run's first period (``PeriodicLearner``, ``fade_in``):
+    a raised cosine from 0 to 1 over the period, whose slope is 0 at both ends.
+
+    Why: a run that starts from rest at full speed (a sine at its zero crossing) kicks the
+    stage; that start transient made the first period of a learned 50 / 100 Hz sine 1.0 /
+    2.7 % against 0.19 / 0.37 % once it has passed (first sight, the same loop). Faded in,
+    the reference leaves the held point with zero velocity and reaches the trajectory, with
+    its velocity, at the period's end, so the next period starts in steady state."""
+    return 0.5 * (1.0 - np.cos(np.pi * np.arange(n) / n))
+
+
+def faded(reference_m: ndarray, weights: ndarray, from_m: float) -> ndarray:
+    """A period faded in from ``from_m`` (the reference before the run): p + w (r - p)."""
+    return from_m + weights * (np.asarray(reference_m, float) - from_m)
+
+
 def ramp_shift_samples(taps: tuple[float, ...]) -> float:
     """What the 2-DOF inverse adds to a ramp of unit slope (per sample): F(k) = k + shift."""
     x = np.arange(4 * len(taps), dtype=float)
@@ -233,11 +250,14 @@ class PeriodicLearner:
                  ff_taps: tuple[float, ...] | None, first_ff_m: list[float] | None,
                  position_range_m: tuple[float, float], stored_periods: int = 0,
                  settle_periods: int = 0, drift_m_per_sample: float = 0.0,
-                 range_m: float = 0.0) -> None:
+                 range_m: float = 0.0, fade_from_m: float | None = None) -> None:
         """``drift_m_per_sample``: the desired trajectory is ``reference_m`` repeated plus a
         ramp of this slope over the whole run (a raster's slow axis: one line higher each
         period); what repeats, and is learned, is the rest. ``range_m``: the range e_rms is
-        given in % of (default: that of ``reference_m``)."""
+        given in % of (default: that of ``reference_m``). ``fade_from_m`` (the reference
+        before the run): period 0 plays the reference faded in from it and the correction
+        faded in from 0 (``fade_in_weights``; ``first_ff_m`` must be the feedforward of that
+        faded period); from period 1 on, the trajectory itself."""
         self.run_id, self.key = run_id, key
         self.n = len(reference_m)
         self.r = np.asarray(reference_m, float)
@@ -265,6 +285,9 @@ class PeriodicLearner:
         self.desired_m = self.correction_m = 0.0
         self.ff_table: list[float] | None = None
         self._install(self.u, first_ff_m)
+        self.fade_from_m = fade_from_m
+        if fade_from_m is not None:
+            self._fade(fade_from_m)
         # per-period state
         self.period = 0
         self.history: list[float] = []
@@ -278,13 +301,14 @@ class PeriodicLearner:
 
     def snapshot(self) -> LearnerState:
         return LearnerState(
-            self.run_id, self.key, tuple(self.r_list), tuple(self.ql.tolist()), self.settings,
-            self.ff_taps, (self.lo, self.hi), self.stored_periods, self.settle_periods,
-            tuple(self._u_list), None if self.ff_table is None else tuple(self.ff_table),
+            self.run_id, self.key, tuple(self.r.tolist()), tuple(self.ql.tolist()),
+            self.settings, self.ff_taps, (self.lo, self.hi), self.stored_periods,
+            self.settle_periods, tuple(self.u.tolist()),
+            None if self.ff_table is None else tuple(self.ff_table),
             self.i, tuple(self.e), self.tainted, self.due, self.desired_m, self.correction_m,
             self.period, tuple(self.history), self.best_erms, tuple(self.best_u.tolist()),
             self.rising, self.frozen, self.settle_left, self.last_learned_erms, self.stored,
-            self.drift, self.base_m, self.range_m)
+            self.drift, self.base_m, self.range_m, self.fade_from_m)
 
     @classmethod
     def from_snapshot(cls, s: LearnerState) -> 'PeriodicLearner':
@@ -292,7 +316,9 @@ class PeriodicLearner:
                  np.asarray(s.learning_filter, complex), s.settings,
                  np.asarray(s.correction_m, float), s.ff_taps,
                  None if s.ff_table_m is None else list(s.ff_table_m), s.position_range_m,
-                 s.stored_periods, s.settle_periods, s.drift_m_per_sample, s.range_m)
+                 s.stored_periods, s.settle_periods, s.drift_m_per_sample, s.range_m,
+                 s.fade_from_m if s.period == 0 else None)
+        lr.fade_from_m = s.fade_from_m
         lr.base_m = s.base_m
         lr.i, lr.e, lr.tainted, lr.due = s.index, list(s.errors_m), s.tainted, s.due
         lr.desired_m, lr.correction_m, lr.period = s.desired_m, s.correction_now_m, s.period
@@ -301,6 +327,12 @@ class PeriodicLearner:
         lr.rising, lr.frozen, lr.settle_left = s.rising, s.frozen, s.settle_left
         lr.last_learned_erms, lr.stored = s.last_learned_erms_m, s.stored
         return lr
+
+    def _fade(self, from_m: float) -> None:
+        """Period 0's tables faded in (``fade_from_m``); ``finish_period`` puts them back."""
+        w = fade_in_weights(self.n)
+        self.r_list = faded(self.r, w, from_m).tolist()
+        self._u_list = (w * self.u).tolist()
 
     def _install(self, u: ndarray, ff_m: list[float] | None = None) -> None:
         lim = self.settings.max_correction_m
@@ -342,6 +374,9 @@ class PeriodicLearner:
         erms = float(np.sqrt(np.mean(e * e)))
         self.history.append(erms)
         state, updated = self._decide(erms)
+        if self.period == 0 and self.fade_from_m is not None:
+            self.r_list = self.r.tolist()       # the faded-in period is over
+            self._u_list = self.u.tolist()
         if updated:
             self._install(np.fft.irfft(self._update_spectrum(e), self.n))
             self.settle_left = self.settle_periods

@@ -70,6 +70,7 @@ class LearnerState:
     drift_m_per_sample: float = 0.0          # the ramp under the repeated period [m/sample]
     base_m: float = 0.0                      # the ramp at this period's first sample
     range_m: float = 0.0                     # what e_rms % is of (0: the period's range)
+    fade_from_m: float | None = None         # period 0 faded in from this reference
 
 
 @dataclass(frozen=True)
