@@ -391,3 +391,11 @@ def test_a_learning_run_starts_no_worse_than_first_sight(taps):
     # measured 1.104 / 1.212 % beside 1.159 % (the lag-free learning loop: PI + notch)
     assert max(learned[:2]) < 1.15 * steady, (learned[:3], steady)
     assert max(learned[2:]) < steady and learned[-1] < 0.3 * steady, learned
+
+
+def test_a_table_at_its_bound_says_so_in_the_period_reports(taps):
+    st = _stage(taps, **{'learning.max_correction_m': 5e-9})
+    st.run_trajectory(SINE_50, learn=True, periods=4)
+    learned = [r.state for r in st.learning_reports if r.updated]
+    assert learned and all('correction at its bound (learning.max_correction_m 0.005 um)'
+                           in s for s in learned), learned

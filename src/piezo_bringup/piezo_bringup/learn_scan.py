@@ -10,6 +10,10 @@ Asks the compensation node (``<namespace>/compensation``) for a learning run of
 ``~/learning``. With ``--tables``, the node loads that file first (if it exists) and saves
 its tables to it at the end, so the next scan of the same trajectory starts learned. The
 learning parameters (``learning.*``) are the node's; set them as any parameter.
+A run starts from the best first-sight loop: an identified 2-DOF inverse left off
+(``two_dof.enabled`` false) is switched on for the run and off again after it. The summary
+says when the learned correction sat at its bound (``learning.max_correction_m``) or the
+run stopped improving.
 ``--waveform`` takes one period of your own trajectory: positions in metres, one sample per
 loop period at the node's ``rate_hz`` (a ``.npy`` array, or text with one number per line or
 comma-separated); the scan repeats it.
@@ -24,9 +28,10 @@ import numpy as np
 import rclpy
 from piezo_common.ros.qos import STATE_QOS
 from piezo_common.ros.runner import init_with_stop_signals, spin_until
-from rcl_interfaces.srv import GetParameters
+from rcl_interfaces.srv import GetParameters, SetParameters
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from rclpy.utilities import remove_ros_args
 
 from piezo_interfaces.msg import LearningPeriod
@@ -95,6 +100,7 @@ class Scan:
         self.save_cli = node.create_client(LearningTables, f'{comp}/save_learning_tables')
         self.load_cli = node.create_client(LearningTables, f'{comp}/load_learning_tables')
         self.param_cli = node.create_client(GetParameters, f'{comp}/get_parameters')
+        self.set_param_cli = node.create_client(SetParameters, f'{comp}/set_parameters')
         self.reports: list[LearningPeriod] = []
         self.faults = FaultWatch(node, namespace)
         node.create_subscription(LearningPeriod, f'{comp}/learning', self._on_period,
@@ -126,17 +132,59 @@ class Scan:
         res = self.call(self.param_cli, GetParameters.Request(names=['rate_hz']))
         return float(res.values[0].double_value)
 
+    def set_bool(self, name: str, value: bool) -> bool:
+        p = Parameter(name, value=value).to_parameter_msg()
+        res = self.call(self.set_param_cli, SetParameters.Request(parameters=[p]))
+        return bool(res.results and res.results[0].successful)
+
+    def two_dof_for_learning(self) -> bool:
+        """Learning starts from the best first-sight loop: with an identified 2-DOF
+        inverse (``two_dof.fir_taps`` not the default [1.0]) left off, it is switched on for
+        the run (True: to be switched off again after it); without one, a word of what the
+        run will miss."""
+        res = self.call(self.param_cli, GetParameters.Request(
+            names=['two_dof.enabled', 'two_dof.fir_taps']))
+        enabled, taps = res.values[0].bool_value, list(res.values[1].double_array_value)
+        if enabled:
+            return False
+        if taps in ([], [1.0]):
+            print('learn_scan: no 2-DOF inverse identified (two_dof.fir_taps [1.0]): the run '
+                  'learns on feedback alone, slower and from a worse start; `identify_stage '
+                  '--feedback best --load` identifies one', flush=True)
+            return False
+        if not self.set_bool('two_dof.enabled', True):
+            print('learn_scan: two_dof.enabled could not be switched on', file=sys.stderr)
+            return False
+        print(f'two_dof.enabled: true for this run (the identified inverse, {len(taps)} taps: '
+              'the best first-sight loop learns fastest)', flush=True)
+        return True
+
     def tables(self, cli, path: str) -> bool:
         r = self.call(cli, LearningTables.Request(path=os.path.abspath(path)))
         print(r.message, flush=True)
         return bool(r.success)
 
 
+PLATEAU_PERIODS = 5              # no better period in this many: "stopped improving"
+
+
 def print_summary(reports: list[LearningPeriod]) -> None:
-    if reports:
-        best = min(reports, key=lambda m: m.erms_m)
-        print(f'e_rms first {reports[0].erms_pct:.5f} %, last {reports[-1].erms_pct:.5f} %, '
-              f'best {best.erms_pct:.5f} % (period {best.period})', flush=True)
+    """First, last and best e_rms; and why a run stalled, where it did: its table at its
+    bound (the periods' states say so), or no better period over the last ones."""
+    if not reports:
+        return
+    best = min(reports, key=lambda m: m.erms_m)
+    print(f'e_rms first {reports[0].erms_pct:.5f} %, last {reports[-1].erms_pct:.5f} %, '
+          f'best {best.erms_pct:.5f} % (period {best.period})', flush=True)
+    bound = [m for m in reports if 'at its bound' in m.state]
+    if bound:
+        why = bound[-1].state.split('; ', 1)[-1]
+        print(f'the learned correction reached its bound in {len(bound)} of {len(reports)} '
+              f'periods ({why}): raise learning.max_correction_m, or the model is far from '
+              'the stage (identify_stage --load)', flush=True)
+    if reports[-1].period - best.period >= PLATEAU_PERIODS:
+        print(f'stopped improving: no period better than period {best.period} in the last '
+              f'{reports[-1].period - best.period}', flush=True)
 
 
 def healthy(scan: Scan) -> bool:
@@ -155,22 +203,34 @@ def stop_at_fault(scan: Scan) -> int:
     return 1
 
 
+def _request(a: argparse.Namespace, rate: float) -> StartTrajectory.Request:
+    if a.waveform:          # the node repeats the table; its period is len(samples) samples
+        a.frequency_hz = rate / len(a.samples)
+        return StartTrajectory.Request(kind='table', samples=a.samples, learn=True,
+                                       periods=a.periods, frequency_hz=a.frequency_hz)
+    return StartTrajectory.Request(kind=a.kind, amplitude=a.amplitude_m, offset=a.offset_m,
+                                   frequency_hz=a.frequency_hz, learn=True, periods=a.periods)
+
+
 def run(scan: Scan, a: argparse.Namespace) -> int:
-    """Load, learn (printing each period), save; Ctrl-C stops the run and still saves."""
+    """Load, learn (printing each period), save; Ctrl-C stops the run and still saves. The
+    2-DOF inverse switched on for the run is switched off again, whatever ends it."""
     if a.tables and os.path.exists(a.tables) and not scan.tables(scan.load_cli, a.tables):
         return 1
     rate = scan.rate_hz()
     if not healthy(scan):
         return 1
-    if a.waveform:          # the node repeats the table; its period is len(samples) samples
-        a.frequency_hz = rate / len(a.samples)
-        req = StartTrajectory.Request(kind='table', samples=a.samples, learn=True,
-                                      periods=a.periods, frequency_hz=a.frequency_hz)
-    else:
-        req = StartTrajectory.Request(kind=a.kind, amplitude=a.amplitude_m, offset=a.offset_m,
-                                      frequency_hz=a.frequency_hz, learn=True,
-                                      periods=a.periods)
-    resp = scan.call(scan.start_cli, req)
+    restore = scan.two_dof_for_learning()
+    try:
+        return _learn(scan, a, rate)
+    finally:
+        if restore:
+            scan.set_bool('two_dof.enabled', False)
+            print('two_dof.enabled: back to false', flush=True)
+
+
+def _learn(scan: Scan, a: argparse.Namespace, rate: float) -> int:
+    resp = scan.call(scan.start_cli, _request(a, rate))
     print(resp.message, flush=True)
     if not resp.success:
         return 1

@@ -336,6 +336,8 @@ class PeriodicLearner:
 
     def _install(self, u: ndarray, ff_m: list[float] | None = None) -> None:
         lim = self.settings.max_correction_m
+        # the share of the period where the table wanted more than its bound (reported)
+        self.at_bound_share = float(np.mean(np.abs(u) >= lim)) if len(u) else 0.0
         self.u = u = u.clip(-lim, lim)
         if self._taps_f is not None:      # the chain adds u after clamping r: F (clamp(r) + u)
             ref = self.r.clip(self.lo, self.hi) + u
@@ -382,6 +384,10 @@ class PeriodicLearner:
             self.settle_left = self.settle_periods
         elif self.period == 0 and self._taps_f is not None:
             self._install(self.u)        # from period 1 on, the periodic feedforward
+        if updated and self.at_bound_share > 0.0:
+            state += (f'; correction at its bound (learning.max_correction_m '
+                      f'{self.settings.max_correction_m * 1e6:g} um) on '
+                      f'{100.0 * self.at_bound_share:.0f} % of the period')
         report = PeriodReport(self.run_id, self.period, erms, 100.0 * erms / self.range_m,
                               updated, state)
         self.period += 1
