@@ -103,6 +103,11 @@ def test_two_processes_exchange_all_four_messages_and_set_parameters(graph_proce
     node.destroy_node()
 
 
+def _state(period_line):
+    """The state of a learn_scan period line (after its e_rms in %)."""
+    return period_line.split(' %', 1)[1].strip()
+
+
 def test_learn_scan_runs_a_learning_scan_on_the_process_graph_and_keeps_its_table(
         graph_processes, tmp_path):
     """learn_scan (installed, a third process) asks for a learning run, prints every period
@@ -117,8 +122,9 @@ def test_learn_scan_runs_a_learning_scan_on_the_process_graph_and_keeps_its_tabl
     assert [int(x.split()[1]) for x in lines] == [0, 1, 2, 3], first.stdout
     # period 1 learns; the periods after an update settle where the loop's answer to a new
     # table outlasts 2 % of the period (docs/design.md §8), as here
-    assert lines[1].endswith('learning') and tables.exists(), first.stdout
-    assert all(x.endswith('learning') or 'settling' in x for x in lines[2:]), first.stdout
+    # (a state may add that the table sits at its bound: this untuned stage's does)
+    assert _state(lines[1]).startswith('learning') and tables.exists(), first.stdout
+    assert all(_state(x).startswith(('learning', 'settling')) for x in lines[2:]), first.stdout
     assert '1 learned tables saved' in first.stdout
     second = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert second.returncode == 0, second.stdout + second.stderr
@@ -147,8 +153,8 @@ def test_learn_scan_learns_a_users_own_period_from_a_file(graph_processes, tmp_p
         periods = [x for x in r.stdout.splitlines() if x.startswith('period')]
         assert [int(x.split()[1]) for x in periods] == [0, 1, 2], r.stdout
         # period 1 learns, period 2 settles after that update (docs/design.md §8)
-        assert periods[1].endswith('learning') and 'e_rms first' in r.stdout, r.stdout
-        assert periods[2].endswith('learning') or 'settling' in periods[2], r.stdout
+        assert _state(periods[1]).startswith('learning') and 'e_rms first' in r.stdout, r.stdout
+        assert _state(periods[2]).startswith(('learning', 'settling')), r.stdout
     (tmp_path / 'short.csv').write_text('1e-6, 2e-6, nan')
     bad = subprocess.run([exe, '--waveform', str(tmp_path / 'short.csv')],
                          capture_output=True, text=True, timeout=60)

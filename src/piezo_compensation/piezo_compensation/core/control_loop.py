@@ -378,21 +378,27 @@ class ControlLoop:
         c = s.chain
         taps = s.two_dof_taps if s.two_dof_enabled else None
         first_ff = None
+        # Period 0 fades in (``learning.fade_in_weights``) from the present reference where
+        # the stage already stands within the trajectory's span (held at its first point, or
+        # after a run of it); from farther away a fade over one period is a fast move the
+        # loop lags behind into the periods it learns from, so the run starts as it is
+        p = self.chain.reference_m
+        r = one.clip(c.position_min_m, c.position_max_m)
+        fade_from = p if float(r.min()) <= p <= float(r.max()) else None
         if taps is not None:
-            # period 0 (faded in: ``learning.fade_in_weights``) from the present reference,
-            # with the exact preview of the full period after it; periodic afterwards
-            w = learning.fade_in_weights(n)
-            r = one.clip(c.position_min_m, c.position_max_m)
+            # period 0 from the present reference (exact preview, the full period after it);
+            # periodic afterwards
             u = np.zeros(n) if initial is None else \
                 initial.clip(-s.learning.max_correction_m, s.learning.max_correction_m)
-            r0 = learning.faded(r, w, self.chain.reference_m) + w * u
+            w = learning.fade_in_weights(n)
+            r0 = r + u if fade_from is None else learning.faded(r, w, fade_from) + w * u
             first_ff = feedforward.apply(taps, np.concatenate([r0, r + u]),
-                                         before_m=self.chain.reference_m)[:n].tolist()
+                                         before_m=p)[:n].tolist()
         learner = PeriodicLearner(self._next_run_id, key, one, ld.filter, s.learning, initial,
                                   taps, first_ff, (c.position_min_m, c.position_max_m),
                                   stored.periods if stored is not None else 0,
                                   ld.settle_periods, prepared.drift_m_per_sample,
-                                  prepared.range_m, fade_from_m=self.chain.reference_m)
+                                  prepared.range_m, fade_from_m=fade_from)
         total = (prepared.periods or s.learning.max_periods) * n
         return TrajectoryRun(self._next_run_id, spec, one.tolist(), self.last_k + 1, None,
                              n_samples=total, learner=learner)
