@@ -73,9 +73,11 @@ def test_every_readme_command_block_runs_as_written(tmp_path):
                      'written directly to the device',           # run_hardware's exit
                      'attached to /stage/y/compensation',        # one axis of a stage
                      'raster on x, y: 8000 samples from',        # stage_scan
-                     'axis y: e_rms'):
+                     'axis y: e_rms',
+                     'stage loop at 10000 Hz for axes x, y',     # run_hardware --axes
+                     'raster on x, y: 4000 samples from'):
         assert expected in out, expected + '\n' + out[-6000:]
     for made in ('bag1', 'my_stage/stage.yaml', 'my_stage/learned.json', 'hysteresis.yaml',
                  'model.yaml', 'design.yaml', 'x_stage/stage.yaml', 'y_stage/stage.yaml',
-                 'scan1'):
+                 'scan1', 'x_hw/stage.yaml', 'y_hw/stage.yaml', 'scan_hw'):
         assert (work / made).exists(), made

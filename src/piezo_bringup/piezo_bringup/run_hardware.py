@@ -15,9 +15,19 @@ Without ``--params-file`` it reads the installed ``config/hardware.yaml``; ``--s
     ros2 run piezo_bringup run_hardware                           # hardware.yaml, iio
     ros2 run piezo_bringup run_hardware -p backend:=fake --duration-s 10   # dry run
     ros2 run piezo_bringup run_hardware -p backend:=sim   # the simulated stage, wall clock
+    ros2 run piezo_bringup run_hardware --axes x,y -p backend:=sim -p rate_hz:=5000
+
+``--axes x,y``: one stage of these axes (namespace ``/stage``): one lifecycle driver per
+axis (``/stage/<axis>/driver``, its own device channels: ``iio.*`` under
+``/**/<axis>/driver`` in a parameter file), the stage node and its axis nodes
+(``/stage/compensation``, ``/stage/<axis>/compensation``), and one fast loop stepping every
+axis on one tick in a thread of this process (``piezo_runtime.stage_host``). With
+``backend: sim`` the axes are the channels of one simulated coupled stage
+(``config/xy_stage_sim.yaml`` for x,y; uncoupled default plants for other names).
 """
 
 import argparse
+import dataclasses
 import sys
 import time
 
@@ -29,7 +39,7 @@ from piezo_runtime.host import FastLoopHost
 from piezo_stage_driver.driver_node import DriverNode, write_safe_voltage_at_exit
 
 from .discovery import default_discovery
-from .run_graph import existing_params_files, installed_config, ros_args
+from .run_graph import existing_params_files, installed_config, parse_axes, ros_args
 
 
 def make_hardware_nodes(args, backend_factory=None, context=None):
@@ -45,6 +55,98 @@ def make_hardware_nodes(args, backend_factory=None, context=None):
         driver.attach_runtime(FastLoopHost(driver, comp.loop, comp.publish_learning_report,
                                            comp.use_loop, comp))
     return driver, comp
+
+
+class SimStageBackends:
+    """``backend: sim`` for the drivers of a stage: every axis a channel of one simulated
+    coupled stage (``piezo_sim.stage_backend``), built at the first configure with the
+    driver's rate and converters, as the one-axis sim backend is; another backend by name."""
+
+    def __init__(self, axes):
+        self.axes = list(axes)
+        self.stage = None
+        self._rate_hz = None
+
+    def __call__(self, axis, values):
+        from piezo_stage_driver import backends
+        if values['backend'] != 'sim':
+            return backends.create(values['backend'], values)
+        rate = float(values['rate_hz'])
+        if self.stage is None or rate != self._rate_hz:
+            from piezo_sim.stage_backend import SimStage
+            self.stage, self._rate_hz = SimStage(self._params(values)), rate
+        return self.stage.channel(axis)
+
+    def _params(self, values):
+        from piezo_compensation.tools.param_files import read_parameter_file
+        from piezo_sim.plant import PlantParams
+        from piezo_sim.stage_plant import StageParams, stage_params_from_values
+
+        from .stage_scans import default_stage_file
+        n = len(self.axes)
+        if self.axes == ['x', 'y']:
+            params = stage_params_from_values(read_parameter_file(default_stage_file()))
+        else:
+            zero = tuple((0.0,) * n for _ in range(n))
+            params = StageParams(tuple(self.axes), tuple(PlantParams(seed=i + 1)
+                                                         for i in range(n)), zero, zero)
+        driver = dict(rate_hz=float(values['rate_hz']), dac_bits=int(values['dac.bits']),
+                      dac_full_scale_v=float(values['dac.full_scale_v']),
+                      adc_bits=int(values['adc.bits']),
+                      adc_full_scale_v=float(values['adc.full_scale_v']),
+                      amplifier_gain=float(values['amplifier.gain']),
+                      sensor_gain_m_per_v=float(values['sensor.gain_m_per_v']))
+        return dataclasses.replace(params, plants=tuple(
+            dataclasses.replace(p, **driver) for p in params.plants))
+
+
+def make_stage_hardware_nodes(axes, args, namespace='/stage', backend_factory=None,
+                              context=None):
+    """A stage of ``axes`` on hardware: the stage node and its axis nodes, one driver per
+    axis, one fast loop for all (``StageLoopHost``); the nodes, drivers last."""
+    from piezo_compensation.stage_node import StageNode, axis_arguments
+    from piezo_runtime.stage_host import StageLoopHost
+    kw = {} if context is None else {'context': context}
+    names = ','.join(f"'{a}'" for a in axes)      # quoted: YAML reads a bare y as a bool
+    args = [*args, '-p', f'axes:=[{names}]']
+    stage = StageNode(axis_args=args, cli_args=args, **kw)
+    if not stage.external:
+        raise RuntimeError('a stage on hardware runs on the fast loop: fast_loop.enabled true '
+                           '(hardware.yaml) for the driver and the compensation nodes')
+    factory = backend_factory or SimStageBackends(axes)
+    ns = stage.get_namespace().rstrip('/')
+    axis_args = axis_arguments(args)
+    drivers = [DriverNode(backend_factory=lambda values, a=a: factory(a, values),
+                          namespace=f'{ns}/{a}', cli_args=axis_args,
+                          use_global_arguments=False, **kw) for a in axes]
+    for d in drivers:
+        if not d.fast_mode:
+            raise RuntimeError('set fast_loop.enabled the same for the drivers and the '
+                               'compensation nodes of a stage')
+    StageLoopHost(stage, drivers)
+    return [stage, *stage.axis_nodes, *drivers]
+
+
+def activate_stage(drivers, nodes, wait_s=5.0):
+    """configure -> activate every axis' driver (the loop starts with the last one), after
+    each has read its axis node's rate_hz; raises on the first failure."""
+    from rclpy.lifecycle import TransitionCallbackReturn
+    for d in drivers:
+        if d.trigger_configure() != TransitionCallbackReturn.SUCCESS:
+            raise RuntimeError(f'{d.get_namespace()}/driver configure failed (see the log '
+                               'above)')
+    ex = EventsExecutor(context=drivers[0].context)
+    for n in nodes:
+        ex.add_node(n)
+    spin_until(ex, lambda: all(d.rate_check.rate_hz is not None for d in drivers), wait_s,
+               0.01)
+    for n in nodes:
+        ex.remove_node(n)
+    ex.shutdown()
+    for d in drivers:
+        if d.trigger_activate() != TransitionCallbackReturn.SUCCESS:
+            raise RuntimeError(f'{d.get_namespace()}/driver activate failed: '
+                               f"{d.activation_error or 'see the log above'}")
 
 
 def activate(driver, comp=None, wait_s=5.0):
@@ -78,6 +180,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument('--stage-file', default=None,
                         help="identified coefficients on top (identify_stage's stage.yaml)")
     parser.add_argument('--namespace', default=None)
+    parser.add_argument('--axes', type=parse_axes, default=None,
+                        help='one stage of these axes, e.g. x,y: a driver per axis, one fast '
+                             'loop (namespace /stage unless --namespace gives one)')
     parser.add_argument('--duration-s', type=float, default=0.0, help='0: until a signal')
     parser.add_argument('-p', dest='params', action='append', default=[],
                         help='extra parameter name:=value for every node (as ros2 run -p)')
@@ -97,12 +202,30 @@ def main(argv: list[str] | None = None) -> None:
     t_end = time.monotonic() + args.duration_s if args.duration_s > 0 else float('inf')
     # rclpy.init gets no command line of ours: `-p backend:=fake` outside --ros-args would
     # be read by rcl as a (deprecated) global remap rule.
+    if args.axes is not None:
+        _run_stage(args.axes, files, args.namespace or '/stage', extra, t_end)
+        return
     try:
         run_nodes(lambda: list(make_hardware_nodes(node_args)), 'run_hardware', ['run_hardware'],
                   start=lambda nodes: activate(nodes[0], nodes[1]),
                   until=lambda: time.monotonic() >= t_end,
                   on_exit=lambda nodes, stopped: write_safe_voltage_at_exit(nodes[0],
                                                                            stopped.signals))
+    except RuntimeError as exc:       # configure or activate refused: the log says why
+        raise SystemExit(f'run_hardware: {exc}') from None
+
+
+def _run_stage(axes, files, namespace, extra, t_end):
+    node_args = ros_args(files, namespace, use_sim_time=False, extra=extra)
+    n = len(axes)
+
+    def at_exit(nodes, stopped):
+        for d in nodes[-n:]:
+            write_safe_voltage_at_exit(d, stopped.signals)
+    try:
+        run_nodes(lambda: make_stage_hardware_nodes(axes, node_args, namespace), 'run_hardware',
+                  ['run_hardware'], start=lambda nodes: activate_stage(nodes[-n:], nodes),
+                  until=lambda: time.monotonic() >= t_end, on_exit=at_exit)
     except RuntimeError as exc:       # configure or activate refused: the log says why
         raise SystemExit(f'run_hardware: {exc}') from None
 

@@ -19,11 +19,8 @@ Same interface as ``piezo_sim.offline.OfflineStageOfAxes`` (``stage``, ``run``,
 ``run_stage``, ``learning_reports``), so ``stage_scans`` runs its experiments on either.
 """
 
-import sys
-import threading
 import time
 from array import array
-from collections import deque
 from collections.abc import Callable
 from typing import Any
 
@@ -31,15 +28,14 @@ import numpy as np
 from piezo_common.flags import FAULT
 
 from piezo_compensation.core.stage_loop import StageLoop, StageRun
-from piezo_runtime.fast_loop import FastLoop, SampleRing, request_realtime
+from piezo_runtime.fast_loop import FastLoop, SampleRing
+from piezo_runtime.loop_thread import LoopThread, LoopThreadError
 from piezo_sim.offline import OfflineRecord
 from piezo_sim.stage_backend import SimStage
 from piezo_sim.stage_plant import StageParams
 from piezo_stage_driver.driver_core import DriverConfig, DriverCore
 
 RING_SIZE = 1 << 18               # samples per axis kept: 26 s at 10 kHz, a whole run
-CALL_BUDGET_S = 25e-6             # a queued call runs only with this much left in a period
-CALL_TIMEOUT_S = 10.0
 WAIT_SLACK_S = 5.0                # a run may take this much longer than its samples
 
 
@@ -83,50 +79,19 @@ class WallClockStage:
         self.fast.enforce_fit = priority > 0
         self.learning_reports: dict[str, list[Any]] = {a: [] for a in self.axes}
         self.run_ticks = self.run_missed = 0     # over the runs (``run_stage``) only
-        self._calls: deque[tuple[Callable[[], Any], threading.Event, list]] = deque()
-        self._ready = threading.Event()
-        self._refusal = ''
-        self._thread = threading.Thread(target=self._run, name='piezo-stage-loop',
-                                        daemon=True)
-        # the GIL back from this thread within tens of microseconds (as FastLoop.start)
-        self._old_switch = sys.getswitchinterval()
-        sys.setswitchinterval(self.fast.gil_switch_interval_s)
-        self._thread.start()
-        if not self._ready.wait(5.0) or self._refusal:
-            self.close()
-            raise WallClockError(self._refusal or 'the stage loop did not calibrate in 5 s')
-
-    # ------------------------------------------------------------ the loop's thread
-    def _run(self) -> None:
-        def calibrated(refusal: str) -> None:
-            self._refusal = refusal
-            self._ready.set()
-        # 1 ns timer slack (the default 50 us would make every sleep overshoot), SCHED_FIFO
-        # where the system grants it: as the loop process asks
-        self.fast.realtime_report = request_realtime(self.priority, False)
-        self.fast.run_here(on_idle=self._idle, on_calibrated=calibrated)
-
-    def _idle(self, budget_s: float) -> None:
-        if self._calls and budget_s > CALL_BUDGET_S:
-            fn, done, box = self._calls.popleft()
-            try:
-                box.append((True, fn()))
-            except Exception as exc:  # noqa: BLE001 - handed to the caller, re-raised
-                box.append((False, exc))
-            done.set()
+        try:
+            self.thread = LoopThread(self.fast, priority)
+        except LoopThreadError as exc:
+            for core in self.cores:
+                core.safe_exit()
+            raise WallClockError(str(exc)) from None
 
     def call(self, fn: Callable[[], Any]) -> Any:
         """``fn()`` in the loop's thread, between two ticks; its value (or its exception)."""
-        if not self._thread.is_alive():
-            raise WallClockError('the stage loop is not running')
-        done, box = threading.Event(), []
-        self._calls.append((fn, done, box))
-        if not done.wait(CALL_TIMEOUT_S):
-            raise WallClockError(f'the stage loop did not take a call in {CALL_TIMEOUT_S} s')
-        ok, value = box[0]
-        if not ok:
-            raise value
-        return value
+        try:
+            return self.thread.call(fn)
+        except LoopThreadError as exc:
+            raise WallClockError(f'the stage loop: {exc}') from None
 
     # ------------------------------------------------------------ runs
     def run(self, n: int) -> dict[str, OfflineRecord]:
@@ -155,7 +120,7 @@ class WallClockStage:
     def _wait(self, condition: Callable[[], bool], timeout_s: float) -> None:
         deadline = time.monotonic() + timeout_s
         while not condition():
-            if not self._thread.is_alive():
+            if not self.thread.alive:
                 raise WallClockError('the stage loop stopped: ' + (
                     self.fast.refusal or self.fast.overloaded or 'see its fault'))
             if time.monotonic() > deadline:
@@ -192,9 +157,7 @@ class WallClockStage:
 
     def close(self) -> None:
         """Stop the loop after its tick, then ramp every DAC to its safe voltage."""
-        self.fast.request_stop()
-        self._thread.join(5.0)
-        sys.setswitchinterval(self._old_switch)
+        self.thread.stop()
         for core in self.cores:
             core.safe_exit()
 

@@ -18,12 +18,17 @@ At stage level:
   row-major: the identified coupling the decoupling takes off);
 - ``/diagnostics``: the stage's fault and its counts.
 
-Only lockstep (the simulated stage, ``stage_sim_node``): a stage of several axes on the
-wall-clock fast loop is not built yet.
+Two run modes. Lockstep (the simulated stage, ``stage_sim_node``): this node steps the axes
+on their ``displacement`` samples. On hardware (``fast_loop.enabled``, ``run_hardware --axes``):
+one fast loop steps every axis (``piezo_runtime.stage_host``, attached as this node's
+``runner``); this node then subscribes to no sample, and hands its requests to that loop:
+a scan is queued and a stage setpoint set on every axis between the same two ticks.
 """
 
 import math
 import time
+from collections.abc import Callable
+from typing import Protocol, TypeVar
 
 import numpy as np
 import rclpy
@@ -47,6 +52,7 @@ from .core.scans import LissajousScan, RasterScan
 from .core.stage_loop import StageLoop, StageRun, check_axis_names
 from .ros.polled_reader import PolledReader
 
+T = TypeVar('T')
 BATCH_SECONDS = 0.005            # every sample of every axis, in messages of 5 ms
 
 
@@ -75,14 +81,25 @@ class StageNode(Node):
             **kw) for a in self.axes]
         self.stage = StageLoop(self.axes, [node.loop for node in self.axis_nodes])
         self.rate_hz = self.stage.rate_hz
+        # stepped by a fast loop (run_hardware --axes): its runner, attached by it
+        self.external = self.axis_nodes[0].external
+        self.runner: StageRunner | None = None
         for node in self.axis_nodes:
             node.on_reset = self._reset
-            node.on_fault = lambda why, a=node.stage_axis: self.stage.latch_fault(a, why)
+            node.on_fault = lambda why, a=node.stage_axis: self._in_loop(
+                lambda: self.stage.latch_fault(a, why))
         self._pending: list[Displacement | None] = [None] * n
-        for i, a in enumerate(self.axes):
-            self.create_subscription(Displacement, f'{a}/displacement',
-                                     lambda msg, i=i: self._on_displacement(i, msg), DATA_QOS)
-        self._setpoints = PolledReader(self, StageSetpoint, 'setpoint', SETPOINT_QOS)
+        self._setpoints: PolledReader | None = None
+        self._setpoint_refusal = ''
+        if self.external:
+            self.create_subscription(StageSetpoint, 'setpoint', self._on_setpoint_external,
+                                     SETPOINT_QOS)
+        else:
+            for i, a in enumerate(self.axes):
+                self.create_subscription(Displacement, f'{a}/displacement',
+                                         lambda msg, i=i: self._on_displacement(i, msg),
+                                         DATA_QOS)
+            self._setpoints = PolledReader(self, StageSetpoint, 'setpoint', SETPOINT_QOS)
         self.create_service(StartScan, '~/start_scan', self._on_start_scan)
         self.create_service(Trigger, '~/reset_fault', self._on_reset)
         self.pub_batch = self.create_publisher(StageStateBatch, 'state_batch', BATCH_QOS)
@@ -94,8 +111,29 @@ class StageNode(Node):
         steady = rclpy.clock.Clock(clock_type=rclpy.clock.ClockType.STEADY_TIME)
         self.create_timer(1.0, self._publish_diagnostics, clock=steady)
         self.get_logger().info(f'stage of axes {", ".join(self.axes)} at {self.rate_hz:g} Hz, '
-                               'lockstep; axis nodes ' +
+                               + ('stepped by the fast loop' if self.external else 'lockstep')
+                               + '; axis nodes ' +
                                ', '.join(f'{ns}/{a}/compensation' for a in self.axes))
+
+    def attach_runner(self, runner: 'StageRunner') -> None:
+        """The fast loop that steps this stage (``piezo_runtime.stage_host``)."""
+        self.runner = runner
+
+    def _in_loop(self, fn: Callable[[], T]) -> T:
+        """``fn()`` where it cannot race a step: between two ticks of the fast loop, or here
+        (lockstep: the steps run on this executor)."""
+        return self.runner.call(fn) if self.runner is not None else fn()
+
+    def stage_fault_reason(self) -> str:
+        """The stage's fault, '' if none. On the fast loop the first axis whose own reason
+        (not one spread from another axis) is latched names it."""
+        if not self.external:
+            return self.stage.fault_reason
+        reasons = [loop.fault_reason for loop in self.stage.loops]
+        for a, r in zip(self.axes, reasons):
+            if r and not r.startswith('axis '):
+                return f'axis {a}: {r}'
+        return next((r for r in reasons if r), '')
 
     # ---------------------------------------------------------------- parameters
     def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
@@ -130,6 +168,7 @@ class StageNode(Node):
 
     def _step(self, k: int) -> None:
         t0 = time.perf_counter()
+        assert self._setpoints is not None, 'lockstep'
         sp = self._setpoints.take()
         if sp is not None:
             self._on_setpoint(sp)
@@ -151,20 +190,41 @@ class StageNode(Node):
         self._pending = [None] * len(self.axes)
 
     def _on_setpoint(self, msg: StageSetpoint) -> None:
-        if len(msg.axes) != len(msg.positions_m):
-            why = (f'stage setpoint refused: {len(msg.axes)} axes and '
-                   f'{len(msg.positions_m)} positions')
-        elif len(set(msg.axes)) != len(msg.axes):
-            why = f'stage setpoint refused: an axis named twice in {list(msg.axes)}'
-        else:
-            why = self.stage.set_setpoints(dict(zip(msg.axes, msg.positions_m)))
+        why = _malformed(msg) or self.stage.set_setpoints(dict(zip(msg.axes, msg.positions_m)))
         if why:
             self.rejected_setpoints += 1
             self.get_logger().warn(why, throttle_duration_sec=1.0)
 
+    def _on_setpoint_external(self, msg: StageSetpoint) -> None:
+        """On the fast loop: checked here, set between two ticks (the latest wins); a
+        refusal there is logged by the next setpoint or the diagnostics."""
+        self._log_setpoint_refusal()
+        why = _malformed(msg)
+        if why:
+            self.rejected_setpoints += 1
+            self.get_logger().warn(why, throttle_duration_sec=1.0)
+            return
+        positions = dict(zip(msg.axes, msg.positions_m))
+        if self.runner is None:
+            self._set_setpoints(positions)
+        else:
+            self.runner.post(lambda: self._set_setpoints(positions))
+
+    def _set_setpoints(self, positions: dict[str, float]) -> None:
+        why = self.stage.set_setpoints(positions)
+        if why:
+            self.rejected_setpoints += 1
+            self._setpoint_refusal = why
+
+    def _log_setpoint_refusal(self) -> None:
+        why, self._setpoint_refusal = self._setpoint_refusal, ''
+        if why:
+            self.get_logger().warn(why, throttle_duration_sec=1.0)
+
     # ---------------------------------------------------------------- services
     def _reset(self) -> str:
-        reason = self.stage.reset_fault()
+        reason = self.stage_fault_reason() if self.external else ''
+        reason = self._in_loop(self.stage.reset_fault) or reason
         self._logged_fault = ''
         if reason:
             self.get_logger().info(f'stage fault cleared ({reason})')
@@ -180,7 +240,8 @@ class StageNode(Node):
                        resp: StartScan.Response) -> StartScan.Response:
         try:
             run, n = self._stage_run(req)
-            first = self.stage.start(run)
+            prepared, lead = self.stage.prepare(run)     # slow: here, not in the loop
+            first = self._in_loop(lambda: self.stage.start_prepared(run, prepared, lead))
         except (ValueError, TypeError) as exc:
             resp.success, resp.message = False, str(exc)
             return resp
@@ -242,16 +303,28 @@ class StageNode(Node):
     # ---------------------------------------------------------------- diagnostics
     def _publish_diagnostics(self) -> None:
         st = self.stage
+        reason = self.stage_fault_reason()
+        if self.external:
+            self._log_setpoint_refusal()
+            if reason != self._logged_fault:
+                self._logged_fault = reason
+                if reason:
+                    self.get_logger().error(f'stage fault: {reason}; every axis ramps to its '
+                                            'safe voltage, call ~/reset_fault to resume')
+        running = ('running' if not self.external else 'stepped by the fast loop'
+                   if self.runner is not None and self.runner.running
+                   else "waiting for every axis' driver to be active")
         self.pub_diag.publish(diagnostic_array(
-            self, 'stage', not st.fault, st.fault_reason or 'running',
+            self, 'stage', not reason, reason or running,
             {'axes': ','.join(self.axes), 'faults': st.faults,
              'rejected_stage_setpoints': self.rejected_setpoints,
-             'fault_latched': st.fault, 'fault_reason': st.fault_reason}))
+             'fault_latched': bool(reason), 'fault_reason': reason}))
 
     def destroy_node(self) -> None:
         """This node; its axis nodes are spun and destroyed beside it by its maker
         (``make_stage_nodes``)."""
-        self._setpoints.destroy()
+        if self._setpoints is not None:
+            self._setpoints.destroy()
         super().destroy_node()
 
 
@@ -300,6 +373,30 @@ class _BatchColumns:
         m.error_m, m.voltage_v, m.flags = self.error_m, self.voltage_v, self.flags
         self.i = 0
         return m
+
+
+def _malformed(msg: StageSetpoint) -> str:
+    """Why a stage setpoint cannot be read as one position per axis ('' if it can)."""
+    if len(msg.axes) != len(msg.positions_m):
+        return (f'stage setpoint refused: {len(msg.axes)} axes and '
+                f'{len(msg.positions_m)} positions')
+    if len(set(msg.axes)) != len(msg.axes):
+        return f'stage setpoint refused: an axis named twice in {list(msg.axes)}'
+    return ''
+
+
+class StageRunner(Protocol):
+    """The fast loop that steps a stage, as the stage node reaches it
+    (``piezo_runtime.stage_host.StageLoopHost``)."""
+
+    @property
+    def running(self) -> bool: ...
+
+    def call(self, fn: Callable[[], T]) -> T:
+        """``fn()`` between two ticks (here if the loop is not running); its value."""
+
+    def post(self, fn: Callable[[], object]) -> None:
+        """``fn()`` at the next tick boundary, not waited for (the latest wins)."""
 
 
 def axis_arguments(args: list[str]) -> list[str]:

@@ -330,7 +330,7 @@ class FastLoop:
         last_bin = len(hist) - 1 if hist is not None else 0
         load = self.load = LoopLoad(period, spin, clock)
         min_idle = MIN_IDLE_SHARE * period
-        self.controller.restart_stream()      # this loop counts its samples from 0
+        self._restart_streams()
         ticks = 0
         cost_sum = cost_max = 0.0
         on_ready()
@@ -372,6 +372,12 @@ class FastLoop:
             # missed), so the loop's CPU share stays below 1 - min_idle / period.
             if deadline - clock() < min_idle:
                 deadline = self._overrun(min_idle, first)
+
+    def _restart_streams(self) -> None:
+        """Every axis' controller: this loop counts its samples from 0 (a restart on
+        purpose, not a source that restarted behind the controller's back)."""
+        for ctl in self.controllers:
+            ctl.restart_stream()
 
     def _overrun(self, min_idle_s: float, first_s: float) -> float:
         """Sleep ``min_idle_s`` after a tick that overran; the next deadline (grid points

@@ -1,0 +1,312 @@
+"""The fast loop of a stage of several axes on hardware: one loop, every axis' driver.
+
+What ``run_hardware --axes x,y`` composes: one lifecycle driver node per axis
+(``/stage/<axis>/driver``: its device channel, limits, safe state), the stage node with its
+axis compensation nodes (``piezo_compensation.stage_node``), and this host, which runs one
+:class:`FastLoop` over every axis' driver core and controller in a thread of the process:
+each tick reads every ADC, steps every axis' ``ControlLoop`` on one sample index and writes
+every DAC. Each driver is given an :class:`AxisLoopHost` (what a driver node asks of its
+fast loop, ``piezo_stage_driver.loop_host``); the loop starts once every axis' driver is
+active and stops when any is deactivated (the other axes then ramp to their safe voltage:
+the stage runs with all its axes or not at all). The stage node reaches the loop through
+``call`` and ``post`` (``loop_thread``): a scan is queued on every axis between the same two
+ticks, a stage setpoint set on every axis between two ticks.
+
+Why a thread and not the loop process: the loop process carries one axis today
+(``loop_process``); a stage's loop runs here, sharing the GIL with the executor, as
+``fast_loop.process: false`` does for one axis. ``fast_loop.process`` is therefore not read
+for a stage, and the log says so.
+
+Topics: every axis' driver publishes its ``displacement`` batches and every axis' node its
+``command_voltage`` / ``controller_state`` batches (``batch_publisher``), all on the loop's
+one sample index; the stage node's ``state_batch`` carries every axis' samples together.
+"""
+
+from array import array
+from collections.abc import Callable, Sequence
+from typing import Any
+
+from piezo_interfaces.msg import StageStateBatch
+from piezo_stage_driver.loop_host import LoopHost
+
+from .batch_publisher import BatchPublisher, BatchTopics
+from .fast_loop import FastLoop, SampleRing
+from .loop_thread import LoopThread, LoopThreadError
+
+STAGE_BATCH_S = 0.005             # state_batch: every axis' samples, in messages of 5 ms
+
+
+class StageLoopHost:
+    """One fast loop for ``drivers`` (one per axis, in ``stage_node.axes`` order) and the
+    stage node's loops; attaches itself to both (module docstring)."""
+
+    def __init__(self, stage_node: Any, drivers: Sequence[Any]) -> None:
+        self.stage_node = stage_node
+        self.drivers = list(drivers)
+        self.axes = tuple(stage_node.axes)
+        if len(self.drivers) != len(self.axes):
+            raise ValueError(f'{len(self.drivers)} drivers for axes {list(self.axes)}')
+        self.hosts = [AxisLoopHost(self, i) for i in range(len(self.axes))]
+        self.fast: FastLoop | None = None
+        self.thread: LoopThread | None = None
+        self._active: list[dict[str, Any] | None] = [None] * len(self.axes)
+        self._topics: list[BatchTopics | None] = [None] * len(self.axes)
+        self._batches: list[BatchPublisher] = []
+        self._stage_batch: StageBatch | None = None
+        self._timer: Any = None
+        self._pub_stage = stage_node.pub_batch        # the stage's state_batch
+        for driver, host in zip(self.drivers, self.hosts):
+            driver.attach_runtime(host)
+        stage_node.attach_runner(self)
+
+    # ------------------------------------------------------------ what the stage node asks
+    @property
+    def running(self) -> bool:
+        return self.thread is not None and self.thread.alive
+
+    def call(self, fn: Callable[[], Any]) -> Any:
+        """``fn()`` between two ticks if the loop runs, else here (nothing steps then)."""
+        thread = self.thread
+        if thread is None or not thread.alive:
+            return fn()
+        try:
+            return thread.call(fn)
+        except LoopThreadError as exc:
+            raise ValueError(f'the stage loop: {exc}') from None
+
+    def post(self, fn: Callable[[], Any]) -> None:
+        thread = self.thread
+        if thread is None or not thread.alive:
+            fn()
+        else:
+            thread.post(fn)
+
+    # ------------------------------------------------------------ what the drivers ask
+    def axis_start(self, i: int, values: dict[str, Any]) -> str:
+        """Driver ``i`` is active: the loop starts once every driver is; '' or why not."""
+        self._active[i] = values
+        log = self.drivers[i].get_logger()
+        waiting = [a for a, v in zip(self.axes, self._active) if v is None]
+        if waiting:
+            log.info(f'axis {self.axes[i]} active: the stage loop starts once the drivers of '
+                     f'{", ".join(waiting)} are active too')
+            return ''
+        why = self._start(values)
+        if why:
+            self._active[i] = None
+        return why
+
+    def _start(self, values: dict[str, Any]) -> str:
+        cores = [d.core for d in self.drivers]
+        rates = {c.cfg.rate_hz for c in cores}
+        if len(rates) != 1:
+            return f'every axis of a stage runs at one rate: the drivers have {sorted(rates)} Hz'
+        rate = rates.pop()
+        stage = self.stage_node.stage
+        fast = FastLoop(cores, stage.loops, rate, ring=[SampleRing() for _ in self.axes],
+                        spin_s=float(values['fast_loop.spin_us']) * 1e-6,
+                        gil_switch_interval_s=float(
+                            values['fast_loop.gil_switch_interval_us']) * 1e-6,
+                        axes=self.axes)
+        try:
+            self.thread = LoopThread(fast, int(values['fast_loop.priority']),
+                                     bool(values['fast_loop.lock_memory']))
+        except LoopThreadError as exc:
+            return f'the stage loop did not start: {exc}'
+        self.fast = fast
+        for node, loop in zip(self.stage_node.axis_nodes, stage.loops):
+            node.use_loop(LoopInThread(loop, thread=self.thread))
+        self._start_batches(values, rate)
+        return ''
+
+    def _start_batches(self, values: dict[str, Any], rate: float) -> None:
+        fast = self.fast
+        assert fast is not None
+        ts = 1.0 / rate
+        every = max(1, round(rate / float(values['batch.per_sample_rate_hz'])))
+        per_batch = max(1, round(rate / float(values['batch.rate_hz'])))
+        quiet_s = min(40e-6, 0.4 * ts)       # a publish holds the GIL: between two ticks
+        self._batches = []
+        for i, (driver, node) in enumerate(zip(self.drivers, self.stage_node.axis_nodes)):
+            if self._topics[i] is None:      # made once: a restarted loop keeps its writers
+                self._topics[i] = BatchTopics(driver, driver.displacement_publisher, node)
+            topics = self._topics[i]
+            assert topics is not None
+            self._batches.append(BatchPublisher(
+                driver, topics, fast.rings[i], ts, every,
+                before_publish=lambda: fast.wait_quiet(quiet_s),
+                fault_reason=self.stage_node.stage_fault_reason, samples_per_batch=per_batch))
+        self._stage_batch = StageBatch(fast.rings, self.axes, ts,
+                                       max(1, round(STAGE_BATCH_S * rate)))
+        node = self.drivers[0]
+        self._timer = node.create_timer(1.0 / float(values['batch.rate_hz']), self.publish,
+                                        clock=node.steady_clock)
+        report = '; '.join(fast.realtime_report)
+        self.stage_node.get_logger().info(
+            f'stage loop at {rate:g} Hz for axes {", ".join(self.axes)} in a thread of this '
+            f'process (every ADC -> every controller -> every DAC on one tick); {report}; '
+            'fast_loop.process is not read for a stage (the loop process carries one axis)')
+
+    def axis_stop(self, i: int) -> None:
+        """Driver ``i`` stops (deactivate, cleanup, exit): the loop stops before its ramp;
+        every other active axis ramps to its safe voltage now."""
+        self._active[i] = None
+        if self.thread is None:
+            return
+        self.thread.stop()
+        self.thread = None
+        for node, loop in zip(self.stage_node.axis_nodes, self.stage_node.stage.loops):
+            node.use_loop(loop)
+        self.publish(final=True)
+        if self._timer is not None:
+            self.drivers[0].destroy_timer(self._timer)
+            self._timer = None
+        fast = self.fast
+        for j, driver in enumerate(self.drivers):
+            core = driver.core
+            if j != i and core is not None and core.state == 'active':
+                core.ramp_to_safe()
+        self.stage_node.get_logger().warn(
+            f'stage loop stopped after {fast.k if fast else 0} samples (axis {self.axes[i]} '
+            'stopped); the other axes ramped to their safe voltage and resume when every '
+            'axis is active again')
+
+    # ------------------------------------------------------------ on the executor
+    def publish(self, final: bool = False) -> None:
+        for b in self._batches:
+            b.publish(final)
+        if self._stage_batch is not None and self._pub_stage.get_subscription_count():
+            stamp = self.stage_node.get_clock().now().to_msg()
+            for m in self._stage_batch.messages(final):
+                m.header.stamp = stamp
+                if self.fast is not None:
+                    self.fast.wait_quiet(40e-6)
+                self._pub_stage.publish(m)
+        fast = self.fast
+        if fast is None:
+            return
+        for node, reports in zip(self.stage_node.axis_nodes, fast.axis_learning_reports):
+            while reports:
+                node.publish_learning_report(reports.popleft())
+
+    def diagnostics(self) -> dict[str, Any]:
+        fast = self.fast
+        if fast is None or not self.running:
+            return {}
+        values: dict[str, Any] = dict(fast.load_figures())
+        values.update(fast_loop=True, fast_loop_exceptions=fast.exceptions,
+                      stage_axes=','.join(self.axes), realtime='; '.join(fast.realtime_report),
+                      fast_loop_process=False)
+        if self._batches:
+            values.update(batch_samples_published=sum(b.published for b in self._batches),
+                          batch_samples_lost=sum(b.lost for b in self._batches))
+        return values
+
+
+class LoopInThread:
+    """An axis node's ``ControlLoop`` while the stage loop steps it: what changes the run or
+    the fault (a trajectory started or stopped, new settings, a fault latched or reset) is
+    carried out between two ticks (``LoopThread.call``), so a run starts on the sample the
+    node answers with; everything else (reads, the setpoint: one assignment) goes straight
+    to the loop. Why: a run queued from the executor while the loop steps could start a few
+    samples after the index it was given (seen: 3 of 18 000 samples of an identification
+    run missing from the bag)."""
+
+    BETWEEN_TICKS = frozenset({'start_trajectory', 'start_prepared', 'stop_trajectory',
+                               'request', 'latch_fault', 'reset_fault'})
+
+    def __init__(self, loop: Any, thread: Any) -> None:
+        self._loop, self._thread = loop, thread
+
+    def __getattr__(self, name: str) -> Any:
+        attr = getattr(self._loop, name)
+        if name not in self.BETWEEN_TICKS:
+            return attr
+        thread = self._thread
+
+        def between_ticks(*args: Any, **kwargs: Any) -> Any:
+            if not thread.alive:
+                return attr(*args, **kwargs)
+            try:
+                return thread.call(lambda: attr(*args, **kwargs))
+            except LoopThreadError as exc:
+                raise ValueError(f'the stage loop: {exc}') from None
+        return between_ticks
+
+
+class AxisLoopHost:
+    """What axis ``i``'s driver node asks of its fast loop (``LoopHost``): the stage's."""
+
+    def __init__(self, stage: StageLoopHost, i: int) -> None:
+        self.stage, self.i = stage, i
+
+    @property
+    def running(self) -> bool:
+        return self.stage.running
+
+    @property
+    def schedule(self) -> Any:
+        fast = self.stage.fast
+        return fast.schedule if fast is not None and self.stage.running else None
+
+    def start(self, values: dict[str, Any]) -> str:
+        return self.stage.axis_start(self.i, values)
+
+    def stop(self) -> None:
+        self.stage.axis_stop(self.i)
+
+    def diagnostics(self) -> dict[str, Any]:
+        return self.stage.diagnostics()
+
+
+class StageBatch:
+    """``state_batch`` messages from every axis' ring, ``n`` samples per axis each, all
+    axes on the same sample indices (the loop writes every ring on every tick)."""
+
+    def __init__(self, rings: Sequence[SampleRing], axes: Sequence[str], period_s: float,
+                 n: int) -> None:
+        self.rings, self.axes, self.period_s, self.n = list(rings), list(axes), period_s, n
+        self.next = 0
+        self.lost = 0
+
+    def messages(self, final: bool = False) -> list[StageStateBatch]:
+        out = []
+        end = min(r.written for r in self.rings)
+        while end - self.next >= self.n or (final and end > self.next):
+            count = min(self.n, end - self.next)
+            cols = []
+            for r in self.rings:
+                first, lost, c = r.read(self.next, count)
+                if lost:                       # overwritten before it was read: skip ahead
+                    self.lost += lost
+                    self.next = first
+                    break
+                cols.append(c)
+            else:
+                out.append(self._message(cols, count))
+                self.next += count
+        return out
+
+    def _message(self, cols: list[dict[str, array]], n: int) -> StageStateBatch:
+        m = StageStateBatch()
+        m.header.frame_id = 'stage'
+        m.first_sample_index = self.next
+        m.period_s = self.period_s
+        m.axes = self.axes
+        m.samples_per_axis = n
+        run_id, ref, meas, err, volt, flags = (array('I'), array('d'), array('d'), array('d'),
+                                               array('d'), array('B'))
+        for c in cols:
+            run_id.extend(c['run_id'])
+            ref.extend(c['reference_m'])
+            meas.extend(c['position_m'])
+            err.extend(c['error_m'])
+            volt.extend(c['voltage_v'])
+            flags.extend(c['flags'])
+        m.run_id, m.reference_m, m.measured_m = run_id, ref, meas
+        m.error_m, m.voltage_v, m.flags = err, volt, flags
+        return m
+
+
+# What a driver node asks of its host, checked by mypy (as host.LOOP_HOSTS)
+AXIS_HOSTS: tuple[type[LoopHost], ...] = (AxisLoopHost,)
