@@ -10,7 +10,7 @@ VENV := .venv
 VPY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 BUILD_STAMP := install/.built
-# The venv is the ROS underlay (README "Set-up"): ament and CMake find the Jazzy wheels' share/ there.
+# The venv is the ROS underlay (README "Two commands"): ament and CMake find the Jazzy wheels' share/ there.
 ROS_ENV := PATH="$(CURDIR)/$(VENV)/bin:$$PATH" AMENT_PREFIX_PATH="$(CURDIR)/$(VENV)" \
 	CMAKE_PREFIX_PATH="$(CURDIR)/$(VENV)" PYTHONWARNINGS=ignore::DeprecationWarning:setuptools
 # What a user sources in a shell (README): the venv underlay + install/setup.bash.

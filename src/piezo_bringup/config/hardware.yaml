@@ -1,6 +1,6 @@
 # Real stage: lifecycle driver on a Linux IIO DAC/ADC + compensation on the wall clock, the
 # fast loop (read ADC -> control -> write DAC) in a process of its own under SCHED_FIFO, the
-# nodes publishing every sample in batches (README "The fast loop").
+# nodes publishing every sample in batches (docs/guide.md "The fast loop").
 # rate_hz 10000: the highest rate that meets `make bench`'s target on the 2-core development
 # VM (missed ticks within 2x a bare sleep-and-spin loop's at the same priority, no recorded
 # sample lost, one command per sample, on the fake and the simulated backends; docs/
@@ -16,7 +16,7 @@
 # ~100 ms under load, which 0.05 s counted as a lost stream.
 # The hysteresis and PI values are the node defaults (the simulated stage's): identify yours
 # with the graph running, `ros2 run piezo_bringup identify_stage --out my_stage --load`
-# (README "Identifying your own stage"); then start with
+# (docs/guide.md "Identifying your own stage"); then start with
 # `ros2 launch piezo_bringup hardware.launch.py stage_file:=my_stage/stage.yaml`, or a second
 # `run_hardware --params-file my_stage/stage.yaml` (later files override), or load it into a
 # running node with `ros2 param load /compensation my_stage/stage.yaml`. The driver refuses to

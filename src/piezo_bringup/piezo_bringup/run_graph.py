@@ -3,7 +3,7 @@
 Reads the same parameter YAML as the launch files (``--params-file``), applies a namespace
 (``--namespace /x``; repeat it for several stages side by side in one process: each stage
 gets its own sim, compensation, parameters and ``<ns>/clock``). One process is the fastest
-graph here (~11 700 round trips/s on EventsExecutor, README "Benchmarks"); messages still go
+graph here (~11 700 round trips/s on EventsExecutor, docs/measurements.md); messages still go
 through the middleware, so every topic can be echoed and recorded from outside.
 
     ros2 run piezo_bringup run_graph --params-file config/sim.yaml

@@ -5,7 +5,7 @@
      only to each other. Generate keys with:
        ros2 security create_keystore keys
        ros2 security create_permission keys /piezo/compensation policy.xml   (one per enclave)
-     README "Security" has the full recipe. -->
+     docs/guide.md "Security" has the full recipe. -->
 <policy version="0.2.0"
         xmlns:xi="http://www.w3.org/2001/XInclude">
   <enclaves>

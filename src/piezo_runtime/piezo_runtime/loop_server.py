@@ -239,7 +239,7 @@ def run_summary(run: TrajectoryRun) -> RunSummary:
 
 
 def _child_main(sock_fd: int, mem_fd: int, parent_pid: int) -> None:
-    """Entry of the loop process (``python -m piezo_runtime.loop_process``)."""
+    """Entry of the loop process (``python -m piezo_runtime.loop_server``)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C: the node stops us, in order
     libc = _libc()
     if libc is not None:

@@ -53,5 +53,5 @@ class QosWatch:
             self._node.get_logger().error(
                 f"'{topic}': a publisher with incompatible QoS was refused (policy id "
                 f'{status.last_policy_kind}); ours is reliable, volatile, keep-last '
-                '(README "Topics and QoS")')
+                '(docs/guide.md "Topics and QoS")')
         return SubscriptionEventCallbacks(incompatible_qos=on_incompatible)

@@ -1,4 +1,4 @@
-"""The one QoS factory of the stage graph (README "Topics and QoS").
+"""The one QoS factory of the stage graph (docs/guide.md "Topics and QoS").
 
 Every topic is reliable, volatile and keep-last: reliable so that lockstep never loses a
 sample; volatile and keep-last so that ``ros2 topic echo`` and ``ros2 bag record`` with

@@ -9,7 +9,7 @@ To add a backend (an NI-DAQmx card, a serial amplifier, ...): subclass :class:`B
 implement the five methods, and give a factory ``(params) -> Backend`` as an entry point of
 the group ``piezo_stage_driver.backends`` in your package's setup.py (``sim`` is one, in
 piezo_sim), or :func:`register` it in a process you start yourself; the driver's ``backend``
-parameter then selects it by name. See the README, "Adding a backend".
+parameter then selects it by name. See docs/guide.md, "Adding a backend".
 """
 
 import abc
