@@ -2,6 +2,18 @@
 
 import math
 import os
+import time
+
+
+def wait_for(predicate, timeout_s=30.0, every_s=0.01):
+    """Poll ``predicate`` until it holds or ``timeout_s`` passes; whether it held (tests
+    wait for a condition with a deadline, never a fixed sleep)."""
+    t_end = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() > t_end:
+            return False
+        time.sleep(every_s)
+    return True
 
 
 def make_iio_tree(root, dac_code=0, adc_code=0, scale=True):

@@ -7,13 +7,12 @@ import signal
 import subprocess
 import sys
 import threading
-import time
 
 import numpy as np
 import pytest
 
 from conftest import installed_executable
-from driver_util import close_hardware_nodes, make_iio_tree, read_code
+from driver_util import close_hardware_nodes, make_iio_tree, read_code, wait_for
 from piezo_compensation.core.control_loop import ControlLoop
 from piezo_compensation.core.parameters import default_values, settings_from_values
 from piezo_runtime.fast_loop import FAULT, FastLoop, SampleRing
@@ -26,14 +25,6 @@ HW_YAML = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__)
                        'piezo_bringup', 'config', 'hardware.yaml')
 
 
-def _wait_for(predicate, timeout_s=30.0):
-    """Poll ``predicate`` until it holds or ``timeout_s`` passes; whether it held."""
-    t_end = time.monotonic() + timeout_s
-    while not predicate():
-        if time.monotonic() > t_end:
-            return False
-        time.sleep(0.01)
-    return True
 
 
 def _loop(setpoint_m=20e-6):
@@ -72,7 +63,7 @@ def test_every_tick_reads_steps_and_writes_and_the_ring_holds_every_sample():
     fl = FastLoop(core, ctl, RATE, ring=SampleRing(1 << 14), priority=0)
     writes_before = len(backend.log)
     fl.start()
-    assert _wait_for(lambda: fl.k > 2500), f'the loop ticked {fl.k} times in 30 s'
+    assert wait_for(lambda: fl.k > 2500), f'the loop ticked {fl.k} times in 30 s'
     fl.stop()
     n = fl.k
     assert n > 2500 and not fl.running and fl.exceptions == 0
@@ -119,7 +110,7 @@ def test_an_exception_in_a_tick_latches_the_fault_and_the_loop_ramps_to_safe():
 
     fl = FastLoop(core, Failing(loop), RATE, priority=0)
     fl.start()
-    assert _wait_for(lambda: fl.k > 1500 and core.voltage_v == 0.0), \
+    assert wait_for(lambda: fl.k > 1500 and core.voltage_v == 0.0), \
         f'{fl.k} ticks, DAC at {core.voltage_v} V'
     fl.stop()
     assert fl.exceptions == 1 and 'boom' in core.fault_reason     # k 300 only

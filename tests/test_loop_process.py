@@ -8,13 +8,12 @@ import signal
 import subprocess
 import sys
 import textwrap
-import time
 from dataclasses import dataclass
 
 import numpy as np
 import pytest
 
-from driver_util import check_invariants, make_iio_tree, read_code
+from driver_util import check_invariants, make_iio_tree, read_code, wait_for
 from piezo_compensation.core.control_loop import ControlLoop, TrajectorySpec
 from piezo_compensation.core.parameters import default_values, settings_from_values
 from piezo_runtime.loop_process import LoopOptions, LoopProcess
@@ -55,12 +54,7 @@ def _start(backend=None, **extra):
 
 
 def _wait(pred, timeout_s=5.0):
-    t_end = time.monotonic() + timeout_s
-    while time.monotonic() < t_end:
-        if pred():
-            return True
-        time.sleep(0.02)
-    return False
+    return wait_for(pred, timeout_s, every_s=0.02)
 
 
 def _ended(pid):

@@ -8,14 +8,20 @@ import subprocess
 import sys
 
 
+def _soak(module, max_faults, fault_every_s):
+    """The soak ``module`` until ``max_faults`` faults (150 s at most): its output and its
+    summary line."""
+    out = subprocess.run([sys.executable, '-u', '-m', f'piezo_bringup.{module}', '--duration-s',
+                          '150', '--max-faults', str(max_faults), '--fault-every-s',
+                          str(fault_every_s), '--report-every-s', '30'],
+                         capture_output=True, text=True, timeout=300)
+    return out, out.stdout.strip().splitlines()[-1]
+
+
 def test_short_soak_detects_and_recovers_every_fault():
     # six faults (one of each kind), however long this machine takes for them (a fixed 20 s
     # gave 4 on a loaded machine); 150 s at most
-    out = subprocess.run([sys.executable, '-u', '-m', 'piezo_bringup.soak', '--duration-s',
-                          '150', '--max-faults', '6', '--fault-every-s', '1.5',
-                          '--report-every-s', '30'],
-                         capture_output=True, text=True, timeout=300)
-    summary = out.stdout.strip().splitlines()[-1]
+    out, summary = _soak('soak', 6, 1.5)
     m = re.search(r'faults injected (\d+) detected (\d+) recovered (\d+)\s+invariant breaks '
                   r'(\d+)\s+DAC writes checked (\d+) \(unchecked (\d+)\)\s+index gaps (\d+)',
                   summary)
@@ -30,11 +36,7 @@ def test_short_soak_detects_and_recovers_every_fault():
 def test_short_stage_soak_detects_and_recovers_a_fault_of_each_kind_on_each_axis():
     """The two-axis stage soak, 4 faults: each kind once, on x and y in turn (the two
     others' turns come in a longer soak: ``make soak``)."""
-    out = subprocess.run([sys.executable, '-u', '-m', 'piezo_bringup.soak_stage', '--duration-s',
-                          '150', '--max-faults', '4', '--fault-every-s', '1.0',
-                          '--report-every-s', '30'],
-                         capture_output=True, text=True, timeout=300)
-    summary = out.stdout.strip().splitlines()[-1]
+    out, summary = _soak('soak_stage', 4, 1.0)
     m = re.search(r'samples checked (\d+)\s+faults injected (\d+) detected (\d+) recovered '
                   r'(\d+)\s+invariant breaks (\d+)\s+index gaps (\d+)', summary)
     assert m, out.stdout + out.stderr[-2000:]

@@ -2,12 +2,14 @@
 one sample index and writes every DAC; one fault for the stage (M1, M2, M6, M8 on the wall
 clock); the wall-clock stage gives the lockstep run's figures."""
 
+import contextlib
 import math
 import time
 
 import numpy as np
 import pytest
 
+from driver_util import wait_for
 from piezo_bringup.stage_wall_clock import WallClockStage
 from piezo_compensation.core.control_loop import ControlLoop
 from piezo_compensation.core.parameters import default_values, settings_from_values
@@ -25,13 +27,6 @@ SIM_RATE = 5000.0              # the wall-clock stage's (the simulated plant in 
 AXES = ('x', 'y')
 
 
-def _wait_for(predicate, timeout_s=30.0):
-    t_end = time.monotonic() + timeout_s
-    while not predicate():
-        if time.monotonic() > t_end:
-            return False
-        time.sleep(0.01)
-    return True
 
 
 def _values(rate_hz, lockstep=False):
@@ -79,7 +74,7 @@ def test_every_tick_reads_steps_and_writes_every_axis_on_one_sample_index():
     fl = FastLoop(cores, ctls, RATE, ring=[SampleRing(1 << 14) for _ in AXES], axes=AXES)
     writes0 = [len(b.log) for b in backends]
     fl.start()
-    assert _wait_for(lambda: fl.k > 3000), f'{fl.k} ticks in 30 s'
+    assert wait_for(lambda: fl.k > 3000), f'{fl.k} ticks in 30 s'
     fl.stop()
     n = fl.k
     assert ctls[0].ks == ctls[1].ks == list(range(n)), 'both axes stepped on every index'
@@ -92,15 +87,24 @@ def test_every_tick_reads_steps_and_writes_every_axis_on_one_sample_index():
     np.testing.assert_array_equal(t[0], t[1]), 'one tick time for both axes'
 
 
-def test_m1_m2_a_fault_on_one_axis_takes_every_axis_to_safe_and_one_reset_clears_it():
+@contextlib.contextmanager
+def _moving_fake_stage():
+    """The fake stage's loop started, every axis away from 0 V; stopped at the end."""
     backends, cores = _fake_stage()
     loops = _loops()
     fl = FastLoop(cores, loops, RATE, ring=[SampleRing(1 << 14) for _ in AXES], axes=AXES)
     fl.start()
     try:
-        assert _wait_for(lambda: min(c.voltage_v for c in cores) > 1.0)
+        assert wait_for(lambda: min(c.voltage_v for c in cores) > 1.0)
+        yield backends, cores, loops
+    finally:
+        fl.stop()
+
+
+def test_m1_m2_a_fault_on_one_axis_takes_every_axis_to_safe_and_one_reset_clears_it():
+    with _moving_fake_stage() as (backends, cores, loops):
         backends[1].adc_mode = 'nan'              # y's ADC gives NaN: y's driver faults
-        assert _wait_for(lambda: all(c.voltage_v == 0.0 for c in cores)), \
+        assert wait_for(lambda: all(c.voltage_v == 0.0 for c in cores)), \
             [c.voltage_v for c in cores]
         assert 'ADC readings in a row rejected' in cores[1].fault_reason
         assert loops[1].fault          # its own supervisor or the driver's, the same tick
@@ -108,30 +112,21 @@ def test_m1_m2_a_fault_on_one_axis_takes_every_axis_to_safe_and_one_reset_clears
             assert owner.fault_reason.startswith('axis y: '), owner.fault_reason
         backends[1].adc_mode = 'normal'
         loops[0].reset_fault()                     # x's controller: the stage's reset
-        assert _wait_for(lambda: not any(c.fault for c in cores) and
+        assert wait_for(lambda: not any(c.fault for c in cores) and
                          not any(loop.fault for loop in loops))
-        assert _wait_for(lambda: min(c.voltage_v for c in cores) > 1.0), 'both resumed'
-    finally:
-        fl.stop()
+        assert wait_for(lambda: min(c.voltage_v for c in cores) > 1.0), 'both resumed'
 
 
 def test_m8_a_dac_that_fails_on_one_axis_takes_every_axis_to_safe():
-    backends, cores = _fake_stage()
-    loops = _loops()
-    fl = FastLoop(cores, loops, RATE, ring=[SampleRing(1 << 14) for _ in AXES], axes=AXES)
-    fl.start()
-    try:
-        assert _wait_for(lambda: min(c.voltage_v for c in cores) > 1.0)
+    with _moving_fake_stage() as (backends, cores, loops):
         backends[0].write_failures = 10 ** 6       # x's DAC stops answering
-        assert _wait_for(lambda: cores[1].voltage_v == 0.0 and loops[1].fault)
+        assert wait_for(lambda: cores[1].voltage_v == 0.0 and loops[1].fault)
         assert loops[1].fault_reason.startswith('axis x: driver: '), loops[1].fault_reason
         assert cores[0].fault and cores[0].n.failed_writes >= 1
         # y's DAC ramped to safe within its slew limit (the limiter's rule, every write)
         volts = np.asarray([w[1] for w in backends[1].log]) * 15.0
         step = np.abs(np.diff(volts)).max()
         assert step <= cores[1].cfg.limits.slew_rate_v_per_s / RATE * 1.001 + 15.0 * 10 / 65535
-    finally:
-        fl.stop()
 
 
 def _stage_params():
