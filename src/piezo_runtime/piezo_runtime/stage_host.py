@@ -108,6 +108,9 @@ class StageLoopHost:
                         gil_switch_interval_s=float(
                             values['fast_loop.gil_switch_interval_us']) * 1e-6,
                         axes=self.axes)
+        # a simulated stage advances one sample per tick (its plant is in the tick: two axes
+        # near 50 us here): a rate beyond what fits delays it, never changes its samples
+        fast.enforce_fit = not all(c.backend.paced_by_writes for c in cores)
         try:
             self.thread = LoopThread(fast, int(values['fast_loop.priority']),
                                      bool(values['fast_loop.lock_memory']))
@@ -141,7 +144,10 @@ class StageLoopHost:
         node = self.drivers[0]
         self._timer = node.create_timer(1.0 / float(values['batch.rate_hz']), self.publish,
                                         clock=node.steady_clock)
-        report = '; '.join(fast.realtime_report)
+        report = '; '.join(fast.realtime_report) + ('' if fast.enforce_fit else
+                                                     '; a simulated stage paced by the '
+                                                     'loop: its rate is not refused, its '
+                                                     'missed ticks are counted')
         self.stage_node.get_logger().info(
             f'stage loop at {rate:g} Hz for axes {", ".join(self.axes)} in a thread of this '
             f'process (every ADC -> every controller -> every DAC on one tick); {report}; '
@@ -166,10 +172,14 @@ class StageLoopHost:
             core = driver.core
             if j != i and core is not None and core.state == 'active':
                 core.ramp_to_safe()
+        k = fast.k if fast is not None else 0
+        missed = fast.missed(fast.clock()) if fast is not None else 0
+        lost = sum(b.lost for b in self._batches)
         self.stage_node.get_logger().warn(
-            f'stage loop stopped after {fast.k if fast else 0} samples (axis {self.axes[i]} '
-            'stopped); the other axes ramped to their safe voltage and resume when every '
-            'axis is active again')
+            f'stage loop stopped (axis {self.axes[i]} stopped) after {k} samples, '
+            f'{missed} grid points missed ({100.0 * missed / max(1, k + missed):.2f} %), '
+            f'{lost} samples lost from the batches; the other axes ramped to their safe '
+            'voltage and resume when every axis is active again')
 
     # ------------------------------------------------------------ on the executor
     def publish(self, final: bool = False) -> None:

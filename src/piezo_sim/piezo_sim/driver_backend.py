@@ -23,6 +23,7 @@ from .plant import PiezoStagePlant, PlantOutput, PlantParams
 
 
 class SimBackend(FullScaleBackend):
+    paced_by_writes = True           # the plant advances one sample per DAC write
     def __init__(self, rate_hz: float, dac_bits: int = 16, dac_full_scale_v: float = 10.0,
                  adc_bits: int = 16, adc_full_scale_v: float = 10.0,
                  amplifier_gain: float = 15.0, sensor_gain_m_per_v: float = 7.5e-6,

@@ -57,6 +57,8 @@ class SimStageChannel(FullScaleBackend):
     """One axis of a :class:`SimStage`: its DAC (piezo volts / amplifier gain) and its
     strain gauge's ADC, quantised as the axis' plant parameters say."""
 
+    paced_by_writes = True          # the stage moves when every channel has written
+
     def __init__(self, stage: SimStage, index: int) -> None:
         p = stage.plant.p.plants[index]
         super().__init__(p.dac_bits, p.dac_full_scale_v, p.adc_bits, p.adc_full_scale_v)

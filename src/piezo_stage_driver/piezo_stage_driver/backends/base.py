@@ -33,6 +33,10 @@ class BackendError(RuntimeError):
 class Backend(abc.ABC):
     dac: LinearConverter      # of the output channel, set by open()
     adc: LinearConverter      # of the input channel, set by open()
+    # True for a simulated device that advances one sample per write (no clock of its own):
+    # a tick the loop misses delays its run without changing its samples, so a loop on it
+    # may run beyond the rate that fits this machine (counted, not refused)
+    paced_by_writes = False
 
     @abc.abstractmethod
     def open(self) -> None:
