@@ -70,7 +70,8 @@ def test_a_raster_on_the_hardware_stage_starts_both_axes_on_one_sample(xy_hardwa
 
 def test_one_fault_for_the_hardware_stage_named_by_its_axis_and_one_reset(tmp_path):
     """A DAC of y that fails: every axis' driver and controller latch, both DACs ramp to
-    their safe voltage, the stage's reason names y; one reset (x's node) clears the stage."""
+    their safe voltage, the stage's reason names y; one reset (x's node) clears the stage.
+    One driver deactivated stops the stage with every axis safe; activated, it resumes."""
     import time
 
     import rclpy
@@ -117,6 +118,15 @@ def test_one_fault_for_the_hardware_stage_named_by_its_axis_and_one_reset(tmp_pa
         wait(lambda: not any(d.core.fault for d in drivers) and
              not any(lp.fault for lp in stage.stage.loops), 'every owner reset')
         wait(lambda: all(d.core.voltage_v > 20.0 for d in drivers), 'back at the setpoint')
+        # x deactivated: the stage stops, y ramps to its safe voltage too; x active again:
+        # the stage resumes at its setpoint
+        drivers[0].trigger_deactivate()
+        assert not stage.runner.running
+        assert all(abs(d.core.voltage_v) < 1e-9 for d in drivers), \
+            [d.core.voltage_v for d in drivers]
+        drivers[0].trigger_activate()
+        wait(lambda: stage.runner.running, 'stage loop again')
+        wait(lambda: all(d.core.voltage_v > 20.0 for d in drivers), 'the setpoint again')
     finally:
         for d in drivers:
             write_safe_voltage_at_exit(d, [])
