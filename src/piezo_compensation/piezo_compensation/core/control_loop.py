@@ -21,191 +21,23 @@ latched one, so the caller can log it once.
 
 import math
 from collections import deque
-from dataclasses import dataclass, field, replace
-from typing import Any
 
 import numpy as np
-from piezo_common.flags import FAULT, OPEN_LOOP, POSITION_LIMITED, SLEW_LIMITED, VOLTAGE_SATURATED
 
-from . import feedforward, learning, trajectories
-from .chain import ChainConfig, CompensationChain
-from .learning import LearningSettings, LearningStore, PeriodicLearner, PeriodReport
-from .snapshots import LoopSnapshot, RunState
-from .supervision import LoopSupervisor, SupervisorLimits
+from . import feedforward, learning
+from .chain import CompensationChain
+from .learning import LearningStore, PeriodicLearner, PeriodReport
+from .loop_runs import PreparedRun, TrajectoryRun, TrajectorySpec, learning_chain, prepare_run
+from .loop_settings import LoopSettings
+from .snapshots import LoopSnapshot
+from .step_record import LoopCounters, StepRecord
+from .supervision import LoopSupervisor
+
+# The loop's vocabulary, defined in the modules above and used with it everywhere
+__all__ = ['ControlLoop', 'LoopCounters', 'LoopSettings', 'PreparedRun', 'StepRecord',
+           'TrajectoryRun', 'TrajectorySpec', 'learning_chain', 'prepare_run']
 
 SETPOINT_MAX_ABS_M = 1.0        # a finite number beyond 1 m is no position of a piezo stage
-
-
-@dataclass(frozen=True)
-class LoopSettings:
-    """One validated parameter set of the loop (``parameters.settings_from_values``)."""
-
-    chain: ChainConfig
-    supervision: SupervisorLimits
-    two_dof_enabled: bool = False
-    two_dof_taps: tuple[float, ...] = (1.0,)
-    stream_preview: bool = False
-    setpoint_max_age_s: float = 1.0
-    learning: LearningSettings = field(default_factory=LearningSettings)
-
-    @property
-    def preview_active(self) -> bool:
-        """Streamed setpoints go through the preview FIR (they are delayed by P samples)."""
-        return self.two_dof_enabled and self.stream_preview and len(self.two_dof_taps) > 1
-
-
-@dataclass(frozen=True)
-class TrajectorySpec:
-    """The definition of a built-in trajectory run (the fields of ``StartTrajectory``).
-
-    Frozen and hashable: it names the run's waveform exactly.
-    """
-
-    kind: str
-    duration_s: float = 1.0
-    amplitude: float = 0.0
-    offset: float = 0.0
-    frequency_hz: float = 1.0
-    step_period_s: float = 0.01
-    levels: tuple[float, ...] = ()
-    samples: tuple[float, ...] = ()
-    seed: int = 0
-    open_loop_voltage: bool = False
-
-    def period_key(self, rate_hz: float) -> str:
-        """The key of this trajectory's period in the learning store."""
-        return learning.period_key(self.kind, self.amplitude, self.offset, self.frequency_hz,
-                                   self.samples, rate_hz)
-
-    def generate(self, rate_hz: float) -> np.ndarray:
-        """The whole waveform at ``rate_hz`` (metres, or volts for an open-loop run)."""
-        return trajectories.generate(self.kind, rate_hz, self.duration_s, self.amplitude,
-                                     self.offset, self.frequency_hz, self.step_period_s,
-                                     list(self.levels), list(self.samples), self.seed)
-
-
-@dataclass(frozen=True)
-class PreparedRun:
-    """A run's numerics that come before its first sample (``prepare_run``): the waveform and,
-    for learning, the filter from the loop model. Computed where the run is asked for; the
-    driver's loop process receives them ready-made, so it neither generates waveforms nor
-    loads scipy between two ticks. What depends on the loop's live state (the 2-DOF preview
-    from the present reference, the stored table) is added when the run starts."""
-
-    spec: TrajectorySpec
-    values: np.ndarray               # the whole run; one period of a learning run
-    learn: bool = False
-    periods: int = 0                 # learning: periods to play (0: learning.max_periods)
-    design: Any = None               # learning_design.LearningDesign of a learning run
-    # What the feedforward tracks instead of ``values`` (same length; the feedback still
-    # compares the measurement with ``values``): a stage's decoupling (``coupling.py``)
-    # takes the other axes' motion off it. None: the run's own values.
-    feedforward_reference_m: Any = None
-    # A learning run whose desired trajectory is its period repeated plus a ramp of this
-    # slope (``PeriodicLearner``: a raster's slow axis), and the range its e_rms % is of.
-    drift_m_per_sample: float = 0.0
-    range_m: float = 0.0
-
-
-def learning_chain(chain: ChainConfig) -> ChainConfig:
-    """The chain as a learning run plays it: without the lag (``CompensationChain.bypass_lag``
-    says why); its loop model is designed on this."""
-    return chain.with_(lag_enabled=False)
-
-
-def prepare_run(settings: LoopSettings, spec: TrajectorySpec, learn: bool = False,
-                periods: int = 0) -> PreparedRun:
-    """The waveform of ``spec`` at the settings' rate, and for ``learn`` one period of it
-    with its learning design; ValueError on a bad spec."""
-    rate = settings.chain.rate_hz
-    if not learn:
-        return PreparedRun(spec, spec.generate(rate))
-    if spec.open_loop_voltage:
-        raise ValueError('learning needs a closed-loop trajectory, not open-loop volts')
-    if not 0 <= periods <= 100_000:
-        raise ValueError('periods must be in 0..100000')
-    n = learning.period_samples(spec.kind, rate, spec.frequency_hz, len(spec.samples))
-    one = replace(spec, duration_s=n / rate).generate(rate)
-    # imported here, not at the top: the loop process runs this module without scipy
-    from .learning_design import learning_design
-    design = learning_design(learning_chain(settings.chain), settings.two_dof_taps,
-                             settings.two_dof_enabled, n, settings.learning)
-    return PreparedRun(spec, one, True, periods, design)
-
-
-class TrajectoryRun:
-    """A trajectory being played: its samples, start index and 2-DOF feedforward.
-
-    A learning run (``learner`` set) holds one period in ``values`` and repeats it for
-    ``n_samples``; its references come from the learner's tables.
-    """
-
-    __slots__ = ('run_id', 'spec', 'values', 'start_k', 'ff', 'open_loop', 'n_samples',
-                 'learner', 'span_m')
-
-    def __init__(self, run_id: int, spec: TrajectorySpec, values: list[float], start_k: int,
-                 ff: list[float] | None, n_samples: int | None = None,
-                 learner: PeriodicLearner | None = None) -> None:
-        self.run_id, self.spec, self.values, self.start_k = run_id, spec, values, start_k
-        self.ff = ff                  # 2-DOF feedforward per sample [m], or None
-        # read four times per sample: a plain slot, not a property through ``spec``
-        self.open_loop = spec.open_loop_voltage
-        self.n_samples = len(values) if n_samples is None else n_samples
-        self.learner = learner
-        # lowest and highest reference (or volts, open loop) asked for, before any clamp
-        self.span_m = (min(values), max(values)) if values else (0.0, 0.0)
-
-    def snapshot(self) -> RunState:
-        return RunState(self.run_id, self.spec, tuple(self.values), self.start_k,
-                        None if self.ff is None else tuple(self.ff), self.n_samples,
-                        None if self.learner is None else self.learner.snapshot())
-
-    @classmethod
-    def from_snapshot(cls, s: RunState) -> 'TrajectoryRun':
-        return cls(s.run_id, s.spec, list(s.values), s.start_k,
-                   None if s.ff_m is None else list(s.ff_m), s.n_samples,
-                   None if s.learner is None else PeriodicLearner.from_snapshot(s.learner))
-
-
-class StepRecord:
-    """What one step did (the fields of ``ControllerState``); reused every sample."""
-
-    __slots__ = ('sample_index', 'run_id', 'reference_m', 'measured_m', 'error_m',
-                 'pi_output_m', 'notch_output_m', 'voltage_v', 'open_loop',
-                 'voltage_saturated', 'slew_limited', 'position_limited', 'fault',
-                 'fault_reason', 'new_fault', 'learned_m')
-
-    def __init__(self) -> None:
-        self.sample_index = self.run_id = 0
-        self.reference_m = self.measured_m = self.error_m = 0.0
-        self.pi_output_m = self.notch_output_m = self.voltage_v = self.learned_m = 0.0
-        self.open_loop = self.voltage_saturated = self.slew_limited = False
-        self.position_limited = self.fault = self.new_fault = False
-        self.fault_reason = ''
-
-    def flags(self) -> int:
-        """The booleans as ``FLAG_BITS`` (what a batch message carries per sample)."""
-        return ((OPEN_LOOP if self.open_loop else 0)
-                | (VOLTAGE_SATURATED if self.voltage_saturated else 0)
-                | (SLEW_LIMITED if self.slew_limited else 0)
-                | (POSITION_LIMITED if self.position_limited else 0)
-                | (FAULT if self.fault else 0))
-
-
-class LoopCounters:
-    """Counters for ``/diagnostics``; plain ints, O(1) per sample."""
-
-    __slots__ = ('samples', 'missed_samples', 'duplicate_samples', 'rejected_setpoints',
-                 'rejected_samples', 'saturated_samples', 'slew_limited_samples',
-                 'position_limited_samples', 'faults')
-
-    def __init__(self) -> None:
-        self.samples = self.missed_samples = self.duplicate_samples = 0
-        self.rejected_setpoints = self.rejected_samples = self.saturated_samples = 0
-        self.slew_limited_samples = self.position_limited_samples = self.faults = 0
-
-    def as_dict(self) -> dict[str, int]:
-        return {name: getattr(self, name) for name in self.__slots__}
 
 
 class ControlLoop:
