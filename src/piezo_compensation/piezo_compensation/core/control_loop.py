@@ -22,12 +22,18 @@ latched one, so the caller can log it once.
 import math
 from collections import deque
 
-import numpy as np
-
-from . import feedforward, learning
+from . import feedforward
 from .chain import CompensationChain
 from .learning import LearningStore, PeriodicLearner, PeriodReport
-from .loop_runs import PreparedRun, TrajectoryRun, TrajectorySpec, learning_chain, prepare_run
+from .loop_runs import (
+    PreparedRun,
+    TrajectoryRun,
+    TrajectorySpec,
+    learning_chain,
+    learning_run,
+    plain_run,
+    prepare_run,
+)
 from .loop_settings import LoopSettings
 from .snapshots import LoopSnapshot
 from .step_record import LoopCounters, StepRecord
@@ -169,71 +175,17 @@ class ControlLoop:
         this loop will run with): numpy only, no waveform generation, no scipy.
         ``delay_samples``: the run starts that many samples after the next one (a stage's
         axes that start together while others play a lead-in: ``stage_loop``)."""
-        s = self.latest_settings
-        values = np.asarray(prepared.values, float)
+        start_k = self.last_k + 1 + delay_samples
         if prepared.learn:
-            run = self._learning_run(prepared, values, s)
-            run.start_k += delay_samples
-            return self._queue(run)
-        ff = None
-        source = prepared.feedforward_reference_m
-        if source is not None and (prepared.spec.open_loop_voltage or not s.two_dof_enabled
-                                   or len(source) != len(values)):
-            raise ValueError('a feedforward reference (decoupling) acts through the 2-DOF '
-                             'feedforward: it needs two_dof.enabled and a closed-loop run of '
-                             'its length')
-        if s.two_dof_enabled and not prepared.spec.open_loop_voltage:
-            c = s.chain
-            clamped = np.asarray(values if source is None else source, float).clip(
-                c.position_min_m, c.position_max_m)
-            # before the run: the present reference, shifted as the source shifts the run
-            shift = 0.0 if source is None else float(source[0]) - float(values[0])
-            ff = feedforward.apply(s.two_dof_taps, clamped,
-                                   before_m=self.chain.reference_m + shift).tolist()
-        return self._queue(TrajectoryRun(self._next_run_id, prepared.spec, values.tolist(),
-                                          self.last_k + 1 + delay_samples, ff))
-
-    def _queue(self, run: TrajectoryRun) -> TrajectoryRun:
+            key = prepared.spec.period_key(self.rate_hz)
+            run = learning_run(prepared, self.latest_settings, self._next_run_id, start_k,
+                               self.chain.reference_m, self.learning_store.get(key))
+        else:
+            run = plain_run(prepared, self.latest_settings, self._next_run_id, start_k,
+                            self.chain.reference_m)
         self._next_run_id += 1
         self._pending_run = run
         return run
-
-    def _learning_run(self, prepared: PreparedRun, one: np.ndarray, s: LoopSettings
-                      ) -> TrajectoryRun:
-        spec, ld, n = prepared.spec, prepared.design, len(one)
-        if ld is None or len(ld.filter) != n // 2 + 1:
-            raise ValueError('a learning run needs the learning design of its period')
-        key = spec.period_key(self.rate_hz)
-        stored = self.learning_store.get(key)
-        initial = np.asarray(stored.correction_m) if stored is not None \
-            and len(stored.correction_m) == n else None
-        c = s.chain
-        taps = s.two_dof_taps if s.two_dof_enabled else None
-        first_ff = None
-        # Period 0 fades in (``learning.fade_in_weights``) from the present reference where
-        # the stage already stands within the trajectory's span (held at its first point, or
-        # after a run of it); from farther away a fade over one period is a fast move the
-        # loop lags behind into the periods it learns from, so the run starts as it is
-        p = self.chain.reference_m
-        r = one.clip(c.position_min_m, c.position_max_m)
-        fade_from = p if float(r.min()) <= p <= float(r.max()) else None
-        if taps is not None:
-            # period 0 from the present reference (exact preview, the full period after it);
-            # periodic afterwards
-            u = np.zeros(n) if initial is None else \
-                initial.clip(-s.learning.max_correction_m, s.learning.max_correction_m)
-            w = learning.fade_in_weights(n)
-            r0 = r + u if fade_from is None else learning.faded(r, w, fade_from) + w * u
-            first_ff = feedforward.apply(taps, np.concatenate([r0, r + u]),
-                                         before_m=p)[:n].tolist()
-        learner = PeriodicLearner(self._next_run_id, key, one, ld.filter, s.learning, initial,
-                                  taps, first_ff, (c.position_min_m, c.position_max_m),
-                                  stored.periods if stored is not None else 0,
-                                  ld.settle_periods, prepared.drift_m_per_sample,
-                                  prepared.range_m, fade_from_m=fade_from)
-        total = (prepared.periods or s.learning.max_periods) * n
-        return TrajectoryRun(self._next_run_id, spec, one.tolist(), self.last_k + 1, None,
-                             n_samples=total, learner=learner)
 
     def stop_trajectory(self) -> None:
         """Back to the setpoint reference at the next sample."""

@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from . import learning, trajectories
+from . import feedforward, learning, trajectories
 from .chain import ChainConfig
 from .learning import PeriodicLearner
 from .loop_settings import LoopSettings
@@ -132,3 +132,66 @@ class TrajectoryRun:
         return cls(s.run_id, s.spec, list(s.values), s.start_k,
                    None if s.ff_m is None else list(s.ff_m), s.n_samples,
                    None if s.learner is None else PeriodicLearner.from_snapshot(s.learner))
+
+
+def plain_run(prepared: PreparedRun, s: LoopSettings, run_id: int, start_k: int,
+              reference_m: float) -> TrajectoryRun:
+    """The run of ``prepared`` (not learning) from sample ``start_k``, with its 2-DOF
+    feedforward computed over the whole run from the present reference ``reference_m``
+    (exact preview); ValueError if a feedforward reference (decoupling) cannot act."""
+    values = np.asarray(prepared.values, float)
+    ff = None
+    source = prepared.feedforward_reference_m
+    if source is not None and (prepared.spec.open_loop_voltage or not s.two_dof_enabled
+                               or len(source) != len(values)):
+        raise ValueError('a feedforward reference (decoupling) acts through the 2-DOF '
+                         'feedforward: it needs two_dof.enabled and a closed-loop run of '
+                         'its length')
+    if s.two_dof_enabled and not prepared.spec.open_loop_voltage:
+        c = s.chain
+        clamped = np.asarray(values if source is None else source, float).clip(
+            c.position_min_m, c.position_max_m)
+        # before the run: the present reference, shifted as the source shifts the run
+        shift = 0.0 if source is None else float(source[0]) - float(values[0])
+        ff = feedforward.apply(s.two_dof_taps, clamped, before_m=reference_m + shift).tolist()
+    return TrajectoryRun(run_id, prepared.spec, values.tolist(), start_k, ff)
+
+
+def learning_run(prepared: PreparedRun, s: LoopSettings, run_id: int, start_k: int,
+                 reference_m: float, stored: Any) -> TrajectoryRun:
+    """The learning run of ``prepared`` (one period, its design) from sample ``start_k``,
+    starting from the table ``stored`` for its period (None: from zero)."""
+    spec, ld = prepared.spec, prepared.design
+    one = np.asarray(prepared.values, float)
+    n = len(one)
+    if ld is None or len(ld.filter) != n // 2 + 1:
+        raise ValueError('a learning run needs the learning design of its period')
+    initial = np.asarray(stored.correction_m) if stored is not None \
+        and len(stored.correction_m) == n else None
+    c = s.chain
+    taps = s.two_dof_taps if s.two_dof_enabled else None
+    first_ff = None
+    # Period 0 fades in (``learning.fade_in_weights``) from the present reference where the
+    # stage already stands within the trajectory's span (held at its first point, or after
+    # a run of it); from farther away a fade over one period is a fast move the loop lags
+    # behind into the periods it learns from, so the run starts as it is
+    p = reference_m
+    r = one.clip(c.position_min_m, c.position_max_m)
+    fade_from = p if float(r.min()) <= p <= float(r.max()) else None
+    if taps is not None:
+        # period 0 from the present reference (exact preview, the full period after it);
+        # periodic afterwards
+        u = np.zeros(n) if initial is None else \
+            initial.clip(-s.learning.max_correction_m, s.learning.max_correction_m)
+        w = learning.fade_in_weights(n)
+        r0 = r + u if fade_from is None else learning.faded(r, w, fade_from) + w * u
+        first_ff = feedforward.apply(taps, np.concatenate([r0, r + u]),
+                                     before_m=p)[:n].tolist()
+    learner = PeriodicLearner(run_id, spec.period_key(c.rate_hz), one, ld.filter, s.learning,
+                              initial, taps, first_ff, (c.position_min_m, c.position_max_m),
+                              stored.periods if stored is not None else 0, ld.settle_periods,
+                              prepared.drift_m_per_sample, prepared.range_m,
+                              fade_from_m=fade_from)
+    total = (prepared.periods or s.learning.max_periods) * n
+    return TrajectoryRun(run_id, spec, one.tolist(), start_k, None, n_samples=total,
+                         learner=learner)
