@@ -79,6 +79,7 @@ class SimStageBackends:
 
     def _params(self, values):
         from piezo_compensation.tools.param_files import read_parameter_file
+        from piezo_sim.driver_backend import plant_fields
         from piezo_sim.plant import PlantParams
         from piezo_sim.stage_plant import StageParams, stage_params_from_values
 
@@ -90,14 +91,8 @@ class SimStageBackends:
             zero = tuple((0.0,) * n for _ in range(n))
             params = StageParams(tuple(self.axes), tuple(PlantParams(seed=i + 1)
                                                          for i in range(n)), zero, zero)
-        driver = dict(rate_hz=float(values['rate_hz']), dac_bits=int(values['dac.bits']),
-                      dac_full_scale_v=float(values['dac.full_scale_v']),
-                      adc_bits=int(values['adc.bits']),
-                      adc_full_scale_v=float(values['adc.full_scale_v']),
-                      amplifier_gain=float(values['amplifier.gain']),
-                      sensor_gain_m_per_v=float(values['sensor.gain_m_per_v']))
         return dataclasses.replace(params, plants=tuple(
-            dataclasses.replace(p, **driver) for p in params.plants))
+            dataclasses.replace(p, **plant_fields(values)) for p in params.plants))
 
 
 def make_stage_hardware_nodes(axes, args, namespace='/stage', backend_factory=None,

@@ -223,8 +223,8 @@ class StageNode(Node):
 
     # ---------------------------------------------------------------- services
     def _reset(self) -> str:
-        reason = self.stage_fault_reason() if self.external else ''
-        reason = self._in_loop(self.stage.reset_fault) or reason
+        reason = self.stage_fault_reason()
+        self._in_loop(self.stage.reset_fault)
         self._logged_fault = ''
         if reason:
             self.get_logger().info(f'stage fault cleared ({reason})')

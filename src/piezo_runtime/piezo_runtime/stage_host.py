@@ -118,7 +118,7 @@ class StageLoopHost:
             return f'the stage loop did not start: {exc}'
         self.fast = fast
         for node, loop in zip(self.stage_node.axis_nodes, stage.loops):
-            node.use_loop(LoopInThread(loop, thread=self.thread))
+            node.use_loop(LoopInThread(loop, between_ticks=self.call))
         self._start_batches(values, rate)
         return ''
 
@@ -225,23 +225,15 @@ class LoopInThread:
     BETWEEN_TICKS = frozenset({'start_trajectory', 'start_prepared', 'stop_trajectory',
                                'request', 'latch_fault', 'reset_fault'})
 
-    def __init__(self, loop: Any, thread: Any) -> None:
-        self._loop, self._thread = loop, thread
+    def __init__(self, loop: Any, between_ticks: Callable[[Callable[[], Any]], Any]) -> None:
+        self._loop, self._between_ticks = loop, between_ticks     # StageLoopHost.call
 
     def __getattr__(self, name: str) -> Any:
         attr = getattr(self._loop, name)
         if name not in self.BETWEEN_TICKS:
             return attr
-        thread = self._thread
-
-        def between_ticks(*args: Any, **kwargs: Any) -> Any:
-            if not thread.alive:
-                return attr(*args, **kwargs)
-            try:
-                return thread.call(lambda: attr(*args, **kwargs))
-            except LoopThreadError as exc:
-                raise ValueError(f'the stage loop: {exc}') from None
-        return between_ticks
+        call = self._between_ticks
+        return lambda *args, **kwargs: call(lambda: attr(*args, **kwargs))
 
 
 class AxisLoopHost:

@@ -86,7 +86,16 @@ class SimBackend(FullScaleBackend):
         self.faults.restore(faults)
 
 
+def plant_fields(p: Mapping[str, Any]) -> dict[str, Any]:
+    """The plant's fields the driver's parameters set (rate, converters, gains): a
+    simulated stage is the device the driver is configured for."""
+    return dict(rate_hz=float(p['rate_hz']), dac_bits=int(p['dac.bits']),
+                dac_full_scale_v=float(p['dac.full_scale_v']), adc_bits=int(p['adc.bits']),
+                adc_full_scale_v=float(p['adc.full_scale_v']),
+                amplifier_gain=float(p['amplifier.gain']),
+                sensor_gain_m_per_v=float(p['sensor.gain_m_per_v']))
+
+
 def create_backend(p: Mapping[str, Any]) -> SimBackend:
     """The entry point: the driver's parameters -> the backend."""
-    return SimBackend(float(p['rate_hz']), p['dac.bits'], p['dac.full_scale_v'], p['adc.bits'],
-                      p['adc.full_scale_v'], p['amplifier.gain'], p['sensor.gain_m_per_v'])
+    return SimBackend(**plant_fields(p))
