@@ -26,7 +26,7 @@ import numpy as np
 
 from piezo_bringup.offline_identification import identify_axis, offline_stage
 from piezo_compensation.core import learning_design
-from piezo_compensation.core.control_loop import TrajectorySpec, learning_chain
+from piezo_compensation.core.control_loop import TrajectorySpec
 from piezo_sim.offline import OfflineStage
 from piezo_sim.plant import PlantParams
 
@@ -61,7 +61,7 @@ def learn(values: dict, rate_hz: float, spec: TrajectorySpec, periods: int) -> d
     run = st.loop.start_trajectory(spec, learn=True, periods=periods)
     lr = run.learner
     n = lr.n
-    ld = learning_design.learning_design(learning_chain(st.loop.settings.chain),
+    ld = learning_design.learning_design(st.loop.settings.chain,
                                          st.loop.settings.two_dof_taps, True, n,
                                          st.loop.settings.learning)
     rec = st.run(run.n_samples)

@@ -110,9 +110,10 @@ def test_the_designer_places_the_lag_a_decade_below_the_crossover_within_the_mar
     assert s1[0] < s0[0] / 10 and s1[1] < s0[1] / 2
 
 
-def test_a_learning_run_plays_without_the_lag_and_the_lag_returns_after_it():
-    """The learning cancels the periodic error itself and did worse with the lag in the loop
-    (chain.bypass_lag); its loop model is the loop it plays, without the lag."""
+def test_a_learning_run_from_afar_plays_without_the_lag_and_the_lag_returns_after_it():
+    """Started away from its trajectory, a learning run learns on the loop without the lag
+    from its first period (the lag's tail of the start transient is no periodic error);
+    its loop model is that loop. A plain run keeps the lag."""
     from piezo_compensation.core.control_loop import ControlLoop, TrajectorySpec, prepare_run
     from piezo_sim.offline import OfflineStage
     from piezo_sim.plant import PiezoStagePlant, PlantParams
@@ -126,10 +127,11 @@ def test_a_learning_run_plays_without_the_lag_and_the_lag_returns_after_it():
                                   prepare_run(without, spec, True, 3).design.filter)
     loop = ControlLoop(s)
     st = OfflineStage(PiezoStagePlant(PlantParams()), loop)
-    st.run(100)
+    st.run(100)                               # at 0 m: outside the run's 25-35 um
     assert not loop.chain.lag_bypassed and loop.chain.lag.state != (0.0, 0.0)
     run = loop.start_trajectory(spec, learn=True, periods=3)
     st.run(run.n_samples // 2)
+    assert not run.learner.observing
     assert loop.chain.lag_bypassed and loop.chain.lag.state == (0.0, 0.0)
     st.run(run.n_samples)                     # past its end: the lag is back, from rest
     assert not loop.chain.lag_bypassed and loop.chain.lag.state != (0.0, 0.0)
@@ -140,10 +142,12 @@ def test_a_learning_run_plays_without_the_lag_and_the_lag_returns_after_it():
     assert not loop.chain.lag_bypassed
 
 
-def test_the_lag_has_its_own_pi_gains_and_learning_runs_go_back_to_pi_gains():
+def test_a_learning_run_observes_with_the_lag_then_learns_on_pi_gains_without_it():
     """lag.kp / lag.ki while the lag is in the loop (the design tunes that loop to 6 dB);
-    pi.kp / pi.ki while it is bypassed (learning runs, 7 dB) or off; < 0 means pi.*. The
-    switch is bumpless: the PI's output for its last error does not jump."""
+    pi.kp / pi.ki while it is bypassed or off; < 0 means pi.*. A learning run that starts
+    on its trajectory plays the lag loop (a run seen once) until its first update, then
+    bypasses it; the switch is bumpless: the PI's output for its last error does not
+    jump."""
     from piezo_compensation.core.control_loop import ControlLoop, TrajectorySpec
     from piezo_sim.offline import OfflineStage
     from piezo_sim.plant import PiezoStagePlant, PlantParams
@@ -162,11 +166,20 @@ def test_the_lag_has_its_own_pi_gains_and_learning_runs_go_back_to_pi_gains():
     pi = loop.chain.pi
     assert (pi.kp, pi.ki) == (0.25, 1800.0)
     spec = TrajectorySpec('sine', amplitude=5e-6, offset=30e-6, frequency_hz=100.0)
-    run = loop.start_trajectory(spec, learn=True, periods=3)
-    st.run(run.n_samples // 2)
-    assert loop.chain.lag_bypassed and (pi.kp, pi.ki) == (0.2, 1500.0)
-    st.run(run.n_samples)
+    run = loop.start_trajectory(spec, learn=True, periods=4)
+    n = run.learner.n
+    st.run(n + n // 2)                        # periods 0 and 1: observed with the lag
+    assert run.learner.observing and loop.chain.trim.frozen
     assert not loop.chain.lag_bypassed and (pi.kp, pi.ki) == (0.25, 1800.0)
+    st.run(n)                                 # period 1 gave the first update
+    assert not run.learner.observing
+    assert loop.chain.lag_bypassed and (pi.kp, pi.ki) == (0.2, 1500.0)
+    st.run(2 * n)                             # past its end: the lag and its gains are back
+    assert not loop.chain.lag_bypassed and (pi.kp, pi.ki) == (0.25, 1800.0)
+    assert not loop.chain.trim.frozen
+    # the loop's switch is in period 2: played, not learned from
+    states = [r.state for r in st.learning_reports]
+    assert states[1] == 'learning' and states[2].startswith('settling'), states
     # bumpless: at the switch the PI's output for the same error is the same
     chain = CompensationChain(s.chain)
     for _ in range(200):

@@ -353,7 +353,7 @@ def test_the_designed_learning_model_is_the_identified_closed_loop(designed_5khz
     model = dataclasses.replace(paper_model(), delay_s=1.5 / rate, valid_max_hz=2000.0)
     f = np.array([10.0, 100.0, 700.0, 1500.0])
     g = design.plant_response(model, f, rate)
-    c = design.response(design.pi_tf(s.chain.kp, s.chain.ki, rate), f)
+    c = design.response(design.pi_tf(*s.chain.pi_gains(True), rate), f)   # the lag's gains
     if s.chain.lead_enabled:
         c = c * design.response(design.lead_sys(s.chain.lead, rate), f)
     if s.chain.lag_enabled:
@@ -399,3 +399,62 @@ def test_a_table_at_its_bound_says_so_in_the_period_reports(taps):
     learned = [r.state for r in st.learning_reports if r.updated]
     assert learned and all('correction at its bound (learning.max_correction_m 0.005 um)'
                            in s for s in learned), learned
+
+
+# ------------------------------------------- observing with the lag, learning without it
+@pytest.mark.parametrize('two_dof', [True, False])
+def test_the_observed_ratio_turns_the_lag_loops_error_into_the_learning_loops(
+        designed_5khz, two_dof):
+    """e_learn = (S / S_lag) e_lag for the same periodic reference: with d = 0 the errors
+    are (1 - T) R, so the ratio times 1 - T_lag is 1 - T on every learned harmonic."""
+    s = settings_from_values(designed_5khz)
+    assert s.chain.lag_enabled
+    n = 50                                   # 100 Hz at 5 kHz
+    ld = lrd.learning_design(s.chain, s.two_dof_taps, two_dof, n, s.learning)
+    f = np.fft.rfftfreq(n, 1.0 / s.chain.rate_hz)
+    t_lag = lrd.loop_response(s.chain, s.two_dof_taps, two_dof, f, s.learning.plant_taps)
+    t = lrd.loop_response(lrd.learning_config(s.chain), s.two_dof_taps, two_dof, f,
+                          s.learning.plant_taps)
+    keep = ld.filter != 0
+    assert ld.observed_ratio is not None and keep[1:].sum() >= 10
+    np.testing.assert_allclose(ld.observed_ratio[keep] * (1 - t_lag[keep]), (1 - t[keep]),
+                               rtol=1e-3, atol=1e-9)
+    # no lag: one loop, nothing to turn
+    no_lag = settings_from_values({**designed_5khz, 'lag.enabled': False})
+    assert lrd.learning_design(no_lag.chain, no_lag.two_dof_taps, two_dof, n,
+                               no_lag.learning).observed_ratio is None
+
+
+@pytest.fixture(scope='module')
+def identified_10khz(tmp_path_factory):
+    """identify_stage's offline twin at hardware.yaml's rate (best feedback: lag included)."""
+    from piezo_bringup.offline_identification import identify_axis
+    values, _ = identify_axis(PlantParams(rate_hz=10000.0),
+                              str(tmp_path_factory.mktemp('id10k')), 'best')
+    return values
+
+
+@pytest.mark.parametrize('f_hz', [10.0, 100.0])
+def test_a_learning_run_starts_as_first_sight_and_only_improves(identified_10khz, f_hz):
+    """Standing on its trajectory, a learning run plays the first-sight loop (the lag in)
+    for its first periods: period 1 is a plain run's steady period; from the first update
+    on, every period is below it, and within 10 periods it is below 0.02 %."""
+    from piezo_bringup.offline_identification import offline_stage
+    rate = 10000.0
+    spec = TrajectorySpec('sine', amplitude=30e-6, offset=37.5e-6, frequency_hz=f_hz)
+    n = int(rate / f_hz)
+    st = offline_stage(identified_10khz, PlantParams(rate_hz=rate))
+    st.loop.set_setpoint(spec.offset)          # standing where the sine starts
+    st.run(int(0.05 * rate))
+    # first sight: a plain run's steady period (the lag's tail of its start has decayed)
+    rec = st.run_trajectory(dataclasses.replace(spec, duration_s=max(10 * n / rate, 0.2)))
+    e = (rec.measured_m - rec.reference_m)[-2 * n:-n]
+    first_sight = 100 * float(np.sqrt(np.mean(e ** 2))) / 60e-6
+    st.run_trajectory(spec, learn=True, periods=10)
+    per = [r.erms_pct for r in st.learning_reports]
+    states = [r.state for r in st.learning_reports]
+    assert per[1] == pytest.approx(first_sight, rel=0.03), (per, first_sight)
+    assert per[0] < 1.05 * first_sight, (per, first_sight)      # faded in from the stand
+    assert all(p < per[1] for p in per[2:]), per
+    assert min(per[:10]) < 0.02 and per[-1] < 0.02, per
+    assert not any(x.startswith(('frozen', 'discarded')) for x in states), states

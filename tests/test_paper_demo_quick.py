@@ -77,6 +77,13 @@ def test_report_has_every_key_and_finite_numbers(report):
                                   'sine_100hz_learned', 'fig15_triangle_learned'}
     for name, x in r['learning'].items():
         assert len(x['erms_pct_per_period']) == QUICK_LEARNED_PERIODS, name
+        # beside the trajectory's best first sight (the row the run belongs to)
+        row = r['triangle_50hz'] if name.startswith('fig15') else \
+            r['sine'][name.split('_')[1].removesuffix('hz')]
+        assert x['first_sight_erms_pct'] == row['best_first_sight_erms_pct'], name
+        assert x['worst_period_erms_pct'] == max(x['erms_pct_per_period']), name
+        assert x['worst_period_over_first_sight'] == pytest.approx(
+            x['worst_period_erms_pct'] / x['first_sight_erms_pct']), name
     assert {'preview_samples', 'max_gain', 'cutoff_hz'} <= set(r['design']['two_dof'])
     assert _finite({k: v for k, v in r.items() if k != 'experiments'})
 

@@ -107,7 +107,7 @@ def feedback_gains_text(design: Mapping) -> str:
     if 'kp' not in lag:
         return plain
     return (f"kp {lag['kp']:.3g} ki {lag['ki']:.4g} with the lag ({plain} in learning runs, "
-            'which bypass it)')
+            'once they learn; they bypass it then)')
 
 
 def gain_sets(discrete_design: Mapping[str, Mapping[str, float]],
@@ -128,6 +128,8 @@ def gain_sets(discrete_design: Mapping[str, Mapping[str, float]],
                 **({} if lag is None else {f'lag.{k}': v for k, v in lag.items()})}
     wo, wi = discrete_design['without_notch'], discrete_design['with_notch']
     best = discrete_design['best']
+    best_set = closed(best['kp'], best['ki'], bool(best['notch_enabled']), two_dof=True,
+                      lead=best['lead'], lag=best.get('lag'))  # type: ignore[arg-type]
     sets = {
         'open_loop_linear': {'feedforward.enabled': False, 'feedback.enabled': False,
                              'two_dof.enabled': False, 'hysteresis.voltage_scale_v': 150.0,
@@ -138,11 +140,9 @@ def gain_sets(discrete_design: Mapping[str, Mapping[str, float]],
         'without_vc': closed(wo['kp'], wo['ki'], False),
         'with_vc': closed(wi['kp'], wi['ki'], True),
         'two_dof': closed(wi['kp'], wi['ki'], True, two_dof=True),
-        'two_dof_best': closed(best['kp'], best['ki'], bool(best['notch_enabled']),
-                               two_dof=True, lead=best['lead'],  # type: ignore[arg-type]
-                               lag=best.get('lag')),  # type: ignore[arg-type]
-        'learned': dict(closed(wi['kp'], wi['ki'], True, two_dof=True),
-                        **{'learning.enabled': True}),
+        'two_dof_best': best_set,
+        # learning starts from the best first-sight loop: its first periods play it
+        'learned': dict(best_set, **{'learning.enabled': True}),
     }
     for tag, (kp, ki, notch) in PAPER_GAINS.items():
         sets[tag] = closed(kp, ki, notch)
@@ -175,7 +175,7 @@ class Results:
     step: StepResult
     sine: dict[str, dict[str, float | str]] = field(default_factory=dict)
     triangle_50hz: dict[str, float | str] = field(default_factory=dict)
-    learning: dict[str, dict[str, list[float]]] = field(default_factory=dict)
+    learning: dict[str, dict[str, float | list[float]]] = field(default_factory=dict)
 
     def as_json(self) -> dict[str, object]:
         return asdict(self)
@@ -204,10 +204,14 @@ def lsq_line_um_per_150v(hysteresis_run: Mapping[str, np.ndarray]) -> float:
 
 
 def erms_pct_per_period(run: Mapping[str, np.ndarray], periods: int) -> list[float]:
-    """e_rms (eq. 12) of each period of a learning run, from its recorded columns."""
+    """e_rms (eq. 12) of each period of a learning run, from its recorded columns, in % of
+    the trajectory's range (the whole run's): period 0 fades in from where the stage stood
+    (``learning.fade_in_weights``), and its own smaller range would inflate its figure."""
     n = len(run['t']) // periods
-    return [metrics.e_rms_pct(run['measured_m'][j * n:(j + 1) * n],
-                              run['reference_m'][j * n:(j + 1) * n]) for j in range(periods)]
+    y_d = run['reference_m'][:n * periods]
+    span = float(y_d.max() - y_d.min())
+    return [metrics.e_rms_pct(run['measured_m'][j * n:(j + 1) * n], y_d[j * n:(j + 1) * n],
+                              span) for j in range(periods)]
 
 
 def step_result(run: Mapping[str, np.ndarray]) -> StepResult:
@@ -250,10 +254,23 @@ def evaluate(table: list[Experiment], runs: Mapping[str, Mapping[str, np.ndarray
                 runs[x.name], x.learned_periods)}
     for into in [*res.sine.values(), res.triangle_50hz]:
         _best_first_sight(into)
+    for x in table:
+        if x.learned_periods:
+            _beside_first_sight(res.learning[x.name], res.sine[x.group.split('_')[1]]
+                                if x.group.startswith('sine_') else res.triangle_50hz)
     return res
 
 
 FIRST_SIGHT = ('without_vc', 'with_vc', 'two_dof', 'two_dof_best')   # modes that do not learn
+
+
+def _beside_first_sight(learning: dict, trajectory: Mapping) -> None:
+    """A learning run's worst period beside its trajectory's best first sight: a run that
+    observes first (``PeriodicLearner.observing``) never plays a period above it."""
+    worst = max(learning['erms_pct_per_period'])
+    first = float(trajectory['best_first_sight_erms_pct'])
+    learning.update(first_sight_erms_pct=first, worst_period_erms_pct=worst,
+                    worst_period_over_first_sight=worst / first)
 
 
 def _best_first_sight(into: dict) -> None:

@@ -106,12 +106,18 @@ def _rows(R: Mapping) -> list[Row]:
                      "target: the paper's with VC) [%]", r['best_first_sight_erms_pct'], p1, p1))
         rows.append((f"sine {f} Hz e_rms learned, period {r['learned_periods']} [%]",
                      r['learned_erms_pct'], '-', LEARNED_TARGET[f]))
+        lr = R['learning'][f'sine_{f}hz_learned']
+        rows.append((f'sine {f} Hz learning: its worst period (target: first sight) [%]',
+                     lr['worst_period_erms_pct'], '-', lr['first_sight_erms_pct']))
     t = R['triangle_50hz']
     rows.append(('50 Hz triangle e_rms noVC / VC / 2-DOF [%]',
                  f"{t['without_vc_erms_pct']:.3g} / {t['with_vc_erms_pct']:.3g} / "
                  f"{t['two_dof_erms_pct']:.3g}", '-', ''))
     rows.append((f"50 Hz triangle e_rms learned, period {t['learned_periods']} [%]",
                  t['learned_erms_pct'], '-', LEARNED_TRIANGLE_TARGET))
+    lr = R['learning']['fig15_triangle_learned']
+    rows.append(('50 Hz triangle learning: its worst period (target: first sight) [%]',
+                 lr['worst_period_erms_pct'], '-', lr['first_sight_erms_pct']))
     return rows
 
 
@@ -330,18 +336,22 @@ def fig16_sines(out: str, R: Mapping, raw: Mapping) -> None:
 
 
 def fig_learning_convergence(out: str, R: Mapping) -> None:
-    """e_rms of every period of each learning run (log scale), with the paper's with-VC
-    figures of the same frequencies as dotted lines."""
+    """e_rms of every period of each learning run (log scale), with the trajectory's best
+    first sight dashed (no period should be above it) and the paper's with-VC figures of
+    the same frequencies dotted."""
     fig, ax = plt.subplots(figsize=(8, 4.5))
     for i, (name, d) in enumerate(sorted(R['learning'].items())):
         e = d['erms_pct_per_period']
         ax.semilogy(range(len(e)), e, 'o-', ms=3, color=f'C{i}', label=name)
+        if 'first_sight_erms_pct' in d:
+            ax.axhline(d['first_sight_erms_pct'], color=f'C{i}', ls='--', lw=0.8)
         f = name.split('_')[1].removesuffix('hz')
         if f in PAPER_SINE:
             ax.axhline(PAPER_SINE[f][1], color=f'C{i}', ls=':', lw=0.8)
     ax.set_xlabel('period')
     ax.set_ylabel('e_rms [%] (eq. 12)')
-    ax.set_title("Learning: e_rms per period; dotted: the paper's with-VC figure")
+    ax.set_title("Learning: e_rms per period; dashed: its first sight; dotted: the paper's "
+                 'with VC')
     ax.grid(True, which='both', alpha=0.3)
     ax.legend(fontsize=8)
     _save(fig, out, 'learning_convergence.png')

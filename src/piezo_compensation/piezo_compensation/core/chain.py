@@ -219,10 +219,11 @@ class CompensationChain:
         """Run the PI on the plain error (True) or through the lag, when it is on (False);
         the section restarts from rest either way (it acts on the error, which is small).
 
-        Why: a learning run cancels the periodic error itself, and with the lag in the
-        loop it did worse (offline, 10 kHz, 20 um at 100 Hz, 20 periods: 0.12 % against
-        0.030 % without, the rest at the 7th-10th harmonics; at 5 kHz with the plant's
-        gain 10 % off it froze at 1.3 %). ``ControlLoop`` bypasses it for learning runs.
+        Why: a learning run cancels the periodic error itself, and learning with the lag
+        in the loop (its gains tuned to 6 dB) was not robust: at 5 kHz with the plant's
+        gain 10 % high it froze at 0.6-1.3 % where without it it reached 0.15-0.36 %.
+        ``ControlLoop`` bypasses it once a learning run has observed its first period
+        with it (``PeriodicLearner.observing``).
         The PI changes to the gains of the loop it is now in (``ChainConfig.pi_gains``),
         bumplessly."""
         if bypassed != self.lag_bypassed:
@@ -232,11 +233,12 @@ class CompensationChain:
             if gains != (self.pi.kp, self.pi.ki):
                 self.pi.set_gains(*gains)       # bumpless
 
-    def set_learning_run(self, learning: bool) -> None:
-        """A learning run starts (True) or ends: the lag bypassed (``bypass_lag``) and the
-        gain trim frozen while it plays; the learner cancels the periodic error, a gain
-        error included, against a plant that must not move under it."""
-        self.bypass_lag(learning)
+    def set_learning_run(self, learning: bool, lag_bypassed: bool) -> None:
+        """A learning run starts (True) or ends: the gain trim frozen while it plays (the
+        learner cancels the periodic error, a gain error included, against a plant that
+        must not move under it); the lag bypassed (``bypass_lag``) once the run learns,
+        after it has observed a period with the loop a run seen once plays."""
+        self.bypass_lag(lag_bypassed)
         self.trim.frozen = learning
 
     def latch_fault(self, reason: str) -> None:

@@ -29,7 +29,6 @@ from .loop_runs import (
     PreparedRun,
     TrajectoryRun,
     TrajectorySpec,
-    learning_chain,
     learning_run,
     plain_run,
     prepare_run,
@@ -41,7 +40,7 @@ from .supervision import LoopSupervisor
 
 # The loop's vocabulary, defined in the modules above and used with it everywhere
 __all__ = ['ControlLoop', 'LoopCounters', 'LoopSettings', 'PreparedRun', 'StepRecord',
-           'TrajectoryRun', 'TrajectorySpec', 'learning_chain', 'prepare_run']
+           'TrajectoryRun', 'TrajectorySpec', 'prepare_run']
 
 SETPOINT_MAX_ABS_M = 1.0        # a finite number beyond 1 m is no position of a piezo stage
 
@@ -346,9 +345,12 @@ class ControlLoop:
             self.run = run = None
             if self._preview is not None:
                 self._preview.reset(self.setpoint_m)
-        learning = run is not None and run.learner is not None
-        if learning is not self.chain.lag_bypassed:
-            self.chain.set_learning_run(learning)
+        lr = None if run is None else run.learner
+        # a learning run freezes the trim; it bypasses the lag once it has observed
+        bypass = lr is not None and not lr.observing
+        chain = self.chain
+        if bypass is not chain.lag_bypassed or (lr is not None) is not chain.trim.frozen:
+            chain.set_learning_run(lr is not None, bypass)
         return run
 
     def _control(self, run: TrajectoryRun | None, k: int, y: float) -> float:

@@ -38,8 +38,12 @@ reported ('settling') and not learned from. The filter, the cut and the settling
 by ``learning_design`` (scipy) where a run is asked for; this module runs them (numpy only).
 
 The first period of a run is not learned from (its error holds the start transient, which
-does not repeat). Safety: the table is bounded (``max_correction_m``) and the last stage
-still clamps and slew-limits whatever it is given. A period with a fault, a limit hit or a
+does not repeat). A run that starts on its trajectory observes first: until its first update
+it plays the loop a run seen once plays (the lag in it), so its first periods are first
+sight, and that update turns the observed error into the learning loop's
+(``LearningDesign.observed_ratio``); the loop then bypasses the lag (``observing``).
+Safety: the table is bounded (``max_correction_m``) and the last stage still clamps and
+slew-limits whatever it is given. A period with a fault, a limit hit or a
 setpoint message from the topic gives no update. If a period's e_rms grows
 ``monitor_periods`` times in a row, or jumps to three times the best, learning freezes and
 the best table so far is played from then on.
@@ -135,6 +139,9 @@ class LearningDesign:
     cutoff_hz: float              # the highest harmonic learned [Hz] (0: none)
     transient_samples: int        # span of the loop's response to a change of table
     settle_periods: int           # periods played, not learned from, after each update
+    # S / S_lag on the bins (``learning_design.observed_ratio``): the first update comes
+    # from a period played with the lag, the loop a run seen once plays; None: no lag
+    observed_ratio: ndarray | None = None
 
 
 def period_key(kind: str, amplitude: float, offset: float, frequency_hz: float,
@@ -250,14 +257,19 @@ class PeriodicLearner:
                  ff_taps: tuple[float, ...] | None, first_ff_m: list[float] | None,
                  position_range_m: tuple[float, float], stored_periods: int = 0,
                  settle_periods: int = 0, drift_m_per_sample: float = 0.0,
-                 range_m: float = 0.0, fade_from_m: float | None = None) -> None:
+                 range_m: float = 0.0, fade_from_m: float | None = None,
+                 observed_ratio: ndarray | None = None) -> None:
         """``drift_m_per_sample``: the desired trajectory is ``reference_m`` repeated plus a
         ramp of this slope over the whole run (a raster's slow axis: one line higher each
         period); what repeats, and is learned, is the rest. ``range_m``: the range e_rms is
         given in % of (default: that of ``reference_m``). ``fade_from_m`` (the reference
         before the run): period 0 plays the reference faded in from it and the correction
         faded in from 0 (``fade_in_weights``; ``first_ff_m`` must be the feedforward of that
-        faded period); from period 1 on, the trajectory itself."""
+        faded period); from period 1 on, the trajectory itself. ``observed_ratio``
+        (``LearningDesign.observed_ratio``) given and no table to start from: the run
+        observes first, playing the loop a run seen once plays (``observing``: the lag in
+        the loop), and its first update turns that period's error into the error of the
+        loop it learns on; from the next period on, that loop plays."""
         self.run_id, self.key = run_id, key
         self.n = len(reference_m)
         self.r = np.asarray(reference_m, float)
@@ -298,6 +310,10 @@ class PeriodicLearner:
         self.settle_periods = settle_periods
         self.settle_left = 0           # periods still to play before the next is learned from
         self.last_learned_erms = math.inf
+        self.observed_ratio = observed_ratio
+        # read by the loop each sample: True while the run plays the first-sight loop
+        self.observing = observed_ratio is not None and initial_m is None and settings.enabled
+        self.best_observed = False     # the best period so far was an observed one
 
     def snapshot(self) -> LearnerState:
         return LearnerState(
@@ -308,7 +324,9 @@ class PeriodicLearner:
             self.i, tuple(self.e), self.tainted, self.due, self.desired_m, self.correction_m,
             self.period, tuple(self.history), self.best_erms, tuple(self.best_u.tolist()),
             self.rising, self.frozen, self.settle_left, self.last_learned_erms, self.stored,
-            self.drift, self.base_m, self.range_m, self.fade_from_m)
+            self.drift, self.base_m, self.range_m, self.fade_from_m,
+            None if self.observed_ratio is None else tuple(self.observed_ratio.tolist()),
+            self.observing, self.best_observed)
 
     @classmethod
     def from_snapshot(cls, s: LearnerState) -> 'PeriodicLearner':
@@ -317,7 +335,9 @@ class PeriodicLearner:
                  np.asarray(s.correction_m, float), s.ff_taps,
                  None if s.ff_table_m is None else list(s.ff_table_m), s.position_range_m,
                  s.stored_periods, s.settle_periods, s.drift_m_per_sample, s.range_m,
-                 s.fade_from_m if s.period == 0 else None)
+                 s.fade_from_m if s.period == 0 else None,
+                 None if s.observed_ratio is None else np.asarray(s.observed_ratio, complex))
+        lr.observing, lr.best_observed = s.observing, s.best_observed
         lr.fade_from_m = s.fade_from_m
         lr.base_m = s.base_m
         lr.i, lr.e, lr.tainted, lr.due = s.index, list(s.errors_m), s.tainted, s.due
@@ -382,6 +402,11 @@ class PeriodicLearner:
         if updated:
             self._install(np.fft.irfft(self._update_spectrum(e), self.n))
             self.settle_left = self.settle_periods
+            if self.observing:
+                # the loop changes with the new table: the next period holds both
+                # transients and is played, not learned from
+                self.observing = False
+                self.settle_left = max(1, self.settle_periods)
         elif self.period == 0 and self._taps_f is not None:
             self._install(self.u)        # from period 1 on, the periodic feedforward
         if updated and self.at_bound_share > 0.0:
@@ -397,8 +422,10 @@ class PeriodicLearner:
 
     def _update_spectrum(self, e: ndarray) -> ndarray:
         q = self.ql != 0
-        return np.where(q, np.fft.rfft(self.u) + self.settings.gain * self.ql * np.fft.rfft(e),
-                        0.0)
+        spectrum = np.fft.rfft(e)
+        if self.observing and self.observed_ratio is not None:
+            spectrum = spectrum * self.observed_ratio   # observed with the lag: turned
+        return np.where(q, np.fft.rfft(self.u) + self.settings.gain * self.ql * spectrum, 0.0)
 
     def _decide(self, erms: float) -> tuple[str, bool]:
         """(state, update?) for a period of e_rms ``erms`` played with the table ``self.u``."""
@@ -417,6 +444,7 @@ class PeriodicLearner:
             return "settling: the last update's transient, not learned", False
         if erms < self.best_erms:
             self.best_erms, self.best_u = erms, self.u.copy()
+            self.best_observed = self.observing
         prev, self.last_learned_erms = self.last_learned_erms, erms
         # growth beyond the period-to-period scatter of the noise floor
         self.rising = self.rising + 1 if erms > RISING_FACTOR * prev else 0
@@ -429,6 +457,8 @@ class PeriodicLearner:
             self.frozen = (f'frozen: {why}; playing the best table (e_rms '
                            f'{self.best_erms * 1e9:.1f} nm)')
             self._install(self.best_u.copy())
+            # the best was the first-sight loop itself: it plays again, as it was observed
+            self.observing = self.best_observed
             return self.frozen, False
         return 'learning', True
 

@@ -39,7 +39,8 @@ def loop_response(config: ChainConfig, taps: tuple[float, ...], two_dof: bool, f
 
 
 def _controller_response(config: ChainConfig, f_hz: ndarray) -> tuple[ndarray, ndarray]:
-    """(notch N, C = lag * PI * lead * N) at ``f_hz``; C is 1e12 at DC (the integrator)."""
+    """(notch N, C = lag * PI * lead * N) at ``f_hz``, the PI on the gains it runs with in
+    this loop (``ChainConfig.pi_gains``); C is 1e12 at DC (the integrator)."""
     rate = config.rate_hz
     z = np.exp(2j * np.pi * f_hz / rate)
     n = np.ones_like(z)
@@ -54,7 +55,8 @@ def _controller_response(config: ChainConfig, f_hz: ndarray) -> tuple[ndarray, n
         b0, b1, b2, a1, a2 = lag_biquad_coefficients(config.lag, rate)
         c = c * signal.freqz([b0, b1, b2], [1.0, a1, a2], worN=f_hz, fs=rate)[1]
     with np.errstate(divide='ignore', invalid='ignore'):
-        c = (config.kp + config.ki / (rate * (z - 1.0))) * c    # PI (fwd Euler) * the rest
+        kp, ki = config.pi_gains(True)
+        c = (kp + ki / (rate * (z - 1.0))) * c      # PI (fwd Euler) * the rest
     c[f_hz == 0] = 1e12
     return n, c
 
@@ -71,14 +73,41 @@ def _closed_loop(config: ChainConfig, f_inv: ndarray, g: ndarray, two_dof: bool,
     return t
 
 
+def learning_config(config: ChainConfig) -> ChainConfig:
+    """The loop a learning run plays once it learns: without the lag
+    (``CompensationChain.bypass_lag`` says why)."""
+    return config.with_(lag_enabled=False)
+
+
+def observed_ratio(config: ChainConfig, f_inv: ndarray, g: ndarray, f_hz: ndarray
+                   ) -> ndarray | None:
+    """S / S_lag on ``f_hz``: what turns the error of a period played with the lag into
+    the error the loop without it would have had; None when the two loops are one.
+
+    Why this is all: with y = T (r + u) + S d (d the periodic rest: hysteresis residual,
+    creep), e = r - y, and 1 - T = S (1 - G F_2dof) for either loop, the reference's part
+    cancels and e_learn = (S / S_lag) e_lag exactly, for the same r, d and u = 0."""
+    if not (config.lag_enabled and config.feedback_enabled):
+        return None
+    _, c_lag = _controller_response(config, f_hz)
+    _, c = _controller_response(learning_config(config), f_hz)
+    with np.errstate(divide='ignore', invalid='ignore', over='ignore'):
+        ratio = (1.0 + g * c_lag) / (1.0 + g * c)
+    ratio[f_hz == 0] = 1.0        # both integrate: no error at DC in either
+    return ratio
+
+
 def learning_design(config: ChainConfig, taps: tuple[float, ...], two_dof: bool, n: int,
                     settings: LearningSettings) -> LearningDesign:
-    """The filter, the cut and the settling of a learning run of period ``n``."""
+    """The filter, the cut and the settling of a learning run of period ``n`` on the loop
+    ``config`` (the one a run seen once plays: a learning run observes with it first)."""
     rate = config.rate_hz
     f = np.fft.rfftfreq(n, 1.0 / rate)
     plant = settings.plant_taps if settings.has_plant_model else None
     f_inv = feedforward.periodic_response(taps, n)
     g = 1.0 / f_inv if plant is None else feedforward.periodic_response(plant, n)
+    observed = observed_ratio(config, f_inv, g, f)
+    config = learning_config(config)
     t = _closed_loop(config, f_inv, g, two_dof, f)
     cut = min(settings.cutoff_hz, MAX_CUTOFF_PER_RATE * rate)
     if plant is None and not two_dof:
@@ -93,7 +122,8 @@ def learning_design(config: ChainConfig, taps: tuple[float, ...], two_dof: bool,
     ql[keep] = 1.0 / t[keep]
     span = transient_samples(config, taps, two_dof, plant)
     settle = 0 if span <= SETTLE_SHARE * n else math.ceil(span / n)
-    return LearningDesign(ql, float(f[keep].max()) if keep.any() else 0.0, span, settle)
+    return LearningDesign(ql, float(f[keep].max()) if keep.any() else 0.0, span, settle,
+                          None if observed is None else np.where(keep, observed, 0.0))
 
 
 @functools.lru_cache(maxsize=8)

@@ -15,7 +15,6 @@ from typing import Any
 import numpy as np
 
 from . import feedforward, learning, trajectories
-from .chain import ChainConfig
 from .learning import PeriodicLearner
 from .loop_settings import LoopSettings
 from .snapshots import RunState
@@ -74,12 +73,6 @@ class PreparedRun:
     range_m: float = 0.0
 
 
-def learning_chain(chain: ChainConfig) -> ChainConfig:
-    """The chain as a learning run plays it: without the lag (``CompensationChain.bypass_lag``
-    says why); its loop model is designed on this."""
-    return chain.with_(lag_enabled=False)
-
-
 def prepare_run(settings: LoopSettings, spec: TrajectorySpec, learn: bool = False,
                 periods: int = 0) -> PreparedRun:
     """The waveform of ``spec`` at the settings' rate, and for ``learn`` one period of it
@@ -95,7 +88,7 @@ def prepare_run(settings: LoopSettings, spec: TrajectorySpec, learn: bool = Fals
     one = replace(spec, duration_s=n / rate).generate(rate)
     # imported here, not at the top: the loop process runs this module without scipy
     from .learning_design import learning_design
-    design = learning_design(learning_chain(settings.chain), settings.two_dof_taps,
+    design = learning_design(settings.chain, settings.two_dof_taps,
                              settings.two_dof_enabled, n, settings.learning)
     return PreparedRun(spec, one, True, periods, design)
 
@@ -178,6 +171,11 @@ def learning_run(prepared: PreparedRun, s: LoopSettings, run_id: int, start_k: i
     p = reference_m
     r = one.clip(c.position_min_m, c.position_max_m)
     fade_from = p if float(r.min()) <= p <= float(r.max()) else None
+    # The run observes its first learned-from period with the loop a run seen once plays
+    # (the lag in it) and learns from it through ``LearningDesign.observed_ratio``, which
+    # holds for a periodic error only: after a start from afar, the lag's slow tail of the
+    # start transient is in that period and the ratio (up to the lag's DC gain at the low
+    # harmonics) would learn it; such a run learns on its own loop from period 1 on
     if taps is not None:
         # period 0 from the present reference (exact preview, the full period after it);
         # periodic afterwards
@@ -191,7 +189,8 @@ def learning_run(prepared: PreparedRun, s: LoopSettings, run_id: int, start_k: i
                               initial, taps, first_ff, (c.position_min_m, c.position_max_m),
                               stored.periods if stored is not None else 0, ld.settle_periods,
                               prepared.drift_m_per_sample, prepared.range_m,
-                              fade_from_m=fade_from)
+                              fade_from_m=fade_from,
+                              observed_ratio=None if fade_from is None else ld.observed_ratio)
     total = (prepared.periods or s.learning.max_periods) * n
     return TrajectoryRun(run_id, spec, one.tolist(), start_k, None, n_samples=total,
                          learner=learner)

@@ -14,10 +14,11 @@ def _range(x: ndarray) -> float:
     return r
 
 
-def e_rms_pct(y: ndarray, y_d: ndarray) -> float:
-    """Eq. 12: RMS tracking error over the range of the desired signal [%]."""
+def e_rms_pct(y: ndarray, y_d: ndarray, range_m: float | None = None) -> float:
+    """Eq. 12: RMS tracking error over the range of the desired signal [%]; ``range_m``
+    given, over that range instead (a part of a trajectory, in % of the whole one's)."""
     y, y_d = np.asarray(y, float), np.asarray(y_d, float)
-    return 100.0 * float(np.sqrt(np.mean((y - y_d) ** 2))) / _range(y_d)
+    return 100.0 * float(np.sqrt(np.mean((y - y_d) ** 2))) / (range_m or _range(y_d))
 
 
 def e_mhe_pct(y: ndarray, y_d: ndarray) -> float:

@@ -71,6 +71,9 @@ class LearnerState:
     base_m: float = 0.0                      # the ramp at this period's first sample
     range_m: float = 0.0                     # what e_rms % is of (0: the period's range)
     fade_from_m: float | None = None         # period 0 faded in from this reference
+    observed_ratio: tuple[complex, ...] | None = None   # S / S_lag on the bins
+    observing: bool = False                  # playing the first-sight loop (the lag in)
+    best_observed: bool = False              # the best period was an observed one
 
 
 @dataclass(frozen=True)
