@@ -132,7 +132,7 @@ def test_m5_runs_of_different_lengths_or_beyond_the_slew_limit_are_refused_befor
         st.stage.start(StageRun({'x': np.full(100, 20e-6), 'y': np.full(100, 20e-6)},
                                 learn_axes=('x',), periods=3,
                                 learn_tables={'x': np.full(30, 20e-6)}))
-    assert all(loop.run is None and loop._pending_run is None for loop in st.stage.loops)
+    assert all(loop.run is None and loop.runs.pending is None for loop in st.stage.loops)
 
 
 @pytest.mark.parametrize('two_dof', [False, True])
@@ -160,8 +160,8 @@ def test_m6_a_learning_axis_and_a_playing_axis_start_together() -> None:
                                     learn_tables={'x': scan.one_period(RATE)},
                                     line_rate_hz=100.0))
     x, y = st.stage.loops
-    assert x._pending_run.start_k == first
-    assert y._pending_run.start_k == first - 1          # its one-sample lead-in
+    assert x.runs.pending.start_k == first
+    assert y.runs.pending.start_k == first - 1          # its one-sample lead-in
     recs = st.run(1 + len(tables['x']))
     k = recs['x'].sample_index.tolist().index(first)
     # the learning axis' first period fades in from its held point (learning.fade_in_weights),

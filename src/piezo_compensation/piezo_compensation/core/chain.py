@@ -241,6 +241,20 @@ class CompensationChain:
         self.bypass_lag(lag_bypassed)
         self.trim.frozen = learning
 
+    def limit_hit(self) -> str:
+        """What this step hit that a learning period must not learn from ('' if nothing):
+        a fault, the voltage or slew limit, the position clamp."""
+        lim = self.limiter
+        if self.fault:
+            return f'fault: {self.fault_reason}'
+        if lim.saturated_high or lim.saturated_low:
+            return 'the voltage limit was hit'
+        if lim.slew_limited:
+            return 'the slew limit was hit'
+        if self.position_limited:
+            return 'the reference was clamped to the position limits'
+        return ''
+
     def latch_fault(self, reason: str) -> None:
         """Safe state: integrator frozen, output ramps to the safe voltage."""
         if not self.fault:

@@ -1,39 +1,25 @@
 """The controller of one stage, driven one sample at a time, without ROS.
 
-:class:`ControlLoop` is everything the compensation node does per sample: it picks the
-reference (the latest setpoint, a built-in trajectory run with its exact 2-DOF preview, or a
-streamed setpoint through the preview FIR), takes a pending parameter set at the sample
-boundary, runs :class:`~.chain.CompensationChain` once, supervises the result
-(:class:`~.supervision.LoopSupervisor`) and counts what happened. It returns one
-:class:`StepRecord` per sample, the same preallocated object every time (valid until the
-next step), so the per-sample path allocates nothing.
-
-Who drives it: the compensation node (lockstep on ``displacement`` or a wall-clock timer),
-the offline experiment (``piezo_sim.offline``), the fuzz and reliability tests, the soak
-and the benchmarks. So the graph and the offline loop run the same code, and graph =
-offline to 1e-9 is a property of the transport only.
-
-Faults: any detector, ``latch_fault()`` from outside (the node's stream watchdog), or an
-exception inside the step latches the chain's safe state (integrator frozen, output ramped
-to the safe voltage) until ``reset_fault()``. The record's ``new_fault`` says that this step
-latched one, so the caller can log it once.
+:class:`ControlLoop` is what the compensation node does per sample: the reference (the
+setpoint, a run of ``run_scheduler``, or a streamed setpoint through the preview FIR), a
+parameter set taken at the sample boundary (``loop_settings.SettingsMailbox``), one step of
+:class:`~.chain.CompensationChain`, supervision (``supervision``) and counters; it returns
+the same preallocated :class:`StepRecord` each sample (``step_record``): no allocation.
+The node, the offline experiment (``piezo_sim.offline``), the fuzz, reliability and soak
+runs and the benchmarks drive this one class, so graph = offline to 1e-9 is a property of
+the transport only. Faults: a detector, ``latch_fault()`` from outside (the stream watchdog)
+or an exception in the step latch the chain's safe state until ``reset_fault()``; the
+record's ``new_fault`` marks the step that latched one.
 """
 
 import math
-from collections import deque
 
-from . import feedforward
+from . import feedforward, loop_state
 from .chain import CompensationChain
-from .learning import LearningStore, PeriodicLearner, PeriodReport
-from .loop_runs import (
-    PreparedRun,
-    TrajectoryRun,
-    TrajectorySpec,
-    learning_run,
-    plain_run,
-    prepare_run,
-)
-from .loop_settings import LoopSettings
+from .learning import LearningStore, PeriodReport
+from .loop_runs import PreparedRun, TrajectoryRun, TrajectorySpec, prepare_run
+from .loop_settings import LoopSettings, SettingsMailbox
+from .run_scheduler import RunScheduler
 from .snapshots import LoopSnapshot
 from .step_record import LoopCounters, StepRecord
 from .supervision import LoopSupervisor
@@ -41,8 +27,6 @@ from .supervision import LoopSupervisor
 # The loop's vocabulary, defined in the modules above and used with it everywhere
 __all__ = ['ControlLoop', 'LoopCounters', 'LoopSettings', 'PreparedRun', 'StepRecord',
            'TrajectoryRun', 'TrajectorySpec', 'prepare_run']
-
-SETPOINT_MAX_ABS_M = 1.0        # a finite number beyond 1 m is no position of a piezo stage
 
 
 class ControlLoop:
@@ -62,57 +46,33 @@ class ControlLoop:
         self.counters = LoopCounters()
         self.record = StepRecord()
         self.setpoint_m = 0.0
-        self.run: TrajectoryRun | None = None
-        self._pending_run: TrajectoryRun | None = None
-        # Settings requested for the next sample boundary: a one-slot mailbox (deque
-        # append and popleft are atomic), so a request from the executor thread while the
-        # fast loop's thread steps is never lost or half taken.
-        self._mailbox: deque[LoopSettings] = deque(maxlen=1)
-        self._next_run_id = 1
+        self.runs = RunScheduler()
+        self._mailbox = SettingsMailbox()      # settings for the next sample boundary
         self.last_k = -1
         self._last_y = 0.0
         self._preview = self._make_preview(settings)
-        self.learning_store = LearningStore()
-        self._ended_learner: PeriodicLearner | None = None
+
+    @property
+    def run(self) -> TrajectoryRun | None:
+        """The run playing (None: the setpoint)."""
+        return self.runs.run
+
+    @property
+    def learning_store(self) -> LearningStore:
+        """The best learned table of each trajectory (``learning.LearningStore``)."""
+        return self.runs.store
 
     # ------------------------------------------------------------ state as a value
     def snapshot(self) -> LoopSnapshot:
-        """Everything the next samples depend on, as plain data (``snapshots``); take it
+        """Everything the next samples depend on, as plain data (``loop_state``); take it
         between two steps."""
-        pending = self._mailbox[0] if self._mailbox else None
-        ended = self._ended_learner
-        return LoopSnapshot(
-            self.settings, pending, self.lockstep, self.chain.snapshot(),
-            self.supervisor.state(), tuple(self.counters.as_dict().items()), self.setpoint_m,
-            self.last_k, self._last_y, self._next_run_id,
-            None if self._preview is None else self._preview.state(),
-            None if self.run is None else self.run.snapshot(),
-            None if self._pending_run is None else self._pending_run.snapshot(),
-            None if ended is None else ended.snapshot(),
-            tuple(self.learning_store.tables.values()))
+        return loop_state.take(self)
 
     @classmethod
     def from_snapshot(cls, s: LoopSnapshot) -> 'ControlLoop':
         """A loop whose next samples equal those of the loop ``s`` was taken from."""
         loop = cls(s.settings, s.lockstep)
-        loop.chain.restore(s.chain)
-        loop.supervisor.restore(s.supervisor)
-        for name, value in s.counters:
-            setattr(loop.counters, name, value)
-        loop.setpoint_m, loop.last_k, loop._last_y = s.setpoint_m, s.last_k, s.last_y_m
-        loop._next_run_id = s.next_run_id
-        loop._preview = loop._make_preview(s.settings)
-        if loop._preview is not None and s.preview is not None:
-            loop._preview.restore(s.preview)
-        loop.run = None if s.run is None else TrajectoryRun.from_snapshot(s.run)
-        loop._pending_run = None if s.pending_run is None else \
-            TrajectoryRun.from_snapshot(s.pending_run)
-        loop._ended_learner = None if s.ended_learner is None else \
-            PeriodicLearner.from_snapshot(s.ended_learner)
-        for table in s.tables:
-            loop.learning_store.put(table)
-        if s.pending_settings is not None:
-            loop._mailbox.append(s.pending_settings)
+        loop_state.restore(loop, s)
         return loop
 
     # ------------------------------------------------------------ outside the hot path
@@ -121,36 +81,22 @@ class ControlLoop:
             if s.preview_active else None
 
     def request(self, settings: LoopSettings) -> None:
-        """Take ``settings`` (validated) at the next sample boundary, all at once.
-
-        Refused (ValueError) if its voltage limits exclude the present output: the clamp
-        would then move the output by more than the slew limit in one sample. Such limits
-        are reached by moving the stage (or the limits) step by step.
-        """
-        if settings.chain.rate_hz != self.rate_hz:
-            raise ValueError('rate_hz is read-only')
-        settings.learning.validated(self.rate_hz)
-        lim = settings.chain.limits
-        v = self.chain.limiter.last_v
-        if not lim.voltage_min_v <= v <= lim.voltage_max_v:
-            raise ValueError(f'limits.voltage_min_v..voltage_max_v = {lim.voltage_min_v:g}..'
-                             f'{lim.voltage_max_v:g} V exclude the present output {v:.3f} V '
-                             '(the output would jump past the slew limit); move the stage '
-                             'inside the new range first')
+        """Take ``settings`` (validated) at the next sample boundary, all at once; ValueError
+        if this loop must not (``LoopSettings.refusal_for``: e.g. voltage limits that
+        exclude the present output)."""
+        why = settings.refusal_for(self.rate_hz, self.chain.limiter.last_v)
+        if why:
+            raise ValueError(why)
         self._mailbox.append(settings)
 
     def set_setpoint(self, position_m: float, age_s: float = 0.0) -> str:
-        """The reference when no trajectory runs. Returns '' or why it was refused (the
-        last valid setpoint is kept): not finite, beyond 1 m, or stamped more than
-        ``setpoint_max_age_s`` away from now (``age_s``; 0 for an unstamped message)."""
-        if not (position_m == position_m and abs(position_m) <= SETPOINT_MAX_ABS_M):
+        """The reference when no trajectory runs. Returns '' or why it was refused
+        (``LoopSettings.setpoint_refusal``; the last valid setpoint is kept); ``age_s``:
+        the message's stamp from now (0 for an unstamped one)."""
+        why = self.settings.setpoint_refusal(position_m, age_s, self.setpoint_m)
+        if why:
             self.counters.rejected_setpoints += 1
-            return (f'setpoint {position_m!r} rejected (not a finite position in m); '
-                    f'last valid {self.setpoint_m:g} m kept')
-        max_age = self.settings.setpoint_max_age_s
-        if not -max_age <= age_s <= max_age:
-            self.counters.rejected_setpoints += 1
-            return f'setpoint rejected: stamp {age_s:+.3f} s from now (limit {max_age:g} s)'
+            return why
         self.setpoint_m = position_m
         run = self.run
         if run is not None and run.learner is not None:
@@ -159,14 +105,10 @@ class ControlLoop:
 
     def start_trajectory(self, spec: TrajectorySpec, learn: bool = False, periods: int = 0
                          ) -> TrajectoryRun:
-        """Queue a run that starts at the next sample; raises ValueError on a bad spec.
-
-        The waveform (and its 2-DOF feedforward, by one convolution of the whole run: exact
-        preview) is computed here, never in the per-sample path. ``learn``: ``periods``
-        periods (0: ``learning.max_periods``) with iterative learning (``learning.py``),
-        starting from the table stored for this trajectory, if any; ``duration_s`` is then
-        not used.
-        """
+        """Queue a run that starts at the next sample (ValueError on a bad spec). Its waveform
+        and 2-DOF feedforward (exact preview) are computed here, never per sample. ``learn``:
+        ``periods`` periods (0: ``learning.max_periods``) of iterative learning, from the
+        table stored for this trajectory, if any (``duration_s`` is then not used)."""
         return self.start_prepared(prepare_run(self.latest_settings, spec, learn, periods))
 
     def start_prepared(self, prepared: PreparedRun, delay_samples: int = 0) -> TrajectoryRun:
@@ -174,46 +116,18 @@ class ControlLoop:
         this loop will run with): numpy only, no waveform generation, no scipy.
         ``delay_samples``: the run starts that many samples after the next one (a stage's
         axes that start together while others play a lead-in: ``stage_loop``)."""
-        start_k = self.last_k + 1 + delay_samples
-        if prepared.learn:
-            key = prepared.spec.period_key(self.rate_hz)
-            run = learning_run(prepared, self.latest_settings, self._next_run_id, start_k,
-                               self.chain.reference_m, self.learning_store.get(key))
-        else:
-            run = plain_run(prepared, self.latest_settings, self._next_run_id, start_k,
-                            self.chain.reference_m)
-        self._next_run_id += 1
-        self._pending_run = run
-        return run
+        return self.runs.queue(prepared, self.latest_settings,
+                               self.last_k + 1 + delay_samples, self.chain.reference_m)
 
     def stop_trajectory(self) -> None:
         """Back to the setpoint reference at the next sample."""
-        if self.run is not None and self.run.learner is not None:
-            self._ended_learner = self.run.learner
-        self.run = self._pending_run = None
+        self.runs.stop()
 
     def service_learning(self) -> PeriodReport | None:
         """The learning work between samples: call after every ``step`` (cheap unless a
         period just ended). Returns the report of a finished period, or None. A learning
         run that ended leaves its best table in ``learning_store``."""
-        report = None
-        run = self.run
-        lr = run.learner if run is not None else self._ended_learner
-        if lr is not None and lr.due:
-            report = lr.finish_period()
-        if run is not None and lr is not None \
-                and self.last_k >= run.start_k + run.n_samples - 1:
-            self._store(lr)                          # its last sample has been stepped
-        ended = self._ended_learner
-        if ended is not None:
-            self._ended_learner = None
-            self._store(ended)
-        return report
-
-    def _store(self, lr: PeriodicLearner) -> None:
-        if lr.history and not lr.stored and lr.best_erms < float('inf'):   # learned
-            lr.stored = True
-            self.learning_store.put(lr.best_table(self.rate_hz))
+        return self.runs.service(self.last_k, self.rate_hz)
 
     def latch_fault(self, reason: str) -> bool:
         """Safe state until ``reset_fault``; True if this latched a new fault."""
@@ -263,7 +177,7 @@ class ControlLoop:
                 return None
         except Exception as exc:  # noqa: BLE001 - the boundary: never let the loop die
             self._fault(f'exception in the control step: {exc!r}')
-            self._fill(self._safe_output(), None)
+            rec.fill(self.chain, self._safe_output(), None, self._last_y)
         return rec
 
     def _safe_output(self) -> float:
@@ -297,22 +211,20 @@ class ControlLoop:
         c.samples += 1
         if self._mailbox:
             self._take_pending(self._mailbox.popleft())
-            if self.run is not None and self.run.learner is not None:
-                self.run.learner.taint('the parameters changed')
+            run = self.runs.run
+            if run is not None and run.learner is not None:
+                run.learner.taint('the parameters changed')
         y = self._measure(measured_m, adc_saturated)
         run = self._current_run(k)
         v = self._control(run, k, y)
         self._count_and_supervise(run)
-        self._fill(v, run)
+        self.record.fill(self.chain, v, run, self._last_y)
         return True
 
     @property
     def latest_settings(self) -> LoopSettings:
         """The settings the next sample will run with (a pending request, or the present)."""
-        try:
-            return self._mailbox[0]
-        except IndexError:               # none pending (or taken by the loop just now)
-            return self.settings
+        return self._mailbox.latest(self.settings)
 
     def _take_pending(self, s: LoopSettings) -> None:
         self.chain.apply(s.chain)
@@ -332,19 +244,14 @@ class ControlLoop:
         return self._last_y
 
     def _current_run(self, k: int) -> TrajectoryRun | None:
-        pending = self._pending_run
+        runs = self.runs
+        pending = runs.pending
         if pending is not None and k >= pending.start_k:
-            self.run, self._pending_run = pending, None
-        run = self.run
+            runs.run, runs.pending = pending, None
+        run = runs.run
         if run is not None and k - run.start_k >= run.n_samples:
-            if not run.open_loop:                      # the run's end is the new setpoint
-                self.setpoint_m = run.values[-1] if run.learner is None else \
-                    run.learner.desired_m              # the same, plus a drift's ramp
-            if run.learner is not None:
-                self._ended_learner = run.learner
-            self.run = run = None
-            if self._preview is not None:
-                self._preview.reset(self.setpoint_m)
+            self._end_run(run)
+            run = None
         lr = None if run is None else run.learner
         # a learning run freezes the trim; it bypasses the lag once it has observed
         bypass = lr is not None and not lr.observing
@@ -352,6 +259,14 @@ class ControlLoop:
         if bypass is not chain.lag_bypassed or (lr is not None) is not chain.trim.frozen:
             chain.set_learning_run(lr is not None, bypass)
         return run
+
+    def _end_run(self, run: TrajectoryRun) -> None:
+        if not run.open_loop:                          # the run's end is the new setpoint
+            self.setpoint_m = run.values[-1] if run.learner is None else \
+                run.learner.desired_m                  # the same, plus a drift's ramp
+        self.runs.end()
+        if self._preview is not None:
+            self._preview.reset(self.setpoint_m)
 
     def _control(self, run: TrajectoryRun | None, k: int, y: float) -> float:
         chain = self.chain
@@ -371,56 +286,13 @@ class ControlLoop:
 
     def _count_and_supervise(self, run: TrajectoryRun | None) -> None:
         chain = self.chain
-        lim = chain.limiter
         if (run is None or not run.open_loop) and chain.config.feedback_enabled \
                 and not chain.fault:
-            reason = self.supervisor.loop(chain.error_m, lim.slew_limited)
+            reason = self.supervisor.loop(chain.error_m, chain.limiter.slew_limited)
             if reason:
                 self._fault(reason)
-        c = self.counters
-        if run is not None and run.learner is not None and not run.learner.tainted and (
-                chain.fault or lim.saturated_high or lim.saturated_low or lim.slew_limited
-                or chain.position_limited):
-            run.learner.taint(_limit_hit(chain))
-        if lim.saturated_high or lim.saturated_low:
-            c.saturated_samples += 1
-        if lim.slew_limited:
-            c.slew_limited_samples += 1
-        if chain.position_limited:
-            c.position_limited_samples += 1
-
-    def _fill(self, v: float, run: TrajectoryRun | None) -> None:
-        chain = self.chain
-        lim = chain.limiter
-        rec = self.record
-        rec.run_id = run.run_id if run is not None else 0
-        lr = run.learner if run is not None else None
-        if lr is None:
-            rec.reference_m = chain.reference_m
-            rec.error_m = chain.error_m
-            rec.learned_m = 0.0
-        else:   # the user's reference; the correction the learning added to it apart
-            rec.reference_m = lr.desired_m
-            rec.error_m = lr.desired_m - self._last_y
-            rec.learned_m = lr.correction_m
-        rec.pi_output_m = chain.pi_output_m
-        rec.notch_output_m = chain.notch_output_m
-        rec.voltage_v = v
-        rec.open_loop = run is not None and run.open_loop
-        rec.voltage_saturated = lim.saturated_high or lim.saturated_low
-        rec.slew_limited = lim.slew_limited
-        rec.position_limited = chain.position_limited
-        rec.fault = chain.fault
-        rec.fault_reason = chain.fault_reason
-
-
-def _limit_hit(chain: CompensationChain) -> str:
-    """Why a learning period is discarded (called once a period at most: the first hit)."""
-    lim = chain.limiter
-    if chain.fault:
-        return f'fault: {chain.fault_reason}'
-    if lim.saturated_high or lim.saturated_low:
-        return 'the voltage limit was hit'
-    if lim.slew_limited:
-        return 'the slew limit was hit'
-    return 'the reference was clamped to the position limits'
+        if run is not None and run.learner is not None and not run.learner.tainted:
+            hit = chain.limit_hit()
+            if hit:
+                run.learner.taint(hit)
+        self.counters.count_limits(chain)
