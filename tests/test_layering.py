@@ -150,3 +150,28 @@ def test_the_sim_backend_is_found_through_its_entry_point_and_loaded_only_when_a
     out = _fresh_python(code)
     assert out.splitlines() == ["['fake', 'iio', 'sim'] False",
                                        'piezo_sim.driver_backend True'], out
+
+
+# The core's shape a newcomer reads: the loop short enough for one sitting, and no function
+# longer than a screen except the per-sample steps, which stay flat for speed.
+MAX_CONTROL_LOOP_LINES = 300
+MAX_CORE_FUNCTION_LINES = 40
+FLAT_FOR_SPEED = {'step'}
+
+
+def test_the_control_loop_and_the_core_functions_are_short():
+    core = list(_python_files('piezo_compensation', 'core'))
+    loop = next(p for p in core if p.endswith('control_loop.py'))
+    with open(loop) as f:
+        assert len(f.read().splitlines()) <= MAX_CONTROL_LOOP_LINES
+    long = []
+    for path in core:
+        with open(path) as f:
+            tree = ast.parse(f.read())
+        for node in ast.walk(tree):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)) \
+                    and node.name not in FLAT_FOR_SPEED:
+                n = node.end_lineno - node.lineno + 1
+                if n > MAX_CORE_FUNCTION_LINES:
+                    long.append(f'{os.path.basename(path)}:{node.name} {n} lines')
+    assert not long, long

@@ -281,35 +281,21 @@ class TuningResult:
 S_AT_1HZ_STEPS = (0.01, 0.03, 0.1, 0.3)
 
 
-def autotune_pi(model: VibrationModel, notch_params: NotchParams | None = None,
-                rate_hz: float | None = None, gm_min_db: float = 7.0, pm_min_deg: float = 45.0,
-                peak_max_db: float = 3.0, kp_grid: ndarray | None = None,
-                ki_grid: ndarray | None = None, s_at_1hz_max: float = 0.01,
-                delay_samples: int = 1, lead_params: LeadParams | None = None,
-                lag_params: LagParams | None = None) -> TuningResult:
-    """PI gains of largest tracking bandwidth (|S| < -3 dB) meeting GM, PM and |T| peak,
-    with |L| at the top of the model's band at least GM below 0 dB (``edge_margin_db``).
+def _meets(fig: LoopFigures, gm_min_db: float, pm_min_deg: float, peak_max_db: float) -> bool:
+    """The loop of ``fig`` is stable and meets the margins and the |T| peak."""
+    return bool(fig.stable and fig.gain_margin_db >= gm_min_db
+                and fig.edge_margin_db >= gm_min_db and fig.phase_margin_deg >= pm_min_deg
+                and fig.peak_db <= peak_max_db)
 
-    Exhaustive over a (kp, ki) grid: the search space is 2-D and the responses are cheap,
-    so a grid is simpler to trust than a local optimiser that can stop on a margin edge.
-    ``s_at_1hz_max`` bounds |S| at 1 Hz so that the integral action is real (a large kp with
-    a negligible ki would otherwise win on |S| alone while leaving a static error); when no
-    gains meet it, the looser bounds of ``S_AT_1HZ_STEPS`` are tried in turn.
-    """
-    f = model_grid_hz(model, rate_hz, n=1500)
-    base = plant_response(model, f, rate_hz, delay_samples) * \
-        _filters_response(f, rate_hz, notch_params, lead_params, lag_params)
-    kp_grid = np.linspace(0.0, 1.5, 61) if kp_grid is None else kp_grid
-    ki_grid = np.logspace(1, 5, 81) if ki_grid is None else ki_grid
-    i1 = int(np.argmin(np.abs(f - 1.0)))
-    # C = kp + ki * I(f), linear in the gains (pi_tf): one response, then plain arithmetic
-    integral = response(pi_tf(0.0, 1.0, rate_hz), f)
-    s_1hz = {(float(kp), float(ki)): abs(1.0 / (1.0 + base[i1] * (kp + ki * integral[i1])))
-             for kp in kp_grid for ki in ki_grid}
-    # The tracking bandwidth of every pair, and two of the conditions (the |T| peak, |L| at
-    # the top of the band), vectorised a kp row at a time; the margins, the costly part, only
-    # for the pairs left, in order of falling bandwidth until one meets them: the same pick
-    # as checking every pair (ties keep the grid order), ~10x faster.
+
+def _tracking_bandwidths(base: ndarray, integral: ndarray, f: ndarray, kp_grid: ndarray,
+                         ki_grid: ndarray, peak_max_db: float, gm_min_db: float
+                         ) -> dict[tuple[float, float], float]:
+    """The tracking bandwidth of every (kp, ki) that meets the two cheap conditions (the |T|
+    peak, |L| at the top of the band), vectorised a kp row at a time. ``autotune_pi``
+    checks the margins, the costly part, only for these, in order of falling bandwidth
+    until one meets them: the same pick as checking every pair (ties keep the grid order),
+    ~10x faster."""
     tbw = {}
     s_limit, t_limit = 10 ** (-3 / 20), 10 ** (peak_max_db / 20)
     edge_limit = 10 ** (-gm_min_db / 20)
@@ -324,6 +310,32 @@ def autotune_pi(model: VibrationModel, notch_params: NotchParams | None = None,
         for ki, i, ok in zip(ki_arr, first, possible):
             if ok:
                 tbw[(float(kp), float(ki))] = float(f[i])
+    return tbw
+
+
+def autotune_pi(model: VibrationModel, notch_params: NotchParams | None = None,
+                rate_hz: float | None = None, gm_min_db: float = 7.0, pm_min_deg: float = 45.0,
+                peak_max_db: float = 3.0, kp_grid: ndarray | None = None,
+                ki_grid: ndarray | None = None, s_at_1hz_max: float = 0.01,
+                delay_samples: int = 1, lead_params: LeadParams | None = None,
+                lag_params: LagParams | None = None) -> TuningResult:
+    """PI gains of largest tracking bandwidth (|S| < -3 dB) meeting GM, PM and |T| peak,
+    with |L| at the top of the model's band at least GM below 0 dB (``edge_margin_db``).
+    Exhaustive over a (kp, ki) grid: 2-D and cheap, simpler to trust than a local optimiser
+    that can stop on a margin edge. ``s_at_1hz_max`` bounds |S(1 Hz)| so that the integral
+    action is real (a large kp with a negligible ki would win on |S| alone, leaving a static
+    error); when no gains meet it, the looser bounds of ``S_AT_1HZ_STEPS`` are tried."""
+    f = model_grid_hz(model, rate_hz, n=1500)
+    base = plant_response(model, f, rate_hz, delay_samples) * \
+        _filters_response(f, rate_hz, notch_params, lead_params, lag_params)
+    kp_grid = np.linspace(0.0, 1.5, 61) if kp_grid is None else kp_grid
+    ki_grid = np.logspace(1, 5, 81) if ki_grid is None else ki_grid
+    i1 = int(np.argmin(np.abs(f - 1.0)))
+    # C = kp + ki * I(f), linear in the gains (pi_tf): one response, then plain arithmetic
+    integral = response(pi_tf(0.0, 1.0, rate_hz), f)
+    s_1hz = {(float(kp), float(ki)): abs(1.0 / (1.0 + base[i1] * (kp + ki * integral[i1])))
+             for kp in kp_grid for ki in ki_grid}
+    tbw = _tracking_bandwidths(base, integral, f, kp_grid, ki_grid, peak_max_db, gm_min_db)
     figures = {}            # each pair once, only when needed
     for bound in sorted({s_at_1hz_max, *(b for b in S_AT_1HZ_STEPS if b > s_at_1hz_max)}):
         ranked = sorted((k for k, s1 in s_1hz.items() if s1 <= bound and k in tbw),
@@ -331,10 +343,7 @@ def autotune_pi(model: VibrationModel, notch_params: NotchParams | None = None,
         for key in ranked:
             if key not in figures:
                 figures[key] = figures_from_response(base * (key[0] + key[1] * integral), f)
-            fig = figures[key]
-            if not (fig.stable and fig.gain_margin_db >= gm_min_db
-                    and fig.edge_margin_db >= gm_min_db
-                    and fig.phase_margin_deg >= pm_min_deg and fig.peak_db <= peak_max_db):
+            if not _meets(figures[key], gm_min_db, pm_min_deg, peak_max_db):
                 continue
             kp, ki = key
             return TuningResult(kp, ki, loop_figures(model, kp, ki, notch_params, rate_hz,

@@ -65,6 +65,21 @@ def _result(theta: ndarray, thresholds: list[float], pos_scale: float, v_scale: 
                       metrics.e_maxh_pct(v, v_pred), fit_s, v_pred)
 
 
+def _pso_fit(phi: ndarray, target: ndarray, lo: ndarray, hi: ndarray, free: ndarray,
+             seed: int, pso_options: Mapping[str, Any] | None) -> ndarray:
+    """The free coefficients by PSO (the paper's method): least squares of phi theta -
+    target within the bounds."""
+    def cost(particles: ndarray) -> ndarray:
+        full = np.zeros((particles.shape[0], len(lo)))
+        full[:, free] = particles
+        res = phi @ full.T - target[:, None]
+        return np.einsum('ij,ij->j', res, res)
+
+    opts = dict(n_particles=80, iterations=2000, patience=300, seed=seed)
+    opts.update(pso_options or {})
+    return pso.minimise(cost, lo[free], hi[free], **opts).x
+
+
 def fit_inverse(y_m: ndarray, v_v: ndarray, method: str = 'lsq', n_operators: int = 10,
                 position_scale_m: float | None = None, voltage_scale_v: float = 150.0,
                 seed: int = 0, coeff_limit: float = 1.0,
@@ -93,15 +108,7 @@ def fit_inverse(y_m: ndarray, v_v: ndarray, method: str = 'lsq', n_operators: in
         theta[free] = lsq_linear(phi[:, free], target, bounds=(lo[free], hi[free]),
                                  method='bvls').x
     elif method == 'pso':
-        def cost(particles: ndarray) -> ndarray:
-            full = np.zeros((particles.shape[0], len(lo)))
-            full[:, free] = particles
-            res = phi @ full.T - target[:, None]
-            return np.einsum('ij,ij->j', res, res)
-
-        opts = dict(n_particles=80, iterations=2000, patience=300, seed=seed)
-        opts.update(pso_options or {})
-        theta[free] = pso.minimise(cost, lo[free], hi[free], **opts).x
+        theta[free] = _pso_fit(phi, target, lo, hi, free, seed, pso_options)
     else:
         raise ValueError(f"unknown method '{method}' (lsq or pso)")
     fit_s = time.perf_counter() - t0

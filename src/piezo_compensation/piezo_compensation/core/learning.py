@@ -260,22 +260,17 @@ class PeriodicLearner:
                  range_m: float = 0.0, fade_from_m: float | None = None,
                  observed_ratio: ndarray | None = None) -> None:
         """``drift_m_per_sample``: the desired trajectory is ``reference_m`` repeated plus a
-        ramp of this slope over the whole run (a raster's slow axis: one line higher each
-        period); what repeats, and is learned, is the rest. ``range_m``: the range e_rms is
-        given in % of (default: that of ``reference_m``). ``fade_from_m`` (the reference
-        before the run): period 0 plays the reference faded in from it and the correction
-        faded in from 0 (``fade_in_weights``; ``first_ff_m`` must be the feedforward of that
-        faded period); from period 1 on, the trajectory itself. ``observed_ratio``
-        (``LearningDesign.observed_ratio``) given and no table to start from: the run
-        observes first, playing the loop a run seen once plays (``observing``: the lag in
-        the loop), and its first update turns that period's error into the error of the
-        loop it learns on; from the next period on, that loop plays."""
+        ramp of this slope (a raster's slow axis: one line higher each period); what repeats
+        is learned. ``range_m``: what e_rms % is of (default: ``reference_m``'s range).
+        ``fade_from_m`` (the reference before the run): period 0 plays the reference faded
+        in from it and the correction faded in from 0 (``fade_in_weights``; ``first_ff_m``:
+        the feedforward of that faded period); from period 1 on, the trajectory itself.
+        ``observed_ratio`` and no table to start from: it observes first (module docstring)."""
         self.run_id, self.key = run_id, key
         self.n = len(reference_m)
         self.r = np.asarray(reference_m, float)
         self.r_list = self.r.tolist()
-        self.ql = learning_filter
-        self.settings = settings
+        self.ql, self.settings = learning_filter, settings
         self.u = np.zeros(self.n) if initial_m is None else np.asarray(initial_m, float)
         self.ff_taps = ff_taps
         self._taps_f = None if ff_taps is None else \
@@ -289,30 +284,32 @@ class PeriodicLearner:
         self.lo, self.hi = position_range_m
         self.stored_periods = stored_periods   # periods the initial table was learned over
         self.stored = False            # the best table went to the store
-        # per-sample state
-        self.i = 0
-        self.e = [0.0] * self.n
-        self.tainted = ''
-        self.due = False
-        self.desired_m = self.correction_m = 0.0
         self.ff_table: list[float] | None = None
         self._install(self.u, first_ff_m)
         self.fade_from_m = fade_from_m
         if fade_from_m is not None:
             self._fade(fade_from_m)
-        # per-period state
+        self.settle_periods = settle_periods
+        self.observed_ratio = observed_ratio
+        self._start_run(observed_ratio is not None and initial_m is None and settings.enabled)
+
+    def _start_run(self, observing: bool) -> None:
+        """The per-sample and per-period state of a run at its start."""
+        self.i = 0
+        self.e = [0.0] * self.n
+        self.tainted = ''
+        self.due = False
+        self.desired_m = self.correction_m = 0.0
         self.period = 0
         self.history: list[float] = []
         self.best_erms = math.inf
         self.best_u = self.u.copy()
         self.rising = 0
         self.frozen = ''
-        self.settle_periods = settle_periods
         self.settle_left = 0           # periods still to play before the next is learned from
         self.last_learned_erms = math.inf
-        self.observed_ratio = observed_ratio
         # read by the loop each sample: True while the run plays the first-sight loop
-        self.observing = observed_ratio is not None and initial_m is None and settings.enabled
+        self.observing = observing
         self.best_observed = False     # the best period so far was an observed one
 
     def snapshot(self) -> LearnerState:

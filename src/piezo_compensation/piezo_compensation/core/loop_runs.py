@@ -150,6 +150,18 @@ def plain_run(prepared: PreparedRun, s: LoopSettings, run_id: int, start_k: int,
     return TrajectoryRun(run_id, prepared.spec, values.tolist(), start_k, ff)
 
 
+def _fade_from(r: np.ndarray, p: float) -> float | None:
+    """Where period 0 fades in from (``learning.fade_in_weights``): the present reference
+    ``p`` where the stage already stands within the trajectory's span (held at its first
+    point, or after a run of it); else None: from farther away a fade over one period is a
+    fast move the loop lags behind into the periods it learns from, so the run starts as it
+    is. Only a faded-in run observes first (``PeriodicLearner.observing``): the observed
+    ratio holds for a periodic error, and after a start from afar the lag's slow tail of
+    the start transient is in the observed period (the ratio, up to the lag's DC gain at
+    the low harmonics, would learn it)."""
+    return p if float(r.min()) <= p <= float(r.max()) else None
+
+
 def learning_run(prepared: PreparedRun, s: LoopSettings, run_id: int, start_k: int,
                  reference_m: float, stored: Any) -> TrajectoryRun:
     """The learning run of ``prepared`` (one period, its design) from sample ``start_k``,
@@ -164,18 +176,9 @@ def learning_run(prepared: PreparedRun, s: LoopSettings, run_id: int, start_k: i
     c = s.chain
     taps = s.two_dof_taps if s.two_dof_enabled else None
     first_ff = None
-    # Period 0 fades in (``learning.fade_in_weights``) from the present reference where the
-    # stage already stands within the trajectory's span (held at its first point, or after
-    # a run of it); from farther away a fade over one period is a fast move the loop lags
-    # behind into the periods it learns from, so the run starts as it is
     p = reference_m
     r = one.clip(c.position_min_m, c.position_max_m)
-    fade_from = p if float(r.min()) <= p <= float(r.max()) else None
-    # The run observes its first learned-from period with the loop a run seen once plays
-    # (the lag in it) and learns from it through ``LearningDesign.observed_ratio``, which
-    # holds for a periodic error only: after a start from afar, the lag's slow tail of the
-    # start transient is in that period and the ratio (up to the lag's DC gain at the low
-    # harmonics) would learn it; such a run learns on its own loop from period 1 on
+    fade_from = _fade_from(r, p)
     if taps is not None:
         # period 0 from the present reference (exact preview, the full period after it);
         # periodic afterwards
