@@ -177,7 +177,49 @@ class WriteLogMonitor:
             self.checked += 1
 
 
-class Soak:
+class HoldingSpin:
+    """What both graph soaks do between their checks: spin their executor (``ex``) while
+    the held setpoints are published again every 0.1 s (``hold``), until a condition or a
+    deadline, and call a service (``clients``) through that same spin."""
+
+    HOLD_PERIOD_S = 0.1
+    ex: EventsExecutor
+    clients: dict
+    _last_pub = 0.0
+
+    def hold(self):
+        """Publish the setpoints the stage holds between faults."""
+        raise NotImplementedError
+
+    def between(self):
+        """Checked at every pass of ``spin`` (nothing by default)."""
+
+    def spin(self, seconds=0.0, until=None):
+        """Spin ``seconds``, or until ``until()`` is true (then True; False at the deadline)."""
+        t_end = time.monotonic() + seconds
+        while True:
+            now = time.monotonic()
+            if now - self._last_pub > self.HOLD_PERIOD_S:
+                self._last_pub = now
+                self.hold()
+            self.between()
+            if until is not None and until():
+                return True
+            if now >= t_end:
+                return until is None
+            self.ex.spin_once(timeout_sec=0.01)
+
+    def call(self, name, req, timeout_s=5.0):
+        """The response of service ``name`` to ``req``, or None (no service, no answer)."""
+        cli = self.clients[name]
+        if not cli.wait_for_service(timeout_sec=timeout_s):
+            return None
+        fut = cli.call_async(req)
+        self.spin(timeout_s, fut.done)
+        return fut.result()
+
+
+class Soak(HoldingSpin):
     def __init__(self):
         self.ex = EventsExecutor()
         self.sim_args = ros_args(use_sim_time=True)
@@ -213,28 +255,12 @@ class Soak:
         self._last_pub = 0.0
 
     # ------------------------------------------------------------ helpers
-    def spin(self, seconds=0.0, until=None):
-        t_end = time.monotonic() + seconds
-        while True:
-            now = time.monotonic()
-            if now - self._last_pub > 0.1:            # hold the setpoints, 10 Hz
-                self._last_pub = now
-                for ns, y in TARGET.items():
-                    self.pubs[ns].publish(Setpoint(position_m=y))
-            self.dac_log.check()
-            if until is not None and until():
-                return True
-            if now >= t_end:
-                return until is None
-            self.ex.spin_once(timeout_sec=0.01)
+    def hold(self):
+        for ns, y in TARGET.items():
+            self.pubs[ns].publish(Setpoint(position_m=y))
 
-    def call(self, name, req):
-        cli = self.clients[name]
-        if not cli.wait_for_service(timeout_sec=5):
-            return None
-        fut = cli.call_async(req)
-        self.spin(5.0, fut.done)
-        return fut.result()
+    def between(self):
+        self.dac_log.check()
 
     def tracking(self, ns):
         s = self.mon[ns].last

@@ -57,7 +57,7 @@ from piezo_runtime.loop_requests import BackendFaultsLeft, InjectBackendFaults
 from .discovery import default_discovery
 from .run_graph import ros_args
 from .run_hardware import activate, make_hardware_nodes
-from .soak import RssGrowth, param_storm, rss_mb, run_schedule
+from .soak import HoldingSpin, RssGrowth, param_storm, rss_mb, run_schedule
 
 TARGET_M = 30e-6
 SLEW_V_PER_S = 2e5
@@ -134,7 +134,7 @@ class BatchMonitor:
             self.last_fault = bool(b.flags[-1] & FAULT)
 
 
-class HardwareSoak:
+class HardwareSoak(HoldingSpin):
     FAULTS = ('loop_kill', 'dac_errors', 'adc_nan', 'setpoint_flood', 'adc_pinned',
               'param_storm', 'dac_dead', 'viewers', 'adc_frozen', 'recorder_kill',
               'learning_interrupt')
@@ -183,26 +183,8 @@ class HardwareSoak:
                                  self.bag, 'controller_state_batch'],
                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
-    def spin(self, seconds=0.0, until=None):
-        t_end = time.monotonic() + seconds
-        while True:
-            now = time.monotonic()
-            if now - self._last_pub > 0.1:            # hold the setpoint, 10 Hz
-                self._last_pub = now
-                self.pub.publish(Setpoint(position_m=TARGET_M))
-            if until is not None and until():
-                return True
-            if now >= t_end:
-                return until is None
-            self.ex.spin_once(timeout_sec=0.01)
-
-    def call(self, name, req, timeout_s=5.0):
-        cli = self.clients[name]
-        if not cli.wait_for_service(timeout_sec=timeout_s):
-            return None
-        fut = cli.call_async(req)
-        self.spin(timeout_s, fut.done)
-        return fut.result()
+    def hold(self):
+        self.pub.publish(Setpoint(position_m=TARGET_M))
 
     def inject(self, **hook):
         """Faults into the running loop's backend; False when no loop runs (a loop that did
