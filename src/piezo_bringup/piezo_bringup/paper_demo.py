@@ -9,9 +9,11 @@ the table of ``experiments.py``; every figure of the report is computed from the
     make demo              (python -m piezo_bringup.paper_demo --out results)
     ... --quick            shorter records, for the test suite (no wall-clock part)
 
-Then (``wall_clock.py``, unless --no-wall-clock) Table 2's sines once more on the hardware
-path as a user runs it: run_hardware with the simulated stage at the rate of
-hardware.yaml, identify_stage on it, first-sight and learned runs.
+Beside the graph, offline in processes of their own: the two-axis stage (``stage_scans``,
+unless --no-stage) and first-sight scans of 5-60 um anywhere in the stroke
+(``scans_anywhere``). Then (``wall_clock.py``, unless --no-wall-clock) Table 2's sines once
+more on the hardware path as a user runs it: run_hardware with the simulated stage at the
+rate of hardware.yaml, identify_stage on it, first-sight and learned runs.
 """
 
 import argparse
@@ -168,6 +170,16 @@ def loop_throughput(client: GraphClient, sim: SimNode, comp: CompensationNode) -
             'missed_steps': int(sim.missed_commands + comp.loop.counters.missed_samples)}
 
 
+def part_result(proc: subprocess.Popen, out: str, name: str) -> dict:
+    """The report section a part wrote to ``<name>.json``, once its process ended."""
+    code = proc.wait()
+    path = os.path.join(out, f'{name}.json')
+    if code != 0 or not os.path.exists(path):
+        return {'error': f'{name} exited with {code}'}
+    with open(path) as f:
+        return json.load(f)
+
+
 def stage_results(proc: subprocess.Popen, out: str) -> dict:
     """The two-axis part's report sections, once its process ended (``stage_scans``)."""
     print(f'[stage] waiting for the two-axis runs (pid {proc.pid})', flush=True)
@@ -201,6 +213,10 @@ def main(argv: list[str] | None = None) -> None:
     stage = None if a.no_stage else subprocess.Popen(
         [sys.executable, '-u', '-m', 'piezo_bringup.stage_scans', '--out', a.out]
         + (['--quick'] if a.quick else []))
+    # first-sight scans of every size anywhere in the stroke (offline, ~10 s of a core)
+    anywhere = subprocess.Popen(
+        [sys.executable, '-u', '-m', 'piezo_bringup.scans_anywhere', '--out', a.out]
+        + (['--quick'] if a.quick else []))
     rclpy.init(args=[])
     args = ['--ros-args', '-p', 'use_sim_time:=true']
     sim, comp = SimNode(cli_args=args), CompensationNode(cli_args=args)
@@ -212,10 +228,13 @@ def main(argv: list[str] | None = None) -> None:
     finally:
         client.close()
         rclpy.shutdown()
-        if stage is not None and sys.exc_info()[0] is not None:
-            stage.terminate()
+        if sys.exc_info()[0] is not None:
+            for proc in (stage, anywhere):
+                if proc is not None:
+                    proc.terminate()
     if stage is not None:
         result.update(stage_results(stage, a.out))
+    result['scans_anywhere'] = part_result(anywhere, a.out, 'scans_anywhere')
     if not (a.quick or a.no_wall_clock):
         print(f'[wall clock] {time.monotonic() - t_start:6.1f} s  Table 2 on the hardware path: '
               'run_hardware (backend sim) + identify_stage --feedback best --load', flush=True)

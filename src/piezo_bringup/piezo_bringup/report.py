@@ -25,6 +25,7 @@ from piezo_compensation.core.models import load_model, paper_model  # noqa: E402
 from piezo_compensation.core.notch import NotchParams  # noqa: E402
 from piezo_compensation.core.vibration_id import frequency_response  # noqa: E402
 
+from . import scans_anywhere  # noqa: E402
 from .experiments import (  # noqa: E402
     SINE_FREQS_HZ,
     TRACKING,
@@ -175,6 +176,9 @@ def print_summary(R: Mapping) -> None:
               + f"; {w['wall_s']:.0f} s")
     for line in stage_summary(R):
         print(line)
+    if 'scans_anywhere' in R:
+        for line in scans_anywhere.summary_lines(R['scans_anywhere']):
+            print(line)
     if 'error' in R.get('stage', {}):
         print(f"two-axis stage: NOT COMPLETE: {R['stage']['error']}")
 
@@ -579,6 +583,8 @@ def _write_md(out: str, R: Mapping) -> None:
                  + f" | {_fmt(t['best_first_sight_erms_pct'])} | - | - |")
     lines += _wall_clock_md(R)
     lines += stage_md(R)
+    if 'scans_anywhere' in R:
+        lines += scans_anywhere.md_lines(R['scans_anywhere'])
     lp = R['loop']
     peak_db, peak_hz = _resonance_peak(out, R['sample_rate_hz'])
     lines += ['', f"Graph: {lp['steps']} samples in {lp['wall_s']:.1f} s "
