@@ -71,6 +71,8 @@ def first_sight(values: dict, plant: PlantParams, pp_um: float, centre_um: float
     rec = st.run_trajectory(TrajectorySpec('sine', duration_s=dur, amplitude=amp,
                                            offset=centre, frequency_hz=f_hz))
     c = st.loop.counters
+    if rec.fault.any():
+        return {**row, 'skipped': f'fault: {st.loop.fault_reason}'}
     if c.saturated_samples + c.slew_limited_samples > limited0:
         return {**row, 'skipped': 'the voltage or slew limit was hit (the stroke cannot '
                                   'follow it)'}
