@@ -85,15 +85,17 @@ def test_report_has_every_key_and_finite_numbers(report):
         assert x['worst_period_over_first_sight'] == pytest.approx(
             x['worst_period_erms_pct'] / x['first_sight_erms_pct']), name
     assert {'preview_samples', 'max_gain', 'cutoff_hz'} <= set(r['design']['two_dof'])
-    # scans anywhere (quick: 10 um low / mid / high and 60 um mid, at 100 Hz)
+    # scans anywhere (quick: 10 um low / mid / high and 60 um mid, at 100 Hz), both models
     sa = r['scans_anywhere']
-    assert len(sa['rows']) == 4
+    assert len(sa['rows']) == 8
+    assert {x['model'] for x in sa['rows']} == {'modified_pi', 'generalised'}
     for row in sa['rows']:
         assert {'pp_um', 'centre_um', 'frequency_hz', 'model', 'mode',
                 'first_sight_erms_pct'} <= set(row), row
         assert 0 < row['first_sight_erms_pct'] < 5, row
-    assert sa['worst_pct']['lockstep']['100'] == max(x['first_sight_erms_pct']
-                                                    for x in sa['rows'])
+    assert sa['worst_pct']['lockstep']['100'] == max(
+        x['first_sight_erms_pct'] for x in sa['rows'] if x['model'] == 'generalised')
+    assert set(sa['minor_loop_validation_pct']) == {'modified_pi', 'generalised'}
     assert _finite({k: v for k, v in r.items() if k != 'experiments'})
 
 

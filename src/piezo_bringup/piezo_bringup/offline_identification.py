@@ -15,10 +15,16 @@ import io
 import json
 import os
 
+import numpy as np
 import yaml
 
 from piezo_compensation.core.control_loop import ControlLoop, TrajectorySpec
-from piezo_compensation.core.identification import fit_inverse
+from piezo_compensation.core.identification import (
+    InverseFit,
+    choose_input_map,
+    fit_inverse,
+    minor_loop_error_pct,
+)
 from piezo_compensation.core.parameters import (
     default_values,
     hysteresis_values,
@@ -40,17 +46,55 @@ def offline_stage(values: dict, plant: PlantParams) -> OfflineStage:
     return st
 
 
+def identify_hysteresis_offline(plant: PlantParams, model: str = 'modified_pi'
+                                ) -> tuple[InverseFit, dict]:
+    """The open-loop identification record on ``plant`` and the fit: ``modified_pi`` (the
+    paper's eq. 2 on the triangles), or ``generalised`` (the triangles, then minor loops:
+    the input map chosen on one set, ``identification.choose_input_map``, and validated on
+    the other). Returns the fit and its figures (``minor_loop_validation_pct``: the
+    held-out minor loops' error for the chosen model and for eq. 2 on the same record)."""
+    rate_hz = plant.rate_hz
+    v = {**default_values(), 'rate_hz': rate_hz, 'feedback.enabled': False}
+    major = sid.voltage_triangles(rate_hz, 5.0, sid.HYSTERESIS_PEAKS_V)
+    sel, sel_loops = sid.minor_loops(rate_hz, float(major[-1]), *sid.MINOR_SELECT_V)
+    val, val_loops = sid.minor_loops(rate_hz, float(sel[-1]), *sid.MINOR_VALIDATE_V)
+    volts = major if model == 'modified_pi' else np.concatenate([major, sel, val])
+    rec = offline_stage(v, plant).run_trajectory(
+        TrajectorySpec('table', samples=tuple(volts.tolist()), open_loop_voltage=True))
+    y, u = rec.measured_m[1:], rec.voltage_v[:-1]          # v_k acts from sample k + 1
+    n_major = len(major) - 1
+    if model == 'modified_pi':
+        return fit_inverse(y, u, 'lsq', 10), {}
+    if model != 'generalised':
+        raise ValueError(f"unknown hysteresis model '{model}' (modified_pi, generalised)")
+    # u[j] is the voltage table's sample j: the minor loops start at len(major) in it
+    shift = len(major) + len(sel)
+    held_out = [dataclasses.replace(lp, start=lp.start + shift) for lp in val_loops]
+    chosen = choose_input_map(y[:shift], u[:shift], n_major,
+                              [dataclasses.replace(lp, start=lp.start + len(major))
+                               for lp in sel_loops])
+    # both fits once more over the whole record, in order, for the held-out loops
+    new = fit_inverse(y, u, 'lsq', 10, input_map_c=chosen.fit.params.input_map,
+                      fit_samples=n_major)
+    paper = fit_inverse(y, u, 'lsq', 10, fit_samples=n_major)
+    return chosen.fit, {
+        'input_map': list(chosen.fit.params.input_map),
+        'minor_loop_selection_pct': chosen.minor_loop_error_pct,
+        'minor_loop_validation_pct': {
+            'generalised': minor_loop_error_pct(new.predicted_v, u, held_out),
+            'modified_pi': minor_loop_error_pct(paper.predicted_v, u, held_out)},
+        'sigma_h_pct': {'generalised': chosen.fit.sigma_h_pct,
+                        'modified_pi': paper.sigma_h_pct}}
+
+
 def identify_axis(plant: PlantParams, folder: str, feedback: str = 'best',
-                  name: str = 'axis') -> tuple[dict, dict]:
+                  name: str = 'axis', model: str = 'modified_pi') -> tuple[dict, dict]:
     """(parameter values to run with, design JSON) for the plant ``plant``, as
-    identify_stage finds them through the graph; files go to ``folder`` under ``name``."""
+    identify_stage finds them through the graph; files go to ``folder`` under ``name``.
+    ``model``: the hysteresis model (``identify_hysteresis_offline``)."""
     rate_hz = plant.rate_hz
     v = {**default_values(), 'rate_hz': rate_hz}
-    volts = sid.voltage_triangles(rate_hz, 5.0, sid.HYSTERESIS_PEAKS_V)
-    st = offline_stage({**v, 'feedback.enabled': False}, plant)
-    rec = st.run_trajectory(TrajectorySpec('table', samples=tuple(volts.tolist()),
-                                           open_loop_voltage=True))
-    fit = fit_inverse(rec.measured_m[1:], rec.voltage_v[:-1], 'lsq', 10)
+    fit, hysteresis_report = identify_hysteresis_offline(plant, model)
     v.update(hysteresis_values(fit.params))
     st = offline_stage({**v, 'feedback.enabled': False, 'notch.enabled': False}, plant)
     rec = st.run_trajectory(TrajectorySpec('noise', offset=30e-6, amplitude=1e-6,
@@ -71,4 +115,4 @@ def identify_axis(plant: PlantParams, folder: str, feedback: str = 'best',
     v.update(read_parameter_file(out))
     v['two_dof.enabled'] = True
     return v, {**json.loads(text.getvalue()), 'vibration_fit_error_pct': vib.fit_error_pct,
-               'sigma_h_pct': fit.sigma_h_pct}
+               'sigma_h_pct': fit.sigma_h_pct, 'hysteresis': hysteresis_report}

@@ -5,13 +5,16 @@ Why: Table 2 is one scan, a 60 um sine around mid-stroke; users scan what their 
 needs, a few micrometres anywhere in the stroke. Each scan here is judged as Table 2 judges
 its sines (e_rms, eq. 12, in % of the scan's own span, over the run from 20 % of its
 duration on), on the best first-sight loop (2-DOF inverse, best feedback) identified and
-designed as ``identify_stage --feedback best`` does (``offline_identification``). Each run
+designed as ``identify_stage --feedback best`` does (``offline_identification``) with the
+paper's modified P-I (eq. 2); then the same loop with only the hysteresis model changed to
+the generalised one, whose input map is chosen from minor loops
+(``identification.choose_input_map``, docs/design.md §12), so that the two columns differ
+by the model alone. Each run
 starts with the stage held at the scan's centre, where a sine starts.
 
 Offline, in the graph's lockstep order (``piezo_sim.offline``: the graph equals it to 1e-9
-for one axis, ``tests/test_graph_lockstep.py``), at the main job's 20 kHz. The hysteresis
-model is the paper's modified P-I, the only one the project has; a scan the stroke or the
-identified range cannot hold is left out with the reason (``skipped``).
+for one axis, ``tests/test_graph_lockstep.py``), at the main job's 20 kHz. A scan the
+stroke or the identified range cannot hold is left out with the reason (``skipped``).
 
     python -m piezo_bringup.scans_anywhere --out results [--quick]
 """
@@ -25,18 +28,23 @@ from collections.abc import Iterator
 
 from piezo_compensation.core import metrics
 from piezo_compensation.core.control_loop import TrajectorySpec
-from piezo_compensation.core.parameters import identified_range_m, outside_identified_range
+from piezo_compensation.core.parameters import (
+    hysteresis_values,
+    identified_range_m,
+    outside_identified_range,
+)
 from piezo_sim.plant import PlantParams
 
 from .experiments import sine_duration_s
-from .offline_identification import identify_axis, offline_stage
+from .offline_identification import identify_axis, identify_hysteresis_offline, offline_stage
 
 RATE_HZ = 20000.0
 PP_UM = (5.0, 10.0, 30.0, 60.0)
 FREQUENCIES_HZ = (10.0, 50.0, 100.0)
 STROKE_USED_UM = (5.0, 70.0)        # scans are centred so that they stay inside this
 HOLD_S = 0.05                       # at the scan's centre before it starts
-MODEL = 'modified_pi'               # the paper's model (eq. 2)
+MODELS = ('modified_pi', 'generalised')   # the paper's eq. 2, then the new one
+NEW_MODEL = 'generalised'
 MODE = 'lockstep'
 
 
@@ -54,11 +62,11 @@ def scan_grid(quick: bool = False) -> Iterator[tuple[float, float, float]]:
 
 
 def first_sight(values: dict, plant: PlantParams, pp_um: float, centre_um: float,
-                f_hz: float) -> dict:
+                f_hz: float, model: str = NEW_MODEL) -> dict:
     """One scan at first sight: its row of the table (or why it was skipped)."""
     st = offline_stage(values, plant)
     amp, centre = 0.5 * pp_um * 1e-6, centre_um * 1e-6
-    row = {'pp_um': pp_um, 'centre_um': centre_um, 'frequency_hz': f_hz, 'model': MODEL,
+    row = {'pp_um': pp_um, 'centre_um': centre_um, 'frequency_hz': f_hz, 'model': model,
            'mode': MODE}
     outside = outside_identified_range((centre - amp, centre + amp),
                                        identified_range_m(values))
@@ -81,11 +89,12 @@ def first_sight(values: dict, plant: PlantParams, pp_um: float, centre_um: float
                                                              rec.reference_m[k0:])}
 
 
-def worst_pct(rows: list[dict]) -> dict:
-    """``worst_pct.<mode>.<frequency_hz>``: the worst first sight of each frequency."""
+def worst_pct(rows: list[dict], model: str = NEW_MODEL) -> dict:
+    """``worst_pct.<mode>.<frequency_hz>``: the worst first sight of each frequency with
+    ``model``."""
     out: dict = {}
     for r in rows:
-        if 'first_sight_erms_pct' not in r:
+        if 'first_sight_erms_pct' not in r or r['model'] != model:
             continue
         f = f"{r['frequency_hz']:g}"
         by_f = out.setdefault(r['mode'], {})
@@ -100,17 +109,19 @@ def summary_lines(section: dict) -> list[str]:
     """The printed summary's lines: the worst scan of each frequency against its target."""
     if 'rows' not in section:
         return [f"scans anywhere: NOT COMPLETE: {section.get('error', 'no rows')}"]
-    done = [r for r in section['rows'] if 'first_sight_erms_pct' in r]
-    skipped = len(section['rows']) - len(done)
     out = []
-    for mode, by_f in section['worst_pct'].items():
-        cells = []
-        for f, worst in by_f.items():
-            mark = 'met' if worst <= TARGET_PCT[f] else 'missed'
-            cells.append(f'{f} Hz {worst:.3g} % (target {TARGET_PCT[f]:g}, {mark})')
-        out.append(f'scans anywhere ({mode}, {len(done)} scans 5-60 um p-p, worst first '
-                   f'sight): ' + ', '.join(cells)
-                   + (f'; {skipped} left out' if skipped else ''))
+    for model, worst in section['worst_pct_by_model'].items():
+        rows = [r for r in section['rows'] if r['model'] == model]
+        done = [r for r in rows if 'first_sight_erms_pct' in r]
+        for mode, by_f in worst.items():
+            cells = []
+            for f, w in by_f.items():
+                mark = 'met' if w <= TARGET_PCT[f] else 'missed'
+                cells.append(f'{f} Hz {w:.3g} % (target {TARGET_PCT[f]:g}, {mark})')
+            out.append(f'scans anywhere ({model}, {mode}, {len(done)} scans 5-60 um p-p, '
+                       'worst first sight): ' + ', '.join(cells)
+                       + (f'; {len(rows) - len(done)} left out' if len(done) < len(rows)
+                          else ''))
     return out
 
 
@@ -119,20 +130,29 @@ def md_lines(section: dict) -> list[str]:
     if 'rows' not in section:
         return []
     freqs = sorted({r['frequency_hz'] for r in section['rows']})
-    lines = ['', '## Scans anywhere (first sight, the modified P-I model, '
-             f"{section['rate_hz']:g} Hz lockstep)", '',
+    models = list(section['worst_pct_by_model'])
+    lines = ['', f"## Scans anywhere (first sight, {section['rate_hz']:g} Hz lockstep)", '',
              "e_rms in % of each scan's own span, the best first-sight loop "
-             f"({section['feedback']}); figure `figures/scans_anywhere.png`.", '',
+             f"({section['feedback']}), each cell the paper's model / the generalised one "
+             '(docs/design.md §12); figure `figures/scans_anywhere.png`. Held-out minor '
+             'loops: ' + ', '.join(f'{m} {x:.2f} %' for m, x in
+                                    section['minor_loop_validation_pct'].items())
+             + ' of their span (sigma_h ' + ', '.join(
+                 f'{m} {x:.3f} %' for m, x in section['sigma_h_pct'].items()) + ').', '',
              '| p-p [um] | centre [um] | ' + ' | '.join(f'{f:g} Hz' for f in freqs) + ' |',
              '|---|---|' + '---|' * len(freqs)]
     keys = sorted({(r['pp_um'], r['centre_um']) for r in section['rows']})
     for pp, c in keys:
         cells = []
         for f in freqs:
-            r = next(x for x in section['rows'] if (x['pp_um'], x['centre_um'],
-                                                     x['frequency_hz']) == (pp, c, f))
-            cells.append(f"{r['first_sight_erms_pct']:.4f}" if 'first_sight_erms_pct' in r
-                         else f"left out: {r['skipped']}")
+            per = []
+            for m in models:
+                r = next(x for x in section['rows'] if (x['pp_um'], x['centre_um'],
+                                                         x['frequency_hz'], x['model'])
+                         == (pp, c, f, m))
+                per.append(f"{r['first_sight_erms_pct']:.4f}" if 'first_sight_erms_pct' in r
+                           else f"left out ({r['skipped']})")
+            cells.append(' / '.join(per))
         lines.append(f'| {pp:g} | {c:g} | ' + ' | '.join(cells) + ' |')
     lines.append('')
     lines.append('Targets (every scan): ' + ', '.join(f'{f} Hz <= {t:g} %'
@@ -142,32 +162,31 @@ def md_lines(section: dict) -> list[str]:
 
 
 def figure(out: str, rows: list[dict]) -> None:
-    """e_rms % of each scan against its peak to peak, one panel per frequency, one line per
-    centre (low / mid / high), the 60 um mid-stroke scan of Table 2 at the right."""
+    """The worst first sight over the three centres of each scan size, against its peak to
+    peak, one panel per frequency: the paper's model dashed, the generalised one solid, the
+    target dotted."""
     import matplotlib
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
     freqs = sorted({r['frequency_hz'] for r in rows})
     fig, axs = plt.subplots(1, len(freqs), figsize=(4 * len(freqs), 3.6), squeeze=False)
     for ax, f in zip(axs[0], freqs):
-        done = [r for r in rows if r['frequency_hz'] == f and 'first_sight_erms_pct' in r]
-        for place, pick in (('low', min), ('mid', None), ('high', max)):
-            pts = []
-            for pp in sorted({r['pp_um'] for r in done}):
-                at = [r for r in done if r['pp_um'] == pp]
-                r = next((x for x in at if x['centre_um'] == 37.5), None) if pick is None \
-                    else pick(at, key=lambda x: x['centre_um'])
-                if r is not None and (pick is None or r['centre_um'] != 37.5):
-                    pts.append((pp, r['first_sight_erms_pct']))
-            if pts:
-                ax.plot(*zip(*pts), 'o-', label=f'centred {place}')
+        for model, style in zip(MODELS, ('o--', 'o-')):
+            done = [r for r in rows if r['frequency_hz'] == f and r['model'] == model
+                    and 'first_sight_erms_pct' in r]
+            pps = sorted({r['pp_um'] for r in done})
+            worst = [max(r['first_sight_erms_pct'] for r in done if r['pp_um'] == pp)
+                     for pp in pps]
+            if pps:
+                ax.plot(pps, worst, style, label=model)
+        ax.axhline(TARGET_PCT[f'{f:g}'], color='k', ls=':', lw=0.8, label='target')
         ax.set_xscale('log')
         ax.set_xlabel('peak to peak [um]')
-        ax.set_ylabel('first-sight e_rms [% of the span]')
+        ax.set_ylabel('worst first-sight e_rms [% of span]')
         ax.set_title(f'{f:g} Hz')
         ax.grid(True, which='both', alpha=0.3)
         ax.legend(fontsize=8)
-    fig.suptitle('Scans anywhere: the best first-sight loop, the modified P-I model '
+    fig.suptitle('Scans anywhere: the best first-sight loop, low / mid / high in the stroke '
                  '(20 kHz, lockstep)')
     fig.tight_layout()
     os.makedirs(os.path.join(out, 'figures'), exist_ok=True)
@@ -179,19 +198,28 @@ def run(out: str, quick: bool = False) -> dict:
     """Identify, then every scan of the grid; the report section (and its figure)."""
     t0 = time.monotonic()
     plant = PlantParams(rate_hz=RATE_HZ)
+    rows: list[dict] = []
     with tempfile.TemporaryDirectory() as folder:
-        values, design = identify_axis(plant, folder, 'best')
-    print(f"[anywhere {time.monotonic() - t0:5.1f} s] identified: sigma_h "
-          f"{design['sigma_h_pct']:.3f} %, {design['discrete']['best']['structure']}",
-          flush=True)
-    rows = []
-    for pp, c, f in scan_grid(quick):
-        rows.append(first_sight(values, plant, pp, c, f))
-        r = rows[-1]
-        print(f'[anywhere {time.monotonic() - t0:5.1f} s] {pp:g} um p-p at {c:g} um, {f:g} Hz:'
-              + (f" {r['first_sight_erms_pct']:.4f} %" if 'skipped' not in r
-                 else f" skipped ({r['skipped']})"), flush=True)
-    section = {'rows': rows, 'worst_pct': worst_pct(rows), 'rate_hz': RATE_HZ,
+        paper_values, design = identify_axis(plant, folder, 'best')
+    fit, hysteresis = identify_hysteresis_offline(plant, 'generalised')
+    by_model = {'modified_pi': paper_values,
+                'generalised': {**paper_values, **hysteresis_values(fit.params)}}
+    print(f"[anywhere {time.monotonic() - t0:5.1f} s] identified: "
+          f"{design['discrete']['best']['structure']}; input map {hysteresis['input_map']}, "
+          f"held-out minor loops {hysteresis['minor_loop_validation_pct']}", flush=True)
+    for model in MODELS:
+        values = by_model[model]
+        for pp, c, f in scan_grid(quick):
+            rows.append(first_sight(values, plant, pp, c, f, model))
+        done = [r['first_sight_erms_pct'] for r in rows
+                if r['model'] == model and 'first_sight_erms_pct' in r]
+        print(f'[anywhere {time.monotonic() - t0:5.1f} s] {model}: {len(done)} scans, worst '
+              f'{max(done):.4f} %', flush=True)
+    section = {'rows': rows, 'worst_pct': worst_pct(rows),
+               'worst_pct_by_model': {m: worst_pct(rows, m) for m in MODELS},
+               'input_map': hysteresis['input_map'],
+               'minor_loop_validation_pct': hysteresis['minor_loop_validation_pct'],
+               'sigma_h_pct': hysteresis['sigma_h_pct'], 'rate_hz': RATE_HZ,
                'run_through': 'offline, lockstep order (piezo_sim.offline)',
                'feedback': design['discrete']['best']['structure'],
                'wall_s': time.monotonic() - t0}

@@ -54,6 +54,34 @@ def default_order(rate_hz):
     return 5 if rate_hz >= 10000.0 else 3
 
 
+# Minor loops after the triangles (the generalised model's record): triangles of +-a V
+# around each offset, two periods each at MINOR_LOOP_HZ; the first set chooses the input map,
+# the second, that no choice saw, validates it
+MINOR_LOOP_HZ = 10.0
+MINOR_SELECT_V = ((25.0, 60.0, 95.0, 130.0), (3.0, 8.0))
+MINOR_VALIDATE_V = ((15.0, 45.0, 75.0, 110.0, 140.0), (5.0, 12.0))
+
+
+def minor_loops(rate_hz, start_v, offsets_v, amplitudes_v):
+    """(voltages, loops): from ``start_v`` a 50 ms ramp to each offset's low point, then two
+    periods of a triangle of +-a V around it; ``loops`` holds the second period of each (the
+    first leaves the operator state of the approach), as ``identification.MinorLoop`` with
+    indices into the returned voltages."""
+    from piezo_compensation.core.identification import MinorLoop
+    n = int(rate_hz / MINOR_LOOP_HZ)
+    ph = np.arange(n) / n
+    tri = 2.0 * np.where(ph < 0.5, 2 * ph, 2 - 2 * ph) - 1.0
+    parts, loops, last, k = [], [], start_v, 0
+    for off in offsets_v:
+        for a in amplitudes_v:
+            ramp = np.linspace(last, off - a, int(0.05 * rate_hz))
+            parts += [ramp, off + a * tri, off + a * tri]
+            loops.append(MinorLoop(k + len(ramp) + n, n, 2.0 * a))
+            k += len(ramp) + 2 * n
+            last = off - a
+    return np.concatenate(parts), loops
+
+
 def voltage_triangles(rate_hz, frequency_hz, peaks_v):
     """Open-loop triangles from 0 V of decreasing peak (paper Fig. 6a), one period each."""
     n = int(rate_hz / frequency_hz)

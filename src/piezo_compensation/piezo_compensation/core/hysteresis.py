@@ -4,7 +4,12 @@ Used in the direct-inverse way: the model maps the desired displacement ``y`` [m
 piezo voltage ``v`` [V] (eq. 2), so no model inversion is ever computed.
 
 Normalisation: ``x = y / position_scale_m`` (so thresholds are on [0, 1], eq. 3 with
-``||y||_inf = 1``), ``v = voltage_scale_v * (p1 x^3 + p2 x + sum_i b_i F_{r_i}[x])``.
+``||y||_inf = 1``), ``v = voltage_scale_v * (p1 x^3 + p2 z + sum_i b_i F_{r_i}[z])`` with
+``z = x + c2 x^2 + c3 x^3`` (``input_map`` = (c2, c3)). With the map (0, 0), the default,
+z = x and this is the paper's eq. 2. A map other than that makes it a generalised P-I: the
+play operators act on a memoryless map of the input, so the minor loops change width and
+slope along the stroke where eq. 2 gives every minor loop the shape it has at mid-stroke.
+Why the map is chosen by minor loops, not by the major loop's fit: docs/design.md §12.
 
 State is explicit (one float per operator) so that sample-by-sample and whole-array
 evaluation give identical numbers, and so that state can be saved and restored.
@@ -14,6 +19,23 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numpy import float64, ndarray
+
+MAP_MONOTONIC_TO = 1.5          # the input map must increase up to here (normalised input)
+
+
+def input_map(x: ndarray, c: tuple) -> ndarray:
+    """z = x + c2 x^2 + c3 x^3: what the play operators and the linear term see."""
+    return x + c[0] * x * x + c[1] * x * x * x
+
+
+def _check_input_map(c: tuple) -> None:
+    """ValueError unless ``c`` is (c2, c3), finite, and the map increases over the stroke."""
+    if len(c) != 2 or not all(np.isfinite(c)):
+        raise ValueError('hysteresis.input_map must be two finite numbers (c2, c3)')
+    x = np.linspace(0.0, MAP_MONOTONIC_TO, 601)
+    if np.any(1.0 + 2.0 * c[0] * x + 3.0 * c[1] * x * x <= 0.0):
+        raise ValueError(f'hysteresis.input_map ({c[0]:g}, {c[1]:g}) must increase over the '
+                         f'normalised stroke 0..{MAP_MONOTONIC_TO:g}')
 
 
 def default_thresholds(n_operators: int = 10) -> list[float]:
@@ -31,6 +53,7 @@ class HysteresisParams:
     thresholds: tuple = tuple(default_thresholds(10))
     position_scale_m: float = 75e-6
     voltage_scale_v: float = 150.0
+    input_map: tuple = (0.0, 0.0)   # (c2, c3): z = x + c2 x^2 + c3 x^3; (0, 0): eq. 2
 
     def validated(self) -> 'HysteresisParams':
         """Return self, or raise ValueError saying what is wrong."""
@@ -51,7 +74,13 @@ class HysteresisParams:
             raise ValueError('hysteresis.thresholds must start at 0 (eq. 3)')
         if any(b <= a for a, b in zip(self.thresholds, self.thresholds[1:])):
             raise ValueError('hysteresis.thresholds must be strictly increasing')
+        _check_input_map(self.input_map)
         return self
+
+    @property
+    def is_paper_model(self) -> bool:
+        """Eq. 2 itself (no input map)."""
+        return tuple(self.input_map) == (0.0, 0.0)
 
 
 def monotonic_input_limit_m(params: HysteresisParams) -> float:
@@ -68,11 +97,25 @@ def monotonic_input_limit_m(params: HysteresisParams) -> float:
     order = np.argsort(params.thresholds)
     prefix = np.concatenate([[0.0], np.cumsum(np.asarray(params.weights, float)[order])])
     slope0 = params.p2 + float(prefix.min())
+    if not params.is_paper_model:
+        return _mapped_monotonic_limit_m(params, slope0)
     if params.p1 >= 0.0:
         return float('inf') if slope0 > 0.0 else 0.0
     if slope0 <= 0.0:
         return 0.0
     return float(np.sqrt(slope0 / (-3.0 * params.p1))) * params.position_scale_m
+
+
+def _mapped_monotonic_limit_m(params: HysteresisParams, slope0: float) -> float:
+    """``monotonic_input_limit_m`` with an input map: the slowest slope is 3 p1 x^2 +
+    z'(x) slope0, found on a fine grid (no closed form) up to ``MAP_MONOTONIC_TO``, where
+    the map is known to increase."""
+    c2, c3 = params.input_map
+    x = np.linspace(0.0, MAP_MONOTONIC_TO, 15001)
+    slope = 3.0 * params.p1 * x * x + (1.0 + 2.0 * c2 * x + 3.0 * c3 * x * x) * slope0
+    bad = np.flatnonzero(slope <= 0.0)
+    top = MAP_MONOTONIC_TO if not len(bad) else float(x[bad[0] - 1]) if bad[0] > 0 else 0.0
+    return top * params.position_scale_m
 
 
 def play_operators_batch(x: ndarray, thresholds: list[float],
@@ -116,6 +159,7 @@ class ModifiedPrandtlIshlinskii:
         self._p2 = float(params.p2)
         self._inv_pos = 1.0 / float(params.position_scale_m)
         self._vscale = float(params.voltage_scale_v)
+        self._c2, self._c3 = (float(c) for c in params.input_map)
 
     def set_params(self, params: HysteresisParams) -> None:
         """Take new coefficients at a sample boundary; operator states are kept."""
@@ -128,13 +172,15 @@ class ModifiedPrandtlIshlinskii:
     def step(self, y_m: float) -> float:
         """One sample: desired displacement [m] -> voltage [V]."""
         x = y_m * self._inv_pos
+        x2 = x * x
+        u = x + self._c2 * x2 + self._c3 * x2 * x        # the operators' input (z above)
         z = self.state
-        acc = self._p1 * x * x * x + self._p2 * x
+        acc = self._p1 * x2 * x + self._p2 * u
         for i, r in enumerate(self._r):
             zi = z[i]
-            lo = x - r
-            if zi > x:
-                zi = x
+            lo = u - r
+            if zi > u:
+                zi = u
             if zi < lo:
                 zi = lo
             z[i] = zi
@@ -145,8 +191,9 @@ class ModifiedPrandtlIshlinskii:
                  ) -> tuple[ndarray, list[float64]]:
         """Whole array; returns (voltages [V], final state). Does not touch self.state."""
         x = np.asarray(y_m, dtype=float) * self._inv_pos
-        ops, zf = play_operators_batch(x, self._r, self.state if state is None else state)
-        v = self._vscale * (self._p1 * x ** 3 + self._p2 * x + ops @ np.asarray(self._b))
+        u = input_map(x, (self._c2, self._c3))
+        ops, zf = play_operators_batch(u, self._r, self.state if state is None else state)
+        v = self._vscale * (self._p1 * x ** 3 + self._p2 * u + ops @ np.asarray(self._b))
         return v, list(zf)
 
     def reset(self) -> None:

@@ -10,6 +10,10 @@ so the inverse loops (y, v) turn clockwise. A one-sided play operator with posit
 makes counter-clockwise loops; the inverse therefore needs b_i <= 0 for every r_i > 0.
 b_0 multiplies F_0[x] = x, the same regressor as p2; it is fixed to 0 to keep the
 problem well posed (its effect is carried by p2).
+
+The generalised model (``HysteresisParams.input_map``) is linear in theta for a fixed map,
+so ``fit_inverse`` fits it the same way; ``choose_input_map`` picks the map from a grid by
+how each fit predicts minor loops of a record it was not fitted to (docs/design.md §12).
 """
 
 import time
@@ -22,7 +26,17 @@ from numpy import ndarray
 from scipy.optimize import lsq_linear
 
 from . import metrics, pso
-from .hysteresis import HysteresisParams, default_thresholds, play_operators_batch
+from .hysteresis import (
+    HysteresisParams,
+    default_thresholds,
+    input_map,
+    play_operators_batch,
+)
+
+# The maps choose_input_map tries: c2 and c3 of z = x + c2 x^2 + c3 x^3 (those that do not
+# increase over the stroke are left out)
+INPUT_MAP_GRID = tuple((c2, c3) for c2 in (-0.4, -0.3, -0.2, -0.1, 0.0, 0.1)
+                       for c3 in (-0.15, 0.0, 0.15, 0.3))
 
 
 @dataclass
@@ -35,11 +49,14 @@ class InverseFit:
     predicted_v: np.ndarray
 
 
-def regressors(y_m: ndarray, thresholds: list[float], position_scale_m: float) -> ndarray:
-    """Matrix Phi with v / voltage_scale = Phi @ theta (columns x^3, x, F_r0..F_rn-1)."""
+def regressors(y_m: ndarray, thresholds: list[float], position_scale_m: float,
+               input_map_c: tuple = (0.0, 0.0)) -> ndarray:
+    """Matrix Phi with v / voltage_scale = Phi @ theta (columns x^3, z, F_r0..F_rn-1[z],
+    z = the input map of x; z = x for the paper's model)."""
     x = np.asarray(y_m, float) / position_scale_m
-    ops, _ = play_operators_batch(x, thresholds)
-    return np.column_stack([x ** 3, x, ops])
+    z = input_map(x, input_map_c)
+    ops, _ = play_operators_batch(z, thresholds)
+    return np.column_stack([x ** 3, z, ops])
 
 
 def _bounds(n_ops: int, thresholds: list[float], coeff_limit: float) -> tuple[ndarray, ndarray]:
@@ -55,11 +72,12 @@ def _bounds(n_ops: int, thresholds: list[float], coeff_limit: float) -> tuple[nd
 
 
 def _result(theta: ndarray, thresholds: list[float], pos_scale: float, v_scale: float, v: ndarray,
-            phi: ndarray, method: str, fit_s: float) -> InverseFit:
+            phi: ndarray, method: str, fit_s: float, input_map_c: tuple) -> InverseFit:
     params = HysteresisParams(
         p1=float(theta[0]), p2=float(theta[1]),
         weights=tuple(float(b) for b in theta[2:]), thresholds=tuple(thresholds),
-        position_scale_m=pos_scale, voltage_scale_v=v_scale)
+        position_scale_m=pos_scale, voltage_scale_v=v_scale,
+        input_map=tuple(float(c) for c in input_map_c))
     v_pred = v_scale * (phi @ theta)
     return InverseFit(params, method, metrics.sigma_h_pct(v, v_pred),
                       metrics.e_maxh_pct(v, v_pred), fit_s, v_pred)
@@ -83,8 +101,13 @@ def _pso_fit(phi: ndarray, target: ndarray, lo: ndarray, hi: ndarray, free: ndar
 def fit_inverse(y_m: ndarray, v_v: ndarray, method: str = 'lsq', n_operators: int = 10,
                 position_scale_m: float | None = None, voltage_scale_v: float = 150.0,
                 seed: int = 0, coeff_limit: float = 1.0,
-                pso_options: Mapping[str, Any] | None = None) -> InverseFit:
-    """Fit eq. 2 to a record of displacement y [m] and applied voltage v [V].
+                pso_options: Mapping[str, Any] | None = None,
+                input_map_c: tuple = (0.0, 0.0), fit_samples: int | None = None
+                ) -> InverseFit:
+    """Fit eq. 2 (with ``input_map_c``, the generalised model of that map) to a record of
+    displacement y [m] and applied voltage v [V]; ``fit_samples`` given, to its first
+    samples only, the rest predicted (``predicted_v`` covers the whole record, the fit's
+    figures its first part: one pass of the operators serves both).
 
     ``position_scale_m`` defaults to max(y) (eq. 3: ||y_h||_inf normalised to 1).
     Bounds (both methods): |p1| <= coeff_limit, 0 <= p2 <= 2 coeff_limit,
@@ -96,11 +119,12 @@ def fit_inverse(y_m: ndarray, v_v: ndarray, method: str = 'lsq', n_operators: in
         raise ValueError('y and v must be 1-D arrays of equal length > n_operators + 2')
     if not (np.all(np.isfinite(y)) and np.all(np.isfinite(v))):
         raise ValueError('identification data contain NaN or inf')
-    pos_scale = float(position_scale_m or np.max(np.abs(y)))
+    n_fit = len(y) if fit_samples is None else int(fit_samples)
+    pos_scale = float(position_scale_m or np.max(np.abs(y[:n_fit])))
     thresholds = default_thresholds(n_operators)
     t0 = time.perf_counter()
-    phi = regressors(y, thresholds, pos_scale)
-    target = v / voltage_scale_v
+    phi_all = regressors(y, thresholds, pos_scale, input_map_c)
+    phi, target = phi_all[:n_fit], v[:n_fit] / voltage_scale_v
     lo, hi = _bounds(n_operators, thresholds, coeff_limit)
     free = lo < hi                                   # b_0 is fixed at 0
     theta = np.zeros(len(lo))
@@ -112,4 +136,67 @@ def fit_inverse(y_m: ndarray, v_v: ndarray, method: str = 'lsq', n_operators: in
     else:
         raise ValueError(f"unknown method '{method}' (lsq or pso)")
     fit_s = time.perf_counter() - t0
-    return _result(theta, thresholds, pos_scale, voltage_scale_v, v, phi, method, fit_s)
+    fit = _result(theta, thresholds, pos_scale, voltage_scale_v, v[:n_fit], phi, method,
+                  fit_s, input_map_c)
+    if n_fit < len(y):
+        fit.predicted_v = voltage_scale_v * (phi_all @ theta)
+    return fit
+
+
+@dataclass(frozen=True)
+class MinorLoop:
+    """One steady minor loop of a record: samples ``start`` .. ``start + n`` (one period),
+    its voltage span [V]."""
+
+    start: int
+    n: int
+    span_v: float
+
+
+def minor_loop_error_pct(predicted_v: ndarray, v_v: ndarray, loops: list[MinorLoop]
+                         ) -> float:
+    """How a model predicts the minor loops of a record (``predicted_v``: its voltages for
+    the record's displacement, evaluated in order from its start): the rms over ``loops``
+    of each loop's voltage prediction error with its mean left out, in % of its span.
+
+    Why the mean is left out: over a minor loop the creep and the loop's offset move the
+    voltage the model predicts as a whole, which the feedback's integrator takes away; what
+    a scan's first sight owes to the model is the loop's slope and shape."""
+    vp, v = np.asarray(predicted_v, float), np.asarray(v_v, float)
+    errs = [np.std(vp[lp.start:lp.start + lp.n] - v[lp.start:lp.start + lp.n]) / lp.span_v
+            for lp in loops]
+    return 100.0 * float(np.sqrt(np.mean(np.square(errs))))
+
+
+@dataclass
+class MapChoice:
+    """``choose_input_map``'s pick, with every map's minor-loop error [%]."""
+
+    fit: InverseFit
+    minor_loop_error_pct: float
+    tried: dict
+
+
+def choose_input_map(y_m: ndarray, v_v: ndarray, n_major: int, loops: list[MinorLoop],
+                     n_operators: int = 10, grid: tuple = INPUT_MAP_GRID) -> MapChoice:
+    """The generalised model whose fit to the record's first ``n_major`` samples (the
+    major loop and its nested loops, as ``fit_inverse``) predicts the minor ``loops`` of the
+    rest best (``minor_loop_error_pct``, the whole record evaluated in order so that each
+    loop meets the operator state the record left). The paper's model, map (0, 0), is on
+    the grid: it is kept when no map does better."""
+    y, v = np.asarray(y_m, float), np.asarray(v_v, float)
+    best: tuple[float, InverseFit] | None = None
+    tried = {}
+    for c in grid:
+        try:
+            HysteresisParams(input_map=c).validated()
+        except ValueError:
+            continue                       # a map that does not increase over the stroke
+        fit = fit_inverse(y, v, 'lsq', n_operators, input_map_c=c, fit_samples=n_major)
+        err = minor_loop_error_pct(fit.predicted_v, v, loops)
+        tried[c] = err
+        if best is None or err < best[0]:
+            best = (err, fit)
+    if best is None:
+        raise ValueError('no input map of the grid could be fitted')
+    return MapChoice(best[1], best[0], tried)

@@ -84,6 +84,9 @@ SPECS = (
               'displacement that normalises to 1 [m]'),
     ParamSpec('hysteresis.voltage_scale_v', _D.hysteresis.voltage_scale_v,
               'voltage of a normalised output of 1 [V]'),
+    ParamSpec('hysteresis.input_map', list(_D.hysteresis.input_map),
+              "(c2, c3) of the operators' input z = x + c2 x^2 + c3 x^3 [-]; [0, 0]: the "
+              "paper's eq. 2 (docs/design.md §12: a map chosen from minor loops)"),
     ParamSpec('hysteresis.identified_min_m', 0.0,
               'lowest displacement of the record the model was fitted to [m] (written by '
               'identify_hysteresis; equal to the max: unknown)'),
@@ -153,8 +156,8 @@ _BOOL = {'feedforward.enabled', 'notch.enabled', 'feedback.enabled', 'lead.enabl
          'gain_trim.enabled', 'lockstep',
          'fast_loop.enabled',
          'two_dof.enabled', 'two_dof.stream_preview', 'learning.enabled'}
-_ARRAYS = {'hysteresis.weights', 'hysteresis.thresholds', 'two_dof.fir_taps',
-           'learning.plant_taps'}
+_ARRAYS = {'hysteresis.weights', 'hysteresis.thresholds', 'hysteresis.input_map',
+           'two_dof.fir_taps', 'learning.plant_taps'}
 
 
 def default_values() -> dict[str, Any]:
@@ -202,7 +205,8 @@ def config_from_values(values: ParamValues) -> ChainConfig:
             weights=tuple(float(x) for x in values['hysteresis.weights']),
             thresholds=tuple(float(x) for x in values['hysteresis.thresholds']),
             position_scale_m=_number(values, 'hysteresis.position_scale_m'),
-            voltage_scale_v=_number(values, 'hysteresis.voltage_scale_v')),
+            voltage_scale_v=_number(values, 'hysteresis.voltage_scale_v'),
+            input_map=tuple(float(x) for x in values['hysteresis.input_map'])),
         notch=NotchParams(_number(values, 'notch.f0_hz'), _number(values, 'notch.zeta1'),
                           _number(values, 'notch.zeta2')),
         lead_enabled=values['lead.enabled'],
@@ -272,7 +276,8 @@ def hysteresis_values(params: HysteresisParams) -> dict[str, float | list[float]
             'hysteresis.weights': list(params.weights),
             'hysteresis.thresholds': list(params.thresholds),
             'hysteresis.position_scale_m': params.position_scale_m,
-            'hysteresis.voltage_scale_v': params.voltage_scale_v}
+            'hysteresis.voltage_scale_v': params.voltage_scale_v,
+            'hysteresis.input_map': list(params.input_map)}
 
 
 def settings_from_values(values: ParamValues) -> LoopSettings:
