@@ -98,6 +98,16 @@ def _pso_fit(phi: ndarray, target: ndarray, lo: ndarray, hi: ndarray, free: ndar
     return pso.minimise(cost, lo[free], hi[free], **opts).x
 
 
+def _record(y_m: ndarray, v_v: ndarray, n_operators: int) -> tuple[ndarray, ndarray]:
+    """(y, v) as float arrays; ValueError unless they can be fitted."""
+    y, v = np.asarray(y_m, float), np.asarray(v_v, float)
+    if y.shape != v.shape or y.ndim != 1 or len(y) < n_operators + 3:
+        raise ValueError('y and v must be 1-D arrays of equal length > n_operators + 2')
+    if not (np.all(np.isfinite(y)) and np.all(np.isfinite(v))):
+        raise ValueError('identification data contain NaN or inf')
+    return y, v
+
+
 def fit_inverse(y_m: ndarray, v_v: ndarray, method: str = 'lsq', n_operators: int = 10,
                 position_scale_m: float | None = None, voltage_scale_v: float = 150.0,
                 seed: int = 0, coeff_limit: float = 1.0,
@@ -113,12 +123,7 @@ def fit_inverse(y_m: ndarray, v_v: ndarray, method: str = 'lsq', n_operators: in
     Bounds (both methods): |p1| <= coeff_limit, 0 <= p2 <= 2 coeff_limit,
     -coeff_limit <= b_i <= 0; with voltage_scale_v the stroke voltage these hold wide margins.
     """
-    y = np.asarray(y_m, float)
-    v = np.asarray(v_v, float)
-    if y.shape != v.shape or y.ndim != 1 or len(y) < n_operators + 3:
-        raise ValueError('y and v must be 1-D arrays of equal length > n_operators + 2')
-    if not (np.all(np.isfinite(y)) and np.all(np.isfinite(v))):
-        raise ValueError('identification data contain NaN or inf')
+    y, v = _record(y_m, v_v, n_operators)
     n_fit = len(y) if fit_samples is None else int(fit_samples)
     pos_scale = float(position_scale_m or np.max(np.abs(y[:n_fit])))
     thresholds = default_thresholds(n_operators)
