@@ -21,6 +21,7 @@ import json
 import os
 import subprocess
 import sys
+import threading
 import time
 
 import rclpy
@@ -170,7 +171,33 @@ def loop_throughput(client: GraphClient, sim: SimNode, comp: CompensationNode) -
             'missed_steps': int(sim.missed_commands + comp.loop.counters.missed_samples)}
 
 
-def part_result(proc: subprocess.Popen, out: str, name: str) -> dict:
+class After:
+    """A part's process started once ``first`` (a process, or None: at once) has ended."""
+
+    def __init__(self, first: subprocess.Popen | None, argv: list[str]) -> None:
+        self._argv, self._first = argv, first
+        self._proc: subprocess.Popen | None = None
+        self._cancelled = False
+        self._thread = threading.Thread(target=self._start, daemon=True)
+        self._thread.start()
+
+    def _start(self) -> None:
+        if self._first is not None:
+            self._first.wait()
+        if not self._cancelled:
+            self._proc = subprocess.Popen(self._argv)
+
+    def cancel(self) -> None:
+        self._cancelled = True
+        if self._proc is not None:
+            self._proc.terminate()
+
+    def wait(self) -> int:
+        self._thread.join()
+        return -1 if self._proc is None else self._proc.wait()
+
+
+def part_result(proc: 'After | subprocess.Popen', out: str, name: str) -> dict:
     """The report section a part wrote to ``<name>.json``, once its process ended."""
     code = proc.wait()
     path = os.path.join(out, f'{name}.json')
@@ -213,10 +240,11 @@ def main(argv: list[str] | None = None) -> None:
     stage = None if a.no_stage else subprocess.Popen(
         [sys.executable, '-u', '-m', 'piezo_bringup.stage_scans', '--out', a.out]
         + (['--quick'] if a.quick else []))
-    # first-sight scans of every size anywhere in the stroke (offline, ~10 s of a core)
-    anywhere = subprocess.Popen(
-        [sys.executable, '-u', '-m', 'piezo_bringup.scans_anywhere', '--out', a.out]
-        + (['--quick'] if a.quick else []))
+    # first-sight scans of every size anywhere in the stroke (offline, ~20 s of a core),
+    # on the core the two-axis part leaves when it ends: three processes on two cores
+    # slowed the lockstep graph
+    anywhere = After(stage, [sys.executable, '-u', '-m', 'piezo_bringup.scans_anywhere',
+                             '--out', a.out] + (['--quick'] if a.quick else []))
     rclpy.init(args=[])
     args = ['--ros-args', '-p', 'use_sim_time:=true']
     sim, comp = SimNode(cli_args=args), CompensationNode(cli_args=args)
@@ -229,9 +257,9 @@ def main(argv: list[str] | None = None) -> None:
         client.close()
         rclpy.shutdown()
         if sys.exc_info()[0] is not None:
-            for proc in (stage, anywhere):
-                if proc is not None:
-                    proc.terminate()
+            anywhere.cancel()
+            if stage is not None:
+                stage.terminate()
     if stage is not None:
         result.update(stage_results(stage, a.out))
     result['scans_anywhere'] = part_result(anywhere, a.out, 'scans_anywhere')
