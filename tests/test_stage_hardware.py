@@ -68,10 +68,12 @@ def test_a_raster_on_the_hardware_stage_starts_both_axes_on_one_sample(xy_hardwa
             said[-3000:]
 
 
-def test_one_fault_for_the_hardware_stage_named_by_its_axis_and_one_reset(tmp_path):
+@pytest.mark.parametrize('in_process', [True, False], ids=['loop_process', 'thread'])
+def test_one_fault_for_the_hardware_stage_named_by_its_axis_and_one_reset(tmp_path, in_process):
     """A DAC of y that fails: every axis' driver and controller latch, both DACs ramp to
     their safe voltage, the stage's reason names y; one reset (x's node) clears the stage.
-    One driver deactivated stops the stage with every axis safe; activated, it resumes."""
+    One driver deactivated stops the stage with every axis safe; activated, it resumes.
+    The same in the loop process (hardware.yaml) and in a thread of the node's process."""
     import time
 
     import rclpy
@@ -87,8 +89,10 @@ def test_one_fault_for_the_hardware_stage_named_by_its_axis_and_one_reset(tmp_pa
 
     ctx = rclpy.Context()
     rclpy.init(context=ctx)
+    from piezo_runtime.loop_requests import InjectBackendFaults
     args = ros_args([installed_config('hardware.yaml')], '/hwfault', use_sim_time=False,
-                    extra=['-p', 'backend:=sim'])
+                    extra=['-p', 'backend:=sim', '-p',
+                           f'fast_loop.process:={str(in_process).lower()}'])
     nodes = make_stage_hardware_nodes(['x', 'y'], args, '/hwfault', SimStageBackends(['x', 'y']),
                                       context=ctx)
     stage, drivers = nodes[0], nodes[-2:]
@@ -104,11 +108,19 @@ def test_one_fault_for_the_hardware_stage_named_by_its_axis_and_one_reset(tmp_pa
         for n in nodes:
             ex.add_node(n)
         wait(lambda: stage.runner.running, 'stage loop')
-        assert stage.runner.call(lambda: stage.stage.set_setpoints({'x': 30e-6, 'y': 20e-6})) == ''
+        assert (stage.runner.proc is not None) == in_process
+        assert drivers[0].get_parameter('fast_loop.process').value == in_process
+        stage.runner.set_setpoint_vector([30e-6, 20e-6])
         wait(lambda: all(d.core.voltage_v > 20.0 for d in drivers), 'move to the setpoint')
-        drivers[1].core.backend.inject(write_failures=20)
+        if in_process:
+            assert stage.runner.proc.call(InjectBackendFaults(write_failures=20, axis=1))
+        else:
+            stage.runner._call(lambda: drivers[1].core.backend.inject(write_failures=20))
+        loops = [n.loop for n in stage.axis_nodes]
         wait(lambda: all(d.core.fault for d in drivers) and
-             all(lp.fault for lp in stage.stage.loops), 'fault on every owner')
+             all(lp.fault for lp in loops), 'fault on every owner')
+        # the loop process reports its faults as events, read by the batch timer
+        wait(lambda: stage.stage_fault_reason().startswith('axis y: '), 'the reason')
         assert stage.stage_fault_reason().startswith('axis y: '), stage.stage_fault_reason()
         assert drivers[0].core.fault_reason.startswith('axis y: driver: '), \
             drivers[0].core.fault_reason
@@ -116,7 +128,7 @@ def test_one_fault_for_the_hardware_stage_named_by_its_axis_and_one_reset(tmp_pa
         reason = stage.axis_nodes[0].on_reset()          # x's ~/reset_fault: the stage's
         assert reason.startswith('axis y: '), reason
         wait(lambda: not any(d.core.fault for d in drivers) and
-             not any(lp.fault for lp in stage.stage.loops), 'every owner reset')
+             not any(lp.fault for lp in loops), 'every owner reset')
         wait(lambda: all(d.core.voltage_v > 20.0 for d in drivers), 'back at the setpoint')
         # x deactivated: the stage stops, y ramps to its safe voltage too; x active again:
         # the stage resumes at its setpoint

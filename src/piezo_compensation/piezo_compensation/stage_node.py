@@ -27,8 +27,7 @@ a scan is queued and a stage setpoint set on every axis between the same two tic
 
 import math
 import time
-from collections.abc import Callable
-from typing import Protocol, TypeVar
+from typing import Protocol
 
 import numpy as np
 import rclpy
@@ -47,12 +46,12 @@ from piezo_interfaces.msg import Displacement, StageSetpoint, StageStateBatch
 from piezo_interfaces.srv import StartScan
 
 from .compensation_node import CompensationNode
+from .core.control_loop import PreparedRun
 from .core.coupling import CouplingModel
 from .core.scans import LissajousScan, RasterScan
-from .core.stage_loop import StageLoop, StageRun, check_axis_names
+from .core.stage_loop import StageLoop, StageRun, check_axis_names, setpoint_vector
 from .ros.polled_reader import PolledReader
 
-T = TypeVar('T')
 BATCH_SECONDS = 0.005            # every sample of every axis, in messages of 5 ms
 
 
@@ -86,8 +85,7 @@ class StageNode(Node):
         self.runner: StageRunner | None = None
         for node in self.axis_nodes:
             node.on_reset = self._reset
-            node.on_fault = lambda why, a=node.stage_axis: self._in_loop(
-                lambda: self.stage.latch_fault(a, why))
+            node.on_fault = lambda why, a=node.stage_axis: self._latch_fault(a, why)
         self._pending: list[Displacement | None] = [None] * n
         self._setpoints: PolledReader | None = None
         self._setpoint_refusal = ''
@@ -119,21 +117,19 @@ class StageNode(Node):
         """The fast loop that steps this stage (``piezo_runtime.stage_host``)."""
         self.runner = runner
 
-    def _in_loop(self, fn: Callable[[], T]) -> T:
-        """``fn()`` where it cannot race a step: between two ticks of the fast loop, or here
-        (lockstep: the steps run on this executor)."""
-        return self.runner.call(fn) if self.runner is not None else fn()
+    def _latch_fault(self, axis: str, why: str) -> None:
+        """A fault from outside the steps (an axis' stream watchdog): the stage's."""
+        if self.runner is not None:
+            self.runner.latch_fault(axis, why)
+        else:
+            self.stage.latch_fault(axis, why)
 
     def stage_fault_reason(self) -> str:
         """The stage's fault, '' if none. On the fast loop the first axis whose own reason
-        (not one spread from another axis) is latched names it."""
-        if not self.external:
-            return self.stage.fault_reason
-        reasons = [loop.fault_reason for loop in self.stage.loops]
-        for a, r in zip(self.axes, reasons):
-            if r and not r.startswith('axis '):
-                return f'axis {a}: {r}'
-        return next((r for r in reasons if r), '')
+        (not one spread from another axis) is latched names it (``StageRunner``)."""
+        if self.runner is not None:
+            return self.runner.fault_reason()
+        return self.stage.fault_reason
 
     # ---------------------------------------------------------------- parameters
     def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
@@ -204,14 +200,16 @@ class StageNode(Node):
             self.rejected_setpoints += 1
             self.get_logger().warn(why, throttle_duration_sec=1.0)
             return
-        positions = dict(zip(msg.axes, msg.positions_m))
-        if self.runner is None:
-            self._set_setpoints(positions)
+        vector, why = setpoint_vector(self.axes, dict(zip(msg.axes, msg.positions_m)))
+        if why:
+            self.note_setpoint_refusal(why)
+        elif self.runner is None:
+            self.note_setpoint_refusal(self.stage.set_setpoint_vector(vector))
         else:
-            self.runner.post(lambda: self._set_setpoints(positions))
+            self.runner.set_setpoint_vector(vector)
 
-    def _set_setpoints(self, positions: dict[str, float]) -> None:
-        why = self.stage.set_setpoints(positions)
+    def note_setpoint_refusal(self, why: str) -> None:
+        """A stage setpoint refused here or in the loop ('' : taken), logged later."""
         if why:
             self.rejected_setpoints += 1
             self._setpoint_refusal = why
@@ -223,8 +221,10 @@ class StageNode(Node):
 
     # ---------------------------------------------------------------- services
     def _reset(self) -> str:
-        reason = self.stage_fault_reason()
-        self._in_loop(self.stage.reset_fault)
+        if self.runner is not None:
+            reason = self.runner.reset_fault()
+        else:
+            reason = self.stage.reset_fault()
         self._logged_fault = ''
         if reason:
             self.get_logger().info(f'stage fault cleared ({reason})')
@@ -236,12 +236,20 @@ class StageNode(Node):
         resp.message = f'fault cleared ({reason})' if reason else 'no fault was latched'
         return resp
 
+    def planner(self) -> StageLoop:
+        """What a stage run is prepared against: every axis' loop as its node reaches it
+        (on the fast loop, a stand-in that knows the settings the loop runs with)."""
+        if self.runner is None:
+            return self.stage
+        return StageLoop(self.axes, [node.loop for node in self.axis_nodes])
+
     def _on_start_scan(self, req: StartScan.Request,
                        resp: StartScan.Response) -> StartScan.Response:
         try:
             run, n = self._stage_run(req)
-            prepared, lead = self.stage.prepare(run)     # slow: here, not in the loop
-            first = self._in_loop(lambda: self.stage.start_prepared(run, prepared, lead))
+            prepared, lead = self.planner().prepare(run)   # slow: here, not in the loop
+            first = self.runner.start_prepared(run, prepared, lead) \
+                if self.runner is not None else self.stage.start_prepared(run, prepared, lead)
         except (ValueError, TypeError) as exc:
             resp.success, resp.message = False, str(exc)
             return resp
@@ -387,16 +395,28 @@ def _malformed(msg: StageSetpoint) -> str:
 
 class StageRunner(Protocol):
     """The fast loop that steps a stage, as the stage node reaches it
-    (``piezo_runtime.stage_host.StageLoopHost``)."""
+    (``piezo_runtime.stage_host.StageLoopHost``): each operation carried out between two
+    of its ticks (in a thread of this process or in the loop process), or here when it is
+    not running."""
 
     @property
     def running(self) -> bool: ...
 
-    def call(self, fn: Callable[[], T]) -> T:
-        """``fn()`` between two ticks (here if the loop is not running); its value."""
+    def start_prepared(self, run: StageRun, prepared: dict[str, PreparedRun], lead: int
+                       ) -> int:
+        """``StageLoop.start_prepared`` there: the scan's first sample index."""
 
-    def post(self, fn: Callable[[], object]) -> None:
-        """``fn()`` at the next tick boundary, not waited for (the latest wins)."""
+    def set_setpoint_vector(self, positions_m: list[float]) -> None:
+        """Every axis' position at one tick, never torn; the latest wins (a refusal there
+        reaches ``note_setpoint_refusal`` or the log)."""
+
+    def latch_fault(self, axis: str, reason: str) -> None: ...
+
+    def reset_fault(self) -> str:
+        """One reset for the stage: the reason it had ('' if none)."""
+
+    def fault_reason(self) -> str:
+        """The stage's fault named by its axis, '' if none."""
 
 
 def axis_arguments(args: list[str]) -> list[str]:

@@ -36,6 +36,7 @@ import sys
 import threading
 import time
 from collections import deque
+from collections.abc import Sequence
 from multiprocessing.connection import Connection
 from typing import Any
 
@@ -100,33 +101,47 @@ class LoopProcess:
     ``learning_reports``, ``stop``) plus ``call`` into the core and the loop and
     ``set_setpoint``."""
 
-    def __init__(self, core: DriverCore, loop: ControlLoop, opts: LoopOptions,
-                 start_timeout_s: float = 30.0) -> None:
-        try:
-            core_state = core.snapshot()         # first: a refusal leaves everything as it was
+    def __init__(self, core: DriverCore | Sequence[DriverCore],
+                 loop: ControlLoop | Sequence[ControlLoop], opts: LoopOptions,
+                 start_timeout_s: float = 30.0, axes: Sequence[str] = ()) -> None:
+        """One axis: its core and control loop. A stage: one of each per axis, in the order
+        of ``axes`` (the loop process then steps them all on one tick, ``FastLoop``)."""
+        cores = list(core) if isinstance(core, Sequence) else [core]
+        loops = list(loop) if isinstance(loop, Sequence) else [loop]
+        n = len(cores)
+        self.axes = tuple(axes) or tuple(f'axis{i}' for i in range(n))
+        if not len(loops) == len(self.axes) == n >= 1:
+            raise ValueError(f'{n} cores and {len(loops)} loops for axes {list(self.axes)}')
+        try:                                     # first: a refusal leaves everything as it was
+            core_states = [c.snapshot(whole_backend=n > 1) for c in cores]
         except ValueError as exc:
             raise RuntimeError(f'the loop process cannot take the device: {exc}') from None
         self.opts = opts
         self.period_s = 1.0 / opts.rate_hz
-        self.learning_reports: deque[Any] = deque(maxlen=1000)
+        self.learning_reports: deque[Any] = deque(maxlen=1000)   # axis 0's
+        self.axis_learning_reports: list[deque[Any]] = \
+            [self.learning_reports] + [deque(maxlen=1000) for _ in range(n - 1)]
         self.events: deque[LoopEvent] = deque(maxlen=1000)   # faults, warnings: for the node
-        self.returned: tuple[DriverCore, ControlLoop] | None = None
+        self.returned: tuple[DriverCore, ControlLoop] | None = None     # axis 0's
+        self.returned_axes: list[tuple[DriverCore, ControlLoop]] | None = None
         self._stopped = False
         self._lock = threading.Lock()
         self._seq = 0
-        size = Shared.nbytes(opts.ring_size)
+        size = Shared.nbytes(opts.ring_size, n)
         mem_fd = os.memfd_create('piezo-fast-loop')
         os.ftruncate(mem_fd, size)
         self._mem = mmap.mmap(mem_fd, size)
-        self._shared = Shared(self._mem, opts.ring_size)
+        self._shared = Shared(self._mem, opts.ring_size, n)
         self.ring = self._shared.ring
+        self.rings = self._shared.rings
         self.schedule = _Schedule(self._shared)
         ours, theirs = socket.socketpair()
         for sock in (ours, theirs):   # room for large requests and bursts of events
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SOCKET_BUFFER_BYTES)
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, SOCKET_BUFFER_BYTES)
         self._conn = Connection(ours.detach())
-        core.backend.close()                         # handed over: the loop process opens it
+        for c in cores:
+            c.backend.close()                        # handed over: the loop process opens it
         try:
             self.proc = subprocess.Popen(
                 [sys.executable, '-m', 'piezo_runtime.loop_server', str(theirs.fileno()),
@@ -138,7 +153,7 @@ class LoopProcess:
             theirs.close()
             os.close(mem_fd)
         try:
-            self._conn.send((core_state, loop.snapshot(), opts))
+            self._conn.send((core_states, [lp.snapshot() for lp in loops], opts, self.axes))
             reply = self._wait(lambda m: m[0] in ('ready', 'failed'), start_timeout_s)
         except (OSError, EOFError, TimeoutError, pickle.PicklingError, AttributeError,
                 TypeError) as exc:           # the last three: a state that does not pickle
@@ -150,12 +165,13 @@ class LoopProcess:
         self.realtime_report: list[str] = list(reply[1])
 
     # ------------------------------------------------------------ reading
-    def status(self, name: str) -> float:
-        return self._shared.status[SLOT[name]]
+    def status(self, name: str, axis: int = 0) -> float:
+        return self._shared.statuses[axis][SLOT[name]]
 
-    def read_status(self) -> LoopStatus:
-        """The status block's own fields, typed (the counters: ``status('driver.<f>')``)."""
-        return read_status(self._shared.status)
+    def read_status(self, axis: int = 0) -> LoopStatus:
+        """Axis ``axis``'s status block's own fields, typed (the counters:
+        ``status('driver.<f>')``)."""
+        return read_status(self._shared.statuses[axis])
 
     @property
     def k(self) -> int:
@@ -213,12 +229,19 @@ class LoopProcess:
             raise reply[3]
         return reply[3]
 
-    def set_setpoint(self, position_m: float, age_s: float) -> None:
-        """The latest setpoint for the loop's next tick: a write to shared memory, never a
-        message, so a flood of setpoints costs the loop one check a tick (latest wins)."""
-        sp = self._shared.setpoint
+    def set_setpoint(self, position_m: float, age_s: float, axis: int = 0) -> None:
+        """The latest setpoint of ``axis`` for the loop's next tick: a write to shared
+        memory, never a message, so a flood of setpoints costs the loop one check a tick
+        (latest wins)."""
+        sp = self._shared.setpoints[axis]
         sp[1], sp[2] = position_m, age_s
         sp[0] = sp[0] + 1.0               # last: the loop reads the pair once it changes
+
+    def set_stage_setpoint(self, positions_m: Sequence[float]) -> None:
+        """Every axis' position for one tick (a stage: ``StageLoop.set_setpoint_vector``
+        there; a refusal comes back as a ``LoopWarning``), through a seqlock: the loop never
+        takes half of one vector and half of the next; the latest wins."""
+        self._shared.stage_setpoint.write(positions_m)
 
     def stop(self, timeout_s: float = 10.0) -> tuple[DriverCore, ControlLoop] | None:
         """Stop the loop (it ramps to the safe voltage), wait for the state it hands back
@@ -267,7 +290,7 @@ class LoopProcess:
 
     def _dispatch(self, msg: tuple) -> None:
         if msg[0] == 'event' and isinstance(msg[1], LearningPeriod):
-            self.learning_reports.append(msg[1].report)
+            self.axis_learning_reports[msg[1].axis].append(msg[1].report)
         elif msg[0] == 'event':
             self.events.append(msg[1])
         elif msg[0] == 'stopped':
@@ -277,7 +300,9 @@ class LoopProcess:
         """The core and the control loop rebuilt from the snapshots the loop process left
         (state as a value: the next samples are those it would have stepped; the device
         closed, for the node to open)."""
-        self.returned = (DriverCore.from_snapshot(msg[1]), ControlLoop.from_snapshot(msg[2]))
+        self.returned_axes = [(DriverCore.from_snapshot(c), ControlLoop.from_snapshot(lp))
+                              for c, lp in zip(msg[1], msg[2])]
+        self.returned = self.returned_axes[0]
 
     def _abandon(self, timeout_s: float = 5.0) -> None:
         try:

@@ -10,7 +10,7 @@ type the loop process does not know, or one that does not unpickle there, is ref
 No rclpy, no scipy: both processes import this.
 """
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Literal, Protocol, runtime_checkable
 
 # Whose fault a fault request is about. One reset clears both (``FastLoop._one_fault``);
@@ -26,7 +26,10 @@ class LoopProcessError(ValueError):
 
 @dataclass(frozen=True)
 class Request:
-    """Base of every request (carried pickled, answered at a tick boundary)."""
+    """Base of every request (carried pickled, answered at a tick boundary). ``axis``: the
+    index of the axis whose core, control loop or backend it is about, in the loop
+    process's axis order (0 for a loop of one axis; requests about the stage ignore it)."""
+    axis: int = field(default=0, kw_only=True)
 
 
 @dataclass(frozen=True)
@@ -84,6 +87,29 @@ class LoadLearningTables(Request):
 
 
 @dataclass(frozen=True)
+class StartStageRun(Request):
+    """Every axis' run of a stage, prepared by the node (``StageLoop.prepare``), queued
+    between two ticks on every axis (``StageLoop.start_prepared``) -> int: the sample
+    index of the scan's first sample, the same on every axis."""
+    run: Any                         # StageRun
+    prepared: Any                    # {axis: PreparedRun}
+    lead: int
+
+
+@dataclass(frozen=True)
+class LatchStageFault(Request):
+    """A fault from outside (an axis' stream watchdog) for the whole stage -> None."""
+    axis_name: str
+    reason: str
+
+
+@dataclass(frozen=True)
+class ResetStageFault(Request):
+    """One reset for the stage: every axis' controller and driver -> str: the reason the
+    stage had ('' if none)."""
+
+
+@dataclass(frozen=True)
 class InjectBackendFaults(Request):
     """Test hook of the soak: faults the backend plays on its next writes and reads (only
     a backend with ``inject``, the sim's) -> str: what was set."""
@@ -124,7 +150,9 @@ class RunSummary:
 @dataclass(frozen=True)
 class LoopEvent:
     """Base of what the loop process tells the node unasked (carried pickled, in order;
-    the node reads them on its executor: ``LoopProcess.poll_events``)."""
+    the node reads them on its executor: ``LoopProcess.poll_events``). ``axis``: the index
+    of the axis it is about (0 for one axis)."""
+    axis: int = field(default=0, kw_only=True)
 
 
 @dataclass(frozen=True)

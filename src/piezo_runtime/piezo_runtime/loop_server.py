@@ -24,6 +24,7 @@ from multiprocessing.connection import Connection
 from typing import Any
 
 from piezo_compensation.core.control_loop import ControlLoop, TrajectoryRun
+from piezo_compensation.core.stage_loop import StageLoop
 from piezo_stage_driver.driver_core import ACTIVE, DriverCore
 
 from .fast_loop import FastLoop, _libc, pin_to_cpu, request_realtime
@@ -31,9 +32,9 @@ from .loop_requests import (
     BackendFaultsLeft,
     FaultInjecting,
     FaultLatched,
-    FaultTarget,
     InjectBackendFaults,
     LatchFault,
+    LatchStageFault,
     LearnerSummary,
     LearningPeriod,
     LoadLearningTables,
@@ -45,9 +46,11 @@ from .loop_requests import (
     ReadSettings,
     Request,
     ResetFault,
+    ResetStageFault,
     RunSummary,
     SaveLearningTables,
     SetSettings,
+    StartStageRun,
     StartTrajectory,
     Stop,
     StopTrajectory,
@@ -62,30 +65,37 @@ PR_SET_PDEATHSIG = 1
 
 
 class _Server:
-    """Runs in the loop process: the status block, requests between ticks, events out."""
+    """Runs in the loop process: the status blocks, requests between ticks, events out. One
+    axis or a stage of several (``cores``, ``loops`` in axis order; a stage also gets its
+    :class:`StageLoop`, for the stage's requests and setpoint)."""
 
-    def __init__(self, conn: Connection, shared: Shared, core: DriverCore, loop: ControlLoop,
-                 fast: FastLoop) -> None:
-        self.conn, self.shared, self.core, self.loop, self.fast = conn, shared, core, loop, fast
+    def __init__(self, conn: Connection, shared: Shared, cores: list[DriverCore],
+                 loops: list[ControlLoop], fast: FastLoop, axes: tuple[str, ...]) -> None:
+        self.conn, self.shared, self.fast = conn, shared, fast
+        self.cores, self.loops, self.axes = cores, loops, axes
+        self.stage = StageLoop(axes, loops) if len(loops) > 1 else None
         self.handled = 0
         self.ticks = 0
         self._pending_since = -1          # tick at which the oldest request was seen
-        self._faults = (False, False)
-        self._setpoints = 0.0             # setpoint count taken
+        self._faults = [(False, False)] * len(loops)
+        self._setpoints = [0.0] * len(loops)   # per axis: the setpoint count taken
         self._warned_tick = -(1 << 30)
         self._overload_tick = -(1 << 30)
 
     def idle(self, budget_s: float) -> None:
         self.ticks += 1
-        sp = self.shared.setpoint
-        if sp[0] != self._setpoints:      # the latest wins, as the setpoint topic's depth 1
-            self._setpoints = sp[0]
-            why = self.loop.set_setpoint(sp[1], sp[2])
-            if why and self.ticks - self._warned_tick > WARN_EVERY_TICKS:
-                self._warned_tick = self.ticks
-                self.event(LoopWarning(why))
-        if self.ticks % STATUS_EVERY == 0:
-            self.write_status()
+        i = 0
+        for sp in self.shared.setpoints:  # the latest wins, as the setpoint topic's depth 1
+            if sp[0] != self._setpoints[i]:
+                self._setpoints[i] = sp[0]
+                self._warn(self.loops[i].set_setpoint(sp[1], sp[2]), i)
+            i += 1
+        stage = self.stage
+        if stage is not None and self.shared.stage_setpoint.take():
+            self._warn(stage.set_setpoint_vector(self.shared.stage_setpoint.out), 0)
+        j = self.ticks % STATUS_EVERY     # one axis' block a tick: the cost spread
+        if j < len(self.loops):
+            self.write_status(j)
         if self.shared.doorbell[0] > self.handled:
             if self._pending_since < 0:
                 self._pending_since = self.ticks
@@ -95,10 +105,16 @@ class _Server:
                 self._pending_since = -1
                 self.handle(self.conn.recv())
 
-    def write_status(self) -> None:
-        """Refresh every slot of the status block by its name (``loop_shared.STATUS``), and
-        send what changed as events (faults latched, learning periods, overload)."""
-        st, core, loop, fast = self.shared.status, self.core, self.loop, self.fast
+    def _warn(self, why: str, axis: int) -> None:
+        if why and self.ticks - self._warned_tick > WARN_EVERY_TICKS:
+            self._warned_tick = self.ticks
+            self.event(LoopWarning(why, axis=axis))
+
+    def write_status(self, i: int = 0) -> None:
+        """Refresh every slot of axis ``i``'s status block by its name
+        (``loop_shared.STATUS``), and send what changed as events (faults latched, learning
+        periods, overload)."""
+        st, core, loop, fast = self.shared.statuses[i], self.cores[i], self.loops[i], self.fast
         load = fast.load
         own = (('k', fast.k), ('missed', fast.missed(fast.clock())),
                ('bursts', fast.schedule.bursts if fast.schedule is not None else 0),
@@ -118,17 +134,20 @@ class _Server:
         for f in LOOP_COUNTERS:
             st[SLOT[f'loop.{f}']] = getattr(loop.counters, f)
         faults = (core.fault, loop.fault)
-        if faults != self._faults:
-            for source, was, now, reason in (('driver', self._faults[0], faults[0],
-                                              core.fault_reason),
-                                             ('compensation', self._faults[1], faults[1],
-                                              loop.fault_reason)):
-                if now and not was:
-                    self.event(FaultLatched(source, reason))
-            self._faults = faults
-        while fast.learning_reports:
-            self.event(LearningPeriod(fast.learning_reports.popleft()))
-        if fast.overloaded and self.ticks - self._overload_tick > OVERLOAD_WARN_EVERY_TICKS:
+        was = self._faults[i]
+        if faults != was:
+            for source, before, now, reason in (('driver', was[0], faults[0],
+                                                 core.fault_reason),
+                                                ('compensation', was[1], faults[1],
+                                                 loop.fault_reason)):
+                if now and not before:
+                    self.event(FaultLatched(source, reason, axis=i))
+            self._faults[i] = faults
+        reports = fast.axis_learning_reports[i]
+        while reports:
+            self.event(LearningPeriod(reports.popleft(), axis=i))
+        if i == 0 and fast.overloaded and \
+                self.ticks - self._overload_tick > OVERLOAD_WARN_EVERY_TICKS:
             self._overload_tick = self.ticks
             self.event(LoopWarning(fast.overloaded))
 
@@ -166,51 +185,84 @@ class _Server:
     def _stop(self, r: Stop) -> None:
         self.fast.request_stop()
 
-    def _fault_owner(self, target: FaultTarget) -> DriverCore | ControlLoop:
-        return self.core if target == 'driver' else self.loop
+    def _loop(self, r: Request) -> ControlLoop:
+        return self.loops[self._axis(r)]
+
+    def _axis(self, r: Request) -> int:
+        if not 0 <= r.axis < len(self.loops):
+            raise LoopProcessError(f'axis {r.axis}: the loop process carries axes '
+                                   f'0..{len(self.loops) - 1} ({", ".join(self.axes)})')
+        return r.axis
+
+    def _fault_owner(self, r: ReadFaultReason | ResetFault | LatchFault
+                     ) -> DriverCore | ControlLoop:
+        i = self._axis(r)
+        return self.cores[i] if r.target == 'driver' else self.loops[i]
 
     def _read_fault_reason(self, r: ReadFaultReason) -> str:
-        return self._fault_owner(r.target).fault_reason
+        return self._fault_owner(r).fault_reason
 
     def _reset_fault(self, r: ResetFault) -> str:
-        return self._fault_owner(r.target).reset_fault()
+        return self._fault_owner(r).reset_fault()
 
     def _latch_fault(self, r: LatchFault) -> bool:
-        return self._fault_owner(r.target).latch_fault(r.reason)
+        return self._fault_owner(r).latch_fault(r.reason)
 
     def _set_settings(self, r: SetSettings) -> None:
-        self.loop.request(r.settings)
+        self._loop(r).request(r.settings)
 
     def _read_settings(self, r: ReadSettings) -> Any:
-        return self.loop.settings
+        return self._loop(r).settings
 
     def _start_trajectory(self, r: StartTrajectory) -> RunSummary:
-        return run_summary(self.loop.start_prepared(r.prepared))
+        return run_summary(self._loop(r).start_prepared(r.prepared))
 
     def _stop_trajectory(self, r: StopTrajectory) -> None:
-        self.loop.stop_trajectory()
+        self._loop(r).stop_trajectory()
 
     def _save_tables(self, r: SaveLearningTables) -> int:
-        return self.loop.learning_store.save(r.path)
+        return self._loop(r).learning_store.save(r.path)
 
     def _load_tables(self, r: LoadLearningTables) -> int:
-        return self.loop.learning_store.load(r.path, r.rate_hz)
+        return self._loop(r).learning_store.load(r.path, r.rate_hz)
+
+    def _the_stage(self) -> StageLoop:
+        if self.stage is None:
+            raise LoopProcessError('this loop process carries one axis, not a stage')
+        return self.stage
+
+    def _start_stage_run(self, r: StartStageRun) -> int:
+        return int(self._the_stage().start_prepared(r.run, r.prepared, r.lead))
+
+    def _latch_stage_fault(self, r: LatchStageFault) -> None:
+        self._the_stage().latch_fault(r.axis_name, r.reason)
+
+    def _reset_stage_fault(self, r: ResetStageFault) -> str:
+        """Every axis' controller (the stage's reset) and driver: the reason the stage had,
+        its first axis' own reason named by the axis."""
+        stage = self._the_stage()
+        reason = stage.fault_reason or first_own_reason(
+            self.axes, [loop.fault_reason for loop in self.loops])
+        stage.reset_fault()
+        for core in self.cores:
+            core.reset_fault()
+        return reason
 
     def _loaded_modules(self, r: ReadLoadedModules) -> tuple[str, ...]:
         return tuple(p for p in r.packages if p in sys.modules)
 
-    def _injecting_backend(self) -> FaultInjecting:
-        backend = self.core.backend
+    def _injecting_backend(self, r: Request) -> FaultInjecting:
+        backend = self.cores[self._axis(r)].backend
         if not isinstance(backend, FaultInjecting):
             raise LoopProcessError(f'the {type(backend).__name__} plays no injected faults '
                                    '(the sim backend does)')
         return backend
 
     def _inject(self, r: InjectBackendFaults) -> str:
-        return self._injecting_backend().inject(r.write_failures, r.adc_mode, r.adc_samples)
+        return self._injecting_backend(r).inject(r.write_failures, r.adc_mode, r.adc_samples)
 
     def _faults_left(self, r: BackendFaultsLeft) -> tuple[int, int]:
-        return self._injecting_backend().injected_left()
+        return self._injecting_backend(r).injected_left()
 
 
 _HANDLERS: dict[type[Request], Callable[[_Server, Any], Any]] = {
@@ -227,7 +279,19 @@ _HANDLERS: dict[type[Request], Callable[[_Server, Any], Any]] = {
     InjectBackendFaults: _Server._inject,
     BackendFaultsLeft: _Server._faults_left,
     ReadLoadedModules: _Server._loaded_modules,
+    StartStageRun: _Server._start_stage_run,
+    LatchStageFault: _Server._latch_stage_fault,
+    ResetStageFault: _Server._reset_stage_fault,
 }
+
+
+def first_own_reason(axes: tuple[str, ...], reasons: list[str]) -> str:
+    """The stage's fault from its axes' reasons: the first axis whose own reason (not one
+    spread from another axis, "axis ...") is latched, named by the axis; '' if none."""
+    for a, r in zip(axes, reasons):
+        if r and not r.startswith('axis '):
+            return f'axis {a}: {r}'
+    return next((r for r in reasons if r), '')
 
 
 def run_summary(run: TrajectoryRun) -> RunSummary:
@@ -245,19 +309,26 @@ def _child_main(sock_fd: int, mem_fd: int, parent_pid: int) -> None:
     if libc is not None:
         libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
     conn = Connection(sock_fd)
-    core_state, snapshot, opts = conn.recv()
-    core = DriverCore.from_snapshot(core_state)        # the backend rebuilt, opened below
-    loop = ControlLoop.from_snapshot(snapshot)
-    size = Shared.nbytes(opts.ring_size)
+    core_states, snapshots, opts, axes = conn.recv()
+    cores = [DriverCore.from_snapshot(s) for s in core_states]   # backends opened below
+    loops = [ControlLoop.from_snapshot(s) for s in snapshots]
+    n = len(cores)
+    size = Shared.nbytes(opts.ring_size, n)
     mem = mmap.mmap(mem_fd, size)
-    shared = Shared(mem, opts.ring_size)
-    fast = FastLoop(core, loop, opts.rate_hz, ring=shared.ring, spin_s=opts.spin_s)
-    server = _Server(conn, shared, core, loop, fast)
+    shared = Shared(mem, opts.ring_size, n)
+    fast = FastLoop(cores, loops, opts.rate_hz, ring=shared.rings, spin_s=opts.spin_s,
+                    axes=axes)
+    # a simulated stage moves one sample per tick: a rate beyond what fits delays it, never
+    # changes its samples (as in a thread: ``stage_host``)
+    fast.enforce_fit = n == 1 or not all(
+        getattr(c.backend, 'paced_by_writes', False) for c in cores)
+    server = _Server(conn, shared, cores, loops, fast, tuple(axes))
     signal.signal(signal.SIGTERM, lambda *_: fast.request_stop())
     if os.getppid() != parent_pid:                 # the parent died before the prctl
         fast.request_stop()
     try:
-        core.backend.open()
+        for core in cores:
+            core.backend.open()
         fast.realtime_report = request_realtime(opts.priority, opts.lock_memory) + \
             [pin_to_cpu(opts.cpu)]
     except Exception as exc:  # noqa: BLE001 - reported to the node, which refuses to activate
@@ -276,25 +347,34 @@ def _child_main(sock_fd: int, mem_fd: int, parent_pid: int) -> None:
         fast.run_here(on_idle=server.idle, lateness_hist=shared.lateness_hist,
                       on_calibrated=calibrated)
     finally:
-        _hand_back(conn, server, core, loop)     # the mapping goes with the process
+        _hand_back(conn, server, cores, loops)     # the mapping goes with the process
         # Stopped and handed back. A late TERM of a burst would otherwise kill us in the
         # interpreter's finalisation, which puts the default action back on handlers set
         # from Python (but leaves SIG_IGN): exit -15 after a clean stop, seen under load.
         signal.signal(signal.SIGTERM, signal.SIG_IGN)
 
 
-def _hand_back(conn: Connection, server: _Server, core: DriverCore, loop: Any) -> None:
-    """Safe voltage first (whatever stopped us), then the device closed and the state sent
-    back; if the node is gone, the safe voltage is all that matters."""
+def _hand_back(conn: Connection, server: _Server, cores: list[DriverCore],
+               loops: list[ControlLoop]) -> None:
+    """Safe voltage first on every axis (whatever stopped us), then the devices closed and
+    the state sent back; if the node is gone, the safe voltages are all that matter."""
     try:
-        if core.state == ACTIVE and core.limiter is not None:
-            core.ramp_to_safe()
+        for core in cores:
+            try:
+                if core.state == ACTIVE and core.limiter is not None:
+                    core.ramp_to_safe()
+            except Exception:  # noqa: BLE001 - the next axis' ramp must still run
+                pass
     finally:
-        server.write_status()
-        core.backend.close()
+        for i in range(len(cores)):
+            server.write_status(i)
+        for core in cores:
+            core.backend.close()
+        whole = len(cores) > 1          # a stage's channels may share one model
         try:
-            conn.send(('stopped', core.snapshot(), loop.snapshot()))
-        except (OSError, pickle.PicklingError):
+            conn.send(('stopped', [c.snapshot(whole) for c in cores],
+                       [lp.snapshot() for lp in loops]))
+        except (OSError, pickle.PicklingError, ValueError):
             pass
 
 

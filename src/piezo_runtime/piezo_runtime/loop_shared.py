@@ -123,20 +123,37 @@ class SeqlockVector:
 
 
 class Shared:
-    """The mapping's layout: doorbell and latest setpoint (node -> loop), status and the
-    lateness histogram (loop -> node), the ring."""
+    """The mapping's layout for ``n_axes`` axes: the doorbell, per axis its latest setpoint
+    (node -> loop), per axis its status block (loop -> node), the lateness histogram, the
+    stage setpoint (``SeqlockVector``, one position per axis), per axis its ring. ``setpoint``,
+    ``status`` and ``ring`` are axis 0's (the whole loop of one axis)."""
 
-    def __init__(self, buf: Any, ring_size: int) -> None:
+    def __init__(self, buf: Any, ring_size: int, n_axes: int = 1) -> None:
         view = memoryview(buf)
+        self.n_axes = n_axes
         self.doorbell = view[:8].cast('q')
-        # the latest setpoint: (count, position_m, age_s), the count written last
-        self.setpoint = view[8:32].cast('d')
-        a = 32 + 8 * len(STATUS)
-        self.status = view[32:a].cast('d')
-        b = a + 8 * LATENESS_BINS
-        self.lateness_hist = view[a:b].cast('q')
-        self.ring = SampleRing(ring_size, view[b:b + SampleRing.nbytes(ring_size)])
+        at = 8
+        # per axis the latest setpoint: (count, position_m, age_s), the count written last
+        self.setpoints = []
+        for _ in range(n_axes):
+            self.setpoints.append(view[at:at + 24].cast('d'))
+            at += 24
+        self.statuses = []
+        for _ in range(n_axes):
+            self.statuses.append(view[at:at + 8 * len(STATUS)].cast('d'))
+            at += 8 * len(STATUS)
+        self.lateness_hist = view[at:at + 8 * LATENESS_BINS].cast('q')
+        at += 8 * LATENESS_BINS
+        self.stage_setpoint = SeqlockVector(view[at:at + SeqlockVector.nbytes(n_axes)], n_axes)
+        at += SeqlockVector.nbytes(n_axes)
+        ring_bytes = SampleRing.nbytes(ring_size)
+        self.rings = []
+        for _ in range(n_axes):
+            self.rings.append(SampleRing(ring_size, view[at:at + ring_bytes]))
+            at += ring_bytes
+        self.setpoint, self.status, self.ring = self.setpoints[0], self.statuses[0], self.rings[0]
 
     @staticmethod
-    def nbytes(ring_size: int) -> int:
-        return 32 + 8 * len(STATUS) + 8 * LATENESS_BINS + SampleRing.nbytes(ring_size)
+    def nbytes(ring_size: int, n_axes: int = 1) -> int:
+        return (8 + n_axes * (24 + 8 * len(STATUS) + SampleRing.nbytes(ring_size))
+                + 8 * LATENESS_BINS + SeqlockVector.nbytes(n_axes))

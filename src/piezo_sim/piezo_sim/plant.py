@@ -165,6 +165,18 @@ class PiezoStagePlant:
             self._A, self._B, self._C, self._D = [], [], [], 1.0
         self._linear = self._make_linear()
 
+    def __getstate__(self):
+        """Pickled without its generated step function (``linear_dynamics``: made by exec,
+        it pickles by no name), which ``__setstate__`` makes again: a simulated stage
+        handed whole to a loop process (``DriverCore.snapshot(whole_backend=True)``)."""
+        d = dict(self.__dict__)
+        d.pop('_linear', None)
+        return d
+
+    def __setstate__(self, d):
+        self.__dict__.update(d)
+        self._linear = self._make_linear()
+
     def _make_linear(self):
         return linear_dynamics(self._creep_a, self._creep_g, self._creep_norm, self._A,
                                self._B, self._C, self._D)

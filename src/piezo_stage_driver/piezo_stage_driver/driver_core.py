@@ -76,7 +76,9 @@ class DriverCoreState:
     rebuilds it opens it where it is used, the driver's loop process)."""
 
     config: DriverConfig
-    backend: BackendHandover
+    # a Backend itself only for a stage's channels that share one device model (a
+    # simulated coupled stage: ``snapshot(whole_backend=True)``), pickled with the others
+    backend: 'BackendHandover | Backend'
     lifecycle: str
     fault_reason: str
     counters: tuple[tuple[str, int], ...]
@@ -117,10 +119,19 @@ class DriverCore:
         self._sample = Sample()
 
     # ------------------------------------------------------------ state as a value
-    def snapshot(self) -> DriverCoreState:
-        """The core as data; ValueError if its backend cannot be built elsewhere."""
+    def snapshot(self, whole_backend: bool = False) -> DriverCoreState:
+        """The core as data; ValueError if its backend cannot be built elsewhere.
+        ``whole_backend``: a backend that gives no construction arguments goes as itself
+        (closed), for the snapshots of a stage's channels pickled together: channels that
+        share one model (``SimStageChannel``) then arrive sharing it."""
         lim = self.limiter
-        return DriverCoreState(self.cfg, handover(self.backend), self.state, self.fault_reason,
+        try:
+            backend: BackendHandover | Backend = handover(self.backend)
+        except ValueError:
+            if not whole_backend:
+                raise
+            backend = self.backend
+        return DriverCoreState(self.cfg, backend, self.state, self.fault_reason,
                                tuple(asdict(self.n).items()),
                                None if lim is None else lim.state(), self._command_v,
                                self._last_command_s, self._failed_in_row, self._bad_in_row)
@@ -130,7 +141,8 @@ class DriverCore:
                       sleep: Callable[[float], None] = time.sleep) -> 'DriverCore':
         """A core whose next samples are those of the core ``s`` was taken from, on its
         backend rebuilt and still closed (``open()`` it where it is used)."""
-        core = cls(s.config, rebuild(s.backend), clock, sleep)
+        backend = rebuild(s.backend) if isinstance(s.backend, BackendHandover) else s.backend
+        core = cls(s.config, backend, clock, sleep)
         core.state, core.fault_reason = s.lifecycle, s.fault_reason
         core.n = DriverCounters(**dict(s.counters))
         if s.limiter is not None:

@@ -46,6 +46,24 @@ def check_axis_names(axes: Sequence[str]) -> None:
                              'not starting with a digit')
 
 
+def setpoint_vector(axes: Sequence[str], positions_m: Mapping[str, float]
+                    ) -> tuple[list[float], str]:
+    """A stage setpoint by axis name as one position per axis in ``axes``' order, and ''
+    (or [] and why not: an axis unknown or missing, a position that is not a number)."""
+    missing = [a for a in axes if a not in positions_m]
+    unknown = [a for a in positions_m if a not in axes]
+    if unknown or missing:
+        return [], ('stage setpoint refused: ' +
+                    (f'unknown axis {", ".join(unknown)}; ' if unknown else '') +
+                    (f'no position for {", ".join(missing)}; ' if missing else '') +
+                    f'the stage has {", ".join(axes)}')
+    for a in axes:
+        if not isinstance(positions_m[a], (int, float)):
+            return [], (f'stage setpoint refused: axis {a}: {positions_m[a]!r} is not a '
+                        'finite position')
+    return [float(positions_m[a]) for a in axes], ''
+
+
 @dataclass(frozen=True)
 class StageRun:
     """A trajectory of the stage: per axis a table [m] of one common length; an axis that
@@ -140,19 +158,8 @@ class StageLoop:
     def set_setpoints(self, positions_m: Mapping[str, float]) -> str:
         """Every axis' setpoint for the next sample, or none: '' or why not. Every axis
         must be named once; positions finite and within each axis' position limits."""
-        names = list(positions_m)
-        missing = [a for a in self.axes if a not in positions_m]
-        unknown = [a for a in names if a not in self.axes]
-        if unknown or missing:
-            return ('stage setpoint refused: ' +
-                    (f'unknown axis {", ".join(unknown)}; ' if unknown else '') +
-                    (f'no position for {", ".join(missing)}; ' if missing else '') +
-                    f'the stage has {", ".join(self.axes)}')
-        for a in self.axes:
-            if not isinstance(positions_m[a], (int, float)):
-                return (f'stage setpoint refused: axis {a}: {positions_m[a]!r} is not a '
-                        'finite position')
-        return self.set_setpoint_vector([float(positions_m[a]) for a in self.axes])
+        vector, why = setpoint_vector(self.axes, positions_m)
+        return why or self.set_setpoint_vector(vector)
 
     def set_setpoint_vector(self, positions_m: Sequence[float]) -> str:
         """``set_setpoints`` with one position per axis in axis order (what a stage
