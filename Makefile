@@ -88,13 +88,15 @@ bench: build
 SOAK_S ?= 3600
 # Not part of `make test`: SOAK_S seconds each, a fault every 5 s: the lockstep graph and the
 # topic loop (soak), then the hardware default, the fast loop in its process (soak_hardware),
-# then a two-axis stage on the wall-clock fast loop of both axes, faults on x and y (soak_stage).
+# then a two-axis stage as run_hardware --axes x,y runs it with hardware.yaml (drivers, nodes,
+# one loop process for both axes), faults on x and y (soak_stage --runtime loop_process).
 soak: build
 	@$(RUN) $(VPY) -u -m piezo_bringup.soak --duration-s $(SOAK_S) 2>&1 | \
 		grep --line-buffered -v '^\[INFO\]\|^\[WARN\]\|^\[ERROR\]'
 	@$(RUN) $(VPY) -u -m piezo_bringup.soak_hardware --duration-s $(SOAK_S) 2>&1 | \
 		grep --line-buffered -v '^\[INFO\]\|^\[WARN\]\|^\[ERROR\]'
-	@$(RUN) $(VPY) -u -m piezo_bringup.soak_stage --duration-s $(SOAK_S)
+	@$(RUN) $(VPY) -u -m piezo_bringup.soak_stage --runtime loop_process \
+		--duration-s $(SOAK_S) 2>&1 | grep --line-buffered -v '^\[INFO\]\|^\[WARN\]\|^\[ERROR\]'
 
 clean:
 	rm -rf build install log results .pytest_cache

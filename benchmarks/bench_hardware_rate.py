@@ -17,8 +17,9 @@ of one ADC read + one DAC write there.
     .venv/bin/python benchmarks/bench_hardware_rate.py --backend fake --rates 5000 10000 20000 \\
         --seconds 10 --json
 
-``--axes 1 2 3``: the fast loop of a stage of that many axes instead (``stage_rate.py``: one
-loop, every axis read, stepped and written in each tick, a recorder draining every ring),
+``--axes 1 2 3``: the fast loop of a stage of that many axes instead (``stage_rate.py``: the
+runtime's loop process carrying every axis, read, stepped and written in each tick, this
+process draining every ring as a recorder),
 each beside a bare loop's run of the same length; its lines carry ``axes``.
 """
 
@@ -204,13 +205,16 @@ def stage_rates(a):
                 one = x
             if bare is not None:
                 x['bare'] = bare
-            if one is not None and n > 1:
+            if one is not None and n > 1 and not x['refused'] and not one['refused']:
                 x['tick_cost_per_added_axis_us'] = \
                     (x['tick_cost_mean_us'] - one['tick_cost_mean_us']) / (n - 1)
             print(json.dumps(x) if a.json else stage_line(x, bare), flush=True)
 
 
 def stage_line(x, bare):
+    if x['refused']:
+        return (f"{x['backend']:5s} {x['axes']} axes {x['rate_hz']:8.0f} Hz: refused: "
+                f"{x['refused']}")
     text = (f"{x['backend']:5s} {x['axes']} axes {x['rate_hz']:8.0f} Hz: missed "
             f"{x['missed_pct']:6.3f} %, late p99/max {x['lateness_p99_us']:.1f}/"
             f"{x['lateness_max_us']:.0f} us, tick {x['tick_cost_mean_us']:.1f} us"
@@ -218,8 +222,8 @@ def stage_line(x, bare):
                if 'tick_cost_per_added_axis_us' in x else '') +
             f", CPU {x['loop_cpu_pct']:.0f} %, recorded {x['recorded_samples']} lost "
             f"{x['recorded_samples_lost']}, faults {sum(bool(f) for f in x['faults'])}"
-            + (f", stage setpoints {x['stage_setpoints_written']} written / "
-               f"{x['stage_setpoints_taken']} taken, {x['torn_samples']} samples torn"
+            + (f", stage setpoints {x['stage_setpoints_written']} written, "
+               f"{x['torn_samples']} samples torn"
                if x['stage_setpoints_written'] else '')
             + (f", refused: {x['refused']}" if x['refused'] else ''))
     if bare is not None:

@@ -7,13 +7,15 @@ import re
 import subprocess
 import sys
 
+import pytest
 
-def _soak(module, max_faults, fault_every_s):
+
+def _soak(module, max_faults, fault_every_s, *extra):
     """The soak ``module`` until ``max_faults`` faults (150 s at most): its output and its
     summary line."""
     out = subprocess.run([sys.executable, '-u', '-m', f'piezo_bringup.{module}', '--duration-s',
                           '150', '--max-faults', str(max_faults), '--fault-every-s',
-                          str(fault_every_s), '--report-every-s', '30'],
+                          str(fault_every_s), '--report-every-s', '30', *extra],
                          capture_output=True, text=True, timeout=300)
     return out, out.stdout.strip().splitlines()[-1]
 
@@ -33,10 +35,12 @@ def test_short_soak_detects_and_recovers_every_fault():
     assert out.returncode == 0
 
 
-def test_short_stage_soak_detects_and_recovers_a_fault_of_each_kind_on_each_axis():
+@pytest.mark.parametrize('runtime', ['loop_process', 'thread'])
+def test_short_stage_soak_detects_and_recovers_a_fault_of_each_kind_on_each_axis(runtime):
     """The two-axis stage soak, 4 faults: each kind once, on x and y in turn (the two
-    others' turns come in a longer soak: ``make soak``)."""
-    out, summary = _soak('soak_stage', 4, 1.0)
+    others' turns come in a longer soak: ``make soak``); on the hardware default (drivers,
+    nodes, one loop process) and on the main job's wall-clock stage (a thread)."""
+    out, summary = _soak('soak_stage', 4, 1.0, '--runtime', runtime)
     m = re.search(r'samples checked (\d+)\s+faults injected (\d+) detected (\d+) recovered '
                   r'(\d+)\s+invariant breaks (\d+)\s+index gaps (\d+)', summary)
     assert m, out.stdout + out.stderr[-2000:]

@@ -36,6 +36,7 @@ from piezo_compensation.tools.param_files import read_parameter_file
 from piezo_sim.stage_plant import stage_params_from_values
 
 from .soak import RssGrowth, rss_mb, run_schedule
+from .soak_stage_hardware import LoopProcessStage
 from .stage_scans import WALL_CLOCK_RATE_HZ, default_stage_file
 from .stage_wall_clock import WallClockStage
 
@@ -48,18 +49,18 @@ CHECK_EVERY_S = 0.5                # the rings hold 26 s at 10 kHz
 class StageInvariants:
     """Every recorded sample of every axis, read from the loop's rings as they fill."""
 
-    def __init__(self, st: WallClockStage) -> None:
+    def __init__(self, st: 'ThreadStage | LoopProcessStage') -> None:
         self.st = st
-        self.next = [0] * len(st.axes)
+        self.next = [r.written for r in st.rings]
         self.prev_v = [math.nan] * len(st.axes)
-        lim = st.stage.loops[0].settings.chain.limits
+        lim = st.limits
         self.v_min, self.v_max = lim.voltage_min_v, lim.voltage_max_v
-        self.max_step = lim.slew_rate_v_per_s / st.stage.rate_hz * (1 + 1e-9) + 1e-9
+        self.max_step = lim.slew_rate_v_per_s / st.rate * (1 + 1e-9) + 1e-9
         self.samples = self.breaks = self.index_gaps = 0
         self.notes: list[str] = []
 
     def check(self) -> None:
-        for i, ring in enumerate(self.st.fast.rings):
+        for i, ring in enumerate(self.st.rings):
             first, lost, cols = ring.read(self.next[i], ring.size)
             if lost:
                 self.index_gaps += 1
@@ -79,7 +80,10 @@ class StageInvariants:
             self.next[i] = first + len(v)
 
 
-class StageSoak:
+class ThreadStage:
+    """The wall-clock stage (``WallClockStage``: the loop in a thread of this process, its
+    cores and loops here) as the soak reaches it; ``LoopProcessStage`` is the other."""
+
     def __init__(self) -> None:
         params = stage_params_from_values(read_parameter_file(default_stage_file()))
         self.rate = WALL_CLOCK_RATE_HZ
@@ -90,6 +94,59 @@ class StageSoak:
         loops = [ControlLoop(settings_from_values(v), lockstep=False) for _ in params.axes]
         self.st = WallClockStage(params, StageLoop(params.axes, loops))
         self.axes = self.st.axes
+        self.rings = self.st.fast.rings
+        self.limits = loops[0].settings.chain.limits
+
+    def set_setpoints(self, positions_m: dict[str, float]) -> str:
+        return self.st.call(lambda: self.st.stage.set_setpoints(positions_m))
+
+    def inject(self, i: int, **kind) -> None:
+        ch = self.st.channels[i]
+        self.st.call(lambda: ch.inject(**kind))
+
+    def injected_left(self, i: int) -> tuple[int, int]:
+        return self.st.channels[i].injected_left()
+
+    def faults(self) -> list[bool]:
+        return [c.fault for c in self.st.cores]
+
+    def voltages(self) -> list[float]:
+        return [c.voltage_v for c in self.st.cores]
+
+    def safe_voltages(self) -> list[float]:
+        return [c.cfg.safe_voltage_v for c in self.st.cores]
+
+    def loop_fault(self, i: int) -> bool:
+        return bool(self.st.stage.loops[i].fault)
+
+    def loop_fault_reason(self, i: int) -> str:
+        return self.st.stage.loops[i].fault_reason
+
+    def driver_fault_reason(self, i: int) -> str:
+        return self.st.cores[i].fault_reason
+
+    def reset_through(self, i: int) -> None:
+        self.st.call(lambda: self.st.stage.loops[i].reset_fault())
+
+    def run_stage(self, run: StageRun, wait) -> None:
+        self.st.run_stage(run)
+
+    def timing(self) -> dict[str, float]:
+        return self.st.timing()
+
+    def close(self) -> None:
+        self.st.close()
+
+
+RUNTIMES = {'thread': ThreadStage, 'loop_process': LoopProcessStage}
+
+
+class StageSoak:
+    def __init__(self, runtime: str = 'thread') -> None:
+        self.runtime = runtime
+        self.st = RUNTIMES[runtime]()
+        self.rate = self.st.rate
+        self.axes = self.st.axes
         self.mon = StageInvariants(self.st)
         self.injected = self.detected = self.recovered = 0
         self.failures: list[str] = []
@@ -97,7 +154,7 @@ class StageSoak:
         self._hold()
 
     def _hold(self) -> None:
-        why = self.st.call(lambda: self.st.stage.set_setpoints(HOLD_M))
+        why = self.st.set_setpoints(HOLD_M)
         if why:
             raise RuntimeError(why)
 
@@ -117,8 +174,8 @@ class StageSoak:
 
     def tracking(self) -> bool:
         st = self.st
-        ok = not any(c.fault for c in st.cores) and not any(lp.fault for lp in st.stage.loops)
-        for a, ring in zip(self.axes, st.fast.rings):
+        ok = not any(st.faults()) and not any(st.loop_fault(i) for i in range(len(self.axes)))
+        for a, ring in zip(self.axes, st.rings):
             if ring.written == 0:
                 return False
             y = ring.cols['position_m'][(ring.written - 1) % ring.size]
@@ -136,32 +193,32 @@ class StageSoak:
         self.injected += 1
         if i % 3 == 2:                          # a short raster scanning meanwhile
             self._scan()
-        ch = self.st.channels[self.axes.index(axis)]
+        ax = self.axes.index(axis)
         kind = {'dac_errors': dict(write_failures=20),
                 'adc_nan': dict(adc_mode='nan', adc_samples=200),
                 'adc_pinned': dict(adc_mode='pinned_high', adc_samples=200),
                 'adc_frozen': dict(adc_mode='frozen', adc_samples=int(0.2 * self.rate))}[name]
-        self.st.call(lambda: ch.inject(**kind))
         st = self.st
+        st.inject(ax, **kind)
         other_i = self.axes.index(other)
         breaks = self.mon.breaks
         if name == 'adc_frozen':
             # a reading stuck at its last value (0.2 s): no detector of its own, as on one
             # axis (the loop holds the stage where the reading says); detected = no
             # invariant break while it lasts and the stage tracks again afterwards
-            ok = self._wait(lambda: ch.injected_left() == (0, 0), 5.0) and \
+            ok = self._wait(lambda: st.injected_left(ax) == (0, 0), 5.0) and \
                 self.mon.check() is None and self.mon.breaks == breaks
         else:
-            ok = self._wait(lambda: all(c.fault for c in st.cores) and all(
-                c.voltage_v == c.cfg.safe_voltage_v for c in st.cores), DETECT_S) and \
-                st.stage.loops[other_i].fault_reason.startswith(f'axis {axis}: ')
+            ok = self._wait(lambda: all(st.faults()) and
+                            st.voltages() == st.safe_voltages(), DETECT_S) and \
+                st.loop_fault_reason(other_i).startswith(f'axis {axis}: ')
         if ok:
             self.detected += 1
         else:
             self.failures.append(f'{name} on {axis}: not detected within {DETECT_S:g} s '
                                  f'({self._state()})')
-        self._wait(lambda: ch.injected_left() == (0, 0), 5.0)
-        st.call(lambda: st.stage.loops[other_i].reset_fault())
+        self._wait(lambda: st.injected_left(ax) == (0, 0), 5.0)
+        st.reset_through(other_i)
         self._hold()
         if self._wait(self.tracking, RECOVER_S):
             self.recovered += 1
@@ -172,16 +229,15 @@ class StageSoak:
     def _scan(self) -> None:
         scan = RasterScan('x', 'y', 10e-6, 10e-6, 35e-6, 35e-6, 4, 20.0)
         tables = scan.generate(self.rate)
-        self.st.call(lambda: self.st.stage.set_setpoints(
-            {a: float(t[0]) for a, t in tables.items()}))
-        self.st.run_stage(StageRun(tables, line_rate_hz=scan.line_rate_hz))
+        self.st.set_setpoints({a: float(t[0]) for a, t in tables.items()})
+        self.st.run_stage(StageRun(tables, line_rate_hz=scan.line_rate_hz), self._wait)
         self._hold()
 
     def _state(self) -> str:
         st = self.st
-        return '; '.join(f'{a}: DAC {c.voltage_v:.2f} V, driver {c.fault_reason!r}, '
-                         f'controller {lp.fault_reason!r}'
-                         for a, c, lp in zip(self.axes, st.cores, st.stage.loops))
+        return '; '.join(f'{a}: DAC {v:.2f} V, driver {st.driver_fault_reason(i)!r}, '
+                         f'controller {st.loop_fault_reason(i)!r}'
+                         for i, (a, v) in enumerate(zip(self.axes, st.voltages())))
 
     def line(self, elapsed: float, rss0: float) -> str:
         m = self.mon
@@ -206,11 +262,17 @@ def main(argv: list[str] | None = None) -> int:
                         help='stop after this many injected faults (or --duration-s)')
     parser.add_argument('--python-heap', action='store_true',
                         help='follow the Python heap too (tracemalloc; slower)')
+    parser.add_argument('--runtime', choices=tuple(RUNTIMES), default='thread',
+                        help='thread: the wall-clock stage in a thread of this process; '
+                        'loop_process: the hardware default (run_hardware --axes x,y with '
+                        'hardware.yaml: lifecycle drivers, nodes, one loop process)')
     a = parser.parse_args(argv)
-    soak = StageSoak()
+    soak = StageSoak(a.runtime)
     rss0 = rss_mb()
+    where = ('on the wall-clock fast loop in a thread' if a.runtime == 'thread' else
+             "on the hardware default's loop process (drivers and nodes in this process)")
     print(f'soak_stage: {a.duration_s:g} s, axes {", ".join(soak.axes)} at {soak.rate:g} Hz '
-          f'on the wall-clock fast loop, a fault every {a.fault_every_s:g} s on one axis '
+          f'{where}, a fault every {a.fault_every_s:g} s on one axis '
           f'({", ".join(a.faults)})', flush=True)
     growth = RssGrowth(a.python_heap)
 
@@ -221,7 +283,7 @@ def main(argv: list[str] | None = None) -> int:
                       report, soak.close, lambda: False)
     for f in soak.failures + soak.mon.notes[:20] + growth.top():
         print('  ' + f)
-    print(f'SOAK SUMMARY (stage) {soak.line(time.monotonic() - t0, rss0).strip()}'
+    print(f'SOAK SUMMARY (stage, {a.runtime}) {soak.line(time.monotonic() - t0, rss0).strip()}'
           f'{growth.text()}', flush=True)
     m = soak.mon
     ok = (m.breaks == 0 and m.index_gaps == 0 and not soak.failures and m.samples > 0

@@ -331,9 +331,10 @@ class StageLoopHost:
             axis = self.axes[ev.axis]
             if isinstance(ev, FaultLatched):
                 self._reasons[(ev.axis, ev.source)] = ev.reason
-                log.error(f'axis {axis}: fault latched ({ev.source}, in the loop process): '
-                          f'{ev.reason}; every axis ramps to its safe voltage, call '
-                          '~/reset_fault to resume')
+                if not ev.reason.startswith('axis '):    # the cause; the others spread it
+                    log.error(f'stage fault: axis {axis}: {ev.source}: {ev.reason} (in the '
+                              'loop process); every axis ramps to its safe voltage, call '
+                              '~/reset_fault to resume')
             elif isinstance(ev, LoopWarning):
                 if ev.text.startswith('stage setpoint refused'):
                     self.stage_node.note_setpoint_refusal(ev.text)
