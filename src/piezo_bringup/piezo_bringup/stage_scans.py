@@ -116,11 +116,14 @@ class StageScans:
 
     def __init__(self, params: StageParams, out: str,
                  progress: Callable[[str], None] = print, quick: bool = False,
-                 mode: str = 'lockstep') -> None:
+                 mode: str = 'lockstep', hysteresis_model: str = 'modified_pi') -> None:
         """``quick``: 10 lines at 100 Hz only, a Lissajous scan of 4 periods, a coupling
         run of 1.5 s (the test suite's main job). ``mode``: 'lockstep' (offline, in the
         graph's order, 20 kHz) or 'wall_clock' (the fast loop of every axis against the
-        simulated stage, at hardware.yaml's rate: ``stage_wall_clock``)."""
+        simulated stage, at hardware.yaml's rate: ``stage_wall_clock``). ``hysteresis_model``:
+        each axis' inverse, 'modified_pi' (the paper's eq. 2) or 'generalised'
+        (``offline_identification.identify_hysteresis_offline``)."""
+        self.hysteresis_model = hysteresis_model
         self.lines = 10 if quick else LINES
         self.line_rates_hz = (100.0,) if quick else LINE_RATES_HZ
         self.lissajous = dataclasses.replace(LISSAJOUS, periods=4) if quick else LISSAJOUS
@@ -149,7 +152,8 @@ class StageScans:
         with tempfile.TemporaryDirectory() as folder:
             for a, plant in zip(self.axes, self.params.plants):
                 t0 = time.monotonic()
-                values, design = identify_axis(plant, folder, 'best', a)
+                values, design = identify_axis(plant, folder, 'best', a,
+                                               self.hysteresis_model)
                 self.designs[a] = AxisDesign(values, design)
                 b = design['discrete']['best']
                 lag = b.get('lag') or {}
@@ -410,12 +414,13 @@ def strip_arrays(report: dict) -> dict:
     return out
 
 
-def wall_clock_part(params: StageParams, out: str, t0: float, quick: bool) -> dict:
+def wall_clock_part(params: StageParams, out: str, t0: float, quick: bool,
+                    hysteresis_model: str = 'modified_pi') -> dict:
     """The same experiments on the wall-clock fast loop (``stage_wall_clock``), at
     hardware.yaml's rate; a failure is reported, never a reason to lose the lockstep part."""
     scans = StageScans(params, out, lambda s: print(
         f'[stage {time.monotonic() - t0:6.1f} s] wall clock: {s}', flush=True), quick,
-        mode='wall_clock')
+        mode='wall_clock', hysteresis_model=hysteresis_model)
     try:
         return scans.run()
     except Exception as exc:  # noqa: BLE001 - the report says why the rows are missing
@@ -433,16 +438,19 @@ def main(argv: list[str] | None = None) -> None:
                          'config/xy_stage_sim.yaml)')
     ap.add_argument('--no-wall-clock', action='store_true',
                     help='the lockstep runs only (not the wall-clock fast loop)')
+    ap.add_argument('--hysteresis-model', choices=('modified_pi', 'generalised'),
+                    default='modified_pi', help="each axis' inverse hysteresis model")
     a = ap.parse_args(argv)
     params = stage_params_from_values(read_parameter_file(a.stage_file or default_stage_file()))
     os.makedirs(os.path.join(a.out, 'figures'), exist_ok=True)
     t0 = time.monotonic()
     scans = StageScans(params, a.out,
                        lambda s: print(f'[stage {time.monotonic() - t0:6.1f} s] {s}',
-                                       flush=True), a.quick)
+                                       flush=True), a.quick,
+                       hysteresis_model=a.hysteresis_model)
     report = scans.run()
     if not a.no_wall_clock:
-        report['wall_clock'] = wall_clock_part(params, a.out, t0, a.quick)
+        report['wall_clock'] = wall_clock_part(params, a.out, t0, a.quick, a.hysteresis_model)
         for f, section in report['wall_clock'].pop('raster', {}).items():
             report['raster'].setdefault(f, {}).update(section)
         report['lissajous'].update(report['wall_clock'].pop('lissajous', {}))
