@@ -31,8 +31,12 @@ def stage_md(R: Mapping) -> list[str]:
     st = R.get('stage', {})
     c = R['coupling']
     axes = c['axes']
+    model = {'generalised': "the generalised direct inverse (play operators on an input map "
+                            "chosen by held-out minor loops; docs/design.md)",
+             'modified_pi': "the paper's modified P-I (eq. 2)"}.get(
+        st.get('hysteresis_model', ''), st.get('hysteresis_model', '?'))
     lines = ['', '## A two-axis stage: rasters, a Lissajous scan, coupling', '',
-             f"{st.get('run_through', '')}.", '',
+             f"{st.get('run_through', '')}. Each axis' inverse hysteresis: {model}.", '',
              '### Coupling: the static matrix (rows: the axis that sees the motion)', '',
              '| | ' + ' | '.join(f'from {a}' for a in axes) + ' |',
              '|---' * (len(axes) + 1) + '|']

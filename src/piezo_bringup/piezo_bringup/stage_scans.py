@@ -116,7 +116,7 @@ class StageScans:
 
     def __init__(self, params: StageParams, out: str,
                  progress: Callable[[str], None] = print, quick: bool = False,
-                 mode: str = 'lockstep', hysteresis_model: str = 'modified_pi') -> None:
+                 mode: str = 'lockstep', hysteresis_model: str = 'generalised') -> None:
         """``quick``: 10 lines at 100 Hz only, a Lissajous scan of 4 periods, a coupling
         run of 1.5 s (the test suite's main job). ``mode``: 'lockstep' (offline, in the
         graph's order, 20 kHz) or 'wall_clock' (the fast loop of every axis against the
@@ -352,7 +352,7 @@ class StageScans:
     def run(self) -> dict:
         t0 = time.monotonic()
         report: dict = {'run_through': RUN_THROUGH, 'axes': list(self.axes),
-                        'rate_hz': self.rate_hz}
+                        'rate_hz': self.rate_hz, 'hysteresis_model': self.hysteresis_model}
         report['identification'] = self.identify_axes()
         report['coupling'] = self.identify_coupling()
         report['raster'] = {}
@@ -415,7 +415,7 @@ def strip_arrays(report: dict) -> dict:
 
 
 def wall_clock_part(params: StageParams, out: str, t0: float, quick: bool,
-                    hysteresis_model: str = 'modified_pi') -> dict:
+                    hysteresis_model: str = 'generalised') -> dict:
     """The same experiments on the wall-clock fast loop (``stage_wall_clock``), at
     hardware.yaml's rate; a failure is reported, never a reason to lose the lockstep part."""
     scans = StageScans(params, out, lambda s: print(
@@ -439,7 +439,10 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument('--no-wall-clock', action='store_true',
                     help='the lockstep runs only (not the wall-clock fast loop)')
     ap.add_argument('--hysteresis-model', choices=('modified_pi', 'generalised'),
-                    default='modified_pi', help="each axis' inverse hysteresis model")
+                    default='generalised',
+                    help="each axis' inverse hysteresis: the generalised direct inverse "
+                    "(the play operators on an input map chosen by held-out minor loops) or "
+                    "the paper's eq. 2")
     a = ap.parse_args(argv)
     params = stage_params_from_values(read_parameter_file(a.stage_file or default_stage_file()))
     os.makedirs(os.path.join(a.out, 'figures'), exist_ok=True)
