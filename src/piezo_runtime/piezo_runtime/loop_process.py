@@ -47,7 +47,19 @@ from piezo_stage_driver.driver_core import DriverCore
 
 from .fast_loop import LATENESS_BIN_S
 from .loop_load import load_figures
-from .loop_requests import LearningPeriod, LoopEvent, LoopProcessError, Request, Stop
+from .loop_requests import (
+    Call,
+    Failed,
+    Handover,
+    LearningPeriod,
+    LoopEvent,
+    LoopProcessError,
+    Ready,
+    Reply,
+    Request,
+    Stop,
+    Stopped,
+)
 from .loop_shared import LOAD_STATUS, SLOT, LoopOptions, LoopStatus, Shared, read_status
 
 __all__ = ['LoopOptions', 'LoopProcess', 'LoopProcessError']
@@ -153,16 +165,17 @@ class LoopProcess:
             theirs.close()
             os.close(mem_fd)
         try:
-            self._conn.send((core_states, [lp.snapshot() for lp in loops], opts, self.axes))
-            reply = self._wait(lambda m: m[0] in ('ready', 'failed'), start_timeout_s)
+            self._conn.send(Handover(tuple(core_states), tuple(lp.snapshot() for lp in loops),
+                                     opts, self.axes))
+            reply = self._wait(lambda m: isinstance(m, (Ready, Failed)), start_timeout_s)
         except (OSError, EOFError, TimeoutError, pickle.PicklingError, AttributeError,
                 TypeError) as exc:           # the last three: a state that does not pickle
             self._abandon()
             raise RuntimeError(f'the loop process did not start: {exc!r}') from None
-        if reply[0] == 'failed':
+        if isinstance(reply, Failed):
             self._abandon()
-            raise RuntimeError(reply[1])
-        self.realtime_report: list[str] = list(reply[1])
+            raise RuntimeError(reply.reason)
+        self.realtime_report: list[str] = list(reply.realtime_report)
 
     # ------------------------------------------------------------ reading
     def status(self, name: str, axis: int = 0) -> float:
@@ -222,12 +235,12 @@ class LoopProcess:
         with self._lock:
             try:
                 seq = self._send_request(request)
-                reply = self._wait(lambda m: m[0] == 'reply' and m[1] == seq, timeout_s)
+                reply = self._wait(lambda m: isinstance(m, Reply) and m.seq == seq, timeout_s)
             except (OSError, EOFError, TimeoutError) as exc:
                 raise LoopProcessError(f'{name}: {exc}') from None
-        if not reply[2]:
-            raise reply[3]
-        return reply[3]
+        if not reply.ok:
+            raise reply.value
+        return reply.value
 
     def set_setpoint(self, position_m: float, age_s: float, axis: int = 0) -> None:
         """The latest setpoint of ``axis`` for the loop's next tick: a write to shared
@@ -255,7 +268,7 @@ class LoopProcess:
                 pass                  # it ended already (SIGTERM): what it sent is buffered
             try:
                 if self.returned is None:      # not already read by poll_events
-                    msg = self._wait(lambda m: m[0] == 'stopped', timeout_s)
+                    msg = self._wait(lambda m: isinstance(m, Stopped), timeout_s)
                     self._take_back(msg)
             except (OSError, EOFError, TimeoutError):
                 self.returned = None
@@ -268,14 +281,14 @@ class LoopProcess:
         # pickled apart from its envelope: the loop process reads the sequence number even
         # when it cannot unpickle the request, and refuses it under that number
         self._seq += 1
-        msg = ('call', self._seq, pickle.dumps(request))
+        msg = Call(self._seq, pickle.dumps(request))
         # the doorbell first: a message larger than the socket buffer (a trajectory of
         # samples) is only sent while the loop process reads it
         self._shared.doorbell[0] += 1
         self._conn.send(msg)
         return self._seq
 
-    def _wait(self, match: Any, timeout_s: float) -> tuple:
+    def _wait(self, match: Any, timeout_s: float) -> Any:
         t_end = time.monotonic() + timeout_s
         while True:
             left = t_end - time.monotonic()
@@ -288,20 +301,20 @@ class LoopProcess:
                 return msg
             self._dispatch(msg)
 
-    def _dispatch(self, msg: tuple) -> None:
-        if msg[0] == 'event' and isinstance(msg[1], LearningPeriod):
-            self.axis_learning_reports[msg[1].axis].append(msg[1].report)
-        elif msg[0] == 'event':
-            self.events.append(msg[1])
-        elif msg[0] == 'stopped':
+    def _dispatch(self, msg: object) -> None:
+        if isinstance(msg, LearningPeriod):
+            self.axis_learning_reports[msg.axis].append(msg.report)
+        elif isinstance(msg, LoopEvent):
+            self.events.append(msg)
+        elif isinstance(msg, Stopped):
             self._take_back(msg)
 
-    def _take_back(self, msg: tuple) -> None:
+    def _take_back(self, msg: Stopped) -> None:
         """The core and the control loop rebuilt from the snapshots the loop process left
         (state as a value: the next samples are those it would have stepped; the device
         closed, for the node to open)."""
         self.returned_axes = [(DriverCore.from_snapshot(c), ControlLoop.from_snapshot(lp))
-                              for c, lp in zip(msg[1], msg[2])]
+                              for c, lp in zip(msg.cores, msg.loops)]
         self.returned = self.returned_axes[0]
 
     def _abandon(self, timeout_s: float = 5.0) -> None:

@@ -174,6 +174,54 @@ class LearningPeriod(LoopEvent):
     report: Any
 
 
+# ---------------------------------------------------------------- the wire
+# What crosses the socket pair, one type per kind of message (never a positional tuple):
+# node -> loop process ``Handover`` (first), then ``Call``s; loop process -> node ``Ready`` or
+# ``Failed`` (the start), ``Reply``s, ``LoopEvent``s, and ``Stopped`` last.
+
+@dataclass(frozen=True)
+class Handover:
+    """The loop process's start: per axis its core's and its loop's snapshot, in axis order."""
+    cores: tuple[Any, ...]           # DriverCoreState
+    loops: tuple[Any, ...]           # ControlLoop snapshots
+    options: Any                     # LoopOptions
+    axes: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class Call:
+    """A request, pickled apart from its envelope: the loop process reads ``seq`` even when
+    it cannot unpickle the request, and refuses it under that number."""
+    seq: int
+    request: bytes
+
+
+@dataclass(frozen=True)
+class Reply:
+    seq: int
+    ok: bool                         # False: ``value`` is the exception, raised in the node
+    value: Any
+
+
+@dataclass(frozen=True)
+class Ready:
+    """The rate fits (``loop_load``): the loop runs."""
+    realtime_report: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class Failed:
+    """The loop process did not start, or refused its rate: why."""
+    reason: str
+
+
+@dataclass(frozen=True)
+class Stopped:
+    """The loop stopped, every axis at its safe voltage: the snapshots to rebuild from."""
+    cores: tuple[Any, ...]           # DriverCoreState, the devices closed
+    loops: tuple[Any, ...]
+
+
 @runtime_checkable
 class FaultInjecting(Protocol):
     """A backend that plays injected faults (``InjectBackendFaults``)."""

@@ -30,8 +30,11 @@ from piezo_stage_driver.driver_core import ACTIVE, DriverCore
 from .fast_loop import FastLoop, _libc, pin_to_cpu, request_realtime
 from .loop_requests import (
     BackendFaultsLeft,
+    Call,
+    Failed,
     FaultInjecting,
     FaultLatched,
+    Handover,
     InjectBackendFaults,
     LatchFault,
     LatchStageFault,
@@ -44,6 +47,8 @@ from .loop_requests import (
     ReadFaultReason,
     ReadLoadedModules,
     ReadSettings,
+    Ready,
+    Reply,
     Request,
     ResetFault,
     ResetStageFault,
@@ -53,6 +58,7 @@ from .loop_requests import (
     StartStageRun,
     StartTrajectory,
     Stop,
+    Stopped,
     StopTrajectory,
 )
 from .loop_shared import DRIVER_COUNTERS, LOOP_COUNTERS, SLOT, STATUS_EVERY, Shared
@@ -153,18 +159,18 @@ class _Server:
 
     def event(self, ev: LoopEvent) -> None:
         try:
-            self.conn.send(('event', ev))
+            self.conn.send(ev)
         except OSError:
             pass                               # the node is gone: the loop stops anyway
 
-    def handle(self, msg: tuple) -> None:
-        """``('call', seq, pickled request)``: the request's handler, its answer (or its
+    def handle(self, msg: Call) -> None:
+        """A ``Call``: the request's handler, its answer (or its
         exception) sent back under ``seq``. Unpickled here, so a request of a type this
         process cannot import is refused like one it does not handle."""
-        seq = msg[1]
+        seq = msg.seq
         try:
             try:
-                request = pickle.loads(msg[2])
+                request = pickle.loads(msg.request)
             except Exception as exc:  # noqa: BLE001 - a type this process cannot import
                 raise LoopProcessError(f'the loop process could not read the request: '
                                        f'{exc!r}') from None
@@ -177,7 +183,7 @@ class _Server:
         except Exception as exc:  # noqa: BLE001 - the caller gets it, re-raised
             value, ok = exc, False
         try:
-            self.conn.send(('reply', seq, ok, value))
+            self.conn.send(Reply(seq, ok, value))
         except (OSError, pickle.PicklingError):
             pass
 
@@ -309,9 +315,10 @@ def _child_main(sock_fd: int, mem_fd: int, parent_pid: int) -> None:
     if libc is not None:
         libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
     conn = Connection(sock_fd)
-    core_states, snapshots, opts, axes = conn.recv()
-    cores = [DriverCore.from_snapshot(s) for s in core_states]   # backends opened below
-    loops = [ControlLoop.from_snapshot(s) for s in snapshots]
+    start: Handover = conn.recv()
+    opts, axes = start.options, start.axes
+    cores = [DriverCore.from_snapshot(s) for s in start.cores]   # backends opened below
+    loops = [ControlLoop.from_snapshot(s) for s in start.loops]
     n = len(cores)
     size = Shared.nbytes(opts.ring_size, n)
     mem = mmap.mmap(mem_fd, size)
@@ -332,7 +339,7 @@ def _child_main(sock_fd: int, mem_fd: int, parent_pid: int) -> None:
         fast.realtime_report = request_realtime(opts.priority, opts.lock_memory) + \
             [pin_to_cpu(opts.cpu)]
     except Exception as exc:  # noqa: BLE001 - reported to the node, which refuses to activate
-        conn.send(('failed', f'the loop process could not start: {exc!r}'))
+        conn.send(Failed(f'the loop process could not start: {exc!r}'))
         return
     # What exists now (the loop, the plant, trajectories) never becomes garbage: out of the
     # collector's sight, so a full collection does not walk it between two ticks
@@ -341,7 +348,7 @@ def _child_main(sock_fd: int, mem_fd: int, parent_pid: int) -> None:
 
     def calibrated(refusal: str) -> None:
         # the rate is accepted only once the loop has shown it fits (loop_load)
-        conn.send(('failed', refusal) if refusal else ('ready', fast.realtime_report))
+        conn.send(Failed(refusal) if refusal else Ready(tuple(fast.realtime_report)))
 
     try:
         fast.run_here(on_idle=server.idle, lateness_hist=shared.lateness_hist,
@@ -372,8 +379,8 @@ def _hand_back(conn: Connection, server: _Server, cores: list[DriverCore],
             core.backend.close()
         whole = len(cores) > 1          # a stage's channels may share one model
         try:
-            conn.send(('stopped', [c.snapshot(whole) for c in cores],
-                       [lp.snapshot() for lp in loops]))
+            conn.send(Stopped(tuple(c.snapshot(whole) for c in cores),
+                              tuple(lp.snapshot() for lp in loops)))
         except (OSError, pickle.PicklingError, ValueError):
             pass
 
