@@ -116,3 +116,18 @@ def test_a_fit_to_part_of_a_record_predicts_the_rest_in_order():
     loops = [MinorLoop(3000, 500, 10.0)]
     assert minor_loop_error_pct(v, v, loops) == 0.0
     assert minor_loop_error_pct(v + 0.1 * np.sin(np.arange(len(v))), v, loops) > 0.5
+
+
+def test_fit_generalised_refuses_loops_outside_their_part_of_the_record():
+    """Selection loops in the major loop or past ``validate_from``, validation loops before
+    it or past the record's end: a clear error, nothing fitted."""
+    from piezo_compensation.core.identification import MinorLoop, fit_generalised
+    y = np.linspace(0.0, 60e-6, 1000)
+    v = np.linspace(0.0, 140.0, 1000)
+    ok_sel, ok_val = [MinorLoop(500, 100, 10.0)], [MinorLoop(800, 100, 10.0)]
+    for sel, val in (([MinorLoop(300, 100, 10.0)], ok_val),      # inside the major loop
+                     ([MinorLoop(650, 100, 10.0)], ok_val),      # past validate_from
+                     (ok_sel, [MinorLoop(600, 100, 10.0)]),      # before validate_from
+                     (ok_sel, [MinorLoop(950, 100, 10.0)])):     # past the end
+        with pytest.raises(ValueError, match='minor loops outside'):
+            fit_generalised(y, v, 400, sel, 700, val)

@@ -111,6 +111,26 @@ def test_load_then_ros2_param_load_of_stage_yaml(stage_graph, rclpy_context, tmp
         node.destroy_node()
 
 
+def test_the_generalised_model_through_the_graph(stage_graph, rclpy_context, tmp_path):
+    """--hysteresis-model generalised: minor loops after the triangles, the input map chosen
+    by the selection loops and loaded into the node; the held-out loops say it predicts
+    better than eq. 2 on the same record."""
+    r = identify(tmp_path, '--namespace', NS, '--hysteresis-model', 'generalised', '--load',
+                 *QUICK)
+    assert r.returncode == 0, r.stderr[-3000:]
+    summary = json.loads((tmp_path / 'identification.json').read_text())
+    assert summary['hysteresis_model'] == 'generalised'
+    ml = summary['hysteresis_minor_loops']
+    vp = ml['minor_loop_validation_pct']
+    assert vp['generalised'] < vp['modified_pi'], ml
+    assert ml['input_map'] != [0.0, 0.0], ml
+    written = read_parameter_file(str(tmp_path / 'stage.yaml'))['hysteresis.input_map']
+    assert list(written) == ml['input_map']
+    assert get_params(rclpy_context, ['hysteresis.input_map'])['hysteresis.input_map'] == \
+        pytest.approx(ml['input_map'])
+    assert 'held-out minor loops' in r.stdout + r.stderr
+
+
 @pytest.mark.parametrize('signum', [signal.SIGTERM, signal.SIGINT])
 # Not '3/3 notch and PI' (another minute of test): a signal there takes the same path, the
 # flag read at the next wait of the client.

@@ -71,6 +71,11 @@ def parse_args(argv):
     ap.add_argument('--noise-s', type=float, default=3.0, help='length of the noise run [s]')
     ap.add_argument('--order', type=int, default=None,
                     help='vibration model poles (= zeros); default 5 at >= 10 kHz, else 3')
+    ap.add_argument('--hysteresis-model', choices=('modified_pi', 'generalised'),
+                    default='modified_pi',
+                    help="the inverse hysteresis: the paper's eq. 2 on the triangles, or the "
+                         'generalised model (minor loops after the triangles choose its input '
+                         'map; lsq only; the run is ~5 s longer)')
     ap.add_argument('--method', choices=('lsq', 'pso'), default='lsq',
                     help='hysteresis fit to use (both are computed and printed)')
     ap.add_argument('--feedback', choices=('paper', 'best'), default='paper',
@@ -92,6 +97,8 @@ def parse_args(argv):
             continue
         if not (np.isfinite(v) and v > 0):
             ap.error(f'--{name.replace("_", "-")} must be a positive number, not {v}')
+    if a.hysteresis_model == 'generalised' and a.method != 'lsq':
+        ap.error('--hysteresis-model generalised is fitted by --method lsq only')
     return a
 
 
@@ -109,15 +116,28 @@ def identify(c, a, t0):
     # node would fall back to its setpoint between two runs) lets it decay, so that the
     # triangles see the rate-independent loop the model describes. The fit leaves it out.
     rest = int(round(a.rest_s * rate))
-    volts = np.concatenate([np.zeros(rest), sid.voltage_triangles(rate, a.triangle_hz, peaks)])
+    major = sid.voltage_triangles(rate, a.triangle_hz, peaks)
+    loops = None
+    if a.hysteresis_model == 'generalised':     # minor loops after the triangles
+        loops = os.path.join(a.out, 'params', 'minor_loops.json')
+        os.makedirs(os.path.dirname(loops), exist_ok=True)
+        major = np.concatenate([major, sid.minor_loop_table(
+            rate, major, vmax / sid.HYSTERESIS_PEAKS_V[0], loops)])
+    volts = np.concatenate([np.zeros(rest), major])
     _say(t0, f'1/3 open-loop triangles 0-{vmax:.0f} V at {a.triangle_hz:g} Hz after '
-             f'{a.rest_s:g} s at 0 V ({len(volts) / rate:.1f} s)')
-    hyst_run, hj, hparams = sid.identify_hysteresis(c, volts, a.method, skip_samples=rest)
+             f'{a.rest_s:g} s at 0 V' + (', then minor loops' if loops else '') +
+             f' ({len(volts) / rate:.1f} s)')
+    hyst_run, hj, hparams = sid.identify_hysteresis(c, volts, a.method, skip_samples=rest,
+                                                    minor_loops=loops)
     y = hyst_run['measured_m'][rest:]
     y_lo, y_hi = float(np.min(y)), float(np.max(y))
     f = hj['fits'][a.method]
     _say(t0, f'    stroke {y_lo * 1e6:.2f}-{y_hi * 1e6:.2f} um; {a.method}: sigma_h '
              f'{f["sigma_h_pct"]:.3f} %, e_maxh {f["e_maxh_pct"]:.3f} %')
+    if loops:
+        vp = hj['minor_loop_validation_pct']
+        _say(t0, f"    generalised model, input map {hj['input_map']}: held-out minor loops "
+                 f"{vp['generalised']:.2f} % of their span (eq. 2 {vp['modified_pi']:.2f} %)")
     mid = 0.5 * (y_lo + y_hi)
     _say(t0, f'2/3 white noise +-{a.noise_amplitude_m * 1e6:g} um around {mid * 1e6:.2f} um, '
              f'band {sid.noise_band_hz(rate):g} Hz, {a.noise_s:g} s, feedback off')
@@ -143,11 +163,16 @@ def identify(c, a, t0):
     values = dict(hparams, **values)
     summary = {'rate_hz': rate, 'namespace': c.namespace or '/',
                'stroke_m': [y_lo, y_hi], 'hysteresis': hj['fits'],
+               'hysteresis_model': a.hysteresis_model,
+               **({'hysteresis_minor_loops': {k: hj[k] for k in (
+                   'input_map', 'minor_loop_selection_pct', 'minor_loop_validation_pct')}}
+                  if loops else {}),
                'vibration': vj, 'notch': why, 'design': d,
                'plant_gain_margin_db': gm}
     comment = (f'Stage parameters identified by identify_stage at {rate:g} Hz '
                f'({time.strftime("%Y-%m-%d %H:%M")}), graph {c.namespace or "/"}.\n'
-               f'hysteresis: {a.method}, sigma_h {f["sigma_h_pct"]:.3f} %; vibration fit '
+               f'hysteresis: {a.hysteresis_model}, {a.method}, sigma_h '
+               f'{f["sigma_h_pct"]:.3f} %; vibration fit '
                f'{vj["fit_error_pct"]:.2f} % to {vj["valid_max_hz"]:g} Hz; {why}.\n'
                f'PI: GM {d["gain_margin_db"]:.2f} dB, PM {d["phase_margin_deg"]:.1f} deg. '
                f'Bags and tool outputs: {os.path.abspath(a.out)}')

@@ -20,10 +20,10 @@ import yaml
 
 from piezo_compensation.core.control_loop import ControlLoop, TrajectorySpec
 from piezo_compensation.core.identification import (
+    GeneralisedFit,
     InverseFit,
-    choose_input_map,
+    fit_generalised,
     fit_inverse,
-    minor_loop_error_pct,
 )
 from piezo_compensation.core.parameters import (
     default_values,
@@ -58,7 +58,8 @@ def identify_hysteresis_offline(plant: PlantParams, model: str = 'modified_pi'
     major = sid.voltage_triangles(rate_hz, 5.0, sid.HYSTERESIS_PEAKS_V)
     sel, sel_loops = sid.minor_loops(rate_hz, float(major[-1]), *sid.MINOR_SELECT_V)
     val, val_loops = sid.minor_loops(rate_hz, float(sel[-1]), *sid.MINOR_VALIDATE_V)
-    volts = major if model == 'modified_pi' else np.concatenate([major, sel, val])
+    # one sample more at the end: y pairs v_k with y_{k+1}, so the last loop needs it
+    volts = major if model == 'modified_pi' else np.concatenate([major, sel, val, val[-1:]])
     rec = offline_stage(v, plant).run_trajectory(
         TrajectorySpec('table', samples=tuple(volts.tolist()), open_loop_voltage=True))
     y, u = rec.measured_m[1:], rec.voltage_v[:-1]          # v_k acts from sample k + 1
@@ -69,22 +70,20 @@ def identify_hysteresis_offline(plant: PlantParams, model: str = 'modified_pi'
         raise ValueError(f"unknown hysteresis model '{model}' (modified_pi, generalised)")
     # u[j] is the voltage table's sample j: the minor loops start at len(major) in it
     shift = len(major) + len(sel)
-    held_out = [dataclasses.replace(lp, start=lp.start + shift) for lp in val_loops]
-    chosen = choose_input_map(y[:shift], u[:shift], n_major,
-                              [dataclasses.replace(lp, start=lp.start + len(major))
-                               for lp in sel_loops])
-    # both fits once more over the whole record, in order, for the held-out loops
-    new = fit_inverse(y, u, 'lsq', 10, input_map_c=chosen.fit.params.input_map,
-                      fit_samples=n_major)
-    paper = fit_inverse(y, u, 'lsq', 10, fit_samples=n_major)
-    return chosen.fit, {
-        'input_map': list(chosen.fit.params.input_map),
-        'minor_loop_selection_pct': chosen.minor_loop_error_pct,
-        'minor_loop_validation_pct': {
-            'generalised': minor_loop_error_pct(new.predicted_v, u, held_out),
-            'modified_pi': minor_loop_error_pct(paper.predicted_v, u, held_out)},
-        'sigma_h_pct': {'generalised': chosen.fit.sigma_h_pct,
-                        'modified_pi': paper.sigma_h_pct}}
+    g = fit_generalised(y, u, n_major,
+                        [dataclasses.replace(lp, start=lp.start + len(major)) for lp in sel_loops],
+                        shift, [dataclasses.replace(lp, start=lp.start + shift)
+                                for lp in val_loops])
+    return g.fit, generalised_report(g)
+
+
+def generalised_report(g: GeneralisedFit) -> dict:
+    """The figures of a generalised fit, as the reports give them."""
+    return {'input_map': list(g.fit.params.input_map),
+            'minor_loop_selection_pct': g.selection_pct,
+            'minor_loop_validation_pct': g.validation_pct,
+            'sigma_h_pct': {'generalised': g.fit.sigma_h_pct,
+                            'modified_pi': g.paper.sigma_h_pct}}
 
 
 def identify_axis(plant: PlantParams, folder: str, feedback: str = 'best',

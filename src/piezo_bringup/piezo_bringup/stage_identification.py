@@ -7,6 +7,7 @@ the bag to the same tool a user would run on it. Shared by the main job (simulat
 3.5 kHz fit band and 1.0/1.5 kHz feedforward edges.
 """
 
+import json
 import os
 
 import numpy as np
@@ -82,6 +83,27 @@ def minor_loops(rate_hz, start_v, offsets_v, amplitudes_v):
     return np.concatenate(parts), loops
 
 
+def minor_loop_table(rate_hz, major_v, scale, path):
+    """The minor loops that follow the triangles ``major_v`` for the generalised model's
+    record (``MINOR_SELECT_V``, ``MINOR_VALIDATE_V`` times ``scale``: the stage's peak over
+    the simulated stage's 148 V), and their JSON for ``identify_hysteresis --minor-loops``
+    written to ``path``, its indices into the record the tool fits (the triangles first; v_k
+    is paired with y_{k+1}, hence one held sample more at the end)."""
+    sel_off, sel_amp = MINOR_SELECT_V
+    val_off, val_amp = MINOR_VALIDATE_V
+    sel, sel_loops = minor_loops(rate_hz, float(major_v[-1]), [o * scale for o in sel_off],
+                                 [x * scale for x in sel_amp])
+    val, val_loops = minor_loops(rate_hz, float(sel[-1]), [o * scale for o in val_off],
+                                 [x * scale for x in val_amp])
+    a, b = len(major_v), len(major_v) + len(sel)
+    spec = {'major_samples': a - 1, 'validate_from': b,
+            'select': [[lp.start + a, lp.n, lp.span_v] for lp in sel_loops],
+            'validate': [[lp.start + b, lp.n, lp.span_v] for lp in val_loops]}
+    with open(path, 'w') as f:
+        json.dump(spec, f)
+    return np.concatenate([sel, val, val[-1:]])
+
+
 def voltage_triangles(rate_hz, frequency_hz, peaks_v):
     """Open-loop triangles from 0 V of decreasing peak (paper Fig. 6a), one period each."""
     n = int(rate_hz / frequency_hz)
@@ -89,9 +111,10 @@ def voltage_triangles(rate_hz, frequency_hz, peaks_v):
     return np.concatenate([p * np.where(ph < 0.5, 2 * ph, 2 - 2 * ph) for p in peaks_v])
 
 
-def identify_hysteresis(client, volts, method='lsq', skip_samples=0):
+def identify_hysteresis(client, volts, method='lsq', skip_samples=0, minor_loops=None):
     """§3.2: an open-loop voltage table, then ``identify_hysteresis`` on its bag (leaving out
-    its first ``skip_samples``: a rest at 0 V).
+    its first ``skip_samples``: a rest at 0 V). ``minor_loops``: the JSON of the minor loops
+    the table ends with (``minor_loop_table``): the generalised model is fitted.
 
     Loads the identified ``hysteresis.*`` into the node (the vibration run needs the
     compensated plant). Returns (run columns, tool JSON, parameter dict).
@@ -99,8 +122,10 @@ def identify_hysteresis(client, volts, method='lsq', skip_samples=0):
     raw = client.run('hysteresis_identification', {}, kind='table', open_loop_voltage=True,
                      samples=[float(v) for v in volts], duration_s=len(volts) / client.rate_hz)
     path = os.path.join(client.out, 'params', 'hysteresis.yaml')
+    loops = [] if minor_loops is None else ['--minor-loops', minor_loops]
     report = client.tool('identify_hysteresis', '--bag', _bag(client, 'hysteresis_identification'),
-                         '--out', path, '--method', method, '--skip-samples', str(skip_samples))
+                         '--out', path, '--method', method, '--skip-samples', str(skip_samples),
+                         *loops)
     params = read_parameter_file(path)
     client.set_params(params)
     return raw, report, params

@@ -31,8 +31,8 @@ def stage_md(R: Mapping) -> list[str]:
     st = R.get('stage', {})
     c = R['coupling']
     axes = c['axes']
-    model = {'generalised': "the generalised direct inverse (play operators on an input map "
-                            "chosen by held-out minor loops; docs/design.md)",
+    model = {'generalised': 'the generalised direct inverse (play operators on an input map '
+                            'chosen by held-out minor loops; docs/design.md)',
              'modified_pi': "the paper's modified P-I (eq. 2)"}.get(
         st.get('hysteresis_model', ''), st.get('hysteresis_model', '?'))
     lines = ['', '## A two-axis stage: rasters, a Lissajous scan, coupling', '',

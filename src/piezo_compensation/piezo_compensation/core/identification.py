@@ -205,3 +205,42 @@ def choose_input_map(y_m: ndarray, v_v: ndarray, n_major: int, loops: list[Minor
     if best is None:
         raise ValueError('no input map of the grid could be fitted')
     return MapChoice(best[1], best[0], tried)
+
+
+@dataclass
+class GeneralisedFit:
+    """``fit_generalised``'s result: the chosen model fitted to the major loop, how it and
+    the paper's eq. 2 predict the held-out minor loops [%], the error on the selection
+    loops [%] of the map chosen, eq. 2's fit for comparison."""
+
+    fit: InverseFit
+    paper: InverseFit
+    selection_pct: float
+    validation_pct: dict
+
+
+def fit_generalised(y_m: ndarray, v_v: ndarray, n_major: int, select: list[MinorLoop],
+                    validate_from: int, validate: list[MinorLoop], n_operators: int = 10
+                    ) -> GeneralisedFit:
+    """The generalised model from one open-loop record: its first ``n_major`` samples the
+    major loop (the triangles), then minor loops: ``select`` choose the input map
+    (``choose_input_map``, on the record before ``validate_from``), ``validate`` (from
+    ``validate_from`` on, seen by no choice) say how well the chosen model and eq. 2 predict
+    loops they were not fitted to. Loop indices are into the record (y_m, v_v paired: v_k
+    with the displacement it caused)."""
+    y, v = np.asarray(y_m, float), np.asarray(v_v, float)
+    if not n_major < validate_from <= len(y) or any(
+            lp.start < n_major or lp.start + lp.n > validate_from for lp in select) or any(
+            lp.start < validate_from or lp.start + lp.n > len(y) for lp in validate):
+        raise ValueError(f'minor loops outside their part of the {len(y)}-sample record '
+                         f'(major loop 0..{n_major}, selection ..{validate_from}, validation '
+                         'after)')
+    chosen = choose_input_map(y[:validate_from], v[:validate_from], n_major, select,
+                              n_operators)
+    # both once more over the whole record, in order, for the held-out loops
+    new = fit_inverse(y, v, 'lsq', n_operators, input_map_c=chosen.fit.params.input_map,
+                      fit_samples=n_major)
+    paper = fit_inverse(y, v, 'lsq', n_operators, fit_samples=n_major)
+    return GeneralisedFit(new, paper, chosen.minor_loop_error_pct, {
+        'generalised': minor_loop_error_pct(new.predicted_v, v, validate),
+        'modified_pi': minor_loop_error_pct(paper.predicted_v, v, validate)})

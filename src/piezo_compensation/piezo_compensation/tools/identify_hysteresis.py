@@ -1,10 +1,18 @@
 """identify_hysteresis: fit the direct-inverse modified P-I model from a recorded bag.
 
     ros2 run piezo_compensation identify_hysteresis --bag DIR --out FILE.yaml
+    ros2 run piezo_compensation identify_hysteresis --bag DIR --out FILE.yaml --minor-loops L.json
 
 The bag holds ``controller_state`` of an open-loop voltage run (e.g. triangles, §3.2).
 Voltage v_k acts from t_{k+1} (one-sample computation delay), so v_k is paired with the
 displacement measured at k+1. Writes a ROS parameter file with ``hysteresis.*``.
+
+``--minor-loops``: the run went on after the triangles with minor loops, and the generalised
+model is fitted (``identification.fit_generalised``: the input map chosen by how each fit
+predicts the selection loops, validated on the others). The JSON gives, in samples of the
+record after ``--skip-samples``: ``major_samples``, ``validate_from``, and ``select`` /
+``validate`` as lists of [start, samples, span_v] (``identify_stage --hysteresis-model
+generalised`` writes it beside the bag).
 """
 
 import argparse
@@ -14,7 +22,7 @@ import sys
 import numpy as np
 
 from ..core.hysteresis import monotonic_input_limit_m
-from ..core.identification import fit_inverse
+from ..core.identification import MinorLoop, fit_generalised, fit_inverse
 from ..core.parameters import hysteresis_values
 from .bag_io import read_controller_state
 from .param_files import write_parameter_file
@@ -53,14 +61,36 @@ def main(argv=None):
                     help='samples at the start of the run to leave out; default: the rest '
                          'at one voltage the run starts with (identify_stage begins with '
                          '3 s at 0 V so that creep decays)')
+    ap.add_argument('--minor-loops', default=None,
+                    help='JSON of the minor loops after the triangles: fit the generalised '
+                         'model (module docstring)')
     ap.add_argument('--json', action='store_true', help='print one JSON document on stdout')
     a = ap.parse_args(argv)
+    y, v, missing = _record(a)
+    generalised = None
+    if a.minor_loops is not None:
+        if a.method != 'lsq':
+            sys.exit('identify_hysteresis: --minor-loops fits by lsq only')
+        if missing:
+            sys.exit(f'identify_hysteresis: {missing} samples of the run missing from the '
+                     'bag: the minor loops cannot be found in it')
+        generalised = _fit_generalised(y, v, a.minor_loops, a.operators)
+        fits = {'lsq': generalised.fit, 'lsq_eq2': generalised.paper}
+    else:
+        methods = (a.method,) if a.no_comparison else ('lsq', 'pso')
+        fits = {m: fit_inverse(y, v, m, a.operators, voltage_scale_v=a.voltage_scale_v,
+                               seed=a.seed) for m in methods}
+    _write(a, y, v, fits, generalised)
+
+
+def _record(a):
+    """(y, v, samples missing): the open-loop run with the most samples; v_k acts from
+    t_{k+1}, so it is paired with y_{k+1}, and only where k+1 is the next sample of the
+    same run (nothing lost between)."""
     try:
         s = read_controller_state(a.bag)
     except (ValueError, RuntimeError, FileNotFoundError) as exc:
         sys.exit(f'identify_hysteresis: {exc}')
-    # The open-loop run with the most samples; v_k acts from t_{k+1}, so it is paired with
-    # y_{k+1}, and only where k+1 is the next sample of the same run (nothing lost between).
     ol = s['open_loop'].astype(bool)
     runs = s['run_id'][ol]
     if len(runs) == 0:
@@ -73,25 +103,36 @@ def main(argv=None):
     if len(idx) < 100:
         sys.exit(f'identify_hysteresis: {len(idx)} usable open-loop samples in the bag, '
                  'need at least 100')
-    v = s['voltage_v'][idx]
-    y = s['measured_m'][idx + 1]
-    methods = (a.method,) if a.no_comparison else ('lsq', 'pso')
-    fits = {m: fit_inverse(y, v, m, a.operators, voltage_scale_v=a.voltage_scale_v,
-                           seed=a.seed) for m in methods}
+    return s['measured_m'][idx + 1], s['voltage_v'][idx], int(k[in_run][-1] - first - len(idx))
+
+
+def _write(a, y, v, fits, generalised):
+    """The chosen fit into ``a.out``; the figures printed (or as one JSON document)."""
     chosen = fits[a.method]
     summary = {m: {'sigma_h_pct': f.sigma_h_pct, 'e_maxh_pct': f.e_maxh_pct,
                    'fit_s': f.fit_s} for m, f in fits.items()}
-    comment = (f'Direct-inverse modified P-I (eq. 2), {a.operators} operators, fitted by '
+    model = 'modified P-I (eq. 2)' if generalised is None else \
+        f'generalised P-I, input map {list(chosen.params.input_map)}'
+    comment = (f'Direct-inverse {model}, {a.operators} operators, fitted by '
                f'{a.method} on {len(v)} open-loop samples of {a.bag}.\n'
                f'sigma_h {chosen.sigma_h_pct:.3f} %, e_maxh {chosen.e_maxh_pct:.3f} % '
                f'(eq. 4-5); written by identify_hysteresis.')
+    if generalised is not None:
+        vp = generalised.validation_pct
+        comment += (f'\nHeld-out minor loops: {vp["generalised"]:.2f} % of their span '
+                    f'(eq. 2: {vp["modified_pi"]:.2f} %).')
     # the stroke the fit saw: a reference beyond it is flagged by the compensation node
     identified = {'hysteresis.identified_min_m': float(y.min()),
                   'hysteresis.identified_max_m': float(y.max())}
     comment += f'\nIdentified over {y.min() * 1e6:.2f}-{y.max() * 1e6:.2f} um of displacement.'
     write_parameter_file(a.out, {**hysteresis_values(chosen.params), **identified}, comment)
     if a.json:
+        extra = {} if generalised is None else {
+            'input_map': list(chosen.params.input_map),
+            'minor_loop_selection_pct': generalised.selection_pct,
+            'minor_loop_validation_pct': generalised.validation_pct}
         print(json.dumps({'method': a.method, 'n_samples': int(len(v)), 'fits': summary,
+                          **extra,
                           # null: increasing everywhere
                           'monotonic_limit_m': _finite_or_none(
                               monotonic_input_limit_m(chosen.params)),
@@ -102,7 +143,25 @@ def main(argv=None):
         for m, f in summary.items():
             print(f"{m}: sigma_h {f['sigma_h_pct']:.3f} %  e_maxh {f['e_maxh_pct']:.3f} %  "
                   f"fit {f['fit_s']:.3f} s")
+        if generalised is not None:
+            vp = generalised.validation_pct
+            print(f'input map {list(chosen.params.input_map)}: held-out minor loops '
+                  f'{vp["generalised"]:.3f} % of their span (eq. 2 {vp["modified_pi"]:.3f} %)')
         print(f'wrote {a.out}')
+
+
+def _fit_generalised(y, v, path, operators):
+    """``fit_generalised`` on the record with the loops of the JSON file ``path``."""
+    try:
+        with open(path) as f:
+            spec = json.load(f)
+        select = [MinorLoop(int(s0), int(n), float(span)) for s0, n, span in spec['select']]
+        validate = [MinorLoop(int(s0), int(n), float(span))
+                    for s0, n, span in spec['validate']]
+        return fit_generalised(y, v, int(spec['major_samples']), select,
+                               int(spec['validate_from']), validate, operators)
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        sys.exit(f'identify_hysteresis: --minor-loops {path}: {exc}')
 
 
 def _finite_or_none(x):
