@@ -1,5 +1,6 @@
 """The main job's "scans anywhere" part: first-sight sines of 5 to 60 um peak to peak,
-centred low, mid and high in the stroke, at 10, 50 and 100 Hz (offline, lockstep).
+centred low, mid and high in the stroke, at 10, 50 and 100 Hz (offline, lockstep; then on
+the wall-clock fast loop at hardware.yaml's rate, ``wall_clock_rows``).
 
 Why: Table 2 is one scan, a 60 um sine around mid-stroke; users scan what their sample
 needs, a few micrometres anywhere in the stroke. Each scan here is judged as Table 2 judges
@@ -37,6 +38,7 @@ from piezo_sim.plant import PlantParams
 
 from .experiments import sine_duration_s
 from .offline_identification import identify_axis, identify_hysteresis_offline, offline_stage
+from .stage_scans import WALL_CLOCK_RATE_HZ
 
 RATE_HZ = 20000.0
 PP_UM = (5.0, 10.0, 30.0, 60.0)
@@ -89,6 +91,68 @@ def first_sight(values: dict, plant: PlantParams, pp_um: float, centre_um: float
                                                              rec.reference_m[k0:])}
 
 
+def wall_clock_rows(quick: bool, progress) -> tuple[list[dict], dict]:
+    """Every scan of the grid on the wall-clock fast loop (``stage_wall_clock``: a
+    ``FastLoop`` in a thread against the simulated stage, through a ``DriverCore``) at
+    hardware.yaml's rate, identified and designed for that rate, both models; the rows and
+    the loop's timing."""
+    from piezo_compensation.core.control_loop import ControlLoop
+    from piezo_compensation.core.parameters import settings_from_values
+    from piezo_compensation.core.stage_loop import StageLoop
+    from piezo_sim.stage_plant import StageParams
+
+    from .stage_wall_clock import WallClockStage
+    plant = PlantParams(rate_hz=WALL_CLOCK_RATE_HZ)
+    with tempfile.TemporaryDirectory() as folder:
+        paper_values, _ = identify_axis(plant, folder, 'best')
+    fit, _ = identify_hysteresis_offline(plant, 'generalised')
+    by_model = {'modified_pi': paper_values,
+                'generalised': {**paper_values, **hysteresis_values(fit.params)}}
+    rows: list[dict] = []
+    timing: dict = {}
+    for model in MODELS:
+        values = {**by_model[model], 'lockstep': False}
+        loop = ControlLoop(settings_from_values(values), lockstep=False)
+        params = StageParams(('x',), (plant,), ((0.0,),), ((0.0,),))
+        with WallClockStage(params, StageLoop(('x',), [loop])) as st:
+            for pp, c, f in scan_grid(quick):
+                rows.append(_wall_clock_scan(st, values, pp, c, f, model))
+            timing[model] = st.timing()
+        progress(f'wall clock, {model}: {len(rows)} rows, '
+                 f"{timing[model]['missed_pct']:.2f} % of the ticks missed")
+    return rows, timing
+
+
+def _wall_clock_scan(st, values: dict, pp_um: float, centre_um: float, f_hz: float,
+                     model: str) -> dict:
+    """``first_sight`` on the wall-clock loop ``st`` (one axis, ``x``)."""
+    amp, centre = 0.5 * pp_um * 1e-6, centre_um * 1e-6
+    rate = st.stage.rate_hz
+    row = {'pp_um': pp_um, 'centre_um': centre_um, 'frequency_hz': f_hz, 'model': model,
+           'mode': 'wall_clock'}
+    outside = outside_identified_range((centre - amp, centre + amp),
+                                       identified_range_m(values))
+    if outside:
+        return {**row, 'skipped': outside}
+    loop = st.stage.loops[0]
+    st.call(lambda: loop.reset_fault() if loop.fault else None)
+    st.call(lambda: loop.set_setpoint(centre))
+    st.run(int(HOLD_S * rate))
+    c = loop.counters
+    limited0 = c.saturated_samples + c.slew_limited_samples
+    rec = st.run_one_axis('x', TrajectorySpec('sine', duration_s=sine_duration_s(f_hz, False),
+                                              amplitude=amp, offset=centre,
+                                              frequency_hz=f_hz))['x']
+    if rec.fault.any():
+        return {**row, 'skipped': f'fault: {loop.fault_reason}'}
+    if c.saturated_samples + c.slew_limited_samples > limited0:
+        return {**row, 'skipped': 'the voltage or slew limit was hit (the stroke cannot '
+                                  'follow it)'}
+    k0 = int(0.2 * len(rec.measured_m))
+    return {**row, 'first_sight_erms_pct': metrics.e_rms_pct(rec.measured_m[k0:],
+                                                             rec.reference_m[k0:])}
+
+
 def worst_pct(rows: list[dict], model: str = NEW_MODEL) -> dict:
     """``worst_pct.<mode>.<frequency_hz>``: the worst first sight of each frequency with
     ``model``."""
@@ -103,6 +167,18 @@ def worst_pct(rows: list[dict], model: str = NEW_MODEL) -> dict:
 
 
 TARGET_PCT = {'10': 0.04, '50': 0.25, '100': 0.5}     # every scan at first sight
+WALL_CLOCK_RATIO_TARGET = 1.5          # wall clock over lockstep, every scan
+
+
+def wall_clock_over_lockstep(rows: list[dict], model: str) -> float | None:
+    """The largest ratio of a scan's wall-clock e_rms to its lockstep one (None: no pair)."""
+    lock = {(r['pp_um'], r['centre_um'], r['frequency_hz']): r['first_sight_erms_pct']
+            for r in rows if r['model'] == model and r['mode'] == 'lockstep'
+            and 'first_sight_erms_pct' in r}
+    ratios = [r['first_sight_erms_pct'] / lock[key] for r in rows
+              if r['model'] == model and r['mode'] == 'wall_clock' and 'first_sight_erms_pct' in r
+              and (key := (r['pp_um'], r['centre_um'], r['frequency_hz'])) in lock]
+    return max(ratios) if ratios else None
 
 
 def summary_lines(section: dict) -> list[str]:
@@ -111,9 +187,9 @@ def summary_lines(section: dict) -> list[str]:
         return [f"scans anywhere: NOT COMPLETE: {section.get('error', 'no rows')}"]
     out = []
     for model, worst in section['worst_pct_by_model'].items():
-        rows = [r for r in section['rows'] if r['model'] == model]
-        done = [r for r in rows if 'first_sight_erms_pct' in r]
         for mode, by_f in worst.items():
+            rows = [r for r in section['rows'] if r['model'] == model and r['mode'] == mode]
+            done = [r for r in rows if 'first_sight_erms_pct' in r]
             cells = []
             for f, w in by_f.items():
                 mark = 'met' if w <= TARGET_PCT[f] else 'missed'
@@ -122,38 +198,33 @@ def summary_lines(section: dict) -> list[str]:
                        'worst first sight): ' + ', '.join(cells)
                        + (f'; {len(rows) - len(done)} left out' if len(done) < len(rows)
                           else ''))
+    for model, ratio in section.get('wall_clock_over_lockstep_max', {}).items():
+        if ratio is not None:
+            mark = 'met' if ratio <= WALL_CLOCK_RATIO_TARGET else 'missed'
+            out.append(f'scans anywhere ({model}): wall clock / lockstep, worst scan '
+                       f'{ratio:.2f}x (target {WALL_CLOCK_RATIO_TARGET:g}x, {mark})')
     return out
 
 
 def md_lines(section: dict) -> list[str]:
-    """report.md's table: one row per scan size and centre, one column per frequency."""
+    """report.md's tables, one per mode (lockstep, wall clock): one row per scan size and
+    centre, one column per frequency."""
     if 'rows' not in section:
         return []
-    freqs = sorted({r['frequency_hz'] for r in section['rows']})
-    models = list(section['worst_pct_by_model'])
-    lines = ['', f"## Scans anywhere (first sight, {section['rate_hz']:g} Hz lockstep)", '',
+    lines = ['', f"## Scans anywhere (first sight, {section['rate_hz']:g} Hz lockstep"
+             + (f", and the wall-clock fast loop at {section['wall_clock']['rate_hz']:g} Hz"
+                if 'wall_clock' in section else '') + ')', '',
              "e_rms in % of each scan's own span, the best first-sight loop "
              f"({section['feedback']}), each cell the paper's model / the generalised one "
              '(docs/design.md §12); figure `figures/scans_anywhere.png`. Held-out minor '
              'loops: ' + ', '.join(f'{m} {x:.2f} %' for m, x in
                                     section['minor_loop_validation_pct'].items())
              + ' of their span (sigma_h ' + ', '.join(
-                 f'{m} {x:.3f} %' for m, x in section['sigma_h_pct'].items()) + ').', '',
-             '| p-p [um] | centre [um] | ' + ' | '.join(f'{f:g} Hz' for f in freqs) + ' |',
-             '|---|---|' + '---|' * len(freqs)]
-    keys = sorted({(r['pp_um'], r['centre_um']) for r in section['rows']})
-    for pp, c in keys:
-        cells = []
-        for f in freqs:
-            per = []
-            for m in models:
-                r = next(x for x in section['rows'] if (x['pp_um'], x['centre_um'],
-                                                         x['frequency_hz'], x['model'])
-                         == (pp, c, f, m))
-                per.append(f"{r['first_sight_erms_pct']:.4f}" if 'first_sight_erms_pct' in r
-                           else f"left out ({r['skipped']})")
-            cells.append(' / '.join(per))
-        lines.append(f'| {pp:g} | {c:g} | ' + ' | '.join(cells) + ' |')
+                 f'{m} {x:.3f} %' for m, x in section['sigma_h_pct'].items()) + ').']
+    for mode in ('lockstep', 'wall_clock'):
+        rows = [r for r in section['rows'] if r['mode'] == mode]
+        if rows:
+            lines += ['', f'### {mode}', ''] + _table(rows, list(section['worst_pct_by_model']))
     lines.append('')
     lines.append('Targets (every scan): ' + ', '.join(f'{f} Hz <= {t:g} %'
                                                       for f, t in TARGET_PCT.items())
@@ -161,33 +232,57 @@ def md_lines(section: dict) -> list[str]:
     return lines
 
 
+def _table(rows: list[dict], models: list[str]) -> list[str]:
+    freqs = sorted({r['frequency_hz'] for r in rows})
+    lines = ['| p-p [um] | centre [um] | ' + ' | '.join(f'{f:g} Hz' for f in freqs) + ' |',
+             '|---|---|' + '---|' * len(freqs)]
+    for pp, c in sorted({(r['pp_um'], r['centre_um']) for r in rows}):
+        cells = []
+        for f in freqs:
+            per = []
+            for m in models:
+                r = next(x for x in rows if (x['pp_um'], x['centre_um'], x['frequency_hz'],
+                                             x['model']) == (pp, c, f, m))
+                per.append(f"{r['first_sight_erms_pct']:.4f}" if 'first_sight_erms_pct' in r
+                           else f"left out ({r['skipped']})")
+            cells.append(' / '.join(per))
+        lines.append(f'| {pp:g} | {c:g} | ' + ' | '.join(cells) + ' |')
+    return lines
+
+
 def figure(out: str, rows: list[dict]) -> None:
     """The worst first sight over the three centres of each scan size, against its peak to
-    peak, one panel per frequency: the paper's model dashed, the generalised one solid, the
-    target dotted."""
+    peak, one panel per frequency: the paper's model dashed, the generalised one solid
+    (lockstep circles, the wall-clock loop squares), the target dotted."""
     import matplotlib
+    import matplotlib.ticker
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
     freqs = sorted({r['frequency_hz'] for r in rows})
     fig, axs = plt.subplots(1, len(freqs), figsize=(4 * len(freqs), 3.6), squeeze=False)
     for ax, f in zip(axs[0], freqs):
-        for model, style in zip(MODELS, ('o--', 'o-')):
+        for (model, mode), style in zip(
+                [(m, d) for d in ('lockstep', 'wall_clock') for m in MODELS],
+                ('o--', 'o-', 's--', 's-')):
             done = [r for r in rows if r['frequency_hz'] == f and r['model'] == model
-                    and 'first_sight_erms_pct' in r]
+                    and r['mode'] == mode and 'first_sight_erms_pct' in r]
             pps = sorted({r['pp_um'] for r in done})
             worst = [max(r['first_sight_erms_pct'] for r in done if r['pp_um'] == pp)
                      for pp in pps]
             if pps:
-                ax.plot(pps, worst, style, label=model)
+                ax.plot(pps, worst, style, label=f'{model}, {mode}',
+                        alpha=1.0 if mode == 'lockstep' else 0.6)
         ax.axhline(TARGET_PCT[f'{f:g}'], color='k', ls=':', lw=0.8, label='target')
         ax.set_xscale('log')
+        ax.set_xticks(PP_UM, [f'{p:g}' for p in PP_UM])
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         ax.set_xlabel('peak to peak [um]')
         ax.set_ylabel('worst first-sight e_rms [% of span]')
         ax.set_title(f'{f:g} Hz')
         ax.grid(True, which='both', alpha=0.3)
         ax.legend(fontsize=8)
     fig.suptitle('Scans anywhere: the best first-sight loop, low / mid / high in the stroke '
-                 '(20 kHz, lockstep)')
+                 '(20 kHz lockstep; the wall-clock loop at 10 kHz)')
     fig.tight_layout()
     os.makedirs(os.path.join(out, 'figures'), exist_ok=True)
     fig.savefig(os.path.join(out, 'figures', 'scans_anywhere.png'), dpi=110)
@@ -215,6 +310,10 @@ def run(out: str, quick: bool = False) -> dict:
                 if r['model'] == model and 'first_sight_erms_pct' in r]
         print(f'[anywhere {time.monotonic() - t0:5.1f} s] {model}: {len(done)} scans, worst '
               f'{max(done):.4f} %', flush=True)
+    if not quick:
+        wall_rows, timing = wall_clock_rows(quick, lambda t: print(
+            f'[anywhere {time.monotonic() - t0:5.1f} s] {t}', flush=True))
+        rows += wall_rows
     section = {'rows': rows, 'worst_pct': worst_pct(rows),
                'worst_pct_by_model': {m: worst_pct(rows, m) for m in MODELS},
                'input_map': hysteresis['input_map'],
@@ -223,6 +322,12 @@ def run(out: str, quick: bool = False) -> dict:
                'run_through': 'offline, lockstep order (piezo_sim.offline)',
                'feedback': design['discrete']['best']['structure'],
                'wall_s': time.monotonic() - t0}
+    if not quick:
+        section['wall_clock_over_lockstep_max'] = {
+            m: wall_clock_over_lockstep(rows, m) for m in MODELS}
+        section['wall_clock'] = {'rate_hz': WALL_CLOCK_RATE_HZ, 'timing': timing,
+                                 'run_through': 'the wall-clock fast loop in a thread '
+                                 '(stage_wall_clock, one axis) against the simulated stage'}
     figure(out, rows)
     return section
 

@@ -117,6 +117,16 @@ class WallClockStage:
                 self.learning_reports[a].append(reports.popleft())
         return recs
 
+    def run_one_axis(self, axis: str, spec: Any) -> dict[str, OfflineRecord]:
+        """One axis' trajectory ``spec`` (``ControlLoop.start_trajectory``: its own waveform
+        and 2-DOF preview, as a one-axis run), prepared here, started between two ticks; the
+        records of its samples, every axis'."""
+        from piezo_compensation.core.control_loop import prepare_run
+        loop = self.stage.loop(axis)
+        prepared = prepare_run(loop.latest_settings, spec)
+        run = self.call(lambda: loop.start_prepared(prepared))
+        return self._records(run.start_k, run.n_samples)
+
     def _wait(self, condition: Callable[[], bool], timeout_s: float) -> None:
         deadline = time.monotonic() + timeout_s
         while not condition():
