@@ -24,7 +24,7 @@ from multiprocessing.connection import Connection
 from typing import Any
 
 from piezo_compensation.core.control_loop import ControlLoop, TrajectoryRun
-from piezo_compensation.core.stage_loop import StageLoop
+from piezo_compensation.core.stage_loop import StageLoop, first_own_reason
 from piezo_stage_driver.driver_core import ACTIVE, DriverCore
 
 from .fast_loop import FastLoop, _libc, pin_to_cpu, request_realtime
@@ -290,14 +290,6 @@ _HANDLERS: dict[type[Request], Callable[[_Server, Any], Any]] = {
     ResetStageFault: _Server._reset_stage_fault,
 }
 
-
-def first_own_reason(axes: tuple[str, ...], reasons: list[str]) -> str:
-    """The stage's fault from its axes' reasons: the first axis whose own reason (not one
-    spread from another axis, "axis ...") is latched, named by the axis; '' if none."""
-    for a, r in zip(axes, reasons):
-        if r and not r.startswith('axis '):
-            return f'axis {a}: {r}'
-    return next((r for r in reasons if r), '')
 
 
 def run_summary(run: TrajectoryRun) -> RunSummary:

@@ -32,6 +32,7 @@ from array import array
 from collections.abc import Callable, Sequence
 from typing import Any
 
+from piezo_compensation.core.stage_loop import first_own_reason
 from piezo_interfaces.msg import StageStateBatch
 from piezo_stage_driver import backends
 from piezo_stage_driver.driver_core import ACTIVE
@@ -48,7 +49,6 @@ from .loop_requests import (
     ResetStageFault,
     StartStageRun,
 )
-from .loop_server import first_own_reason
 from .loop_standins import RemoteControlLoop, RemoteDriverCore
 from .loop_thread import LoopThread, LoopThreadError
 

@@ -64,6 +64,15 @@ def setpoint_vector(axes: Sequence[str], positions_m: Mapping[str, float]
     return [float(positions_m[a]) for a in axes], ''
 
 
+def first_own_reason(axes: tuple[str, ...], reasons: list[str]) -> str:
+    """The stage's fault from its axes' reasons: the first axis whose own reason (not one
+    spread from another axis, "axis ...") is latched, named by the axis; '' if none."""
+    for a, r in zip(axes, reasons):
+        if r and not r.startswith('axis '):
+            return f'axis {a}: {r}'
+    return next((r for r in reasons if r), '')
+
+
 @dataclass(frozen=True)
 class StageRun:
     """A trajectory of the stage: per axis a table [m] of one common length; an axis that
