@@ -115,7 +115,7 @@ def test_one_fault_for_the_hardware_stage_named_by_its_axis_and_one_reset(tmp_pa
         if in_process:
             assert stage.runner.proc.call(InjectBackendFaults(write_failures=20, axis=1))
         else:
-            stage.runner._call(lambda: drivers[1].core.backend.inject(write_failures=20))
+            stage.runner.place.call(lambda: drivers[1].core.backend.inject(write_failures=20))
         loops = [n.loop for n in stage.axis_nodes]
         wait(lambda: all(d.core.fault for d in drivers) and
              all(lp.fault for lp in loops), 'fault on every owner')

@@ -10,17 +10,10 @@ given an :class:`AxisLoopHost` (what a driver node asks of its fast loop,
 stops when any is deactivated (every axis then ramps to its safe voltage: the stage runs
 with all its axes or not at all).
 
-Where the loop runs (``fast_loop.process``, as for one axis):
-
-- ``true`` (hardware.yaml): in one loop process of its own (``loop_process``, its own GIL,
-  SCHED_FIFO where granted) carrying every axis. The drivers and the axis nodes hold
-  stand-ins meanwhile (``RemoteDriverCore`` / ``RemoteControlLoop`` of their axis); the stage's
-  requests are typed (``StartStageRun``, ``LatchStageFault``, ``ResetStageFault``), and a stage
-  setpoint crosses in a seqlock slot (``SeqlockVector``): the loop takes a whole vector or
-  none. The loop process hands every core and loop back, in the state they reached, when it
-  stops; if it dies, the drivers take their devices back and ramp to the safe voltage.
-- ``false``: in a thread of this process, sharing the GIL with the executor
-  (``loop_thread``); the stage's operations run there between two ticks.
+Where the loop runs follows ``fast_loop.process``, as for one axis: in one loop process
+carrying every axis (hardware.yaml) or in a thread of this process; ``stage_places`` holds
+the two, and what the stage node's operations become in each. If the loop process dies, the
+drivers take their devices back and ramp to the safe voltage (``_loop_died``).
 
 Topics: every axis' driver publishes its ``displacement`` batches and every axis' node its
 ``command_voltage`` / ``controller_state`` batches (``batch_publisher``), all on the loop's
@@ -29,28 +22,16 @@ one sample index; the stage node's ``state_batch`` carries every axis' samples t
 
 import time
 from array import array
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from typing import Any
 
-from piezo_compensation.core.stage_loop import first_own_reason
 from piezo_interfaces.msg import StageStateBatch
-from piezo_stage_driver import backends
 from piezo_stage_driver.driver_core import ACTIVE
 from piezo_stage_driver.loop_host import LoopHost
 
 from .batch_publisher import BatchPublisher, BatchTopics
-from .fast_loop import FastLoop, SampleRing, keep_off_cpu
-from .loop_process import LoopOptions, LoopProcess
-from .loop_requests import (
-    FaultLatched,
-    LatchStageFault,
-    LoopProcessError,
-    LoopWarning,
-    ResetStageFault,
-    StartStageRun,
-)
-from .loop_standins import RemoteControlLoop, RemoteDriverCore
-from .loop_thread import LoopThread, LoopThreadError
+from .fast_loop import SampleRing
+from .stage_places import StageHere, StageInProcess, StageInThread
 
 STAGE_BATCH_S = 0.005             # state_batch: every axis' samples, in messages of 5 ms
 
@@ -58,7 +39,8 @@ STAGE_BATCH_S = 0.005             # state_batch: every axis' samples, in message
 class StageLoopHost:
     """One fast loop for ``drivers`` (one per axis, in ``stage_node.axes`` order) and the
     stage node's loops; attaches itself to both (module docstring). The stage node's
-    ``StageRunner``."""
+    ``StageRunner``: each operation goes to where the loop runs (``stage_places``), or to
+    the stage node's own loops while none runs."""
 
     def __init__(self, stage_node: Any, drivers: Sequence[Any]) -> None:
         self.stage_node = stage_node
@@ -67,11 +49,8 @@ class StageLoopHost:
         if len(self.drivers) != len(self.axes):
             raise ValueError(f'{len(self.drivers)} drivers for axes {list(self.axes)}')
         self.hosts = [AxisLoopHost(self, i) for i in range(len(self.axes))]
-        self.fast: FastLoop | LoopProcess | None = None
-        self.thread: LoopThread | None = None
-        self.proc: LoopProcess | None = None
-        self._local: list[Any] = []                # the cores handed to the loop process
-        self._reasons: dict[tuple[int, str], str] = {}   # loop process: (axis, source) -> why
+        self.here = StageHere(self)
+        self.place: StageInThread | StageInProcess | None = None   # where the loop runs
         self._active: list[dict[str, Any] | None] = [None] * len(self.axes)
         self._topics: list[BatchTopics | None] = [None] * len(self.axes)
         self._batches: list[BatchPublisher] = []
@@ -85,72 +64,36 @@ class StageLoopHost:
     # ------------------------------------------------------------ what the stage node asks
     @property
     def running(self) -> bool:
-        if self.proc is not None:
-            return self.proc.running
-        return self.thread is not None and self.thread.alive
+        return self.place is not None and self.place.running
 
-    def _call(self, fn: Callable[[], Any]) -> Any:
-        """``fn()`` between two ticks of the loop's thread if it runs, else here."""
-        thread = self.thread
-        if thread is None or not thread.alive:
-            return fn()
-        try:
-            return thread.call(fn)
-        except LoopThreadError as exc:
-            raise ValueError(f'the stage loop: {exc}') from None
+    @property
+    def fast(self) -> Any:
+        """The running loop's ``FastLoop`` or ``LoopProcess`` (rings, figures), or None."""
+        return self.place.fast if self.place is not None else None
+
+    @property
+    def proc(self) -> Any:
+        """The loop process, if the loop runs in one."""
+        return self.place.proc if isinstance(self.place, StageInProcess) else None
+
+    def _ops(self) -> StageHere | StageInProcess:
+        return self.place if self.running and self.place is not None else self.here
 
     def start_prepared(self, run: Any, prepared: Any, lead: int) -> int:
-        if self.proc is not None and self.proc.running:
-            return int(self.proc.call(StartStageRun(run, prepared, lead), timeout_s=10.0))
-        stage = self.stage_node.stage
-        return int(self._call(lambda: stage.start_prepared(run, prepared, lead)))
+        return self._ops().start_prepared(run, prepared, lead)
 
     def set_setpoint_vector(self, positions_m: list[float]) -> None:
-        if self.proc is not None and self.proc.running:
-            self.proc.set_stage_setpoint(positions_m)   # a refusal: a LoopWarning event
-            return
-        stage, node = self.stage_node.stage, self.stage_node
-        thread = self.thread
-        if thread is None or not thread.alive:
-            node.note_setpoint_refusal(stage.set_setpoint_vector(positions_m))
-        else:
-            thread.post(lambda: node.note_setpoint_refusal(
-                stage.set_setpoint_vector(positions_m)))
+        self._ops().set_setpoint_vector(positions_m)
 
     def latch_fault(self, axis: str, reason: str) -> None:
-        if self.proc is not None and self.proc.running:
-            try:
-                self.proc.call(LatchStageFault(axis, reason))
-            except LoopProcessError as exc:
-                self.stage_node.get_logger().error(f'stage fault not latched: {exc}')
-            return
-        stage = self.stage_node.stage
-        self._call(lambda: stage.latch_fault(axis, reason))
+        self._ops().latch_fault(axis, reason)
 
     def reset_fault(self) -> str:
-        if self.proc is not None and self.proc.running:
-            try:
-                reason = str(self.proc.call(ResetStageFault()))
-            except LoopProcessError as exc:
-                return f'(reset not answered: {exc})'
-            self._reasons.clear()
-            return reason
-        reason = self.fault_reason()
-        self._call(self.stage_node.stage.reset_fault)
-        return reason
+        return self._ops().reset_fault()
 
     def fault_reason(self) -> str:
         """The stage's fault named by the first axis whose own reason is latched."""
-        if self.proc is not None and self.proc.running:
-            latched = [self.proc.status('driver_fault', i) > 0.0 or
-                       self.proc.status('loop_fault', i) > 0.0 for i in range(len(self.axes))]
-            if not any(latched):
-                return ''
-            reasons = [self._reasons.get((i, 'compensation')) or
-                       self._reasons.get((i, 'driver'), '') for i in range(len(self.axes))]
-            return first_own_reason(self.axes, reasons) or '(reason not yet reported)'
-        return first_own_reason(self.axes, [loop.fault_reason
-                                            for loop in self.stage_node.stage.loops])
+        return self._ops().fault_reason()
 
     # ------------------------------------------------------------ what the drivers ask
     def axis_start(self, i: int, values: dict[str, Any]) -> str:
@@ -168,65 +111,17 @@ class StageLoopHost:
         return why
 
     def _start(self, values: dict[str, Any]) -> str:
-        cores = [d.core for d in self.drivers]
-        rates = {c.cfg.rate_hz for c in cores}
+        rates = {d.core.cfg.rate_hz for d in self.drivers}
         if len(rates) != 1:
             return f'every axis of a stage runs at one rate: the drivers have {sorted(rates)} Hz'
         rate = rates.pop()
-        why, where = (self._start_process(values, rate) if values['fast_loop.process']
-                      else self._start_thread(values, rate))
-        if why:
-            return why
-        self._start_batches(values, rate, where)
-        return ''
-
-    def _start_thread(self, values: dict[str, Any], rate: float) -> tuple[str, str]:
-        cores = [d.core for d in self.drivers]
-        stage = self.stage_node.stage
-        fast = FastLoop(cores, stage.loops, rate, ring=[SampleRing() for _ in self.axes],
-                        spin_s=float(values['fast_loop.spin_us']) * 1e-6,
-                        gil_switch_interval_s=float(
-                            values['fast_loop.gil_switch_interval_us']) * 1e-6,
-                        axes=self.axes)
-        # a simulated stage advances one sample per tick (its plant is in the tick: two axes
-        # near 50 us here): a rate beyond what fits delays it, never changes its samples
-        fast.enforce_fit = not all(c.backend.paced_by_writes for c in cores)
         try:
-            self.thread = LoopThread(fast, int(values['fast_loop.priority']),
-                                     bool(values['fast_loop.lock_memory']))
-        except LoopThreadError as exc:
-            return f'the stage loop did not start: {exc}', ''
-        self.fast = fast
-        for node, loop in zip(self.stage_node.axis_nodes, stage.loops):
-            node.use_loop(LoopInThread(loop, between_ticks=self._call))
-        if not fast.enforce_fit:
-            fast.realtime_report.append('a simulated stage paced by the loop: its rate is '
-                                        'not refused, its missed ticks are counted')
-        return '', 'in a thread of this process'
-
-    def _start_process(self, values: dict[str, Any], rate: float) -> tuple[str, str]:
-        cores = [d.core for d in self.drivers]
-        loops = list(self.stage_node.stage.loops)
-        cpu = int(values['fast_loop.cpu'])
-        try:
-            proc = LoopProcess(cores, loops, LoopOptions(
-                rate, float(values['fast_loop.spin_us']) * 1e-6,
-                int(values['fast_loop.priority']), bool(values['fast_loop.lock_memory']),
-                cpu=cpu), axes=self.axes)
+            self.place = (StageInProcess if values['fast_loop.process'] else StageInThread)(
+                self, values, rate)
         except RuntimeError as exc:
-            for c in cores:
-                c.backend.open()                 # back to this process, unchanged
-            return f'the stage loop process did not start: {exc}', ''
-        kept_off = keep_off_cpu(cpu)
-        if kept_off:
-            proc.realtime_report.append(kept_off)
-        self.proc = self.fast = proc
-        self._local = cores
-        self._reasons.clear()
-        for i, (driver, node) in enumerate(zip(self.drivers, self.stage_node.axis_nodes)):
-            driver.core = RemoteDriverCore(proc, cores[i], i)
-            node.use_loop(RemoteControlLoop(proc, loops[i], i))
-        return '', f'in loop process {proc.proc.pid}'
+            return str(exc)
+        self._start_batches(values, rate, self.place.where)
+        return ''
 
     def _start_batches(self, values: dict[str, Any], rate: float, where: str) -> None:
         fast = self.fast
@@ -259,18 +154,10 @@ class StageLoopHost:
         """Driver ``i`` stops (deactivate, cleanup, exit): the loop stops before its ramp;
         every other active axis ramps to its safe voltage now."""
         self._active[i] = None
-        fast = self.fast
-        if fast is None:
+        place, fast = self.place, self.fast
+        if place is None:
             return
-        if self.proc is not None:
-            self.proc.stop()                     # it ramps every axis, then hands back
-            self._log_events()
-            self._take_back(self.proc)
-        elif self.thread is not None:
-            self.thread.stop()
-            self.thread = None
-            for node, loop in zip(self.stage_node.axis_nodes, self.stage_node.stage.loops):
-                node.use_loop(loop)
+        place.stop()                   # the drivers and nodes back on their own objects
         self.publish(final=True)
         self._stop_timer()
         for j, driver in enumerate(self.drivers):
@@ -279,7 +166,7 @@ class StageLoopHost:
                 core.ramp_to_safe()
         k, missed = fast.k, fast.missed(time.monotonic())
         lost = sum(b.lost for b in self._batches)
-        self.fast = None
+        self.place = None
         self.stage_node.get_logger().warn(
             f'stage loop stopped (axis {self.axes[i]} stopped) after {k} samples, '
             f'{missed} grid points missed ({100.0 * missed / max(1, k + missed):.2f} %), '
@@ -291,71 +178,20 @@ class StageLoopHost:
             self.drivers[0].destroy_timer(self._timer)
             self._timer = None
 
-    def _take_back(self, proc: LoopProcess) -> None:
-        """Every axis' core and loop back from the loop process (which ramped them to the
-        safe voltage); if it died without handing back, our own copies, each DAC read back,
-        and the stage's fault latched."""
-        stage = self.stage_node.stage
-        if proc.returned_axes is not None:
-            pairs = proc.returned_axes
-        else:
-            why = f'the loop process ended without handing back (exit {proc.proc.returncode})'
-            pairs = list(zip(self._local, stage.loops))
-            for core, loop in pairs:
-                core.latch_fault(why)
-                loop.latch_fault(why)
-            self.stage_node.get_logger().error(f'stage fault latched: {why}')
-        for i, (core, loop) in enumerate(pairs):
-            driver = self.drivers[i]
-            try:
-                core.backend.open()
-                if proc.returned_axes is None:
-                    held = core.backend.read_back_voltage()
-                    if held is not None and held == held and core.limiter is not None:
-                        core.limiter.last_v = held * core.cfg.amplifier_gain
-            except (backends.BackendError, OSError) as exc:
-                core.latch_fault(f'device not reopened after the loop process: {exc}')
-                driver.get_logger().error(core.fault_reason)
-            driver.core = core
-            stage.loops[i] = loop
-            self.stage_node.axis_nodes[i].use_loop(loop)
-        self.proc, self._local = None, []
-
     # ------------------------------------------------------------ on the executor
-    def _log_events(self) -> None:
-        proc = self.proc
-        if proc is None:
-            return
-        log = self.stage_node.get_logger()
-        for ev in proc.poll_events():
-            axis = self.axes[ev.axis]
-            if isinstance(ev, FaultLatched):
-                self._reasons[(ev.axis, ev.source)] = ev.reason
-                if not ev.reason.startswith('axis '):    # the cause; the others spread it
-                    log.error(f'stage fault: axis {axis}: {ev.source}: {ev.reason} (in the '
-                              'loop process); every axis ramps to its safe voltage, call '
-                              '~/reset_fault to resume')
-            elif isinstance(ev, LoopWarning):
-                if ev.text.startswith('stage setpoint refused'):
-                    self.stage_node.note_setpoint_refusal(ev.text)
-                else:
-                    log.warn(f'loop process, axis {axis}: {ev.text}',
-                             throttle_duration_sec=1.0)
-
-    def _loop_process_died(self) -> None:
+    def _loop_died(self) -> None:
         """The loop process ended by itself (killed, crashed): every driver takes its device
         back and ramps from what its DAC holds to the safe voltage now; the drivers stay
         active without a loop (deactivate -> activate starts a new one)."""
-        proc = self.proc
-        assert proc is not None
+        place = self.place
+        assert isinstance(place, StageInProcess)
         log = self.stage_node.get_logger()
-        log.error(f'the stage loop process {proc.proc.pid} ended unexpectedly (exit '
-                  f'{proc.proc.returncode}): taking the devices back')
-        proc.stop()
-        self._take_back(proc)
-        self.publish(final=True)
+        log.error(f'the stage loop process {place.proc.proc.pid} ended unexpectedly (exit '
+                  f'{place.proc.proc.returncode}): taking the devices back')
+        place.stop()
+        self.publish(final=True, polled=True)
         self._stop_timer()
-        self.fast = None
+        self.place = None
         for driver in self.drivers:
             core = driver.core
             if core is not None and core.limiter is not None and core.state == ACTIVE:
@@ -363,13 +199,11 @@ class StageLoopHost:
         log.error('every axis ramped to its safe voltage; deactivate and activate a driver '
                   'to start a new loop, then ~/reset_fault')
 
-    def publish(self, final: bool = False) -> None:
-        proc = self.proc
-        if proc is not None:
-            self._log_events()
-            if not proc.running and not proc.stopped:
-                self._loop_process_died()
-                return
+    def publish(self, final: bool = False, polled: bool = False) -> None:
+        place = self.place
+        if place is not None and not polled and not place.poll():
+            self._loop_died()
+            return
         for b in self._batches:
             b.publish(final)
         fast = self.fast
@@ -398,29 +232,6 @@ class StageLoopHost:
             values.update(batch_samples_published=sum(b.published for b in self._batches),
                           batch_samples_lost=sum(b.lost for b in self._batches))
         return values
-
-
-class LoopInThread:
-    """An axis node's ``ControlLoop`` while the stage loop steps it: what changes the run or
-    the fault (a trajectory started or stopped, new settings, a fault latched or reset) is
-    carried out between two ticks (``LoopThread.call``), so a run starts on the sample the
-    node answers with; everything else (reads, the setpoint: one assignment) goes straight
-    to the loop. Why: a run queued from the executor while the loop steps could start a few
-    samples after the index it was given (seen: 3 of 18 000 samples of an identification
-    run missing from the bag)."""
-
-    BETWEEN_TICKS = frozenset({'start_trajectory', 'start_prepared', 'stop_trajectory',
-                               'request', 'latch_fault', 'reset_fault'})
-
-    def __init__(self, loop: Any, between_ticks: Callable[[Callable[[], Any]], Any]) -> None:
-        self._loop, self._between_ticks = loop, between_ticks     # StageLoopHost.call
-
-    def __getattr__(self, name: str) -> Any:
-        attr = getattr(self._loop, name)
-        if name not in self.BETWEEN_TICKS:
-            return attr
-        call = self._between_ticks
-        return lambda *args, **kwargs: call(lambda: attr(*args, **kwargs))
 
 
 class AxisLoopHost:
