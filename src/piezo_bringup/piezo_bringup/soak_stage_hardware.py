@@ -35,7 +35,7 @@ class LoopProcessStage:
     ``rings``, ``limits`` as ``ThreadStage`` has them."""
 
     def __init__(self, axes: tuple[str, ...] = ('x', 'y')) -> None:
-        os.environ.setdefault('ROS_DOMAIN_ID', '78')
+        os.environ.setdefault('ROS_DOMAIN_ID', '79')   # soak.py has 78
         self.axes = axes
         self.ctx = rclpy.Context()
         rclpy.init(context=self.ctx)
