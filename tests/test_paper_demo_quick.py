@@ -178,7 +178,11 @@ def test_the_two_axis_stage_is_in_the_report_with_its_figures(report):
     assert s['fast']['learned_erms_pct'] < s['fast']['first_sight_erms_pct']
     assert not any(row['fault'] for row in s['configs'].values())
     wrong = s['images']['wrong_pixels_pct']
-    assert wrong['best'] < wrong['paper'] < wrong['open_loop']
+    # the best first-sight loop's image beats both; the paper's chain and the open loop
+    # are both near a random image at 100 Hz (35-40 % of the pixels wrong, 50 % random),
+    # so their order is not a property (the quick run: eq. 2 34.8 / 35.3 %, the generalised
+    # model 39.3 / 35.3 %)
+    assert wrong['best'] < 0.5 * min(wrong['paper'], wrong['open_loop']), wrong
     for a in ('x', 'y'):
         assert 0 < r['lissajous']['lockstep'][a]['first_sight_erms_pct'] < 1.0
     # the same raster on the wall-clock fast loop of both axes (10 kHz): complete, no
