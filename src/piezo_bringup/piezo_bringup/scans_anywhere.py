@@ -80,9 +80,15 @@ def first_sight(values: dict, plant: PlantParams, pp_um: float, centre_um: float
     dur = sine_duration_s(f_hz, quick=False)
     rec = st.run_trajectory(TrajectorySpec('sine', duration_s=dur, amplitude=amp,
                                            offset=centre, frequency_hz=f_hz))
-    c = st.loop.counters
+    return _judged(row, rec, st.loop, limited0)
+
+
+def _judged(row: dict, rec, loop, limited0: int) -> dict:
+    """``row`` with the scan's first-sight e_rms (eq. 12, from 20 % of the run on), or why
+    it is left out: a fault, or the voltage or slew limit hit after ``limited0``."""
+    c = loop.counters
     if rec.fault.any():
-        return {**row, 'skipped': f'fault: {st.loop.fault_reason}'}
+        return {**row, 'skipped': f'fault: {loop.fault_reason}'}
     if c.saturated_samples + c.slew_limited_samples > limited0:
         return {**row, 'skipped': 'the voltage or slew limit was hit (the stroke cannot '
                                   'follow it)'}
@@ -143,14 +149,7 @@ def _wall_clock_scan(st, values: dict, pp_um: float, centre_um: float, f_hz: flo
     rec = st.run_one_axis('x', TrajectorySpec('sine', duration_s=sine_duration_s(f_hz, False),
                                               amplitude=amp, offset=centre,
                                               frequency_hz=f_hz))['x']
-    if rec.fault.any():
-        return {**row, 'skipped': f'fault: {loop.fault_reason}'}
-    if c.saturated_samples + c.slew_limited_samples > limited0:
-        return {**row, 'skipped': 'the voltage or slew limit was hit (the stroke cannot '
-                                  'follow it)'}
-    k0 = int(0.2 * len(rec.measured_m))
-    return {**row, 'first_sight_erms_pct': metrics.e_rms_pct(rec.measured_m[k0:],
-                                                             rec.reference_m[k0:])}
+    return _judged(row, rec, loop, limited0)
 
 
 def worst_pct(rows: list[dict], model: str = NEW_MODEL) -> dict:

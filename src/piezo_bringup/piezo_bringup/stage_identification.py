@@ -13,6 +13,7 @@ import os
 import numpy as np
 
 from piezo_compensation.core import metrics
+from piezo_compensation.core.identification import MinorLoop
 from piezo_compensation.tools.param_files import read_parameter_file
 
 # Bands of the excitation and the fit: 5 kHz and 3.5 kHz (the main job's, where the paper's
@@ -68,7 +69,6 @@ def minor_loops(rate_hz, start_v, offsets_v, amplitudes_v):
     periods of a triangle of +-a V around it; ``loops`` holds the second period of each (the
     first leaves the operator state of the approach), as ``identification.MinorLoop`` with
     indices into the returned voltages."""
-    from piezo_compensation.core.identification import MinorLoop
     n = int(rate_hz / MINOR_LOOP_HZ)
     ph = np.arange(n) / n
     tri = 2.0 * np.where(ph < 0.5, 2 * ph, 2 - 2 * ph) - 1.0

@@ -22,13 +22,12 @@ publishes what).
 from collections.abc import Callable
 from typing import Any
 
-from piezo_stage_driver import backends
 from piezo_stage_driver.driver_core import ACTIVE, DriverCore
 from piezo_stage_driver.loop_host import LoopHost
 
 from .batch_publisher import BatchPublisher, BatchTopics
 from .fast_loop import FastLoop, keep_off_cpu
-from .loop_process import LoopOptions, LoopProcess
+from .loop_process import LoopOptions, LoopProcess, reopen_in_node
 from .loop_requests import FaultLatched, LoopWarning
 from .loop_standins import RemoteControlLoop, RemoteDriverCore
 
@@ -232,15 +231,9 @@ class FastLoopHost:
             core.latch_fault(why)
             loop.latch_fault(why)
             node.get_logger().error(f'fault latched: {why}')
-        try:
-            core.backend.open()
-            if proc.returned is None:
-                held = core.backend.read_back_voltage()
-                if held is not None and held == held and core.limiter is not None:
-                    core.limiter.last_v = held * core.cfg.amplifier_gain
-        except (backends.BackendError, OSError) as exc:
-            core.latch_fault(f'device not reopened after the loop process: {exc}')
-            node.get_logger().error(core.fault_reason)
+        why = reopen_in_node(core, died=proc.returned is None)
+        if why:
+            node.get_logger().error(why)
         node.core, self.controller, self._local_core = core, loop, None
         self._on_handover(loop)
 

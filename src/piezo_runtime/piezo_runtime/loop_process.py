@@ -43,6 +43,7 @@ from typing import Any
 import numpy as np
 
 from piezo_compensation.core.control_loop import ControlLoop
+from piezo_stage_driver import backends
 from piezo_stage_driver.driver_core import DriverCore
 
 from .fast_loop import LATENESS_BIN_S
@@ -105,6 +106,22 @@ class _Schedule:
     @property
     def bursts(self) -> int:
         return int(self._shared.status[SLOT['bursts']])
+
+
+def reopen_in_node(core: DriverCore, died: bool) -> str:
+    """A core back from the loop process (or our own copy of it, ``died``: the process
+    ended without handing back): its device opened here again, and after a death its DAC
+    read back, so the next ramp starts from what the DAC holds. '' or the fault it latched."""
+    try:
+        core.backend.open()
+        if died:
+            held = core.backend.read_back_voltage()
+            if held is not None and held == held and core.limiter is not None:
+                core.limiter.last_v = held * core.cfg.amplifier_gain
+    except (backends.BackendError, OSError) as exc:
+        core.latch_fault(f'device not reopened after the loop process: {exc}')
+        return core.fault_reason
+    return ''
 
 
 class LoopProcess:

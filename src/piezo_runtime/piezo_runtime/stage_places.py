@@ -23,10 +23,9 @@ from collections.abc import Callable
 from typing import Any
 
 from piezo_compensation.core.stage_loop import first_own_reason
-from piezo_stage_driver import backends
 
 from .fast_loop import FastLoop, SampleRing, keep_off_cpu
-from .loop_process import LoopOptions, LoopProcess
+from .loop_process import LoopOptions, LoopProcess, reopen_in_node
 from .loop_requests import (
     FaultLatched,
     LatchStageFault,
@@ -240,15 +239,9 @@ class StageInProcess:
             self.node.get_logger().error(f'stage fault latched: {why}')
         for i, (core, loop) in enumerate(pairs):
             driver = self.host.drivers[i]
-            try:
-                core.backend.open()
-                if proc.returned_axes is None:
-                    held = core.backend.read_back_voltage()
-                    if held is not None and held == held and core.limiter is not None:
-                        core.limiter.last_v = held * core.cfg.amplifier_gain
-            except (backends.BackendError, OSError) as exc:
-                core.latch_fault(f'device not reopened after the loop process: {exc}')
-                driver.get_logger().error(core.fault_reason)
+            why = reopen_in_node(core, died=proc.returned_axes is None)
+            if why:
+                driver.get_logger().error(why)
             driver.core = core
             stage.loops[i] = loop
             self.node.axis_nodes[i].use_loop(loop)
