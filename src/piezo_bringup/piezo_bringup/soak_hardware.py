@@ -95,6 +95,7 @@ class BatchMonitor:
         self.next_k = None
         self.prev_v = None
         self.samples = self.breaks = self.index_gaps = 0
+        self.samples_missing = 0         # samples between two received batches (the gaps)
         self.fault_since = None          # samples faulted in a row, at a voltage above 0
         self.slow_ramps = 0
         self.dac_failing = False         # the soak says when writes fail on purpose
@@ -102,24 +103,35 @@ class BatchMonitor:
         self.last_fault = False
         self.notes = []
 
+    def _follow_index(self, k0):
+        """A batch that does not start where the last one ended: a new loop process (it
+        counts from 0 again) or a gap of samples this probe never saw."""
+        if self.next_k is None or k0 == self.next_k:
+            return
+        # the voltage's slew cannot be judged across unseen samples: a new run of checks
+        self.prev_v = None
+        if k0 == 0:
+            return
+        self.index_gaps += 1
+        self.samples_missing += k0 - self.next_k
+        if len(self.notes) < 40:
+            self.notes.append(f'index gap: expected {self.next_k}, got {k0}')
+
     def __call__(self, b):
         k0 = b.first_sample_index
-        if self.next_k is not None and k0 != self.next_k:
-            if k0 == 0:                   # a new loop process counts from 0 again
-                self.prev_v = None
-            else:
-                self.index_gaps += 1
-                self.notes.append(f'index gap: expected {self.next_k}, got {k0}')
+        self._follow_index(k0)
         self.next_k = k0 + len(b.voltage_v)
         prev, step = self.prev_v, self.max_step
+        first_count = self.samples
         for v, f in zip(b.voltage_v, b.flags):
             ok = v - v == 0.0 and 0.0 <= v <= 150.0
             if ok and prev is not None and abs(v - prev) > step:
                 ok = False
             if not ok:
                 self.breaks += 1
-                if len(self.notes) < 20:
-                    self.notes.append(f'invariant: {prev} -> {v} V')
+                if len(self.notes) < 40:
+                    self.notes.append(f'invariant: {prev} -> {v} V (sample '
+                                      f'{k0 + self.samples - first_count})')
             if f & FAULT and v > 0.0 and not self.dac_failing:
                 self.fault_since = (self.fault_since or 0) + 1
                 if self.fault_since == self.ramp_samples:
@@ -341,8 +353,9 @@ class HardwareSoak(HoldingSpin):
         return (f'{elapsed:7.0f} s  samples checked {m.samples}  faults injected '
                 f'{self.injected} detected {self.detected} recovered {self.recovered}  '
                 f'invariant breaks {m.breaks}  slow ramps {m.slow_ramps}  index gaps '
-                f'{m.index_gaps}  RSS {rss0:.1f} -> {rss_mb():.1f} MB (loop process '
-                f'{loop_rss:.1f} MB)')
+                f'{m.index_gaps} ({m.samples_missing} samples; the publisher lost '
+                f'{self.runtime.batch_samples_lost_total})  RSS {rss0:.1f} -> '
+                f'{rss_mb():.1f} MB (loop process {loop_rss:.1f} MB)')
 
     def _sample_loop_rss(self):
         """The loop process's RSS now, or the last one seen once it has stopped."""
@@ -411,7 +424,7 @@ def main(argv=None):
         elapsed = time.monotonic() - t0
         summary = f'{soak.line(elapsed, rss0).strip()}{growth.text()}'
         gaps, recorded = soak.last_bag_gaps()
-        for f in soak.failures + soak.mon.notes[:20] + growth.top():
+        for f in soak.failures + soak.mon.notes[:40] + growth.top():
             print('  ' + f)
         print(f'SOAK SUMMARY (hardware) {summary}  last bag: {recorded} samples, {gaps} index '
               'gaps', flush=True)

@@ -65,6 +65,7 @@ class StageInvariants:
             if lost:
                 self.index_gaps += 1
                 self.notes.append(f'axis {self.st.axes[i]}: {lost} samples lost at {first}')
+                self.prev_v[i] = math.nan      # no slew to judge across unseen samples
             v = np.asarray(cols['voltage_v'])
             if len(v) == 0:
                 continue

@@ -53,6 +53,9 @@ class FastLoopHost:
         self._controller_node = controller_node
         self.fast: FastLoop | LoopProcess | None = None
         self._batch: BatchPublisher | None = None
+        # samples the ring overwrote before they were published, over every loop this host
+        # ran (a loop killed and restarted starts a new publisher: its count starts at 0)
+        self._lost_before = 0
         self._batch_topics: BatchTopics | None = None    # made at the first start, kept
         self._batch_timer: Any = None
         self._local_core: DriverCore | None = None     # the core handed to the loop process
@@ -144,10 +147,17 @@ class FastLoopHost:
             node.get_logger().info(
                 f'fast loop stopped: {self.fast.k} samples, {self._batch.published} '
                 f'published in batches, {self._batch.lost} lost')
+            self._lost_before += self._batch.lost
             self.fast = self._batch = None
         if self._batch_timer is not None:
             node.destroy_timer(self._batch_timer)
             self._batch_timer = None
+
+    @property
+    def batch_samples_lost_total(self) -> int:
+        """Samples recorded by every loop so far that the ring overwrote before they were
+        published (so no subscriber, no bag ever saw them)."""
+        return self._lost_before + (self._batch.lost if self._batch is not None else 0)
 
     def diagnostics(self) -> dict[str, Any]:
         """What ``/diagnostics`` adds while a loop runs."""
