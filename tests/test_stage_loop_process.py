@@ -103,8 +103,14 @@ def test_a_stage_in_one_loop_process():
         # a fault from outside (x's watchdog) for the whole stage
         proc.call(LatchStageFault('x', 'displacement stream stopped'))
         assert _wait(lambda: remote_cores[1].fault and remote_loops[1].fault)
-        assert remote_loops[1].fault_reason == 'axis x: displacement stream stopped'
-        proc.call(ResetStageFault())
+        # one latch for both axes and their drivers: y's parts read the stage's reason,
+        # naming the axis and the part that latched it
+        assert remote_loops[1].fault_reason == \
+            'axis x: compensation: displacement stream stopped'
+        assert remote_cores[1].fault_reason == remote_loops[1].fault_reason
+        assert remote_loops[0].fault_reason == 'displacement stream stopped'
+        assert proc.call(ResetStageFault()) == \
+            'axis x: compensation: displacement stream stopped'
         proc.set_stage_setpoint([25e-6, 25e-6])
         assert _wait(lambda: all(c.voltage_v > 15.0 for c in remote_cores))
     finally:

@@ -36,6 +36,7 @@ from collections import deque
 from collections.abc import Callable, Sequence
 from typing import Any, Protocol
 
+from piezo_common.fault_latch import share_one_latch
 from piezo_common.flags import FAULT
 from piezo_common.timing import PeriodicSchedule
 
@@ -235,8 +236,10 @@ class FastLoop:
         self.enforce_fit = True
         self.overloaded = ''                 # the last window's overload, or ''
         self.overruns = 0                    # ticks after which min_idle was slept anyway
-        # per axis: core, controller, ring, this tick's reading and record, the faults
-        # latched at the last tick (``_one_fault``)
+        # one fault for the stage: every axis' driver core and controller hold one latch
+        # (a fault anywhere is every axis' at once; one reset clears it for all)
+        self.latch = share_one_latch(self._latch_parts())
+        # per axis: core, controller, ring, this tick's reading and record
         self._io = [_AxisIO(c, ctl, r, q) for c, ctl, r, q in zip(
             self.cores, self.controllers, self.rings, self.axis_learning_reports)]
         self.calibrated = threading.Event()  # the first CPU-share window has closed
@@ -430,14 +433,8 @@ class FastLoop:
         k = self.k
         self.k = k + 1                            # a failing step does not stall the index
         io = self._io
-        changed = False
         for a in io:
-            core = a.core
-            if (core.fault_reason != '') != a.core_latched or a.ctl.fault != a.ctl_latched:
-                changed = True                    # a fault latched or reset anywhere
-            a.sample = core.read_sample()
-        if changed:
-            self._one_fault()
+            a.sample = a.core.read_sample()
         for a in io:
             s = a.sample
             rec = a.rec = a.ctl.step(k, s.position_m, s.saturated) if s is not None else \
@@ -452,53 +449,26 @@ class FastLoop:
             if report is not None:
                 a.learning_reports.append(report)
 
-    def _one_fault(self) -> None:
-        """One fault for the stage (rare path: a fault latched or reset anywhere).
-
-        The driver and the controller of every axis are owners of the stage's one fault:
-        when one latches, every other latches too, the reason naming where it came from
-        ("driver: ..." / "compensation: ...", with "axis <name>: " first on a stage of
-        several axes): the DACs ramp to their safe voltages, the integrators freeze, no
-        learning update runs against a DAC no longer driven. A reset of any owner (its
-        node's ``~/reset_fault``) clears them all."""
-        n = len(self.cores)
-        owners: list[Any] = []
-        for core, ctl in zip(self.cores, self.controllers):
-            owners += [core, ctl]
-        was = [x for a in self._io for x in (a.core_latched, a.ctl_latched)]
-        now = [self._latched(o) for o in owners]
-        if any(w and not x for w, x in zip(was, now)) and any(now):
-            for o, x in zip(owners, now):         # one owner was reset: the whole stage
-                if x:
-                    o.reset_fault()
-        elif any(x and not w for w, x in zip(was, now)):
-            j = next(j for j, (w, x) in enumerate(zip(was, now)) if x and not w)
-            source = 'driver' if j % 2 == 0 else 'compensation'
-            prefix = f'axis {self.axes[j // 2]}: ' if n > 1 else ''
-            reason = f'{prefix}{source}: {owners[j].fault_reason}'
-            for o, x in zip(owners, now):
-                if not x:
-                    o.latch_fault(reason)
-        for a in self._io:
-            a.core_latched, a.ctl_latched = self._latched(a.core), self._latched(a.ctl)
-
-    @staticmethod
-    def _latched(owner: Any) -> bool:
-        return owner.fault_reason != '' if isinstance(owner, DriverCore) else bool(owner.fault)
+    def _latch_parts(self) -> list[tuple[Any, str]]:
+        """Each axis' core and controller with the names a stage reason gives them
+        ("driver: ..." on one axis, "axis x: driver: ..." on several)."""
+        parts: list[tuple[Any, str]] = []
+        for axis, core, ctl in zip(self.axes, self.cores, self.controllers):
+            prefix = f'axis {axis}: ' if len(self.cores) > 1 else ''
+            parts += [(core, f'{prefix}driver'), (ctl, f'{prefix}compensation')]
+        return parts
 
 
 class _AxisIO:
     """One axis of the loop: its core, controller and ring, and this tick's reading and
     step record (slots: the tick reads and writes them per axis without a dict)."""
 
-    __slots__ = ('core', 'ctl', 'ring', 'sample', 'rec', 'core_latched', 'ctl_latched',
-                 'learning_reports')
+    __slots__ = ('core', 'ctl', 'ring', 'sample', 'rec', 'learning_reports')
 
     def __init__(self, core: Any, ctl: Any, ring: SampleRing, reports: deque[Any]) -> None:
         self.core, self.ctl, self.ring = core, ctl, ring
         self.sample: Any = None
         self.rec: Any = None
-        self.core_latched = self.ctl_latched = False
         self.learning_reports = reports
 
 

@@ -24,7 +24,7 @@ from multiprocessing.connection import Connection
 from typing import Any
 
 from piezo_compensation.core.control_loop import ControlLoop, TrajectoryRun
-from piezo_compensation.core.stage_loop import StageLoop, first_own_reason
+from piezo_compensation.core.stage_loop import StageLoop
 from piezo_stage_driver.driver_core import ACTIVE, DriverCore
 
 from .fast_loop import FastLoop, _libc, pin_to_cpu, request_realtime
@@ -244,15 +244,9 @@ class _Server:
         self._the_stage().latch_fault(r.axis_name, r.reason)
 
     def _reset_stage_fault(self, r: ResetStageFault) -> str:
-        """Every axis' controller (the stage's reset) and driver: the reason the stage had,
-        its first axis' own reason named by the axis."""
-        stage = self._the_stage()
-        reason = stage.fault_reason or first_own_reason(
-            self.axes, [loop.fault_reason for loop in self.loops])
-        stage.reset_fault()
-        for core in self.cores:
-            core.reset_fault()
-        return reason
+        """The stage's one latch (every axis' driver and controller): the reason it had,
+        naming the axis and the part that latched it."""
+        return self._the_stage().reset_fault()
 
     def _loaded_modules(self, r: ReadLoadedModules) -> tuple[str, ...]:
         return tuple(p for p in r.packages if p in sys.modules)

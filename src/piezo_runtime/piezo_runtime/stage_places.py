@@ -71,8 +71,7 @@ class StageHere:
         return reason
 
     def fault_reason(self) -> str:
-        return first_own_reason(self.host.axes,
-                                [loop.fault_reason for loop in self.node.stage.loops])
+        return str(self.node.stage.fault_reason)     # the stage's one latch
 
 
 class StageInThread(StageHere):

@@ -15,6 +15,7 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 
+from piezo_common.fault_latch import FaultLatch
 from piezo_common.limits import OutputLimiter, VoltageLimits
 
 from .backends import Backend, BackendError, BackendHandover, handover, rebuild
@@ -109,7 +110,10 @@ class DriverCore:
         self.clock, self.sleep = clock, sleep
         self.ts = 1.0 / config.rate_hz
         self.state = UNCONFIGURED
-        self.fault_reason = ''
+        # the fault: this core's own latch, or a stage's that every part of it shares
+        # (``use_latch``; piezo_common.fault_latch)
+        self.latch = FaultLatch()
+        self.latch.join(self, 'driver')
         self.n = DriverCounters()
         self.limiter: OutputLimiter | None = None      # from configure on
         self._command_v: float | None = None
@@ -143,7 +147,8 @@ class DriverCore:
         backend rebuilt and still closed (``open()`` it where it is used)."""
         backend = rebuild(s.backend) if isinstance(s.backend, BackendHandover) else s.backend
         core = cls(s.config, backend, clock, sleep)
-        core.state, core.fault_reason = s.lifecycle, s.fault_reason
+        core.state = s.lifecycle
+        core.latch.restore(core, s.fault_reason)
         core.n = DriverCounters(**dict(s.counters))
         if s.limiter is not None:
             core.limiter = OutputLimiter(s.config.limits, core.ts, initial_v=s.limiter[0])
@@ -160,7 +165,18 @@ class DriverCore:
 
     @property
     def fault(self) -> bool:
-        return bool(self.fault_reason)
+        return self.latch.reason != ''
+
+    @property
+    def fault_reason(self) -> str:
+        """'' or why the stage is faulted, as this core reads it (its own words if it
+        latched the fault, else the stage's reason naming where it came from)."""
+        return self.latch.seen_by(self)
+
+    def use_latch(self, latch: FaultLatch, label: str) -> None:
+        """Hold ``latch`` (a stage's) from now on, named ``label`` in its reasons."""
+        latch.join(self, label)
+        self.latch = latch
 
     def configure(self) -> None:
         """Open the device and bring it to the safe voltage; raises BackendError on failure.
@@ -224,24 +240,27 @@ class DriverCore:
     def latch_fault(self, reason: str) -> bool:
         """Safe voltage until ``reset_fault``; True if this latched a new fault (the first
         reason stays)."""
-        if self.fault_reason:
-            return False
-        self.n.faults += 1
-        self.fault_reason = reason
-        return True
+        return self.latch.latch(self, reason)
 
     def reset_fault(self) -> str:
-        """Clear a latched fault. The output stays where the safe ramp left it until a
-        *new* command arrives: a command from before the fault is never replayed."""
+        """Clear the latched fault (the stage's, for every part that shares it). The
+        output stays where the safe ramp left it until a *new* command arrives: a command
+        from before the fault is never replayed. Returns the reason as this core read it."""
         reason = self.fault_reason
-        self.fault_reason = ''
+        self.latch.reset()
+        return reason
+
+    def fault_latched(self) -> None:
+        """The latch latched (this core or another part of the stage): counted here."""
+        self.n.faults += 1
+
+    def fault_cleared(self) -> None:
         self._command_v = self._last_command_s = None
         self._failed_in_row = self._bad_in_row = 0
-        return reason
 
     # ------------------------------------------------------------ per sample (hot path)
     def on_command(self, voltage_v: float, now_s: float) -> bool:
-        if self.state != ACTIVE or self.fault_reason:
+        if self.state != ACTIVE or self.latch.reason:
             self.n.ignored_commands += 1
             return False
         if not math.isfinite(voltage_v):
@@ -273,12 +292,12 @@ class DriverCore:
         safe ramp) through the limiter."""
         if self.state != ACTIVE:
             return
-        if (self._last_command_s is not None and not self.fault_reason
+        if (self._last_command_s is not None and not self.latch.reason
                 and now_s - self._last_command_s > self.cfg.watchdog_timeout_s):
             self.n.watchdog_trips += 1
             self.latch_fault('command watchdog: no command_voltage for '
                              f'{self.cfg.watchdog_timeout_s:g} s')
-        if self.fault_reason:
+        if self.latch.reason:
             target = self.cfg.safe_voltage_v
         elif self._command_v is None:
             target = self.voltage_v               # hold: armed by the first command

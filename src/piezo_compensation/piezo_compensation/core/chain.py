@@ -25,6 +25,7 @@ import math
 from dataclasses import dataclass, field, replace
 from typing import Any
 
+from piezo_common.fault_latch import FaultLatch
 from piezo_common.limits import OutputLimiter, VoltageLimits
 
 from .gain_trim import GainTrim, GainTrimParams
@@ -116,8 +117,10 @@ class CompensationChain:
         self.pi = PIController(*config.pi_gains(True), self.ts)
         self.limiter = OutputLimiter(config.limits, self.ts, initial_voltage_v)
         self._set_integral_bounds(config)
-        self.fault = False
-        self.fault_reason = ''
+        # the fault: this chain's own latch, or a stage's shared by every part of it
+        # (``use_latch``; piezo_common.fault_latch)
+        self.latch = FaultLatch()
+        self.latch.join(self, 'compensation')
         # Published per sample (ControllerState):
         self.reference_m = self.error_m = self.pi_output_m = self.notch_output_m = 0.0
         self.voltage_v = self.limiter.last_v
@@ -208,8 +211,8 @@ class CompensationChain:
         self.limiter.restore(s.limiter)
         (self.reference_m, self.error_m, self.pi_output_m, self.notch_output_m,
          self.voltage_v) = s.outputs
-        self.position_limited, self.fault_reason, self.fault = \
-            s.position_limited, s.fault_reason, s.fault
+        self.position_limited = s.position_limited
+        self.latch.restore(self, s.fault_reason if s.fault else '')
         self._ff_active, self._ff_last, self.inverse_clamped = \
             s.ff_active, s.ff_last_m, s.inverse_clamped
         self.trim.restore(s.gain_trim)
@@ -255,17 +258,35 @@ class CompensationChain:
             return 'the reference was clamped to the position limits'
         return ''
 
-    def latch_fault(self, reason: str) -> None:
-        """Safe state: integrator frozen, output ramps to the safe voltage."""
-        if not self.fault:
-            self.fault = True
-            self.fault_reason = reason
-        self.pi.frozen = True
+    @property
+    def fault(self) -> bool:
+        return self.latch.reason != ''
+
+    @property
+    def fault_reason(self) -> str:
+        """'' or why the stage is faulted, as this chain reads it (its own words if it
+        latched the fault, else the stage's reason naming where it came from)."""
+        return self.latch.seen_by(self)
+
+    def use_latch(self, latch: FaultLatch, label: str) -> None:
+        """Hold ``latch`` (a stage's) from now on, named ``label`` in its reasons."""
+        latch.join(self, label)
+        self.latch = latch
+
+    def latch_fault(self, reason: str) -> bool:
+        """Safe state: integrator frozen, output ramps to the safe voltage. True if this
+        latched a new fault (the first reason stays)."""
+        return self.latch.latch(self, reason)
 
     def reset_fault(self) -> None:
-        """Explicit reset: back to control from the present output, integrator cleared."""
-        self.fault = False
-        self.fault_reason = ''
+        """Explicit reset (of the stage's fault, for every part that shares it)."""
+        self.latch.reset()
+
+    def fault_latched(self) -> None:
+        self.pi.frozen = True
+
+    def fault_cleared(self) -> None:
+        """Back to control from the present output, integrator cleared."""
         self.pi.frozen = False
         self.pi.reset(0.0)
         self.inverse.reset()
@@ -288,7 +309,7 @@ class CompensationChain:
 
     def step_voltage(self, voltage_v: float, measured_m: float) -> float:
         """Open-loop voltage sample (identification runs): only the last stage acts."""
-        if self.fault:
+        if self.latch.reason:
             voltage_v = self.config.safe_voltage_v
         self.reference_m = self.error_m = self.pi_output_m = self.notch_output_m = 0.0
         self.position_limited = False
@@ -352,7 +373,7 @@ class CompensationChain:
             # rejects such samples before they get here; this is the last line).
             self.voltage_v = lim.step(self.voltage_v)
             return self.voltage_v
-        if self.fault:
+        if self.latch.reason:
             self.voltage_v = lim.step(c.safe_voltage_v)
             return self.voltage_v
         r = self._within_position_limits(c, reference_m) + correction_m

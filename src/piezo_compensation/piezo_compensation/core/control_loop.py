@@ -17,6 +17,7 @@ import math
 from . import feedforward, loop_state
 from .chain import CompensationChain
 from .learning import LearningStore, PeriodReport
+from .loop_faults import LoopFaults
 from .loop_runs import PreparedRun, TrajectoryRun, TrajectorySpec, prepare_run
 from .loop_settings import LoopSettings, SettingsMailbox
 from .run_scheduler import RunScheduler
@@ -29,7 +30,7 @@ __all__ = ['ControlLoop', 'LoopCounters', 'LoopSettings', 'PreparedRun', 'StepRe
            'TrajectoryRun', 'TrajectorySpec', 'prepare_run']
 
 
-class ControlLoop:
+class ControlLoop(LoopFaults):
     """The compensation node's controller without ROS (see the module docstring).
 
     ``lockstep`` True: a repeated sample index is a duplicate and is not stepped again (the
@@ -44,6 +45,7 @@ class ControlLoop:
         self.chain = CompensationChain(settings.chain)
         self.supervisor = LoopSupervisor(settings.supervision, self.ts)
         self.counters = LoopCounters()
+        self.chain.latch.join(self, 'compensation')   # the chain's latch: hooks below
         self.record = StepRecord()
         self.setpoint_m = 0.0
         self.runs = RunScheduler()
@@ -129,34 +131,11 @@ class ControlLoop:
         run that ended leaves its best table in ``learning_store``."""
         return self.runs.service(self.last_k, self.rate_hz)
 
-    def latch_fault(self, reason: str) -> bool:
-        """Safe state until ``reset_fault``; True if this latched a new fault."""
-        new = not self.chain.fault
-        if new:
-            self.counters.faults += 1
-        self.chain.latch_fault(reason)
-        return new
-
     def restart_stream(self) -> None:
         """The sample source starts counting from 0 again on purpose (the driver's fast
         loop, activated anew): not the 'stream restarted' fault of a source that restarted
         behind the controller's back."""
         self.last_k = -1
-
-    def reset_fault(self) -> str:
-        """Clear a latched fault; returns the reason it had ('' if none)."""
-        reason = self.chain.fault_reason
-        self.chain.reset_fault()
-        self.supervisor.reset()
-        return reason
-
-    @property
-    def fault(self) -> bool:
-        return self.chain.fault
-
-    @property
-    def fault_reason(self) -> str:
-        return self.chain.fault_reason
 
     @property
     def gain_trim(self) -> float:
@@ -287,7 +266,7 @@ class ControlLoop:
     def _count_and_supervise(self, run: TrajectoryRun | None) -> None:
         chain = self.chain
         if (run is None or not run.open_loop) and chain.config.feedback_enabled \
-                and not chain.fault:
+                and not chain.latch.reason:
             reason = self.supervisor.loop(chain.error_m, chain.limiter.slew_limited)
             if reason:
                 self._fault(reason)

@@ -7,16 +7,15 @@ x of one vector with y of the other), and a fault on one axis must stop every ax
 other axes' controllers would otherwise go on driving a stage whose one axis is ramping
 down, and a scan would carry on with a hole in it.
 
-- ``step(k, measured_m, saturated)``: every axis' loop with the same ``k``; then, if any
-  axis latched a fault in this step, every other axis latches it too, its reason naming
-  the axis it came from ("axis y: ..."). An axis latched this way computes its output for
-  this sample as before and ramps from the next one (one sample later than the axis that
-  faulted: the step of an axis cannot see the steps after it).
+- ``step(k, measured_m, saturated)``: every axis' loop with the same ``k``. The axes hold
+  one fault latch (``piezo_common.fault_latch``): a fault one axis latches is every axis'
+  at once, its reason naming the axis it came from ("axis y: ..."). An axis stepped
+  before the one that faulted ramps from the next sample, one after it from this one.
 - ``set_setpoints({axis: m})``: all or nothing; checked for every axis first.
 - ``start(StageRun)``: every axis' run queued at the same next sample index.
 - ``reset_fault()``: one reset for the stage; every axis resumes.
 
-The per-sample cost is the axes' steps plus one check of their fault flags (``step``).
+The per-sample cost is the axes' steps (the shared latch costs nothing per sample).
 """
 
 import math
@@ -25,6 +24,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy import ndarray
+from piezo_common.fault_latch import FaultLatch, share_one_latch
 
 from .control_loop import ControlLoop, PreparedRun, StepRecord, TrajectorySpec, prepare_run
 from .coupling import CouplingModel, decoupled_references
@@ -65,12 +65,13 @@ def setpoint_vector(axes: Sequence[str], positions_m: Mapping[str, float]
 
 
 def first_own_reason(axes: tuple[str, ...], reasons: list[str]) -> str:
-    """The stage's fault from its axes' reasons: the first axis whose own reason (not one
-    spread from another axis, "axis ...") is latched, named by the axis; '' if none."""
-    for a, r in zip(axes, reasons):
-        if r and not r.startswith('axis '):
-            return f'axis {a}: {r}'
-    return next((r for r in reasons if r), '')
+    """The stage's fault from its axes' reasons as each reads it. On one latch every part
+    but the one that latched reads the stage's reason ("axis a: ..."): the first such;
+    else (one axis' view alone) the first own reason, named by its axis; '' if none."""
+    named = next((r for r in reasons if r.startswith('axis ')), '')
+    if named:
+        return named
+    return next((f'axis {a}: {r}' for a, r in zip(axes, reasons) if r), '')
 
 
 @dataclass(frozen=True)
@@ -107,8 +108,33 @@ class StageLoop:
         self.loops = list(loops)
         self.rate_hz = loops[0].rate_hz
         self.records: list[StepRecord | None] = [None] * len(loops)
-        self.fault_reason = ''           # the stage's one fault: '' or "axis a: reason"
-        self.faults = 0
+        # one latch for every axis: the loops' own if they hold one already (a fast loop
+        # of the stage joined them and their drivers, or this is another view of a stage,
+        # ``StageNode.planner``), else a new one naming each axis. Stand-ins of loops that
+        # run in a loop process have no latch here: theirs is there.
+        latches = [getattr(loop, 'latch', None) for loop in self.loops]
+        self._local = all(isinstance(x, FaultLatch) for x in latches)
+        first = latches[0]
+        if isinstance(first, FaultLatch) and self._local and \
+                (not first.shared or any(x is not first for x in latches)):
+            share_one_latch([(loop, f'axis {a}') for a, loop in zip(self.axes, self.loops)])
+
+    @property
+    def latch(self) -> FaultLatch:
+        """The stage's one fault (read from the loops: a fast loop may join them anew)."""
+        return self.loops[0].latch
+
+    @property
+    def fault_reason(self) -> str:
+        """'' or the stage's fault: "axis a: reason" (a fast loop's: "axis a: driver: ...";
+        over stand-ins, the first axis' own reason as the loop process reports it)."""
+        if not self._local:
+            return first_own_reason(self.axes, [loop.fault_reason for loop in self.loops])
+        return self.latch.stage_reason
+
+    @property
+    def faults(self) -> int:
+        return self.latch.latches
 
     def loop(self, axis: str) -> ControlLoop:
         return self.loops[self._index(axis)]
@@ -126,24 +152,9 @@ class StageLoop:
         """Sample ``k`` of every axis; the records in axis order (valid until the next
         step; None for an axis that saw ``k`` already, lockstep)."""
         recs = self.records
-        any_fault = False
         for i, loop in enumerate(self.loops):
-            rec = loop.step(k, measured_m[i], saturated[i])
-            recs[i] = rec
-            if loop.chain.fault:
-                any_fault = True
-        if any_fault and not self.fault_reason:
-            self._spread_fault()
+            recs[i] = loop.step(k, measured_m[i], saturated[i])
         return recs
-
-    def _spread_fault(self) -> None:
-        """The first axis with a fault names the stage's; every other axis latches it."""
-        first = next(i for i, loop in enumerate(self.loops) if loop.chain.fault)
-        self.fault_reason = f'axis {self.axes[first]}: {self.loops[first].fault_reason}'
-        self.faults += 1
-        for i, loop in enumerate(self.loops):
-            if i != first and not loop.chain.fault:
-                loop.latch_fault(self.fault_reason)
 
     # ------------------------------------------------------------ between samples
     @property
@@ -153,16 +164,14 @@ class StageLoop:
     def latch_fault(self, axis: str, reason: str) -> None:
         """A fault from outside (an axis' DAC, its stream watchdog): the whole stage."""
         self.loops[self._index(axis)].latch_fault(reason)
-        if not self.fault_reason:
-            self._spread_fault()
 
     def reset_fault(self) -> str:
         """One reset for the stage; returns the reason it had ('' if none)."""
-        reason = self.fault_reason
-        for loop in self.loops:
-            loop.reset_fault()
-        self.fault_reason = ''
-        return reason
+        if not self._local:
+            reason = self.fault_reason
+            self.loops[0].reset_fault()            # the loop process' one latch: all axes
+            return reason
+        return self.latch.reset()
 
     def set_setpoints(self, positions_m: Mapping[str, float]) -> str:
         """Every axis' setpoint for the next sample, or none: '' or why not. Every axis

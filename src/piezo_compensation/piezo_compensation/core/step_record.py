@@ -45,8 +45,11 @@ class StepRecord:
         self.voltage_saturated = lim.saturated_high or lim.saturated_low
         self.slew_limited = lim.slew_limited
         self.position_limited = chain.position_limited
-        self.fault = chain.fault
-        self.fault_reason = chain.fault_reason
+        latch = chain.latch                # the stage's fault as the chain reads it
+        reason = latch.reason
+        self.fault = reason != ''
+        self.fault_reason = reason if not reason or latch.origin is chain else \
+            latch.stage_reason
 
     def flags(self) -> int:
         """The booleans as ``FLAG_BITS`` (what a batch message carries per sample)."""
