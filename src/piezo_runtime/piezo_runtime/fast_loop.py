@@ -79,7 +79,7 @@ class SampleRing:
     def __init__(self, size: int = 1 << 16, buffer: Any = None) -> None:
         self.size = size
         buf = memoryview(bytearray(self.nbytes(size)) if buffer is None else buffer)
-        self._written = buf[:8].cast('q')
+        self.count = buf[:8].cast('q')     # ``written`` as a one-element view (the loop's)
         self.cols: dict[str, Any] = {}      # typed memoryviews, one per column
         offset = 8
         for f, t in RING_FIELDS.items():
@@ -93,11 +93,11 @@ class SampleRing:
 
     @property
     def written(self) -> int:
-        return self._written[0]
+        return self.count[0]
 
     @written.setter
     def written(self, n: int) -> None:
-        self._written[0] = n
+        self.count[0] = n
 
     def read(self, start: int, max_count: int) -> tuple[int, int, dict[str, array]]:
         """Columns of samples [first, first + n) with first >= start, as typed arrays (a
@@ -463,10 +463,14 @@ class _AxisIO:
     """One axis of the loop: its core, controller and ring, and this tick's reading and
     step record (slots: the tick reads and writes them per axis without a dict)."""
 
-    __slots__ = ('core', 'ctl', 'ring', 'sample', 'rec', 'learning_reports')
+    __slots__ = ('core', 'ctl', 'ring', 'sample', 'rec', 'learning_reports', 'cols', 'count',
+                 'size')
 
     def __init__(self, core: Any, ctl: Any, ring: SampleRing, reports: deque[Any]) -> None:
         self.core, self.ctl, self.ring = core, ctl, ring
+        # the ring's columns in RING_FIELDS order and its count, for ``_record``
+        self.cols = tuple(ring.cols[f] for f in RING_FIELDS)
+        self.count, self.size = ring.count, ring.size
         self.sample: Any = None
         self.rec: Any = None
         self.learning_reports = reports
@@ -474,29 +478,32 @@ class _AxisIO:
 
 def _record(a: _AxisIO, now: float) -> None:
     """Axis ``a``'s sample into its ring: this tick's reading (None: rejected, NaN
-    recorded) and step record (None: no step)."""
-    core, ring, s, rec = a.core, a.ring, a.sample, a.rec
-    i = ring.written % ring.size
-    c = ring.cols
-    c['t_s'][i] = now
+    recorded) and step record (None: no step). The columns come unpacked from a tuple
+    made once (``_AxisIO.cols``): twelve dict lookups a tick per axis were a third of it."""
+    core, s, rec, count = a.core, a.sample, a.rec, a.count
+    n = count[0]
+    i = n % a.size
+    t, pos, adc, sat, volt, ref, err, learned, pi_out, notch_out, run_id, flags = a.cols
+    t[i] = now
     if s is not None:
-        c['position_m'][i] = s.position_m
-        c['adc_v'][i] = s.adc_v
-        c['adc_saturated'][i] = 1 if s.saturated else 0
+        pos[i] = s.position_m
+        adc[i] = s.adc_v
+        sat[i] = 1 if s.saturated else 0
     else:
-        c['position_m'][i] = c['adc_v'][i] = math.nan
-        c['adc_saturated'][i] = 0
-    c['voltage_v'][i] = core.voltage_v
+        pos[i] = adc[i] = math.nan
+        sat[i] = 0
+    lim = core.limiter
+    volt[i] = lim.last_v if lim is not None else math.nan
+    fault = FAULT if core.latch.reason else 0
     if rec is not None:
-        c['reference_m'][i] = rec.reference_m
-        c['error_m'][i] = rec.error_m
-        c['learned_m'][i] = rec.learned_m
-        c['pi_output_m'][i] = rec.pi_output_m
-        c['notch_output_m'][i] = rec.notch_output_m
-        c['run_id'][i] = rec.run_id
-        c['flags'][i] = rec.flags() | (FAULT if core.fault else 0)
+        ref[i] = rec.reference_m
+        err[i] = rec.error_m
+        learned[i] = rec.learned_m
+        pi_out[i] = rec.pi_output_m
+        notch_out[i] = rec.notch_output_m
+        run_id[i] = rec.run_id
+        flags[i] = rec.flags() | fault
     else:
-        for f in ('reference_m', 'error_m', 'learned_m', 'pi_output_m', 'notch_output_m'):
-            c[f][i] = math.nan
-        c['flags'][i] = FAULT if core.fault else 0
-    ring.written += 1
+        ref[i] = err[i] = learned[i] = pi_out[i] = notch_out[i] = math.nan
+        flags[i] = fault
+    count[0] = n + 1                     # published last: the reader reads below it
