@@ -2,8 +2,8 @@
 # shared or under the axis' name; the coupling rows are the axis that sees the motion.
 /**/sim:
   ros__parameters:
-    axes: ['x', 'y']
-    rate_hz: 20000.0
+    axes: ['x', 'y']                     # the stage's axes, one plant each (quoted: YAML reads y as a bool)
+    rate_hz: 20000.0                     # [Hz] must equal the compensation's
     x.seed: 1                            # sensor noise seed of x
     y.seed: 2                            # sensor noise seed of y
     y.vibration.frequency_scale: 0.8     # y carries x: its modes 20 % lower (main one 1502 Hz)
