@@ -49,6 +49,8 @@ class OfflineStage:
         for i in range(n):
             out = self._y
             rec = loop.step(self.k, out.position_m, out.adc_saturated)
+            if rec is None:
+                raise RuntimeError('a sample stepped twice offline')
             idx[i], ref[i], meas[i], volt[i] = self.k, rec.reference_m, rec.measured_m, \
                 rec.voltage_v
             fault[i] = rec.fault
@@ -70,11 +72,15 @@ class OfflineStage:
         return rec
 
 
-def run_closed_loop(plant: PiezoStagePlant, loop: ControlLoop, references_m=None,
-                    voltages_v=None, initial_v: float = 0.0) -> OfflineRecord:
+def run_closed_loop(plant: PiezoStagePlant, loop: ControlLoop,
+                    references_m: Sequence[float] | np.ndarray | None = None,
+                    voltages_v: Sequence[float] | np.ndarray | None = None,
+                    initial_v: float = 0.0) -> OfflineRecord:
     """A table run from a fresh start: ``references_m`` closed loop (or open loop, as the
     loop's settings say), ``voltages_v`` an open-loop voltage table."""
     table = voltages_v if voltages_v is not None else references_m
+    if table is None:
+        raise ValueError('run_closed_loop needs references_m or voltages_v')
     spec = TrajectorySpec('table', samples=tuple(float(x) for x in table),
                           open_loop_voltage=voltages_v is not None)
     return OfflineStage(plant, loop, initial_v).run_trajectory(spec)
@@ -118,10 +124,10 @@ class OfflineStageOfAxes:
                 volts[a] = rec.voltage_v
             self._y = plant.step(volts)
             self.k += 1
-            for a, loop in zip(axes, stage.loops):
+            for axis, loop in zip(axes, stage.loops):
                 report = loop.service_learning()
                 if report is not None:
-                    self.learning_reports[a].append(report)
+                    self.learning_reports[axis].append(report)
         return {a: OfflineRecord(c[0].astype(np.int64), c[1], c[2], c[3], c[4], fault[j])
                 for j, (a, c) in enumerate(zip(axes, cols))}
 

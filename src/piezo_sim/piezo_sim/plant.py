@@ -19,20 +19,28 @@ at once) and advances every state to t_{k+1}. Streaming equals batch: ``run`` is
 """
 
 import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from operator import mul
+from typing import Any
 
 import numpy as np
 
+# (A, B, C, D) of the discretised vibration model, as nested tuples
+VibrationMatrices = tuple[tuple[tuple[float, ...], ...], tuple[float, ...], tuple[float, ...],
+                          float]
 
-def paper_vibration_zpk():
+
+def paper_vibration_zpk() -> tuple[list[complex], list[complex], float]:
     """Eq. 8 zeros and poles [rad/s] and printed gain."""
     zeros = [121400.0, 10555 + 4222j, 10555 - 4222j, -547.5 + 12510j, -547.5 - 12510j]
     poles = [-62080.0, -8500 + 5749j, -8500 - 5749j, -502.5 + 11792j, -502.5 - 11792j]
     return zeros, poles, -0.017996
 
 
-def linear_dynamics(creep_a, creep_g, creep_norm, a, b, c, d):
+def linear_dynamics(creep_a: Sequence[float], creep_g: Sequence[float], creep_norm: float,
+                    a: Sequence[Sequence[float]], b: Sequence[float], c: Sequence[float],
+                    d: float) -> Callable[[float, list[float], list[float]], float]:
     """The plant's linear part as one function ``f(h, creep, x) -> y`` with every
     coefficient written into its code: creep input w = (h + sum g_i creep_i) * norm,
     output y = D w + C x, then creep_i <- a_i creep_i + (1 - a_i) h and x <- A x + B w (both
@@ -57,9 +65,10 @@ def linear_dynamics(creep_a, creep_g, creep_norm, a, b, c, d):
         targets = ', '.join(f'x[{i}]' for i in range(n))
         lines.append(f'{targets}, = ({", ".join(rows)},)')
     body = ''.join(f'    {line}\n' for line in lines)
-    namespace: dict = {}
+    namespace: dict[str, Any] = {}
     exec(f'def linear(h, cr, x):\n{body}    return y\n', namespace)  # noqa: S102
-    return namespace['linear']
+    linear: Callable[[float, list[float], list[float]], float] = namespace['linear']
+    return linear
 
 
 @dataclass(frozen=True)
@@ -77,12 +86,12 @@ class PlantParams:
     hysteresis_quadratic: float = 0.28
     stroke_m: float = 75e-6
     # creep
-    creep_time_constants_s: tuple = (0.1, 1.0, 10.0)
-    creep_gains: tuple = (0.007, 0.007, 0.007)
+    creep_time_constants_s: tuple[float, ...] = (0.1, 1.0, 10.0)
+    creep_gains: tuple[float, ...] = (0.007, 0.007, 0.007)
     # vibration
     vibration_enabled: bool = True
-    vibration_zeros: tuple = tuple(paper_vibration_zpk()[0])
-    vibration_poles: tuple = tuple(paper_vibration_zpk()[1])
+    vibration_zeros: tuple[complex, ...] = tuple(paper_vibration_zpk()[0])
+    vibration_poles: tuple[complex, ...] = tuple(paper_vibration_zpk()[1])
     vibration_gain_scale: float = 1.0
     vibration_frequency_scale: float = 1.0
     # sensor and ADC
@@ -109,8 +118,15 @@ class PiezoStagePlant:
     # plant). 256, not 4096: inside the driver's 10 kHz loop (backend sim) drawing 4096 took
     # ~150 us, a missed tick every 0.4 s; the generator's stream is the same either way.
     NOISE_BLOCK = 256
+    # the state (``reset``, ``restore``)
+    _play: list[float]
+    _creep: list[float]
+    _x: list[float]
+    _rng: np.random.Generator
+    _noise: list[float]
 
-    def __init__(self, params=PlantParams(), vibration_discrete=None):
+    def __init__(self, params: PlantParams = PlantParams(),
+                 vibration_discrete: VibrationMatrices | None = None) -> None:
         """``vibration_discrete``: (A, B, C, D) of ``discrete_vibration()`` for these
         parameters, given when the plant is rebuilt elsewhere (the driver's loop process),
         where scipy, which discretises it, must not be loaded."""
@@ -118,11 +134,11 @@ class PiezoStagePlant:
         self._build(vibration_discrete)
         self.reset()
 
-    def discrete_vibration(self):
+    def discrete_vibration(self) -> VibrationMatrices:
         """(A, B, C, D) of the vibration model at the plant's rate, as nested tuples."""
         return (tuple(tuple(row) for row in self._A), tuple(self._B), tuple(self._C), self._D)
 
-    def _build(self, vibration_discrete=None):
+    def _build(self, vibration_discrete: VibrationMatrices | None = None) -> None:
         p = self.p
         n = p.hysteresis_operators
         self._r = [p.hysteresis_threshold_max * j / (n - 1) for j in range(n)]
@@ -165,7 +181,7 @@ class PiezoStagePlant:
             self._A, self._B, self._C, self._D = [], [], [], 1.0
         self._linear = self._make_linear()
 
-    def __getstate__(self):
+    def __getstate__(self) -> dict[str, Any]:
         """Pickled without its generated step function (``linear_dynamics``: made by exec,
         it pickles by no name), which ``__setstate__`` makes again: a simulated stage
         handed whole to a loop process (``DriverCore.snapshot(whole_backend=True)``)."""
@@ -173,15 +189,15 @@ class PiezoStagePlant:
         d.pop('_linear', None)
         return d
 
-    def __setstate__(self, d):
+    def __setstate__(self, d: dict[str, Any]) -> None:
         self.__dict__.update(d)
         self._linear = self._make_linear()
 
-    def _make_linear(self):
+    def _make_linear(self) -> Callable[[float, list[float], list[float]], float]:
         return linear_dynamics(self._creep_a, self._creep_g, self._creep_norm, self._A,
                                self._B, self._C, self._D)
 
-    def state(self):
+    def state(self) -> tuple[Any, ...]:
         """What the next samples depend on beyond the parameters, as plain data: the play
         operators, the creep and vibration states, the noise generator and its block. The
         driver's loop process rebuilds the sim backend from its parameters and this
@@ -190,7 +206,7 @@ class PiezoStagePlant:
                 self._rng.bit_generator.state, tuple(self._noise), self._noise_i, self.k,
                 getattr(self, 'true_position_m', 0.0))
 
-    def restore(self, state):
+    def restore(self, state: tuple[Any, ...]) -> None:
         """The state of ``state()`` on a plant of the same parameters."""
         play, creep, x, rng, noise, self._noise_i, self.k, self.true_position_m = state
         if (len(play), len(creep), len(x)) != (len(self._play), len(self._creep), len(self._x)):
@@ -199,15 +215,15 @@ class PiezoStagePlant:
             list(play), list(creep), list(x), list(noise)
         self._rng.bit_generator.state = rng
 
-    def _hysteresis_major_top(self):
+    def _hysteresis_major_top(self) -> float:
         # Output of the hysteresis core at full input after a monotonic rise from 0.
         return self._shape(sum(w * max(1.0 - r, 0.0) for w, r in zip(self._w, self._r)))
 
-    def _shape(self, s):
+    def _shape(self, s: float) -> float:
         q = self.p.hysteresis_quadratic
         return (1.0 - q) * s + q * s * s
 
-    def reset(self):
+    def reset(self) -> None:
         self._play = [0.0] * len(self._r)
         self._creep = [0.0] * len(self._creep_a)
         self._x = [0.0] * len(self._B)
@@ -216,7 +232,7 @@ class PiezoStagePlant:
         self._noise_i = 0
         self.k = 0
 
-    def piezo_voltage(self, command_v):
+    def piezo_voltage(self, command_v: float) -> float:
         """DAC quantisation of command/gain, then the amplifier's gain and clamp."""
         gain = self._amp_gain
         dac_v = command_v / gain
@@ -228,7 +244,7 @@ class PiezoStagePlant:
         vmax = self._vmax
         return 0.0 if v < 0.0 else vmax if v > vmax else v
 
-    def hysteresis(self, piezo_v):
+    def hysteresis(self, piezo_v: float) -> float:
         """Static (rate-independent) part: piezo voltage -> displacement [m].
 
         The play operators' states z_j form a curve over the sorted thresholds r_j whose
@@ -256,7 +272,7 @@ class PiezoStagePlant:
         q = self._q
         return self._stroke * ((1.0 - q) * s + q * s * s) / self._hyst_norm
 
-    def step(self, command_v):
+    def step(self, command_v: float) -> PlantOutput:
         """Command in force from t_k -> measured sample at t_k; advance to t_{k+1}.
 
         The per-sample path of the driver's loop (backend ``sim``) at up to 20 kHz: plain
@@ -265,14 +281,14 @@ class PiezoStagePlant:
         v = self.piezo_voltage(command_v)
         return self.sense(self._linear(self.hysteresis(v), self._creep, self._x), v)
 
-    def move(self, command_v):
+    def move(self, command_v: float) -> tuple[float, float]:
         """The mechanics alone: (displacement [m] at t_k, piezo voltage [V]); advances the
         states as ``step`` does but takes no sensor sample. A stage of several axes
         (``stage_plant``) adds the cross-coupling between ``move`` and ``sense``."""
         v = self.piezo_voltage(command_v)
         return self._linear(self.hysteresis(v), self._creep, self._x), v
 
-    def sense(self, y, piezo_v):
+    def sense(self, y: float, piezo_v: float) -> PlantOutput:
         """The strain gauge and ADC on displacement ``y`` [m]: the measured sample."""
         self.true_position_m = y
         i = self._noise_i
@@ -290,7 +306,7 @@ class PiezoStagePlant:
         self.k += 1
         return PlantOutput(meas_v * self._sensor_gain, meas_v, saturated, piezo_v)
 
-    def run(self, commands_v):
+    def run(self, commands_v: Sequence[float] | np.ndarray) -> np.ndarray:
         """Batch: measured positions [m] for a whole command array (a loop of step)."""
         return np.array([self.step(float(c)).position_m for c in commands_v])
 

@@ -16,6 +16,8 @@ held, a stand-in for the hardware driver.
 
 import math
 import time
+from collections.abc import Mapping
+from typing import Any
 
 import rclpy
 from builtin_interfaces.msg import Time
@@ -29,7 +31,7 @@ from rosgraph_msgs.msg import Clock
 
 from piezo_interfaces.msg import CommandVoltage, Displacement
 
-from .plant import PiezoStagePlant, PlantParams
+from .plant import PiezoStagePlant, PlantOutput, PlantParams
 
 _P = PlantParams()
 PARAMS = (
@@ -76,7 +78,7 @@ class SimFaultHooks:
         self.pin_adc_samples = 0
 
 
-def plant_params_from(values):
+def plant_params_from(values: Mapping[str, Any]) -> PlantParams:
     return PlantParams(
         rate_hz=float(values['rate_hz']), dac_bits=int(values['dac.bits']),
         dac_full_scale_v=values['dac.full_scale_v'], amplifier_gain=values['amplifier.gain'],
@@ -95,12 +97,14 @@ def plant_params_from(values):
 
 
 class SimNode(Node):
-    def __init__(self, **kwargs):
+    def __init__(self, **kwargs: Any) -> None:
         super().__init__('sim', **kwargs)
-        self.values = {n: declare(self, n, d, desc, read_only=True) for n, d, desc in PARAMS}
+        # parameter values by name (their types are the declarations' in PARAMS)
+        self.values: dict[str, Any] = {n: declare(self, n, d, desc, read_only=True)
+                                       for n, d, desc in PARAMS}
         self.plant = PiezoStagePlant(plant_params_from(self.values))
         accept_numbers_given_as_text(self)
-        self.rate_hz = self.values['rate_hz']
+        self.rate_hz = float(self.values['rate_hz'])
         self._clock_every = max(1, int(self.values['clock.publish_every_samples']))
         if self.get_parameter('use_sim_time').value:
             # The sim owns /clock: following its own clock would only add a callback per
@@ -125,7 +129,7 @@ class SimNode(Node):
         self._dropped = False
         self._late_sample = -1
         self._started = False
-        self._waiting_since = None
+        self._waiting_since = time.monotonic()   # since the last sample went out
         self._msg = Displacement()
         self.faults = SimFaultHooks()
         self._clock_msg = Clock()
@@ -143,12 +147,12 @@ class SimNode(Node):
         """Stepping: free-running, or in lockstep once its peers were discovered."""
         return self._started
 
-    def _stamp(self, k):
+    def _stamp(self, k: int) -> Time:
         ns = int(round(k * 1e9 / self.rate_hz))
         t = Time(sec=ns // 10**9, nanosec=ns % 10**9)
         return t
 
-    def _publish_sample(self, out):
+    def _publish_sample(self, out: PlantOutput) -> None:
         stamp = self._stamp(self.k - 1)
         if self.pub_clock is not None and (self.k - 1) % self._clock_every == 0:
             self._clock_msg.clock = stamp
@@ -169,7 +173,7 @@ class SimNode(Node):
             self.pub_disp.publish(m)
         self._waiting_since = time.monotonic()
 
-    def _accept(self, v):
+    def _accept(self, v: float) -> float:
         if not math.isfinite(v):
             self.rejected_commands += 1
             return self.command_v
@@ -177,13 +181,13 @@ class SimNode(Node):
             self.clamped_commands += 1          # the amplifier clamps it, as a real one does
         return v
 
-    def _advance(self):
+    def _advance(self) -> None:
         # plant.step(command in force from t_k) -> sample at t_k; self.k counts samples out
         out = self.plant.step(self.command_v)
         self.k += 1
         self._publish_sample(out)
 
-    def _on_command(self, msg):
+    def _on_command(self, msg: CommandVoltage) -> None:
         v = self._accept(msg.voltage_v)
         if not self.lockstep:
             self.command_v = v
@@ -197,7 +201,7 @@ class SimNode(Node):
             self.peer_lost = ''
         self._advance()
 
-    def _on_lockstep_supervisor(self):
+    def _on_lockstep_supervisor(self) -> None:
         now = time.monotonic()
         if not self._started:
             if self.values['lockstep.wait_for_peers'] and (
@@ -235,10 +239,10 @@ class SimNode(Node):
                 f'{now - self._waiting_since:.1f} s; waiting for the compensation node '
                 '(it is alive)', throttle_duration_sec=5.0)
 
-    def _on_free_run(self):
+    def _on_free_run(self) -> None:
         self._advance()
 
-    def _publish_diagnostics(self):
+    def _publish_diagnostics(self) -> None:
         rate = self._rate.rate(time.monotonic(), self.k)
         ok = self.missed_commands == 0 and not self.peer_lost
         self.pub_diag.publish(diagnostic_array(
@@ -252,7 +256,7 @@ class SimNode(Node):
              'incompatible_qos_events': self.qos_watch.events}))
 
 
-def main(args=None):
+def main(args: list[str] | None = None) -> None:
     run_node(SimNode, 'sim', args)
 
 

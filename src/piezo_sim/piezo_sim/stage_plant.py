@@ -165,7 +165,7 @@ def stage_params_from_values(values: Mapping[str, Any]) -> StageParams:
 
 
 def _plant(rate_hz: float, fields: dict[str, Any]) -> PlantParams:
-    typed = {k: int(v) if k in _INT_FIELDS else tuple(float(x) for x in v)
+    typed: dict[str, Any] = {k: int(v) if k in _INT_FIELDS else tuple(float(x) for x in v)
              if k in _TUPLE_FIELDS else v if isinstance(v, bool) else float(v)
              for k, v in fields.items()}
     return dataclasses.replace(PlantParams(rate_hz=rate_hz), **typed)

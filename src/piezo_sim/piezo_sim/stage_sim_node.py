@@ -16,6 +16,8 @@ motion). ``config/xy_stage_sim.yaml`` is a two-axis stage.
 """
 
 import time
+from collections.abc import Callable
+from typing import Any
 
 import rclpy
 from builtin_interfaces.msg import Time
@@ -38,16 +40,16 @@ RUN_PARAMS = ('rate_hz', 'lockstep.command_timeout_s', 'lockstep.wait_for_peers'
 
 
 class StageSimNode(Node):
-    def __init__(self, **kwargs: object) -> None:
+    def __init__(self, **kwargs: Any) -> None:
         super().__init__('sim', **kwargs)
         axes = self.declare_parameter(
             'axes', ['x', 'y'], ParameterDescriptor(
                 description='names of the stage axes, 1 to 3 (topics <axis>/...)',
                 type=ParameterType.PARAMETER_STRING_ARRAY, read_only=True)).value
         by_name = {n: (d, desc) for n, d, desc in PARAMS}
-        values = {n: declare(self, n, by_name[n][0], by_name[n][1], True)
+        values: dict[str, Any] = {n: declare(self, n, by_name[n][0], by_name[n][1], True)
                   for n in RUN_PARAMS}
-        plant_values = {}
+        plant_values: dict[str, Any] = {}
         for name in PLANT_VALUE_FIELDS:
             default, desc = by_name[name]
             shared = declare(self, name, default, desc, True)
@@ -68,14 +70,14 @@ class StageSimNode(Node):
         if self.get_parameter('use_sim_time').value:
             self.set_parameters([rclpy.parameter.Parameter('use_sim_time', value=False)])
         self.axes = tuple(axes)
-        self.rate_hz = values['rate_hz']
+        self.rate_hz = float(values['rate_hz'])
         self.values = values
         self._clock_every = max(1, int(values['clock.publish_every_samples']))
         self.pub_disp = [self.create_publisher(Displacement, f'{a}/displacement', DATA_QOS)
                          for a in self.axes]
         for i, a in enumerate(self.axes):
             self.create_subscription(CommandVoltage, f'{a}/command_voltage',
-                                     lambda msg, i=i: self._on_command(i, msg), DATA_QOS)
+                                     self._command_callback(i), DATA_QOS)
         self.pub_clock = self.create_publisher(Clock, '/clock', CLOCK_QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', DIAG_QOS)
         self.k = 0
@@ -94,6 +96,9 @@ class StageSimNode(Node):
         self.create_timer(1.0, self._publish_diagnostics, clock=steady)
         self.get_logger().info(f'simulated stage of axes {", ".join(self.axes)} at '
                                f'{self.rate_hz:g} Hz, lockstep')
+
+    def _command_callback(self, i: int) -> Callable[[CommandVoltage], None]:
+        return lambda msg: self._on_command(i, msg)
 
     @property
     def clock_started(self) -> bool:

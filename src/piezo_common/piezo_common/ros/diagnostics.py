@@ -1,6 +1,7 @@
 """``/diagnostics`` for every node: one status per array, rate meters, QoS events."""
 
 from collections.abc import Mapping
+from typing import Any
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.event_handler import SubscriptionEventCallbacks
@@ -48,7 +49,7 @@ class QosWatch:
         self.events = 0
 
     def callbacks(self, topic: str) -> SubscriptionEventCallbacks:
-        def on_incompatible(status: object) -> None:
+        def on_incompatible(status: Any) -> None:      # QoSRequestedIncompatibleQoSInfo
             self.events += 1
             self._node.get_logger().error(
                 f"'{topic}': a publisher with incompatible QoS was refused (policy id "

@@ -33,7 +33,8 @@ def init_with_stop_signals(args: Sequence[str] | None = None) -> Callable[[], bo
 
     Returns ``stopped()``; ``stopped.signal`` holds the signal number once one came.
     """
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    rclpy.init(args=None if args is None else list(args),
+               signal_handler_options=SignalHandlerOptions.NO)
     got: list[int] = []
 
     def on_signal(signum: int, _frame: object) -> None:
