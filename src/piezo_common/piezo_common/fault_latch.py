@@ -120,8 +120,36 @@ class FaultLatch:
         self.origin = owner if reason else None
 
 
-class LatchHolder(Protocol):
-    """A part that holds a latch and can be moved to a stage's (``share_one_latch``)."""
+class LatchHolder:
+    """A part that holds a latch (its own until ``use_latch`` gives it a stage's): the
+    fault as that part reads it. The part sets ``latch`` and joins it when built."""
+
+    latch: FaultLatch
+
+    @property
+    def fault(self) -> bool:
+        return self.latch.reason != ''
+
+    @property
+    def fault_reason(self) -> str:
+        """'' or why the stage is faulted, as this part reads it (its own words if it
+        latched the fault, else the stage's reason naming where it came from)."""
+        return self.latch.seen_by(self)
+
+    def use_latch(self, latch: FaultLatch, label: str) -> None:
+        """Hold ``latch`` (a stage's) from now on, named ``label`` in its reasons."""
+        latch.join(self, label)
+        self.latch = latch
+
+    def fault_latched(self) -> None:
+        """The latch latched: this part's consequences (none by default)."""
+
+    def fault_cleared(self) -> None:
+        """The latch was reset: this part's state for control again (none by default)."""
+
+
+class Shareable(Protocol):
+    """What ``share_one_latch`` moves: a holder, or a loop that holds its chain's."""
 
     @property
     def latch(self) -> FaultLatch: ...
@@ -132,7 +160,7 @@ class LatchHolder(Protocol):
     def use_latch(self, latch: FaultLatch, label: str) -> None: ...
 
 
-def share_one_latch(parts: Sequence[tuple[LatchHolder, str]]) -> FaultLatch:
+def share_one_latch(parts: Sequence[tuple[Shareable, str]]) -> FaultLatch:
     """One new latch for every part (``(part, label)``, in order), each leaving its own.
 
     A fault a part held carries over as the stage's. Its origin is the faulted part with

@@ -15,7 +15,7 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 
-from piezo_common.fault_latch import FaultLatch
+from piezo_common.fault_latch import FaultLatch, LatchHolder
 from piezo_common.limits import OutputLimiter, VoltageLimits
 
 from .backends import Backend, BackendError, BackendHandover, handover, rebuild
@@ -101,7 +101,7 @@ class Sample:
         self.saturated = False
 
 
-class DriverCore:
+class DriverCore(LatchHolder):
     def __init__(self, config: DriverConfig, backend: Backend,
                  clock: Callable[[], float] = time.monotonic,
                  sleep: Callable[[float], None] = time.sleep) -> None:
@@ -162,21 +162,6 @@ class DriverCore:
     def voltage_v(self) -> float:
         """Piezo voltage last written (what the DAC holds), or NaN before configure."""
         return self.limiter.last_v if self.limiter is not None else math.nan
-
-    @property
-    def fault(self) -> bool:
-        return self.latch.reason != ''
-
-    @property
-    def fault_reason(self) -> str:
-        """'' or why the stage is faulted, as this core reads it (its own words if it
-        latched the fault, else the stage's reason naming where it came from)."""
-        return self.latch.seen_by(self)
-
-    def use_latch(self, latch: FaultLatch, label: str) -> None:
-        """Hold ``latch`` (a stage's) from now on, named ``label`` in its reasons."""
-        latch.join(self, label)
-        self.latch = latch
 
     def configure(self) -> None:
         """Open the device and bring it to the safe voltage; raises BackendError on failure.

@@ -25,7 +25,7 @@ import math
 from dataclasses import dataclass, field, replace
 from typing import Any
 
-from piezo_common.fault_latch import FaultLatch
+from piezo_common.fault_latch import FaultLatch, LatchHolder
 from piezo_common.limits import OutputLimiter, VoltageLimits
 
 from .gain_trim import GainTrim, GainTrimParams
@@ -100,7 +100,7 @@ class ChainConfig:
         return self.kp, self.ki
 
 
-class CompensationChain:
+class CompensationChain(LatchHolder):
     """Stateful per-sample controller; every block's state is explicit and resettable."""
 
     def __init__(self, config: ChainConfig, initial_voltage_v: float | None = None) -> None:
@@ -257,21 +257,6 @@ class CompensationChain:
         if self.position_limited:
             return 'the reference was clamped to the position limits'
         return ''
-
-    @property
-    def fault(self) -> bool:
-        return self.latch.reason != ''
-
-    @property
-    def fault_reason(self) -> str:
-        """'' or why the stage is faulted, as this chain reads it (its own words if it
-        latched the fault, else the stage's reason naming where it came from)."""
-        return self.latch.seen_by(self)
-
-    def use_latch(self, latch: FaultLatch, label: str) -> None:
-        """Hold ``latch`` (a stage's) from now on, named ``label`` in its reasons."""
-        latch.join(self, label)
-        self.latch = latch
 
     def latch_fault(self, reason: str) -> bool:
         """Safe state: integrator frozen, output ramps to the safe voltage. True if this
