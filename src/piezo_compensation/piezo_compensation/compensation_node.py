@@ -12,6 +12,7 @@ owns what needs a clock: the stream watchdog and ``/diagnostics``.
 import math
 import time
 from collections.abc import Callable
+from typing import Any
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
@@ -67,13 +68,13 @@ class CompensationNode(Node):
     a reset of one axis resets the stage, a fault latched here (the watchdog) is the
     stage's."""
 
-    def __init__(self, stage_axis: str = '', **kwargs: object) -> None:
+    def __init__(self, stage_axis: str = '', **kwargs: Any) -> None:
         super().__init__('compensation', **kwargs)
         self.stage_axis = stage_axis
         self.on_reset: Callable[[], str] | None = None
         self.on_fault: Callable[[str], None] | None = None
-        self._values = {s.name: declare(self, s.name, s.default, s.description, s.read_only)
-                        for s in SPECS}
+        self._values: dict[str, Any] = {
+            s.name: declare(self, s.name, s.default, s.description, s.read_only) for s in SPECS}
         # external: the driver's fast loop in this process steps self.loop (run_hardware)
         self.external = bool(self._values['fast_loop.enabled'])
         lockstep = self._values['lockstep'] and not self.external
@@ -132,7 +133,7 @@ class CompensationNode(Node):
         self._state = ControllerState()
         self._state_wanted = True
         # every sample in batches of ~10 ms of stage time (a stepping driver publishes its own)
-        self._batcher = None if self.external else \
+        self._batcher: StateBatcher | None = None if self.external else \
             StateBatcher(self, self.loop.ts, round(self.loop.rate_hz / 100.0))
         self._batch_wanted = True
 
@@ -142,7 +143,7 @@ class CompensationNode(Node):
         steady = rclpy.clock.Clock(clock_type=rclpy.clock.ClockType.STEADY_TIME)
         self.create_timer(self._wd_period, self._on_watchdog, clock=steady)
         self.create_timer(1.0, self._publish_diagnostics, clock=steady)
-        self._schedule = None
+        self._schedule: PeriodicSchedule | None = None
         self._wd_samples = 0
         if not lockstep and not self.external:
             self._schedule = PeriodicSchedule(self.loop.ts, time.monotonic() + self.loop.ts)
@@ -265,6 +266,7 @@ class CompensationNode(Node):
         self._driver_active = active
 
     def _on_timer(self) -> None:
+        assert self._schedule is not None, 'the timer runs with a schedule'
         if not self._schedule.tick(time.monotonic()):
             return
         if self._latest is not None and self._driver_active:
@@ -328,7 +330,7 @@ class CompensationNode(Node):
         cmd.sample_index = msg.sample_index
         cmd.voltage_v = rec.voltage_v
         self.pub_cmd.publish(cmd)
-        if self._batch_wanted:
+        if self._batch_wanted and self._batcher is not None:
             self._batcher.add(msg.sample_index, msg.header.stamp, rec)
         if not self._state_wanted:
             return

@@ -27,7 +27,8 @@ a scan is queued and a stage setpoint set on every axis between the same two tic
 
 import math
 import time
-from typing import Protocol
+from collections.abc import Callable
+from typing import Any, Protocol
 
 import numpy as np
 import rclpy
@@ -56,7 +57,7 @@ BATCH_SECONDS = 0.005            # every sample of every axis, in messages of 5 
 
 
 class StageNode(Node):
-    def __init__(self, axis_args: list[str] | None = None, **kwargs: object) -> None:
+    def __init__(self, axis_args: list[str] | None = None, **kwargs: Any) -> None:
         super().__init__('compensation', **kwargs)
         self.axes = tuple(self.declare_parameter(
             'axes', ['x', 'y'], ParameterDescriptor(
@@ -95,8 +96,7 @@ class StageNode(Node):
         else:
             for i, a in enumerate(self.axes):
                 self.create_subscription(Displacement, f'{a}/displacement',
-                                         lambda msg, i=i: self._on_displacement(i, msg),
-                                         DATA_QOS)
+                                         self._displacement_callback(i), DATA_QOS)
             self._setpoints = PolledReader(self, StageSetpoint, 'setpoint', SETPOINT_QOS)
         self.create_service(StartScan, '~/start_scan', self._on_start_scan)
         self.create_service(Trigger, '~/reset_fault', self._on_reset)
@@ -153,6 +153,9 @@ class StageNode(Node):
         return CouplingModel(self.axes, tuple(tuple(float(x) for x in r) for r in m))
 
     # ---------------------------------------------------------------- the loop
+    def _displacement_callback(self, i: int) -> Callable[[Displacement], None]:
+        return lambda msg: self._on_displacement(i, msg)
+
     def _on_displacement(self, i: int, msg: Displacement) -> None:
         pending = self._pending
         pending[i] = msg
@@ -174,7 +177,7 @@ class StageNode(Node):
         recs = self.stage.step(k, [m.position_m for m in msgs],   # type: ignore[union-attr]
                                [m.adc_saturated for m in msgs])   # type: ignore[union-attr]
         for node, msg, rec in zip(self.axis_nodes, msgs, recs):
-            node.after_step(msg, rec, t0)                         # type: ignore[arg-type]
+            node.after_step(msg, rec, t0)
         if self.stage.fault_reason != self._logged_fault:
             self._logged_fault = self.stage.fault_reason
             if self._logged_fault:
@@ -271,8 +274,8 @@ class StageNode(Node):
                               req.line_rate_hz, req.fast_shape or 'triangle',
                               req.slow_shape or 'staircase', req.linear_fraction or 0.8)
             tables = scan.generate(rate)
-            learn: dict = {}
-            drift: dict = {}
+            learn: dict[str, Any] = {}
+            drift: dict[str, Any] = {}
             if req.learn:          # both axes per line pair, the slow one on its ramp
                 slow, d = scan.slow_period(rate)
                 learn = {scan.fast_axis: scan.one_period(rate), scan.slow_axis: slow}
@@ -343,7 +346,7 @@ class _BatchColumns:
         self.axes, self.n = axes, n
         self.i = 0
         self.first = 0
-        self.stamp = None
+        self.stamp: object = None
         size = axes * n
         self.run_id = [0] * size
         self.reference_m = [0.0] * size
@@ -352,7 +355,7 @@ class _BatchColumns:
         self.voltage_v = [0.0] * size
         self.flags = [0] * size
 
-    def add(self, k: int, stamp: object, recs: list) -> bool:
+    def add(self, k: int, stamp: object, recs: list[Any]) -> bool:
         """One sample of every axis; True when the batch is full."""
         i, n = self.i, self.n
         if i and k != self.first + i:       # a gap (a sample not stepped): start anew

@@ -138,7 +138,7 @@ class BatchPublisher:
         ns = int(t_s * 1e9) + offset_ns
         msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(ns, 1_000_000_000)
 
-    def _batches(self, first: int, c: dict, offset_ns: int) -> None:
+    def _batches(self, first: int, c: dict[str, Any], offset_ns: int) -> None:
         # typed arrays straight into the array fields (no per-element check)
         d = DisplacementBatch()
         d.position_m, d.sensor_voltage_v = c['position_m'], c['adc_v']
@@ -158,7 +158,7 @@ class BatchPublisher:
             self.before_publish()
             pub.publish(m)
 
-    def _per_sample(self, first: int, c: dict, offset_ns: int) -> None:
+    def _per_sample(self, first: int, c: dict[str, Any], offset_ns: int) -> None:
         every = self.every
         d, v, s = self._disp, self._cmd, self._state      # reused: fields set, no allocation
         pairs = self._sample_pairs

@@ -99,7 +99,7 @@ class SampleRing:
     def written(self, n: int) -> None:
         self.count[0] = n
 
-    def read(self, start: int, max_count: int) -> tuple[int, int, dict[str, array]]:
+    def read(self, start: int, max_count: int) -> 'tuple[int, int, dict[str, array[Any]]]':
         """Columns of samples [first, first + n) with first >= start, as typed arrays (a
         copy); returns (first, lost, columns): ``lost`` samples between ``start`` and
         ``first`` were overwritten."""

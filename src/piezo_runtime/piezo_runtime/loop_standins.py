@@ -142,7 +142,9 @@ class RemoteControlLoop(_Remote):
     def start_trajectory(self, spec: Any, learn: bool = False, periods: int = 0) -> RunSummary:
         """Prepared here (waveform, learning design: scipy), started there."""
         prepared = prepare_run(self._settings, spec, learn, periods)
-        return self._proc.call(StartTrajectory(prepared, axis=self._axis), timeout_s=10.0)
+        summary: RunSummary = self._proc.call(StartTrajectory(prepared, axis=self._axis),
+                                              timeout_s=10.0)
+        return summary
 
     def stop_trajectory(self) -> None:
         self._quiet(None, StopTrajectory(axis=self._axis))

@@ -39,7 +39,7 @@ class LoopThread:
         self.fast = fast
         self.priority, self.lock_memory = priority, lock_memory
         self.post_error = ''              # the last exception a posted function raised
-        self._calls: deque[tuple[Callable[[], Any], threading.Event, list]] = deque()
+        self._calls: deque[tuple[Callable[[], Any], threading.Event, list[Any]]] = deque()
         self._posted: Callable[[], Any] | None = None
         self._ready = threading.Event()
         self._refusal = ''

@@ -287,7 +287,7 @@ class StageBatch:
                 self.next += count
         return out
 
-    def _message(self, cols: list[dict[str, array]], n: int) -> StageStateBatch:
+    def _message(self, cols: 'list[dict[str, array[Any]]]', n: int) -> StageStateBatch:
         m = StageStateBatch()
         m.header.frame_id = 'stage'
         m.first_sample_index = self.next

@@ -71,7 +71,7 @@ class SimBackend(FullScaleBackend):
     def construction_args(self) -> dict[str, Any]:
         return dict(self._args)
 
-    def state(self) -> tuple:
+    def state(self) -> tuple[Any, ...]:
         """The plant's state, what the DAC holds and the reading it gives, the injected
         faults still to come."""
         o = self._out
@@ -79,7 +79,7 @@ class SimBackend(FullScaleBackend):
                 (o.position_m, o.sensor_voltage_v, o.adc_saturated, o.piezo_voltage_v),
                 self.faults.state())
 
-    def restore(self, state: tuple) -> None:
+    def restore(self, state: tuple[Any, ...]) -> None:
         plant, self.held_dac_v, out, faults = state
         self.plant.restore(plant)
         self._out = PlantOutput(*out)

@@ -62,8 +62,8 @@ class InjectedFaults:
             return self.last_reading
         return None
 
-    def state(self) -> tuple:
+    def state(self) -> tuple[Any, ...]:
         return (self.write_failures, self.adc_mode, self.adc_left, self.last_reading)
 
-    def restore(self, state: tuple) -> None:
+    def restore(self, state: tuple[Any, ...]) -> None:
         self.write_failures, self.adc_mode, self.adc_left, self.last_reading = state

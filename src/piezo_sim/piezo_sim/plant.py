@@ -268,7 +268,7 @@ class PiezoStagePlant:
                 elif j:                   # r_0 = 0 always follows u; past it: unchanged
                     break
             j += 1
-        s = sum(map(mul, self._w, play))   # the same order as a loop from 0.0
+        s: float = sum(map(mul, self._w, play))   # the same order as a loop from 0.0
         q = self._q
         return self._stroke * ((1.0 - q) * s + q * s * s) / self._hyst_norm
 

@@ -42,7 +42,7 @@ class LinearConverter:
 
     @property
     def max_code(self) -> int:
-        return 2 ** self.bits - 1
+        return (1 << self.bits) - 1
 
     def code(self, volts: float) -> tuple[int, bool]:
         """Nearest legal code for ``volts``; returns (code, clamped)."""

@@ -19,7 +19,10 @@ Transitions (ros2/demos lifecycle talker pattern) map onto :class:`DriverCore`:
 Parameters are read at configure; change them while unconfigured (cleanup, set, configure).
 """
 
+import math
 import time
+from collections.abc import Callable, Mapping
+from typing import Any
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
@@ -30,14 +33,19 @@ from piezo_common.ros.qos import DATA_QOS, DIAG_QOS, FAULT_QOS
 from piezo_common.ros.runner import run_nodes
 from piezo_common.timing import PeriodicSchedule
 from rcl_interfaces.msg import ParameterType, SetParametersResult
-from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
+from rclpy.lifecycle import LifecycleNode, State, TransitionCallbackReturn
+from rclpy.node import Node
+from rclpy.parameter import Parameter
 from rclpy.parameter_client import AsyncParameterClient
+from rclpy.task import Future
+from rclpy.timer import Timer
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
 from piezo_interfaces.msg import CommandVoltage, Displacement
 
 from . import backends
+from .backends import Backend
 from .driver_core import ACTIVE, DriverConfig, DriverCore
 from .loop_host import LoopHost
 
@@ -111,7 +119,7 @@ class ControllerRateCheck:
         self._pending = True
         self._client.get_parameters(['rate_hz']).add_done_callback(self._answer)
 
-    def _answer(self, fut) -> None:
+    def _answer(self, fut: Future) -> None:
         self._pending = False
         values = fut.result().values if fut.result() is not None else []
         if values and values[0].type == ParameterType.PARAMETER_DOUBLE:
@@ -126,7 +134,7 @@ class ControllerRateCheck:
                 f'rate_hz {self.rate_hz:g} Hz (set both to the same value)')
 
 
-def config_from(values):
+def config_from(values: Mapping[str, Any]) -> DriverConfig:
     return DriverConfig(
         rate_hz=float(values['rate_hz']), amplifier_gain=float(values['amplifier.gain']),
         sensor_gain_m_per_v=float(values['sensor.gain_m_per_v']),
@@ -141,7 +149,8 @@ def config_from(values):
 
 
 class DriverNode(LifecycleNode):
-    def __init__(self, backend_factory=None, **kwargs):
+    def __init__(self, backend_factory: Callable[[dict[str, Any]], Backend] | None = None,
+                 **kwargs: Any) -> None:
         super().__init__('driver', **kwargs)
         self._refuse_unavailable_transitions()
         for name, default, desc in PARAMS:
@@ -150,9 +159,11 @@ class DriverNode(LifecycleNode):
         accept_numbers_given_as_text(self)
         # tests inject a backend instance; otherwise the `backend` parameter picks one
         self._backend_factory = backend_factory
-        self.core = None
-        self._timer = None
-        self._schedule = None
+        # a DriverCore once configured; while a loop process owns the core, its stand-in
+        # (piezo_runtime.loop_standins.RemoteDriverCore), which answers the same calls
+        self.core: Any = None
+        self._timer: Timer | None = None
+        self._schedule: PeriodicSchedule | None = None
         self.runtime: LoopHost | None = None   # the fast loop (attach_runtime)
         self.activation_error = ''       # why the last activation failed ('' : it did not)
         self._k = 0
@@ -187,7 +198,7 @@ class DriverNode(LifecycleNode):
         service = self._service_change_state
         carry_out = service.callback
 
-        def change_state(req, resp):
+        def change_state(req: Any, resp: Any) -> Any:
             offered = {t[0] for t in self._state_machine.available_transitions}
             if not req.transition.label and req.transition.id not in offered:
                 state = self._state_machine.current_state[1]
@@ -208,17 +219,17 @@ class DriverNode(LifecycleNode):
     def fast_mode(self) -> bool:
         return bool(self.get_parameter('fast_loop.enabled').value)
 
-    def _values(self):
+    def _values(self) -> dict[str, Any]:
         return {name: self.get_parameter(name).value for name, _, _ in PARAMS}
 
-    def _on_set_parameters(self, params):
+    def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
         if self.core is not None and self.core.state != 'unconfigured':
             return SetParametersResult(successful=False, reason='driver parameters are read '
                                        'at configure: cleanup first, then set and configure')
         return SetParametersResult(successful=True)
 
     # ------------------------------------------------------------ transitions
-    def on_configure(self, state):
+    def on_configure(self, state: State) -> TransitionCallbackReturn:
         values = self._values()
         if values['fast_loop.enabled'] and self.runtime is None:
             self.get_logger().error('configure failed: fast_loop.enabled needs the fast loop '
@@ -243,7 +254,7 @@ class DriverNode(LifecycleNode):
             f'(safe), {self.core.cfg.rate_hz:g} Hz')
         return super().on_configure(state)
 
-    def on_activate(self, state):
+    def on_activate(self, state: State) -> TransitionCallbackReturn:
         self.activation_error = ''
         self.rate_check.ask()
         why = self.rate_check.mismatch(self.core.cfg.rate_hz)
@@ -283,25 +294,25 @@ class DriverNode(LifecycleNode):
                 self.core.latch_fault(why)
                 self.get_logger().error(f'fault latched: {why}; ramping to the safe voltage')
 
-    def on_deactivate(self, state):
+    def on_deactivate(self, state: State) -> TransitionCallbackReturn:
         self._stop_timer()
         self.core.deactivate()
         self.get_logger().info(f'inactive: ramped to {self.core.voltage_v:.3f} V')
         return super().on_deactivate(state)
 
-    def on_cleanup(self, state):
+    def on_cleanup(self, state: State) -> TransitionCallbackReturn:
         self._stop_timer()
         self.core.cleanup()
         self.core = None
         return super().on_cleanup(state)
 
-    def on_shutdown(self, state):
+    def on_shutdown(self, state: State) -> TransitionCallbackReturn:
         self._stop_timer()
         if self.core is not None:
             self.core.safe_exit()
         return super().on_shutdown(state)
 
-    def on_error(self, state):
+    def on_error(self, state: State) -> TransitionCallbackReturn:
         self._stop_timer()
         if self.core is not None:
             self.core.safe_exit()
@@ -309,14 +320,14 @@ class DriverNode(LifecycleNode):
         self.get_logger().error('error: safe voltage written, device closed')
         return TransitionCallbackReturn.SUCCESS
 
-    def _stop_timer(self):
+    def _stop_timer(self) -> None:
         self.stop_fast_loop()
         if self._timer is not None:
             self.destroy_timer(self._timer)
             self._timer = None
 
     # ------------------------------------------------------------ per sample
-    def _on_command(self, msg):
+    def _on_command(self, msg: CommandVoltage) -> None:
         core = self.core
         if core is None or (self.runtime is not None and self.runtime.running):
             return                                   # the fast loop commands in-process
@@ -325,9 +336,10 @@ class DriverNode(LifecycleNode):
             self.get_logger().warn(f'command ignored, fault latched: {core.fault_reason}',
                                    throttle_duration_sec=5.0)
 
-    def _on_tick(self):
+    def _on_tick(self) -> None:
         core = self.core
         now = time.monotonic()
+        assert self._schedule is not None, 'the sample timer runs with its schedule'
         if not self._schedule.tick(now):
             return
         try:
@@ -353,8 +365,10 @@ class DriverNode(LifecycleNode):
     @property
     def schedule(self) -> PeriodicSchedule | None:
         """The tick grid in use: the fast loop's, or the sample timer's."""
-        running = self.runtime is not None and self.runtime.running
-        return self.runtime.schedule if running else self._schedule
+        if self.runtime is not None and self.runtime.running:
+            running: PeriodicSchedule | None = self.runtime.schedule
+            return running
+        return self._schedule
 
     def missed_ticks(self, now_s: float) -> int:
         """Sample grid points without a tick since activation (0 before)."""
@@ -365,10 +379,11 @@ class DriverNode(LifecycleNode):
         """p50, p99, max lateness of the sample ticks [us] (NaN before activation)."""
         sched = self.schedule
         if sched is None:
-            return (float('nan'),) * 3
-        return tuple(x * 1e6 for x in sched.lateness.percentiles())
+            return (math.nan, math.nan, math.nan)
+        p50, p99, pmax = sched.lateness.percentiles()
+        return (p50 * 1e6, p99 * 1e6, pmax * 1e6)
 
-    def _on_reset(self, req, resp):
+    def _on_reset(self, req: Trigger.Request, resp: Trigger.Response) -> Trigger.Response:
         if self.core is None:
             resp.success, resp.message = False, 'driver is not configured'
             return resp
@@ -387,10 +402,10 @@ class DriverNode(LifecycleNode):
             self._fault_said = reason
             self._pub_fault.publish(String(data=reason))
 
-    def _publish_diagnostics(self):
+    def _publish_diagnostics(self) -> None:
         core = self.core
         now = time.monotonic()
-        values = {'state': core.state if core else 'unconfigured',
+        values: dict[str, Any] = {'state': core.state if core else 'unconfigured',
                   'incompatible_qos_events': self.qos_watch.events}
         self._say_fault()                     # a fault latched outside the tick (rare)
         if core is not None:
@@ -426,9 +441,14 @@ def write_safe_voltage_at_exit(driver: DriverNode, signals: list[int]) -> None:
 
 
 def main(args: list[str] | None = None) -> None:
-    run_nodes(lambda: [DriverNode()], 'driver', args,
-              on_exit=lambda nodes, stopped: write_safe_voltage_at_exit(
-                  nodes[0], stopped.signals))
+    driver: list[DriverNode] = []
+
+    def make() -> list[Node]:
+        driver.append(DriverNode())
+        return list(driver)
+    run_nodes(make, 'driver', args,
+              on_exit=lambda _nodes, stopped: write_safe_voltage_at_exit(driver[0],
+                                                                        stopped.signals))
 
 
 if __name__ == '__main__':

@@ -50,14 +50,16 @@ def declare(node: Node, name: str, default: ParamValue, description: str,
     """
     desc = descriptor(description, default, read_only)
     try:
-        return node.declare_parameter(name, default, desc).value
+        value: ParamValue = node.declare_parameter(name, default, desc).value
+        return value
     except InvalidParameterTypeException:
         pass
     loose = ParameterDescriptor(description=description, dynamic_typing=True)
     given = node.declare_parameter(name, default, loose).value
     node.undeclare_parameter(name)
     value = _as_declared_type(name, default, given)
-    return node.declare_parameter(name, value, desc, ignore_override=True).value
+    declared: ParamValue = node.declare_parameter(name, value, desc, ignore_override=True).value
+    return declared
 
 
 def _as_float(text: str) -> float | None:

@@ -28,24 +28,30 @@ from rclpy.signals import SignalHandlerOptions
 N = TypeVar('N', bound=Node)
 
 
-def init_with_stop_signals(args: Sequence[str] | None = None) -> Callable[[], bool]:
+class StopSignals:
+    """``stopped()``: a stop signal came; ``signals``: their numbers, in order."""
+
+    def __init__(self) -> None:
+        self.signals: list[int] = []
+
+    def __call__(self) -> bool:
+        return bool(self.signals)
+
+
+def init_with_stop_signals(args: Sequence[str] | None = None) -> StopSignals:
     """``rclpy.init(args)`` with SIGINT/SIGTERM handlers that only set a flag.
 
-    Returns ``stopped()``; ``stopped.signal`` holds the signal number once one came.
+    Returns ``stopped``: ``stopped()`` once a signal came, ``stopped.signals`` their numbers.
     """
     rclpy.init(args=None if args is None else list(args),
                signal_handler_options=SignalHandlerOptions.NO)
-    got: list[int] = []
+    stopped = StopSignals()
 
     def on_signal(signum: int, _frame: object) -> None:
-        got.append(signum)
+        stopped.signals.append(signum)
 
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, on_signal)
-
-    def stopped() -> bool:
-        return bool(got)
-    stopped.signals = got  # type: ignore[attr-defined]
     return stopped
 
 
@@ -118,7 +124,7 @@ def exit_on_invalid_parameters(logger_name: str, exc: Exception) -> NoReturn:
 def run_nodes(make: Callable[[], list[Node]], name: str, args: Sequence[str] | None = None,
               start: Callable[[list[Node]], None] | None = None,
               until: Callable[[], bool] | None = None,
-              on_exit: Callable[[list[Node], Callable[[], bool]], None] | None = None) -> None:
+              on_exit: Callable[[list[Node], StopSignals], None] | None = None) -> None:
     """``main()`` of every executable: init with stop signals, ``make()`` the nodes (an
     invalid start-up parameter set ends in one FATAL line and exit code 2, not a
     traceback), ``start`` them, spin until a signal, the end of the process that started

@@ -57,7 +57,7 @@ class PairResponse:
         measured band, its last value."""
         f = np.asarray(self.frequencies_hz)
         h = np.asarray(self.response)
-        return np.interp(f_hz, f, h.real) + 1j * np.interp(f_hz, f, h.imag)
+        return np.asarray(np.interp(f_hz, f, h.real) + 1j * np.interp(f_hz, f, h.imag))
 
 
 @dataclass(frozen=True)

@@ -240,9 +240,9 @@ def open_loop_response(model: VibrationModel, kp: float, ki: float,
     """L(f) = plant [* notch] [* lead] * PI [* lag]: what the margins, the crossover and
     |S| are read from."""
     f = np.asarray(f_hz, float)
-    return plant_response(model, f, rate_hz, delay_samples) * \
-        response(pi_tf(kp, ki, rate_hz), f) * \
-        _filters_response(f, rate_hz, notch_params, lead_params, lag_params)
+    return np.asarray(plant_response(model, f, rate_hz, delay_samples)
+                      * response(pi_tf(kp, ki, rate_hz), f)
+                      * _filters_response(f, rate_hz, notch_params, lead_params, lag_params))
 
 
 def loop_figures(model: VibrationModel, kp: float, ki: float,

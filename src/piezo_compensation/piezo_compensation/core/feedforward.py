@@ -34,7 +34,7 @@ if TYPE_CHECKING:                 # the design side (python-control) only where 
 
 @dataclass(frozen=True)
 class InverseFir:
-    taps: tuple              # h[-P..P]: u_ff[k] = sum_m h[m] r[k - m]
+    taps: tuple[float, ...]  # h[-P..P]: u_ff[k] = sum_m h[m] r[k - m]
     rate_hz: float
     cutoff_hz: float
     stop_hz: float
@@ -89,7 +89,7 @@ def frequency_response(taps: Sequence[float] | ndarray, f_hz: ndarray, rate_hz: 
     p = (len(taps) - 1) // 2
     m = np.arange(-p, p + 1)
     w = 2 * np.pi * np.asarray(f_hz)[:, None] / rate_hz
-    return np.exp(-1j * w * m[None, :]) @ taps
+    return np.asarray(np.exp(-1j * w * m[None, :]) @ taps)
 
 
 def periodic_response(taps: Sequence[float] | ndarray, n: int) -> ndarray:

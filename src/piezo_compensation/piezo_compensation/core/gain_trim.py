@@ -33,6 +33,7 @@ wrong hysteresis loop stay what they were.
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 from .sections import Biquad, tustin_coefficients
 
@@ -127,11 +128,11 @@ class GainTrim:
         """The band-passed command's rms [m] over the time constant."""
         return math.sqrt(self._uu)
 
-    def state(self) -> tuple:
+    def state(self) -> tuple[Any, ...]:
         return (self.gain, self.frozen, self._fresh, self._hold, self._band_u.state,
                 self._band_y.state, self._uu, self._uy)
 
-    def restore(self, s: tuple) -> None:
+    def restore(self, s: tuple[Any, ...]) -> None:
         (self.gain, self.frozen, self._fresh, self._hold, (self._band_u.s1, self._band_u.s2),
          (self._band_y.s1, self._band_y.s2), self._uu, self._uy) = s
         self.inverse_gain = 1.0 / self.gain

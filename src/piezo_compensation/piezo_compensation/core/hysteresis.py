@@ -23,12 +23,12 @@ from numpy import float64, ndarray
 MAP_MONOTONIC_TO = 1.5          # the input map must increase up to here (normalised input)
 
 
-def input_map(x: ndarray, c: tuple) -> ndarray:
+def input_map(x: ndarray, c: tuple[float, ...]) -> ndarray:
     """z = x + c2 x^2 + c3 x^3: what the play operators and the linear term see."""
-    return x + c[0] * x * x + c[1] * x * x * x
+    return np.asarray(x + c[0] * x * x + c[1] * x * x * x)
 
 
-def _check_input_map(c: tuple) -> None:
+def _check_input_map(c: tuple[float, ...]) -> None:
     """ValueError unless ``c`` is (c2, c3), finite, and the map increases over the stroke."""
     if len(c) != 2 or not all(np.isfinite(c)):
         raise ValueError('hysteresis.input_map must be two finite numbers (c2, c3)')
@@ -49,11 +49,11 @@ class HysteresisParams:
 
     p1: float = 0.0
     p2: float = 1.0
-    weights: tuple = (0.0,) * 10
-    thresholds: tuple = tuple(default_thresholds(10))
+    weights: tuple[float, ...] = (0.0,) * 10
+    thresholds: tuple[float, ...] = tuple(default_thresholds(10))
     position_scale_m: float = 75e-6
     voltage_scale_v: float = 150.0
-    input_map: tuple = (0.0, 0.0)   # (c2, c3): z = x + c2 x^2 + c3 x^3; (0, 0): eq. 2
+    input_map: tuple[float, ...] = (0.0, 0.0)   # (c2, c3): z = x + c2 x^2 + c3 x^3; (0, 0): eq. 2
 
     def validated(self) -> 'HysteresisParams':
         """Return self, or raise ValueError saying what is wrong."""

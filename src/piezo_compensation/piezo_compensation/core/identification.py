@@ -50,7 +50,7 @@ class InverseFit:
 
 
 def regressors(y_m: ndarray, thresholds: list[float], position_scale_m: float,
-               input_map_c: tuple = (0.0, 0.0)) -> ndarray:
+               input_map_c: tuple[Any, ...] = (0.0, 0.0)) -> ndarray:
     """Matrix Phi with v / voltage_scale = Phi @ theta (columns x^3, z, F_r0..F_rn-1[z],
     z = the input map of x; z = x for the paper's model)."""
     x = np.asarray(y_m, float) / position_scale_m
@@ -72,7 +72,7 @@ def _bounds(n_ops: int, thresholds: list[float], coeff_limit: float) -> tuple[nd
 
 
 def _result(theta: ndarray, thresholds: list[float], pos_scale: float, v_scale: float, v: ndarray,
-            phi: ndarray, method: str, fit_s: float, input_map_c: tuple) -> InverseFit:
+            phi: ndarray, method: str, fit_s: float, input_map_c: tuple[Any, ...]) -> InverseFit:
     params = HysteresisParams(
         p1=float(theta[0]), p2=float(theta[1]),
         weights=tuple(float(b) for b in theta[2:]), thresholds=tuple(thresholds),
@@ -91,7 +91,7 @@ def _pso_fit(phi: ndarray, target: ndarray, lo: ndarray, hi: ndarray, free: ndar
         full = np.zeros((particles.shape[0], len(lo)))
         full[:, free] = particles
         res = phi @ full.T - target[:, None]
-        return np.einsum('ij,ij->j', res, res)
+        return np.asarray(np.einsum('ij,ij->j', res, res))
 
     opts = dict(n_particles=80, iterations=2000, patience=300, seed=seed)
     opts.update(pso_options or {})
@@ -112,7 +112,7 @@ def fit_inverse(y_m: ndarray, v_v: ndarray, method: str = 'lsq', n_operators: in
                 position_scale_m: float | None = None, voltage_scale_v: float = 150.0,
                 seed: int = 0, coeff_limit: float = 1.0,
                 pso_options: Mapping[str, Any] | None = None,
-                input_map_c: tuple = (0.0, 0.0), fit_samples: int | None = None
+                input_map_c: tuple[Any, ...] = (0.0, 0.0), fit_samples: int | None = None
                 ) -> InverseFit:
     """Fit eq. 2 (with ``input_map_c``, the generalised model of that map) to a record of
     displacement y [m] and applied voltage v [V]; ``fit_samples`` given, to its first
@@ -179,11 +179,11 @@ class MapChoice:
 
     fit: InverseFit
     minor_loop_error_pct: float
-    tried: dict
+    tried: dict[str, Any]
 
 
 def choose_input_map(y_m: ndarray, v_v: ndarray, n_major: int, loops: list[MinorLoop],
-                     n_operators: int = 10, grid: tuple = INPUT_MAP_GRID) -> MapChoice:
+                     n_operators: int = 10, grid: tuple[Any, ...] = INPUT_MAP_GRID) -> MapChoice:
     """The generalised model whose fit to the record's first ``n_major`` samples (the
     major loop and its nested loops, as ``fit_inverse``) predicts the minor ``loops`` of the
     rest best (``minor_loop_error_pct``, the whole record evaluated in order so that each
@@ -216,7 +216,7 @@ class GeneralisedFit:
     fit: InverseFit
     paper: InverseFit
     selection_pct: float
-    validation_pct: dict
+    validation_pct: dict[str, Any]
 
 
 def fit_generalised(y_m: ndarray, v_v: ndarray, n_major: int, select: list[MinorLoop],

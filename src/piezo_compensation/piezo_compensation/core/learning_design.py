@@ -66,11 +66,11 @@ def _closed_loop(config: ChainConfig, f_inv: ndarray, g: ndarray, two_dof: bool,
     """T = G (C + F_2dof) / (1 + G C); open loop: G F (2-DOF) or G N."""
     n, c = _controller_response(config, f_hz)
     if not config.feedback_enabled:
-        return g * f_inv if two_dof else g * n
+        return np.asarray(g * f_inv if two_dof else g * n)
     with np.errstate(divide='ignore', invalid='ignore', over='ignore'):
         t = g * (c + (f_inv if two_dof else 0.0)) / (1.0 + g * c)
     t[f_hz == 0] = 1.0            # the integrator: no error at DC
-    return t
+    return np.asarray(t)
 
 
 def learning_config(config: ChainConfig) -> ChainConfig:
@@ -94,7 +94,7 @@ def observed_ratio(config: ChainConfig, f_inv: ndarray, g: ndarray, f_hz: ndarra
     with np.errstate(divide='ignore', invalid='ignore', over='ignore'):
         ratio = (1.0 + g * c_lag) / (1.0 + g * c)
     ratio[f_hz == 0] = 1.0        # both integrate: no error at DC in either
-    return ratio
+    return np.asarray(ratio)
 
 
 def learning_design(config: ChainConfig, taps: tuple[float, ...], two_dof: bool, n: int,

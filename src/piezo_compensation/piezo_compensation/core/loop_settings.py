@@ -63,7 +63,7 @@ class LoopSettings:
         return self.two_dof_enabled and self.stream_preview and len(self.two_dof_taps) > 1
 
 
-class SettingsMailbox(deque):
+class SettingsMailbox(deque[LoopSettings]):
     """The settings requested for the next sample boundary: one slot, the latest request
     wins. A deque because its append and popleft are atomic, so a request from the
     executor thread while the fast loop's thread steps is never lost or half taken, and

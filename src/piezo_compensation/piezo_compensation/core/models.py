@@ -34,8 +34,8 @@ from control.xferfcn import TransferFunction
 
 @dataclass(frozen=True)
 class VibrationModel:
-    zeros: tuple          # complex [rad/s]
-    poles: tuple          # complex [rad/s]
+    zeros: tuple[complex, ...]   # [rad/s]
+    poles: tuple[complex, ...]   # [rad/s]
     gain: float
     normalise_dc: bool = True
     delay_s: float = 0.0  # identified with this delay, hold included (0: a stage alone)

@@ -34,7 +34,7 @@ ParamValues = Mapping[str, Any]
 @dataclass(frozen=True)
 class ParamSpec:
     name: str
-    default: object
+    default: Any                             # a ROS parameter's value (bool, number, text, list)
     description: str
     read_only: bool = False
 

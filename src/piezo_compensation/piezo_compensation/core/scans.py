@@ -112,14 +112,14 @@ class RasterScan:
     def _slow(self, phase: ndarray, line: ndarray) -> ndarray:
         low = self.slow_centre_m - 0.5 * self.slow_span_m
         if self.slow_shape == 'ramp':
-            return low + self.slow_span_m * (line + phase) / self.lines
+            return np.asarray(low + self.slow_span_m * (line + phase) / self.lines)
         # Each line begins with a step up, the first one too (from a pitch below the area):
         # every line pair is then the same step on a ramp of one pitch a period, which a
         # learning run of the slow axis learns as a period and a drift (``slow_period``).
         # Each step is a half cosine inside the turnaround at the line's start, done a fifth
         # of it before the trace's linear part (nothing of the trace moves the slow axis).
         pitch = self._pitch_m()
-        return low + pitch * (line - 1 + self._step(phase))
+        return np.asarray(low + pitch * (line - 1 + self._step(phase)))
 
     def _pitch_m(self) -> float:
         return self.slow_span_m / max(self.lines - 1, 1)
@@ -175,7 +175,7 @@ def rounded_triangle(phase: ndarray, turnaround_share: float) -> ndarray:
         mid = 0.5 * acc * a * a + s * (h - a)
         tail = 2.0 - 0.5 * acc * (1.0 - h) ** 2
         rise = np.where(h < a, lead, np.where(h > 1.0 - a, tail, mid))
-    return np.where(up, -1.0 + rise, 1.0 - rise)
+    return np.asarray(np.where(up, -1.0 + rise, 1.0 - rise))
 
 
 @dataclass(frozen=True)

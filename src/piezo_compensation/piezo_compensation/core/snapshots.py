@@ -34,7 +34,7 @@ class ChainState:
     ff_active: bool
     ff_last_m: float
     inverse_clamped: int
-    gain_trim: tuple                         # GainTrim.state()
+    gain_trim: tuple[Any, ...]               # GainTrim.state()
     trimmed_command_m: float
 
 

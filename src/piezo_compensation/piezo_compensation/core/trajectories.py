@@ -6,7 +6,7 @@ Every waveform starts at t = 0 of its run, sampled at ``rate_hz``.
 """
 
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 from numpy import ndarray
@@ -27,7 +27,7 @@ def _n(duration_s: float, rate_hz: float) -> int:
 def triangle_unit(phase_cycles: ndarray) -> ndarray:
     """Triangle from -1 (at phase 0) to +1 (at phase 0.5) and back."""
     f = np.mod(phase_cycles, 1.0)
-    return np.where(f < 0.5, -1.0 + 4.0 * f, 3.0 - 4.0 * f)
+    return np.asarray(np.where(f < 0.5, -1.0 + 4.0 * f, 3.0 - 4.0 * f))
 
 
 def _multi_amplitude(t: ndarray, amplitude: float, offset: float, frequency_hz: float,
@@ -35,7 +35,7 @@ def _multi_amplitude(t: ndarray, amplitude: float, offset: float, frequency_hz: 
     lv = np.asarray(levels if len(levels) else DEFAULT_MULTI_LEVELS, float)
     cycle = np.minimum((frequency_hz * t).astype(int), len(lv) - 1)
     shape = 0.5 * (1.0 - np.cos(2 * np.pi * frequency_hz * t))
-    return offset - amplitude + 2.0 * amplitude * lv[cycle] * shape
+    return np.asarray(offset - amplitude + 2.0 * amplitude * lv[cycle] * shape)
 
 
 def _steps(t: ndarray, offset: float, step_period_s: float, levels: Sequence[float]
@@ -44,7 +44,7 @@ def _steps(t: ndarray, offset: float, step_period_s: float, levels: Sequence[flo
     if lv.size == 0 or not step_period_s > 0:
         raise ValueError('steps needs levels and step_period_s > 0')
     idx = np.minimum((t / step_period_s).astype(int), len(lv) - 1)
-    return lv[idx] + offset
+    return np.asarray(lv[idx] + offset)
 
 
 def _noise(n: int, rate_hz: float, amplitude: float, offset: float, frequency_hz: float, seed: int
@@ -57,14 +57,14 @@ def _noise(n: int, rate_hz: float, amplitude: float, offset: float, frequency_hz
     rng = np.random.default_rng(seed)
     sos = signal.butter(8, frequency_hz, fs=rate_hz, output='sos')
     w = signal.sosfilt(sos, rng.standard_normal(n + 2000))[2000:]
-    return offset + amplitude * w / np.std(w)
+    return np.asarray(offset + amplitude * w / np.std(w))
 
 
 def _table(samples: Sequence[float]) -> ndarray:
     x = np.asarray(samples, float)
     if x.size == 0 or not np.all(np.isfinite(x)):
         raise ValueError('table needs a non-empty list of finite samples')
-    return x.copy()
+    return np.array(x)                 # a copy
 
 
 def generate(kind: str, rate_hz: float, duration_s: float = 1.0, amplitude: float = 0.0,
@@ -83,7 +83,7 @@ def generate(kind: str, rate_hz: float, duration_s: float = 1.0, amplitude: floa
     t = np.arange(n) / rate_hz
     if kind in ('sine', 'triangle', 'multi_amplitude', 'noise') and not frequency_hz > 0:
         raise ValueError('frequency_hz must be > 0')
-    shapes = {
+    shapes: dict[str, Callable[[], ndarray]] = {
         'hold': lambda: np.full(n, float(offset)),
         'sine': lambda: offset + amplitude * np.sin(2 * np.pi * frequency_hz * t),
         'triangle': lambda: offset + amplitude * triangle_unit(frequency_hz * t),

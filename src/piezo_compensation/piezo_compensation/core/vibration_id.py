@@ -87,7 +87,7 @@ def _evaluate(zeros: tuple[complex, ...],
     s = 2j * math.pi * np.asarray(f_hz)
     num = np.prod([s - z for z in zeros], axis=0) if len(zeros) else np.ones_like(s)
     den = np.prod([s - p for p in poles], axis=0)
-    return gain * num / den
+    return np.asarray(gain * num / den)
 
 
 def _tidy(roots: ndarray) -> tuple[complex, ...]:

@@ -47,7 +47,8 @@ class PolledReader:
     def topic_name(self) -> str:
         """The resolved name (after the node's namespace and remapping)."""
         with self._handle:
-            return self._handle.get_topic_name()
+            name: str = self._handle.get_topic_name()
+            return name
 
     def take(self) -> Any:
         taken = self._take(self._msg_type, False)

@@ -12,6 +12,7 @@ per ``n`` samples, or earlier when the sample index jumps (a batch holds consecu
 """
 
 from array import array
+from typing import Any
 
 from piezo_common.ros.qos import BATCH_QOS
 from rclpy.node import Node
@@ -41,7 +42,7 @@ class StateBatcher:
     def wanted(self) -> bool:
         return self.pub.get_subscription_count() > 0
 
-    def add(self, k: int, stamp, rec: StepRecord) -> None:
+    def add(self, k: int, stamp: Any, rec: StepRecord) -> None:
         """One stepped sample (``stamp``: its header stamp, kept for the first)."""
         i = self.count
         if i and k != self.first_k + i:

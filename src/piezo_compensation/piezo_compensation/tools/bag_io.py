@@ -6,7 +6,9 @@ share directory (found on AMENT_PREFIX_PATH), so bags carry them for `ros2 bag i
 """
 
 import os
+from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from piezo_common.flags import FLAG_BITS  # ControllerStateBatch.flags, one bit a boolean
@@ -18,7 +20,7 @@ OUR_MESSAGES = ('Setpoint', 'CommandVoltage', 'Displacement', 'ControllerState',
                 'ControllerStateBatch', 'StageSetpoint', 'StageStateBatch')
 
 
-def _msg_dir():
+def _msg_dir() -> str:
     for prefix in os.environ.get('AMENT_PREFIX_PATH', '').split(os.pathsep):
         d = os.path.join(prefix, 'share', 'piezo_interfaces', 'msg')
         if os.path.isdir(d):
@@ -27,10 +29,10 @@ def _msg_dir():
                        'source install/setup.bash')
 
 
-def typestore():
+def typestore() -> Any:
     """The Jazzy typestore plus piezo_interfaces messages."""
     store = get_typestore(Stores.ROS2_JAZZY)
-    types = {}
+    types: dict[str, Any] = {}
     d = _msg_dir()
     for name in OUR_MESSAGES:
         with open(os.path.join(d, name + '.msg')) as f:
@@ -39,9 +41,10 @@ def typestore():
     return store
 
 
-def read_topic(bag_dir, topic_suffix, fields):
+def read_topic(bag_dir: str | Path, topic_suffix: str, fields: Sequence[str]
+               ) -> dict[str, np.ndarray]:
     """Columns of ``fields`` for every message on the topic ending with ``topic_suffix``."""
-    cols = {f: [] for f in fields}
+    cols: dict[str, list[Any]] = {f: [] for f in fields}
     with AnyReader([Path(bag_dir)], default_typestore=typestore()) as reader:
         conns = [c for c in reader.connections if c.topic.endswith(topic_suffix)]
         if not conns:
@@ -54,7 +57,7 @@ def read_topic(bag_dir, topic_suffix, fields):
     return {f: np.asarray(v) for f, v in cols.items()}
 
 
-def topic_counts(bag_dir):
+def topic_counts(bag_dir: str | Path) -> dict[str, int]:
     with AnyReader([Path(bag_dir)], default_typestore=typestore()) as reader:
         return {c.topic: c.msgcount for c in reader.connections}
 
@@ -65,16 +68,17 @@ STATE_FIELDS = ('sample_index', 'run_id', 'reference_m', 'measured_m', 'error_m'
 
 
 
-def read_batches(bag_dir, topic_suffix, fields):
+def read_batches(bag_dir: str | Path, topic_suffix: str, fields: Sequence[str]
+                 ) -> dict[str, np.ndarray]:
     """Per-sample columns of a batch topic (``<Type>Batch``: arrays of consecutive samples
     from ``first_sample_index``), with ``sample_index`` rebuilt, in recording order."""
-    cols = {f: [] for f in fields}
+    cols: dict[str, list[Any]] = {f: [] for f in fields}
     with AnyReader([Path(bag_dir)], default_typestore=typestore()) as reader:
         conns = [c for c in reader.connections if c.topic.endswith(topic_suffix)]
         if not conns:
             raise ValueError(f'{bag_dir}: no topic ending in {topic_suffix!r}')
         for conn, _, raw in reader.messages(connections=conns):
-            msg = reader.deserialize(raw, conn.msgtype)
+            msg: Any = reader.deserialize(raw, conn.msgtype)
             n = len(msg.voltage_v if hasattr(msg, 'voltage_v') else msg.position_m)
             for f in fields:
                 if f == 'sample_index':
@@ -86,12 +90,12 @@ def read_batches(bag_dir, topic_suffix, fields):
     return {f: np.concatenate(v) if v else np.array([]) for f, v in cols.items()}
 
 
-def has_topic(bag_dir, topic_suffix):
+def has_topic(bag_dir: str | Path, topic_suffix: str) -> bool:
     """The bag holds messages (not just a connection) on a topic ending in the suffix."""
     return any(t.endswith(topic_suffix) and n > 0 for t, n in topic_counts(bag_dir).items())
 
 
-def read_controller_state(bag_dir):
+def read_controller_state(bag_dir: str | Path) -> dict[str, np.ndarray]:
     """controller_state columns; from ``controller_state_batch`` when the bag has it (the
     fast loop: every sample), else from the per-sample topic."""
     if has_topic(bag_dir, 'controller_state_batch'):

@@ -20,21 +20,25 @@ modes +-3 %, design.learning_cutoff).
 import argparse
 import json
 import sys
+from typing import Any
+
+import numpy as np
 
 from ..core import design, feedforward
+from ..core.feedforward import InverseFir
 from ..core.lead import LeadParams
-from ..core.models import load_model
+from ..core.models import VibrationModel, load_model
 from ..core.notch import NotchParams
 from .param_files import write_parameter_file
 
-PAPER = {'plant_gm_db': 5.4, 'plant_notch_gm_db': 21.7,
+PAPER: dict[str, Any] = {'plant_gm_db': 5.4, 'plant_notch_gm_db': 21.7,
          'without_notch': {'kp': 0.1, 'ki': 100.0, 'gain_margin_db': 7.34,
                            'phase_margin_deg': 115.0, 'bandwidth_hz': 67.0},
          'with_notch': {'kp': 0.1, 'ki': 400.0, 'gain_margin_db': 7.02,
                         'phase_margin_deg': 54.0, 'bandwidth_hz': 605.0}}
 
 
-def usable_notch(model, rate_hz):
+def usable_notch(model: VibrationModel, rate_hz: float) -> tuple[NotchParams | None, str | None]:
     """(notch, None) or (None, why not): the model may have no resonance, or its least
     damped one may be beyond what the loop rate can realise (0.45 * rate_hz)."""
     try:
@@ -43,17 +47,19 @@ def usable_notch(model, rate_hz):
         return None, str(exc)
 
 
-def _tuning(model, notch, rate, gm_min_db, pm_min_deg):
+def _tuning(model: VibrationModel, notch: NotchParams | None, rate: float | None,
+            gm_min_db: float, pm_min_deg: float) -> dict[str, Any]:
     return _tuned(design.autotune_pi(model, notch, rate, gm_min_db, pm_min_deg))
 
 
-def _tuned(result):
+def _tuned(result: Any) -> dict[str, Any]:
     """A ``design.TuningResult`` as the JSON report's dict."""
     return {'kp': result.kp, 'ki': result.ki, **result.figures.as_dict(),
             's_at_1hz_max': result.s_at_1hz_max}
 
 
-def joint_notch(model, notch, rate_hz, gm_min_db, pm_min_deg):
+def joint_notch(model: VibrationModel, notch: NotchParams, rate_hz: float, gm_min_db: float,
+                pm_min_deg: float) -> tuple[NotchParams, list[dict[str, Any]]]:
     """The notch width tuned jointly with the PI: of the widths of ``design.NOTCH_WIDTHS``
     (at least 6 dB deep), the one whose tuned PI gives the largest tracking bandwidth on the
     discrete loop. Returns (notch, the sweep's rows)."""
@@ -66,7 +72,9 @@ def joint_notch(model, notch, rate_hz, gm_min_db, pm_min_deg):
     return NotchParams(notch.f0_hz, notch.zeta1, best['zeta2']), rows
 
 
-def vc_sweep(model, notch, rate_hz, width_rows, gm_min_db, pm_min_deg):
+def vc_sweep(model: VibrationModel, notch: NotchParams, rate_hz: float,
+             width_rows: list[dict[str, Any]], gm_min_db: float, pm_min_deg: float
+             ) -> dict[str, Any]:
     """What the notch can give this plant: bandwidth against notch width and loop delay,
     and the right-half-plane zeros that bound any feedback."""
     return {'notch_width': width_rows,
@@ -75,7 +83,9 @@ def vc_sweep(model, notch, rate_hz, width_rows, gm_min_db, pm_min_deg):
             'rhp_zeros_hz': design.rhp_zeros_hz(model)}
 
 
-def run_design(model, rate_hz, gm_min_db=7.0, pm_min_deg=45.0, notch_width=None):
+def run_design(model: VibrationModel, rate_hz: float, gm_min_db: float = 7.0,
+               pm_min_deg: float = 45.0, notch_width: str | float | None = None
+               ) -> tuple[NotchParams | None, dict[str, Any]]:
     """Margins and PI tunings without and (where a notch is usable) with the notch, and
     the sweeps of what the notch can give (``vc_sweep``).
 
@@ -93,11 +103,12 @@ def run_design(model, rate_hz, gm_min_db=7.0, pm_min_deg=45.0, notch_width=None)
         elif notch_width is not None:
             notch = NotchParams(notch.f0_hz, notch.zeta1, float(notch_width)).validated(rate_hz)
         sweep = vc_sweep(model, notch, rate_hz, rows, gm_min_db, pm_min_deg)
-    out = {'notch': None if notch is None else {'f0_hz': notch.f0_hz, 'zeta1': notch.zeta1,
-                                                'zeta2': notch.zeta2},
-           'notch_unusable': why_not, 'rate_hz': rate_hz, 'vc_sweep': sweep}
+    out: dict[str, Any] = {
+        'notch': None if notch is None else {'f0_hz': notch.f0_hz, 'zeta1': notch.zeta1,
+                                             'zeta2': notch.zeta2},
+        'notch_unusable': why_not, 'rate_hz': rate_hz, 'vc_sweep': sweep}
     for label, rate in (('continuous', None), ('discrete', rate_hz)):
-        d = {'gain_margin_db': {
+        d: dict[str, Any] = {'gain_margin_db': {
             'plant': design.plant_gain_margin_db(model, None, rate),
             'plant_with_notch': None if notch is None else
             design.plant_gain_margin_db(model, notch, rate)}}
@@ -117,8 +128,9 @@ def run_design(model, rate_hz, gm_min_db=7.0, pm_min_deg=45.0, notch_width=None)
 LAG_GM_MIN_DB = 6.0
 
 
-def best_feedback(model, notch, rate_hz, discrete, gm_min_db, pm_min_deg,
-                  lag_gm_min_db=LAG_GM_MIN_DB):
+def best_feedback(model: VibrationModel, notch: NotchParams | None, rate_hz: float,
+                  discrete: dict[str, Any], gm_min_db: float, pm_min_deg: float,
+                  lag_gm_min_db: float = LAG_GM_MIN_DB) -> dict[str, Any]:
     """The best feedback on the discrete loop at the same margins: of PI and PI + notch as
     tuned in ``discrete``, PI + lead and PI + lead + notch tuned here
     (``design.autotune_lead``), the one of largest tracking bandwidth; then a lag on its
@@ -141,7 +153,8 @@ def best_feedback(model, notch, rate_hz, discrete, gm_min_db, pm_min_deg,
     1 Hz and 3x at 10 Hz, where a first-sight run's error is; offline, first sight 0.0074 /
     0.042 / 0.197 / 0.367 % at 1 / 10 / 50 / 100 Hz without it, 0.0061 / 0.034 / 0.207 /
     0.396 % with it."""
-    options = [('PI', discrete['without_notch'], False, None)]
+    options: list[tuple[str, dict[str, Any], bool, dict[str, float] | None]] = \
+        [('PI', discrete['without_notch'], False, None)]
     if discrete['with_notch'] is not None:
         options.append(('PI + notch', discrete['with_notch'], True, None))
     for n in ((None, notch) if notch is not None else (None,)):
@@ -150,20 +163,21 @@ def best_feedback(model, notch, rate_hz, discrete, gm_min_db, pm_min_deg,
         except ValueError:
             continue
         tuned = _tuned(lt.pi)
-        lead = {'zero_hz': lt.lead.zero_hz, 'pole_hz': lt.lead.pole_hz,
-                'lowpass_hz': lt.lead.lowpass_hz}
+        lead_of_n = {'zero_hz': lt.lead.zero_hz, 'pole_hz': lt.lead.pole_hz,
+                     'lowpass_hz': lt.lead.lowpass_hz}
         options.append(('PI + lead + notch' if n is not None else 'PI + lead', tuned,
-                        n is not None, lead))
+                        n is not None, lead_of_n))
     name, tuned, with_notch, lead = max(options, key=lambda o: o[1]['tracking_bandwidth_hz'])
     keep = ('kp', 'ki', 'gain_margin_db', 'phase_margin_deg', 'bandwidth_hz',
             'tracking_bandwidth_hz', 's_at_1hz_max')
     used_notch = notch if with_notch else None
     lead_p = None if lead is None else LeadParams(**lead)
-    best = {'structure': name, **{k: tuned[k] for k in keep}, 'notch_enabled': with_notch,
-            'lead_enabled': lead is not None, 'lead': lead, 'lag_enabled': False, 'lag': None,
-            'candidates': {o[0]: o[1]['tracking_bandwidth_hz'] for o in options}}
+    best: dict[str, Any] = {
+        'structure': name, **{k: tuned[k] for k in keep}, 'notch_enabled': with_notch,
+        'lead_enabled': lead is not None, 'lead': lead, 'lag_enabled': False, 'lag': None,
+        'candidates': {o[0]: o[1]['tracking_bandwidth_hz'] for o in options}}
     before = design.sensitivity_at(model, tuned['kp'], tuned['ki'], used_notch, lead_p, None,
-                                   rate_hz, LAG_REPORT_HZ)
+                                   rate_hz, np.asarray(LAG_REPORT_HZ))
     try:
         lg = design.autotune_lag(model, used_notch, lead_p, rate_hz, tuned['kp'], tuned['ki'],
                                  lag_gm_min_db, pm_min_deg)
@@ -172,7 +186,7 @@ def best_feedback(model, notch, rate_hz, discrete, gm_min_db, pm_min_deg,
         return best
     with_lag = _tuned(lg.pi)
     after = design.sensitivity_at(model, lg.pi.kp, lg.pi.ki, used_notch, lead_p, lg.lag,
-                                  rate_hz, LAG_REPORT_HZ)
+                                  rate_hz, np.asarray(LAG_REPORT_HZ))
     best['candidates'][f'{name} + lag'] = with_lag['tracking_bandwidth_hz']
     best['without_lag'] = {**{k: tuned[k] for k in keep},
                            's_at_hz': dict(zip(LAG_REPORT_KEYS, map(float, before)))}
@@ -190,14 +204,17 @@ LAG_REPORT_HZ = (1.0, 10.0, 50.0, 100.0)
 LAG_REPORT_KEYS = tuple(f'{f:g}' for f in LAG_REPORT_HZ)
 
 
-def run_two_dof(model, rate_hz, preview_samples, cutoff_hz, stop_hz):
+def run_two_dof(model: VibrationModel, rate_hz: float, preview_samples: int,
+                cutoff_hz: float, stop_hz: float) -> tuple[InverseFir, dict[str, Any]]:
     fir = feedforward.design_inverse_fir(model, rate_hz, preview_samples, cutoff_hz, stop_hz)
     return fir, {'preview_samples': fir.preview_samples, 'cutoff_hz': fir.cutoff_hz,
                  'stop_hz': fir.stop_hz, 'max_gain': fir.max_gain,
                  'in_band_error': fir.model_fit_error, 'taps': len(fir.taps)}
 
 
-def run_learning(model, rate_hz, d, notch, learning_gain):
+def run_learning(model: VibrationModel, rate_hz: float, d: dict[str, Any],
+                 notch: NotchParams | None, learning_gain: float
+                 ) -> tuple[tuple[float, ...], dict[str, Any]]:
     """The learning's loop model for the feedback ``d``: the plant as taps (the identified
     delay in them) and the cut-off where the update converges for the robustness set
     (``design.learning_cutoff``). Returns (plant taps, report dict)."""
@@ -212,7 +229,7 @@ def run_learning(model, rate_hz, d, notch, learning_gain):
                   'plant_taps': len(taps), 'plant_taps_error': err}
 
 
-def main(argv=None):
+def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--model', required=True, help='vibration model YAML')
     ap.add_argument('--out', help='parameter YAML to write (notch.*, pi.*)')
@@ -268,11 +285,12 @@ def main(argv=None):
         print(f'wrote {a.out}')
 
 
-def _write_parameters(a, notch, out, fir, d, plant):
+def _write_parameters(a: argparse.Namespace, notch: NotchParams | None, out: dict[str, Any],
+                      fir: InverseFir, d: dict[str, Any], plant: tuple[float, ...]) -> None:
     """The design as a ROS parameter file, with where it came from in its header."""
-    values = {'pi.kp': d['kp'], 'pi.ki': d['ki'], 'two_dof.fir_taps': list(fir.taps),
-              'learning.cutoff_hz': out['learning']['cutoff_hz'],
-              'learning.plant_taps': list(plant)}
+    values: dict[str, Any] = {
+        'pi.kp': d['kp'], 'pi.ki': d['ki'], 'two_dof.fir_taps': list(fir.taps),
+        'learning.cutoff_hz': out['learning']['cutoff_hz'], 'learning.plant_taps': list(plant)}
     lead = d.get('lead') if a.feedback == 'best' else None
     values['lead.enabled'] = lead is not None
     if lead is not None:
@@ -307,7 +325,8 @@ def _write_parameters(a, notch, out, fir, d, plant):
         f"{out['learning']['plant_taps']} taps.")
 
 
-def _print_summary(a, notch, out):
+def _print_summary(a: argparse.Namespace, notch: NotchParams | None, out: dict[str, Any]
+                   ) -> None:
     if notch is not None:
         print(f'notch: f0 {notch.f0_hz:.1f} Hz, zeta1 {notch.zeta1:.4f}, '
               f'zeta2 {notch.zeta2:.2f}')

@@ -18,11 +18,12 @@ generalised`` writes it beside the bag).
 import argparse
 import json
 import sys
+from typing import Any
 
 import numpy as np
 
 from ..core.hysteresis import monotonic_input_limit_m
-from ..core.identification import MinorLoop, fit_generalised, fit_inverse
+from ..core.identification import GeneralisedFit, MinorLoop, fit_generalised, fit_inverse
 from ..core.parameters import hysteresis_values
 from .bag_io import read_controller_state
 from .param_files import write_parameter_file
@@ -30,7 +31,7 @@ from .param_files import write_parameter_file
 REST_MIN_SAMPLES = 100
 
 
-def _rest_samples(volts):
+def _rest_samples(volts: np.ndarray) -> int:
     """Samples up to the end of a rest at the start of the run (a run of at least 100
     equal voltages that begins in its first fifth, after the slew-limited move there),
     less its last sample, where the run leaves the rest: the fit should not see it."""
@@ -45,7 +46,7 @@ def _rest_samples(volts):
     return 0
 
 
-def main(argv=None):
+def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--bag', required=True, help='rosbag2 directory with controller_state')
     ap.add_argument('--out', required=True, help='parameter YAML to write')
@@ -83,7 +84,7 @@ def main(argv=None):
     _write(a, y, v, fits, generalised)
 
 
-def _record(a):
+def _record(a: argparse.Namespace) -> tuple[np.ndarray, np.ndarray, int]:
     """(y, v, samples missing): the open-loop run with the most samples; v_k acts from
     t_{k+1}, so it is paired with y_{k+1}, and only where k+1 is the next sample of the
     same run (nothing lost between)."""
@@ -106,7 +107,8 @@ def _record(a):
     return s['measured_m'][idx + 1], s['voltage_v'][idx], int(k[in_run][-1] - first - len(idx))
 
 
-def _write(a, y, v, fits, generalised):
+def _write(a: argparse.Namespace, y: np.ndarray, v: np.ndarray, fits: dict[str, Any],
+           generalised: GeneralisedFit | None) -> None:
     """The chosen fit into ``a.out``; the figures printed (or as one JSON document)."""
     chosen = fits[a.method]
     summary = {m: {'sigma_h_pct': f.sigma_h_pct, 'e_maxh_pct': f.e_maxh_pct,
@@ -150,7 +152,8 @@ def _write(a, y, v, fits, generalised):
         print(f'wrote {a.out}')
 
 
-def _fit_generalised(y, v, path, operators):
+def _fit_generalised(y: np.ndarray, v: np.ndarray, path: str, operators: int
+                     ) -> GeneralisedFit:
     """``fit_generalised`` on the record with the loops of the JSON file ``path``."""
     try:
         with open(path) as f:
@@ -164,7 +167,7 @@ def _fit_generalised(y, v, path, operators):
         sys.exit(f'identify_hysteresis: --minor-loops {path}: {exc}')
 
 
-def _finite_or_none(x):
+def _finite_or_none(x: float) -> float | None:
     return x if np.isfinite(x) else None
 
 

@@ -19,7 +19,7 @@ from ..core.vibration_id import identify_vibration
 from .bag_io import read_controller_state
 
 
-def main(argv=None):
+def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--bag', required=True)
     ap.add_argument('--out', required=True)

@@ -14,3 +14,6 @@ from .base import (  # noqa: F401  (the package's interface)
     rebuild,
     register,
 )
+
+__all__ = ['ENTRY_POINT_GROUP', 'Backend', 'BackendError', 'BackendHandover', 'create', 'handover',
+           'names', 'rebuild', 'register']

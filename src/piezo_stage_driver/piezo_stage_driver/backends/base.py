@@ -124,7 +124,7 @@ def rebuild(h: BackendHandover) -> Backend:
     """The backend of ``h``, closed, in the state it was handed over in."""
     module, _, name = h.factory.partition(':')
     cls = getattr(importlib.import_module(module), name)
-    backend = cls(**dict(h.kwargs))
+    backend: Backend = cls(**dict(h.kwargs))
     if h.state is not None:
         backend.restore(h.state)
     return backend

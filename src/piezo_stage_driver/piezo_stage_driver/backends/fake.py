@@ -73,12 +73,12 @@ class FakeBackend(FullScaleBackend):
     def construction_args(self) -> dict[str, Any]:
         return dict(self._args)
 
-    def state(self) -> tuple:
+    def state(self) -> tuple[Any, ...]:
         """What the DAC holds, the write log, the injected faults."""
         return (self.held_dac_v, tuple(self.log), self.write_failures, self.adc_mode,
                 self._frozen)
 
-    def restore(self, state: tuple) -> None:
+    def restore(self, state: tuple[Any, ...]) -> None:
         held, log, self.write_failures, self.adc_mode, self._frozen = state
         self.held_dac_v = held
         self.log.clear()
