@@ -21,6 +21,7 @@ import math
 import os
 import time
 import tracemalloc
+from collections.abc import Sequence
 
 import rclpy
 from piezo_common.ros.qos import DATA_QOS, STATE_QOS
@@ -409,6 +410,21 @@ def param_storm(call, kp):
     return refused == 20
 
 
+def schedule_arguments(description: str, faults: Sequence[str]) -> argparse.ArgumentParser:
+    """The command line every soak shares: how long, how often a fault (of ``faults``),
+    how often a summary line, and the heap's follow-up."""
+    parser = argparse.ArgumentParser(description=description)
+    parser.add_argument('--duration-s', type=float, default=3600.0)
+    parser.add_argument('--fault-every-s', type=float, default=5.0)
+    parser.add_argument('--report-every-s', type=float, default=60.0)
+    parser.add_argument('--faults', nargs='+', choices=tuple(faults), default=tuple(faults))
+    parser.add_argument('--python-heap', action='store_true',
+                        help='follow the Python heap too (tracemalloc; slower)')
+    parser.add_argument('--max-faults', type=int, default=1 << 30,
+                        help='stop after this many injected faults (or --duration-s)')
+    return parser
+
+
 def run_schedule(a, inject, tracking, spin, report, close, stopped):
     """A soak's schedule: until ``tracking()`` (10 s at most), then ``inject(i)`` every
     ``a.fault_every_s`` and ``report(elapsed_s)`` every ``a.report_every_s`` until
@@ -440,16 +456,7 @@ def run_schedule(a, inject, tracking, spin, report, close, stopped):
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument('--duration-s', type=float, default=3600.0)
-    parser.add_argument('--fault-every-s', type=float, default=5.0)
-    parser.add_argument('--report-every-s', type=float, default=60.0)
-    parser.add_argument('--faults', nargs='+', choices=Soak.FAULTS, default=Soak.FAULTS)
-    parser.add_argument('--python-heap', action='store_true',
-                        help='follow the Python heap too (tracemalloc; slower)')
-    parser.add_argument('--max-faults', type=int, default=1 << 30,
-                        help='stop after this many injected faults (or --duration-s)')
-    a = parser.parse_args(argv)
+    a = schedule_arguments(__doc__.splitlines()[0], Soak.FAULTS).parse_args(argv)
     default_discovery()
     os.environ.setdefault('ROS_DOMAIN_ID', '78')   # never meet a stage graph of this machine
     stopped = init_with_stop_signals([])

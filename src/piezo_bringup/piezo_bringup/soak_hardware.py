@@ -28,7 +28,6 @@ back and its indices checked too.
     ros2 run piezo_bringup soak_hardware --duration-s 900 --fault-every-s 5
 """
 
-import argparse
 import math
 import os
 import signal
@@ -57,7 +56,7 @@ from piezo_runtime.loop_requests import BackendFaultsLeft, InjectBackendFaults
 from .discovery import default_discovery
 from .run_graph import ros_args
 from .run_hardware import activate, make_hardware_nodes
-from .soak import HoldingSpin, RssGrowth, param_storm, rss_mb, run_schedule
+from .soak import HoldingSpin, RssGrowth, param_storm, rss_mb, run_schedule, schedule_arguments
 
 TARGET_M = 30e-6
 SLEW_V_PER_S = 2e5
@@ -389,17 +388,8 @@ class HardwareSoak(HoldingSpin):
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument('--duration-s', type=float, default=3600.0)
-    parser.add_argument('--fault-every-s', type=float, default=5.0)
-    parser.add_argument('--report-every-s', type=float, default=60.0)
+    parser = schedule_arguments(__doc__.splitlines()[0], HardwareSoak.FAULTS)
     parser.add_argument('--rate-hz', type=float, default=0.0, help="0: hardware.yaml's")
-    parser.add_argument('--faults', nargs='+', choices=HardwareSoak.FAULTS,
-                        default=HardwareSoak.FAULTS)
-    parser.add_argument('--python-heap', action='store_true',
-                        help='follow the Python heap too (tracemalloc; slower)')
-    parser.add_argument('--max-faults', type=int, default=1 << 30,
-                        help='stop after this many injected faults (or --duration-s)')
     a = parser.parse_args(argv)
     default_discovery()
     # a DDS domain of its own (the recorder and viewers inherit it): the soak's /driver and

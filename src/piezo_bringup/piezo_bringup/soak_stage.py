@@ -21,7 +21,6 @@ without a gap. A summary line every ``--report-every-s`` and at the end (``SOAK 
     python -m piezo_bringup.soak_stage --duration-s 300
 """
 
-import argparse
 import dataclasses
 import math
 import time
@@ -35,7 +34,7 @@ from piezo_compensation.core.stage_loop import StageLoop, StageRun
 from piezo_compensation.tools.param_files import read_parameter_file
 from piezo_sim.stage_plant import stage_params_from_values
 
-from .soak import RssGrowth, rss_mb, run_schedule
+from .soak import RssGrowth, rss_mb, run_schedule, schedule_arguments
 from .soak_stage_hardware import LoopProcessStage
 from .stage_scans import WALL_CLOCK_RATE_HZ, default_stage_file
 from .stage_wall_clock import WallClockStage
@@ -254,15 +253,7 @@ class StageSoak:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument('--duration-s', type=float, default=3600.0)
-    parser.add_argument('--fault-every-s', type=float, default=5.0)
-    parser.add_argument('--report-every-s', type=float, default=60.0)
-    parser.add_argument('--faults', nargs='+', choices=FAULTS, default=FAULTS)
-    parser.add_argument('--max-faults', type=int, default=1 << 30,
-                        help='stop after this many injected faults (or --duration-s)')
-    parser.add_argument('--python-heap', action='store_true',
-                        help='follow the Python heap too (tracemalloc; slower)')
+    parser = schedule_arguments(__doc__.splitlines()[0], FAULTS)
     parser.add_argument('--runtime', choices=tuple(RUNTIMES), default='thread',
                         help='thread: the wall-clock stage in a thread of this process; '
                         'loop_process: the hardware default (run_hardware --axes x,y with '
