@@ -14,6 +14,7 @@ recorder losing whole batches: ``config/fastdds_loopback.xml``).
 
 import os
 from collections.abc import Mapping, MutableMapping
+from typing import Any
 
 from ament_index_python.packages import get_package_share_directory
 
@@ -43,7 +44,7 @@ def default_discovery(environ: MutableMapping[str, str] = os.environ) -> None:
     environ.update(discovery_environment(environ))
 
 
-def discovery_launch_actions(context=None) -> list:
+def discovery_launch_actions(context=None) -> list[Any]:
     """For a launch file: ``OpaqueFunction(function=discovery_launch_actions)`` before its
     nodes, which inherit what it sets."""
     from launch.actions import SetEnvironmentVariable

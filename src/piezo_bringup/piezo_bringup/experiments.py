@@ -9,6 +9,7 @@ Fig. 15 (triangle).
 
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -99,7 +100,7 @@ def learned(name: str, trajectory: Mapping[str, object], periods: int, quick: bo
                       (p - 1) * period_s, group)
 
 
-def feedback_gains_text(design: Mapping) -> str:
+def feedback_gains_text(design: Mapping[str, Any]) -> str:
     """'kp 0.2 ki 1585' of a designed feedback, or with a lag that has gains of its own
     (``design_controller``'s best), both sets: the lag's, then those of learning runs."""
     lag = design.get('lag') or {}
@@ -120,7 +121,7 @@ def gain_sets(discrete_design: Mapping[str, Mapping[str, float]],
     """
     def closed(kp: float, ki: float, notch: bool, two_dof: bool = False,
                lead: Mapping[str, float] | None = None,
-               lag: Mapping[str, float] | None = None) -> dict:
+               lag: Mapping[str, float] | None = None) -> dict[str, Any]:
         return {'notch.enabled': notch, 'feedback.enabled': True, 'feedforward.enabled': True,
                 'pi.kp': kp, 'pi.ki': ki, 'two_dof.enabled': two_dof,
                 'lead.enabled': lead is not None, 'lag.enabled': lag is not None,
@@ -264,7 +265,7 @@ def evaluate(table: list[Experiment], runs: Mapping[str, Mapping[str, np.ndarray
 FIRST_SIGHT = ('without_vc', 'with_vc', 'two_dof', 'two_dof_best')   # modes that do not learn
 
 
-def _beside_first_sight(learning: dict, trajectory: Mapping) -> None:
+def _beside_first_sight(learning: dict[str, Any], trajectory: Mapping[str, Any]) -> None:
     """A learning run's worst period beside its trajectory's best first sight: a run that
     observes first (``PeriodicLearner.observing``) never plays a period above it."""
     worst = max(learning['erms_pct_per_period'])
@@ -273,7 +274,7 @@ def _beside_first_sight(learning: dict, trajectory: Mapping) -> None:
                     worst_period_over_first_sight=worst / first)
 
 
-def _best_first_sight(into: dict) -> None:
+def _best_first_sight(into: dict[str, Any]) -> None:
     """The best of the modes run on a trajectory seen once (no learning), and which it was."""
     seen = {g: into[f'{g}_erms_pct'] for g in FIRST_SIGHT if f'{g}_erms_pct' in into}
     if seen:

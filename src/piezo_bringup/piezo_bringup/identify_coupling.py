@@ -17,6 +17,7 @@ take off the feedforward; ``--out`` writes it as a parameter file for ``ros2 par
 
 import argparse
 import sys
+from typing import Any
 
 import rclpy
 from piezo_common.ros.qos import SETPOINT_QOS, STATE_QOS
@@ -97,11 +98,11 @@ class Stage:
             raise RuntimeError(f'no answer from {name}')
         return fut.result()
 
-    def get(self, node: str, names: list[str]) -> dict:
+    def get(self, node: str, names: list[str]) -> dict[str, Any]:
         r = self.call(GetParameters, f'{node}/get_parameters', GetParameters.Request(names=names))
         return {n: _plain(v) for n, v in zip(names, r.values)}
 
-    def set(self, node: str, values: dict) -> None:
+    def set(self, node: str, values: dict[str, Any]) -> None:
         req = SetParameters.Request(parameters=[ParameterMsg(name=n, value=_value(v))
                                                 for n, v in values.items()])
         for res in self.call(SetParameters, f'{node}/set_parameters', req).results:

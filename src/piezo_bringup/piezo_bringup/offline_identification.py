@@ -14,6 +14,7 @@ import dataclasses
 import io
 import json
 import os
+from typing import Any
 
 import numpy as np
 import yaml
@@ -39,7 +40,7 @@ from piezo_sim.plant import PiezoStagePlant, PlantParams
 from . import stage_identification as sid
 
 
-def offline_stage(values: dict, plant: PlantParams) -> OfflineStage:
+def offline_stage(values: dict[str, Any], plant: PlantParams) -> OfflineStage:
     """A fresh plant and loop, 10 ms at rest first (as a graph's run starts)."""
     st = OfflineStage(PiezoStagePlant(plant), ControlLoop(settings_from_values(values)))
     st.run(int(0.01 * plant.rate_hz))
@@ -47,7 +48,7 @@ def offline_stage(values: dict, plant: PlantParams) -> OfflineStage:
 
 
 def identify_hysteresis_offline(plant: PlantParams, model: str = 'modified_pi'
-                                ) -> tuple[InverseFit, dict]:
+                                ) -> tuple[InverseFit, dict[str, Any]]:
     """The open-loop identification record on ``plant`` and the fit: ``modified_pi`` (the
     paper's eq. 2 on the triangles), or ``generalised`` (the triangles, then minor loops:
     the input map chosen on one set, ``identification.choose_input_map``, and validated on
@@ -77,7 +78,7 @@ def identify_hysteresis_offline(plant: PlantParams, model: str = 'modified_pi'
     return g.fit, generalised_report(g)
 
 
-def generalised_report(g: GeneralisedFit) -> dict:
+def generalised_report(g: GeneralisedFit) -> dict[str, Any]:
     """The figures of a generalised fit, as the reports give them."""
     return {'input_map': list(g.fit.params.input_map),
             'minor_loop_selection_pct': g.selection_pct,
@@ -87,7 +88,8 @@ def generalised_report(g: GeneralisedFit) -> dict:
 
 
 def identify_axis(plant: PlantParams, folder: str, feedback: str = 'best',
-                  name: str = 'axis', model: str = 'modified_pi') -> tuple[dict, dict]:
+                  name: str = 'axis', model: str = 'modified_pi'
+                  ) -> tuple[dict[str, Any], dict[str, Any]]:
     """(parameter values to run with, design JSON) for the plant ``plant``, as
     identify_stage finds them through the graph; files go to ``folder`` under ``name``.
     ``model``: the hysteresis model (``identify_hysteresis_offline``)."""

@@ -23,6 +23,7 @@ import subprocess
 import sys
 import threading
 import time
+from typing import Any
 
 import rclpy
 
@@ -62,9 +63,9 @@ class MainJob:
         self.quick = quick
         self.table = experiments.paper_experiments(quick)
         self.progress = Progress(4 + len({x.group for x in self.table}))
-        self.report: dict = {'source': 'ros_graph', 'sample_rate_hz': RATE_HZ}
-        self.runs: dict = {}
-        self.hysteresis_params: dict = {}
+        self.report: dict[str, Any] = {'source': 'ros_graph', 'sample_rate_hz': RATE_HZ}
+        self.runs: dict[str, Any] = {}
+        self.hysteresis_params: dict[str, Any] = {}
         self.model_path = ''
 
     def identify(self) -> None:
@@ -84,7 +85,7 @@ class MainJob:
             c, offset_m=30e-6, amplitude_m=1e-6, duration_s=0.5 if self.quick else 3.0)
         self.report['identification']['vibration'] = vj
 
-    def choose_operator_count(self, first: dict) -> None:
+    def choose_operator_count(self, first: dict[str, Any]) -> None:
         """σ_h and e_maxh for each operator count, and each inverse validated on a record
         the fits did not see (``stage_identification.validate_inverse``); the one of lowest
         validation error that stays increasing over the stroke is loaded for everything
@@ -110,7 +111,7 @@ class MainJob:
         self.hysteresis_params = fits[best]
         self.client.set_params(self.hysteresis_params)
 
-    def design_and_load(self) -> dict:
+    def design_and_load(self) -> dict[str, Any]:
         """Notch and PI for the loop rate; loaded through the parameter services. Returns
         the gain sets the experiments name."""
         self.progress.step('design: notch (§4.1) and PI gains (§5.1)')
@@ -137,7 +138,7 @@ class MainJob:
                                                         'hysteresis.voltage_scale_v')}
         return experiments.gain_sets(dd, scale)
 
-    def run_experiments(self, gains: dict) -> None:
+    def run_experiments(self, gains: dict[str, Any]) -> None:
         group = None
         for x in self.table:
             if x.group != group:
@@ -147,7 +148,7 @@ class MainJob:
             self.runs[x.name] = self.client.run(x.name, gains[x.gains], x.window_s,
                                                 **x.trajectory)
 
-    def run(self, sim: SimNode, comp: CompensationNode, out_dir: str) -> dict:
+    def run(self, sim: SimNode, comp: CompensationNode, out_dir: str) -> dict[str, Any]:
         self.client.spin_until(lambda: sim.k > 10, 30)
         if self.client.connect() != RATE_HZ:
             raise RuntimeError(f'the compensation node runs at {self.client.rate_hz} Hz, '
@@ -164,7 +165,7 @@ class MainJob:
         return self.report
 
 
-def loop_throughput(client: GraphClient, sim: SimNode, comp: CompensationNode) -> dict:
+def loop_throughput(client: GraphClient, sim: SimNode, comp: CompensationNode) -> dict[str, Any]:
     """Lockstep throughput of the whole job and the samples lost on either side."""
     return {'steps': client.total_steps, 'wall_s': client.wall_in_loop,
             'steps_per_s': client.total_steps / client.wall_in_loop,
@@ -174,9 +175,9 @@ def loop_throughput(client: GraphClient, sim: SimNode, comp: CompensationNode) -
 class After:
     """A part's process started once ``first`` (a process, or None: at once) has ended."""
 
-    def __init__(self, first: subprocess.Popen | None, argv: list[str]) -> None:
+    def __init__(self, first: subprocess.Popen[bytes] | None, argv: list[str]) -> None:
         self._argv, self._first = argv, first
-        self._proc: subprocess.Popen | None = None
+        self._proc: subprocess.Popen[bytes] | None = None
         self._cancelled = False
         self._thread = threading.Thread(target=self._start, daemon=True)
         self._thread.start()
@@ -197,7 +198,7 @@ class After:
         return -1 if self._proc is None else self._proc.wait()
 
 
-def part_result(proc: 'After | subprocess.Popen', out: str, name: str) -> dict:
+def part_result(proc: 'After | subprocess.Popen[bytes]', out: str, name: str) -> dict[str, Any]:
     """The report section a part wrote to ``<name>.json``, once its process ended."""
     code = proc.wait()
     path = os.path.join(out, f'{name}.json')
@@ -207,7 +208,7 @@ def part_result(proc: 'After | subprocess.Popen', out: str, name: str) -> dict:
         return json.load(f)
 
 
-def stage_results(proc: subprocess.Popen, out: str) -> dict:
+def stage_results(proc: subprocess.Popen[bytes], out: str) -> dict[str, Any]:
     """The two-axis part's report sections, once its process ended (``stage_scans``)."""
     print(f'[stage] waiting for the two-axis runs (pid {proc.pid})', flush=True)
     code = proc.wait()

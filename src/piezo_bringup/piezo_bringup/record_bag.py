@@ -9,6 +9,7 @@ clock) and prints the message counts.
 
 import argparse
 import time
+from typing import Any
 
 import rclpy
 from piezo_common.ros.qos import STATE_QOS
@@ -46,14 +47,14 @@ def main(argv: list[str] | None = None) -> None:
             first_seen.add(topic)
             print(f'recording {topic}: first message received', flush=True)
 
-    def make() -> list:
+    def make() -> list[Any]:
         node = rclpy.create_node('record_bag')
         recorder.append(BagRecorder(node, [(t, *KNOWN[t]) for t in a.topics], STATE_QOS,
                                     peek=announce_first))
         recorder[0].start(a.out)
         return [node]
 
-    def close(_nodes: list, _stopped: object) -> None:
+    def close(_nodes: list[Any], _stopped: object) -> None:
         # SIGINT and SIGTERM alike end here, so the MCAP file is always closed whole.
         if recorder:
             counts = recorder[0].stop()

@@ -9,6 +9,7 @@ is built from the numbers it cites.
 
 import os
 from collections.abc import Mapping
+from typing import Any
 
 import matplotlib
 import numpy as np
@@ -53,7 +54,7 @@ COLUMNS = (*TRACKING, 'learned')      # Table 2 and Fig. 16, one column / row pe
 Row = tuple[str, object, object, object]      # name, ours, paper, target (<= value or '')
 
 
-def _rows(R: Mapping) -> list[Row]:
+def _rows(R: Mapping[str, Any]) -> list[Row]:
     h, s, d = R['hysteresis'], R['step'], R['design']
     ih = R['identification']['hysteresis']
     wo, wi = d['without_notch'], d['with_notch']
@@ -122,7 +123,7 @@ def _rows(R: Mapping) -> list[Row]:
     return rows
 
 
-def _best_structure(b: Mapping) -> str:
+def _best_structure(b: Mapping[str, Any]) -> str:
     """'PI + lead (zero 2500 Hz, pole 7500 Hz), kp 0.3, ki 1778' and the like."""
     lead = b.get('lead')
     sec = '' if not lead else (f" (zero {lead['zero_hz']:.0f} Hz, pole {lead['pole_hz']:.0f} Hz"
@@ -153,7 +154,7 @@ def _target(target: object) -> str:
     return f'<= {target:.3g}' if isinstance(target, float) else ''
 
 
-def print_summary(R: Mapping) -> None:
+def print_summary(R: Mapping[str, Any]) -> None:
     print('\n' + '=' * 96)
     print(f"{'figure':58s} {'ours':>10s} {'paper':>12s} {'target':>8s}")
     print('-' * 96)
@@ -190,7 +191,7 @@ def _save(fig: plt.Figure, out: str, name: str) -> None:
     plt.close(fig)
 
 
-def _time_plot(out: str, name: str, title: str, d: Mapping, window_s: float) -> None:
+def _time_plot(out: str, name: str, title: str, d: Mapping[str, Any], window_s: float) -> None:
     fig, ax = plt.subplots(2, 1, figsize=(8, 5.5), sharex=True)
     t = d['t'] * 1e3
     ax[0].plot(t, d['reference_m'] * 1e6, label='desired $y_d$')
@@ -205,7 +206,7 @@ def _time_plot(out: str, name: str, title: str, d: Mapping, window_s: float) -> 
     _save(fig, out, name)
 
 
-def _loop_plot(out: str, name: str, title: str, d: Mapping, window_s: float) -> None:
+def _loop_plot(out: str, name: str, title: str, d: Mapping[str, Any], window_s: float) -> None:
     m = d['t'] >= window_s
     fig, ax = plt.subplots(figsize=(5.5, 5))
     ax.plot(d['reference_m'][m] * 1e6, d['measured_m'][m] * 1e6)
@@ -218,7 +219,7 @@ def _loop_plot(out: str, name: str, title: str, d: Mapping, window_s: float) -> 
     _save(fig, out, name)
 
 
-def fig06_inverse_hysteresis(out: str, raw: Mapping, hparams: Mapping) -> None:
+def fig06_inverse_hysteresis(out: str, raw: Mapping[str, Any], hparams: Mapping[str, Any]) -> None:
     """Fig. 6: the open-loop identification run and the inverse model over it."""
     d = raw['hyst_id']
     p = HysteresisParams(p1=hparams['hysteresis.p1'], p2=hparams['hysteresis.p2'],
@@ -242,7 +243,8 @@ def fig06_inverse_hysteresis(out: str, raw: Mapping, hparams: Mapping) -> None:
     _save(fig, out, 'fig06_inverse_hysteresis.png')
 
 
-def fig07_08_14_multi_amplitude(out: str, raw: Mapping, by: Mapping[str, Experiment]) -> None:
+def fig07_08_14_multi_amplitude(out: str, raw: Mapping[str, Any],
+                                by: Mapping[str, Experiment]) -> None:
     """Figs. 8, 7, 14: open loop, feedforward, feedback + notch over time and as loops."""
     for exp, stem, title in (
             ('fig8_open_loop', 'fig08_open_loop', 'Fig. 8 open loop'),
@@ -253,7 +255,7 @@ def fig07_08_14_multi_amplitude(out: str, raw: Mapping, by: Mapping[str, Experim
         _loop_plot(out, f'{stem}_loop.png', title + ': output vs input', raw[exp], win)
 
 
-def fig10_frequency_response(out: str, R: Mapping, raw: Mapping) -> None:
+def fig10_frequency_response(out: str, R: Mapping[str, Any], raw: Mapping[str, Any]) -> None:
     """Fig. 10: measured response of the compensated plant, identified and paper models."""
     dv = raw['vib_id']
     f, h, _ = frequency_response(dv['notch_output_m'], dv['measured_m'], R['sample_rate_hz'])
@@ -273,7 +275,7 @@ def fig10_frequency_response(out: str, R: Mapping, raw: Mapping) -> None:
     _save(fig, out, 'fig10_frequency_response.png')
 
 
-def fig12_loop_with_without_notch(out: str, R: Mapping) -> None:
+def fig12_loop_with_without_notch(out: str, R: Mapping[str, Any]) -> None:
     """Fig. 12: open loop C*G and closed loop T with and without the notch, designed gains,
     identified model, discrete at the loop rate (as the node runs it)."""
     model = load_model(_model_path(out))
@@ -306,19 +308,19 @@ def fig12_loop_with_without_notch(out: str, R: Mapping) -> None:
     _save(fig, out, 'fig12_loop_with_without_notch.png')
 
 
-def fig13_step(out: str, raw: Mapping) -> None:
+def fig13_step(out: str, raw: Mapping[str, Any]) -> None:
     _time_plot(out, 'fig13_step.png', 'Fig. 13 step-like trajectory (PI + notch)',
                raw['fig13_step'], 0.0)
 
 
-def fig15_triangles(out: str, raw: Mapping, by: Mapping[str, Experiment]) -> None:
+def fig15_triangles(out: str, raw: Mapping[str, Any], by: Mapping[str, Experiment]) -> None:
     for tag in COLUMNS:
         name = f'fig15_triangle_{tag}'
         _time_plot(out, f'{name}.png', f'Fig. 15 50 Hz triangle, {LABEL[tag]}', raw[name],
                    by[name].window_s)
 
 
-def fig16_sines(out: str, R: Mapping, raw: Mapping) -> None:
+def fig16_sines(out: str, R: Mapping[str, Any], raw: Mapping[str, Any]) -> None:
     """Fig. 16 / Table 2: every sine run, one column per frequency, one row per gain set."""
     fig, axs = plt.subplots(len(COLUMNS), len(SINE_FREQS_HZ), figsize=(16, 3 * len(COLUMNS)),
                             squeeze=False)
@@ -339,7 +341,7 @@ def fig16_sines(out: str, R: Mapping, raw: Mapping) -> None:
     _save(fig, out, 'fig16_sines.png')
 
 
-def fig_learning_convergence(out: str, R: Mapping) -> None:
+def fig_learning_convergence(out: str, R: Mapping[str, Any]) -> None:
     """e_rms of every period of each learning run (log scale), with the trajectory's best
     first sight dashed (no period should be above it) and the paper's with-VC figures of
     the same frequencies dotted."""
@@ -361,7 +363,7 @@ def fig_learning_convergence(out: str, R: Mapping) -> None:
     _save(fig, out, 'learning_convergence.png')
 
 
-def fig_vc_sweep(out: str, R: Mapping) -> None:
+def fig_vc_sweep(out: str, R: Mapping[str, Any]) -> None:
     """What the notch can give: tracking bandwidth against notch width (PI retuned for
     each) and against the loop's computation delay, without and with the notch."""
     sw = R['design'].get('vc_sweep')
@@ -394,7 +396,7 @@ def _model_path(out: str) -> str:
     return os.path.join(out, 'params', 'vibration_model.yaml')
 
 
-def write_all(out: str, R: Mapping, raw: Mapping, hparams: Mapping,
+def write_all(out: str, R: Mapping[str, Any], raw: Mapping[str, Any], hparams: Mapping[str, Any],
               table: list[Experiment]) -> None:
     os.makedirs(os.path.join(out, 'figures'), exist_ok=True)
     by = {x.name: x for x in table}
@@ -420,7 +422,7 @@ def _resonance_peak(out: str, rate_hz: float) -> tuple[float, float]:
     return 20 * np.log10(g[i]), float(f[i])
 
 
-def why_operators(R: Mapping) -> str:
+def why_operators(R: Mapping[str, Any]) -> str:
     """Which operator count the tracking uses, and why the others were left."""
     ih = R['identification']['hysteresis']
     parts = []
@@ -439,7 +441,7 @@ def why_operators(R: Mapping) -> str:
             'lower it, and need not track better.')
 
 
-def why_margins(R: Mapping, peak_db: float, peak_hz: float) -> str:
+def why_margins(R: Mapping[str, Any], peak_db: float, peak_hz: float) -> str:
     gm = R['design']['gain_margin_db']
     s = (f"The design uses the vibration model identified through the graph, evaluated up "
          f"to the {R['identification']['vibration'].get('valid_max_hz', float('nan')):g} Hz "
@@ -454,7 +456,7 @@ def why_margins(R: Mapping, peak_db: float, peak_hz: float) -> str:
     return s
 
 
-def why_gains(R: Mapping) -> str:
+def why_gains(R: Mapping[str, Any]) -> str:
     wo, wi = R['design']['without_notch'], R['design']['with_notch']
     b0 = wo.get('tracking_bandwidth_hz', float('nan'))
     b1 = wi.get('tracking_bandwidth_hz', float('nan'))
@@ -470,7 +472,7 @@ def why_gains(R: Mapping) -> str:
             f'605 Hz).')
 
 
-def why_vc(R: Mapping, gains: str) -> str:
+def why_vc(R: Mapping[str, Any], gains: str) -> str:
     """The gains sentence, and what the notch-width and delay sweeps say limits them."""
     sw = R['design'].get('vc_sweep')
     if not sw:
@@ -497,7 +499,7 @@ def why_vc(R: Mapping, gains: str) -> str:
     return text
 
 
-def why_tracking(R: Mapping) -> str:
+def why_tracking(R: Mapping[str, Any]) -> str:
     parts = []
     for f in ('50', '100'):
         r = R['sine'][f]
@@ -514,7 +516,7 @@ def why_tracking(R: Mapping) -> str:
     return 'Sine tracking: ' + '; '.join(parts) + '. ' + paper + ' ' + why_learned(R)
 
 
-def why_learned(R: Mapping) -> str:
+def why_learned(R: Mapping[str, Any]) -> str:
     """What learning reached, and what is left: read off the runs' own period figures."""
     parts = []
     for f in PAPER_SINE:
@@ -528,7 +530,7 @@ def why_learned(R: Mapping) -> str:
             'the stable inverse the learning relies on ends (below the resonance).')
 
 
-def _wall_clock_md(R: Mapping) -> list[str]:
+def _wall_clock_md(R: Mapping[str, Any]) -> list[str]:
     """Table 2's first-sight and learned columns on the wall clock beside lockstep."""
     w = R.get('wall_clock')
     if w is None:
@@ -560,7 +562,7 @@ def _wall_clock_md(R: Mapping) -> list[str]:
     return lines
 
 
-def _write_md(out: str, R: Mapping) -> None:
+def _write_md(out: str, R: Mapping[str, Any]) -> None:
     lines = ['# Results: the paper end to end through the running graph', '',
              f"Sample rate {R['sample_rate_hz']:g} Hz, lockstep simulation; every number in "
              'the "ours" column is computed from the bags in `bags/`; the "paper" column is '

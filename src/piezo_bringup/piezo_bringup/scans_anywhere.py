@@ -26,6 +26,7 @@ import os
 import tempfile
 import time
 from collections.abc import Iterator
+from typing import Any
 
 from piezo_compensation.core import metrics
 from piezo_compensation.core.control_loop import TrajectorySpec
@@ -63,8 +64,8 @@ def scan_grid(quick: bool = False) -> Iterator[tuple[float, float, float]]:
                 yield pp, c, f
 
 
-def first_sight(values: dict, plant: PlantParams, pp_um: float, centre_um: float,
-                f_hz: float, model: str = NEW_MODEL) -> dict:
+def first_sight(values: dict[str, Any], plant: PlantParams, pp_um: float, centre_um: float,
+                f_hz: float, model: str = NEW_MODEL) -> dict[str, Any]:
     """One scan at first sight: its row of the table (or why it was skipped)."""
     st = offline_stage(values, plant)
     amp, centre = 0.5 * pp_um * 1e-6, centre_um * 1e-6
@@ -83,7 +84,7 @@ def first_sight(values: dict, plant: PlantParams, pp_um: float, centre_um: float
     return _judged(row, rec, st.loop, limited0)
 
 
-def _judged(row: dict, rec, loop, limited0: int) -> dict:
+def _judged(row: dict[str, Any], rec, loop, limited0: int) -> dict[str, Any]:
     """``row`` with the scan's first-sight e_rms (eq. 12, from 20 % of the run on), or why
     it is left out: a fault, or the voltage or slew limit hit after ``limited0``."""
     c = loop.counters
@@ -97,7 +98,7 @@ def _judged(row: dict, rec, loop, limited0: int) -> dict:
                                                              rec.reference_m[k0:])}
 
 
-def wall_clock_rows(quick: bool, progress) -> tuple[list[dict], dict]:
+def wall_clock_rows(quick: bool, progress) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     """Every scan of the grid on the wall-clock fast loop (``stage_wall_clock``: a
     ``FastLoop`` in a thread against the simulated stage, through a ``DriverCore``) at
     hardware.yaml's rate, identified and designed for that rate, both models; the rows and
@@ -114,8 +115,8 @@ def wall_clock_rows(quick: bool, progress) -> tuple[list[dict], dict]:
     fit, _ = identify_hysteresis_offline(plant, 'generalised')
     by_model = {'modified_pi': paper_values,
                 'generalised': {**paper_values, **hysteresis_values(fit.params)}}
-    rows: list[dict] = []
-    timing: dict = {}
+    rows: list[dict[str, Any]] = []
+    timing: dict[str, Any] = {}
     for model in MODELS:
         values = {**by_model[model], 'lockstep': False}
         loop = ControlLoop(settings_from_values(values), lockstep=False)
@@ -129,8 +130,8 @@ def wall_clock_rows(quick: bool, progress) -> tuple[list[dict], dict]:
     return rows, timing
 
 
-def _wall_clock_scan(st, values: dict, pp_um: float, centre_um: float, f_hz: float,
-                     model: str) -> dict:
+def _wall_clock_scan(st, values: dict[str, Any], pp_um: float, centre_um: float, f_hz: float,
+                     model: str) -> dict[str, Any]:
     """``first_sight`` on the wall-clock loop ``st`` (one axis, ``x``)."""
     amp, centre = 0.5 * pp_um * 1e-6, centre_um * 1e-6
     rate = st.stage.rate_hz
@@ -152,10 +153,10 @@ def _wall_clock_scan(st, values: dict, pp_um: float, centre_um: float, f_hz: flo
     return _judged(row, rec, loop, limited0)
 
 
-def worst_pct(rows: list[dict], model: str = NEW_MODEL) -> dict:
+def worst_pct(rows: list[dict[str, Any]], model: str = NEW_MODEL) -> dict[str, Any]:
     """``worst_pct.<mode>.<frequency_hz>``: the worst first sight of each frequency with
     ``model``."""
-    out: dict = {}
+    out: dict[str, Any] = {}
     for r in rows:
         if 'first_sight_erms_pct' not in r or r['model'] != model:
             continue
@@ -169,7 +170,7 @@ TARGET_PCT = {'10': 0.04, '50': 0.25, '100': 0.5}     # every scan at first sigh
 WALL_CLOCK_RATIO_TARGET = 1.5          # wall clock over lockstep, every scan
 
 
-def wall_clock_over_lockstep(rows: list[dict], model: str) -> float | None:
+def wall_clock_over_lockstep(rows: list[dict[str, Any]], model: str) -> float | None:
     """The largest ratio of a scan's wall-clock e_rms to its lockstep one (None: no pair)."""
     lock = {(r['pp_um'], r['centre_um'], r['frequency_hz']): r['first_sight_erms_pct']
             for r in rows if r['model'] == model and r['mode'] == 'lockstep'
@@ -180,7 +181,7 @@ def wall_clock_over_lockstep(rows: list[dict], model: str) -> float | None:
     return max(ratios) if ratios else None
 
 
-def summary_lines(section: dict) -> list[str]:
+def summary_lines(section: dict[str, Any]) -> list[str]:
     """The printed summary's lines: the worst scan of each frequency against its target."""
     if 'rows' not in section:
         return [f"scans anywhere: NOT COMPLETE: {section.get('error', 'no rows')}"]
@@ -205,7 +206,7 @@ def summary_lines(section: dict) -> list[str]:
     return out
 
 
-def md_lines(section: dict) -> list[str]:
+def md_lines(section: dict[str, Any]) -> list[str]:
     """report.md's tables, one per mode (lockstep, wall clock): one row per scan size and
     centre, one column per frequency."""
     if 'rows' not in section:
@@ -231,7 +232,7 @@ def md_lines(section: dict) -> list[str]:
     return lines
 
 
-def _table(rows: list[dict], models: list[str]) -> list[str]:
+def _table(rows: list[dict[str, Any]], models: list[str]) -> list[str]:
     freqs = sorted({r['frequency_hz'] for r in rows})
     lines = ['| p-p [um] | centre [um] | ' + ' | '.join(f'{f:g} Hz' for f in freqs) + ' |',
              '|---|---|' + '---|' * len(freqs)]
@@ -249,7 +250,7 @@ def _table(rows: list[dict], models: list[str]) -> list[str]:
     return lines
 
 
-def figure(out: str, rows: list[dict]) -> None:
+def figure(out: str, rows: list[dict[str, Any]]) -> None:
     """The worst first sight over the three centres of each scan size, against its peak to
     peak, one panel per frequency: the paper's model dashed, the generalised one solid
     (lockstep circles, the wall-clock loop squares), the target dotted."""
@@ -288,11 +289,11 @@ def figure(out: str, rows: list[dict]) -> None:
     plt.close(fig)
 
 
-def run(out: str, quick: bool = False) -> dict:
+def run(out: str, quick: bool = False) -> dict[str, Any]:
     """Identify, then every scan of the grid; the report section (and its figure)."""
     t0 = time.monotonic()
     plant = PlantParams(rate_hz=RATE_HZ)
-    rows: list[dict] = []
+    rows: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory() as folder:
         paper_values, design = identify_axis(plant, folder, 'best')
     fit, hysteresis = identify_hysteresis_offline(plant, 'generalised')

@@ -22,6 +22,7 @@ import os
 import time
 import tracemalloc
 from collections.abc import Sequence
+from typing import Any
 
 import rclpy
 from piezo_common.ros.qos import DATA_QOS, STATE_QOS
@@ -185,7 +186,7 @@ class HoldingSpin:
 
     HOLD_PERIOD_S = 0.1
     ex: EventsExecutor
-    clients: dict
+    clients: dict[str, Any]
     _last_pub = 0.0
 
     def hold(self):

@@ -2,6 +2,7 @@
 the commanded one, the images a scanning probe would record, the Lissajous path."""
 
 import os
+from typing import Any
 
 import matplotlib
 
@@ -13,7 +14,7 @@ TITLES = {'open_loop': 'open loop (linear map)', 'paper': "the paper's chain",
           'best': 'best first sight', 'learned': 'learned'}
 
 
-def write_figures(scans, report: dict, out: str) -> list[str]:
+def write_figures(scans, report: dict[str, Any], out: str) -> list[str]:
     """Every figure into ``out``/figures; their paths."""
     folder = os.path.join(out, 'figures')
     os.makedirs(folder, exist_ok=True)
@@ -35,7 +36,7 @@ def _save(fig, path: str) -> str:
     return path
 
 
-def _path_figure(scans, f_hz: float, section: dict, folder: str, rate_hz: float) -> str:
+def _path_figure(scans, f_hz: float, section: dict[str, Any], folder: str, rate_hz: float) -> str:
     """Left: the first lines' path in the plane, commanded and measured (best first sight);
     right: the slow axis' error over the first line pairs, without and with decoupling."""
     n = int(round(rate_hz / f_hz))
@@ -68,7 +69,7 @@ def _path_figure(scans, f_hz: float, section: dict, folder: str, rate_hz: float)
     return _save(fig, os.path.join(folder, f'raster_path_{f_hz:g}hz.png'))
 
 
-def _image_figure(f_hz: float, section: dict, folder: str) -> str:
+def _image_figure(f_hz: float, section: dict[str, Any], folder: str) -> str:
     """The grating read at the commanded positions (ideal), then at the stage's true
     positions for each configuration, with the share of pixels on the wrong side of an edge."""
     imgs = section['images']['arrays']
@@ -89,7 +90,7 @@ def _image_figure(f_hz: float, section: dict, folder: str) -> str:
     return _save(fig, os.path.join(folder, f'raster_image_{f_hz:g}hz.png'))
 
 
-def _lissajous_figure(scans, section: dict, folder: str, rate_hz: float) -> str:
+def _lissajous_figure(scans, section: dict[str, Any], folder: str, rate_hz: float) -> str:
     rec = scans.records[('lissajous', 'best')]
     fig, ax = plt.subplots(1, 2, figsize=(10, 4.2))
     x, y = rec['x'], rec['y']

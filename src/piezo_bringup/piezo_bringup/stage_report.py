@@ -3,6 +3,7 @@ figures, as the main job merged them into the report: ``raster``, ``lissajous``,
 ``coupling``, ``stage``)."""
 
 from collections.abc import Mapping
+from typing import Any
 
 # the issue's targets for the raster of 30 um, 20 kHz lockstep, first sight (fast axis over
 # the whole line), the slow axis' error from coupling with decoupling, learned
@@ -24,7 +25,7 @@ def _mark(value: float, bound: float) -> str:
     return 'met' if value <= bound else 'missed'
 
 
-def stage_md(R: Mapping) -> list[str]:
+def stage_md(R: Mapping[str, Any]) -> list[str]:
     """Markdown lines of the two-axis section ([] if the report has none)."""
     if 'raster' not in R:
         return []
@@ -74,7 +75,7 @@ def stage_md(R: Mapping) -> list[str]:
     return lines + wall_clock_md(R)
 
 
-def wall_clock_md(R: Mapping) -> list[str]:
+def wall_clock_md(R: Mapping[str, Any]) -> list[str]:
     """The raster on the wall-clock fast loop beside lockstep, and the loop's timing."""
     wc = R.get('stage', {}).get('wall_clock')
     if not wc:
@@ -106,7 +107,7 @@ def wall_clock_md(R: Mapping) -> list[str]:
     return lines
 
 
-def _targets_line(f: str, s: Mapping) -> str:
+def _targets_line(f: str, s: Mapping[str, Any]) -> str:
     fast = s['fast']['first_sight_erms_pct']
     bound = TARGETS.get(f, {}).get('fast', float('nan'))
     with_, without = (s['slow']['coupling_erms_pct'][k]
@@ -121,7 +122,7 @@ def _targets_line(f: str, s: Mapping) -> str:
             f'({_mark(learned, LEARNED_TARGET_PCT)}).')
 
 
-def stage_summary(R: Mapping) -> list[str]:
+def stage_summary(R: Mapping[str, Any]) -> list[str]:
     """The printed summary's lines for the two-axis part."""
     if 'raster' not in R:
         return []

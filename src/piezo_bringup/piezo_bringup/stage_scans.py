@@ -98,10 +98,10 @@ def default_stage_file() -> str:
 
 @dataclasses.dataclass
 class AxisDesign:
-    values: dict                 # parameter values as identified and designed
-    design: dict                 # design_controller's JSON (and the fit figures)
+    values: dict[str, Any]                 # parameter values as identified and designed
+    design: dict[str, Any]                 # design_controller's JSON (and the fit figures)
 
-    def run_values(self, gain_set: str) -> dict:
+    def run_values(self, gain_set: str) -> dict[str, Any]:
         """The values of one of the main job's gain sets on this axis' identification."""
         sets = gain_sets(self.design['discrete'], {})
         v = {**self.values, **sets[gain_set]}
@@ -142,12 +142,12 @@ class StageScans:
         self.progress = progress
         self.designs: dict[str, AxisDesign] = {}
         self.coupling: CouplingModel | None = None
-        self.records: dict[tuple, dict[str, OfflineRecord]] = {}
+        self.records: dict[tuple[Any, ...], dict[str, OfflineRecord]] = {}
         self._wall_clock: Any = None                 # the WallClockStage in use
-        self.wall_clock_timing: list[dict] = []      # of every one closed
+        self.wall_clock_timing: list[dict[str, Any]] = []      # of every one closed
 
     # ------------------------------------------------------------ identification
-    def identify_axes(self) -> dict:
+    def identify_axes(self) -> dict[str, Any]:
         out = {}
         with tempfile.TemporaryDirectory() as folder:
             for a, plant in zip(self.axes, self.params.plants):
@@ -170,7 +170,7 @@ class StageScans:
                               f'{b["tracking_bandwidth_hz"]:.0f} Hz')
         return out
 
-    def stage(self, gain_set: str, coupled: bool = True, extra: Mapping | None = None
+    def stage(self, gain_set: str, coupled: bool = True, extra: Mapping[str, Any] | None = None
               ) -> Any:
         """The stage and its controller of ``gain_set``: offline (lockstep) or on the wall
         clock (a ``WallClockStage``, to be closed: ``with``)."""
@@ -195,7 +195,7 @@ class StageScans:
             wc.close()
             self.wall_clock_timing.append(wc.timing())
 
-    def identify_coupling(self) -> dict:
+    def identify_coupling(self) -> dict[str, Any]:
         """Each axis excited with white noise, the others held; the model and the figures."""
         runs = {}
         n_noise = int(self.coupling_s * self.rate_hz)
@@ -228,7 +228,7 @@ class StageScans:
         st.run(int(HOLD_S * self.rate_hz))
 
     def run_raster(self, scan: RasterScan, gain_set: str, decoupling: str, learn: bool,
-                   coupled: bool = True) -> tuple[dict[str, OfflineRecord], list]:
+                   coupled: bool = True) -> tuple[dict[str, OfflineRecord], list[Any]]:
         tables = scan.generate(self.rate_hz)
         st = self.stage(gain_set, coupled, {'learning.enabled': True} if learn else None)
         self._hold(st, {a: float(t[0]) for a, t in tables.items()})
@@ -244,7 +244,7 @@ class StageScans:
         rec = st.run_stage(run)
         return rec, [r.erms_pct for r in st.learning_reports[scan.fast_axis]]
 
-    def raster_section(self, f_hz: float) -> dict:
+    def raster_section(self, f_hz: float) -> dict[str, Any]:
         scan = RasterScan('x', 'y', SPAN_M, SPAN_M, CENTRE_M, CENTRE_M, self.lines, f_hz)
         tables = scan.generate(self.rate_hz)
         n = scan.period_samples(self.rate_hz)
@@ -256,7 +256,7 @@ class StageScans:
         ref_ld, _ = self.run_raster(scan, 'two_dof_best', '', True, coupled=False)
         # (learned: both axes learn their line pair, the slow one on its ramp of one pitch
         # a period; what the coupling leaves is learned away with the rest)
-        section: dict = {'fast': {}, 'slow': {}, 'configs': {}}
+        section: dict[str, Any] = {'fast': {}, 'slow': {}, 'configs': {}}
         for label, gain_set, dec, learn in CONFIGS:
             rec, periods = self.run_raster(scan, gain_set, dec, learn)
             self.records[(f_hz, label)] = rec
@@ -308,7 +308,7 @@ class StageScans:
             f'slow {s["slow"]["learned_erms_pct"]:.4f} %')
         return section
 
-    def images(self, scan: RasterScan, f_hz: float) -> dict:
+    def images(self, scan: RasterScan, f_hz: float) -> dict[str, Any]:
         """Per configuration the image at the true positions and its wrong pixels [%]."""
         tables = scan.generate(self.rate_hz)
         ideal = raster_image(scan, self.rate_hz, tables, pitch_m=PITCH_M)
@@ -321,11 +321,11 @@ class StageScans:
         return {'arrays': out, 'wrong_pixels_pct': {
             label: image_error_pct(out[label], ideal) for label in IMAGE_CONFIGS}}
 
-    def lissajous_section(self) -> dict:
+    def lissajous_section(self) -> dict[str, Any]:
         scan = self.lissajous
         tables = scan.generate(self.rate_hz)
         n = scan.period_samples(self.rate_hz)
-        out: dict = {'scan': {'axes': list(scan.axes), 'frequencies_hz': list(
+        out: dict[str, Any] = {'scan': {'axes': list(scan.axes), 'frequencies_hz': list(
             scan.frequencies_hz), 'span_um': SPAN_M * 1e6, 'periods': scan.periods}}
         st = self.stage('two_dof_best')
         self._hold(st, {a: float(t[0]) for a, t in tables.items()})
@@ -349,9 +349,9 @@ class StageScans:
         return out
 
     # ------------------------------------------------------------ all of it
-    def run(self) -> dict:
+    def run(self) -> dict[str, Any]:
         t0 = time.monotonic()
-        report: dict = {'run_through': RUN_THROUGH, 'axes': list(self.axes),
+        report: dict[str, Any] = {'run_through': RUN_THROUGH, 'axes': list(self.axes),
                         'rate_hz': self.rate_hz, 'hysteresis_model': self.hysteresis_model}
         report['identification'] = self.identify_axes()
         report['coupling'] = self.identify_coupling()
@@ -367,7 +367,7 @@ class StageScans:
         return report
 
 
-def _timing(stages: list[dict]) -> dict:
+def _timing(stages: list[dict[str, Any]]) -> dict[str, Any]:
     """The wall-clock loops' ticks, missed grid points and worst tick over every run."""
     ticks = sum(t['ticks'] for t in stages)
     missed = sum(t['missed'] for t in stages)
@@ -400,12 +400,12 @@ def _per_line(e: np.ndarray, n: int) -> list[float]:
     return [_pct(e[i * n:(i + 1) * n]) for i in range(k)]
 
 
-def _peak(p) -> dict:
+def _peak(p) -> dict[str, Any]:
     f, h, c = p.peak(sid.noise_band_hz(RATE_HZ))
     return {'f_hz': f, 'share': h, 'coherence': c}
 
 
-def strip_arrays(report: dict) -> dict:
+def strip_arrays(report: dict[str, Any]) -> dict[str, Any]:
     """The report without the image arrays (JSON)."""
     out = json.loads(json.dumps(report, default=lambda o: None))
     for f in out.get('raster', {}).values():
@@ -415,7 +415,7 @@ def strip_arrays(report: dict) -> dict:
 
 
 def wall_clock_part(params: StageParams, out: str, t0: float, quick: bool,
-                    hysteresis_model: str = 'generalised') -> dict:
+                    hysteresis_model: str = 'generalised') -> dict[str, Any]:
     """The same experiments on the wall-clock fast loop (``stage_wall_clock``), at
     hardware.yaml's rate; a failure is reported, never a reason to lose the lockstep part."""
     scans = StageScans(params, out, lambda s: print(

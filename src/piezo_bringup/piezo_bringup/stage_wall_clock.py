@@ -178,7 +178,7 @@ class WallClockStage:
         self.close()
 
 
-def _true_position_logger(plant: Any, log: array) -> Callable[[int], None]:
+def _true_position_logger(plant: Any, log: 'array[float]') -> Callable[[int], None]:
     """What the channel calls at its read ``i``: the plant's true position at that reading
     (the image is read at the true positions), kept at ``i`` modulo the ring."""
     size = len(log)

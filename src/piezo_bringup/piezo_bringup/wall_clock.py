@@ -23,6 +23,7 @@ import signal
 import subprocess
 import sys
 import time
+from typing import Any
 
 import rclpy
 
@@ -35,12 +36,12 @@ LEARNED_PERIODS = {1: 8, 10: 20, 50: 20, 100: 20, 'triangle': 20}
 STOP_TIMEOUT_S = 30.0
 
 
-def _sine(f_hz: float, kind: str = 'sine') -> dict:
+def _sine(f_hz: float, kind: str = 'sine') -> dict[str, Any]:
     return dict(kind=kind, amplitude=experiments.SINE_AMPLITUDE_M,
                 offset=experiments.SINE_OFFSET_M, frequency_hz=float(f_hz))
 
 
-def start_stage(log_path: str) -> subprocess.Popen:
+def start_stage(log_path: str) -> subprocess.Popen[str]:
     """run_hardware on the installed hardware.yaml with the simulated plant."""
     log = open(log_path, 'w')
     return subprocess.Popen([sys.executable, '-m', 'piezo_bringup.run_hardware',
@@ -48,7 +49,7 @@ def start_stage(log_path: str) -> subprocess.Popen:
                             stdout=log, stderr=subprocess.STDOUT, text=True)
 
 
-def stop_stage(p: subprocess.Popen, log_path: str) -> dict:
+def stop_stage(p: subprocess.Popen[str], log_path: str) -> dict[str, Any]:
     """SIGINT, as Ctrl-C; what the stage said of its samples at the end."""
     if p.poll() is None:
         p.send_signal(signal.SIGINT)
@@ -70,7 +71,7 @@ def stop_stage(p: subprocess.Popen, log_path: str) -> dict:
     return out
 
 
-def identify(folder: str) -> dict:
+def identify(folder: str) -> dict[str, Any]:
     """identify_stage --feedback best --load on the running stage; its summary."""
     r = subprocess.run([sys.executable, '-m', 'piezo_bringup.identify_stage', '--out', folder,
                         '--namespace', NAMESPACE, '--feedback', 'best', '--load',
@@ -84,11 +85,11 @@ def identify(folder: str) -> dict:
         return json.load(f)
 
 
-def tracking_runs(folder: str) -> dict:
+def tracking_runs(folder: str) -> dict[str, Any]:
     """First-sight and learned e_rms of every sine and the triangle, from the bags."""
     rclpy.init(args=[])
     client = GraphClient(folder, NAMESPACE, node_name='wall_clock', service_timeout_s=30.0)
-    out: dict = {'sine': {}, 'triangle_50hz': {}}
+    out: dict[str, Any] = {'sine': {}, 'triangle_50hz': {}}
     try:
         client.connect()
         out['rate_hz'] = client.rate_hz
@@ -116,14 +117,14 @@ def tracking_runs(folder: str) -> dict:
     return out
 
 
-def run(out_dir: str) -> dict:
+def run(out_dir: str) -> dict[str, Any]:
     """The whole step; ``{'error': ...}`` with what is known if it could not finish."""
     folder = os.path.join(out_dir, 'wall_clock')
     os.makedirs(folder, exist_ok=True)
     log = os.path.join(folder, 'run_hardware.log')
     t0 = time.monotonic()
-    result: dict = {'source': 'run_hardware (hardware.yaml, backend sim) + identify_stage '
-                              '--feedback best --load, as separate processes'}
+    result: dict[str, Any] = {'source': 'run_hardware (hardware.yaml, backend sim) + '
+                              'identify_stage --feedback best --load, as separate processes'}
     stage = start_stage(log)
     try:
         ident = identify(folder)
