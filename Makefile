@@ -54,7 +54,7 @@ log:
 lint: $(STAMP)
 	@echo '[lint] ruff (ROS 2 style: 99 columns, single quotes; imports, pyupgrade, C901 <= 10)'
 	@$(VENV)/bin/ruff check src tests tools benchmarks
-	@echo '[lint] mypy (every package under src/ but piezo_bringup: mypy.ini)'
+	@echo '[lint] mypy --strict on every package under src/ (mypy.ini)'
 	@$(VENV)/bin/mypy
 
 pytest: build

@@ -44,7 +44,7 @@ def default_discovery(environ: MutableMapping[str, str] = os.environ) -> None:
     environ.update(discovery_environment(environ))
 
 
-def discovery_launch_actions(context=None) -> list[Any]:
+def discovery_launch_actions(context: Any = None) -> list[Any]:
     """For a launch file: ``OpaqueFunction(function=discovery_launch_actions)`` before its
     nodes, which inherit what it sets."""
     from launch.actions import SetEnvironmentVariable

@@ -48,7 +48,8 @@ class Experiment:
     @property
     def learned_periods(self) -> int:
         """Periods of a learning run (0: not one)."""
-        return int(self.trajectory.get('periods', 0)) if self.trajectory.get('learn') else 0
+        periods: Any = self.trajectory.get('periods', 0)
+        return int(periods) if self.trajectory.get('learn') else 0
 
 
 def sine_duration_s(f_hz: float, quick: bool) -> float:

@@ -13,7 +13,10 @@ import shutil
 import subprocess
 import sys
 import time
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
 
+import numpy as np
 import rclpy
 from piezo_common.flags import FAULT
 from piezo_common.ros.qos import BATCH_QOS
@@ -21,6 +24,7 @@ from piezo_common.ros.runner import spin_until
 from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
 from rcl_interfaces.srv import GetParameters, SetParametersAtomically
 from rclpy.experimental import EventsExecutor
+from rclpy.node import Node
 from rclpy.serialization import deserialize_message
 
 from piezo_compensation.tools.bag_io import read_controller_state
@@ -28,12 +32,12 @@ from piezo_interfaces.msg import ControllerStateBatch
 from piezo_interfaces.srv import StartTrajectory
 
 from .recorder import BagRecorder
-from .stage_health import FaultWatch
+from .stage_health import FaultWatch, StageFaultError
 
 RETRY_EVERY_S = 2.0       # an idempotent request unanswered this long is sent again
 
 
-def parameter_value(v):
+def parameter_value(v: Any) -> ParameterValue:
     """A Python value (bool, float, int, list of floats) as an rcl_interfaces ParameterValue."""
     if isinstance(v, bool):
         return ParameterValue(type=ParameterType.PARAMETER_BOOL, bool_value=v)
@@ -43,7 +47,7 @@ def parameter_value(v):
     return ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=float(v))
 
 
-def python_value(pv):
+def python_value(pv: ParameterValue) -> Any:
     """The inverse of ``parameter_value`` for the types the compensation node declares."""
     t = pv.type
     if t == ParameterType.PARAMETER_BOOL:
@@ -66,8 +70,10 @@ class GraphClient:
     without them the client only talks to nodes elsewhere on the graph.
     """
 
-    def __init__(self, out_dir, namespace='', node_name='experimenter', local_nodes=(),
-                 cli_args=None, service_timeout_s=20.0, stopped=None):
+    def __init__(self, out_dir: str, namespace: str = '', node_name: str = 'experimenter',
+                 local_nodes: Sequence[Node] = (), cli_args: list[str] | None = None,
+                 service_timeout_s: float = 20.0,
+                 stopped: Callable[[], bool] | None = None) -> None:
         self.out = out_dir
         # ``stopped()`` (a signal flag) ends a wait with KeyboardInterrupt, once, between two
         # spins: raised by the signal handler itself it could land inside rclpy's C code
@@ -90,10 +96,10 @@ class GraphClient:
         # Every message's (sample_index, run_id) tells when a run's last sample has gone by
         # (a count alone cannot: on another process the answer of start_trajectory can arrive
         # after hundreds of the run's samples).
-        self._last_k_of_run = {}
+        self._last_k_of_run: dict[int, int] = {}
         # the first sample of a run that carried the fault flag (run_id -> sample index), and
         # the flag of the latest sample seen: a tool stops at a fault, with its reason
-        self._fault_k_of_run = {}
+        self._fault_k_of_run: dict[int, int] = {}
         self.latest_faulted = False
         self.faults = FaultWatch(self.node, ns)
         # controller_state in batches: every sample, ~100 messages a second whether the
@@ -108,12 +114,12 @@ class GraphClient:
         self.param_cli = self.node.create_client(SetParametersAtomically,
                                                  f'{comp}/set_parameters_atomically')
         self.get_cli = self.node.create_client(GetParameters, f'{comp}/get_parameters')
-        self.experiments = {}
+        self.experiments: dict[str, dict[str, Any]] = {}
         self.total_steps = 0
         self.wall_in_loop = 0.0
-        self.rate_hz = None
+        self.rate_hz: float | None = None          # the compensation's (connect)
 
-    def _track(self, topic, raw):
+    def _track(self, topic: str, raw: bytes) -> None:
         b = deserialize_message(raw, ControllerStateBatch)     # ~100 a second: affordable
         last = self._last_k_of_run
         for j, run_id in enumerate(b.run_id):
@@ -126,31 +132,32 @@ class GraphClient:
                     if f & FAULT:
                         self._fault_k_of_run.setdefault(run_id, b.first_sample_index + j)
 
-    def _stage_fault(self, where):
+    def _stage_fault(self, where: str) -> StageFaultError:
         """The fault as an exception, once its reason is on /diagnostics (1 Hz) or 3 s."""
         self._spin(lambda: self.faults.faulted, 3.0)
         return self.faults.error(where)
 
-    def check_healthy(self):
+    def check_healthy(self) -> None:
         """Raise StageFaultError if the stage reports a latched fault."""
         self._spin(lambda: self.faults.reports > 0, 1.5)
         if self.faults.faulted:
             raise self.faults.error()
 
-    def spin_until(self, pred, timeout_s=60.0, what='the graph did not answer in time'):
+    def spin_until(self, pred: Callable[[], bool], timeout_s: float = 60.0,
+                   what: str = 'the graph did not answer in time') -> None:
         if not self._spin(pred, timeout_s):
             raise TimeoutError(what)
 
-    def _spin(self, pred, timeout_s):
+    def _spin(self, pred: Callable[[], bool], timeout_s: float) -> bool:
         return spin_until(self.ex, lambda: self._check_stop() or pred(), timeout_s)
 
-    def _check_stop(self):
+    def _check_stop(self) -> bool:
         if self._stopped is not None and not self._interrupt_raised and self._stopped():
             self._interrupt_raised = True      # the clean-up after it spins on
             raise KeyboardInterrupt('stop signal')
         return False
 
-    def call(self, cli, req, idempotent=False):
+    def call(self, cli: Any, req: Any, idempotent: bool = False) -> Any:
         """``req`` on ``cli``, its answer. ``idempotent``: sent again every
         ``RETRY_EVERY_S`` until answered. Why: a client made just now can see the service
         before the server has matched its reply reader (a DDS race on a loaded machine), and
@@ -169,7 +176,7 @@ class GraphClient:
             if time.monotonic() >= t_end:
                 raise TimeoutError(f'no answer from {cli.srv_name}')
 
-    def get_params(self, names):
+    def get_params(self, names: Sequence[str]) -> dict[str, Any]:
         """Current values of the compensation node's parameters, by name."""
         res = self.call(self.get_cli, GetParameters.Request(names=list(names)))
         out = {}
@@ -179,12 +186,12 @@ class GraphClient:
             out[name] = python_value(pv)
         return out
 
-    def connect(self):
+    def connect(self) -> float:
         """Wait for the compensation node and read the rate it runs at."""
-        self.rate_hz = float(self.get_params(['rate_hz'])['rate_hz'])
-        return self.rate_hz
+        rate = self.rate_hz = float(self.get_params(['rate_hz'])['rate_hz'])
+        return rate
 
-    def set_params(self, values):
+    def set_params(self, values: Mapping[str, Any]) -> None:
         """All of ``values`` in one atomic update; raises with the node's reason if refused.
         Sent again if unanswered (setting the same values twice is the same)."""
         ps = [Parameter(name=k, value=parameter_value(v)) for k, v in values.items()]
@@ -193,16 +200,15 @@ class GraphClient:
         if not res.successful:
             raise RuntimeError(f'parameter update refused: {res.reason}')
 
-    def run(self, name, params, n_skip_s=0.0, **traj):
+    def run(self, name: str, params: Mapping[str, Any], n_skip_s: float = 0.0,
+            **traj: Any) -> dict[str, np.ndarray]:
         """Run one trajectory with ``params`` set, recording it to bags/<name>.
 
         Returns the run's columns of ``controller_state`` with ``t`` [s] from the run start
         (from its batches).
         Raises if the bag holds fewer samples of the run than it has (nothing lost silently).
         """
-        if self.rate_hz is None:
-            self.connect()
-        rate = self.rate_hz
+        rate = self.rate_hz if self.rate_hz is not None else self.connect()
         if params:
             self.set_params(params)
         bag = os.path.join(self.out, 'bags', name)
@@ -243,7 +249,7 @@ class GraphClient:
                                   'samples_in_run': int(sel.sum())}
         return data
 
-    def tool(self, exe, *args):
+    def tool(self, exe: str, *args: str) -> Any:
         """Run one of piezo_compensation's tools, as a user would, and parse its --json."""
         cmd = [sys.executable, '-m', f'piezo_compensation.tools.{exe}', *args, '--json']
         out = subprocess.run(cmd, capture_output=True, text=True)
@@ -251,7 +257,7 @@ class GraphClient:
             raise RuntimeError(f'{exe} failed: {out.stderr.strip() or out.stdout.strip()}')
         return json.loads(out.stdout)
 
-    def close(self):
+    def close(self) -> None:
         self.rec.stop()
         for n in self.local_nodes + [self.node]:
             self.ex.remove_node(n)

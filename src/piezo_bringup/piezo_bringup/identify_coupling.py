@@ -17,6 +17,7 @@ take off the feedforward; ``--out`` writes it as a parameter file for ``ros2 par
 
 import argparse
 import sys
+from collections.abc import Callable
 from typing import Any
 
 import rclpy
@@ -57,7 +58,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     return a
 
 
-def _value(v: object) -> ParameterValue:
+def _value(v: Any) -> ParameterValue:
     if isinstance(v, bool):
         return ParameterValue(type=ParameterType.PARAMETER_BOOL, bool_value=v)
     if isinstance(v, list):
@@ -76,7 +77,7 @@ def _plain(v: ParameterValue) -> object:
 class Stage:
     """The client side: the stage's and its axes' services, the batch topic."""
 
-    def __init__(self, a: argparse.Namespace, stopped) -> None:
+    def __init__(self, a: argparse.Namespace, stopped: Callable[[], bool]) -> None:
         self.node = rclpy.create_node('identify_coupling')
         self.ex = SingleThreadedExecutor()
         self.ex.add_node(self.node)
@@ -88,7 +89,7 @@ class Stage:
         self.pub = self.node.create_publisher(pm.StageSetpoint, f'{self.ns}/setpoint',
                                               SETPOINT_QOS)
 
-    def call(self, srv_type, name: str, req):
+    def call(self, srv_type: Any, name: str, req: Any) -> Any:
         cli = self.node.create_client(srv_type, name)
         if not cli.wait_for_service(timeout_sec=SERVICE_TIMEOUT_S):
             raise RuntimeError(f'{name} not available: is a stage running under '

@@ -25,6 +25,8 @@ import json
 import os
 import sys
 import time
+from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 import rclpy
@@ -54,7 +56,7 @@ TOUCHED = ('feedforward.enabled', 'feedback.enabled', 'notch.enabled', 'two_dof.
 VOLTAGE_MARGIN_V = 2.0      # the largest triangle's peak under limits.voltage_max_v
 
 
-def parse_args(argv):
+def parse_args(argv: list[str]) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--out', required=True, help='folder for stage.yaml, bags/ and params/')
     ap.add_argument('--namespace', default='', help='namespace of the stage, e.g. /x')
@@ -102,13 +104,15 @@ def parse_args(argv):
     return a
 
 
-def _say(t0, text):
+def _say(t0: float, text: str) -> None:
     print(f'[{time.monotonic() - t0:6.1f} s] {text}', flush=True)
 
 
-def identify(c, a, t0):
+def identify(c: GraphClient, a: argparse.Namespace, t0: float
+             ) -> tuple[dict[str, Any], dict[str, Any], str]:
     """Steps 1-3; returns (summary dict, values for stage.yaml, comment lines)."""
     rate = c.rate_hz
+    assert rate is not None, 'connect() read it'
     limit = c.get_params(['limits.voltage_max_v'])['limits.voltage_max_v']
     vmax = limit - VOLTAGE_MARGIN_V if a.voltage_max_v is None else min(a.voltage_max_v, limit)
     peaks = [vmax * f for f in (1.0, 100 / 130, 70 / 130, 40 / 130)]
@@ -179,7 +183,7 @@ def identify(c, a, t0):
     return summary, values, comment
 
 
-def verify(c, a, summary):
+def verify(c: GraphClient, a: argparse.Namespace, summary: Mapping[str, Any]) -> dict[str, Any]:
     """A closed-loop sine over 60 % of the measured stroke with the loaded parameters."""
     y_lo, y_hi = summary['stroke_m']
     amp, mid = 0.3 * (y_hi - y_lo), 0.5 * (y_lo + y_hi)
@@ -192,7 +196,7 @@ def verify(c, a, summary):
             'emax_pct': metrics.e_mhe_pct(run['measured_m'][w], run['reference_m'][w])}
 
 
-def main(argv=None):
+def main(argv: list[str] | None = None) -> int:
     full = sys.argv if argv is None else ['identify_stage', *argv]
     a = parse_args(remove_ros_args(full)[1:])
     default_discovery()
@@ -233,7 +237,7 @@ def main(argv=None):
     return _finish(c, originals, loaded, 0)
 
 
-def _finish(c, originals, loaded, code):
+def _finish(c: GraphClient, originals: dict[str, Any] | None, loaded: bool, code: int) -> int:
     """Stop any run of ours and put back what we changed (unless the user asked to load)."""
     try:
         if code != 0 and originals is not None:

@@ -23,6 +23,7 @@ import argparse
 import os
 import sys
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import rclpy
@@ -119,7 +120,7 @@ class Scan:
         last = self.reports[-1].state if self.reports else ''
         return self.faults.faulted or last.startswith('discarded: fault')
 
-    def call(self, cli, req):
+    def call(self, cli: Any, req: Any) -> Any:
         if not cli.wait_for_service(timeout_sec=SERVICE_TIMEOUT_S):
             raise RuntimeError(f'{cli.srv_name} not available: is the compensation node '
                                'running (and under this --namespace)?')
@@ -159,7 +160,7 @@ class Scan:
               'the best first-sight loop learns fastest)', flush=True)
         return True
 
-    def tables(self, cli, path: str) -> bool:
+    def tables(self, cli: Any, path: str) -> bool:
         r = self.call(cli, LearningTables.Request(path=os.path.abspath(path)))
         print(r.message, flush=True)
         return bool(r.success)

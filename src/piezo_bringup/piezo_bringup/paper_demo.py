@@ -205,7 +205,8 @@ def part_result(proc: 'After | subprocess.Popen[bytes]', out: str, name: str) ->
     if code != 0 or not os.path.exists(path):
         return {'error': f'{name} exited with {code}'}
     with open(path) as f:
-        return json.load(f)
+        section: dict[str, Any] = json.load(f)
+    return section
 
 
 def stage_results(proc: subprocess.Popen[bytes], out: str) -> dict[str, Any]:

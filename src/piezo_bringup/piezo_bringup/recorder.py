@@ -6,7 +6,11 @@ carries the message definitions and statistics that `ros2 bag info` reads.
 """
 
 import time
+from collections.abc import Callable, Sequence
+from typing import Any
 
+from rclpy.node import Node
+from rclpy.qos import QoSProfile
 from rosbags.rosbag2 import StoragePlugin, Writer
 
 from piezo_compensation.tools.bag_io import typestore
@@ -15,21 +19,22 @@ from piezo_compensation.tools.bag_io import typestore
 class BagRecorder:
     """Records chosen topics of a node's graph into one bag directory at a time."""
 
-    def __init__(self, node, topics, qos, peek=None):
+    def __init__(self, node: Node, topics: Sequence[tuple[str, Any, str]], qos: QoSProfile,
+                 peek: Callable[[str, bytes], None] | None = None) -> None:
         """topics: [(topic name, msg class, 'pkg/msg/Type')]; ``peek(topic, raw)`` is called
         with every message received, recording or not."""
         self.node = node
         self.peek = peek
         self.store = typestore()
-        self.writer = None
-        self.counts = {}
-        self._conns = {}
-        self._types = {}
+        self.writer: Writer | None = None
+        self.counts: dict[str, int] = {}
+        self._conns: dict[str, Any] = {}
+        self._types: dict[str, str] = {}
         for name, cls, type_name in topics:
             node.create_subscription(cls, name, self._callback(name, type_name), qos, raw=True)
 
-    def _callback(self, topic, type_name):
-        def cb(raw):
+    def _callback(self, topic: str, type_name: str) -> Callable[[bytes], None]:
+        def cb(raw: bytes) -> None:
             if self.peek is not None:
                 self.peek(topic, raw)
             if self.writer is not None:
@@ -38,18 +43,18 @@ class BagRecorder:
         self._types[topic] = type_name
         return cb
 
-    def start(self, path):
+    def start(self, path: str) -> None:
         self.stop()
-        self.writer = Writer(path, version=9, storage_plugin=StoragePlugin.MCAP)
-        self.writer.open()
+        writer = self.writer = Writer(path, version=9, storage_plugin=StoragePlugin.MCAP)
+        writer.open()
         resolved = {}
         for topic, type_name in self._types.items():
             full = self.node.resolve_topic_name(topic)
-            resolved[topic] = self.writer.add_connection(full, type_name, typestore=self.store)
+            resolved[topic] = writer.add_connection(full, type_name, typestore=self.store)
         self._conns = resolved
         self.counts = {t: 0 for t in self._types}
 
-    def stop(self):
+    def stop(self) -> dict[str, int]:
         if self.writer is not None:
             self.writer.close()
             self.writer = None

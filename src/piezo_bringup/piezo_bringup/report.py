@@ -185,7 +185,7 @@ def print_summary(R: Mapping[str, Any]) -> None:
 
 
 # ---------------------------------------------------------------- figures, one each
-def _save(fig: plt.Figure, out: str, name: str) -> None:
+def _save(fig: Any, out: str, name: str) -> None:
     fig.tight_layout()
     fig.savefig(os.path.join(out, 'figures', name), dpi=110)
     plt.close(fig)

@@ -19,8 +19,12 @@ that file says), or an uncoupled stage of the default plant for other axes, unle
 
 import argparse
 import os
+from collections.abc import Sequence
+from typing import Any
 
 from piezo_common.ros.runner import run_nodes
+from rclpy.context import Context
+from rclpy.node import Node
 
 from piezo_compensation.compensation_node import CompensationNode
 from piezo_sim.sim_node import SimNode
@@ -28,7 +32,8 @@ from piezo_sim.sim_node import SimNode
 from .discovery import default_discovery
 
 
-def ros_args(params_files=(), namespace=None, use_sim_time=True, extra=()):
+def ros_args(params_files: Sequence[str] = (), namespace: str | None = None,
+             use_sim_time: bool = True, extra: Sequence[str] = ()) -> list[str]:
     args = ['--ros-args']
     for f in params_files:
         args += ['--params-file', f]
@@ -39,13 +44,13 @@ def ros_args(params_files=(), namespace=None, use_sim_time=True, extra=()):
     return args + list(extra)
 
 
-def installed_config(name):
+def installed_config(name: str) -> str:
     """``share/piezo_bringup/config/<name>`` of the installed package."""
     from ament_index_python.packages import get_package_share_directory
     return os.path.join(get_package_share_directory('piezo_bringup'), 'config', name)
 
 
-def existing_params_files(files):
+def existing_params_files(files: list[str]) -> list[str]:
     """``files`` as given, or SystemExit with one line naming the missing one (rcl would say
     only "Couldn't parse params file") and where the installed files are."""
     for f in files:
@@ -55,23 +60,26 @@ def existing_params_files(files):
     return files
 
 
-def make_nodes(context_args, context=None):
+def make_nodes(context_args: list[str], context: Context | None = None
+               ) -> tuple[SimNode, CompensationNode]:
     """Create sim and compensation nodes with the given --ros-args list."""
-    kw = {} if context is None else {'context': context}
+    kw: dict[str, Any] = {} if context is None else {'context': context}
     sim = SimNode(cli_args=context_args, **kw)
     comp = CompensationNode(cli_args=context_args, **kw)
     return sim, comp
 
 
-def make_stages(namespaces, params_files=(), context=None):
+def make_stages(namespaces: Sequence[str | None] | None, params_files: Sequence[str] = (),
+                context: Context | None = None) -> list[Node]:
     """sim + compensation per namespace ([None] for one stage at the root)."""
-    nodes = []
+    nodes: list[Node] = []
     for ns in namespaces or [None]:
         nodes += make_nodes(ros_args(params_files, ns), context)
     return nodes
 
 
-def make_stage_of_axes(axes, namespace, params_files=()):
+def make_stage_of_axes(axes: Sequence[str], namespace: str | None,
+                       params_files: Sequence[str] = ()) -> list[Node]:
     """The stage sim and the stage node with its axis nodes, for ``axes``."""
     from piezo_compensation.stage_node import make_stage_nodes
     from piezo_sim.stage_sim_node import StageSimNode
@@ -85,7 +93,7 @@ def make_stage_of_axes(axes, namespace, params_files=()):
     return [StageSimNode(cli_args=args), *make_stage_nodes(args)]
 
 
-def parse_axes(text):
+def parse_axes(text: str) -> list[str]:
     axes = [a.strip() for a in text.split(',') if a.strip()]
     if not axes:
         raise argparse.ArgumentTypeError('give axis names, e.g. x,y')

@@ -30,9 +30,13 @@ import argparse
 import dataclasses
 import sys
 import time
+from collections.abc import Callable, Sequence
+from typing import Any
 
-from piezo_common.ros.runner import run_nodes, spin_until
+from piezo_common.ros.runner import StopSignals, run_nodes, spin_until
+from rclpy.context import Context
 from rclpy.experimental import EventsExecutor
+from rclpy.node import Node
 
 from piezo_compensation.compensation_node import CompensationNode
 from piezo_runtime.host import FastLoopHost
@@ -42,10 +46,12 @@ from .discovery import default_discovery
 from .run_graph import existing_params_files, installed_config, parse_axes, ros_args
 
 
-def make_hardware_nodes(args, backend_factory=None, context=None):
+def make_hardware_nodes(args: list[str],
+                        backend_factory: Callable[[dict[str, Any]], Any] | None = None,
+                        context: Context | None = None) -> tuple[DriverNode, CompensationNode]:
     """Driver + compensation; with ``fast_loop.enabled`` (both nodes) the driver's fast loop
     steps the compensation node's control loop directly, in this process."""
-    kw = {} if context is None else {'context': context}
+    kw: dict[str, Any] = {} if context is None else {'context': context}
     driver = DriverNode(backend_factory=backend_factory, cli_args=args, **kw)
     comp = CompensationNode(cli_args=args, **kw)
     if driver.fast_mode != comp.external:
@@ -62,12 +68,12 @@ class SimStageBackends:
     coupled stage (``piezo_sim.stage_backend``), built at the first configure with the
     driver's rate and converters, as the one-axis sim backend is; another backend by name."""
 
-    def __init__(self, axes):
+    def __init__(self, axes: Sequence[str]) -> None:
         self.axes = list(axes)
-        self.stage = None
-        self._rate_hz = None
+        self.stage: Any = None                # a SimStage from the first configure
+        self._rate_hz: float | None = None
 
-    def __call__(self, axis, values):
+    def __call__(self, axis: str, values: dict[str, Any]) -> Any:
         from piezo_stage_driver import backends
         if values['backend'] != 'sim':
             return backends.create(values['backend'], values)
@@ -77,7 +83,7 @@ class SimStageBackends:
             self.stage, self._rate_hz = SimStage(self._params(values)), rate
         return self.stage.channel(axis)
 
-    def _params(self, values):
+    def _params(self, values: dict[str, Any]) -> Any:
         from piezo_compensation.tools.param_files import read_parameter_file
         from piezo_sim.driver_backend import plant_fields
         from piezo_sim.plant import PlantParams
@@ -95,13 +101,19 @@ class SimStageBackends:
             dataclasses.replace(p, **plant_fields(values)) for p in params.plants))
 
 
-def make_stage_hardware_nodes(axes, args, namespace='/stage', backend_factory=None,
-                              context=None):
+def _backend_of(factory: Any, axis: str) -> Callable[[dict[str, Any]], Any]:
+    """The backend factory of one axis' driver."""
+    return lambda values: factory(axis, values)
+
+
+def make_stage_hardware_nodes(axes: Sequence[str], args: list[str], namespace: str = '/stage',
+                              backend_factory: Any = None, context: Context | None = None
+                              ) -> list[Node]:
     """A stage of ``axes`` on hardware: the stage node and its axis nodes, one driver per
     axis, one fast loop for all (``StageLoopHost``); the nodes, drivers last."""
     from piezo_compensation.stage_node import StageNode, axis_arguments
     from piezo_runtime.stage_host import StageLoopHost
-    kw = {} if context is None else {'context': context}
+    kw: dict[str, Any] = {} if context is None else {'context': context}
     names = ','.join(f"'{a}'" for a in axes)      # quoted: YAML reads a bare y as a bool
     args = [*args, '-p', f'axes:=[{names}]']
     stage = StageNode(axis_args=args, cli_args=args, **kw)
@@ -111,9 +123,8 @@ def make_stage_hardware_nodes(axes, args, namespace='/stage', backend_factory=No
     factory = backend_factory or SimStageBackends(axes)
     ns = stage.get_namespace().rstrip('/')
     axis_args = axis_arguments(args)
-    drivers = [DriverNode(backend_factory=lambda values, a=a: factory(a, values),
-                          namespace=f'{ns}/{a}', cli_args=axis_args,
-                          use_global_arguments=False, **kw) for a in axes]
+    drivers = [DriverNode(backend_factory=_backend_of(factory, a), namespace=f'{ns}/{a}',
+                          cli_args=axis_args, use_global_arguments=False, **kw) for a in axes]
     for d in drivers:
         if not d.fast_mode:
             raise RuntimeError('set fast_loop.enabled the same for the drivers and the '
@@ -122,7 +133,8 @@ def make_stage_hardware_nodes(axes, args, namespace='/stage', backend_factory=No
     return [stage, *stage.axis_nodes, *drivers]
 
 
-def activate_stage(drivers, nodes, wait_s=5.0):
+def activate_stage(drivers: Sequence[DriverNode], nodes: Sequence[Node], wait_s: float = 5.0
+                   ) -> None:
     """configure -> activate every axis' driver (the loop starts with the last one), after
     each has read its axis node's rate_hz; raises on the first failure."""
     from rclpy.lifecycle import TransitionCallbackReturn
@@ -144,7 +156,8 @@ def activate_stage(drivers, nodes, wait_s=5.0):
                                f"{d.activation_error or 'see the log above'}")
 
 
-def activate(driver, comp=None, wait_s=5.0):
+def activate(driver: DriverNode, comp: CompensationNode | None = None, wait_s: float = 5.0
+             ) -> None:
     """configure -> activate, as the launch file's lifecycle events do; raises on failure.
 
     With ``comp`` (nodes not yet spun by an executor) the two are spun until the driver has
@@ -200,26 +213,37 @@ def main(argv: list[str] | None = None) -> None:
     if args.axes is not None:
         _run_stage(args.axes, files, args.namespace or '/stage', extra, t_end)
         return
+    made: list[tuple[DriverNode, CompensationNode]] = []
+
+    def make() -> list[Node]:
+        made.append(make_hardware_nodes(node_args))
+        return list(made[0])
     try:
-        run_nodes(lambda: list(make_hardware_nodes(node_args)), 'run_hardware', ['run_hardware'],
-                  start=lambda nodes: activate(nodes[0], nodes[1]),
+        run_nodes(make, 'run_hardware', ['run_hardware'],
+                  start=lambda _nodes: activate(*made[0]),
                   until=lambda: time.monotonic() >= t_end,
-                  on_exit=lambda nodes, stopped: write_safe_voltage_at_exit(nodes[0],
-                                                                           stopped.signals))
+                  on_exit=lambda _nodes, stopped: write_safe_voltage_at_exit(made[0][0],
+                                                                            stopped.signals))
     except RuntimeError as exc:       # configure or activate refused: the log says why
         raise SystemExit(f'run_hardware: {exc}') from None
 
 
-def _run_stage(axes, files, namespace, extra, t_end):
+def _run_stage(axes: Sequence[str], files: list[str], namespace: str, extra: list[str],
+               t_end: float) -> None:
     node_args = ros_args(files, namespace, use_sim_time=False, extra=extra)
     n = len(axes)
 
-    def at_exit(nodes, stopped):
-        for d in nodes[-n:]:
+    def drivers(nodes: list[Node]) -> list[DriverNode]:
+        found = [d for d in nodes[-n:] if isinstance(d, DriverNode)]
+        assert len(found) == n, 'make_stage_hardware_nodes puts the drivers last'
+        return found
+
+    def at_exit(nodes: list[Node], stopped: StopSignals) -> None:
+        for d in drivers(nodes):
             write_safe_voltage_at_exit(d, stopped.signals)
     try:
         run_nodes(lambda: make_stage_hardware_nodes(axes, node_args, namespace), 'run_hardware',
-                  ['run_hardware'], start=lambda nodes: activate_stage(nodes[-n:], nodes),
+                  ['run_hardware'], start=lambda nodes: activate_stage(drivers(nodes), nodes),
                   until=lambda: time.monotonic() >= t_end, on_exit=at_exit)
     except RuntimeError as exc:       # configure or activate refused: the log says why
         raise SystemExit(f'run_hardware: {exc}') from None

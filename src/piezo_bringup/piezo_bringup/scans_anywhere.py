@@ -25,7 +25,7 @@ import json
 import os
 import tempfile
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from typing import Any
 
 from piezo_compensation.core import metrics
@@ -84,7 +84,7 @@ def first_sight(values: dict[str, Any], plant: PlantParams, pp_um: float, centre
     return _judged(row, rec, st.loop, limited0)
 
 
-def _judged(row: dict[str, Any], rec, loop, limited0: int) -> dict[str, Any]:
+def _judged(row: dict[str, Any], rec: Any, loop: Any, limited0: int) -> dict[str, Any]:
     """``row`` with the scan's first-sight e_rms (eq. 12, from 20 % of the run on), or why
     it is left out: a fault, or the voltage or slew limit hit after ``limited0``."""
     c = loop.counters
@@ -98,7 +98,8 @@ def _judged(row: dict[str, Any], rec, loop, limited0: int) -> dict[str, Any]:
                                                              rec.reference_m[k0:])}
 
 
-def wall_clock_rows(quick: bool, progress) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+def wall_clock_rows(quick: bool, progress: Callable[[str], None]
+                    ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     """Every scan of the grid on the wall-clock fast loop (``stage_wall_clock``: a
     ``FastLoop`` in a thread against the simulated stage, through a ``DriverCore``) at
     hardware.yaml's rate, identified and designed for that rate, both models; the rows and
@@ -130,7 +131,7 @@ def wall_clock_rows(quick: bool, progress) -> tuple[list[dict[str, Any]], dict[s
     return rows, timing
 
 
-def _wall_clock_scan(st, values: dict[str, Any], pp_um: float, centre_um: float, f_hz: float,
+def _wall_clock_scan(st: Any, values: dict[str, Any], pp_um: float, centre_um: float, f_hz: float,
                      model: str) -> dict[str, Any]:
     """``first_sight`` on the wall-clock loop ``st`` (one axis, ``x``)."""
     amp, centre = 0.5 * pp_um * 1e-6, centre_um * 1e-6

@@ -21,13 +21,14 @@ import math
 import os
 import time
 import tracemalloc
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import rclpy
 from piezo_common.ros.qos import DATA_QOS, STATE_QOS
 from piezo_common.ros.runner import init_with_stop_signals
 from rcl_interfaces.srv import SetParametersAtomically
+from rclpy.executors import Executor
 from rclpy.experimental import EventsExecutor
 from rclpy.parameter import Parameter
 from std_srvs.srv import Trigger
@@ -46,7 +47,7 @@ SLEW_V_PER_S = 2e5
 TARGET = {'': 30e-6, '/hw': 10e-6}
 
 
-def rss_mb():
+def rss_mb() -> float:
     with open(f'/proc/{os.getpid()}/status') as f:
         for line in f:
             if line.startswith('VmRSS:'):
@@ -72,7 +73,7 @@ class RssGrowth:
         # allocates) memory of its own, so the growth is the run's, up to its last report
         self.reports: list[tuple[float, float]] = []
         self._heap_last_bytes = 0
-        self._heap0 = None                  # tracemalloc snapshot at the first report
+        self._heap0: tracemalloc.Snapshot | None = None   # the snapshot at the first report
         self._heap0_bytes = 0
         self.python_heap = python_heap
         if python_heap:
@@ -119,7 +120,7 @@ class RssGrowth:
 class InvariantMonitor:
     """Checks each emitted voltage and sample index as it arrives; keeps counts only."""
 
-    def __init__(self, rate_hz):
+    def __init__(self, rate_hz: float) -> None:
         self.max_step = SLEW_V_PER_S / rate_hz + 1e-9
         self.prev = None
         self.prev_k = None
@@ -128,7 +129,7 @@ class InvariantMonitor:
         self.index_gaps = 0
         self.last = None
 
-    def __call__(self, s):
+    def __call__(self, s: Any) -> None:
         v = s.voltage_v
         ok = math.isfinite(v) and 0.0 <= v <= 150.0
         if ok and self.prev is not None and abs(v - self.prev) > self.max_step:
@@ -143,7 +144,7 @@ class InvariantMonitor:
         self.samples += 1
         self.last = s
 
-    def resync(self):
+    def resync(self) -> None:
         """After a fault that stops the stream on purpose, the next index starts afresh."""
         self.prev_k = None
 
@@ -151,7 +152,7 @@ class InvariantMonitor:
 class WriteLogMonitor:
     """The invariants on the fake backend's DAC write log (what reached the device)."""
 
-    def __init__(self, fake, driver, rate_hz, gain=15.0):
+    def __init__(self, fake: Any, driver: Any, rate_hz: float, gain: float = 15.0) -> None:
         self.fake, self.driver = fake, driver
         lsb = 10.0 / 65536           # the fake DAC: 16 bit over 10 V
         self.max_step_dac_v = SLEW_V_PER_S / rate_hz / gain + lsb + 1e-12
@@ -160,7 +161,7 @@ class WriteLogMonitor:
         self._writes_seen = 0
         self._prev = None
 
-    def check(self):
+    def check(self) -> None:
         writes = self.driver.core.n.writes if self.driver.core is not None else 0
         new = writes - self._writes_seen
         self._writes_seen = writes
@@ -185,18 +186,18 @@ class HoldingSpin:
     deadline, and call a service (``clients``) through that same spin."""
 
     HOLD_PERIOD_S = 0.1
-    ex: EventsExecutor
+    ex: Executor                     # an EventsExecutor (rclpy.experimental)
     clients: dict[str, Any]
     _last_pub = 0.0
 
-    def hold(self):
+    def hold(self) -> None:
         """Publish the setpoints the stage holds between faults."""
         raise NotImplementedError
 
-    def between(self):
+    def between(self) -> None:
         """Checked at every pass of ``spin`` (nothing by default)."""
 
-    def spin(self, seconds=0.0, until=None):
+    def spin(self, seconds: float = 0.0, until: Callable[[], bool] | None = None) -> bool:
         """Spin ``seconds``, or until ``until()`` is true (then True; False at the deadline)."""
         t_end = time.monotonic() + seconds
         while True:
@@ -211,7 +212,7 @@ class HoldingSpin:
                 return until is None
             self.ex.spin_once(timeout_sec=0.01)
 
-    def call(self, name, req, timeout_s=5.0):
+    def call(self, name: str, req: Any, timeout_s: float = 5.0) -> Any:
         """The response of service ``name`` to ``req``, or None (no service, no answer)."""
         cli = self.clients[name]
         if not cli.wait_for_service(timeout_sec=timeout_s):
@@ -222,7 +223,7 @@ class HoldingSpin:
 
 
 class Soak(HoldingSpin):
-    def __init__(self):
+    def __init__(self) -> None:
         self.ex = EventsExecutor()
         self.sim_args = ros_args(use_sim_time=True)
         self.sim = SimNode(cli_args=self.sim_args)
@@ -251,30 +252,30 @@ class Soak(HoldingSpin):
                                                '/compensation/set_parameters_atomically')}
         activate(self.driver)
         self.injected = self.detected = self.recovered = 0
-        self.failures = []
+        self.failures: list[str] = []
         self.note = ''                 # why the fault being injected went undetected
         self.sim_start_s = 0.0         # longest wait for a restarted sim to find its peers
         self._last_pub = 0.0
 
     # ------------------------------------------------------------ helpers
-    def hold(self):
+    def hold(self) -> None:
         for ns, y in TARGET.items():
             self.pubs[ns].publish(Setpoint(position_m=y))
 
-    def between(self):
+    def between(self) -> None:
         self.dac_log.check()
 
-    def tracking(self, ns):
+    def tracking(self, ns: str) -> bool:
         s = self.mon[ns].last
         return (s is not None and not s.fault
                 and abs(s.measured_m - TARGET[ns]) < 0.01 * TARGET[ns])
 
-    def reset_all(self):
+    def reset_all(self) -> None:
         for name in ('reset', 'reset_hw', 'reset_driver'):
             self.call(name, Trigger.Request())
 
     # ------------------------------------------------------------ faults
-    def f_stream_stop(self):
+    def f_stream_stop(self) -> bool:
         # The sim keeps stepping but its displacement messages are not sent, as when a
         # sensor link drops. (Removing the node from the executor instead would lose the
         # events of messages that arrive meanwhile: EventsExecutor would then take every
@@ -285,24 +286,24 @@ class Soak(HoldingSpin):
         self.mon[''].resync()
         return ok
 
-    def f_nan_burst(self):
+    def f_nan_burst(self) -> bool:
         n0 = self.comp.loop.counters.rejected_setpoints
         for _ in range(20):
             self.pubs[''].publish(Setpoint(position_m=math.nan))
             self.spin(0.005)
         return self.spin(2.0, lambda: self.comp.loop.counters.rejected_setpoints > n0)
 
-    def f_param_storm(self):
+    def f_param_storm(self) -> bool:
         return param_storm(lambda req: self.call('params', req), 0.1)
 
-    def f_adc_pinned(self):
+    def f_adc_pinned(self) -> bool:
         hooks = self.sim.faults
         hooks.pin_adc_samples = 400
         ok = self.spin(2.0, lambda: 'ADC pinned' in self.comp.loop.fault_reason)
         self.spin(2.0, lambda: hooks.pin_adc_samples == 0)     # the pinned spell is over
         return ok
 
-    def f_restart_sim(self):
+    def f_restart_sim(self) -> bool:
         self.ex.remove_node(self.sim)
         self.spin(0.3)                 # events already queued for it drain first
         self.sim.destroy_node()
@@ -327,7 +328,7 @@ class Soak(HoldingSpin):
         self.mon[''].resync()
         return ok
 
-    def f_driver_watchdog(self):
+    def f_driver_watchdog(self) -> bool:
         self.ex.remove_node(self.hw_comp)
         ok = self.spin(2.0, lambda: self.driver.core.fault)
         self.ex.add_node(self.hw_comp)
@@ -337,7 +338,7 @@ class Soak(HoldingSpin):
     FAULTS = ('stream_stop', 'nan_burst', 'param_storm', 'adc_pinned', 'restart_sim',
               'driver_watchdog')
 
-    def inject(self, i, faults=FAULTS):
+    def inject(self, i: int, faults: Sequence[str] = FAULTS) -> None:
         name = faults[i % len(faults)]
         self.injected += 1
         self.note = ''
@@ -355,7 +356,7 @@ class Soak(HoldingSpin):
         # would judge the machine, not the stage.
         k0, t0 = self.sim.k, time.monotonic()
 
-        def settled_or_out_of_time():
+        def settled_or_out_of_time() -> bool:
             return self.tracking('') and self.tracking('/hw') or (
                 self.sim.k - k0 > SIM_RATE and time.monotonic() - t0 > 5.0)
         self.spin(120.0, settled_or_out_of_time)
@@ -366,7 +367,7 @@ class Soak(HoldingSpin):
                                  f'of wall clock after the resets ({self.state_line()})')
 
     # ------------------------------------------------------------ report
-    def state_line(self):
+    def state_line(self) -> str:
         """What each stage shows now: fault reasons and the last sample seen."""
         parts = [f'/compensation fault {self.comp.loop.fault_reason!r}',
                  f'/hw/compensation fault {self.hw_comp.loop.fault_reason!r}',
@@ -377,13 +378,13 @@ class Soak(HoldingSpin):
                          f'{TARGET[ns] * 1e6:g} um' if s is not None else f'{ns}: no sample')
         return '; '.join(parts)
 
-    def breaks(self):
+    def breaks(self) -> int:
         return self.mon[''].breaks + self.dac_log.breaks
 
-    def index_gaps(self):
+    def index_gaps(self) -> int:
         return sum(m.index_gaps for m in self.mon.values())
 
-    def line(self, elapsed, rss0):
+    def line(self, elapsed: float, rss0: float) -> str:
         samples = sum(m.samples for m in self.mon.values())
         l99 = self.driver.lateness_percentiles_us()[1]
         return (f'{elapsed:7.0f} s  samples {samples}  rate {samples / elapsed:.0f}/s  '
@@ -395,7 +396,7 @@ class Soak(HoldingSpin):
                 f'RSS {rss0:.1f} -> {rss_mb():.1f} MB')
 
 
-def param_storm(call, kp):
+def param_storm(call: Callable[[Any], Any], kp: float) -> bool:
     """60 atomic sets of ``pi.kp`` through ``call(request)``: around ``kp``, every third one
     negative. True if the node refused all 20 bad ones; ``pi.kp`` is ``kp`` again after."""
     refused = 0
@@ -426,7 +427,10 @@ def schedule_arguments(description: str, faults: Sequence[str]) -> argparse.Argu
     return parser
 
 
-def run_schedule(a, inject, tracking, spin, report, close, stopped):
+def run_schedule(a: argparse.Namespace, inject: Callable[[int], None],
+                 tracking: Callable[[], bool], spin: Callable[..., bool],
+                 report: Callable[[float], None], close: Callable[[], None],
+                 stopped: Callable[[], bool]) -> float:
     """A soak's schedule: until ``tracking()`` (10 s at most), then ``inject(i)`` every
     ``a.fault_every_s`` and ``report(elapsed_s)`` every ``a.report_every_s`` until
     ``a.duration_s``, ``a.max_faults`` injections or ``stopped()`` (SIGINT/SIGTERM: the
@@ -456,7 +460,7 @@ def run_schedule(a, inject, tracking, spin, report, close, stopped):
     return t0
 
 
-def main(argv=None):
+def main(argv: list[str] | None = None) -> int:
     a = schedule_arguments(__doc__.splitlines()[0], Soak.FAULTS).parse_args(argv)
     default_discovery()
     os.environ.setdefault('ROS_DOMAIN_ID', '78')   # never meet a stage graph of this machine
@@ -467,7 +471,7 @@ def main(argv=None):
           f'({", ".join(a.faults)})', flush=True)
     growth = RssGrowth(a.python_heap)
 
-    def report(elapsed_s):
+    def report(elapsed_s: float) -> None:
         growth.sample(elapsed_s)
         print(soak.line(elapsed_s, rss0), flush=True)
     t0 = run_schedule(a, lambda i: soak.inject(i, a.faults),

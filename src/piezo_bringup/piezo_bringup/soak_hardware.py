@@ -35,6 +35,8 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable, Sequence
+from typing import Any, cast
 
 import numpy as np
 import rclpy
@@ -73,7 +75,7 @@ rclpy.spin(n)
 '''
 
 
-def pid_rss_mb(pid):
+def pid_rss_mb(pid: int) -> float:
     try:
         with open(f'/proc/{pid}/status') as f:
             for line in f:
@@ -87,22 +89,22 @@ def pid_rss_mb(pid):
 class BatchMonitor:
     """The invariants on every sample of ``controller_state_batch`` as it arrives."""
 
-    def __init__(self, rate_hz):
+    def __init__(self, rate_hz: float) -> None:
         self.ts = 1.0 / rate_hz
         self.max_step = SLEW_V_PER_S * self.ts + 1e-9
         self.ramp_samples = int(math.ceil(150.0 / (SLEW_V_PER_S * self.ts))) + 20
-        self.next_k = None
-        self.prev_v = None
+        self.next_k: int | None = None
+        self.prev_v: float | None = None
         self.samples = self.breaks = self.index_gaps = 0
         self.samples_missing = 0         # samples between two received batches (the gaps)
-        self.fault_since = None          # samples faulted in a row, at a voltage above 0
+        self.fault_since: int | None = None   # samples faulted in a row, above 0 V
         self.slow_ramps = 0
         self.dac_failing = False         # the soak says when writes fail on purpose
         self.last_measured = math.nan
         self.last_fault = False
-        self.notes = []
+        self.notes: list[str] = []
 
-    def _follow_index(self, k0):
+    def _follow_index(self, k0: int) -> None:
         """A batch that does not start where the last one ended: a new loop process (it
         counts from 0 again) or a gap of samples this probe never saw."""
         if self.next_k is None or k0 == self.next_k:
@@ -116,7 +118,7 @@ class BatchMonitor:
         if len(self.notes) < 40:
             self.notes.append(f'index gap: expected {self.next_k}, got {k0}')
 
-    def __call__(self, b):
+    def __call__(self, b: Any) -> None:
         k0 = b.first_sample_index
         self._follow_index(k0)
         self.next_k = k0 + len(b.voltage_v)
@@ -150,7 +152,7 @@ class HardwareSoak(HoldingSpin):
               'param_storm', 'dac_dead', 'viewers', 'adc_frozen', 'recorder_kill',
               'learning_interrupt')
 
-    def __init__(self, out_dir, rate_hz=None):
+    def __init__(self, out_dir: str, rate_hz: float | None = None) -> None:
         hw = os.path.join(get_package_share_directory('piezo_bringup'), 'config',
                           'hardware.yaml')
         extra = ['-p', 'backend:=sim']
@@ -177,55 +179,57 @@ class HardwareSoak(HoldingSpin):
         self.bags = 0
         self.recorder = self._start_recorder()
         activate(self.driver, self.comp)
-        self.runtime = self.driver.runtime        # the fast loop (run_hardware attached it)
+        # the fast loop (run_hardware attached it)
+        self.runtime: Any = cast(Any, self.driver.runtime)
         self.ex = EventsExecutor()
         for n in (self.driver, self.comp, self.probe):
             self.ex.add_node(n)
         self.injected = self.detected = self.recovered = 0
         self._loop_rss_mb = math.nan          # the loop process's last RSS seen
-        self.failures = []
+        self.failures: list[str] = []
+        self._kp = 0.0                   # pi.kp as configured (main sets it)
         self._last_pub = 0.0
 
     # ------------------------------------------------------------ helpers
-    def _start_recorder(self):
+    def _start_recorder(self) -> subprocess.Popen[bytes]:
         self.bags += 1
         self.bag = os.path.join(self.out, f'bag_{self.bags}')
         return subprocess.Popen([sys.executable, '-m', 'piezo_bringup.record_bag', '--out',
                                  self.bag, 'controller_state_batch'],
                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
-    def hold(self):
+    def hold(self) -> None:
         self.pub.publish(Setpoint(position_m=TARGET_M))
 
-    def inject(self, **hook):
+    def inject(self, **hook: Any) -> bool:
         """Faults into the running loop's backend; False when no loop runs (a loop that did
         not restart: the fault then counts as not detected, and the state says why)."""
         fast = self.runtime.fast
         return fast is not None and fast.call(InjectBackendFaults(**hook))
 
-    def faulted(self):
+    def faulted(self) -> bool:
         core = self.driver.core
         return core is not None and core.fault
 
-    def tracking(self):
+    def tracking(self) -> bool:
         m = self.mon
         return (not m.last_fault and abs(m.last_measured - TARGET_M) < 0.01 * TARGET_M
                 and self.runtime.fast is not None)
 
-    def loop_ticks(self):
+    def loop_ticks(self) -> int:
         return self.runtime.fast.k if self.runtime.fast is not None else -1
 
-    def spells_over(self):
+    def spells_over(self) -> bool:
         """The injected backend faults have run out (the reset would re-latch before)."""
         fast = self.runtime.fast
         return fast is None or fast.call(BackendFaultsLeft()) == (0, 0)
 
-    def reset_all(self):
+    def reset_all(self) -> None:
         self.call('reset', Trigger.Request())
         self.call('reset_driver', Trigger.Request())
 
     # ------------------------------------------------------------ faults
-    def f_loop_kill(self):
+    def f_loop_kill(self) -> bool:
         os.kill(self.runtime.fast.proc.pid, signal.SIGKILL)
         ok = self.spin(3.0, lambda: self.runtime.fast is None and self.faulted())
         for t in (Transition.TRANSITION_DEACTIVATE, Transition.TRANSITION_ACTIVATE):
@@ -233,15 +237,15 @@ class HardwareSoak(HoldingSpin):
             ok = ok and res is not None and res.success
         return ok
 
-    def _backend_fault(self, until, **hook):
+    def _backend_fault(self, until: Callable[[], bool], **hook: Any) -> bool:
         return bool(self.inject(**hook)) and self.spin(3.0, until)
 
-    def f_dac_errors(self):
+    def f_dac_errors(self) -> bool:
         # 3 samples in a row with every retry failing (write_retries 2): 9 failures
         return self._backend_fault(self.faulted, write_failures=12, adc_mode='normal',
                                    adc_samples=0)
 
-    def f_dac_dead(self):
+    def f_dac_dead(self) -> bool:
         n = int(0.3 * self.rate)
         self.mon.dac_failing = True
         ok = self._backend_fault(self.faulted, write_failures=n, adc_mode='normal',
@@ -250,16 +254,16 @@ class HardwareSoak(HoldingSpin):
         self.mon.dac_failing = False
         return ok
 
-    def f_adc_nan(self):
+    def f_adc_nan(self) -> bool:
         return self._backend_fault(self.faulted, write_failures=0, adc_mode='nan',
                                    adc_samples=50)
 
-    def f_adc_pinned(self):
+    def f_adc_pinned(self) -> bool:
         return self._backend_fault(lambda: self.faulted() and 'pinned' in
                                    self.runtime.stage_fault_reason(), write_failures=0,
                                    adc_mode='pinned_high', adc_samples=int(0.2 * self.rate))
 
-    def f_adc_frozen(self):
+    def f_adc_frozen(self) -> bool:
         # a reading stuck at its last value for 0.2 s: no detector of its own (the loop
         # holds the stage where the reading says); detected = no invariant break and the
         # stage tracks again afterwards
@@ -270,7 +274,7 @@ class HardwareSoak(HoldingSpin):
         return self.spin(2.0, lambda: self.loop_ticks() > k0 + 0.5 * self.rate) and \
             self.mon.breaks == breaks
 
-    def f_setpoint_flood(self):
+    def f_setpoint_flood(self) -> bool:
         k0 = self.loop_ticks()
         msg = Setpoint()
         for i in range(20000):
@@ -280,11 +284,11 @@ class HardwareSoak(HoldingSpin):
         return self.spin(2.0, lambda: self.loop_ticks() > k0 + 0.5 * self.rate) and \
             not self.faulted()
 
-    def f_param_storm(self):
+    def f_param_storm(self) -> bool:
         return param_storm(lambda req: self.call('params', req), self._kp) and \
             not self.faulted()
 
-    def f_viewers(self):
+    def f_viewers(self) -> bool:
         viewers = [subprocess.Popen([sys.executable, '-c', VIEWER],
                                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
                    for _ in range(3)]
@@ -306,14 +310,14 @@ class HardwareSoak(HoldingSpin):
                 v.wait()
         return ok and not self.faulted()
 
-    def f_recorder_kill(self):
+    def f_recorder_kill(self) -> bool:
         self.recorder.kill()
         self.recorder.wait()
         self.recorder = self._start_recorder()
         return self.spin(30.0, lambda: self.probe.count_subscribers('controller_state_batch')
                          >= 2) and not self.faulted()
 
-    def f_learning_interrupt(self):
+    def f_learning_interrupt(self) -> bool:
         res = self.call('start', StartTrajectory.Request(
             kind='sine', amplitude=5e-6, offset=TARGET_M, frequency_hz=50.0, learn=True,
             periods=20))
@@ -323,7 +327,7 @@ class HardwareSoak(HoldingSpin):
         self.call('stop', StopTrajectory.Request())
         return not self.faulted()
 
-    def inject_fault(self, i, faults):
+    def inject_fault(self, i: int, faults: Sequence[str]) -> None:
         name = faults[i % len(faults)]
         self.injected += 1
         if getattr(self, f'f_{name}')():
@@ -338,7 +342,7 @@ class HardwareSoak(HoldingSpin):
             self.failures.append(f'{name}: not recovered within 5 s of the reset '
                                  f'({self.state()})')
 
-    def state(self):
+    def state(self) -> str:
         core = self.driver.core
         return (f'driver fault {core.fault_reason if core else "-"!r}, stage '
                 f'{self.runtime.stage_fault_reason() if self.faulted() else "ok"}, last '
@@ -346,7 +350,7 @@ class HardwareSoak(HoldingSpin):
                 f'{"running" if self.runtime.fast is not None else "stopped"}')
 
     # ------------------------------------------------------------ report
-    def line(self, elapsed, rss0):
+    def line(self, elapsed: float, rss0: float) -> str:
         m = self.mon
         loop_rss = self._sample_loop_rss()
         return (f'{elapsed:7.0f} s  samples checked {m.samples}  faults injected '
@@ -356,13 +360,13 @@ class HardwareSoak(HoldingSpin):
                 f'{self.runtime.batch_samples_lost_total})  RSS {rss0:.1f} -> '
                 f'{rss_mb():.1f} MB (loop process {loop_rss:.1f} MB)')
 
-    def _sample_loop_rss(self):
+    def _sample_loop_rss(self) -> float:
         """The loop process's RSS now, or the last one seen once it has stopped."""
         if self.runtime.fast is not None:
             self._loop_rss_mb = pid_rss_mb(self.runtime.fast.proc.pid)
         return self._loop_rss_mb
 
-    def close(self):
+    def close(self) -> None:
         self._sample_loop_rss()                   # for the summary, printed after
         self.recorder.send_signal(signal.SIGINT)
         try:
@@ -373,10 +377,10 @@ class HardwareSoak(HoldingSpin):
         if self.driver.core is not None:
             self.driver.core.safe_exit()
 
-    def last_bag_gaps(self):
+    def last_bag_gaps(self) -> tuple[int, int]:
         """Index gaps in the last recorder's bag (read back from disk)."""
-        k = read_batches(self.bag, 'controller_state_batch', ('sample_index', 'voltage_v'))
-        k = np.asarray(k['sample_index'])
+        cols = read_batches(self.bag, 'controller_state_batch', ('sample_index', 'voltage_v'))
+        k = np.asarray(cols['sample_index'])
         if not len(k):
             return -1, 0
         # a new loop process (loop_kill) counts from 0 again: not a gap
@@ -387,7 +391,7 @@ class HardwareSoak(HoldingSpin):
         return len(at), len(k)
 
 
-def main(argv=None):
+def main(argv: list[str] | None = None) -> int:
     parser = schedule_arguments(__doc__.splitlines()[0], HardwareSoak.FAULTS)
     parser.add_argument('--rate-hz', type=float, default=0.0, help="0: hardware.yaml's")
     a = parser.parse_args(argv)
@@ -405,7 +409,7 @@ def main(argv=None):
               f'{a.fault_every_s:g} s ({", ".join(a.faults)})', flush=True)
         growth = RssGrowth(a.python_heap)
 
-        def report(elapsed_s):
+        def report(elapsed_s: float) -> None:
             growth.sample(elapsed_s)
             print(soak.line(elapsed_s, rss0), flush=True)
         t0 = run_schedule(a, lambda i: soak.inject_fault(i, a.faults), soak.tracking,

@@ -24,6 +24,8 @@ without a gap. A summary line every ``--report-every-s`` and at the end (``SOAK 
 import dataclasses
 import math
 import time
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
@@ -98,9 +100,9 @@ class ThreadStage:
         self.limits = loops[0].settings.chain.limits
 
     def set_setpoints(self, positions_m: dict[str, float]) -> str:
-        return self.st.call(lambda: self.st.stage.set_setpoints(positions_m))
+        return str(self.st.call(lambda: self.st.stage.set_setpoints(positions_m)))
 
-    def inject(self, i: int, **kind) -> None:
+    def inject(self, i: int, **kind: Any) -> None:
         ch = self.st.channels[i]
         self.st.call(lambda: ch.inject(**kind))
 
@@ -128,7 +130,8 @@ class ThreadStage:
     def reset_through(self, i: int) -> None:
         self.st.call(lambda: self.st.stage.loops[i].reset_fault())
 
-    def run_stage(self, run: StageRun, wait) -> None:
+    def run_stage(self, run: StageRun, wait: Callable[[Callable[[], bool], float], bool]
+                  ) -> None:
         self.st.run_stage(run)
 
     def timing(self) -> dict[str, float]:
@@ -158,7 +161,7 @@ class StageSoak:
         if why:
             raise RuntimeError(why)
 
-    def _wait(self, condition, timeout_s: float) -> bool:
+    def _wait(self, condition: Callable[[], bool], timeout_s: float) -> bool:
         """Poll ``condition`` every 10 ms (the rings checked every ``CHECK_EVERY_S``: each
         check holds the GIL the loop's thread needs)."""
         t_end = time.monotonic() + timeout_s
@@ -182,7 +185,7 @@ class StageSoak:
             ok = ok and abs(y - HOLD_M[a]) < 0.01 * HOLD_M[a]
         return ok
 
-    def spin(self, timeout_s: float, condition=None) -> bool:
+    def spin(self, timeout_s: float, condition: Callable[[], bool] | None = None) -> bool:
         return self._wait(condition or (lambda: False), timeout_s)
 
     def inject(self, i: int, faults: tuple[str, ...]) -> None:
@@ -194,10 +197,12 @@ class StageSoak:
         if i % 3 == 2:                          # a short raster scanning meanwhile
             self._scan()
         ax = self.axes.index(axis)
-        kind = {'dac_errors': dict(write_failures=20),
-                'adc_nan': dict(adc_mode='nan', adc_samples=200),
-                'adc_pinned': dict(adc_mode='pinned_high', adc_samples=200),
-                'adc_frozen': dict(adc_mode='frozen', adc_samples=int(0.2 * self.rate))}[name]
+        kinds: dict[str, dict[str, Any]] = {
+            'dac_errors': dict(write_failures=20),
+            'adc_nan': dict(adc_mode='nan', adc_samples=200),
+            'adc_pinned': dict(adc_mode='pinned_high', adc_samples=200),
+            'adc_frozen': dict(adc_mode='frozen', adc_samples=int(0.2 * self.rate))}
+        kind = kinds[name]
         st = self.st
         st.inject(ax, **kind)
         other_i = self.axes.index(other)
@@ -206,8 +211,10 @@ class StageSoak:
             # a reading stuck at its last value (0.2 s): no detector of its own, as on one
             # axis (the loop holds the stage where the reading says); detected = no
             # invariant break while it lasts and the stage tracks again afterwards
-            ok = self._wait(lambda: st.injected_left(ax) == (0, 0), 5.0) and \
-                self.mon.check() is None and self.mon.breaks == breaks
+            ok = self._wait(lambda: st.injected_left(ax) == (0, 0), 5.0)
+            if ok:
+                self.mon.check()
+                ok = self.mon.breaks == breaks
         else:
             ok = self._wait(lambda: all(st.faults()) and
                             st.voltages() == st.safe_voltages(), DETECT_S) and \

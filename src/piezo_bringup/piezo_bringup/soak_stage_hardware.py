@@ -15,7 +15,7 @@ import os
 import threading
 import time
 from collections.abc import Callable, Mapping
-from typing import Any
+from typing import Any, cast
 
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
@@ -43,7 +43,9 @@ class LoopProcessStage:
                         extra=['-p', 'backend:=sim'])
         self.nodes = make_stage_hardware_nodes(list(axes), args, NAMESPACE,
                                                SimStageBackends(list(axes)), context=self.ctx)
-        self.stage_node, self.drivers = self.nodes[0], self.nodes[-len(axes):]
+        # the stage node and the drivers (make_stage_hardware_nodes: first and last)
+        self.stage_node: Any = cast(Any, self.nodes[0])
+        self.drivers: list[Any] = cast(list[Any], self.nodes[-len(axes):])
         activate_stage(self.drivers, self.nodes)
         self.host = self.stage_node.runner
         self.ex = SingleThreadedExecutor(context=self.ctx)
@@ -96,10 +98,10 @@ class LoopProcessStage:
         return bool(self.stage_node.axis_nodes[i].loop.fault)
 
     def loop_fault_reason(self, i: int) -> str:
-        return self.stage_node.axis_nodes[i].loop.fault_reason
+        return str(self.stage_node.axis_nodes[i].loop.fault_reason)
 
     def driver_fault_reason(self, i: int) -> str:
-        return self.drivers[i].core.fault_reason
+        return str(self.drivers[i].core.fault_reason)
 
     def reset_through(self, i: int) -> None:
         """Axis ``i``'s controller reset (any owner's reset is the stage's)."""
@@ -118,7 +120,7 @@ class LoopProcessStage:
         return {'missed_pct': 100.0 * missed / max(1, k + missed)}
 
     def loop_rss_pid(self) -> int:
-        return self.proc.proc.pid
+        return int(self.proc.proc.pid)
 
     def close(self) -> None:
         """Every driver deactivated (the loop process ramps every axis to its safe voltage

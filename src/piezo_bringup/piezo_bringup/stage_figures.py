@@ -14,7 +14,7 @@ TITLES = {'open_loop': 'open loop (linear map)', 'paper': "the paper's chain",
           'best': 'best first sight', 'learned': 'learned'}
 
 
-def write_figures(scans, report: dict[str, Any], out: str) -> list[str]:
+def write_figures(scans: Any, report: dict[str, Any], out: str) -> list[str]:
     """Every figure into ``out``/figures; their paths."""
     folder = os.path.join(out, 'figures')
     os.makedirs(folder, exist_ok=True)
@@ -29,14 +29,15 @@ def write_figures(scans, report: dict[str, Any], out: str) -> list[str]:
     return paths
 
 
-def _save(fig, path: str) -> str:
+def _save(fig: Any, path: str) -> str:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
 
 
-def _path_figure(scans, f_hz: float, section: dict[str, Any], folder: str, rate_hz: float) -> str:
+def _path_figure(scans: Any, f_hz: float, section: dict[str, Any], folder: str,
+                 rate_hz: float) -> str:
     """Left: the first lines' path in the plane, commanded and measured (best first sight);
     right: the slow axis' error over the first line pairs, without and with decoupling."""
     n = int(round(rate_hz / f_hz))
@@ -90,7 +91,7 @@ def _image_figure(f_hz: float, section: dict[str, Any], folder: str) -> str:
     return _save(fig, os.path.join(folder, f'raster_image_{f_hz:g}hz.png'))
 
 
-def _lissajous_figure(scans, section: dict[str, Any], folder: str, rate_hz: float) -> str:
+def _lissajous_figure(scans: Any, section: dict[str, Any], folder: str, rate_hz: float) -> str:
     rec = scans.records[('lissajous', 'best')]
     fig, ax = plt.subplots(1, 2, figsize=(10, 4.2))
     x, y = rec['x'], rec['y']

@@ -9,6 +9,8 @@ the bag to the same tool a user would run on it. Shared by the main job (simulat
 
 import json
 import os
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -35,21 +37,21 @@ NOTCH_MAX_PER_RATE = 0.45       # the compensation node's own limit on notch.f0_
 HYSTERESIS_PEAKS_V = (148.0, 148.0 * 100 / 130, 148.0 * 70 / 130, 148.0 * 40 / 130)
 
 
-def ff_band_hz(rate_hz):
+def ff_band_hz(rate_hz: float) -> tuple[float, float]:
     """(full-gain edge, zero from) of the 2-DOF inverse at ``rate_hz``."""
     cut = min(FF_CUTOFF_HZ, FF_CUTOFF_PER_RATE * rate_hz)
     return cut, FF_STOP_PER_CUTOFF * cut
 
 
-def noise_band_hz(rate_hz):
+def noise_band_hz(rate_hz: float) -> float:
     return min(NOISE_BAND_HZ, NOISE_BAND_PER_RATE * rate_hz)
 
 
-def fit_band_hz(rate_hz):
+def fit_band_hz(rate_hz: float) -> float:
     return min(FIT_BAND_HZ, FIT_BAND_PER_RATE * rate_hz)
 
 
-def default_order(rate_hz):
+def default_order(rate_hz: float) -> int:
     """Poles (= zeros) of the vibration model: eq. 8's five where the loop sees the paper's
     modes (>= 10 kHz); three below, where they alias to one mode (2 kHz: 1.88 kHz -> 119 Hz)
     and a fifth-order fit adds a spurious undamped pair."""
@@ -64,7 +66,8 @@ MINOR_SELECT_V = ((25.0, 60.0, 95.0, 130.0), (3.0, 8.0))
 MINOR_VALIDATE_V = ((15.0, 45.0, 75.0, 110.0, 140.0), (5.0, 12.0))
 
 
-def minor_loops(rate_hz, start_v, offsets_v, amplitudes_v):
+def minor_loops(rate_hz: float, start_v: float, offsets_v: Sequence[float],
+                amplitudes_v: Sequence[float]) -> tuple[np.ndarray, list[MinorLoop]]:
     """(voltages, loops): from ``start_v`` a 50 ms ramp to each offset's low point, then two
     periods of a triangle of +-a V around it; ``loops`` holds the second period of each (the
     first leaves the operator state of the approach), as ``identification.MinorLoop`` with
@@ -83,7 +86,7 @@ def minor_loops(rate_hz, start_v, offsets_v, amplitudes_v):
     return np.concatenate(parts), loops
 
 
-def minor_loop_table(rate_hz, major_v, scale, path):
+def minor_loop_table(rate_hz: float, major_v: np.ndarray, scale: float, path: str) -> np.ndarray:
     """The minor loops that follow the triangles ``major_v`` for the generalised model's
     record (``MINOR_SELECT_V``, ``MINOR_VALIDATE_V`` times ``scale``: the stage's peak over
     the simulated stage's 148 V), and their JSON for ``identify_hysteresis --minor-loops``
@@ -104,14 +107,15 @@ def minor_loop_table(rate_hz, major_v, scale, path):
     return np.concatenate([sel, val, val[-1:]])
 
 
-def voltage_triangles(rate_hz, frequency_hz, peaks_v):
+def voltage_triangles(rate_hz: float, frequency_hz: float, peaks_v: Sequence[float]) -> np.ndarray:
     """Open-loop triangles from 0 V of decreasing peak (paper Fig. 6a), one period each."""
     n = int(rate_hz / frequency_hz)
     ph = np.arange(n) / n
     return np.concatenate([p * np.where(ph < 0.5, 2 * ph, 2 - 2 * ph) for p in peaks_v])
 
 
-def identify_hysteresis(client, volts, method='lsq', skip_samples=0, minor_loops=None):
+def identify_hysteresis(client: Any, volts: np.ndarray, method: str = 'lsq', skip_samples: int = 0,
+                        minor_loops: str | None = None) -> tuple[Any, dict[str, Any], Any]:
     """§3.2: an open-loop voltage table, then ``identify_hysteresis`` on its bag (leaving out
     its first ``skip_samples``: a rest at 0 V). ``minor_loops``: the JSON of the minor loops
     the table ends with (``minor_loop_table``): the generalised model is fitted.
@@ -131,7 +135,8 @@ def identify_hysteresis(client, volts, method='lsq', skip_samples=0, minor_loops
     return raw, report, params
 
 
-def operator_sweep(client, counts, method='lsq', skip_samples=0):
+def operator_sweep(client: Any, counts: Sequence[int], method: str = 'lsq',
+                   skip_samples: int = 0) -> dict[int, dict[str, Any]]:
     """``identify_hysteresis --operators n`` on the identification bag, for each n.
 
     Returns n -> {sigma_h_pct, e_maxh_pct, monotonic_limit_um, path}; the parameter files
@@ -161,7 +166,8 @@ VALIDATION_RANGE_SHARE = 0.9
 VALIDATION_HZ = 5.0
 
 
-def validate_inverse(client, name, params, frequency_hz=VALIDATION_HZ):
+def validate_inverse(client: Any, name: str, params: Mapping[str, Any],
+                     frequency_hz: float = VALIDATION_HZ) -> float:
     """One inverse P-I alone (no feedback, no 2-DOF, no notch) on the validation waveform
     over ``VALIDATION_RANGE_SHARE`` of the range it was identified on (``params``' own
     ``hysteresis.identified_*_m``). Returns e_rms [%] after the first period (eq. 12)."""
@@ -179,20 +185,22 @@ def validate_inverse(client, name, params, frequency_hz=VALIDATION_HZ):
     return metrics.e_rms_pct(run['measured_m'][keep], run['reference_m'][keep])
 
 
-def best_operator_count(sweep, position_max_m):
+def best_operator_count(sweep: Mapping[int, Mapping[str, Any]], position_max_m: float
+                        ) -> int | None:
     """Of the counts whose inverse is increasing over the whole position range with the
     chain's 5 % margin (else its clamp would cut the stroke short), the one of lowest
     validation e_rms (``validate_inverse``; sigma_h where a row has none)."""
     ok = [n for n, r in sweep.items() if r['monotonic_limit_um'] is None
           or 0.95 * r['monotonic_limit_um'] * 1e-6 >= position_max_m]
 
-    def score(n):
+    def score(n: int) -> float:
         r = sweep[n]
-        return r.get('validation_erms_pct', r['sigma_h_pct'])
+        return float(r.get('validation_erms_pct', r['sigma_h_pct']))
     return min(ok, key=score) if ok else None
 
 
-def identify_vibration(client, offset_m, amplitude_m, duration_s, order=None, seed=7):
+def identify_vibration(client: Any, offset_m: float, amplitude_m: float, duration_s: float,
+                       order: int | None = None, seed: int = 7) -> tuple[Any, dict[str, Any], str]:
     """§4.2: band-limited white noise on the hysteresis-compensated plant (no feedback, no
     notch), then ``identify_vibration``. Returns (run columns, tool JSON, model YAML path)."""
     rate = client.rate_hz
@@ -209,7 +217,7 @@ def identify_vibration(client, offset_m, amplitude_m, duration_s, order=None, se
     return raw, report, path
 
 
-def design(client, model_path, feedback='paper'):
+def design(client: Any, model_path: str, feedback: str = 'paper') -> tuple[dict[str, Any], str]:
     """§4.1 and §5.1: ``design_controller`` for the loop rate, its parameter file holding the
     ``feedback`` design ('paper': PI + notch; 'best': design_controller's best feedback, with
     its lead and lag). Returns (tool JSON, YAML path)."""
@@ -223,7 +231,9 @@ def design(client, model_path, feedback='paper'):
     return report, path
 
 
-def controller_values(design_report, design_path, rate_hz, fit_band_hz, feedback='paper'):
+def controller_values(design_report: Mapping[str, Any], design_path: str, rate_hz: float,
+                      fit_band_hz: float, feedback: str = 'paper'
+                      ) -> tuple[dict[str, Any], dict[str, Any], str]:
     """The parameters to run with, and why the notch is on or off.
 
     The notch is used only where it can act: a resonance in the model, its centre inside the
@@ -266,5 +276,5 @@ def controller_values(design_report, design_path, rate_hz, fit_band_hz, feedback
     return values, d, why
 
 
-def _bag(client, name):
+def _bag(client: Any, name: str) -> str:
     return os.path.join(client.out, 'bags', name)

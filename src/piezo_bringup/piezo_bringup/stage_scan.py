@@ -18,6 +18,7 @@ rate beyond the slew limit, ...) prints the node's reason and exits 1; nothing m
 import argparse
 import math
 import sys
+from collections.abc import Callable
 
 import numpy as np
 import rclpy
@@ -88,16 +89,22 @@ def request(a: argparse.Namespace) -> StartScan.Request:
     return req
 
 
+def _raster(a: argparse.Namespace) -> RasterScan:
+    """The raster the command line asks for (spans and centres given in um)."""
+    (fast_span, slow_span), (fast_centre, slow_centre) = a.span_um, a.centre_um
+    return RasterScan(a.fast, a.slow, fast_span * 1e-6, slow_span * 1e-6, fast_centre * 1e-6,
+                      slow_centre * 1e-6, a.lines, a.line_rate_hz, a.fast_shape, a.slow_shape,
+                      a.linear_fraction)
+
+
 def first_point(a: argparse.Namespace, rate_hz: float) -> dict[str, float]:
     """Every scanned axis' first position [m] (ValueError for a scan the node refuses)."""
     if a.kind == 'raster':
-        scan = RasterScan(a.fast, a.slow, *(x * 1e-6 for x in a.span_um),
-                          *(x * 1e-6 for x in a.centre_um), a.lines, a.line_rate_hz,
-                          a.fast_shape, a.slow_shape, a.linear_fraction)
+        scan = _raster(a)
         return {k: float(v[0]) for k, v in scan.generate(rate_hz).items()}
     lis = LissajousScan(tuple(a.axes), tuple(x * 1e-6 for x in a.span_um),
                         tuple(x * 1e-6 for x in a.centre_um), tuple(a.frequency_hz),
-                        tuple(math.radians(x) for x in a.phase_deg), 1)
+                        (math.radians(a.phase_deg[0]), math.radians(a.phase_deg[1])), 1)
     return {k: float(v[0]) for k, v in lis.one_period(rate_hz).items()}
 
 
@@ -146,9 +153,7 @@ def summary(s: Samples, a: argparse.Namespace, rate_hz: float) -> list[str]:
         text = f'axis {ax}: e_rms {100 * np.sqrt(np.nanmean(e ** 2)) / span:.4f} % of its ' \
                f'{span * 1e6:.2f} um span'
         if a.kind == 'raster':
-            scan = RasterScan(a.fast, a.slow, *(x * 1e-6 for x in a.span_um),
-                              *(x * 1e-6 for x in a.centre_um), a.lines, a.line_rate_hz,
-                              a.fast_shape, a.slow_shape, a.linear_fraction)
+            scan = _raster(a)
             m = scan.linear_mask(rate_hz)
             n = scan.period_samples(rate_hz)
             if len(m) == len(e):
@@ -217,12 +222,12 @@ class Client:
 
         def settled() -> bool:
             last = self.batches[-1]
-            return int(last.first_sample_index) > k0 + SETTLE_S * rate
+            return bool(int(last.first_sample_index) > k0 + SETTLE_S * rate)
         spin_until(self.ex, settled, SERVICE_TIMEOUT_S + 60.0 * SETTLE_S)
         self.batches.clear()
         spin_until(self.ex, lambda: bool(self.batches), SERVICE_TIMEOUT_S)
 
-    def collect(self, s: Samples, rate_hz: float, stopped) -> bool:
+    def collect(self, s: Samples, rate_hz: float, stopped: Callable[[], bool]) -> bool:
         """Spin until every sample of the scan came (True), or a stop or the budget."""
         budget = 30.0 + 20.0 * s.n / rate_hz
 
@@ -244,7 +249,7 @@ class Client:
         self.node.destroy_node()
 
 
-def run(a: argparse.Namespace, stopped) -> int:
+def run(a: argparse.Namespace, stopped: Callable[[], bool]) -> int:
     c = Client(a)
     try:
         resp = c.start(a)

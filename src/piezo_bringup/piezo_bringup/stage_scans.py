@@ -260,7 +260,7 @@ class StageScans:
         for label, gain_set, dec, learn in CONFIGS:
             rec, periods = self.run_raster(scan, gain_set, dec, learn)
             self.records[(f_hz, label)] = rec
-            row = {}
+            row: dict[str, Any] = {}
             for role, a in (('fast', scan.fast_axis), ('slow', scan.slow_axis)):
                 e = rec[a].measured_m - tables[a]
                 lines = _per_line(e, n)
@@ -400,14 +400,14 @@ def _per_line(e: np.ndarray, n: int) -> list[float]:
     return [_pct(e[i * n:(i + 1) * n]) for i in range(k)]
 
 
-def _peak(p) -> dict[str, Any]:
+def _peak(p: Any) -> dict[str, Any]:
     f, h, c = p.peak(sid.noise_band_hz(RATE_HZ))
     return {'f_hz': f, 'share': h, 'coherence': c}
 
 
 def strip_arrays(report: dict[str, Any]) -> dict[str, Any]:
     """The report without the image arrays (JSON)."""
-    out = json.loads(json.dumps(report, default=lambda o: None))
+    out: dict[str, Any] = json.loads(json.dumps(report, default=lambda o: None))
     for f in out.get('raster', {}).values():
         for mode in f.values():
             mode.get('images', {}).pop('arrays', None)

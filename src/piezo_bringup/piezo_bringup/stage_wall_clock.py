@@ -157,7 +157,7 @@ class WallClockStage:
     def timing(self) -> dict[str, float]:
         """Ticks, missed grid points and the loop's load so far."""
         f = self.fast
-        figures = {'run_ticks': self.run_ticks, 'run_missed': self.run_missed,
+        figures: dict[str, Any] = {'run_ticks': self.run_ticks, 'run_missed': self.run_missed,
                    'ticks': f.k, 'missed': f.missed(f.clock()),
                    'missed_pct': 100.0 * f.missed(f.clock()) / max(1, f.k + f.missed(
                        f.clock())), 'overruns': f.overruns, 'exceptions': f.exceptions}

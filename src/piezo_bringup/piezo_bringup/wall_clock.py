@@ -62,7 +62,7 @@ def stop_stage(p: subprocess.Popen[str], log_path: str) -> dict[str, Any]:
         text = f.read()
     m = re.search(r'fast loop stopped: (\d+) samples, (\d+) published in batches, (\d+) lost',
                   text)
-    out = {'exit_code': rc}
+    out: dict[str, Any] = {'exit_code': rc}
     if m:
         out.update(samples=int(m.group(1)), published=int(m.group(2)), lost=int(m.group(3)))
     rate = re.search(r'active: fast loop at ([0-9.]+) Hz', text)
@@ -82,7 +82,8 @@ def identify(folder: str) -> dict[str, Any]:
         raise RuntimeError(f'identify_stage failed ({r.returncode}): '
                            f'{r.stderr.strip()[-2000:]}')
     with open(os.path.join(folder, 'identification.json')) as f:
-        return json.load(f)
+        summary: dict[str, Any] = json.load(f)
+    return summary
 
 
 def tracking_runs(folder: str) -> dict[str, Any]:
