@@ -17,12 +17,13 @@ ROS_ENV := PATH="$(CURDIR)/$(VENV)/bin:$$PATH" AMENT_PREFIX_PATH="$(CURDIR)/$(VE
 RUN := bash -c 'source tools/ros_env.bash && exec "$$@"' run
 PKG_SOURCES := $(shell find src -type f -not -name '*.pyc' -not -path '*/__pycache__/*' -not -path '*.egg-info*' 2>/dev/null)
 
-.PHONY: help venv build test lint pytest demo bench soak clean distclean
+.PHONY: help venv build test lint pytest demo readme bench soak clean distclean
 
 help:
 	@echo 'make demo   - set up, build and run the main job (writes results/)'
 	@echo 'make test   - set up, build, lint and run every test'
 	@echo 'make build  - set up and colcon build into install/'
+	@echo 'make readme - write the figures of the last make demo (results/) into README.md'
 	@echo 'make bench  - benchmarks: per-sample cost, graph throughput, hardware loop rate'
 	@echo 'make soak   - SOAK_S seconds (default 3600) of faults on a running graph'
 	@echo 'make clean  - remove build/, install/, log/, results/ (distclean: also .venv)'
@@ -64,6 +65,10 @@ test: lint pytest
 
 demo: build
 	@$(RUN) $(VPY) -m piezo_bringup.paper_demo --out results $(DEMO_ARGS)
+
+# README.md's figures block from the last make demo's report (never typed by hand).
+readme: build
+	@$(RUN) $(VPY) -m piezo_bringup.readme_figures results/report.json --readme README.md
 
 # Figures, not pass/fail: speed is measured here, never asserted in timed tests.
 bench: build

@@ -8,7 +8,7 @@ Fig. 15 (triangle).
 """
 
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
@@ -24,6 +24,7 @@ NOMINAL_STROKE_M = 75e-6                                # data-sheet stroke at 1
 # the same identified plant (like with like).
 TRACKING = ('without_vc', 'with_vc', 'two_dof', 'two_dof_best', 'paper_gains_without_vc',
             'paper_gains_with_vc')
+FIRST_SIGHT = ('without_vc', 'with_vc', 'two_dof', 'two_dof_best')   # modes that do not learn
 PAPER_GAINS = {'paper_gains_without_vc': (0.1, 100.0, False),
                'paper_gains_with_vc': (0.1, 400.0, True)}
 # Learning runs (iterative learning control on the 2-DOF loop): periods per run. 1 Hz needs
@@ -170,17 +171,75 @@ class StepResult:
 
 
 @dataclass
+class TrajectoryResult:
+    """e_rms [%] of one trajectory (a Table 2 sine, the Fig. 15 triangle) under every gain
+    set of :data:`TRACKING` and learned, and the best of the first-sight ones."""
+
+    without_vc_erms_pct: float
+    with_vc_erms_pct: float
+    two_dof_erms_pct: float
+    two_dof_best_erms_pct: float
+    paper_gains_without_vc_erms_pct: float
+    paper_gains_with_vc_erms_pct: float
+    learned_erms_pct: float
+    learned_periods: int
+    best_first_sight_erms_pct: float
+    best_first_sight_mode: str
+
+    def erms_pct(self, gains: str) -> float:
+        """The figure of the gain set named ``gains`` (one of :data:`TRACKING`, 'learned')."""
+        value: float = getattr(self, f'{gains}_erms_pct')
+        return value
+
+    @classmethod
+    def of_runs(cls, erms_by_gains: Mapping[str, float], learned_periods: int
+                ) -> 'TrajectoryResult':
+        """From the e_rms of each gain set's run; a set missing or unknown is a TypeError."""
+        first_sight = {g: erms_by_gains[g] for g in FIRST_SIGHT}
+        best = min(first_sight, key=first_sight.__getitem__)
+        return cls(**{f'{g}_erms_pct': float(v) for g, v in erms_by_gains.items()},
+                   learned_periods=learned_periods, best_first_sight_erms_pct=first_sight[best],
+                   best_first_sight_mode=best)
+
+
+@dataclass
+class LearningResult:
+    """One learning run: e_rms [%] of each period, and its worst period beside its
+    trajectory's best first sight (a run that observes first,
+    ``PeriodicLearner.observing``, never plays a period above it)."""
+
+    erms_pct_per_period: list[float]
+    first_sight_erms_pct: float
+    worst_period_erms_pct: float
+    worst_period_over_first_sight: float
+
+    @classmethod
+    def beside(cls, per_period: list[float], first_sight_erms_pct: float) -> 'LearningResult':
+        worst = max(per_period)
+        return cls(per_period, first_sight_erms_pct, worst, worst / first_sight_erms_pct)
+
+
+@dataclass
 class Results:
-    """What the experiments yield; ``as_json()`` gives the report.json sections."""
+    """What the experiments yield; ``as_json()`` gives the report.json sections and
+    ``from_json`` reads them back (report.md and the summary are written from this)."""
 
     hysteresis: HysteresisResult
     step: StepResult
-    sine: dict[str, dict[str, float | str]] = field(default_factory=dict)
-    triangle_50hz: dict[str, float | str] = field(default_factory=dict)
-    learning: dict[str, dict[str, float | list[float]]] = field(default_factory=dict)
+    sine: dict[str, TrajectoryResult]              # by frequency in Hz, '1' ... '100'
+    triangle_50hz: TrajectoryResult
+    learning: dict[str, LearningResult]            # by experiment name
 
     def as_json(self) -> dict[str, object]:
         return asdict(self)
+
+    @classmethod
+    def from_json(cls, report: Mapping[str, Any]) -> 'Results':
+        """The sections of a report.json (other sections are ignored)."""
+        return cls(HysteresisResult(**report['hysteresis']), StepResult(**report['step']),
+                   {f: TrajectoryResult(**r) for f, r in report['sine'].items()},
+                   TrajectoryResult(**report['triangle_50hz']),
+                   {n: LearningResult(**r) for n, r in report['learning'].items()})
 
 
 def _window(run: Mapping[str, np.ndarray], t0_s: float) -> dict[str, np.ndarray]:
@@ -241,44 +300,21 @@ def evaluate(table: list[Experiment], runs: Mapping[str, Mapping[str, np.ndarray
         feedback_erms_pct=erms_pct(runs['fig14_feedback'], win('fig14_feedback')),
         open_loop_linear_map_um_per_150v=NOMINAL_STROKE_M * 1e6,
         lsq_line_um_per_150v=lsq_line_um_per_150v(hysteresis_run))
-    res = Results(hy, step_result(runs['fig13_step']))
+    trajectories: dict[str, list[Experiment]] = {}
     for x in table:
-        if x.group.startswith('sine_'):
-            into = res.sine.setdefault(x.group.split('_')[1], {})
-        elif x.group == 'triangle_50hz':
-            into = res.triangle_50hz
-        else:
-            continue
-        into[f'{x.gains}_erms_pct'] = erms_pct(runs[x.name], x.window_s)
-        if x.learned_periods:
-            into['learned_periods'] = x.learned_periods
-            res.learning[x.name] = {'erms_pct_per_period': erms_pct_per_period(
-                runs[x.name], x.learned_periods)}
-    for into in [*res.sine.values(), res.triangle_50hz]:
-        _best_first_sight(into)
-    for x in table:
-        if x.learned_periods:
-            _beside_first_sight(res.learning[x.name], res.sine[x.group.split('_')[1]]
-                                if x.group.startswith('sine_') else res.triangle_50hz)
-    return res
-
-
-FIRST_SIGHT = ('without_vc', 'with_vc', 'two_dof', 'two_dof_best')   # modes that do not learn
-
-
-def _beside_first_sight(learning: dict[str, Any], trajectory: Mapping[str, Any]) -> None:
-    """A learning run's worst period beside its trajectory's best first sight: a run that
-    observes first (``PeriodicLearner.observing``) never plays a period above it."""
-    worst = max(learning['erms_pct_per_period'])
-    first = float(trajectory['best_first_sight_erms_pct'])
-    learning.update(first_sight_erms_pct=first, worst_period_erms_pct=worst,
-                    worst_period_over_first_sight=worst / first)
-
-
-def _best_first_sight(into: dict[str, Any]) -> None:
-    """The best of the modes run on a trajectory seen once (no learning), and which it was."""
-    seen = {g: into[f'{g}_erms_pct'] for g in FIRST_SIGHT if f'{g}_erms_pct' in into}
-    if seen:
-        mode = min(seen, key=seen.__getitem__)
-        into['best_first_sight_erms_pct'] = seen[mode]
-        into['best_first_sight_mode'] = mode
+        if x.group.startswith('sine_') or x.group == 'triangle_50hz':
+            trajectories.setdefault(x.group, []).append(x)
+    of: dict[str, TrajectoryResult] = {}
+    learning: dict[str, LearningResult] = {}
+    for group, xs in trajectories.items():
+        of[group] = TrajectoryResult.of_runs(
+            {x.gains: erms_pct(runs[x.name], x.window_s) for x in xs},
+            max(x.learned_periods for x in xs))
+        for x in xs:
+            if x.learned_periods:
+                learning[x.name] = LearningResult.beside(
+                    erms_pct_per_period(runs[x.name], x.learned_periods),
+                    of[group].best_first_sight_erms_pct)
+    return Results(hy, step_result(runs['fig13_step']),
+                   {g.split('_')[1]: r for g, r in of.items() if g.startswith('sine_')},
+                   of['triangle_50hz'], learning)

@@ -17,6 +17,7 @@ rate of hardware.yaml, identify_stage on it, first-sight and learned runs.
 """
 
 import argparse
+import datetime
 import json
 import os
 import subprocess
@@ -32,7 +33,7 @@ from piezo_compensation.tools.bag_io import topic_counts
 from piezo_compensation.tools.param_files import read_parameter_file
 from piezo_sim.sim_node import SimNode
 
-from . import experiments, report, stage_identification, wall_clock
+from . import experiments, readme_figures, report, stage_identification, wall_clock
 from .discovery import default_discovery
 from .graph_client import GraphClient
 
@@ -276,6 +277,10 @@ def main(argv: list[str] | None = None) -> None:
         json.dump(result, f, indent=2)
     report.write_all(a.out, result, job.runs, job.hysteresis_params, job.table)
     report.print_summary(result)
+    figures = os.path.join(a.out, 'readme_figures.md')
+    with open(figures, 'w') as f:
+        f.write(readme_figures.block(result, datetime.date.today().isoformat()) + '\n')
+    print(f"README figures: {figures} ('make readme' writes them into README.md)")
 
 
 if __name__ == '__main__':

@@ -31,6 +31,8 @@ from .experiments import (  # noqa: E402
     SINE_FREQS_HZ,
     TRACKING,
     Experiment,
+    Results,
+    TrajectoryResult,
     feedback_gains_text,
 )
 from .stage_report import stage_md, stage_summary  # noqa: E402
@@ -54,8 +56,8 @@ COLUMNS = (*TRACKING, 'learned')      # Table 2 and Fig. 16, one column / row pe
 Row = tuple[str, object, object, object]      # name, ours, paper, target (<= value or '')
 
 
-def _rows(R: Mapping[str, Any]) -> list[Row]:
-    h, s, d = R['hysteresis'], R['step'], R['design']
+def _rows(R: Mapping[str, Any], res: Results) -> list[Row]:
+    h, s, d = res.hysteresis, res.step, R['design']
     ih = R['identification']['hysteresis']
     wo, wi = d['without_notch'], d['with_notch']
     rows: list[Row] = [
@@ -70,10 +72,10 @@ def _rows(R: Mapping[str, Any]) -> list[Row]:
          + ' operators [%]', ' / '.join(_fmt(r.get('validation_erms_pct'))
                                         for r in ih['by_operators'].values()), '-', ''),
         ('operators of the inverse used for tracking', str(ih['tracking_operators']), '10', ''),
-        ('e_mhe open loop (Fig. 8) [%]' + CALIBRATION, h['open_loop_emhe_pct'], 13.19, ''),
-        ('e_mhe feedforward (Fig. 7) [%]', h['feedforward_emhe_pct'], 2.46, ''),
-        ('e_mhe feedback + notch (Fig. 14) [%]', h['feedback_emhe_pct'], 0.068, ''),
-        ('e_rms feedback + notch (Fig. 14) [%]', h['feedback_erms_pct'], 0.0072, ''),
+        ('e_mhe open loop (Fig. 8) [%]' + CALIBRATION, h.open_loop_emhe_pct, 13.19, ''),
+        ('e_mhe feedforward (Fig. 7) [%]', h.feedforward_emhe_pct, 2.46, ''),
+        ('e_mhe feedback + notch (Fig. 14) [%]', h.feedback_emhe_pct, 0.068, ''),
+        ('e_rms feedback + notch (Fig. 14) [%]', h.feedback_erms_pct, 0.0072, ''),
         ('plant GM without / with notch [dB]',
          f"{d['gain_margin_db']['plant']:.2f} / {d['gain_margin_db']['plant_with_notch']:.2f}",
          '5.4 / 21.7', ''),
@@ -94,32 +96,32 @@ def _rows(R: Mapping[str, Any]) -> list[Row]:
          f"{_best_structure(d['best'])}: {d['best']['gain_margin_db']:.2f} / "
          f"{d['best']['phase_margin_deg']:.0f} / {d['best']['tracking_bandwidth_hz']:.0f}",
          '-', ''),
-        ('step rise time 10-90 % [ms]', s['rise_time_ms'], 0.7, ''),
-        ('step settling time 5 % [ms]', s['settling_time_ms'], 2.0, ''),
-        ('step steady-state error [%]', s['steady_state_error_pct'], 0.0, ''),
+        ('step rise time 10-90 % [ms]', s.rise_time_ms, 0.7, ''),
+        ('step settling time 5 % [ms]', s.settling_time_ms, 2.0, ''),
+        ('step steady-state error [%]', s.steady_state_error_pct, 0.0, ''),
     ]
     for f, (p0, p1) in PAPER_SINE.items():
-        r = R['sine'][f]
-        rows.append((f'sine {f} Hz e_rms without VC [%]', r['without_vc_erms_pct'], p0, ''))
-        rows.append((f'sine {f} Hz e_rms with VC [%]', r['with_vc_erms_pct'], p1, ''))
+        r = res.sine[f]
+        rows.append((f'sine {f} Hz e_rms without VC [%]', r.without_vc_erms_pct, p0, ''))
+        rows.append((f'sine {f} Hz e_rms with VC [%]', r.with_vc_erms_pct, p1, ''))
         rows.append((f'sine {f} Hz e_rms 2-DOF (beyond the paper) [%]',
-                     r['two_dof_erms_pct'], '-', TWO_DOF_TARGET[f]))
-        rows.append((f"sine {f} Hz e_rms best first sight ({LABEL[r['best_first_sight_mode']]}; "
-                     "target: the paper's with VC) [%]", r['best_first_sight_erms_pct'], p1, p1))
-        rows.append((f"sine {f} Hz e_rms learned, period {r['learned_periods']} [%]",
-                     r['learned_erms_pct'], '-', LEARNED_TARGET[f]))
-        lr = R['learning'][f'sine_{f}hz_learned']
+                     r.two_dof_erms_pct, '-', TWO_DOF_TARGET[f]))
+        rows.append((f"sine {f} Hz e_rms best first sight ({LABEL[r.best_first_sight_mode]}; "
+                     "target: the paper's with VC) [%]", r.best_first_sight_erms_pct, p1, p1))
+        rows.append((f'sine {f} Hz e_rms learned, period {r.learned_periods} [%]',
+                     r.learned_erms_pct, '-', LEARNED_TARGET[f]))
+        lr = res.learning[f'sine_{f}hz_learned']
         rows.append((f'sine {f} Hz learning: its worst period (target: first sight) [%]',
-                     lr['worst_period_erms_pct'], '-', lr['first_sight_erms_pct']))
-    t = R['triangle_50hz']
+                     lr.worst_period_erms_pct, '-', lr.first_sight_erms_pct))
+    t = res.triangle_50hz
     rows.append(('50 Hz triangle e_rms noVC / VC / 2-DOF [%]',
-                 f"{t['without_vc_erms_pct']:.3g} / {t['with_vc_erms_pct']:.3g} / "
-                 f"{t['two_dof_erms_pct']:.3g}", '-', ''))
-    rows.append((f"50 Hz triangle e_rms learned, period {t['learned_periods']} [%]",
-                 t['learned_erms_pct'], '-', LEARNED_TRIANGLE_TARGET))
-    lr = R['learning']['fig15_triangle_learned']
+                 f'{t.without_vc_erms_pct:.3g} / {t.with_vc_erms_pct:.3g} / '
+                 f'{t.two_dof_erms_pct:.3g}', '-', ''))
+    rows.append((f'50 Hz triangle e_rms learned, period {t.learned_periods} [%]',
+                 t.learned_erms_pct, '-', LEARNED_TRIANGLE_TARGET))
+    lr = res.learning['fig15_triangle_learned']
     rows.append(('50 Hz triangle learning: its worst period (target: first sight) [%]',
-                 lr['worst_period_erms_pct'], '-', lr['first_sight_erms_pct']))
+                 lr.worst_period_erms_pct, '-', lr.first_sight_erms_pct))
     return rows
 
 
@@ -155,10 +157,12 @@ def _target(target: object) -> str:
 
 
 def print_summary(R: Mapping[str, Any]) -> None:
+    """The terminal summary of a report (report.json's tree)."""
+    res = Results.from_json(R)
     print('\n' + '=' * 96)
     print(f"{'figure':58s} {'ours':>10s} {'paper':>12s} {'target':>8s}")
     print('-' * 96)
-    for name, ours, paper, target in _rows(R):
+    for name, ours, paper, target in _rows(R, res):
         tgt = f'{_target(target)} {_mark(ours, target)}'.strip()
         print(f'{name[:58]:58s} {_fmt(ours):>10s} {_fmt(paper):>12s} {tgt}')
     lp = R['loop']
@@ -320,7 +324,7 @@ def fig15_triangles(out: str, raw: Mapping[str, Any], by: Mapping[str, Experimen
                    by[name].window_s)
 
 
-def fig16_sines(out: str, R: Mapping[str, Any], raw: Mapping[str, Any]) -> None:
+def fig16_sines(out: str, res: Results, raw: Mapping[str, Any]) -> None:
     """Fig. 16 / Table 2: every sine run, one column per frequency, one row per gain set."""
     fig, axs = plt.subplots(len(COLUMNS), len(SINE_FREQS_HZ), figsize=(16, 3 * len(COLUMNS)),
                             squeeze=False)
@@ -333,7 +337,7 @@ def fig16_sines(out: str, R: Mapping[str, Any], raw: Mapping[str, Any]) -> None:
             a = axs[i, j]
             a.plot(dd['t'] * 1e3, dd['reference_m'] * 1e6, label='desired')
             a.plot(dd['t'] * 1e3, dd['measured_m'] * 1e6, '--', label='measured')
-            a.set_title(f"{fq} Hz {LABEL[tag]}: e_rms {R['sine'][fq][tag + '_erms_pct']:.3g} %",
+            a.set_title(f'{fq} Hz {LABEL[tag]}: e_rms {res.sine[fq].erms_pct(tag):.3g} %',
                         fontsize=9)
             a.set_xlabel('time [ms]')
             a.set_ylabel('µm')
@@ -341,16 +345,15 @@ def fig16_sines(out: str, R: Mapping[str, Any], raw: Mapping[str, Any]) -> None:
     _save(fig, out, 'fig16_sines.png')
 
 
-def fig_learning_convergence(out: str, R: Mapping[str, Any]) -> None:
+def fig_learning_convergence(out: str, res: Results) -> None:
     """e_rms of every period of each learning run (log scale), with the trajectory's best
     first sight dashed (no period should be above it) and the paper's with-VC figures of
     the same frequencies dotted."""
     fig, ax = plt.subplots(figsize=(8, 4.5))
-    for i, (name, d) in enumerate(sorted(R['learning'].items())):
-        e = d['erms_pct_per_period']
+    for i, (name, d) in enumerate(sorted(res.learning.items())):
+        e = d.erms_pct_per_period
         ax.semilogy(range(len(e)), e, 'o-', ms=3, color=f'C{i}', label=name)
-        if 'first_sight_erms_pct' in d:
-            ax.axhline(d['first_sight_erms_pct'], color=f'C{i}', ls='--', lw=0.8)
+        ax.axhline(d.first_sight_erms_pct, color=f'C{i}', ls='--', lw=0.8)
         f = name.split('_')[1].removesuffix('hz')
         if f in PAPER_SINE:
             ax.axhline(PAPER_SINE[f][1], color=f'C{i}', ls=':', lw=0.8)
@@ -398,7 +401,9 @@ def _model_path(out: str) -> str:
 
 def write_all(out: str, R: Mapping[str, Any], raw: Mapping[str, Any], hparams: Mapping[str, Any],
               table: list[Experiment]) -> None:
+    """report.md and every figure, from a report (report.json's tree) and the raw runs."""
     os.makedirs(os.path.join(out, 'figures'), exist_ok=True)
+    res = Results.from_json(R)
     by = {x.name: x for x in table}
     fig06_inverse_hysteresis(out, raw, hparams)
     fig07_08_14_multi_amplitude(out, raw, by)
@@ -406,10 +411,10 @@ def write_all(out: str, R: Mapping[str, Any], raw: Mapping[str, Any], hparams: M
     fig12_loop_with_without_notch(out, R)
     fig13_step(out, raw)
     fig15_triangles(out, raw, by)
-    fig16_sines(out, R, raw)
-    fig_learning_convergence(out, R)
+    fig16_sines(out, res, raw)
+    fig_learning_convergence(out, res)
     fig_vc_sweep(out, R)
-    _write_md(out, R)
+    _write_md(out, R, res)
 
 
 # ---------------------------------------------------------------- report.md
@@ -499,38 +504,38 @@ def why_vc(R: Mapping[str, Any], gains: str) -> str:
     return text
 
 
-def why_tracking(R: Mapping[str, Any]) -> str:
+def why_tracking(res: Results) -> str:
     parts = []
     for f in ('50', '100'):
-        r = R['sine'][f]
-        wo, wi, two = r['without_vc_erms_pct'], r['with_vc_erms_pct'], r['two_dof_erms_pct']
+        r = res.sine[f]
+        wo, wi, two = r.without_vc_erms_pct, r.with_vc_erms_pct, r.two_dof_erms_pct
         rel = 'better than' if wi < wo else 'no better than'
         parts.append(f'at {f} Hz with VC is {rel} without VC ({wi:.3g} vs {wo:.3g} %; paper '
                      f'{PAPER_SINE[f][1]} vs {PAPER_SINE[f][0]} %) and 2-DOF reaches '
                      f'{two:.3g} % (target {TWO_DOF_TARGET[f]:.3g} %, '
                      f'{_mark(two, TWO_DOF_TARGET[f])})')
-    pg = R['sine']['100']
+    pg = res.sine['100']
     paper = (f"With the paper's own Table 1 gains on our identified plant the 100 Hz sine "
-             f"gives {pg['paper_gains_without_vc_erms_pct']:.3g} % without and "
-             f"{pg['paper_gains_with_vc_erms_pct']:.3g} % with VC.")
-    return 'Sine tracking: ' + '; '.join(parts) + '. ' + paper + ' ' + why_learned(R)
+             f'gives {pg.paper_gains_without_vc_erms_pct:.3g} % without and '
+             f'{pg.paper_gains_with_vc_erms_pct:.3g} % with VC.')
+    return 'Sine tracking: ' + '; '.join(parts) + '. ' + paper + ' ' + why_learned(res)
 
 
-def why_learned(R: Mapping[str, Any]) -> str:
+def why_learned(res: Results) -> str:
     """What learning reached, and what is left: read off the runs' own period figures."""
     parts = []
     for f in PAPER_SINE:
-        r = R['sine'][f]
-        e = R['learning'][f'sine_{f}hz_learned']['erms_pct_per_period']
-        parts.append(f"{f} Hz {e[0]:.3g} -> {r['learned_erms_pct']:.3g} % in "
-                     f"{r['learned_periods']} periods (target {LEARNED_TARGET[f]:.3g} %, "
-                     f'{_mark(r["learned_erms_pct"], LEARNED_TARGET[f])})')
+        r = res.sine[f]
+        e = res.learning[f'sine_{f}hz_learned'].erms_pct_per_period
+        parts.append(f'{f} Hz {e[0]:.3g} -> {r.learned_erms_pct:.3g} % in '
+                     f'{r.learned_periods} periods (target {LEARNED_TARGET[f]:.3g} %, '
+                     f'{_mark(r.learned_erms_pct, LEARNED_TARGET[f])})')
     return ('Learning on the 2-DOF loop (the same trajectory period after period): '
             + '; '.join(parts) + '. What it cannot learn is above learning.cutoff_hz, where '
             'the stable inverse the learning relies on ends (below the resonance).')
 
 
-def _wall_clock_md(R: Mapping[str, Any]) -> list[str]:
+def _wall_clock_md(R: Mapping[str, Any], res: Results) -> list[str]:
     """Table 2's first-sight and learned columns on the wall clock beside lockstep."""
     w = R.get('wall_clock')
     if w is None:
@@ -552,24 +557,25 @@ def _wall_clock_md(R: Mapping[str, Any]) -> list[str]:
         lines.append(f"Not complete: {w['error']}")
     lines += ['', '| | best first sight, lockstep | best first sight, wall clock | learned, '
               'lockstep | learned, wall clock |', '|---|---|---|---|---|']
-    rows = [(f'{f} Hz', R['sine'][f], w.get('sine', {}).get(f, {})) for f in PAPER_SINE]
-    rows.append(('50 Hz triangle', R['triangle_50hz'], w.get('triangle_50hz', {})))
+    rows: list[tuple[str, TrajectoryResult, Mapping[str, Any]]] = [
+        (f'{f} Hz', res.sine[f], w.get('sine', {}).get(f, {})) for f in PAPER_SINE]
+    rows.append(('50 Hz triangle', res.triangle_50hz, w.get('triangle_50hz', {})))
     for name, lock, wall in rows:
-        lines.append(f"| {name} | {_fmt(lock.get('best_first_sight_erms_pct'))} | "
+        lines.append(f'| {name} | {_fmt(lock.best_first_sight_erms_pct)} | '
                      f"{_fmt(wall.get('best_first_sight_erms_pct'))} | "
-                     f"{_fmt(lock.get('learned_erms_pct'))} | "
+                     f'{_fmt(lock.learned_erms_pct)} | '
                      f"{_fmt(wall.get('learned_erms_pct'))} |")
     return lines
 
 
-def _write_md(out: str, R: Mapping[str, Any]) -> None:
+def _write_md(out: str, R: Mapping[str, Any], res: Results) -> None:
     lines = ['# Results: the paper end to end through the running graph', '',
              f"Sample rate {R['sample_rate_hz']:g} Hz, lockstep simulation; every number in "
              'the "ours" column is computed from the bags in `bags/`; the "paper" column is '
              "copied from the paper; the \"target\" column holds this project's own targets "
              'beyond the paper.', '',
              '| figure | ours | paper | target |', '|---|---|---|---|']
-    for name, ours, paper, target in _rows(R):
+    for name, ours, paper, target in _rows(R, res):
         tgt = f'{_target(target)} ({_mark(ours, target)})' if _target(target) else ''
         lines.append(f'| {name} | {_fmt(ours)} | {_fmt(paper)} | {tgt} |')
     lines += ['', '## Table 2: sine tracking e_rms [%] over 60 um', '',
@@ -577,13 +583,13 @@ def _write_md(out: str, R: Mapping[str, Any]) -> None:
               ' | best first sight | paper without VC | paper with VC |',
               '|---' * (len(COLUMNS) + 4) + '|']
     for f, (p0, p1) in PAPER_SINE.items():
-        r = R['sine'][f]
-        lines.append(f'| {f} Hz | ' + ' | '.join(_fmt(r[f'{t}_erms_pct']) for t in COLUMNS)
-                     + f" | {_fmt(r['best_first_sight_erms_pct'])} | {p0} | {p1} |")
-    t = R['triangle_50hz']
-    lines.append('| 50 Hz triangle | ' + ' | '.join(_fmt(t[f'{x}_erms_pct']) for x in COLUMNS)
-                 + f" | {_fmt(t['best_first_sight_erms_pct'])} | - | - |")
-    lines += _wall_clock_md(R)
+        r = res.sine[f]
+        lines.append(f'| {f} Hz | ' + ' | '.join(_fmt(r.erms_pct(t)) for t in COLUMNS)
+                     + f' | {_fmt(r.best_first_sight_erms_pct)} | {p0} | {p1} |')
+    t = res.triangle_50hz
+    lines.append('| 50 Hz triangle | ' + ' | '.join(_fmt(t.erms_pct(x)) for x in COLUMNS)
+                 + f' | {_fmt(t.best_first_sight_erms_pct)} | - | - |')
+    lines += _wall_clock_md(R, res)
     lines += stage_md(R)
     if 'scans_anywhere' in R:
         lines += scans_anywhere.md_lines(R['scans_anywhere'])
@@ -593,7 +599,7 @@ def _write_md(out: str, R: Mapping[str, Any]) -> None:
               f"({lp['steps_per_s']:.0f} samples/s), missed {lp['missed_steps']}.", '',
               '## Why ours differ', '']
     lines += [f'- {why_operators(R)}', f'- {why_margins(R, peak_db, peak_hz)}',
-              f'- {why_gains(R)}', f'- {why_tracking(R)}']
+              f'- {why_gains(R)}', f'- {why_tracking(res)}']
     lines += ['', '## Figures', '']
     for f in sorted(os.listdir(os.path.join(out, 'figures'))):
         lines.append(f'![{f}](figures/{f})')
