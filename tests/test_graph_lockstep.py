@@ -137,3 +137,30 @@ def test_the_sim_waits_for_a_slow_compensation_node_and_stops_time_when_it_is_go
         assert sim.k == k_stopped and sim.missed_commands == 0
     finally:
         graph.close()
+
+
+def test_a_command_subscription_that_stops_delivering_does_not_stop_the_clock(rclpy_context):
+    """The sim's command subscription stops delivering (seen once when a sim node was made
+    anew in a process that had one before: the compensation node latched the new sim's
+    sample 0, and the sim never got its command). After ``lockstep.resend_after_s`` the
+    sim sends the sample again, from the second time on through a new subscription; the
+    compensation node answers the repeated sample with the command it computed for it
+    (no second step), and the clock goes on: no sample skipped, none held."""
+    graph = Graph(rclpy_context, params=[('lockstep.command_timeout_s', 0.1),
+                                         ('lockstep.resend_after_s', 0.2)])
+    try:
+        assert graph.spin_until(lambda: len(graph.states) > 200, 60)
+        sim, comp = graph.sim, graph.comp
+        graph.sim._sub_cmd.callback = lambda msg: None      # delivers nothing from now on
+        n0 = len(graph.states)
+        assert graph.spin_until(lambda: sim.resubscriptions == 1 and
+                                len(graph.states) > n0 + 400, 60), (
+            sim.resent_samples, sim.resubscriptions, len(graph.states) - n0)
+        ks = [s.sample_index for s in graph.states]
+        assert ks == list(range(ks[0], ks[0] + len(ks))), 'a sample was skipped or doubled'
+        assert sim.resent_samples == 2 and sim.missed_commands == 0 and not sim.peer_lost
+        assert comp.loop.counters.duplicate_samples == 2     # answered, not stepped again
+        # every sample stepped once (the last one out may be in flight)
+        assert sim.k - 1 <= comp.loop.counters.samples <= sim.k
+    finally:
+        graph.close()

@@ -255,6 +255,7 @@ class Soak(HoldingSpin):
         self.failures: list[str] = []
         self.note = ''                 # why the fault being injected went undetected
         self.sim_start_s = 0.0         # longest wait for a restarted sim to find its peers
+        self.resent_before = [0, 0]    # samples resent, subscriptions anew: sims before this
         self._last_pub = 0.0
 
     # ------------------------------------------------------------ helpers
@@ -304,6 +305,8 @@ class Soak(HoldingSpin):
         return ok
 
     def f_restart_sim(self) -> bool:
+        self.resent_before[0] += self.sim.resent_samples
+        self.resent_before[1] += self.sim.resubscriptions
         self.ex.remove_node(self.sim)
         self.spin(0.3)                 # events already queued for it drain first
         self.sim.destroy_node()
@@ -393,6 +396,9 @@ class Soak(HoldingSpin):
                 f'{self.breaks()}  DAC writes checked {self.dac_log.checked} '
                 f'(unchecked {self.dac_log.unchecked})  index gaps {self.index_gaps()}  '
                 f'restarted sim found its peers within {self.sim_start_s:.1f} s  '
+                f'samples sent again {self.resent_before[0] + self.sim.resent_samples} '
+                f'(command subscriptions anew '
+                f'{self.resent_before[1] + self.sim.resubscriptions})  '
                 f'RSS {rss0:.1f} -> {rss_mb():.1f} MB')
 
 

@@ -276,6 +276,10 @@ class CompensationNode(Node):
         t0 = time.perf_counter()
         self.take_setpoint()
         rec = self.loop.step(msg.sample_index, msg.position_m, msg.adc_saturated)
+        if rec is None and self._cmd.sample_index == msg.sample_index:
+            # a sample sent again in lockstep (its command was lost): the same command
+            # again, not a second step
+            self.pub_cmd.publish(self._cmd)
         self.after_step(msg, rec, t0)
 
     def take_setpoint(self) -> None:

@@ -39,6 +39,10 @@ PARAMS = (
     ('lockstep', True, 'own /clock and advance only when the command for a sample arrives'),
     ('lockstep.command_timeout_s', 1.0, 'wall-clock wait for a command before it is '
      'reported late (and time stops if no compensation node is left) [s]'),
+    ('lockstep.resend_after_s', 2.0, 'wall-clock wait for the command of a sample, with '
+     'the compensation node alive, before the sample is sent again; from the second time '
+     'on through a new command subscription, so a lost message or match cannot stop the '
+     'clock for good [s]'),
     ('lockstep.wait_for_peers', True, 'start the clock only once displacement has a '
      'subscriber and command_voltage a publisher'),
     ('clock.publish_every_samples', 10, '/clock is published on every n-th sample (sample '
@@ -116,8 +120,7 @@ class SimNode(Node):
             if self.lockstep else None
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', DIAG_QOS)
         self.qos_watch = QosWatch(self)
-        self.create_subscription(CommandVoltage, 'command_voltage', self._on_command, DATA_QOS,
-                                 event_callbacks=self.qos_watch.callbacks('command_voltage'))
+        self._sub_cmd = self._subscribe_commands()
         self.k = 0
         self.command_v = 0.0            # the DAC holds 0 V until the first command
         self.rejected_commands = 0
@@ -125,6 +128,10 @@ class SimNode(Node):
         self.missed_commands = 0         # samples advanced without a command (not sent)
         self.late_commands = 0           # samples whose command came after the timeout
         self.stale_commands = 0
+        self.resent_samples = 0          # samples sent again: their command did not come
+        self.resubscriptions = 0         # command subscriptions made anew for that
+        self._resend_due = math.inf      # when the sample out is sent again
+        self._resends = 0                # of the sample out
         self.peer_lost = ''              # why time stopped: the compensation node is gone
         self._dropped = False
         self._late_sample = -1
@@ -141,6 +148,11 @@ class SimNode(Node):
             self._started = True
             self.create_timer(1.0 / self.rate_hz, self._on_free_run, clock=steady)
         self.create_timer(1.0, self._publish_diagnostics, clock=steady)
+
+    def _subscribe_commands(self) -> Any:
+        return self.create_subscription(
+            CommandVoltage, 'command_voltage', self._on_command, DATA_QOS,
+            event_callbacks=self.qos_watch.callbacks('command_voltage'))
 
     @property
     def clock_started(self) -> bool:
@@ -172,6 +184,8 @@ class SimNode(Node):
         if not self._dropped:
             self.pub_disp.publish(m)
         self._waiting_since = time.monotonic()
+        self._resend_due = self._waiting_since + self.values['lockstep.resend_after_s']
+        self._resends = 0
 
     def _accept(self, v: float) -> float:
         if not math.isfinite(v):
@@ -238,6 +252,26 @@ class SimNode(Node):
                 f'no command for sample {self.k - 1} after '
                 f'{now - self._waiting_since:.1f} s; waiting for the compensation node '
                 '(it is alive)', throttle_duration_sec=5.0)
+            if now >= self._resend_due:
+                self._resend(now)
+
+    def _resend(self, now: float) -> None:
+        """The sample out once more (the compensation node answers a repeated sample with
+        the command it computed for it, without a second step). From the second resend of
+        a sample on, through a new command subscription: one that has stopped delivering
+        (a match or an executor event lost, seen when a sim node was made anew in a process
+        that had one before) would otherwise stop the clock for good."""
+        self._resends += 1
+        self.resent_samples += 1
+        if self._resends > 1:
+            self.destroy_subscription(self._sub_cmd)
+            self._sub_cmd = self._subscribe_commands()
+            self.resubscriptions += 1
+        self.get_logger().warn(f'sample {self.k - 1} sent again'
+                               + (' through a new command subscription'
+                                  if self._resends > 1 else ''))
+        self.pub_disp.publish(self._msg)
+        self._resend_due = now + self.values['lockstep.resend_after_s']
 
     def _on_free_run(self) -> None:
         self._advance()
@@ -250,7 +284,8 @@ class SimNode(Node):
             ('lockstep' if self.lockstep else 'free-running'),
             {'samples': self.k, 'steps_per_s_wall': rate, 'sim_time_s': self.k / self.rate_hz,
              'missed_commands': self.missed_commands, 'late_commands': self.late_commands,
-             'stale_commands': self.stale_commands,
+             'stale_commands': self.stale_commands, 'resent_samples': self.resent_samples,
+             'resubscriptions': self.resubscriptions,
              'rejected_commands': self.rejected_commands,
              'clamped_commands': self.clamped_commands, 'command_v': self.command_v,
              'incompatible_qos_events': self.qos_watch.events}))
