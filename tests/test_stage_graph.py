@@ -162,3 +162,30 @@ def test_m7_m2_one_axis_unstable_takes_the_stage_safe_and_one_reset_brings_it_ba
         assert not g.stage.stage.fault
     finally:
         g.close()
+
+
+def test_a_command_subscription_that_stops_delivering_does_not_stop_the_stage_clock(
+        rclpy_context):
+    """As for one axis (``test_graph_lockstep``): y's command subscription on the stage sim
+    stops delivering; after ``lockstep.resend_after_s`` the sim sends the sample again on
+    both axes, the second time through a new subscription for y, the stage node answers
+    with the commands it computed (no second step), and the clock goes on: every sample
+    stepped once on both axes, none skipped."""
+    g = StageGraph(rclpy_context, extra=['-p', 'lockstep.command_timeout_s:=0.1',
+                                         '-p', 'lockstep.resend_after_s:=0.2'])
+    try:
+        assert g.spin_until(lambda: len(g.batches) > 2)
+        sim, loops = g.sim, g.stage.stage.loops
+        sim._subs[1].callback = lambda msg: None           # y: delivers nothing from now on
+        k0 = sim.k
+        assert g.spin_until(lambda: sim.resubscriptions == 1 and sim.k > k0 + 2000), (
+            sim.resent_samples, sim.resubscriptions, sim.k - k0)
+        assert sim.resent_samples == 2 and not sim.peer_lost
+        for loop in loops:                                 # answered, not stepped again
+            assert loop.counters.duplicate_samples == 2
+            assert sim.k - 1 <= loop.counters.samples <= sim.k
+        assert g.spin_until(lambda: g.batches[-1].first_sample_index > k0 + 2000)
+        _, ks = g.columns()
+        assert np.array_equal(ks, np.arange(ks[0], ks[0] + len(ks))), 'a sample was lost'
+    finally:
+        g.close()

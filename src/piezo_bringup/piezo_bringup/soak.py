@@ -433,6 +433,24 @@ def schedule_arguments(description: str, faults: Sequence[str]) -> argparse.Argu
     return parser
 
 
+class SoakReports:
+    """Every soak's report lines: at each report the soak's own ``line(elapsed_s, rss0_mb)``
+    (RSS at the start beside RSS now), with the growth followed (:class:`RssGrowth`); at the
+    end the summary, growth included."""
+
+    def __init__(self, line: Callable[[float, float], str], python_heap: bool) -> None:
+        self._line = line
+        self.rss0_mb = rss_mb()
+        self.growth = RssGrowth(python_heap)
+
+    def __call__(self, elapsed_s: float) -> None:
+        self.growth.sample(elapsed_s)
+        print(self._line(elapsed_s, self.rss0_mb), flush=True)
+
+    def summary(self, elapsed_s: float) -> str:
+        return f'{self._line(elapsed_s, self.rss0_mb).strip()}{self.growth.text()}'
+
+
 def run_schedule(a: argparse.Namespace, inject: Callable[[int], None],
                  tracking: Callable[[], bool], spin: Callable[..., bool],
                  report: Callable[[float], None], close: Callable[[], None],
@@ -472,21 +490,15 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault('ROS_DOMAIN_ID', '78')   # never meet a stage graph of this machine
     stopped = init_with_stop_signals([])
     soak = Soak()
-    rss0 = rss_mb()
+    reports = SoakReports(soak.line, a.python_heap)
     print(f'soak: {a.duration_s:g} s, a fault every {a.fault_every_s:g} s '
           f'({", ".join(a.faults)})', flush=True)
-    growth = RssGrowth(a.python_heap)
-
-    def report(elapsed_s: float) -> None:
-        growth.sample(elapsed_s)
-        print(soak.line(elapsed_s, rss0), flush=True)
     t0 = run_schedule(a, lambda i: soak.inject(i, a.faults),
                       lambda: soak.tracking('') and soak.tracking('/hw'), soak.spin,
-                      report, soak.driver.core.safe_exit, stopped)
-    for f in soak.failures + growth.top():
+                      reports, soak.driver.core.safe_exit, stopped)
+    for f in soak.failures + reports.growth.top():
         print('  ' + f)
-    elapsed = time.monotonic() - t0
-    print(f'SOAK SUMMARY {soak.line(elapsed, rss0).strip()}{growth.text()}', flush=True)
+    print(f'SOAK SUMMARY {reports.summary(time.monotonic() - t0)}', flush=True)
     rclpy.try_shutdown()
     ok = (soak.breaks() == 0 and soak.index_gaps() == 0 and not soak.failures
           and soak.dac_log.checked > 0)

@@ -58,7 +58,14 @@ from piezo_runtime.loop_requests import BackendFaultsLeft, InjectBackendFaults
 from .discovery import default_discovery
 from .run_graph import ros_args
 from .run_hardware import activate, make_hardware_nodes
-from .soak import HoldingSpin, RssGrowth, param_storm, rss_mb, run_schedule, schedule_arguments
+from .soak import (
+    HoldingSpin,
+    SoakReports,
+    param_storm,
+    rss_mb,
+    run_schedule,
+    schedule_arguments,
+)
 
 TARGET_M = 30e-6
 SLEW_V_PER_S = 2e5
@@ -403,22 +410,17 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         soak = HardwareSoak(tmp, a.rate_hz or None)
         soak._kp = float(soak.comp.get_parameter('pi.kp').value)
-        rss0 = rss_mb()
+        reports = SoakReports(soak.line, a.python_heap)
         print(f'soak_hardware: {a.duration_s:g} s at {soak.rate:g} Hz (hardware.yaml, backend '
               f'sim, ROS_DOMAIN_ID {os.environ["ROS_DOMAIN_ID"]}), a fault every '
               f'{a.fault_every_s:g} s ({", ".join(a.faults)})', flush=True)
-        growth = RssGrowth(a.python_heap)
-
-        def report(elapsed_s: float) -> None:
-            growth.sample(elapsed_s)
-            print(soak.line(elapsed_s, rss0), flush=True)
         t0 = run_schedule(a, lambda i: soak.inject_fault(i, a.faults), soak.tracking,
-                          soak.spin, report, soak.close, stopped)
+                          soak.spin, reports, soak.close, stopped)
         # before the bag is read back into this process (its arrays would count)
         elapsed = time.monotonic() - t0
-        summary = f'{soak.line(elapsed, rss0).strip()}{growth.text()}'
+        summary = reports.summary(elapsed)
         gaps, recorded = soak.last_bag_gaps()
-        for f in soak.failures + soak.mon.notes[:40] + growth.top():
+        for f in soak.failures + soak.mon.notes[:40] + reports.growth.top():
             print('  ' + f)
         print(f'SOAK SUMMARY (hardware) {summary}  last bag: {recorded} samples, {gaps} index '
               'gaps', flush=True)

@@ -36,7 +36,7 @@ from piezo_compensation.core.stage_loop import StageLoop, StageRun
 from piezo_compensation.tools.param_files import read_parameter_file
 from piezo_sim.stage_plant import stage_params_from_values
 
-from .soak import RssGrowth, rss_mb, run_schedule, schedule_arguments
+from .soak import SoakReports, rss_mb, run_schedule, schedule_arguments
 from .soak_stage_hardware import LoopProcessStage
 from .stage_scans import WALL_CLOCK_RATE_HZ, default_stage_file
 from .stage_wall_clock import WallClockStage
@@ -267,23 +267,18 @@ def main(argv: list[str] | None = None) -> int:
                         'hardware.yaml: lifecycle drivers, nodes, one loop process)')
     a = parser.parse_args(argv)
     soak = StageSoak(a.runtime)
-    rss0 = rss_mb()
+    reports = SoakReports(soak.line, a.python_heap)
     where = ('on the wall-clock fast loop in a thread' if a.runtime == 'thread' else
              "on the hardware default's loop process (drivers and nodes in this process)")
     print(f'soak_stage: {a.duration_s:g} s, axes {", ".join(soak.axes)} at {soak.rate:g} Hz '
           f'{where}, a fault every {a.fault_every_s:g} s on one axis '
           f'({", ".join(a.faults)})', flush=True)
-    growth = RssGrowth(a.python_heap)
-
-    def report(elapsed_s: float) -> None:
-        growth.sample(elapsed_s)
-        print(soak.line(elapsed_s, rss0), flush=True)
     t0 = run_schedule(a, lambda i: soak.inject(i, tuple(a.faults)), soak.tracking, soak.spin,
-                      report, soak.close, lambda: False)
-    for f in soak.failures + soak.mon.notes[:20] + growth.top():
+                      reports, soak.close, lambda: False)
+    for f in soak.failures + soak.mon.notes[:20] + reports.growth.top():
         print('  ' + f)
-    print(f'SOAK SUMMARY (stage, {a.runtime}) {soak.line(time.monotonic() - t0, rss0).strip()}'
-          f'{growth.text()}', flush=True)
+    print(f'SOAK SUMMARY (stage, {a.runtime}) {reports.summary(time.monotonic() - t0)}',
+          flush=True)
     m = soak.mon
     ok = (m.breaks == 0 and m.index_gaps == 0 and not soak.failures and m.samples > 0
           and soak.injected == soak.detected == soak.recovered)

@@ -276,10 +276,6 @@ class CompensationNode(Node):
         t0 = time.perf_counter()
         self.take_setpoint()
         rec = self.loop.step(msg.sample_index, msg.position_m, msg.adc_saturated)
-        if rec is None and self._cmd.sample_index == msg.sample_index:
-            # a sample sent again in lockstep (its command was lost): the same command
-            # again, not a second step
-            self.pub_cmd.publish(self._cmd)
         self.after_step(msg, rec, t0)
 
     def take_setpoint(self) -> None:
@@ -296,6 +292,10 @@ class CompensationNode(Node):
             self._publish(msg, rec)
             if rec.new_fault:
                 self._log_fault(rec.fault_reason)
+        elif self._cmd.sample_index == msg.sample_index:
+            # a lockstep sample sent again (its command did not reach the sim): the same
+            # command again, never a second step
+            self.pub_cmd.publish(self._cmd)
         self._compute.add(time.perf_counter() - t0)
         report = self.loop.service_learning()       # between samples; cheap unless due
         if report is not None:
