@@ -153,12 +153,12 @@ def test_a_command_subscription_that_stops_delivering_does_not_stop_the_clock(rc
         sim, comp = graph.sim, graph.comp
         graph.sim._sub_cmd.callback = lambda msg: None      # delivers nothing from now on
         n0 = len(graph.states)
-        assert graph.spin_until(lambda: sim.resubscriptions == 1 and
+        assert graph.spin_until(lambda: sim.resend.resubscriptions == 1 and
                                 len(graph.states) > n0 + 400, 60), (
-            sim.resent_samples, sim.resubscriptions, len(graph.states) - n0)
+            sim.resend.resent_samples, sim.resend.resubscriptions, len(graph.states) - n0)
         ks = [s.sample_index for s in graph.states]
         assert ks == list(range(ks[0], ks[0] + len(ks))), 'a sample was skipped or doubled'
-        assert sim.resent_samples == 2 and sim.missed_commands == 0 and not sim.peer_lost
+        assert sim.resend.resent_samples == 2 and sim.missed_commands == 0 and not sim.peer_lost
         assert comp.loop.counters.duplicate_samples == 2     # answered, not stepped again
         # every sample stepped once (the last one out may be in flight)
         assert sim.k - 1 <= comp.loop.counters.samples <= sim.k

@@ -178,9 +178,9 @@ def test_a_command_subscription_that_stops_delivering_does_not_stop_the_stage_cl
         sim, loops = g.sim, g.stage.stage.loops
         sim._subs[1].callback = lambda msg: None           # y: delivers nothing from now on
         k0 = sim.k
-        assert g.spin_until(lambda: sim.resubscriptions == 1 and sim.k > k0 + 2000), (
-            sim.resent_samples, sim.resubscriptions, sim.k - k0)
-        assert sim.resent_samples == 2 and not sim.peer_lost
+        assert g.spin_until(lambda: sim.resend.resubscriptions == 1 and sim.k > k0 + 2000), (
+            sim.resend.resent_samples, sim.resend.resubscriptions, sim.k - k0)
+        assert sim.resend.resent_samples == 2 and not sim.peer_lost
         for loop in loops:                                 # answered, not stepped again
             assert loop.counters.duplicate_samples == 2
             assert sim.k - 1 <= loop.counters.samples <= sim.k

@@ -255,7 +255,7 @@ class Soak(HoldingSpin):
         self.failures: list[str] = []
         self.note = ''                 # why the fault being injected went undetected
         self.sim_start_s = 0.0         # longest wait for a restarted sim to find its peers
-        self.resent_before = [0, 0]    # samples resent, subscriptions anew: sims before this
+        self.resent_before = (0, 0)    # samples resent, subscriptions anew: sims before this
         self._last_pub = 0.0
 
     # ------------------------------------------------------------ helpers
@@ -305,8 +305,7 @@ class Soak(HoldingSpin):
         return ok
 
     def f_restart_sim(self) -> bool:
-        self.resent_before[0] += self.sim.resent_samples
-        self.resent_before[1] += self.sim.resubscriptions
+        self.resent_before = self._resent()
         self.ex.remove_node(self.sim)
         self.spin(0.3)                 # events already queued for it drain first
         self.sim.destroy_node()
@@ -381,6 +380,12 @@ class Soak(HoldingSpin):
                          f'{TARGET[ns] * 1e6:g} um' if s is not None else f'{ns}: no sample')
         return '; '.join(parts)
 
+    def _resent(self) -> tuple[int, int]:
+        """Samples sent again and command subscriptions made anew, every sim so far."""
+        r = self.sim.resend
+        return (self.resent_before[0] + r.resent_samples,
+                self.resent_before[1] + r.resubscriptions)
+
     def breaks(self) -> int:
         return self.mon[''].breaks + self.dac_log.breaks
 
@@ -390,15 +395,14 @@ class Soak(HoldingSpin):
     def line(self, elapsed: float, rss0: float) -> str:
         samples = sum(m.samples for m in self.mon.values())
         l99 = self.driver.lateness_percentiles_us()[1]
+        resent, renewed = self._resent()
         return (f'{elapsed:7.0f} s  samples {samples}  rate {samples / elapsed:.0f}/s  '
                 f'lateness p99 (driver) {l99:.0f} us  faults injected {self.injected} '
                 f'detected {self.detected} recovered {self.recovered}  invariant breaks '
                 f'{self.breaks()}  DAC writes checked {self.dac_log.checked} '
                 f'(unchecked {self.dac_log.unchecked})  index gaps {self.index_gaps()}  '
                 f'restarted sim found its peers within {self.sim_start_s:.1f} s  '
-                f'samples sent again {self.resent_before[0] + self.sim.resent_samples} '
-                f'(command subscriptions anew '
-                f'{self.resent_before[1] + self.sim.resubscriptions})  '
+                f'samples sent again {resent} (command subscriptions anew {renewed})  '
                 f'RSS {rss0:.1f} -> {rss_mb():.1f} MB')
 
 

@@ -31,6 +31,7 @@ from rosgraph_msgs.msg import Clock
 
 from piezo_interfaces.msg import CommandVoltage, Displacement
 
+from .command_resend import CommandResend
 from .plant import PiezoStagePlant, PlantOutput, PlantParams
 
 _P = PlantParams()
@@ -128,10 +129,7 @@ class SimNode(Node):
         self.missed_commands = 0         # samples advanced without a command (not sent)
         self.late_commands = 0           # samples whose command came after the timeout
         self.stale_commands = 0
-        self.resent_samples = 0          # samples sent again: their command did not come
-        self.resubscriptions = 0         # command subscriptions made anew for that
-        self._resend_due = math.inf      # when the sample out is sent again
-        self._resends = 0                # of the sample out
+        self.resend = CommandResend(self.values['lockstep.resend_after_s'])
         self.peer_lost = ''              # why time stopped: the compensation node is gone
         self._dropped = False
         self._late_sample = -1
@@ -184,8 +182,6 @@ class SimNode(Node):
         if not self._dropped:
             self.pub_disp.publish(m)
         self._waiting_since = time.monotonic()
-        self._resend_due = self._waiting_since + self.values['lockstep.resend_after_s']
-        self._resends = 0
 
     def _accept(self, v: float) -> float:
         if not math.isfinite(v):
@@ -252,26 +248,20 @@ class SimNode(Node):
                 f'no command for sample {self.k - 1} after '
                 f'{now - self._waiting_since:.1f} s; waiting for the compensation node '
                 '(it is alive)', throttle_duration_sec=5.0)
-            if now >= self._resend_due:
-                self._resend(now)
+            attempt = self.resend.due(self.k - 1, now - self._waiting_since)
+            if attempt:
+                self._resend(attempt)
 
-    def _resend(self, now: float) -> None:
-        """The sample out once more (the compensation node answers a repeated sample with
-        the command it computed for it, without a second step). From the second resend of
-        a sample on, through a new command subscription: one that has stopped delivering
-        (a match or an executor event lost, seen when a sim node was made anew in a process
-        that had one before) would otherwise stop the clock for good."""
-        self._resends += 1
-        self.resent_samples += 1
-        if self._resends > 1:
+    def _resend(self, attempt: int) -> None:
+        """The sample out once more, from the second attempt through a new command
+        subscription (``command_resend``)."""
+        if attempt > 1:
             self.destroy_subscription(self._sub_cmd)
             self._sub_cmd = self._subscribe_commands()
-            self.resubscriptions += 1
+            self.resend.resubscriptions += 1
         self.get_logger().warn(f'sample {self.k - 1} sent again'
-                               + (' through a new command subscription'
-                                  if self._resends > 1 else ''))
+                               + (' through a new command subscription' if attempt > 1 else ''))
         self.pub_disp.publish(self._msg)
-        self._resend_due = now + self.values['lockstep.resend_after_s']
 
     def _on_free_run(self) -> None:
         self._advance()
@@ -284,8 +274,9 @@ class SimNode(Node):
             ('lockstep' if self.lockstep else 'free-running'),
             {'samples': self.k, 'steps_per_s_wall': rate, 'sim_time_s': self.k / self.rate_hz,
              'missed_commands': self.missed_commands, 'late_commands': self.late_commands,
-             'stale_commands': self.stale_commands, 'resent_samples': self.resent_samples,
-             'resubscriptions': self.resubscriptions,
+             'stale_commands': self.stale_commands,
+             'resent_samples': self.resend.resent_samples,
+             'resubscriptions': self.resend.resubscriptions,
              'rejected_commands': self.rejected_commands,
              'clamped_commands': self.clamped_commands, 'command_v': self.command_v,
              'incompatible_qos_events': self.qos_watch.events}))

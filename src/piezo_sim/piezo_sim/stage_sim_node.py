@@ -15,7 +15,6 @@ all axes and, under an axis' name, for that axis (``y.vibration.frequency_scale`
 motion). ``config/xy_stage_sim.yaml`` is a two-axis stage.
 """
 
-import math
 import time
 from collections.abc import Callable
 from typing import Any
@@ -33,6 +32,7 @@ from rosgraph_msgs.msg import Clock
 
 from piezo_interfaces.msg import CommandVoltage, Displacement
 
+from .command_resend import CommandResend
 from .sim_node import PARAMS
 from .stage_plant import PLANT_VALUE_FIELDS, StagePlant, stage_params_from_values
 
@@ -83,10 +83,7 @@ class StageSimNode(Node):
         self.commands_v = [0.0] * n           # every DAC holds 0 V until its first command
         self._got = [False] * n
         self.rejected_commands = self.stale_commands = self.late_commands = 0
-        self.resent_samples = 0          # samples sent again: a command did not come
-        self.resubscriptions = 0         # command subscriptions made anew for that
-        self._resend_due = math.inf
-        self._resends = 0                # of the sample out
+        self.resend = CommandResend(values['lockstep.resend_after_s'])
         self.peer_lost = ''
         self._late_sample = -1
         self._started = False
@@ -133,8 +130,6 @@ class StageSimNode(Node):
             self.pub_disp[i].publish(m)
         self.k += 1
         self._waiting_since = time.monotonic()
-        self._resend_due = self._waiting_since + self.values['lockstep.resend_after_s']
-        self._resends = 0
 
     def _on_command(self, i: int, msg: CommandVoltage) -> None:
         v = msg.voltage_v
@@ -180,27 +175,23 @@ class StageSimNode(Node):
         self.get_logger().warn(f'no command of axis {", ".join(waiting)} for sample '
                                f'{self.k - 1} after {now - self._waiting_since:.1f} s; '
                                'waiting (its publisher is alive)', throttle_duration_sec=5.0)
-        if now >= self._resend_due:
-            self._resend(now)
+        attempt = self.resend.due(self.k - 1, now - self._waiting_since)
+        if attempt:
+            self._resend(attempt)
 
-    def _resend(self, now: float) -> None:
-        """The sample out once more on the axes still without a command (the stage node
-        answers a repeated sample with the commands it computed for it), from the second
-        resend on through new command subscriptions of those axes: as ``SimNode._resend``."""
-        self._resends += 1
-        self.resent_samples += 1
-        waiting = [i for i, got in enumerate(self._got) if not got]
-        if self._resends > 1:
-            for i in waiting:
+    def _resend(self, attempt: int) -> None:
+        """Every axis' sample out once more (the stage node steps once all are in), from
+        the second attempt through new command subscriptions of the axes still without a
+        command (``command_resend``)."""
+        if attempt > 1:
+            for i in [i for i, got in enumerate(self._got) if not got]:
                 self.destroy_subscription(self._subs[i])
                 self._subs[i] = self._subscribe_commands(i)
-                self.resubscriptions += 1
+                self.resend.resubscriptions += 1
         self.get_logger().warn(f'sample {self.k - 1} sent again'
-                               + (' through new command subscriptions'
-                                  if self._resends > 1 else ''))
-        for i in range(len(self.axes)):       # the stage node steps once all axes are in
-            self.pub_disp[i].publish(self._msgs[i])
-        self._resend_due = now + self.values['lockstep.resend_after_s']
+                               + (' through new command subscriptions' if attempt > 1 else ''))
+        for pub, msg in zip(self.pub_disp, self._msgs):
+            pub.publish(msg)
 
     def _publish_diagnostics(self) -> None:
         rate = self._rate.rate(time.monotonic(), self.k)
@@ -208,7 +199,8 @@ class StageSimNode(Node):
             self, 'simulated stage', not self.peer_lost, self.peer_lost or 'lockstep',
             {'axes': ','.join(self.axes), 'samples': self.k, 'steps_per_s_wall': rate,
              'sim_time_s': self.k / self.rate_hz, 'late_commands': self.late_commands,
-             'resent_samples': self.resent_samples, 'resubscriptions': self.resubscriptions,
+             'resent_samples': self.resend.resent_samples,
+             'resubscriptions': self.resend.resubscriptions,
              'stale_commands': self.stale_commands,
              'rejected_commands': self.rejected_commands,
              **{f'{a}.command_v': v for a, v in zip(self.axes, self.commands_v)}}))
