@@ -17,11 +17,19 @@ from piezo_compensation.core import trajectories
 from piezo_compensation.core.chain import ChainConfig, CompensationChain
 from piezo_compensation.core.control_loop import ControlLoop, TrajectorySpec
 from piezo_compensation.core.feedforward import PreviewFir, design_inverse_fir
-from piezo_compensation.core.hysteresis import HysteresisParams, ModifiedPrandtlIshlinskii
+from piezo_compensation.core.hysteresis import (
+    HysteresisParams,
+    ModifiedPrandtlIshlinskii,
+    dense_thresholds,
+)
 from piezo_compensation.core.identification import fit_inverse
 from piezo_compensation.core.models import paper_model
 from piezo_compensation.core.notch import NotchParams, biquad_coefficients
-from piezo_compensation.core.parameters import default_values, settings_from_values
+from piezo_compensation.core.parameters import (
+    default_values,
+    hysteresis_values,
+    settings_from_values,
+)
 from piezo_compensation.core.pi_controller import PIController
 from piezo_compensation.core.sections import Biquad
 from piezo_compensation.core.stage_loop import StageLoop, StageRun
@@ -41,10 +49,20 @@ def per_call_us(fn, args_seq):
     return (time.perf_counter() - t0) / len(args_seq) * 1e6
 
 
-def _loop(two_dof, lead=False, lag=False, trim=False):
+def _generalised():
+    """A generalised P-I inverse of the size identify_stage fits: 16 dense operators and
+    an input map (the coefficients only set the cost's branches, not its size)."""
+    n = len(dense_thresholds())
+    return HysteresisParams(p1=-0.05, p2=1.1, weights=(0.0,) + (-0.02,) * (n - 1),
+                            thresholds=tuple(dense_thresholds()), input_map=(-0.3, 0.12))
+
+
+def _loop(two_dof, lead=False, lag=False, trim=False, generalised=False):
     """A control loop with the notch on (and the paper model's 2-DOF inverse, the lead
-    section, the lag section, the gain trim, if asked)."""
+    section, the lag section, the gain trim, the generalised P-I inverse, if asked)."""
     values = default_values()
+    if generalised:
+        values.update(hysteresis_values(_generalised()))
     values.update({'notch.enabled': True, 'notch.f0_hz': 1878.0, 'pi.kp': 0.2, 'pi.ki': 1e3,
                    'lead.enabled': lead, 'lead.zero_hz': 1600.0, 'lead.pole_hz': 4800.0,
                    'lag.enabled': lag, 'lag.zero_hz': 30.0, 'lag.pole_hz': 1.0,
@@ -102,6 +120,10 @@ def main():
     loop.start_trajectory(TrajectorySpec('table', samples=tuple(ref)))
     rows.append(('ControlLoop.step on a 2-DOF run, lag + PI + lead + notch',
                  per_call_us(loop.step, [(k, m) for k, (_, m) in enumerate(pairs)])))
+    loop = _loop(True, lead=True, lag=True, generalised=True)
+    loop.start_trajectory(TrajectorySpec('table', samples=tuple(ref)))
+    rows.append(('ControlLoop.step, the same, generalised P-I (16 operators)',
+                 per_call_us(loop.step, [(k, m) for k, (_, m) in enumerate(pairs)])))
     loop = _loop(True, lead=True, lag=True, trim=True)
     loop.start_trajectory(TrajectorySpec('table', samples=tuple(ref)))
     rows.append(('ControlLoop.step on a 2-DOF run, the same + gain trim',
@@ -127,6 +149,9 @@ def main():
                  per_call_us(fir.step, [(r,) for r in ref[:N // 4]])))
     inv = ModifiedPrandtlIshlinskii(HysteresisParams())
     rows.append(('inverse P-I step (10 operators)', per_call_us(inv.step, [(r,) for r in ref])))
+    inv = ModifiedPrandtlIshlinskii(_generalised())
+    rows.append(('generalised inverse P-I step (16 operators, input map)',
+                 per_call_us(inv.step, [(r,) for r in ref])))
     bq = Biquad(biquad_coefficients(NotchParams(), RATE))
     rows.append(('notch biquad step', per_call_us(bq.step, [(r,) for r in ref])))
     pi = PIController(0.1, 1000.0, 1 / RATE)

@@ -10,9 +10,14 @@ import pytest
 from piezo_compensation.core.hysteresis import (
     HysteresisParams,
     ModifiedPrandtlIshlinskii,
+    dense_thresholds,
     monotonic_input_limit_m,
 )
-from piezo_compensation.core.identification import fit_inverse, minor_loop_error_pct
+from piezo_compensation.core.identification import (
+    GENERALISED_OPERATORS,
+    fit_inverse,
+    minor_loop_error_pct,
+)
 from piezo_compensation.core.parameters import (
     config_from_values,
     default_values,
@@ -98,10 +103,54 @@ def test_the_map_chosen_from_minor_loops_predicts_held_out_minor_loops_better():
     from piezo_sim.plant import PlantParams
     fit, rep = identify_hysteresis_offline(PlantParams(rate_hz=5000.0), 'generalised')
     assert not fit.params.is_paper_model
+    assert len(fit.params.thresholds) == GENERALISED_OPERATORS
     val = rep['minor_loop_validation_pct']
-    assert val['generalised'] < 0.9 * val['modified_pi'], rep
-    assert rep['minor_loop_selection_pct'] < 3.0, rep
-    assert fit.sigma_h_pct < 1.0
+    # measured: 0.72 % against eq. 2's 2.34 % (20 kHz: 0.66 / 2.17 %)
+    assert val['generalised'] < 0.5 * val['modified_pi'], rep
+    assert val['generalised'] < 1.0, rep
+    assert rep['minor_loop_selection_pct'] < 1.0, rep
+    assert fit.sigma_h_pct < rep['sigma_h_pct']['modified_pi'], rep
+
+
+def test_dense_thresholds_start_at_zero_and_crowd_the_small_widths():
+    r = dense_thresholds(16)
+    assert r[0] == 0.0 and r[-1] == pytest.approx(0.9) and len(r) == 16
+    assert all(b > a for a, b in zip(r, r[1:]))
+    assert sum(x <= 0.1 + 1e-12 for x in r) == 6   # eq. 3 has two there: 0 and 0.1
+    HysteresisParams(weights=(0.0,) * 16, thresholds=tuple(r)).validated()
+    with pytest.raises(ValueError):
+        dense_thresholds(1)
+
+
+def test_the_map_search_finds_the_map_of_a_model_of_its_own_structure():
+    """A record made by a known generalised model (16 dense operators, map (-0.33, 0.11),
+    off the grid): the grid and Nelder-Mead find the map, and its fit predicts the record's
+    minor loops to a small fraction of a percent."""
+    from piezo_compensation.core.identification import MinorLoop, choose_input_map
+    n = 16
+    rng = np.random.default_rng(2)
+    true = HysteresisParams(p1=-0.05, p2=1.1, weights=(0.0, *(-0.05 * rng.random(n - 1))),
+                            thresholds=tuple(dense_thresholds(n)), position_scale_m=70e-6,
+                            input_map=(-0.33, 0.11))
+    t = np.linspace(0.0, 1.0, 600)
+    tri = np.abs(((t * 2) % 2) - 1.0)
+    major = np.concatenate([p * 70e-6 * (1 - tri) for p in (1.0, 0.7, 0.4)])
+    minors, loops = [], []
+    start = len(major)
+    for c in (12e-6, 35e-6, 58e-6):
+        seg = c + 3e-6 * np.sin(np.linspace(0, 4 * np.pi, 800))
+        loops.append(MinorLoop(start + 400, 400, 1.0))
+        minors.append(seg)
+        start += len(seg)
+    y = np.concatenate([major, *minors])
+    v, _ = ModifiedPrandtlIshlinskii(true).evaluate(y)
+    loops = [dataclasses.replace(lp, span_v=float(np.ptp(v[lp.start:lp.start + lp.n])))
+             for lp in loops]
+    chosen = choose_input_map(y, v, len(y), loops, dense_thresholds(n))
+    assert chosen.fit.params.input_map == pytest.approx((-0.33, 0.11), abs=0.03)
+    assert chosen.minor_loop_error_pct < 0.1, chosen.tried
+    assert chosen.minor_loop_error_pct < min(
+        e for c, e in chosen.tried.items() if c == (0.0, 0.0))
 
 
 def test_a_fit_to_part_of_a_record_predicts_the_rest_in_order():

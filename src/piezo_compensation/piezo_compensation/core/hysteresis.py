@@ -43,6 +43,19 @@ def default_thresholds(n_operators: int = 10) -> list[float]:
     return [i / n_operators for i in range(n_operators)]
 
 
+def dense_thresholds(n_operators: int = 16, top: float = 0.9) -> list[float]:
+    """r_i = top (i / (n-1))^2: thresholds dense where minor loops are small.
+
+    Why: a play operator of threshold r only makes loops wider than r; with eq. 3's
+    spacing of 0.1 (7.5 um on a 75 um stroke) a 5 um scan meets none but F_0 and the
+    model has no hysteresis to cancel there. Quadratic spacing puts six of sixteen
+    thresholds at or below 0.1 (eq. 3: two) and keeps the widest at eq. 3's 0.9
+    (docs/design.md §12)."""
+    if n_operators < 2:
+        raise ValueError('dense_thresholds needs at least 2 operators')
+    return [top * (i / (n_operators - 1)) ** 2 for i in range(n_operators)]
+
+
 @dataclass(frozen=True)
 class HysteresisParams:
     """Coefficients of eq. 2 (dimensionless, on normalised input and output)."""

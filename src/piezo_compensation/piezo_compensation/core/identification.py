@@ -11,32 +11,40 @@ makes counter-clockwise loops; the inverse therefore needs b_i <= 0 for every r_
 b_0 multiplies F_0[x] = x, the same regressor as p2; it is fixed to 0 to keep the
 problem well posed (its effect is carried by p2).
 
-The generalised model (``HysteresisParams.input_map``) is linear in theta for a fixed map,
-so ``fit_inverse`` fits it the same way; ``choose_input_map`` picks the map from a grid by
-how each fit predicts minor loops of a record it was not fitted to (docs/design.md §12).
+The generalised model (``HysteresisParams.input_map``, on ``dense_thresholds``) is linear
+in theta for a fixed map, so ``fit_inverse`` fits it the same way, to the major loop and
+the selection minor loops together; ``choose_input_map`` picks the map (a grid, then
+Nelder-Mead from its best) by how each fit holds the selection loops, and
+``fit_generalised`` judges the result on held-out minor loops no fit or choice saw
+(docs/design.md §12).
 """
 
+import dataclasses
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from numpy import ndarray
-from scipy.optimize import lsq_linear
+from scipy.optimize import lsq_linear, minimize
 
 from . import metrics, pso
 from .hysteresis import (
     HysteresisParams,
     default_thresholds,
+    dense_thresholds,
     input_map,
     play_operators_batch,
 )
 
 # The maps choose_input_map tries: c2 and c3 of z = x + c2 x^2 + c3 x^3 (those that do not
 # increase over the stroke are left out)
-INPUT_MAP_GRID = tuple((c2, c3) for c2 in (-0.4, -0.3, -0.2, -0.1, 0.0, 0.1)
+INPUT_MAP_GRID = tuple((c2, c3) for c2 in (-0.6, -0.4, -0.2, 0.0)
                        for c3 in (-0.15, 0.0, 0.15, 0.3))
+MAP_REFINE_EVALUATIONS = 30      # Nelder-Mead fits after the grid (each ~0.2 s at 20 kHz)
+MAP_REFINE_STEP = 0.01           # and the map's resolution it stops at
+GENERALISED_OPERATORS = 16       # the generalised model's operators (dense_thresholds)
 
 
 @dataclass
@@ -112,25 +120,27 @@ def fit_inverse(y_m: ndarray, v_v: ndarray, method: str = 'lsq', n_operators: in
                 position_scale_m: float | None = None, voltage_scale_v: float = 150.0,
                 seed: int = 0, coeff_limit: float = 1.0,
                 pso_options: Mapping[str, Any] | None = None,
-                input_map_c: tuple[Any, ...] = (0.0, 0.0), fit_samples: int | None = None
-                ) -> InverseFit:
+                input_map_c: tuple[Any, ...] = (0.0, 0.0), fit_samples: int | None = None,
+                thresholds: Sequence[float] | None = None) -> InverseFit:
     """Fit eq. 2 (with ``input_map_c``, the generalised model of that map) to a record of
     displacement y [m] and applied voltage v [V]; ``fit_samples`` given, to its first
     samples only, the rest predicted (``predicted_v`` covers the whole record, the fit's
     figures its first part: one pass of the operators serves both).
 
+    ``thresholds`` default to eq. 3's for ``n_operators`` (given, they set the operators).
     ``position_scale_m`` defaults to max(y) (eq. 3: ||y_h||_inf normalised to 1).
     Bounds (both methods): |p1| <= coeff_limit, 0 <= p2 <= 2 coeff_limit,
     -coeff_limit <= b_i <= 0; with voltage_scale_v the stroke voltage these hold wide margins.
     """
+    thr = default_thresholds(n_operators) if thresholds is None else [float(r) for r in thresholds]
+    n_operators = len(thr)
     y, v = _record(y_m, v_v, n_operators)
     n_fit = len(y) if fit_samples is None else int(fit_samples)
     pos_scale = float(position_scale_m or np.max(np.abs(y[:n_fit])))
-    thresholds = default_thresholds(n_operators)
     t0 = time.perf_counter()
-    phi_all = regressors(y, thresholds, pos_scale, input_map_c)
+    phi_all = regressors(y, thr, pos_scale, input_map_c)
     phi, target = phi_all[:n_fit], v[:n_fit] / voltage_scale_v
-    lo, hi = _bounds(n_operators, thresholds, coeff_limit)
+    lo, hi = _bounds(n_operators, thr, coeff_limit)
     free = lo < hi                                   # b_0 is fixed at 0
     theta = np.zeros(len(lo))
     if method == 'lsq':
@@ -141,7 +151,7 @@ def fit_inverse(y_m: ndarray, v_v: ndarray, method: str = 'lsq', n_operators: in
     else:
         raise ValueError(f"unknown method '{method}' (lsq or pso)")
     fit_s = time.perf_counter() - t0
-    fit = _result(theta, thresholds, pos_scale, voltage_scale_v, v[:n_fit], phi, method,
+    fit = _result(theta, thr, pos_scale, voltage_scale_v, v[:n_fit], phi, method,
                   fit_s, input_map_c)
     if n_fit < len(y):
         fit.predicted_v = voltage_scale_v * (phi_all @ theta)
@@ -179,39 +189,63 @@ class MapChoice:
 
     fit: InverseFit
     minor_loop_error_pct: float
-    tried: dict[str, Any]
+    tried: dict[tuple[float, ...], float]
 
 
-def choose_input_map(y_m: ndarray, v_v: ndarray, n_major: int, loops: list[MinorLoop],
-                     n_operators: int = 10, grid: tuple[Any, ...] = INPUT_MAP_GRID) -> MapChoice:
-    """The generalised model whose fit to the record's first ``n_major`` samples (the
-    major loop and its nested loops, as ``fit_inverse``) predicts the minor ``loops`` of the
-    rest best (``minor_loop_error_pct``, the whole record evaluated in order so that each
-    loop meets the operator state the record left). The paper's model, map (0, 0), is on
-    the grid: it is kept when no map does better."""
+def choose_input_map(y_m: ndarray, v_v: ndarray, n_fit: int, loops: list[MinorLoop],
+                     thresholds: Sequence[float] | None = None,
+                     grid: tuple[Any, ...] = INPUT_MAP_GRID,
+                     refine_evaluations: int = MAP_REFINE_EVALUATIONS) -> MapChoice:
+    """The generalised model, fitted to the record's first ``n_fit`` samples, whose map
+    holds the minor ``loops`` best (``minor_loop_error_pct``, the whole record evaluated in
+    order so that each loop meets the operator state the record left): every map of
+    ``grid``, then Nelder-Mead from the best of them. ``thresholds``: the operators'
+    (default ``dense_thresholds``). The paper's model, map (0, 0), is on the grid: it is
+    kept when no map does better.
+
+    Why a search and not one fit: with the map free the model is no longer linear in its
+    coefficients; for a fixed map it is, so the map (two numbers) is searched and every
+    candidate fitted exactly by least squares. Why the loops judge and not the residual:
+    the residual is dominated by the major loop, which ranks maps differently from the
+    small loops a scan runs on (docs/design.md §12)."""
     y, v = np.asarray(y_m, float), np.asarray(v_v, float)
-    best: tuple[float, InverseFit] | None = None
-    tried = {}
+    thr = dense_thresholds(GENERALISED_OPERATORS) if thresholds is None else list(thresholds)
+    tried: dict[tuple[float, ...], float] = {}
+    fits: dict[tuple[float, ...], InverseFit] = {}
+
+    def error(c: Sequence[float]) -> float:
+        key = tuple(round(float(x), 6) for x in c)
+        if key not in tried:
+            try:
+                HysteresisParams(input_map=key).validated()
+            except ValueError:
+                return float('inf')       # a map that does not increase over the stroke
+            fit = fit_inverse(y, v, 'lsq', input_map_c=key, fit_samples=n_fit, thresholds=thr)
+            tried[key] = minor_loop_error_pct(fit.predicted_v, v, loops)
+            fits[key] = fit
+        return tried[key]
+
     for c in grid:
-        try:
-            HysteresisParams(input_map=c).validated()
-        except ValueError:
-            continue                       # a map that does not increase over the stroke
-        fit = fit_inverse(y, v, 'lsq', n_operators, input_map_c=c, fit_samples=n_major)
-        err = minor_loop_error_pct(fit.predicted_v, v, loops)
-        tried[c] = err
-        if best is None or err < best[0]:
-            best = (err, fit)
-    if best is None:
+        error(c)
+    if not tried:
         raise ValueError('no input map of the grid could be fitted')
-    return MapChoice(best[1], best[0], tried)
+    if refine_evaluations > 0:
+        start = min(tried, key=tried.__getitem__)
+        minimize(lambda c: error(c), np.asarray(start, float), method='Nelder-Mead',
+                 options={'maxfev': refine_evaluations, 'xatol': MAP_REFINE_STEP,
+                          'fatol': 1e-4,
+                          'initial_simplex': np.asarray(start) + np.array(
+                              [[0.0, 0.0], [0.1, 0.0], [0.0, 0.1]])})
+    best = min(tried, key=tried.__getitem__)
+    return MapChoice(fits[best], tried[best], tried)
 
 
 @dataclass
 class GeneralisedFit:
-    """``fit_generalised``'s result: the chosen model fitted to the major loop, how it and
-    the paper's eq. 2 predict the held-out minor loops [%], the error on the selection
-    loops [%] of the map chosen, eq. 2's fit for comparison."""
+    """``fit_generalised``'s result: the chosen model fitted to the major loop and the
+    selection loops, how it and the paper's eq. 2 predict the held-out minor loops [%], the
+    error on the selection loops [%] of the map chosen, eq. 2's fit (to the major loop, as
+    the paper fits it) for comparison. Both fits' sigma_h are over the major loop."""
 
     fit: InverseFit
     paper: InverseFit
@@ -220,14 +254,15 @@ class GeneralisedFit:
 
 
 def fit_generalised(y_m: ndarray, v_v: ndarray, n_major: int, select: list[MinorLoop],
-                    validate_from: int, validate: list[MinorLoop], n_operators: int = 10
-                    ) -> GeneralisedFit:
+                    validate_from: int, validate: list[MinorLoop],
+                    n_operators: int = GENERALISED_OPERATORS) -> GeneralisedFit:
     """The generalised model from one open-loop record: its first ``n_major`` samples the
-    major loop (the triangles), then minor loops: ``select`` choose the input map
-    (``choose_input_map``, on the record before ``validate_from``), ``validate`` (from
-    ``validate_from`` on, seen by no choice) say how well the chosen model and eq. 2 predict
-    loops they were not fitted to. Loop indices are into the record (y_m, v_v paired: v_k
-    with the displacement it caused)."""
+    major loop (the triangles), then minor loops up to ``validate_from``; the model (on
+    ``dense_thresholds(n_operators)``) is fitted to all of that and its map chosen by the
+    ``select`` loops (``choose_input_map``); ``validate`` (from ``validate_from`` on, seen by
+    no fit and no choice) say how well it and eq. 2 (10 operators on the triangles, the
+    paper's fit) predict loops they were not fitted to. Loop indices are into the record
+    (y_m, v_v paired: v_k with the displacement it caused)."""
     y, v = np.asarray(y_m, float), np.asarray(v_v, float)
     if not n_major < validate_from <= len(y) or any(
             lp.start < n_major or lp.start + lp.n > validate_from for lp in select) or any(
@@ -235,12 +270,15 @@ def fit_generalised(y_m: ndarray, v_v: ndarray, n_major: int, select: list[Minor
         raise ValueError(f'minor loops outside their part of the {len(y)}-sample record '
                          f'(major loop 0..{n_major}, selection ..{validate_from}, validation '
                          'after)')
-    chosen = choose_input_map(y[:validate_from], v[:validate_from], n_major, select,
-                              n_operators)
+    thr = dense_thresholds(n_operators)
+    chosen = choose_input_map(y[:validate_from], v[:validate_from], validate_from, select, thr)
     # both once more over the whole record, in order, for the held-out loops
-    new = fit_inverse(y, v, 'lsq', n_operators, input_map_c=chosen.fit.params.input_map,
-                      fit_samples=n_major)
-    paper = fit_inverse(y, v, 'lsq', n_operators, fit_samples=n_major)
+    new = fit_inverse(y, v, 'lsq', input_map_c=chosen.fit.params.input_map,
+                      fit_samples=validate_from, thresholds=thr)
+    paper = fit_inverse(y, v, 'lsq', 10, fit_samples=n_major)
+    vm = v[:n_major]
+    new = dataclasses.replace(new, sigma_h_pct=metrics.sigma_h_pct(vm, new.predicted_v[:n_major]),
+                              e_maxh_pct=metrics.e_maxh_pct(vm, new.predicted_v[:n_major]))
     return GeneralisedFit(new, paper, chosen.minor_loop_error_pct, {
         'generalised': minor_loop_error_pct(new.predicted_v, v, validate),
         'modified_pi': minor_loop_error_pct(paper.predicted_v, v, validate)})

@@ -23,7 +23,13 @@ from typing import Any
 import numpy as np
 
 from ..core.hysteresis import monotonic_input_limit_m
-from ..core.identification import GeneralisedFit, MinorLoop, fit_generalised, fit_inverse
+from ..core.identification import (
+    GENERALISED_OPERATORS,
+    GeneralisedFit,
+    MinorLoop,
+    fit_generalised,
+    fit_inverse,
+)
 from ..core.parameters import hysteresis_values
 from .bag_io import read_controller_state
 from .param_files import write_parameter_file
@@ -52,7 +58,10 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument('--out', required=True, help='parameter YAML to write')
     ap.add_argument('--method', choices=('lsq', 'pso'), default='lsq',
                     help='which fit goes into the YAML (both are computed and printed)')
-    ap.add_argument('--operators', type=int, default=10)
+    ap.add_argument('--operators', type=int, default=None,
+                    help='play operators: default 10 for eq. 2 (its thresholds i/10), '
+                         f'{GENERALISED_OPERATORS} for the generalised model (thresholds '
+                         'dense at small widths)')
     ap.add_argument('--no-comparison', action='store_true',
                     help='fit only --method (by default the other method is fitted too, '
                          'for comparison)')
@@ -67,6 +76,10 @@ def main(argv: list[str] | None = None) -> None:
                          'model (module docstring)')
     ap.add_argument('--json', action='store_true', help='print one JSON document on stdout')
     a = ap.parse_args(argv)
+    if a.operators is None:
+        a.operators = 10 if a.minor_loops is None else GENERALISED_OPERATORS
+    if a.operators < 2:
+        sys.exit(f'identify_hysteresis: --operators {a.operators}: at least 2')
     y, v, missing = _record(a)
     generalised = None
     if a.minor_loops is not None:
