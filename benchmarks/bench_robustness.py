@@ -16,7 +16,12 @@ no feedback within the resonance's gain margin makes small. Two warm-ups because
 estimate also holds the P-I model's own error on the motion it saw, which depends on the
 amplitude (on the simulated stage ~5 % at 30 um peak to peak, ~1 % at 60 um).
 
+``--hysteresis-model generalised``: the same loop with only its inverse changed to the
+generalised P-I (docs/design.md §12), identified offline on the nominal simulated stage as
+the main job's scans-anywhere part does: whether the trim then reads the stage's gain.
+
     .venv/bin/python benchmarks/bench_robustness.py [--results results]
+        [--hysteresis-model generalised]
 """
 
 import argparse
@@ -93,6 +98,10 @@ def first_sight_pct(values: dict, f_hz: float, gain: float, freq: float,
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--results', default='results')
+    ap.add_argument('--hysteresis-model', choices=('modified_pi', 'generalised'),
+                    default='modified_pi',
+                    help="the inverse the loop tracks with: the main job's (eq. 2) or the "
+                         'generalised one, identified offline')
     a = ap.parse_args()
     if not os.path.exists(os.path.join(a.results, 'report.json')):
         print(f'bench_robustness: nothing to run: no {a.results}/report.json (`make demo` '
@@ -102,6 +111,14 @@ def main() -> None:
         values, best = values_of(a.results)
     except (OSError, KeyError) as exc:
         sys.exit(f'bench_robustness: {a.results}/ holds no usable design ({exc!r})')
+    if a.hysteresis_model == 'generalised':
+        from piezo_bringup.offline_identification import identify_hysteresis_offline
+        from piezo_compensation.core.parameters import hysteresis_values
+        fit, rep = identify_hysteresis_offline(PlantParams(rate_hz=RATE_HZ), 'generalised')
+        values.update(hysteresis_values(fit.params))
+        print(f"generalised P-I: input map {rep['input_map']}, "
+              f"{len(fit.params.thresholds)} operators, held-out minor loops "
+              f"{rep['minor_loop_validation_pct']['generalised']:.2f} %")
     model = load_model(os.path.join(a.results, 'params', 'vibration_model.yaml'))
     s = settings_from_values(values).chain
     lead = LeadParams(**best['lead']) if best.get('lead') else None

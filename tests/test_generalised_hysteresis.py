@@ -180,3 +180,14 @@ def test_fit_generalised_refuses_loops_outside_their_part_of_the_record():
                      (ok_sel, [MinorLoop(950, 100, 10.0)])):     # past the end
         with pytest.raises(ValueError, match='minor loops outside'):
             fit_generalised(y, v, 400, sel, 700, val)
+
+
+def test_the_minor_loops_stay_below_the_triangles_peak(tmp_path):
+    """identify_stage's open-loop record never drives above --voltage-max-v: the minor
+    loops after the triangles stay at or below their peak, at any scale."""
+    from piezo_bringup import stage_identification as sid
+    for vmax in (148.0, 100.0, 60.0):
+        major = sid.voltage_triangles(5000.0, 5.0, [vmax * f for f in (1.0, 0.77, 0.54, 0.31)])
+        loops = sid.minor_loop_table(5000.0, major, vmax / sid.HYSTERESIS_PEAKS_V[0],
+                                     str(tmp_path / 'loops.json'))
+        assert loops.max() <= vmax + 1e-9 and loops.min() >= 0.0

@@ -57,11 +57,13 @@ def get_params(ctx, names):
 
 def test_without_load_the_node_keeps_its_parameters(stage_graph, rclpy_context, tmp_path):
     before = get_params(rclpy_context, TOUCHED)
-    r = identify(tmp_path, '--namespace', NS, *QUICK)
+    r = identify(tmp_path, '--namespace', NS, '--hysteresis-model', 'modified_pi', *QUICK)
     assert r.returncode == 0, r.stderr
     assert 'parameters are as they were' in r.stderr
     assert get_params(rclpy_context, TOUCHED) == before
     summary = json.loads((tmp_path / 'identification.json').read_text())
+    assert summary['hysteresis_model'] == 'modified_pi'
+    assert len(read_parameter_file(tmp_path / 'stage.yaml')['hysteresis.weights']) == 10
     assert summary['rate_hz'] == RATE and summary['namespace'] == NS
     assert 'verify' not in summary
     for bag in ('hysteresis_identification', 'vibration_identification'):
@@ -75,7 +77,9 @@ def test_load_then_ros2_param_load_of_stage_yaml(stage_graph, rclpy_context, tmp
                  'wrote', 'loaded;'):
         assert step in r.stdout
     values = read_parameter_file(tmp_path / 'stage.yaml')
-    assert len(values['hysteresis.weights']) == 10
+    # the default inverse: the generalised P-I of 16 operators (eq. 2 on request: above)
+    assert len(values['hysteresis.weights']) == 16
+    assert values['hysteresis.input_map'] != [0.0, 0.0]
     assert values['pi.kp'] > 0 and values['pi.ki'] > 0
     if values['notch.enabled']:
         assert values['notch.f0_hz'] < 0.45 * RATE

@@ -5,7 +5,10 @@
 
 Attaches to a running compensation node (beside a driver on hardware, or a sim), at the rate
 it runs at, and does the paper's steps only through its services and parameters:
-  1. open-loop voltage triangles from 0 V (§3.2)  -> identify_hysteresis -> hysteresis.*
+  1. open-loop voltage triangles from 0 V (§3.2), then minor loops at several offsets
+                                                   -> identify_hysteresis -> hysteresis.*
+     (the generalised P-I, docs/design.md §12; ``--hysteresis-model modified_pi``: the
+     paper's eq. 2 on the triangles alone)
   2. band-limited white noise on the compensated plant, feedback off (§4.2)
                                                    -> identify_vibration -> vibration model
   3. notch and PI design for that rate (§4.1, §5.1) -> design_controller
@@ -74,10 +77,11 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     ap.add_argument('--order', type=int, default=None,
                     help='vibration model poles (= zeros); default 5 at >= 10 kHz, else 3')
     ap.add_argument('--hysteresis-model', choices=('modified_pi', 'generalised'),
-                    default='modified_pi',
-                    help="the inverse hysteresis: the paper's eq. 2 on the triangles, or the "
-                         'generalised model (minor loops after the triangles choose its input '
-                         'map; lsq only; the run is ~5 s longer)')
+                    default=None,
+                    help='the inverse hysteresis: the generalised model (default with lsq: '
+                         'minor loops after the triangles are fitted with them and choose '
+                         "its input map; the run is ~5 s longer), or the paper's eq. 2 on "
+                         "the triangles (default with --method pso, the paper's fit)")
     ap.add_argument('--method', choices=('lsq', 'pso'), default='lsq',
                     help='hysteresis fit to use (both are computed and printed)')
     ap.add_argument('--feedback', choices=('paper', 'best'), default='paper',
@@ -99,6 +103,8 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
             continue
         if not (np.isfinite(v) and v > 0):
             ap.error(f'--{name.replace("_", "-")} must be a positive number, not {v}')
+    if a.hysteresis_model is None:
+        a.hysteresis_model = 'generalised' if a.method == 'lsq' else 'modified_pi'
     if a.hysteresis_model == 'generalised' and a.method != 'lsq':
         ap.error('--hysteresis-model generalised is fitted by --method lsq only')
     return a

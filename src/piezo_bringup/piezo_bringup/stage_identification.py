@@ -60,10 +60,13 @@ def default_order(rate_hz: float) -> int:
 
 # Minor loops after the triangles (the generalised model's record): triangles of +-a V
 # around each offset, two periods each at MINOR_LOOP_HZ; the first set chooses the input map,
-# the second, that no choice saw, validates it
+# the second, that no choice saw, validates it. Every loop stays at or below the triangles'
+# peak (148 V, scaled with it): identify_stage drives no higher than --voltage-max-v (a
+# loop of +-12 V around 140 V once reached the amplifier's 150 V, where a y axis pushed up
+# by x's coupling pinned its ADC at the rail)
 MINOR_LOOP_HZ = 10.0
 MINOR_SELECT_V = ((25.0, 60.0, 95.0, 130.0), (3.0, 8.0))
-MINOR_VALIDATE_V = ((15.0, 45.0, 75.0, 110.0, 140.0), (5.0, 12.0))
+MINOR_VALIDATE_V = ((15.0, 45.0, 75.0, 110.0, 136.0), (5.0, 12.0))
 
 
 def minor_loops(rate_hz: float, start_v: float, offsets_v: Sequence[float],

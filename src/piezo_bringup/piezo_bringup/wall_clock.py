@@ -5,7 +5,8 @@ stage runs on the wall clock, at the rate of ``hardware.yaml``, with the fast lo
 process of its own. This runs that path as a user would, each step its own process:
 
 1. ``run_hardware -p backend:=sim`` (``hardware.yaml``) under namespace ``/wall_clock``;
-2. ``identify_stage --feedback best --load`` on it: the stage identified at its own rate;
+2. ``identify_stage --feedback best --load --hysteresis-model modified_pi`` on it: the
+   stage identified at its own rate, with the paper's model as Table 2's lockstep rows;
 3. through a graph client recording the batch topic: each 60 um sine of Table 2 once with
    the 2-DOF feedforward (first sight, e_rms from 20 % of the run on, as in Table 2) and a
    learning run of it (e_rms of the last period), then the 50 Hz triangle the same way;
@@ -75,6 +76,8 @@ def identify(folder: str) -> dict[str, Any]:
     """identify_stage --feedback best --load on the running stage; its summary."""
     r = subprocess.run([sys.executable, '-m', 'piezo_bringup.identify_stage', '--out', folder,
                         '--namespace', NAMESPACE, '--feedback', 'best', '--load',
+                        # the paper's model, as the lockstep Table 2 rows it is set beside
+                        '--hysteresis-model', 'modified_pi',
                         '--timeout-s', '60'], capture_output=True, text=True, timeout=1200)
     for line in r.stdout.splitlines():
         print(f'      {line}', flush=True)
