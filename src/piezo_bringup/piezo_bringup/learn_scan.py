@@ -175,8 +175,12 @@ def print_summary(reports: list[LearningPeriod]) -> None:
     if not reports:
         return
     best = min(reports, key=lambda m: m.erms_m)
-    print(f'e_rms first {reports[0].erms_pct:.5f} %, last {reports[-1].erms_pct:.5f} %, '
-          f'best {best.erms_pct:.5f} % (period {best.period})', flush=True)
+    # period 0 starts the run (faded in from where the stage was, or its transient), so it is
+    # no first-sight figure; period 1 is the first full period
+    second = f', period 1 {reports[1].erms_pct:.5f} %' if len(reports) > 1 else ''
+    print(f'e_rms first {reports[0].erms_pct:.5f} % (period 0, the start){second}, last '
+          f'{reports[-1].erms_pct:.5f} %, best {best.erms_pct:.5f} % (period {best.period})',
+          flush=True)
     bound = [m for m in reports if 'at its bound' in m.state]
     if bound:
         why = bound[-1].state.split('; ', 1)[-1]
