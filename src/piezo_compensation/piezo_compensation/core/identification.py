@@ -192,6 +192,32 @@ class MapChoice:
     tried: dict[tuple[float, ...], float]
 
 
+class _MapSearch:
+    """Each map's fit and its minor-loop error, once per map (Nelder-Mead revisits)."""
+
+    def __init__(self, y: ndarray, v: ndarray, n_fit: int, loops: list[MinorLoop],
+                 thresholds: list[float]) -> None:
+        self.y, self.v, self.n_fit, self.loops, self.thresholds = y, v, n_fit, loops, thresholds
+        self.tried: dict[tuple[float, ...], float] = {}
+        self.fits: dict[tuple[float, ...], InverseFit] = {}
+
+    def error(self, c: Sequence[float]) -> float:
+        key = tuple(round(float(x), 6) for x in c)
+        if key not in self.tried:
+            try:
+                HysteresisParams(input_map=key).validated()
+            except ValueError:
+                return float('inf')       # a map that does not increase over the stroke
+            fit = fit_inverse(self.y, self.v, 'lsq', input_map_c=key, fit_samples=self.n_fit,
+                              thresholds=self.thresholds)
+            self.tried[key] = minor_loop_error_pct(fit.predicted_v, self.v, self.loops)
+            self.fits[key] = fit
+        return self.tried[key]
+
+    def best(self) -> tuple[float, ...]:
+        return min(self.tried, key=self.tried.__getitem__)
+
+
 def choose_input_map(y_m: ndarray, v_v: ndarray, n_fit: int, loops: list[MinorLoop],
                      thresholds: Sequence[float] | None = None,
                      grid: tuple[Any, ...] = INPUT_MAP_GRID,
@@ -208,36 +234,20 @@ def choose_input_map(y_m: ndarray, v_v: ndarray, n_fit: int, loops: list[MinorLo
     candidate fitted exactly by least squares. Why the loops judge and not the residual:
     the residual is dominated by the major loop, which ranks maps differently from the
     small loops a scan runs on (docs/design.md §12)."""
-    y, v = np.asarray(y_m, float), np.asarray(v_v, float)
     thr = dense_thresholds(GENERALISED_OPERATORS) if thresholds is None else list(thresholds)
-    tried: dict[tuple[float, ...], float] = {}
-    fits: dict[tuple[float, ...], InverseFit] = {}
-
-    def error(c: Sequence[float]) -> float:
-        key = tuple(round(float(x), 6) for x in c)
-        if key not in tried:
-            try:
-                HysteresisParams(input_map=key).validated()
-            except ValueError:
-                return float('inf')       # a map that does not increase over the stroke
-            fit = fit_inverse(y, v, 'lsq', input_map_c=key, fit_samples=n_fit, thresholds=thr)
-            tried[key] = minor_loop_error_pct(fit.predicted_v, v, loops)
-            fits[key] = fit
-        return tried[key]
-
+    search = _MapSearch(np.asarray(y_m, float), np.asarray(v_v, float), n_fit, loops, thr)
     for c in grid:
-        error(c)
-    if not tried:
+        search.error(c)
+    if not search.tried:
         raise ValueError('no input map of the grid could be fitted')
     if refine_evaluations > 0:
-        start = min(tried, key=tried.__getitem__)
-        minimize(lambda c: error(c), np.asarray(start, float), method='Nelder-Mead',
+        start = np.asarray(search.best(), float)
+        minimize(search.error, start, method='Nelder-Mead',
                  options={'maxfev': refine_evaluations, 'xatol': MAP_REFINE_STEP,
-                          'fatol': 1e-4,
-                          'initial_simplex': np.asarray(start) + np.array(
+                          'fatol': 1e-4, 'initial_simplex': start + np.array(
                               [[0.0, 0.0], [0.1, 0.0], [0.0, 0.1]])})
-    best = min(tried, key=tried.__getitem__)
-    return MapChoice(fits[best], tried[best], tried)
+    best = search.best()
+    return MapChoice(search.fits[best], search.tried[best], search.tried)
 
 
 @dataclass
