@@ -28,11 +28,13 @@ help:
 	@echo 'make soak   - SOAK_S seconds (default 3600) of faults on a running graph'
 	@echo 'make clean  - remove build/, install/, log/, results/ (distclean: also .venv)'
 
+# --no-compile: byte-compiling every installed module took 18 of the install's 48 s; Python
+# compiles the few a run imports on first import instead
 $(STAMP): requirements.txt constraints.txt tools/check_platform.sh
 	@tools/check_platform.sh $(PYTHON)
 	@test -x $(VPY) || $(PYTHON) -m venv $(VENV)
 	@echo '[setup] installing pinned dependencies into $(VENV) (about a minute)'
-	@$(VPY) -m pip install --quiet --disable-pip-version-check \
+	@$(VPY) -m pip install --quiet --disable-pip-version-check --no-compile \
 		-r requirements.txt -c constraints.txt 2>&1 | { grep -v 'is ignored: it is neither' || true; }
 	@touch $@
 

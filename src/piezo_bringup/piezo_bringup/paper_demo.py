@@ -174,29 +174,37 @@ def loop_throughput(client: GraphClient, sim: SimNode, comp: CompensationNode) -
 
 
 class After:
-    """A part's process started once ``first`` (a process, or None: at once) has ended."""
+    """A part's process, started once ``ready`` is set (a core became free)."""
 
-    def __init__(self, first: subprocess.Popen[bytes] | None, argv: list[str]) -> None:
-        self._argv, self._first = argv, first
+    def __init__(self, ready: threading.Event, argv: list[str]) -> None:
+        self._argv, self._ready = argv, ready
         self._proc: subprocess.Popen[bytes] | None = None
         self._cancelled = False
         self._thread = threading.Thread(target=self._start, daemon=True)
         self._thread.start()
 
     def _start(self) -> None:
-        if self._first is not None:
-            self._first.wait()
+        self._ready.wait()
         if not self._cancelled:
             self._proc = subprocess.Popen(self._argv)
 
     def cancel(self) -> None:
         self._cancelled = True
+        self._ready.set()
         if self._proc is not None:
             self._proc.terminate()
 
     def wait(self) -> int:
         self._thread.join()
         return -1 if self._proc is None else self._proc.wait()
+
+
+def set_when_ended(proc: subprocess.Popen[bytes] | None, event: threading.Event) -> None:
+    """Set ``event`` once ``proc`` ended (at once without one): its core is free."""
+    if proc is None:
+        event.set()
+        return
+    threading.Thread(target=lambda: (proc.wait(), event.set()), daemon=True).start()
 
 
 def part_result(proc: 'After | subprocess.Popen[bytes]', out: str, name: str) -> dict[str, Any]:
@@ -243,11 +251,14 @@ def main(argv: list[str] | None = None) -> None:
     stage = None if a.no_stage else subprocess.Popen(
         [sys.executable, '-u', '-m', 'piezo_bringup.stage_scans', '--out', a.out]
         + (['--quick'] if a.quick else []))
-    # first-sight scans of every size anywhere in the stroke (offline, ~20 s of a core),
-    # on the core the two-axis part leaves when it ends: three processes on two cores
-    # slowed the lockstep graph
-    anywhere = After(stage, [sys.executable, '-u', '-m', 'piezo_bringup.scans_anywhere',
-                             '--out', a.out] + (['--quick'] if a.quick else []))
+    # first-sight scans of every size anywhere in the stroke (offline, then on the wall
+    # clock; ~45 s) on the first core that frees up: when the lockstep job or the two-axis
+    # part ends, whichever is first (three processes on two cores slowed the lockstep graph;
+    # waiting for the two-axis part alone left the graph's core idle for ~30 s)
+    core_free = threading.Event()
+    set_when_ended(stage, core_free)
+    anywhere = After(core_free, [sys.executable, '-u', '-m', 'piezo_bringup.scans_anywhere',
+                                 '--out', a.out] + (['--quick'] if a.quick else []))
     rclpy.init(args=[])
     args = ['--ros-args', '-p', 'use_sim_time:=true']
     sim, comp = SimNode(cli_args=args), CompensationNode(cli_args=args)
@@ -256,6 +267,7 @@ def main(argv: list[str] | None = None) -> None:
     job = MainJob(client, a.quick)
     try:
         result = job.run(sim, comp, a.out)
+        core_free.set()
     finally:
         client.close()
         rclpy.shutdown()
