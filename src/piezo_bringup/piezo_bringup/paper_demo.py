@@ -204,7 +204,12 @@ def set_when_ended(proc: subprocess.Popen[bytes] | None, event: threading.Event)
     if proc is None:
         event.set()
         return
-    threading.Thread(target=lambda: (proc.wait(), event.set()), daemon=True).start()
+
+    def wait_then_set() -> None:
+        proc.wait()
+        event.set()
+
+    threading.Thread(target=wait_then_set, daemon=True).start()
 
 
 def part_result(proc: 'After | subprocess.Popen[bytes]', out: str, name: str) -> dict[str, Any]:
