@@ -45,6 +45,11 @@ def _controllers(n, rate_hz):
 def _backends(n, backend, rate_hz):
     if backend == 'fake':
         return [FakeBackend() for _ in range(n)]
+    if n == 1:
+        # one axis has no coupling: the single-axis simulated stage, which a loop process
+        # can build again (a SimStageChannel shares its stage's model and goes only with it)
+        from piezo_sim.driver_backend import SimBackend
+        return [SimBackend(rate_hz)]
     import dataclasses
 
     from piezo_sim.plant import PlantParams
