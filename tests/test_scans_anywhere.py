@@ -3,7 +3,12 @@ whole grid (the main job runs it: ``make demo``)."""
 
 import math
 
-from piezo_bringup.scans_anywhere import _wall_clock_scan, first_sight, wall_clock_over_lockstep
+from piezo_bringup.scans_anywhere import (
+    _wall_clock_scan,
+    first_sight,
+    wall_clock_over_lockstep,
+    wall_clock_over_same_rate,
+)
 from piezo_bringup.stage_wall_clock import WallClockStage
 from piezo_compensation.core.control_loop import ControlLoop
 from piezo_compensation.core.parameters import default_values, settings_from_values
@@ -44,3 +49,17 @@ def test_the_wall_clock_ratio_pairs_each_scan_with_its_lockstep_row():
     assert wall_clock_over_lockstep(rows, 'generalised') == 2.5
     assert wall_clock_over_lockstep(rows, 'modified_pi') == 5.0
     assert wall_clock_over_lockstep(rows[:1], 'generalised') is None
+
+
+def test_the_same_rate_ratio_divides_each_wall_clock_row_by_its_own_offline_run():
+    """The wall clock's share of the ratio: each wall-clock row against the same scan offline
+    at its rate (``lockstep_same_rate_erms_pct``), rows without one left out."""
+    def row(e, same=None, model='generalised'):
+        r = {'pp_um': 10.0, 'centre_um': 37.5, 'frequency_hz': 50.0, 'model': model,
+             'mode': 'wall_clock', 'first_sight_erms_pct': e}
+        return r if same is None else {**r, 'lockstep_same_rate_erms_pct': same}
+    rows = [row(0.3, 0.25), row(0.2, 0.1), row(9.0), row(0.5, 0.5, 'modified_pi'),
+            {**row(0.4, 0.1), 'mode': 'lockstep'}]
+    assert wall_clock_over_same_rate(rows, 'generalised') == 2.0
+    assert wall_clock_over_same_rate(rows, 'modified_pi') == 1.0
+    assert wall_clock_over_same_rate(rows[2:3], 'generalised') is None

@@ -65,9 +65,11 @@ def scan_grid(quick: bool = False) -> Iterator[tuple[float, float, float]]:
 
 
 def first_sight(values: dict[str, Any], plant: PlantParams, pp_um: float, centre_um: float,
-                f_hz: float, model: str = NEW_MODEL) -> dict[str, Any]:
-    """One scan at first sight: its row of the table (or why it was skipped)."""
-    st = offline_stage(values, plant)
+                f_hz: float, model: str = NEW_MODEL, st: Any = None) -> dict[str, Any]:
+    """One scan at first sight: its row of the table (or why it was skipped). On a fresh
+    offline stage, or on ``st`` (``offline_stage``), continuing the history its earlier
+    scans left in the stage and in the model."""
+    st = offline_stage(values, plant) if st is None else st
     amp, centre = 0.5 * pp_um * 1e-6, centre_um * 1e-6
     row = {'pp_um': pp_um, 'centre_um': centre_um, 'frequency_hz': f_hz, 'model': model,
            'mode': MODE}
@@ -103,7 +105,8 @@ def wall_clock_rows(quick: bool, progress: Callable[[str], None]
     """Every scan of the grid on the wall-clock fast loop (``stage_wall_clock``: a
     ``FastLoop`` in a thread against the simulated stage, through a ``DriverCore``) at
     hardware.yaml's rate, identified and designed for that rate, both models; the rows and
-    the loop's timing."""
+    the loop's timing. Each row also carries ``lockstep_same_rate_erms_pct``: the same scan
+    offline at that rate after the same scans (``wall_clock_over_same_rate``)."""
     from piezo_compensation.core.control_loop import ControlLoop
     from piezo_compensation.core.parameters import settings_from_values
     from piezo_compensation.core.stage_loop import StageLoop
@@ -123,9 +126,21 @@ def wall_clock_rows(quick: bool, progress: Callable[[str], None]
         loop = ControlLoop(settings_from_values(values), lockstep=False)
         params = StageParams(('x',), (plant,), ((0.0,),), ((0.0,),))
         with WallClockStage(params, StageLoop(('x',), [loop])) as st:
-            for pp, c, f in scan_grid(quick):
-                rows.append(_wall_clock_scan(st, values, pp, c, f, model))
+            done = [_wall_clock_scan(st, values, pp, c, f, model)
+                    for pp, c, f in scan_grid(quick)]
             timing[model] = st.timing()
+        # each scan once more offline at this rate, in the same order on one stage (the same
+        # history: at the top of the stroke a scan's first sight moved by up to 1.6x with
+        # the scans before it), once the loop's thread is gone (beside it the GIL made it
+        # miss 4x the ticks): what the rate costs apart from the wall clock (the 20 kHz
+        # lockstep rows, each from a fresh stage, differ from these by rate and history)
+        offline = offline_stage(by_model[model], plant)
+        for row in done:
+            same = first_sight(by_model[model], plant, row['pp_um'], row['centre_um'],
+                               row['frequency_hz'], model, offline)
+            if 'first_sight_erms_pct' in same:
+                row['lockstep_same_rate_erms_pct'] = same['first_sight_erms_pct']
+        rows += done
         progress(f'wall clock, {model}: {len(rows)} rows, '
                  f"{timing[model]['missed_pct']:.2f} % of the ticks missed")
     return rows, timing
@@ -171,6 +186,16 @@ TARGET_PCT = {'10': 0.04, '50': 0.25, '100': 0.5}     # every scan at first sigh
 WALL_CLOCK_RATIO_TARGET = 1.5          # wall clock over lockstep, every scan
 
 
+def wall_clock_over_same_rate(rows: list[dict[str, Any]], model: str) -> float | None:
+    """The largest ratio of a scan's wall-clock e_rms to the same scan's offline lockstep
+    run at the wall clock's own rate (None: no pair): the wall clock's share of
+    ``wall_clock_over_lockstep``, the sample rate's taken out."""
+    ratios = [r['first_sight_erms_pct'] / r['lockstep_same_rate_erms_pct'] for r in rows
+              if r['model'] == model and r['mode'] == 'wall_clock'
+              and 'first_sight_erms_pct' in r and 'lockstep_same_rate_erms_pct' in r]
+    return max(ratios) if ratios else None
+
+
 def wall_clock_over_lockstep(rows: list[dict[str, Any]], model: str) -> float | None:
     """The largest ratio of a scan's wall-clock e_rms to its lockstep one (None: no pair)."""
     lock = {(r['pp_um'], r['centre_um'], r['frequency_hz']): r['first_sight_erms_pct']
@@ -202,8 +227,12 @@ def summary_lines(section: dict[str, Any]) -> list[str]:
     for model, ratio in section.get('wall_clock_over_lockstep_max', {}).items():
         if ratio is not None:
             mark = 'met' if ratio <= WALL_CLOCK_RATIO_TARGET else 'missed'
+            same = section.get('wall_clock_over_same_rate_max', {}).get(model)
             out.append(f'scans anywhere ({model}): wall clock / lockstep, worst scan '
-                       f'{ratio:.2f}x (target {WALL_CLOCK_RATIO_TARGET:g}x, {mark})')
+                       f'{ratio:.2f}x (target {WALL_CLOCK_RATIO_TARGET:g}x, {mark})'
+                       + ('' if same is None else
+                          f"; against lockstep at the wall clock's own rate "
+                          f"({section['wall_clock']['rate_hz']:g} Hz) {same:.2f}x"))
     return out
 
 
@@ -326,6 +355,8 @@ def run(out: str, quick: bool = False) -> dict[str, Any]:
     if not quick:
         section['wall_clock_over_lockstep_max'] = {
             m: wall_clock_over_lockstep(rows, m) for m in MODELS}
+        section['wall_clock_over_same_rate_max'] = {
+            m: wall_clock_over_same_rate(rows, m) for m in MODELS}
         section['wall_clock'] = {'rate_hz': WALL_CLOCK_RATE_HZ, 'timing': timing,
                                  'run_through': 'the wall-clock fast loop in a thread '
                                  '(stage_wall_clock, one axis) against the simulated stage'}
