@@ -23,6 +23,25 @@ def test_margins_agree_with_python_control(rate_hz, kp, ki):
     assert fig.phase_margin_deg == pytest.approx(pm, abs=0.2)
 
 
+@pytest.mark.parametrize('rate_hz', [10000.0, 20000.0])
+def test_tracking_bandwidths_in_squared_magnitudes_equal_the_complex_form(rate_hz):
+    m = paper_model()
+    f = design.model_grid_hz(m, rate_hz, n=1500)
+    base = design.plant_response(m, f, rate_hz, 1)
+    integral = design.response(design.pi_tf(0.0, 1.0, rate_hz), f)
+    kp_grid, ki_grid = np.linspace(0.0, 1.5, 61), np.logspace(1, 5, 81)
+    want = {}
+    for kp in kp_grid:              # |S| and |T| of L = base (kp + ki I), as written
+        for ki in ki_grid:
+            L = base * (kp + ki * integral)
+            s = np.abs(1.0 / (1.0 + L))
+            above = np.flatnonzero(s > 10 ** (-3 / 20))
+            if np.max(np.abs(L) * s) <= 10 ** (3 / 20) and abs(L[-1]) <= 10 ** (-7 / 20):
+                want[(float(kp), float(ki))] = float(f[above[0]] if len(above) else f[-1])
+    got = design._tracking_bandwidths(base, integral, f, kp_grid, ki_grid, 3.0, 7.0)
+    assert len(want) > 100 and got == want
+
+
 def test_notch_raises_the_plant_gain_margin_and_autotune_meets_its_constraints():
     m = paper_model()
     n = notch_from_model(m.tf())

@@ -22,6 +22,31 @@ def test_one_sided_play_operator_lags_rising_and_follows_falling():
     assert out[:, 0] == pytest.approx([0.0, 0.2, 0.7, 0.7, 0.2, 0.3])
 
 
+def _play_recursion(x, thresholds, state):
+    """The definition, a sample at a time: what the run-wise batch must equal."""
+    r, z = np.asarray(thresholds, float), np.array(state, float)
+    out = np.empty((len(x), len(r)))
+    for k, xk in enumerate(x):
+        z = np.maximum(xk - r, np.minimum(xk, z))
+        out[k] = z
+    return out, z
+
+
+@pytest.mark.parametrize('kind', ['loops', 'noise', 'flat', 'one'])
+def test_play_operators_by_runs_equal_the_recursion_bit_for_bit(kind):
+    rng = np.random.default_rng(5)
+    t = np.linspace(0.0, 6.0, 20001)
+    x = {'loops': 1.0 + np.sin(2 * np.pi * t) * (0.5 + 0.4 * np.sin(t)),  # minor loops
+         'noise': np.cumsum(rng.normal(size=3000)),       # a reversal every sample or two
+         'flat': np.r_[np.zeros(5), np.linspace(0, 1, 50), np.ones(5), np.linspace(1, 0.2, 9)],
+         'one': np.array([0.4])}[kind]
+    r = list(0.9 * (np.arange(16) / 15) ** 2)
+    for state in ([0.0] * 16, list(rng.uniform(-1.0, 2.0, 16))):   # also outside [x - r, x]
+        want, zf_want = _play_recursion(x, r, state)
+        got, zf = play_operators_batch(x, r, state)
+        assert np.array_equal(got, want) and np.array_equal(zf, zf_want)
+
+
 def _model():
     rng = np.random.default_rng(3)
     return HysteresisParams(p1=0.1, p2=1.2, weights=tuple(-0.05 * rng.random(10)),

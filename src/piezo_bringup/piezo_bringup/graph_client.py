@@ -7,11 +7,12 @@ node's standard parameter services and its ``~/start_trajectory`` service, as a 
 would do it; ``controller_state`` of each run is recorded to rosbag2/MCAP and read back.
 """
 
+import contextlib
+import importlib
+import io
 import json
 import os
 import shutil
-import subprocess
-import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
@@ -250,12 +251,22 @@ class GraphClient:
         return data
 
     def tool(self, exe: str, *args: str) -> Any:
-        """Run one of piezo_compensation's tools, as a user would, and parse its --json."""
-        cmd = [sys.executable, '-m', f'piezo_compensation.tools.{exe}', *args, '--json']
-        out = subprocess.run(cmd, capture_output=True, text=True)
-        if out.returncode != 0:
-            raise RuntimeError(f'{exe} failed: {out.stderr.strip() or out.stdout.strip()}')
-        return json.loads(out.stdout)
+        """Run one of piezo_compensation's tools on the command line a user would give it
+        (its ``main(argv)``, what ``python -m piezo_compensation.tools.<exe>`` runs) and
+        parse its --json. In this process, not a child: a child paid ~4 s importing
+        python-control (and matplotlib with it) on every call, six calls of an
+        identification; the tools keep no state between calls and read and write files."""
+        module = importlib.import_module(f'piezo_compensation.tools.{exe}')
+        out, err = io.StringIO(), io.StringIO()
+        try:
+            with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+                module.main([*args, '--json'])
+        except SystemExit as exc:           # argparse and the tools' sys.exit(reason)
+            if exc.code not in (None, 0):
+                reason = exc.code if isinstance(exc.code, str) else \
+                    err.getvalue().strip() or out.getvalue().strip()
+                raise RuntimeError(f'{exe} failed: {reason}') from None
+        return json.loads(out.getvalue())
 
     def close(self) -> None:
         self.rec.stop()

@@ -295,18 +295,25 @@ def _tracking_bandwidths(base: ndarray, integral: ndarray, f: ndarray, kp_grid: 
     peak, |L| at the top of the band), vectorised a kp row at a time. ``autotune_pi``
     checks the margins, the costly part, only for these, in order of falling bandwidth
     until one meets them: the same pick as checking every pair (ties keep the grid order),
-    ~10x faster."""
+    ~10x faster. L = kp base + ki base I is split into real and imaginary parts once and
+    every condition compares squared magnitudes (|S| > s: |1 + L|^2 < 1/s^2; |T| <= t:
+    |L|^2 <= t^2 |1 + L|^2): no complex division or square root per (kp, ki, f), a third
+    of the time of the complex form on the design's 81 x 1500 rows."""
     tbw = {}
-    s_limit, t_limit = 10 ** (-3 / 20), 10 ** (peak_max_db / 20)
-    edge_limit = 10 ** (-gm_min_db / 20)
+    # |S| > -3 dB: |1 + L|^2 < 10^(3/10); |T| peak and the edge as squares as well
+    d2_max, t_limit2 = 10 ** (3 / 10), 10 ** (peak_max_db / 10)
+    edge_limit2 = 10 ** (-gm_min_db / 10)
     ki_arr = np.asarray(ki_grid, float)
+    bi = base[None, :] * (ki_arr[:, None] * integral[None, :])      # the ki part of L
+    bi_re, bi_im = np.ascontiguousarray(bi.real), np.ascontiguousarray(bi.imag)
+    b_re, b_im = base.real[None, :], base.imag[None, :]
     for kp in kp_grid:
-        L = base[None, :] * (kp + ki_arr[:, None] * integral[None, :])
-        s_mag = np.abs(1.0 / (1.0 + L))
-        above = s_mag > s_limit
+        l_re, l_im = bi_re + kp * b_re, bi_im + kp * b_im
+        l2 = l_re * l_re + l_im * l_im
+        d2 = (l_re + 1.0) ** 2 + l_im * l_im                         # |1 + L|^2
+        above = d2 < d2_max
         first = np.where(above.any(axis=1), above.argmax(axis=1), len(f) - 1)
-        possible = (np.max(np.abs(L) * s_mag, axis=1) <= t_limit) & \
-            (np.abs(L[:, -1]) <= edge_limit)
+        possible = np.all(l2 <= t_limit2 * d2, axis=1) & (l2[:, -1] <= edge_limit2)
         for ki, i, ok in zip(ki_arr, first, possible):
             if ok:
                 tbw[(float(kp), float(ki))] = float(f[i])

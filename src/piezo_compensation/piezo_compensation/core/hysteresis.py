@@ -139,16 +139,49 @@ def play_operators_batch(x: ndarray, thresholds: list[float],
     ``F_r[x](k) = max(x(k) - r, min(x(k), F_r[x](k-1)))``: the output lags a rising
     input by r and follows a falling one. ``state`` holds F_r[x](k-1) per operator
     (default 0: a stage that starts retracted). Returns (outputs [len(x), n], final state).
+
+    Why not the recursion sample by sample: after one step every output sits in
+    [x - r, x], so while x does not fall the recursion is max(x(k) - r, F(k-1)) and while
+    it does not rise min(x(k), F(k-1)): on a monotone run the output is the run's first
+    value clipped by x - r (rising) or x (falling), one vectorised operation per run.
+    Identification records (triangles, minor loops) have a few hundred runs in 10^5
+    samples; a noisy input with runs of a sample or two keeps the sample loop. The
+    same max / min on the same operands as the recursion: equal to it bit for bit.
     """
     x = np.asarray(x, dtype=float)
     r = np.asarray(thresholds, dtype=float)
     z = np.zeros(len(r)) if state is None else np.array(state, dtype=float)
     out = np.empty((len(x), len(r)))
-    # The recursion is sequential in time, vectorised across operators.
-    for k, xk in enumerate(x):
-        z = np.maximum(xk - r, np.minimum(xk, z))
-        out[k] = z
-    return out, z
+    if not len(x):
+        return out, z
+    z = np.maximum(x[0] - r, np.minimum(x[0], z))     # the step that brings z into [x - r, x]
+    out[0] = z
+    starts = _monotone_run_starts(x)
+    if len(starts) > len(x) // 8 or bool((r < 0.0).any()):
+        for k in range(1, len(x)):                    # sequential in time, across operators
+            z = np.maximum(x[k] - r, np.minimum(x[k], z))
+            out[k] = z
+        return out, z
+    for a, b in zip(starts, np.append(starts[1:], len(x))):
+        seg = x[a:b, None]
+        out[a:b] = np.maximum(seg - r, z) if x[b - 1] >= x[a - 1] else np.minimum(seg, z)
+        z = out[b - 1]
+    return out, z.copy()
+
+
+def _monotone_run_starts(x: ndarray) -> ndarray:
+    """Indices k >= 1 where a run of x that does not change direction starts (the first
+    step's direction, then each reversal; a flat step belongs to the run it is in)."""
+    d = np.sign(np.diff(x))
+    nz = np.flatnonzero(d)
+    if not len(nz):
+        return np.array([1])
+    # the direction each step belongs to: the last non-zero one before it (the first
+    # non-zero for the leading flat steps)
+    idx = np.maximum.accumulate(np.where(d != 0, np.arange(len(d)), 0))
+    idx[:nz[0]] = nz[0]
+    direction = d[idx]
+    return np.concatenate([[1], 1 + np.flatnonzero(direction[1:] != direction[:-1]) + 1])
 
 
 @dataclass
