@@ -30,10 +30,16 @@ def test_raster_covers_its_area_one_trace_and_retrace_per_period() -> None:
     n = r.period_samples(RATE)
     assert n == 400 and len(t['x']) == len(t['y']) == 10 * n
     assert t['x'].min() == pytest.approx(22.5e-6) and t['x'].max() == pytest.approx(52.5e-6)
-    # the slow axis steps into every line, the first one too (from a pitch below)
-    first_linear = int(np.argmax(r.linear_mask(RATE)))
-    assert t['y'][first_linear] == pytest.approx(20e-6) and t['y'][-1] == pytest.approx(40e-6)
-    assert t['y'][0] == pytest.approx(20e-6 - 20e-6 / 9)
+    # the slow axis steps into every line, the first one too (from a pitch below), each
+    # step centred on the turnaround: the table starts half way up the first step and ends
+    # part of the way into a step towards a line past the area
+    mask = r.linear_mask(RATE)
+    first_linear, last_linear = int(np.argmax(mask)), len(mask) - 1 - int(np.argmax(mask[::-1]))
+    pitch = 20e-6 / 9
+    assert t['y'][first_linear] == pytest.approx(20e-6)
+    assert t['y'][last_linear] == pytest.approx(40e-6)
+    assert t['y'][0] == pytest.approx(20e-6 - pitch / 2)
+    assert 40e-6 < t['y'][-1] < 40e-6 + pitch / 2
     # one maximum of the fast axis per line pair, at its middle
     assert [int(np.argmax(t['x'][i * n:(i + 1) * n])) for i in range(10)] == [n // 2] * 10
 
