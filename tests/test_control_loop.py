@@ -47,6 +47,20 @@ def test_a_trajectory_starts_at_the_next_sample_and_its_end_becomes_the_setpoint
     assert loop.setpoint_m == 30e-6 and loop.record.run_id == 0
 
 
+def test_a_setpoint_right_after_a_run_s_last_sample_is_not_overwritten_by_its_end():
+    loop = _loop()
+    loop.step(0, 0.0)
+    loop.start_trajectory(TrajectorySpec('table', samples=(10e-6, 20e-6, 30e-6)))
+    assert [loop.step(k, 0.0).reference_m for k in range(1, 4)] == [10e-6, 20e-6, 30e-6]
+    assert loop.set_setpoint(50e-6) == ''         # before the loop stepped past the run
+    assert [loop.step(k, 0.0).reference_m for k in range(4, 6)] == [50e-6, 50e-6]
+    # during a run a setpoint still gives way to the run's end
+    loop.start_trajectory(TrajectorySpec('table', samples=(10e-6, 20e-6)))
+    loop.step(6, 0.0)
+    loop.set_setpoint(40e-6)
+    assert [loop.step(k, 0.0).reference_m for k in range(7, 9)] == [20e-6, 20e-6]
+
+
 def test_settings_are_taken_whole_at_the_next_sample():
     loop = _loop()
     loop.step(0, 0.0)

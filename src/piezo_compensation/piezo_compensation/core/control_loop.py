@@ -99,6 +99,12 @@ class ControlLoop(LoopFaults):
         if why:
             self.counters.rejected_setpoints += 1
             return why
+        run = self.runs.run
+        if run is not None and self.last_k - run.start_k >= run.n_samples - 1:
+            # its last sample is played: it ends now, not at the next sample, where its end
+            # (the run's last point as the setpoint, ``_end_run``) would overwrite this one
+            # (a scan right after a scan started from the old one's end, not its centre)
+            self._end_run(run)
         self.setpoint_m = position_m
         run = self.run
         if run is not None and run.learner is not None:
