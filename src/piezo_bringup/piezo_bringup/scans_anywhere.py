@@ -105,14 +105,13 @@ def wall_clock_rows(quick: bool, progress: Callable[[str], None]
     """Every scan of the grid on the wall-clock fast loop (``stage_wall_clock``: a
     ``FastLoop`` in a thread against the simulated stage, through a ``DriverCore``) at
     hardware.yaml's rate, identified and designed for that rate, both models; the rows and
-    the loop's timing. Each row also carries ``lockstep_same_rate_erms_pct``: the same scan
-    offline at that rate after the same scans (``wall_clock_over_same_rate``)."""
-    from piezo_compensation.core.control_loop import ControlLoop
-    from piezo_compensation.core.parameters import settings_from_values
-    from piezo_compensation.core.stage_loop import StageLoop
-    from piezo_sim.stage_plant import StageParams
-
-    from .stage_wall_clock import WallClockStage
+    the loop's timing over all of them. Each scan on a fresh stage and loop, as each
+    lockstep row: run one after another on one stage, a scan at the top of the stroke
+    read up to 1.6x worse than from a fresh start after the scans before it, in either
+    mode (the stage's and the model's history), which set beside the fresh lockstep rows
+    made the wall clock look worse than it is. Each row also carries
+    ``lockstep_same_rate_erms_pct``: the same scan offline at that rate, fresh as well
+    (``wall_clock_over_same_rate``)."""
     plant = PlantParams(rate_hz=WALL_CLOCK_RATE_HZ)
     with tempfile.TemporaryDirectory() as folder:
         paper_values, _ = identify_axis(plant, folder, 'best')
@@ -123,27 +122,68 @@ def wall_clock_rows(quick: bool, progress: Callable[[str], None]
     timing: dict[str, Any] = {}
     for model in MODELS:
         values = {**by_model[model], 'lockstep': False}
-        loop = ControlLoop(settings_from_values(values), lockstep=False)
-        params = StageParams(('x',), (plant,), ((0.0,),), ((0.0,),))
-        with WallClockStage(params, StageLoop(('x',), [loop])) as st:
-            done = [_wall_clock_scan(st, values, pp, c, f, model)
-                    for pp, c, f in scan_grid(quick)]
-            timing[model] = st.timing()
-        # each scan once more offline at this rate, in the same order on one stage (the same
-        # history: at the top of the stroke a scan's first sight moved by up to 1.6x with
-        # the scans before it), once the loop's thread is gone (beside it the GIL made it
-        # miss 4x the ticks): what the rate costs apart from the wall clock (the 20 kHz
-        # lockstep rows, each from a fresh stage, differ from these by rate and history)
-        offline = offline_stage(by_model[model], plant)
-        for row in done:
-            same = first_sight(by_model[model], plant, row['pp_um'], row['centre_um'],
-                               row['frequency_hz'], model, offline)
-            if 'first_sight_erms_pct' in same:
-                row['lockstep_same_rate_erms_pct'] = same['first_sight_erms_pct']
-        rows += done
+        totals = _TickTotals()
+        for pp, c, f in scan_grid(quick):
+            row = _fresh_wall_clock_scan(plant, values, pp, c, f, model, totals)
+            if 'first_sight_erms_pct' in row:
+                same = first_sight(by_model[model], plant, pp, c, f, model)
+                if 'first_sight_erms_pct' in same:
+                    row['lockstep_same_rate_erms_pct'] = same['first_sight_erms_pct']
+            rows.append(row)
+        timing[model] = totals.figures()
         progress(f'wall clock, {model}: {len(rows)} rows, '
                  f"{timing[model]['missed_pct']:.2f} % of the ticks missed")
     return rows, timing
+
+
+class _TickTotals:
+    """The wall-clock loop's timing over several stages: counts summed, the worst tick
+    cost and CPU share kept, the mean tick cost weighted by ticks."""
+
+    SUMMED = ('ticks', 'missed', 'run_ticks', 'run_missed', 'overruns', 'exceptions')
+
+    def __init__(self) -> None:
+        self.sums = dict.fromkeys(self.SUMMED, 0)
+        self.worst: dict[str, float] = {}
+        self.cost_s = 0.0
+        self.stages = 0
+
+    def add(self, t: dict[str, Any]) -> None:
+        for k in self.SUMMED:
+            self.sums[k] += t.get(k, 0)
+        for k in ('tick_cost_max_us', 'loop_cpu_max_pct'):
+            if k in t:
+                self.worst[k] = max(self.worst.get(k, 0.0), t[k])
+        self.cost_s += t.get('tick_cost_mean_us', 0.0) * t.get('ticks', 0)
+        self.stages += 1
+
+    def figures(self) -> dict[str, Any]:
+        n = self.sums['ticks']
+        return {**self.sums, **self.worst, 'stages': self.stages,
+                'missed_pct': 100.0 * self.sums['missed'] / max(1, n + self.sums['missed']),
+                'tick_cost_mean_us': self.cost_s / max(1, n)}
+
+
+def _fresh_wall_clock_scan(plant: PlantParams, values: dict[str, Any], pp_um: float,
+                           centre_um: float, f_hz: float, model: str,
+                           totals: _TickTotals) -> dict[str, Any]:
+    """``_wall_clock_scan`` on a new stage and loop, 10 ms at rest first (as
+    ``offline_stage``); its timing into ``totals``."""
+    from piezo_compensation.core.control_loop import ControlLoop
+    from piezo_compensation.core.parameters import settings_from_values
+    from piezo_compensation.core.stage_loop import StageLoop
+    from piezo_sim.stage_plant import StageParams
+
+    from .stage_wall_clock import WallClockStage
+    loop = ControlLoop(settings_from_values(values), lockstep=False)
+    params = StageParams(('x',), (plant,), ((0.0,),), ((0.0,),))
+    # a 20 ms first load window, not the runtime's 300 ms (the loop ticks at rest
+    # meanwhile): 60 stages of 300 ms made this part 18 s longer
+    with WallClockStage(params, StageLoop(('x',), [loop]), calibration_s=0.02) as st:
+        st.run(int(0.01 * plant.rate_hz))
+        row = _wall_clock_scan(st, values, pp_um, centre_um, f_hz, model)
+        totals.add(st.timing())
+    return row
 
 
 def _wall_clock_scan(st: Any, values: dict[str, Any], pp_um: float, centre_um: float, f_hz: float,

@@ -47,7 +47,9 @@ class WallClockStage:
     """``stage`` (a ``StageLoop``) driving a simulated ``params`` stage on the wall clock."""
 
     def __init__(self, params: StageParams, stage: StageLoop, spin_s: float = 10e-6,
-                 priority: int = 0) -> None:
+                 priority: int = 0, calibration_s: float | None = None) -> None:
+        """``calibration_s``: the loop's first load window (None: the runtime's), which
+        the constructor waits for; shorter for a stage started for every scan."""
         if params.axes != stage.axes:
             raise ValueError(f'plant axes {params.axes} != controller axes {stage.axes}')
         self.sim = SimStage(params)
@@ -77,6 +79,8 @@ class WallClockStage:
                              ring=[SampleRing(RING_SIZE) for _ in self.axes], spin_s=spin_s,
                              axes=self.axes)
         self.fast.enforce_fit = priority > 0
+        if calibration_s is not None:
+            self.fast.calibration_s = calibration_s
         self.learning_reports: dict[str, list[Any]] = {a: [] for a in self.axes}
         self.run_ticks = self.run_missed = 0     # over the runs (``run_stage``) only
         try:

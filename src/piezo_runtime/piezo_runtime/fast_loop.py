@@ -43,7 +43,7 @@ from piezo_common.timing import PeriodicSchedule
 from piezo_compensation.core.loop_handle import FaultOwner
 from piezo_stage_driver.driver_core import DriverCore
 
-from .loop_load import LoopLoad, load_figures
+from .loop_load import CALIBRATION_S, LoopLoad, load_figures
 
 # Column -> array typecode. Typed arrays: a slice goes into a message's array field without
 # rclpy checking it element by element (what a list costs, GIL held, per batch).
@@ -234,6 +234,9 @@ class FastLoop:
         # in ``overloaded`` and go on (a SCHED_OTHER loop the kernel never throttles, whose
         # samples do not depend on its timing: the simulated stage of stage_wall_clock)
         self.enforce_fit = True
+        # the first load window, the one that accepts or refuses the rate (a loop that
+        # only reports its fit may take a shorter one: a stage started for every scan)
+        self.calibration_s = CALIBRATION_S
         self.overloaded = ''                 # the last window's overload, or ''
         self.overruns = 0                    # ticks after which min_idle was slept anyway
         # one fault for the stage: every axis' driver core and controller hold one latch
@@ -331,7 +334,7 @@ class FastLoop:
         deadline = self.deadline = first
         hist = lateness_hist
         last_bin = len(hist) - 1 if hist is not None else 0
-        load = self.load = LoopLoad(period, spin, clock)
+        load = self.load = LoopLoad(period, spin, clock, calibration_s=self.calibration_s)
         min_idle = MIN_IDLE_SHARE * period
         self._restart_streams()
         ticks = 0

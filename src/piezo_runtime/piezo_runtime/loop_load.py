@@ -68,12 +68,14 @@ def load_figures(share: float, share_max: float, cost_mean_s: float,
 class LoopLoad:
     __slots__ = ('period_s', 'spin_s', 'cpu_clock', 'share', 'share_max', 'tick_cost_mean_s',
                  'tick_cost_max_s', 'windows', '_t0', '_cpu0', '_ticks0', '_cost0', '_window_s',
-                 'clock')
+                 'clock', 'calibration_s')
 
     def __init__(self, period_s: float, spin_s: float,
                  clock: Callable[[], float] = time.monotonic,
-                 cpu_clock: Callable[[], float] = time.thread_time) -> None:
+                 cpu_clock: Callable[[], float] = time.thread_time,
+                 calibration_s: float = CALIBRATION_S) -> None:
         self.period_s, self.spin_s = period_s, spin_s
+        self.calibration_s = calibration_s           # the first window's length
         self.clock, self.cpu_clock = clock, cpu_clock
         self.share = self.share_max = math.nan       # CPU share of the last window
         self.tick_cost_mean_s = self.tick_cost_max_s = math.nan
@@ -83,7 +85,7 @@ class LoopLoad:
     def start(self, now_s: float, ticks: int, cost_sum_s: float) -> None:
         self._t0, self._cpu0 = now_s, self.cpu_clock()
         self._ticks0, self._cost0 = ticks, cost_sum_s
-        self._window_s = CALIBRATION_S if self.windows == 0 else WINDOW_S
+        self._window_s = self.calibration_s if self.windows == 0 else WINDOW_S
 
     def update(self, now_s: float, ticks: int, cost_sum_s: float, cost_max_s: float) -> bool:
         """The loop's totals so far (ticks, summed tick cost) and the largest tick cost of
