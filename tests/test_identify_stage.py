@@ -57,12 +57,14 @@ def get_params(ctx, names):
 
 def test_without_load_the_node_keeps_its_parameters(stage_graph, rclpy_context, tmp_path):
     before = get_params(rclpy_context, TOUCHED)
-    r = identify(tmp_path, '--namespace', NS, '--hysteresis-model', 'modified_pi', *QUICK)
+    r = identify(tmp_path, '--namespace', NS, '--hysteresis-model', 'modified_pi',
+                 '--compare-methods', *QUICK)
     assert r.returncode == 0, r.stderr
     assert 'parameters are as they were' in r.stderr
     assert get_params(rclpy_context, TOUCHED) == before
     summary = json.loads((tmp_path / 'identification.json').read_text())
     assert summary['hysteresis_model'] == 'modified_pi'
+    assert set(summary['hysteresis']) == {'lsq', 'pso'}      # the comparison asked for
     assert len(read_parameter_file(tmp_path / 'stage.yaml')['hysteresis.weights']) == 10
     assert summary['rate_hz'] == RATE and summary['namespace'] == NS
     assert 'verify' not in summary

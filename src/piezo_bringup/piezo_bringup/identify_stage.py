@@ -83,7 +83,10 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
                          "its input map; the run is ~5 s longer), or the paper's eq. 2 on "
                          "the triangles (default with --method pso, the paper's fit)")
     ap.add_argument('--method', choices=('lsq', 'pso'), default='lsq',
-                    help='hysteresis fit to use (both are computed and printed)')
+                    help='hysteresis fit to use')
+    ap.add_argument('--compare-methods', action='store_true',
+                    help='also fit by the other method and keep both in identification.json '
+                         '(the PSO fit takes ~8 s at 10 kHz, the least-squares one 0.02 s)')
     ap.add_argument('--feedback', choices=('paper', 'best'), default='paper',
                     help="the feedback stage.yaml holds: 'paper' (PI + notch) or 'best' (of "
                          'PI, PI + notch, PI + lead, PI + lead + notch, the largest tracking '
@@ -138,7 +141,8 @@ def identify(c: GraphClient, a: argparse.Namespace, t0: float
              f'{a.rest_s:g} s at 0 V' + (', then minor loops' if loops else '') +
              f' ({len(volts) / rate:.1f} s)')
     hyst_run, hj, hparams = sid.identify_hysteresis(c, volts, a.method, skip_samples=rest,
-                                                    minor_loops=loops)
+                                                    minor_loops=loops,
+                                                    compare=a.compare_methods)
     y = hyst_run['measured_m'][rest:]
     y_lo, y_hi = float(np.min(y)), float(np.max(y))
     f = hj['fits'][a.method]

@@ -118,10 +118,12 @@ def voltage_triangles(rate_hz: float, frequency_hz: float, peaks_v: Sequence[flo
 
 
 def identify_hysteresis(client: Any, volts: np.ndarray, method: str = 'lsq', skip_samples: int = 0,
-                        minor_loops: str | None = None) -> tuple[Any, dict[str, Any], Any]:
+                        minor_loops: str | None = None, compare: bool = True
+                        ) -> tuple[Any, dict[str, Any], Any]:
     """§3.2: an open-loop voltage table, then ``identify_hysteresis`` on its bag (leaving out
     its first ``skip_samples``: a rest at 0 V). ``minor_loops``: the JSON of the minor loops
-    the table ends with (``minor_loop_table``): the generalised model is fitted.
+    the table ends with (``minor_loop_table``): the generalised model is fitted. ``compare``:
+    the tool also fits by the other method (the report's LSQ against PSO; seconds of PSO).
 
     Loads the identified ``hysteresis.*`` into the node (the vibration run needs the
     compensated plant). Returns (run columns, tool JSON, parameter dict).
@@ -132,7 +134,7 @@ def identify_hysteresis(client: Any, volts: np.ndarray, method: str = 'lsq', ski
     loops = [] if minor_loops is None else ['--minor-loops', minor_loops]
     report = client.tool('identify_hysteresis', '--bag', _bag(client, 'hysteresis_identification'),
                          '--out', path, '--method', method, '--skip-samples', str(skip_samples),
-                         *loops)
+                         *loops, *([] if compare else ['--no-comparison']))
     params = read_parameter_file(path)
     client.set_params(params)
     return raw, report, params
