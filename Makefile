@@ -28,14 +28,18 @@ help:
 	@echo 'make soak   - SOAK_S seconds (default 3600) of faults on a running graph'
 	@echo 'make clean  - remove build/, install/, log/, results/ (distclean: also .venv)'
 
-# --no-compile: byte-compiling every installed module took 18 of the install's 48 s; Python
-# compiles the few a run imports on first import instead
+# Byte-compiled here, on both cores (pip's own compile is one process, 18 of the install's
+# 48 s), and never left to the first import: where PYTHONDONTWRITEBYTECODE is set (as on the
+# development VM) nothing is cached then, and every process compiled what it imported at
+# every start, 2-4 s for one that imports python-control. compileall's exit status is not
+# checked: a package may ship a template that is not Python (pip ignores those as well).
 $(STAMP): requirements.txt constraints.txt tools/check_platform.sh
 	@tools/check_platform.sh $(PYTHON)
 	@test -x $(VPY) || $(PYTHON) -m venv $(VENV)
 	@echo '[setup] installing pinned dependencies into $(VENV) (about a minute)'
 	@$(VPY) -m pip install --quiet --disable-pip-version-check --no-compile \
 		-r requirements.txt -c constraints.txt 2>&1 | { grep -v 'is ignored: it is neither' || true; }
+	@$(VPY) -m compileall -qq -j 0 $(VENV)/lib || true
 	@touch $@
 
 venv: $(STAMP)
@@ -47,6 +51,7 @@ $(BUILD_STAMP): $(STAMP) $(PKG_SOURCES)
 		summary+ --cmake-args -DPython3_EXECUTABLE="$(CURDIR)/$(VPY)" -DBUILD_TESTING=OFF \
 		> log/colcon-build.txt 2>&1 || { mkdir -p log; tail -40 log/colcon-build.txt; exit 1; }
 	@tail -3 log/colcon-build.txt
+	@$(VPY) -m compileall -qq -j 0 install || true
 	@touch $@
 
 build: log $(BUILD_STAMP)
