@@ -253,7 +253,7 @@ class GraphClient:
     def tool(self, exe: str, *args: str) -> Any:
         """Run one of piezo_compensation's tools on the command line a user would give it
         (its ``main(argv)``, what ``python -m piezo_compensation.tools.<exe>`` runs) and
-        parse its --json. In this process, not a child: a child paid ~4 s importing
+        parse its --json. In this process, not a child: a child paid 2-4 s importing
         python-control (and matplotlib with it) on every call, six calls of an
         identification; the tools keep no state between calls and read and write files."""
         module = importlib.import_module(f'piezo_compensation.tools.{exe}')

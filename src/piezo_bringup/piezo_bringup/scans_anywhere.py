@@ -65,11 +65,10 @@ def scan_grid(quick: bool = False) -> Iterator[tuple[float, float, float]]:
 
 
 def first_sight(values: dict[str, Any], plant: PlantParams, pp_um: float, centre_um: float,
-                f_hz: float, model: str = NEW_MODEL, st: Any = None) -> dict[str, Any]:
-    """One scan at first sight: its row of the table (or why it was skipped). On a fresh
-    offline stage, or on ``st`` (``offline_stage``), continuing the history its earlier
-    scans left in the stage and in the model."""
-    st = offline_stage(values, plant) if st is None else st
+                f_hz: float, model: str = NEW_MODEL) -> dict[str, Any]:
+    """One scan at first sight, on a fresh offline stage: its row of the table (or why it
+    was skipped)."""
+    st = offline_stage(values, plant)
     amp, centre = 0.5 * pp_um * 1e-6, centre_um * 1e-6
     row = {'pp_um': pp_um, 'centre_um': centre_um, 'frequency_hz': f_hz, 'model': model,
            'mode': MODE}

@@ -297,7 +297,7 @@ def _tracking_bandwidths(base: ndarray, integral: ndarray, f: ndarray, kp_grid: 
     until one meets them: the same pick as checking every pair (ties keep the grid order),
     ~10x faster. L = kp base + ki base I is split into real and imaginary parts once and
     every condition compares squared magnitudes (|S| > s: |1 + L|^2 < 1/s^2; |T| <= t:
-    |L|^2 <= t^2 |1 + L|^2): no complex division or square root per (kp, ki, f), a third
+    |L|^2 <= t^2 |1 + L|^2): no complex division or square root per (kp, ki, f), a sixth
     of the time of the complex form on the design's 81 x 1500 rows."""
     tbw = {}
     # |S| > -3 dB: |1 + L|^2 < 10^(3/10); |T| peak and the edge as squares as well
