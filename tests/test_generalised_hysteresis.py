@@ -86,6 +86,62 @@ def test_least_squares_recovers_a_generalised_model():
     np.testing.assert_allclose(fit.params.weights, true.weights, atol=1e-6)
 
 
+def _loops_record():
+    """A record of a generalised model: a triangle then small sines at three offsets,
+    and the second period of each sine as a minor loop (its span in volts)."""
+    from piezo_compensation.core.identification import MinorLoop
+    true = dataclasses.replace(_params((-0.3, 0.15)), position_scale_m=55e-6)
+    ph = np.linspace(0.0, 1.0, 1000, endpoint=False)
+    major = 69e-6 * np.where(ph < 0.5, 2 * ph, 2 - 2 * ph)
+    parts, loops, k = [major], [], len(major)
+    for c in (12e-6, 35e-6, 58e-6):
+        parts.append(c + 3e-6 * np.sin(np.linspace(0.0, 4 * np.pi, 400, endpoint=False)))
+        loops.append(MinorLoop(k + 200, 200, 1.0))
+        k += 400
+    y = np.concatenate(parts)
+    v, _ = ModifiedPrandtlIshlinskii(true).evaluate(y)
+    return true, y, v, len(major), [
+        dataclasses.replace(lp, span_v=float(np.ptp(v[lp.start:lp.start + lp.n])))
+        for lp in loops]
+
+
+def test_a_fit_with_the_loops_shapes_recovers_its_own_model_and_holds_them_better():
+    """Weighed minor-loop shapes (``shape_loops``): on a record the model can make, the
+    fit is still exact; with a model that cannot (eq. 2, no map, on the same record) the
+    loops it is weighed on are predicted better than by the major loop's fit alone, and
+    the major loop less well (what the weight trades)."""
+    true, y, v, n_major, loops = _loops_record()
+    exact = fit_inverse(y, v, 'lsq', 10, position_scale_m=true.position_scale_m,
+                        input_map_c=true.input_map, fit_samples=n_major, shape_loops=loops)
+    np.testing.assert_allclose(exact.params.weights, true.weights, atol=1e-6)
+    plain = fit_inverse(y, v, 'lsq', 10, fit_samples=n_major)
+    shaped = fit_inverse(y, v, 'lsq', 10, fit_samples=n_major, shape_loops=loops)
+    assert (minor_loop_error_pct(shaped.predicted_v, v, loops)
+            < 0.8 * minor_loop_error_pct(plain.predicted_v, v, loops))
+    assert shaped.sigma_h_pct > plain.sigma_h_pct
+    with pytest.raises(ValueError, match='lsq'):
+        fit_inverse(y, v, 'pso', 10, fit_samples=n_major, shape_loops=loops)
+
+
+def test_the_map_search_refuses_a_fit_that_folds_inside_its_record():
+    """A map whose fit folds over short of ``FOLD_MARGIN`` times the record's top is not
+    a candidate, however well it holds the loops; the map chosen never folds there."""
+    from piezo_compensation.core import identification as ident
+    true, y, v, n_major, loops = _loops_record()
+    search = ident._MapSearch(y, v, n_major, loops, list(true.thresholds), 0.5)
+    assert search.error(true.input_map) < 1.0       # a candidate (scaled to the record's top)
+    strict = ident.FOLD_MARGIN
+    try:
+        ident.FOLD_MARGIN = 10.0          # a fold limit no fit reaches: every map refused
+        refused = ident._MapSearch(y, v, n_major, loops, list(true.thresholds), 0.5)
+        assert refused.error(true.input_map) == float('inf')
+    finally:
+        ident.FOLD_MARGIN = strict
+    chosen = ident.choose_input_map(y, v, n_major, loops, list(true.thresholds))
+    assert (monotonic_input_limit_m(chosen.fit.params)
+            >= ident.FOLD_MARGIN * chosen.fit.params.position_scale_m)
+
+
 def test_the_parameter_round_trips_and_defaults_to_eq_2():
     v = default_values()
     assert v['hysteresis.input_map'] == [0.0, 0.0]

@@ -65,7 +65,7 @@ def default_order(rate_hz: float) -> int:
 # loop of +-12 V around 140 V once reached the amplifier's 150 V, where a y axis pushed up
 # by x's coupling pinned its ADC at the rail)
 MINOR_LOOP_HZ = 10.0
-MINOR_SELECT_V = ((25.0, 60.0, 95.0, 130.0), (3.0, 8.0))
+MINOR_SELECT_V = ((10.0, 25.0, 40.0, 60.0, 80.0, 95.0, 115.0, 130.0), (3.0, 8.0))
 MINOR_VALIDATE_V = ((15.0, 45.0, 75.0, 110.0, 136.0), (5.0, 12.0))
 
 

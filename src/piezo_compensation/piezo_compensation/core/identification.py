@@ -19,7 +19,6 @@ Nelder-Mead from its best) by how each fit holds the selection loops, and
 (docs/design.md §12).
 """
 
-import dataclasses
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -35,6 +34,7 @@ from .hysteresis import (
     default_thresholds,
     dense_thresholds,
     input_map,
+    monotonic_input_limit_m,
     play_operators_batch,
 )
 
@@ -45,6 +45,16 @@ INPUT_MAP_GRID = tuple((c2, c3) for c2 in (-0.6, -0.4, -0.2, 0.0)
 MAP_REFINE_EVALUATIONS = 30      # Nelder-Mead fits after the grid (each ~0.2 s at 20 kHz)
 MAP_REFINE_STEP = 0.01           # and the map's resolution it stops at
 GENERALISED_OPERATORS = 16       # the generalised model's operators (dense_thresholds)
+# Weight of the minor loops' shapes against the major loop in the generalised fit
+# (``fit_inverse``'s ``shape_loops``): 0.25 / 0.35 / 0.5 / 1 gave held-out minor loops of
+# 0.67 / 0.62 / 0.59 / 0.63 % on the simulated stage, 0.5 the best on the stages of other
+# hysteresis too (docs/design.md §12)
+SHAPE_WEIGHT = 0.5
+# A map whose fit folds over (``monotonic_input_limit_m``) below this times the record's
+# top is refused: the chain clamps its input short of the fold, so a scan at the top of
+# the stroke would be cut (a fit folding at 0.96 of its record read 35 % on a 5 um scan
+# at 67.5 um). Creep at the triangles' top reversal pulls the fits towards it.
+FOLD_MARGIN = 1.1
 
 
 @dataclass
@@ -121,7 +131,9 @@ def fit_inverse(y_m: ndarray, v_v: ndarray, method: str = 'lsq', n_operators: in
                 seed: int = 0, coeff_limit: float = 1.0,
                 pso_options: Mapping[str, Any] | None = None,
                 input_map_c: tuple[Any, ...] = (0.0, 0.0), fit_samples: int | None = None,
-                thresholds: Sequence[float] | None = None) -> InverseFit:
+                thresholds: Sequence[float] | None = None,
+                shape_loops: Sequence['MinorLoop'] = (),
+                shape_weight: float = SHAPE_WEIGHT) -> InverseFit:
     """Fit eq. 2 (with ``input_map_c``, the generalised model of that map) to a record of
     displacement y [m] and applied voltage v [V]; ``fit_samples`` given, to its first
     samples only, the rest predicted (``predicted_v`` covers the whole record, the fit's
@@ -131,6 +143,9 @@ def fit_inverse(y_m: ndarray, v_v: ndarray, method: str = 'lsq', n_operators: in
     ``position_scale_m`` defaults to max(y) (eq. 3: ||y_h||_inf normalised to 1).
     Bounds (both methods): |p1| <= coeff_limit, 0 <= p2 <= 2 coeff_limit,
     -coeff_limit <= b_i <= 0; with voltage_scale_v the stroke voltage these hold wide margins.
+    ``shape_loops`` (lsq only): minor loops of the record (anywhere in it) whose shape, each
+    loop's mean left out and scaled by its span, the fit weighs beside the first samples
+    (``_shape_rows``).
     """
     thr = default_thresholds(n_operators) if thresholds is None else [float(r) for r in thresholds]
     n_operators = len(thr)
@@ -144,8 +159,12 @@ def fit_inverse(y_m: ndarray, v_v: ndarray, method: str = 'lsq', n_operators: in
     free = lo < hi                                   # b_0 is fixed at 0
     theta = np.zeros(len(lo))
     if method == 'lsq':
-        theta[free] = lsq_linear(phi[:, free], target, bounds=(lo[free], hi[free]),
+        a, b = _shape_rows(phi, target, phi_all, v / voltage_scale_v, shape_loops,
+                           shape_weight, voltage_scale_v)
+        theta[free] = lsq_linear(a[:, free], b, bounds=(lo[free], hi[free]),
                                  method='bvls').x
+    elif shape_loops:
+        raise ValueError('shape_loops need the lsq method')
     elif method == 'pso':
         theta[free] = _pso_fit(phi, target, lo, hi, free, seed, pso_options)
     else:
@@ -156,6 +175,30 @@ def fit_inverse(y_m: ndarray, v_v: ndarray, method: str = 'lsq', n_operators: in
     if n_fit < len(y):
         fit.predicted_v = voltage_scale_v * (phi_all @ theta)
     return fit
+
+
+def _shape_rows(phi: ndarray, target: ndarray, phi_all: ndarray, target_all: ndarray,
+                loops: Sequence['MinorLoop'], weight: float, v_scale: float
+                ) -> tuple[ndarray, ndarray]:
+    """The least-squares system of ``fit_inverse``: the first samples (``phi``,
+    ``target``) as they are, then each of ``loops`` with its mean left out, scaled by its
+    span and by ``weight`` times the root of the first samples' count over the loops'
+    (so that ``weight`` = 1 gives the loops together the first samples' say).
+
+    Why: minor loops are a few percent of a record's samples and tenths of its span, so
+    a plain fit is the major loop's, and its slopes inside small loops are what is left;
+    weighed by their span the loops pull the fit towards what ``minor_loop_error_pct``
+    judges and a scan's first sight needs (docs/design.md §12)."""
+    if not loops:
+        return phi, target
+    span = float(np.ptp(target)) or 1.0
+    rows, rhs = [phi / span], [target / span]
+    for lp in loops:
+        s = slice(lp.start, lp.start + lp.n)
+        w = weight * np.sqrt(len(phi) / (len(loops) * lp.n)) * v_scale / lp.span_v
+        rows.append((phi_all[s] - phi_all[s].mean(axis=0)) * w)
+        rhs.append((target_all[s] - target_all[s].mean()) * w)
+    return np.vstack(rows), np.concatenate(rhs)
 
 
 @dataclass(frozen=True)
@@ -196,8 +239,9 @@ class _MapSearch:
     """Each map's fit and its minor-loop error, once per map (Nelder-Mead revisits)."""
 
     def __init__(self, y: ndarray, v: ndarray, n_fit: int, loops: list[MinorLoop],
-                 thresholds: list[float]) -> None:
+                 thresholds: list[float], shape_weight: float) -> None:
         self.y, self.v, self.n_fit, self.loops, self.thresholds = y, v, n_fit, loops, thresholds
+        self.shape_weight = shape_weight
         self.tried: dict[tuple[float, ...], float] = {}
         self.fits: dict[tuple[float, ...], InverseFit] = {}
 
@@ -209,7 +253,11 @@ class _MapSearch:
             except ValueError:
                 return float('inf')       # a map that does not increase over the stroke
             fit = fit_inverse(self.y, self.v, 'lsq', input_map_c=key, fit_samples=self.n_fit,
-                              thresholds=self.thresholds)
+                              thresholds=self.thresholds,
+                              shape_loops=self.loops if self.shape_weight else (),
+                              shape_weight=self.shape_weight)
+            if monotonic_input_limit_m(fit.params) < FOLD_MARGIN * fit.params.position_scale_m:
+                return float('inf')       # folds over inside the stroke it was fitted to
             self.tried[key] = minor_loop_error_pct(fit.predicted_v, self.v, self.loops)
             self.fits[key] = fit
         return self.tried[key]
@@ -221,13 +269,15 @@ class _MapSearch:
 def choose_input_map(y_m: ndarray, v_v: ndarray, n_fit: int, loops: list[MinorLoop],
                      thresholds: Sequence[float] | None = None,
                      grid: tuple[Any, ...] = INPUT_MAP_GRID,
-                     refine_evaluations: int = MAP_REFINE_EVALUATIONS) -> MapChoice:
-    """The generalised model, fitted to the record's first ``n_fit`` samples, whose map
-    holds the minor ``loops`` best (``minor_loop_error_pct``, the whole record evaluated in
-    order so that each loop meets the operator state the record left): every map of
-    ``grid``, then Nelder-Mead from the best of them. ``thresholds``: the operators'
-    (default ``dense_thresholds``). The paper's model, map (0, 0), is on the grid: it is
-    kept when no map does better.
+                     refine_evaluations: int = MAP_REFINE_EVALUATIONS,
+                     shape_weight: float = SHAPE_WEIGHT) -> MapChoice:
+    """The generalised model, fitted to the record's first ``n_fit`` samples and the
+    shapes of the minor ``loops`` (weighed by ``shape_weight``, 0: the first samples alone;
+    ``fit_inverse``'s ``shape_loops``), whose map holds those loops best
+    (``minor_loop_error_pct``, the whole record evaluated in order so that each loop meets
+    the operator state the record left): every map of ``grid``, then Nelder-Mead from the
+    best of them. ``thresholds``: the operators' (default ``dense_thresholds``). The
+    paper's model, map (0, 0), is on the grid: it is kept when no map does better.
 
     Why a search and not one fit: with the map free the model is no longer linear in its
     coefficients; for a fixed map it is, so the map (two numbers) is searched and every
@@ -235,7 +285,8 @@ def choose_input_map(y_m: ndarray, v_v: ndarray, n_fit: int, loops: list[MinorLo
     the residual is dominated by the major loop, which ranks maps differently from the
     small loops a scan runs on (docs/design.md §12)."""
     thr = dense_thresholds(GENERALISED_OPERATORS) if thresholds is None else list(thresholds)
-    search = _MapSearch(np.asarray(y_m, float), np.asarray(v_v, float), n_fit, loops, thr)
+    search = _MapSearch(np.asarray(y_m, float), np.asarray(v_v, float), n_fit, loops, thr,
+                        shape_weight)
     for c in grid:
         search.error(c)
     if not search.tried:
@@ -268,11 +319,12 @@ def fit_generalised(y_m: ndarray, v_v: ndarray, n_major: int, select: list[Minor
                     n_operators: int = GENERALISED_OPERATORS) -> GeneralisedFit:
     """The generalised model from one open-loop record: its first ``n_major`` samples the
     major loop (the triangles), then minor loops up to ``validate_from``; the model (on
-    ``dense_thresholds(n_operators)``) is fitted to all of that and its map chosen by the
-    ``select`` loops (``choose_input_map``); ``validate`` (from ``validate_from`` on, seen by
-    no fit and no choice) say how well it and eq. 2 (10 operators on the triangles, the
-    paper's fit) predict loops they were not fitted to. Loop indices are into the record
-    (y_m, v_v paired: v_k with the displacement it caused)."""
+    ``dense_thresholds(n_operators)``) is fitted to the major loop and the shapes of the
+    ``select`` loops, and its map chosen by those loops (``choose_input_map``); ``validate``
+    (from ``validate_from`` on, seen by no fit and no choice) say how well it and eq. 2
+    (10 operators on the triangles, the paper's fit) predict loops they were not fitted
+    to. Loop indices are into the record (y_m, v_v paired: v_k with the displacement it
+    caused)."""
     y, v = np.asarray(y_m, float), np.asarray(v_v, float)
     if not n_major < validate_from <= len(y) or any(
             lp.start < n_major or lp.start + lp.n > validate_from for lp in select) or any(
@@ -281,14 +333,11 @@ def fit_generalised(y_m: ndarray, v_v: ndarray, n_major: int, select: list[Minor
                          f'(major loop 0..{n_major}, selection ..{validate_from}, validation '
                          'after)')
     thr = dense_thresholds(n_operators)
-    chosen = choose_input_map(y[:validate_from], v[:validate_from], validate_from, select, thr)
+    chosen = choose_input_map(y[:validate_from], v[:validate_from], n_major, select, thr)
     # both once more over the whole record, in order, for the held-out loops
     new = fit_inverse(y, v, 'lsq', input_map_c=chosen.fit.params.input_map,
-                      fit_samples=validate_from, thresholds=thr)
+                      fit_samples=n_major, thresholds=thr, shape_loops=select)
     paper = fit_inverse(y, v, 'lsq', 10, fit_samples=n_major)
-    vm = v[:n_major]
-    new = dataclasses.replace(new, sigma_h_pct=metrics.sigma_h_pct(vm, new.predicted_v[:n_major]),
-                              e_maxh_pct=metrics.e_maxh_pct(vm, new.predicted_v[:n_major]))
     return GeneralisedFit(new, paper, chosen.minor_loop_error_pct, {
         'generalised': minor_loop_error_pct(new.predicted_v, v, validate),
         'modified_pi': minor_loop_error_pct(paper.predicted_v, v, validate)})
