@@ -247,3 +247,20 @@ def test_the_minor_loops_stay_below_the_triangles_peak(tmp_path):
         loops = sid.minor_loop_table(5000.0, major, vmax / sid.HYSTERESIS_PEAKS_V[0],
                                      str(tmp_path / 'loops.json'))
         assert loops.max() <= vmax + 1e-9 and loops.min() >= 0.0
+
+
+def test_the_smoothed_displacement_takes_the_noise_and_keeps_the_loops():
+    """Minor loops at 10 Hz sampled at 20 kHz (2000 samples a period) with 3 nm of noise:
+    smoothed, the record is within half the noise of the noise-free one, and its
+    monotone runs are the loops' reversals, not the noise's."""
+    from piezo_compensation.core.hysteresis import _monotone_run_starts
+    from piezo_compensation.core.identification import smoothed_displacement
+    t = np.arange(20000) / 20000.0
+    clean = 30e-6 + 3e-6 * np.abs(((t * 20.0) % 2.0) - 1.0)       # triangles, 1 s
+    noisy = clean + 3e-9 * np.random.default_rng(0).standard_normal(len(t))
+    smooth = smoothed_displacement(noisy, 2000)
+    assert np.std(smooth - clean) < 1.5e-9          # measured 1.0 nm
+    assert len(_monotone_run_starts(noisy)) > 2000
+    assert len(_monotone_run_starts(smooth)) < 200
+    short = np.arange(4.0)
+    np.testing.assert_array_equal(smoothed_displacement(short, 2000), short)

@@ -1,6 +1,7 @@
 """Direct-inverse identification (LSQ and PSO) recovers a known model from noisy data."""
 
 import numpy as np
+import pytest
 
 from piezo_compensation.core import metrics
 from piezo_compensation.core.hysteresis import HysteresisParams, ModifiedPrandtlIshlinskii
@@ -43,3 +44,13 @@ def test_identified_weights_respect_the_clockwise_inverse_bounds():
     fit = fit_inverse(y, v, 'lsq', position_scale_m=60e-6)
     assert fit.params.weights[0] == 0.0
     assert all(b <= 0.0 for b in fit.params.weights[1:])
+
+
+def test_a_record_that_does_not_move_gets_a_clear_error():
+    """A loop that faulted holds its safe voltage and reads one ADC code: the fit says so
+    instead of failing inside lstsq on 0 / 0."""
+    flat = np.zeros(500)
+    with pytest.raises(ValueError, match='does not move'):
+        fit_inverse(flat, flat, 'lsq', 10)
+    with pytest.raises(ValueError, match='does not move'):
+        fit_inverse(np.linspace(0.0, 50e-6, 500), np.full(500, 20.0), 'lsq', 10)

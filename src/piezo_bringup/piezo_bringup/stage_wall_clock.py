@@ -132,14 +132,23 @@ class WallClockStage:
         return self._records(run.start_k, run.n_samples)
 
     def _wait(self, condition: Callable[[], bool], timeout_s: float) -> None:
+        """Until ``condition``; WallClockError if the loop stops, or makes no tick for
+        ``timeout_s``. Why a stall and not a total time: on a loaded machine the loop skips
+        grid points it missed, so a run of n samples may take well over n / rate (a run
+        beside the graph and the scans' own loop once took more than n / rate + 5 s while
+        the loop kept ticking)."""
+        k = self.fast.k
         deadline = time.monotonic() + timeout_s
         while not condition():
             if not self.thread.alive:
                 raise WallClockError('the stage loop stopped: ' + (
                     self.fast.refusal or self.fast.overloaded or 'see its fault'))
-            if time.monotonic() > deadline:
-                raise WallClockError(f'the stage loop did not reach sample in {timeout_s:.1f} s'
-                                     f' (at {self.fast.k})')
+            now = time.monotonic()
+            if self.fast.k != k:
+                k, deadline = self.fast.k, now + timeout_s
+            elif now > deadline:
+                raise WallClockError(f'the stage loop made no tick for {timeout_s:.1f} s'
+                                     f' (at sample {k})')
             time.sleep(0.01)
 
     def _records(self, first: int, n: int) -> dict[str, OfflineRecord]:

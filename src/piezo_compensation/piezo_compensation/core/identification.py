@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 from numpy import ndarray
 from scipy.optimize import lsq_linear, minimize
+from scipy.signal import savgol_filter
 
 from . import metrics, pso
 from .hysteresis import (
@@ -101,10 +102,22 @@ def _result(theta: ndarray, thresholds: list[float], pos_scale: float, v_scale: 
                       metrics.e_maxh_pct(v, v_pred), fit_s, v_pred)
 
 
-def _pso_fit(phi: ndarray, target: ndarray, lo: ndarray, hi: ndarray, free: ndarray,
+def _lsq(phi: ndarray, target: ndarray, lo: ndarray, hi: ndarray) -> ndarray:
+    """theta by bounded least squares (the coefficients whose bounds are equal, b_0,
+    fixed there)."""
+    free = lo < hi
+    theta = np.where(free, 0.0, lo)
+    theta[free] = lsq_linear(phi[:, free], target, bounds=(lo[free], hi[free]),
+                             method='bvls').x
+    return theta
+
+
+def _pso_fit(phi: ndarray, target: ndarray, lo: ndarray, hi: ndarray,
              seed: int, pso_options: Mapping[str, Any] | None) -> ndarray:
-    """The free coefficients by PSO (the paper's method): least squares of phi theta -
-    target within the bounds."""
+    """theta by PSO (the paper's method): least squares of phi theta - target within the
+    bounds, the fixed coefficients (b_0) at their bound."""
+    free = lo < hi
+
     def cost(particles: ndarray) -> ndarray:
         full = np.zeros((particles.shape[0], len(lo)))
         full[:, free] = particles
@@ -113,7 +126,9 @@ def _pso_fit(phi: ndarray, target: ndarray, lo: ndarray, hi: ndarray, free: ndar
 
     opts = dict(n_particles=80, iterations=2000, patience=300, seed=seed)
     opts.update(pso_options or {})
-    return pso.minimise(cost, lo[free], hi[free], **opts).x
+    theta = np.where(free, 0.0, lo)
+    theta[free] = pso.minimise(cost, lo[free], hi[free], **opts).x
+    return theta
 
 
 def _record(y_m: ndarray, v_v: ndarray, n_operators: int) -> tuple[ndarray, ndarray]:
@@ -123,6 +138,11 @@ def _record(y_m: ndarray, v_v: ndarray, n_operators: int) -> tuple[ndarray, ndar
         raise ValueError('y and v must be 1-D arrays of equal length > n_operators + 2')
     if not (np.all(np.isfinite(y)) and np.all(np.isfinite(v))):
         raise ValueError('identification data contain NaN or inf')
+    if np.ptp(y) == 0.0 or np.ptp(v) == 0.0:
+        # else lstsq fails on 0 / 0 with "SVD did not converge" (a loop that faulted and
+        # held its safe voltage gives such a record: a noise-free simulated sensor once)
+        raise ValueError(f'identification record does not move (y spans {np.ptp(y):g} m, '
+                         f'v {np.ptp(v):g} V): did the stage fault, or its amplifier stay off?')
     return y, v
 
 
@@ -135,18 +155,12 @@ def fit_inverse(y_m: ndarray, v_v: ndarray, method: str = 'lsq', n_operators: in
                 shape_loops: Sequence['MinorLoop'] = (),
                 shape_weight: float = SHAPE_WEIGHT) -> InverseFit:
     """Fit eq. 2 (with ``input_map_c``, the generalised model of that map) to a record of
-    displacement y [m] and applied voltage v [V]; ``fit_samples`` given, to its first
-    samples only, the rest predicted (``predicted_v`` covers the whole record, the fit's
-    figures its first part: one pass of the operators serves both).
-
-    ``thresholds`` default to eq. 3's for ``n_operators`` (given, they set the operators).
-    ``position_scale_m`` defaults to max(y) (eq. 3: ||y_h||_inf normalised to 1).
-    Bounds (both methods): |p1| <= coeff_limit, 0 <= p2 <= 2 coeff_limit,
-    -coeff_limit <= b_i <= 0; with voltage_scale_v the stroke voltage these hold wide margins.
-    ``shape_loops`` (lsq only): minor loops of the record (anywhere in it) whose shape, each
-    loop's mean left out and scaled by its span, the fit weighs beside the first samples
-    (``_shape_rows``).
-    """
+    displacement y [m] and applied voltage v [V]: to its first ``fit_samples`` (default
+    all; ``predicted_v`` covers the whole record, the figures the fitted part) and, lsq
+    only, the shapes of the minor ``shape_loops`` anywhere in it (``_shape_rows``).
+    ``thresholds`` default to eq. 3's for ``n_operators``; ``position_scale_m`` to max(y)
+    (eq. 3: ||y_h||_inf = 1). Bounds: |p1| <= coeff_limit, 0 <= p2 <= 2 coeff_limit,
+    -coeff_limit <= b_i <= 0 (wide margins with voltage_scale_v the stroke voltage)."""
     thr = default_thresholds(n_operators) if thresholds is None else [float(r) for r in thresholds]
     n_operators = len(thr)
     y, v = _record(y_m, v_v, n_operators)
@@ -156,17 +170,14 @@ def fit_inverse(y_m: ndarray, v_v: ndarray, method: str = 'lsq', n_operators: in
     phi_all = regressors(y, thr, pos_scale, input_map_c)
     phi, target = phi_all[:n_fit], v[:n_fit] / voltage_scale_v
     lo, hi = _bounds(n_operators, thr, coeff_limit)
-    free = lo < hi                                   # b_0 is fixed at 0
-    theta = np.zeros(len(lo))
     if method == 'lsq':
         a, b = _shape_rows(phi, target, phi_all, v / voltage_scale_v, shape_loops,
                            shape_weight, voltage_scale_v)
-        theta[free] = lsq_linear(a[:, free], b, bounds=(lo[free], hi[free]),
-                                 method='bvls').x
+        theta = _lsq(a, b, lo, hi)
     elif shape_loops:
         raise ValueError('shape_loops need the lsq method')
     elif method == 'pso':
-        theta[free] = _pso_fit(phi, target, lo, hi, free, seed, pso_options)
+        theta = _pso_fit(phi, target, lo, hi, seed, pso_options)
     else:
         raise ValueError(f"unknown method '{method}' (lsq or pso)")
     fit_s = time.perf_counter() - t0
@@ -301,6 +312,22 @@ def choose_input_map(y_m: ndarray, v_v: ndarray, n_fit: int, loops: list[MinorLo
     return MapChoice(search.fits[best], search.tried[best], search.tried)
 
 
+def smoothed_displacement(y_m: ndarray, loop_samples: int) -> ndarray:
+    """The measured displacement with its sensor noise smoothed out: a quadratic
+    Savitzky-Golay filter (zero phase) over 1 % of a minor loop's period, at least 5 samples.
+
+    Why: the noise reverses the measured displacement every few samples (30 000 runs in a
+    146 000-sample record at 20 kHz), so the play operators take the sample loop, 0.23 s a
+    map the search tries; smoothed, 113 runs and the monotone-run path: the search 10.4 ->
+    2.0 s, the same map, the held-out loops 0.657 -> 0.660 %. The filter takes out 3.0 nm
+    rms on the simulated stage's 3 nm noise, so it removes the noise and not the loops.
+    The chain inverts the setpoint, which has no noise, so fitting on a noise-free input
+    is also closer to its use."""
+    window = max(5, 2 * (int(loop_samples) // 200) + 1)
+    y = np.asarray(y_m, float)
+    return y if len(y) <= window else np.asarray(savgol_filter(y, window, 2))
+
+
 @dataclass
 class GeneralisedFit:
     """``fit_generalised``'s result: the chosen model fitted to the major loop and the
@@ -333,11 +360,12 @@ def fit_generalised(y_m: ndarray, v_v: ndarray, n_major: int, select: list[Minor
                          f'(major loop 0..{n_major}, selection ..{validate_from}, validation '
                          'after)')
     thr = dense_thresholds(n_operators)
-    chosen = choose_input_map(y[:validate_from], v[:validate_from], n_major, select, thr)
+    ys = smoothed_displacement(y, min(lp.n for lp in (*select, *validate)))
+    chosen = choose_input_map(ys[:validate_from], v[:validate_from], n_major, select, thr)
     # both once more over the whole record, in order, for the held-out loops
-    new = fit_inverse(y, v, 'lsq', input_map_c=chosen.fit.params.input_map,
+    new = fit_inverse(ys, v, 'lsq', input_map_c=chosen.fit.params.input_map,
                       fit_samples=n_major, thresholds=thr, shape_loops=select)
-    paper = fit_inverse(y, v, 'lsq', 10, fit_samples=n_major)
+    paper = fit_inverse(y, v, 'lsq', 10, fit_samples=n_major)      # as the paper fits it
     return GeneralisedFit(new, paper, chosen.minor_loop_error_pct, {
         'generalised': minor_loop_error_pct(new.predicted_v, v, validate),
         'modified_pi': minor_loop_error_pct(paper.predicted_v, v, validate)})
