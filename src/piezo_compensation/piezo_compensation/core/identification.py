@@ -19,6 +19,7 @@ Nelder-Mead from its best) by how each fit holds the selection loops, and
 (docs/design.md §12).
 """
 
+import dataclasses
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -32,6 +33,7 @@ from scipy.signal import savgol_filter
 from . import metrics, pso
 from .hysteresis import (
     HysteresisParams,
+    ModifiedPrandtlIshlinskii,
     default_thresholds,
     dense_thresholds,
     input_map,
@@ -102,20 +104,25 @@ def _result(theta: ndarray, thresholds: list[float], pos_scale: float, v_scale: 
                       metrics.e_maxh_pct(v, v_pred), fit_s, v_pred)
 
 
-def _lsq(phi: ndarray, target: ndarray, lo: ndarray, hi: ndarray) -> ndarray:
-    """theta by bounded least squares (the coefficients whose bounds are equal, b_0,
-    fixed there)."""
-    free = lo < hi
-    theta = np.where(free, 0.0, lo)
-    theta[free] = lsq_linear(phi[:, free], target, bounds=(lo[free], hi[free]),
-                             method='bvls').x
+def _with_fixed(lo: ndarray, hi: ndarray, free_values: ndarray) -> ndarray:
+    """The whole theta: ``free_values`` where lo < hi, the bound where they are equal
+    (b_0, collinear with p2, fixed at 0)."""
+    theta = np.where(lo < hi, 0.0, lo)
+    theta[lo < hi] = free_values
     return theta
+
+
+def _lsq(phi: ndarray, target: ndarray, lo: ndarray, hi: ndarray) -> ndarray:
+    """theta by bounded least squares."""
+    free = lo < hi
+    return _with_fixed(lo, hi, lsq_linear(phi[:, free], target,
+                                          bounds=(lo[free], hi[free]), method='bvls').x)
 
 
 def _pso_fit(phi: ndarray, target: ndarray, lo: ndarray, hi: ndarray,
              seed: int, pso_options: Mapping[str, Any] | None) -> ndarray:
     """theta by PSO (the paper's method): least squares of phi theta - target within the
-    bounds, the fixed coefficients (b_0) at their bound."""
+    bounds."""
     free = lo < hi
 
     def cost(particles: ndarray) -> ndarray:
@@ -126,9 +133,7 @@ def _pso_fit(phi: ndarray, target: ndarray, lo: ndarray, hi: ndarray,
 
     opts = dict(n_particles=80, iterations=2000, patience=300, seed=seed)
     opts.update(pso_options or {})
-    theta = np.where(free, 0.0, lo)
-    theta[free] = pso.minimise(cost, lo[free], hi[free], **opts).x
-    return theta
+    return _with_fixed(lo, hi, pso.minimise(cost, lo[free], hi[free], **opts).x)
 
 
 def _record(y_m: ndarray, v_v: ndarray, n_operators: int) -> tuple[ndarray, ndarray]:
@@ -200,7 +205,7 @@ def _shape_rows(phi: ndarray, target: ndarray, phi_all: ndarray, target_all: nda
     a plain fit is the major loop's, and its slopes inside small loops are what is left;
     weighed by their span the loops pull the fit towards what ``minor_loop_error_pct``
     judges and a scan's first sight needs (docs/design.md §12)."""
-    if not loops:
+    if not loops or weight == 0.0:
         return phi, target
     span = float(np.ptp(target)) or 1.0
     rows, rhs = [phi / span], [target / span]
@@ -264,8 +269,7 @@ class _MapSearch:
             except ValueError:
                 return float('inf')       # a map that does not increase over the stroke
             fit = fit_inverse(self.y, self.v, 'lsq', input_map_c=key, fit_samples=self.n_fit,
-                              thresholds=self.thresholds,
-                              shape_loops=self.loops if self.shape_weight else (),
+                              thresholds=self.thresholds, shape_loops=self.loops,
                               shape_weight=self.shape_weight)
             if monotonic_input_limit_m(fit.params) < FOLD_MARGIN * fit.params.position_scale_m:
                 return float('inf')       # folds over inside the stroke it was fitted to
@@ -362,9 +366,10 @@ def fit_generalised(y_m: ndarray, v_v: ndarray, n_major: int, select: list[Minor
     thr = dense_thresholds(n_operators)
     ys = smoothed_displacement(y, min(lp.n for lp in (*select, *validate)))
     chosen = choose_input_map(ys[:validate_from], v[:validate_from], n_major, select, thr)
-    # both once more over the whole record, in order, for the held-out loops
-    new = fit_inverse(ys, v, 'lsq', input_map_c=chosen.fit.params.input_map,
-                      fit_samples=n_major, thresholds=thr, shape_loops=select)
+    # the chosen fit (its figures over the major loop) predicting the whole record, in
+    # order, for the held-out loops
+    new = dataclasses.replace(chosen.fit, predicted_v=ModifiedPrandtlIshlinskii(
+        chosen.fit.params).evaluate(ys)[0])
     paper = fit_inverse(y, v, 'lsq', 10, fit_samples=n_major)      # as the paper fits it
     return GeneralisedFit(new, paper, chosen.minor_loop_error_pct, {
         'generalised': minor_loop_error_pct(new.predicted_v, v, validate),
