@@ -181,7 +181,8 @@ def test_record_bag_closes_a_readable_bag_on_sigterm(tmp_path):
     bag = tmp_path / 'bag'
     try:
         rec = subprocess.Popen([installed_executable('piezo_bringup', 'record_bag'), '--out',
-                                str(bag), 'controller_state', 'displacement'],
+                                str(bag), '--progress-s', '0.2', 'controller_state',
+                                'displacement'],
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         # the recorder says when it has the first message of each topic (a subscriber
         # seen on the graph is not yet one the publisher sends to: a bag of 0 messages)...
@@ -190,10 +191,10 @@ def test_record_bag_closes_a_readable_bag_on_sigterm(tmp_path):
         reader.start()
         watch.wait(lambda: sum('first message received' in x for x in lines) == 2,
                    'record_bag to receive the first message of both topics')
-        # ... and 500 more samples of each have gone by since
-        seen = dict(watch.counts)
-        watch.wait(lambda: all(watch.counts[t] > seen[t] + 500 for t in seen),
-                   '500 samples of each topic after record_bag subscribed')
+        # ... and then that it wrote 200 of each (its own progress line: how many samples go
+        # by on the graph meanwhile says nothing of how many a descheduled recorder took)
+        watch.wait(lambda: any(_recorded_at_least(x, 200) for x in lines),
+                   'record_bag to report 200 messages of each topic')
         rec.send_signal(signal.SIGTERM)
         rec.wait(timeout=30)
         reader.join(10)
@@ -204,9 +205,18 @@ def test_record_bag_closes_a_readable_bag_on_sigterm(tmp_path):
     assert rec.returncode == 0, err
     assert lines[-1].startswith(f'wrote {bag}: '), ''.join(lines) + err
     counts = topic_counts(bag)
-    assert counts['/controller_state'] > 100 and counts['/displacement'] > 100, counts
+    assert counts['/controller_state'] >= 200 and counts['/displacement'] >= 200, counts
+    assert lines[-1] == (f"wrote {bag}: controller_state {counts['/controller_state']}, "
+                         f"displacement {counts['/displacement']}\n"), lines[-1]
     s = read_controller_state(bag)
     assert len(s['sample_index']) == counts['/controller_state']
+
+
+def _recorded_at_least(line: str, n: int) -> bool:
+    """A record_bag progress line ('recorded topic k, topic k') with every k >= n."""
+    if not line.startswith('recorded '):
+        return False
+    return all(int(part.rsplit(' ', 1)[1]) >= n for part in line[9:].split(', '))
 
 
 if __name__ == '__main__':
