@@ -66,6 +66,8 @@ def test_a_raster_on_the_hardware_stage_starts_both_axes_on_one_sample(xy_hardwa
     for axis in ('x', 'y'):
         assert f'[stage.{axis}.driver]: exit (signal 2): safe voltage 0.000 V written' in said, \
             said[-3000:]
+    # at exit the log says so, not that the stage waits for an axis to come back
+    assert 'exits) after' in said and 'resume when every axis' not in said, said[-3000:]
 
 
 @pytest.mark.parametrize('in_process', [True, False], ids=['loop_process', 'thread'])

@@ -133,9 +133,10 @@ class FastLoopHost:
             log.warn('the fast loop runs without real-time scheduling or locked memory: '
                      'expect more lateness under load (see the line above)')
 
-    def stop(self) -> None:
+    def stop(self, exiting: bool = False) -> None:
         """Stop the loop (before any ramp: one writer at a time), take the core and the
-        controller back from a loop process, then publish what it recorded last."""
+        controller back from a loop process, then publish what it recorded last (the log
+        line is the same whether or not the process is ``exiting``)."""
         node = self.driver
         if self.fast is not None:
             self.fast.stop()

@@ -150,9 +150,10 @@ class StageLoopHost:
             f'ADC -> every controller -> every DAC on one tick); '
             + '; '.join(fast.realtime_report))
 
-    def axis_stop(self, i: int) -> None:
-        """Driver ``i`` stops (deactivate, cleanup, exit): the loop stops before its ramp;
-        every other active axis ramps to its safe voltage now."""
+    def axis_stop(self, i: int, exiting: bool = False) -> None:
+        """Driver ``i`` stops (deactivate, cleanup; ``exiting``: shutdown, error, the
+        process ends): the loop stops before its ramp; every other active axis ramps to its
+        safe voltage now."""
         self._active[i] = None
         place, fast = self.place, self.fast
         if place is None:
@@ -167,11 +168,17 @@ class StageLoopHost:
         k, missed = fast.k, fast.missed(time.monotonic())
         lost = sum(b.lost for b in self._batches)
         self.place = None
-        self.stage_node.get_logger().warn(
-            f'stage loop stopped (axis {self.axes[i]} stopped) after {k} samples, '
-            f'{missed} grid points missed ({100.0 * missed / max(1, k + missed):.2f} %), '
-            f'{lost} samples lost from the batches; the other axes ramped to their safe '
-            'voltage and resume when every axis is active again')
+        figures = (f'after {k} samples, {missed} grid points missed '
+                   f'({100.0 * missed / max(1, k + missed):.2f} %), {lost} samples lost from '
+                   'the batches')
+        log = self.stage_node.get_logger()
+        if exiting:
+            log.info(f'stage loop stopped (axis {self.axes[i]} exits) {figures}; every axis '
+                     'ramps to its safe voltage')
+        else:
+            log.warn(f'stage loop stopped (axis {self.axes[i]} stopped) {figures}; the other '
+                     'axes ramped to their safe voltage and resume when every axis is active '
+                     'again')
 
     def _stop_timer(self) -> None:
         if self._timer is not None:
@@ -252,8 +259,8 @@ class AxisLoopHost:
     def start(self, values: dict[str, Any]) -> str:
         return self.stage.axis_start(self.i, values)
 
-    def stop(self) -> None:
-        self.stage.axis_stop(self.i)
+    def stop(self, exiting: bool = False) -> None:
+        self.stage.axis_stop(self.i, exiting)
 
     def diagnostics(self) -> dict[str, Any]:
         return self.stage.diagnostics()

@@ -281,10 +281,11 @@ class DriverNode(LifecycleNode):
             self.get_logger().error(f'activate failed: {why}')
         return not why
 
-    def stop_fast_loop(self) -> None:
-        """Stop the fast loop, if one runs (before any ramp: one writer at a time)."""
+    def stop_fast_loop(self, exiting: bool = False) -> None:
+        """Stop the fast loop, if one runs (before any ramp: one writer at a time);
+        ``exiting``: the node shuts down or the process ends."""
         if self.runtime is not None:
-            self.runtime.stop()
+            self.runtime.stop(exiting)
 
     def on_controller_rate(self, rate_hz: float) -> None:
         """The controller's rate arrived: a mismatch while active is a fault."""
@@ -307,21 +308,21 @@ class DriverNode(LifecycleNode):
         return super().on_cleanup(state)
 
     def on_shutdown(self, state: State) -> TransitionCallbackReturn:
-        self._stop_timer()
+        self._stop_timer(exiting=True)
         if self.core is not None:
             self.core.safe_exit()
         return super().on_shutdown(state)
 
     def on_error(self, state: State) -> TransitionCallbackReturn:
-        self._stop_timer()
+        self._stop_timer(exiting=True)
         if self.core is not None:
             self.core.safe_exit()
             self.core = None
         self.get_logger().error('error: safe voltage written, device closed')
         return TransitionCallbackReturn.SUCCESS
 
-    def _stop_timer(self) -> None:
-        self.stop_fast_loop()
+    def _stop_timer(self, exiting: bool = False) -> None:
+        self.stop_fast_loop(exiting)
         if self._timer is not None:
             self.destroy_timer(self._timer)
             self._timer = None
@@ -431,7 +432,7 @@ class DriverNode(LifecycleNode):
 def write_safe_voltage_at_exit(driver: DriverNode, signals: list[int]) -> None:
     """At exit (signal, error, end of run): ramp to the safe voltage by direct backend
     calls, not by a publish (the middleware may already be gone), and say so."""
-    driver.stop_fast_loop()
+    driver.stop_fast_loop(exiting=True)
     if driver.core is not None:
         driver.core.safe_exit()
         why = f'signal {signals[0]}' if signals else 'end of run'

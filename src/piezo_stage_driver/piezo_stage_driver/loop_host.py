@@ -23,7 +23,9 @@ class LoopHost(Protocol):
     def start(self, values: dict[str, Any]) -> str:
         """Start on the node's active core with its parameter ``values``: '' or why not."""
 
-    def stop(self) -> None: ...
+    def stop(self, exiting: bool = False) -> None:
+        """Stop the loop; ``exiting``: the process ends (shutdown, error, a signal), so
+        no axis is coming back and nothing should say it waits for one."""
 
     def diagnostics(self) -> dict[str, Any]:
         """What ``/diagnostics`` adds while a loop runs (empty when stopped)."""
