@@ -28,6 +28,9 @@ help:
 	@echo 'make soak   - SOAK_S seconds (default 3600) of faults on a running graph'
 	@echo 'make clean  - remove build/, install/, log/, results/ (distclean: also .venv)'
 
+# Installed by uv (pinned in constraints.txt, itself installed by pip): it installs the
+# ~200 pinned wheels in ~10 s where pip took 48 s of a fresh clone's set-up; where uv cannot
+# reach an index (it reads no pip.conf), pip installs them as before.
 # Byte-compiled here, on both cores (pip's own compile is one process, 18 of the install's
 # 48 s), and never left to the first import: where PYTHONDONTWRITEBYTECODE is set (as on the
 # development VM) nothing is cached then, and every process compiled what it imported at
@@ -36,9 +39,13 @@ help:
 $(STAMP): requirements.txt constraints.txt tools/check_platform.sh
 	@tools/check_platform.sh $(PYTHON)
 	@test -x $(VPY) || $(PYTHON) -m venv $(VENV)
-	@echo '[setup] installing pinned dependencies into $(VENV) (about a minute)'
-	@$(VPY) -m pip install --quiet --disable-pip-version-check --no-compile \
-		-r requirements.txt -c constraints.txt 2>&1 | { grep -v 'is ignored: it is neither' || true; }
+	@echo '[setup] installing pinned dependencies into $(VENV) (uv; pip where uv cannot)'
+	@$(VPY) -m pip install --quiet --disable-pip-version-check uv -c constraints.txt 2>&1 \
+		| { grep -v 'is ignored: it is neither' || true; } || true
+	@{ test -x $(VENV)/bin/uv && $(VENV)/bin/uv pip install --quiet --python $(VPY) \
+		-r requirements.txt -c constraints.txt; } || { echo '[setup] uv could not install them (no index it can reach?): pip, about a minute'; \
+		$(VPY) -m pip install --quiet --disable-pip-version-check --no-compile \
+		-r requirements.txt -c constraints.txt 2>&1 | { grep -v 'is ignored: it is neither' || true; }; }
 	@$(VPY) -m compileall -qq -j 0 $(VENV)/lib || true
 	@touch $@
 
