@@ -28,8 +28,9 @@ FIRST_SIGHT = ('without_vc', 'with_vc', 'two_dof', 'two_dof_best')   # modes tha
 PAPER_GAINS = {'paper_gains_without_vc': (0.1, 100.0, False),
                'paper_gains_with_vc': (0.1, 400.0, True)}
 # Learning runs (iterative learning control on the 2-DOF loop): periods per run. 1 Hz needs
-# fewer (its error is small from the start) and each of its periods is 20 000 samples.
-LEARNED_PERIODS = {1: 8, 10: 20, 50: 20, 100: 20, 'triangle': 20}
+# fewer: its error is the sensor's noise from the first period (8 periods read 0.0061-0.0064 %
+# each), and each of its periods is 20 000 samples of the graph, a second on the wall clock.
+LEARNED_PERIODS = {1: 4, 10: 20, 50: 20, 100: 20, 'triangle': 20}
 QUICK_LEARNED_PERIODS = 3
 STEP_LEVELS_M = (10e-6, 30e-6, 50e-6, 30e-6, 10e-6)
 STEP_PERIOD_S = 0.01
@@ -54,9 +55,14 @@ class Experiment:
 
 
 def sine_duration_s(f_hz: float, quick: bool) -> float:
-    """Two periods (at least 0.1 s); the quick test run keeps a third of 1 Hz."""
+    """Two periods (at least 0.1 s), 1 Hz one and a quarter: the window (the last 80 %) is
+    then one whole period, 20 000 samples of sensor noise and hysteresis residue, where two
+    periods spent 8 s of the main job's critical path (six runs, lockstep and wall clock) on
+    1.6 periods. The quick test run keeps a third of 1 Hz."""
     if quick:
         return max(0.3 / f_hz if f_hz == 1 else 2.0 / f_hz, 0.04)
+    if f_hz == 1:
+        return 1.25
     return max(2.0 / f_hz, 0.1)
 
 

@@ -33,7 +33,7 @@ from .graph_client import GraphClient
 
 NAMESPACE = '/wall_clock'
 FREQUENCIES_HZ = (1, 10, 50, 100)
-LEARNED_PERIODS = {1: 8, 10: 20, 50: 20, 100: 20, 'triangle': 20}
+LEARNED_PERIODS = experiments.LEARNED_PERIODS    # as in the lockstep graph
 STOP_TIMEOUT_S = 30.0
 
 
