@@ -173,12 +173,11 @@ def _fresh_wall_clock_scan(plant: PlantParams, values: dict[str, Any], pp_um: fl
     from piezo_compensation.core.stage_loop import StageLoop
     from piezo_sim.stage_plant import StageParams
 
-    from .stage_wall_clock import WallClockStage
+    from .stage_wall_clock import PER_RUN_CALIBRATION_S, WallClockStage
     loop = ControlLoop(settings_from_values(values), lockstep=False)
     params = StageParams(('x',), (plant,), ((0.0,),), ((0.0,),))
-    # a 20 ms first load window, not the runtime's 300 ms (the loop ticks at rest
-    # meanwhile): 60 stages of 300 ms made this part 18 s longer
-    with WallClockStage(params, StageLoop(('x',), [loop]), calibration_s=0.02) as st:
+    with WallClockStage(params, StageLoop(('x',), [loop]),
+                        calibration_s=PER_RUN_CALIBRATION_S) as st:
         st.run(int(0.01 * plant.rate_hz))
         row = _wall_clock_scan(st, values, pp_um, centre_um, f_hz, model)
         totals.add(st.timing())

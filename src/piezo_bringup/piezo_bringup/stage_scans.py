@@ -181,11 +181,12 @@ class StageScans:
             loops = [ControlLoop(settings_from_values({**self.designs[a].run_values(gain_set),
                                                        **(extra or {})})) for a in self.axes]
             return OfflineStageOfAxes(StagePlant(params), StageLoop(self.axes, loops))
-        from .stage_wall_clock import WallClockStage
+        from .stage_wall_clock import PER_RUN_CALIBRATION_S, WallClockStage
         loops = [ControlLoop(settings_from_values({**self.designs[a].run_values(gain_set),
                                                    **(extra or {}), 'lockstep': False}),
                              lockstep=False) for a in self.axes]
-        self._wall_clock = WallClockStage(params, StageLoop(self.axes, loops))
+        self._wall_clock = WallClockStage(params, StageLoop(self.axes, loops),
+                                          calibration_s=PER_RUN_CALIBRATION_S)
         return self._wall_clock
 
     def close_wall_clock(self) -> None:

@@ -39,6 +39,13 @@ RING_SIZE = 1 << 18               # samples per axis kept: 26 s at 10 kHz, a who
 WAIT_SLACK_S = 5.0                # a run may take this much longer than its samples
 
 
+# The first load window of a stage started for one run (the runtime's is 300 ms, waited for by
+# the constructor): the main job starts dozens, and 300 ms each made its wall-clock parts
+# 18 s (scans anywhere) and ~7 s (the two-axis stage) longer. The rate is not refused here
+# (``enforce_fit`` off), so the window only sets when the load figures start.
+PER_RUN_CALIBRATION_S = 0.02
+
+
 class WallClockError(RuntimeError):
     """The loop refused its rate, stopped, or a run lost samples or did not finish."""
 
