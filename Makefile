@@ -31,8 +31,8 @@ help:
 # Installed by uv (pinned in constraints.txt, itself installed by pip): it installs the
 # ~200 pinned wheels in ~10 s where pip took 48 s of a fresh clone's set-up; where uv cannot
 # reach an index (it reads no pip.conf), pip installs them as before.
-# Byte-compiled here, on both cores (pip's own compile is one process, 18 of the install's
-# 48 s), and never left to the first import: where PYTHONDONTWRITEBYTECODE is set (as on the
+# Byte-compiled here, on both cores (uv compiles nothing unless asked; pip's own compile was
+# one process, 18 of its 48 s), and never left to the first import: where PYTHONDONTWRITEBYTECODE is set (as on the
 # development VM) nothing is cached then, and every process compiled what it imported at
 # every start, 2-4 s for one that imports python-control. compileall's exit status is not
 # checked: a package may ship a template that is not Python (pip ignores those as well).
