@@ -82,10 +82,13 @@ def test_a_snapshot_after_a_fault_rebuilds_the_fault(values):
     assert twin.counters.as_dict() == loop.counters.as_dict()
 
 
-def test_a_learning_run_on_a_ramp_rebuilt_mid_run_steps_as_the_original(values):
+@pytest.mark.parametrize('decoupled', [False, True])
+def test_a_learning_run_on_a_ramp_rebuilt_mid_run_steps_as_the_original(values, decoupled):
     """A raster's slow axis as a learning run: a 200-sample period (a step up) on a ramp of
     one step a period (``PreparedRun.drift_m_per_sample``). Snapshot mid-run, rebuild: the
-    same samples; and the run learns (its last periods below its second)."""
+    same samples; and the run learns (its last periods below its second). ``decoupled``:
+    its feedforward tracks an offset per period on a ramp of its own as well (a stage's
+    decoupling, ``coupling.decoupled_periods``), which the snapshot carries."""
     from piezo_compensation.core.control_loop import prepare_run
     from piezo_compensation.core.scans import RasterScan
     scan = RasterScan('x', 'y', 10e-6, 10e-6, 30e-6, 30e-6, 30, 50.0)
@@ -97,7 +100,13 @@ def test_a_learning_run_on_a_ramp_rebuilt_mid_run_steps_as_the_original(values):
     prepared = prepare_run(loop.latest_settings, TrajectorySpec('table', samples=tuple(one)),
                            True, 30)
     from dataclasses import replace
-    run = loop.start_prepared(replace(prepared, drift_m_per_sample=drift, range_m=10e-6))
+    prepared = replace(prepared, drift_m_per_sample=drift, range_m=10e-6)
+    if decoupled:
+        offset = -0.02 * (20e-6 + 5e-6 * np.sin(2 * np.pi * np.arange(len(one)) / len(one)))
+        prepared = replace(prepared, feedforward_reference_m=one + offset,
+                           feedforward_offset_drift_m_per_sample=-0.02 * drift)
+    run = loop.start_prepared(prepared)
+    assert (run.learner.ff_offset is not None) == decoupled
     stage.run(2345)
     twin = OfflineStage(PiezoStagePlant(PlantParams(rate_hz=RATE)),
                         ControlLoop.from_snapshot(pickle.loads(pickle.dumps(loop.snapshot()))))

@@ -11,6 +11,7 @@ import pytest
 from piezo_compensation.core.control_loop import ControlLoop
 from piezo_compensation.core.coupling import (
     CouplingModel,
+    decoupled_periods,
     decoupled_references,
     identify,
     static_share,
@@ -265,6 +266,71 @@ def test_decoupling_takes_the_coupling_off_the_slow_axis_of_a_raster(tracking_va
     with_ = np.sqrt(np.mean((slow['decoupled'] - slow['uncoupled']) ** 2))
     assert without > 5 * with_
     assert without > 2e-9       # the coupling is really there (5 nm left by the feedback)
+
+
+def test_decoupled_periods_are_the_whole_tables_decoupled() -> None:
+    """A learning run's decoupling, one period and a ramp, is that of its whole tables: a
+    raster's fast axis repeating, its slow axis on a ramp."""
+    model = CouplingModel(AXES, ((1.0, 0.015), (0.022, 1.0)))
+    n, periods = 200, 5
+    scan = RasterScan('x', 'y', 20e-6, 10e-6, 35e-6, 30e-6, periods, 100.0)
+    one = {'x': scan.one_period(RATE)}
+    one['y'], drift = scan.slow_period(RATE)
+    assert len(one['x']) == n
+    tables = scan.generate(RATE)
+    whole = decoupled_references(tables, model, RATE)
+    k = np.arange(n * periods)
+    for a, (ff, slope) in decoupled_periods(one, {'y': drift}, model, RATE).items():
+        d = drift if a == 'y' else 0.0
+        np.testing.assert_allclose(np.tile(ff, periods) + (d + slope) * k, whole[a],
+                                   rtol=0, atol=1e-15)
+        assert slope != 0.0          # either axis' ramp owes a share to the slow one's
+
+
+def test_a_decoupled_learning_run_starts_as_the_decoupled_first_sight_loop(
+        tracking_values: dict) -> None:
+    """Issue 34's rule on a stage: a learning run's first periods play the best first-sight
+    loop, the decoupling in it. A 2-axis table learned on the stage with 2 % coupling: its
+    period 1 reads what the decoupled run without learning reads, and far below the same
+    learning run without decoupling (what the learner did before it took the decoupling:
+    Lissajous period 1 at 1.3 / 1.8x first sight)."""
+    params = _stage_params(0.02)
+    model = CouplingModel(AXES, tuple(tuple(r) for r in StagePlant(params).coupling_matrix()))
+    n, periods = 400, 4
+    t = np.arange(n) / RATE
+    # y holds still: what it reads beyond its sensor noise is x's motion coupled in
+    one = {'x': 35e-6 + 10e-6 * np.sin(2 * np.pi * 50.0 * t), 'y': np.full(n, 30e-6)}
+    tables = {a: np.tile(v, periods) for a, v in one.items()}
+    period_1 = slice(n, 2 * n)
+    err = {}
+    for name, dec, learn in (('plain', model, False), ('learned', model, True),
+                             ('learned_without', None, True)):
+        st = _offline(params, **tracking_values, **{'learning.enabled': True})
+        _held(st, tables['x'][0], tables['y'][0], 6000)
+        run = StageRun(tables, decoupling=dec)
+        if learn:
+            run = dataclasses.replace(run, learn_axes=AXES, periods=periods, learn_tables=one)
+        rec = st.run_stage(run)
+        err[name] = {a: float(np.sqrt(np.mean((rec[a].measured_m - tables[a])[period_1] ** 2)))
+                     for a in AXES}
+        if learn:
+            assert [r.period for r in st.learning_reports['y']] == list(range(periods))
+    # x tracks its sine as the plain run does; y, 6.5 nm, is near its sensor's noise and
+    # still holds period 0's other transient (faded in, not played at once)
+    assert err['learned']['x'] == pytest.approx(err['plain']['x'], rel=0.02)
+    assert err['learned']['y'] == pytest.approx(err['plain']['y'], rel=0.1)
+    assert err['learned_without']['y'] > 3.0 * err['learned']['y']     # 28.6 against 6.8 nm
+
+
+def test_a_decoupled_learning_run_decouples_only_axes_that_learn() -> None:
+    st = _offline(**{'two_dof.enabled': True})
+    _held(st, 20e-6, 20e-6, 100)
+    model = CouplingModel(AXES, ((1.0, 0.01), (0.02, 1.0)))
+    one = np.full(10, 20e-6)
+    with pytest.raises(ValueError, match='axis y has a table and does not learn'):
+        st.stage.start(StageRun({'x': np.tile(one, 2), 'y': np.full(20, 20e-6)},
+                                learn_axes=('x',), periods=2, decoupling=model,
+                                learn_tables={'x': one}))
 
 
 def test_decoupling_needs_the_2dof_feedforward() -> None:

@@ -17,11 +17,12 @@ Steps:
 3. rasters of ``SPAN_M`` square, ``LINES`` lines, the fast axis at ``LINE_RATES_HZ`` (one
    trace and one retrace a period) for the open loop (the nominal linear map), the paper's
    chain (inverse P-I + notch + PI), the best first-sight loop (2-DOF, best feedback) without
-   and with the decoupling (static; dynamic too), and learned (both axes learn per line pair,
-   the slow one its line step on the ramp of one pitch a period);
+   and with the decoupling (static; dynamic too), and learned with the static decoupling
+   (both axes learn per line pair, the slow one its line step on the ramp of one pitch a
+   period; the first periods play the best first-sight loop, decoupled);
 4. the slow axis' error from coupling: its measured motion minus that of the same run on the
    same stage with the coupling set to zero (the same noise, the same everything else);
-5. a Lissajous scan at first sight and learned;
+5. a Lissajous scan at first sight and learned, both decoupled;
 6. the images: a 3 um calibration grating read at the stage's true positions beside the
    same read at the commanded ones.
 
@@ -81,7 +82,7 @@ CONFIGS = (('open_loop', 'open_loop_linear', '', False),
            ('best_without_decoupling', 'two_dof_best', '', False),
            ('best', 'two_dof_best', 'static', False),
            ('best_dynamic_decoupling', 'two_dof_best', 'dynamic', False),
-           ('learned', 'two_dof_best', '', True))
+           ('learned', 'two_dof_best', 'static', True))
 IMAGE_CONFIGS = ('open_loop', 'paper', 'best', 'learned')
 
 
@@ -256,7 +257,8 @@ class StageScans:
         reference, _ = self.run_raster(scan, 'two_dof_best', '', False, coupled=False)
         ref_ld, _ = self.run_raster(scan, 'two_dof_best', '', True, coupled=False)
         # (learned: both axes learn their line pair, the slow one on its ramp of one pitch
-        # a period; what the coupling leaves is learned away with the rest)
+        # a period, from the decoupled first-sight loop; what the coupling leaves is
+        # learned away with the rest)
         section: dict[str, Any] = {'fast': {}, 'slow': {}, 'configs': {}}
         for label, gain_set, dec, learn in CONFIGS:
             rec, periods = self.run_raster(scan, gain_set, dec, learn)
@@ -339,6 +341,7 @@ class StageScans:
         st = self.stage('two_dof_best', extra={'learning.enabled': True})
         self._hold(st, {a: float(t[0]) for a, t in tables.items()})
         st.run_stage(StageRun(tables, learn_axes=scan.axes, periods=scan.periods,
+                              decoupling=self.coupling,
                               learn_tables=scan.one_period(self.rate_hz), name='lissajous'))
         for a in scan.axes:
             per = [r.erms_pct for r in st.learning_reports[a]]

@@ -147,11 +147,12 @@ def identify(axes: Sequence[str], runs: Mapping[str, Mapping[str, ndarray]], rat
 
 
 def decoupled_references(tables: Mapping[str, ndarray], model: CouplingModel, rate_hz: float,
-                         dynamic: bool = False) -> dict[str, ndarray]:
+                         dynamic: bool = False, periodic: bool = False) -> dict[str, ndarray]:
     """What each axis' feedforward should track so that the sensors read ``tables``:
     M^-1 r over the axes that have a table (an axis without one is taken as still: its
     coupling into the others is then a constant, which the feedback removes). ``dynamic``
-    also takes off what the pairs' responses add beyond their static share."""
+    also takes off what the pairs' responses add beyond their static share; ``periodic``:
+    the tables are one period of what repeats, so that FFT is taken as it is, circularly."""
     axes = [a for a in model.axes if a in tables]
     unknown = [a for a in tables if a not in model.axes]
     if unknown:
@@ -161,17 +162,32 @@ def decoupled_references(tables: Mapping[str, ndarray], model: CouplingModel, ra
     r = np.vstack([np.asarray(tables[a], float) for a in axes])
     d = np.linalg.solve(m, r)
     if dynamic and model.pairs:
-        d = d - _dynamic_excess(axes, r, model, rate_hz)
+        d = d - _dynamic_excess(axes, r, model, rate_hz, periodic)
     return {a: d[k] for k, a in enumerate(axes)}
 
 
-def _dynamic_excess(axes: Sequence[str], r: ndarray, model: CouplingModel, rate_hz: float
-                    ) -> ndarray:
+def decoupled_periods(periods: Mapping[str, ndarray], drifts_m_per_sample: Mapping[str, float],
+                      model: CouplingModel, rate_hz: float, dynamic: bool = False
+                      ) -> dict[str, tuple[ndarray, float]]:
+    """A learning run's decoupling. Each axis' table is its period P repeated on a ramp of
+    slope d (a raster's slow axis; 0 elsewhere): since M^-1 is linear, M^-1 (P + d k) =
+    M^-1 P + (M^-1 d) k, so per axis one period of what its feedforward tracks and the
+    slope that ramp adds beyond d [m/sample]. The dynamic part is taken on the periods,
+    circularly; the ramp sees only the static share (its response beyond that is a
+    constant, which the feedback removes)."""
+    ff = decoupled_references(periods, model, rate_hz, dynamic, periodic=True)
+    slopes = {a: np.array([float(drifts_m_per_sample.get(a, 0.0))]) for a in periods}
+    ramp = decoupled_references(slopes, model, rate_hz)
+    return {a: (ff[a], float(ramp[a][0] - slopes[a][0])) for a in periods}
+
+
+def _dynamic_excess(axes: Sequence[str], r: ndarray, model: CouplingModel, rate_hz: float,
+                    periodic: bool = False) -> ndarray:
     """Per axis, the coupled motion the responses add beyond the static shares (to first
     order: the other axes' references through H_ij - c_ij)."""
     n = r.shape[1]
     f = np.fft.rfftfreq(n, 1.0 / rate_hz)
-    trend = np.linspace(0.0, 1.0, n)
+    trend = np.zeros(n) if periodic else np.linspace(0.0, 1.0, n)
     out = np.zeros_like(r)
     pos = {a: k for k, a in enumerate(axes)}
     m = model.matrix()

@@ -258,14 +258,16 @@ class PeriodicLearner:
                  position_range_m: tuple[float, float], stored_periods: int = 0,
                  settle_periods: int = 0, drift_m_per_sample: float = 0.0,
                  range_m: float = 0.0, fade_from_m: float | None = None,
-                 observed_ratio: ndarray | None = None) -> None:
+                 observed_ratio: ndarray | None = None, ff_offset_m: ndarray | None = None,
+                 ff_offset_drift_m_per_sample: float = 0.0) -> None:
         """``drift_m_per_sample``: the desired trajectory is ``reference_m`` repeated plus a
         ramp of this slope (a raster's slow axis: one line higher each period); what repeats
         is learned. ``range_m``: what e_rms % is of (default: ``reference_m``'s range).
         ``fade_from_m`` (the reference before the run): period 0 plays the reference faded
         in from it and the correction faded in from 0 (``fade_in_weights``; ``first_ff_m``:
         the feedforward of that faded period); from period 1 on, the trajectory itself.
-        ``observed_ratio`` and no table to start from: it observes first (module docstring)."""
+        ``observed_ratio`` and no table to start from: it observes first (module docstring).
+        ``ff_offset_m``, ``ff_offset_drift_m_per_sample``: ``_set_feedforward_offset``."""
         self.run_id, self.key = run_id, key
         self.n = len(reference_m)
         self.r = np.asarray(reference_m, float)
@@ -278,9 +280,7 @@ class PeriodicLearner:
         self.range_m = range_m or float(self.r.max() - self.r.min()) or 1.0
         self.drift = float(drift_m_per_sample)
         self.base_m = 0.0              # the ramp at this period's first sample
-        # the 2-DOF inverse of a ramp is the ramp shifted by its taps' first moment
-        self._ff_ramp = 0.0 if ff_taps is None or not self.drift else \
-            self.drift * ramp_shift_samples(ff_taps)
+        self._set_feedforward_offset(ff_offset_m, ff_offset_drift_m_per_sample)
         self.lo, self.hi = position_range_m
         self.stored_periods = stored_periods   # periods the initial table was learned over
         self.stored = False            # the best table went to the store
@@ -292,6 +292,22 @@ class PeriodicLearner:
         self.settle_periods = settle_periods
         self.observed_ratio = observed_ratio
         self._start_run(observed_ratio is not None and initial_m is None and settings.enabled)
+
+    def _set_feedforward_offset(self, offset_m: ndarray | None, drift_m_per_sample: float
+                                ) -> None:
+        """``offset_m`` (one period) and ``drift_m_per_sample``: what the 2-DOF feedforward
+        tracks beyond the corrected reference, period after period on that ramp (a stage's
+        decoupling, ``coupling.decoupled_periods``); the error is still of the reference
+        alone. Without it a stage's learning run starts as the first-sight loop without
+        decoupling: its first periods read up to 1.8x the decoupled loop's."""
+        self.ff_offset = None if offset_m is None else np.asarray(offset_m, float)
+        self.ff_offset_drift = float(drift_m_per_sample)
+        # the feedforward's ramp: the reference's and its offset's
+        self.ff_drift = self.drift + self.ff_offset_drift
+        self.ff_base_m = 0.0
+        # the 2-DOF inverse of a ramp is the ramp shifted by its taps' first moment
+        self._ff_ramp = 0.0 if self.ff_taps is None or not self.ff_drift else \
+            self.ff_drift * ramp_shift_samples(self.ff_taps)
 
     def _start_run(self, observing: bool) -> None:
         """The per-sample and per-period state of a run at its start."""
@@ -323,7 +339,9 @@ class PeriodicLearner:
             self.rising, self.frozen, self.settle_left, self.last_learned_erms, self.stored,
             self.drift, self.base_m, self.range_m, self.fade_from_m,
             None if self.observed_ratio is None else tuple(self.observed_ratio.tolist()),
-            self.observing, self.best_observed)
+            self.observing, self.best_observed,
+            None if self.ff_offset is None else tuple(self.ff_offset.tolist()),
+            self.ff_offset_drift, self.ff_base_m)
 
     @classmethod
     def from_snapshot(cls, s: LearnerState) -> 'PeriodicLearner':
@@ -333,10 +351,13 @@ class PeriodicLearner:
                  None if s.ff_table_m is None else list(s.ff_table_m), s.position_range_m,
                  s.stored_periods, s.settle_periods, s.drift_m_per_sample, s.range_m,
                  s.fade_from_m if s.period == 0 else None,
-                 None if s.observed_ratio is None else np.asarray(s.observed_ratio, complex))
+                 None if s.observed_ratio is None else np.asarray(s.observed_ratio, complex),
+                 None if s.ff_offset_m is None else np.asarray(s.ff_offset_m, float),
+                 s.ff_offset_drift_m_per_sample)
         lr.observing, lr.best_observed = s.observing, s.best_observed
         lr.fade_from_m = s.fade_from_m
         lr.base_m = s.base_m
+        lr.ff_base_m = s.ff_base_m
         lr.i, lr.e, lr.tainted, lr.due = s.index, list(s.errors_m), s.tainted, s.due
         lr.desired_m, lr.correction_m, lr.period = s.desired_m, s.correction_now_m, s.period
         lr.history, lr.best_erms = list(s.history), s.best_erms_m
@@ -358,6 +379,8 @@ class PeriodicLearner:
         self.u = u = u.clip(-lim, lim)
         if self._taps_f is not None:      # the chain adds u after clamping r: F (clamp(r) + u)
             ref = self.r.clip(self.lo, self.hi) + u
+            if self.ff_offset is not None:
+                ref = ref + self.ff_offset
             self.ff_table = ff_m if ff_m is not None else \
                 np.fft.irfft(np.fft.rfft(ref) * self._taps_f, self.n).tolist()
         self._u_list = u.tolist()
@@ -383,7 +406,9 @@ class PeriodicLearner:
         else:
             self.i = 0
             self.due = True
-        return ff[i] + ramp + self._ff_ramp if ff is not None else None
+        if ff is None:
+            return None
+        return ff[i] + self.ff_base_m + self.ff_drift * i + self._ff_ramp
 
     # ------------------------------------------------------------ between periods
     def finish_period(self) -> PeriodReport:
@@ -414,6 +439,7 @@ class PeriodicLearner:
                               updated, state)
         self.period += 1
         self.base_m += self.drift * self.n
+        self.ff_base_m += self.ff_drift * self.n
         self.tainted = ''
         return report
 

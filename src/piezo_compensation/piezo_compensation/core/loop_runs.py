@@ -65,12 +65,15 @@ class PreparedRun:
     design: Any = None               # learning_design.LearningDesign of a learning run
     # What the feedforward tracks instead of ``values`` (same length; the feedback still
     # compares the measurement with ``values``): a stage's decoupling (``coupling.py``)
-    # takes the other axes' motion off it. None: the run's own values.
+    # takes the other axes' motion off it. None: the run's own values. A learning run's is
+    # one period, repeated as ``values`` is, on a ramp steeper than ``values``' by
+    # ``feedforward_offset_drift_m_per_sample``.
     feedforward_reference_m: Any = None
     # A learning run whose desired trajectory is its period repeated plus a ramp of this
     # slope (``PeriodicLearner``: a raster's slow axis), and the range its e_rms % is of.
     drift_m_per_sample: float = 0.0
     range_m: float = 0.0
+    feedforward_offset_drift_m_per_sample: float = 0.0
 
 
 def prepare_run(settings: LoopSettings, spec: TrajectorySpec, learn: bool = False,
@@ -162,6 +165,21 @@ def _fade_from(r: np.ndarray, p: float) -> float | None:
     return p if float(r.min()) <= p <= float(r.max()) else None
 
 
+def _feedforward_offset(prepared: PreparedRun, two_dof: bool) -> np.ndarray | None:
+    """What a learning run's feedforward tracks beyond its period (its feedforward
+    reference minus its values: a stage's decoupling), or None; ValueError if it cannot act."""
+    source = prepared.feedforward_reference_m
+    if source is None:
+        return None
+    one = np.asarray(prepared.values, float)
+    if not two_dof or len(source) != len(one):
+        raise ValueError('a feedforward reference (decoupling) acts through the 2-DOF '
+                         'feedforward: a learning run needs two_dof.enabled and one '
+                         'period of it')
+    offset: np.ndarray = np.asarray(source, float) - one
+    return offset
+
+
 def learning_run(prepared: PreparedRun, s: LoopSettings, run_id: int, start_k: int,
                  reference_m: float, stored: Any) -> TrajectoryRun:
     """The learning run of ``prepared`` (one period, its design) from sample ``start_k``,
@@ -175,6 +193,7 @@ def learning_run(prepared: PreparedRun, s: LoopSettings, run_id: int, start_k: i
         and len(stored.correction_m) == n else None
     c = s.chain
     taps = s.two_dof_taps if s.two_dof_enabled else None
+    offset = _feedforward_offset(prepared, taps is not None)
     first_ff = None
     p = reference_m
     r = one.clip(c.position_min_m, c.position_max_m)
@@ -185,15 +204,18 @@ def learning_run(prepared: PreparedRun, s: LoopSettings, run_id: int, start_k: i
         u = np.zeros(n) if initial is None else \
             initial.clip(-s.learning.max_correction_m, s.learning.max_correction_m)
         w = learning.fade_in_weights(n)
-        r0 = r + u if fade_from is None else learning.faded(r, w, fade_from) + w * u
-        first_ff = feedforward.apply(taps, np.concatenate([r0, r + u]),
+        r_ff = r if offset is None else r + offset
+        r0 = r_ff + u if fade_from is None else learning.faded(r_ff, w, fade_from) + w * u
+        first_ff = feedforward.apply(taps, np.concatenate([r0, r_ff + u]),
                                      before_m=p)[:n].tolist()
     learner = PeriodicLearner(run_id, spec.period_key(c.rate_hz), one, ld.filter, s.learning,
                               initial, taps, first_ff, (c.position_min_m, c.position_max_m),
                               stored.periods if stored is not None else 0, ld.settle_periods,
                               prepared.drift_m_per_sample, prepared.range_m,
                               fade_from_m=fade_from,
-                              observed_ratio=None if fade_from is None else ld.observed_ratio)
+                              observed_ratio=None if fade_from is None else ld.observed_ratio,
+                              ff_offset_m=offset, ff_offset_drift_m_per_sample=prepared
+                              .feedforward_offset_drift_m_per_sample)
     total = (prepared.periods or s.learning.max_periods) * n
     return TrajectoryRun(run_id, spec, one.tolist(), start_k, None, n_samples=total,
                          learner=learner)

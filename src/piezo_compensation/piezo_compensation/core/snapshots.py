@@ -74,6 +74,9 @@ class LearnerState:
     observed_ratio: tuple[complex, ...] | None = None   # S / S_lag on the bins
     observing: bool = False                  # playing the first-sight loop (the lag in)
     best_observed: bool = False              # the best period was an observed one
+    ff_offset_m: tuple[float, ...] | None = None   # the feedforward's offset per period
+    ff_offset_drift_m_per_sample: float = 0.0      # and its ramp (a stage's decoupling)
+    ff_base_m: float = 0.0                   # the feedforward's ramp at this period's start
 
 
 @dataclass(frozen=True)

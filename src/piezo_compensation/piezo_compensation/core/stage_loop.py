@@ -27,7 +27,7 @@ from numpy import ndarray
 from piezo_common.fault_latch import FaultLatch, share_one_latch
 
 from .control_loop import ControlLoop, PreparedRun, StepRecord, TrajectorySpec, prepare_run
-from .coupling import CouplingModel, decoupled_references
+from .coupling import CouplingModel, decoupled_periods, decoupled_references
 from .scans import check_slew, check_tables
 
 MAX_AXES = 3
@@ -225,39 +225,72 @@ class StageLoop:
         n = check_tables(run.tables, self.axes)
         for a in run.learn_axes:
             self._check_learning_axis(run, a, n)
-        for a, table in run.tables.items():
-            c = self.loop(a).settings.chain
-            h = c.hysteresis
-            if run.line_rate_hz > 0.0:        # a scan: it must be followable, not cut
-                check_slew(a, np.asarray(table, float), self.rate_hz,
-                           h.voltage_scale_v / h.position_scale_m,
-                           c.limits.slew_rate_v_per_s, run.line_rate_hz)
+        self._check_slew(run)
         ff_refs: dict[str, ndarray] = {}
+        ff_periods: dict[str, tuple[ndarray, float]] = {}
         if run.decoupling is not None:
-            ff_refs = decoupled_references({a: np.asarray(t, float)
-                                            for a, t in run.tables.items()},
-                                           run.decoupling, self.rate_hz,
-                                           run.dynamic_decoupling)
+            self._check_decoupling(run)
+            if run.learn_axes:      # then every axis with a table learns
+                ff_periods = decoupled_periods(
+                    {a: np.asarray(run.learn_tables[a], float) for a in run.learn_axes},
+                    run.learn_drift, run.decoupling, self.rate_hz, run.dynamic_decoupling)
+            else:
+                ff_refs = decoupled_references(
+                    {a: np.asarray(t, float) for a, t in run.tables.items()},
+                    run.decoupling, self.rate_hz, run.dynamic_decoupling)
         lead = self.lead_in_samples()
         prepared = {}
         for a, table in run.tables.items():
-            loop = self.loop(a)
             if a in run.learn_axes:
-                spec = TrajectorySpec('table', samples=tuple(
-                    float(x) for x in run.learn_tables[a]))
-                p = prepare_run(loop.latest_settings, spec, True, run.periods)
-                t = np.asarray(table, float)
-                prepared[a] = replace(p, drift_m_per_sample=float(run.learn_drift.get(a, 0.0)),
-                                      range_m=float(t.max() - t.min()))
+                prepared[a] = self._learning_axis_run(run, a, ff_periods.get(a))
                 continue
             values = _with_lead_in(np.asarray(table, float), lead)
             spec = TrajectorySpec('table', samples=tuple(values.tolist()))
-            p = prepare_run(loop.latest_settings, spec)
+            p = prepare_run(self.loop(a).latest_settings, spec)
             if a in ff_refs:
                 p = PreparedRun(p.spec, p.values,
                                 feedforward_reference_m=_with_lead_in(ff_refs[a], lead))
             prepared[a] = p
         return prepared, lead
+
+    def _learning_axis_run(self, run: StageRun, a: str,
+                           ff_period: tuple[ndarray, float] | None) -> PreparedRun:
+        """Axis ``a``'s learning run: its period, its drift, the range of its table and,
+        decoupled, one period of what its feedforward tracks and that ramp's extra slope."""
+        spec = TrajectorySpec('table', samples=tuple(float(x) for x in run.learn_tables[a]))
+        p = prepare_run(self.loop(a).latest_settings, spec, True, run.periods)
+        t = np.asarray(run.tables[a], float)
+        p = replace(p, drift_m_per_sample=float(run.learn_drift.get(a, 0.0)),
+                    range_m=float(t.max() - t.min()))
+        if ff_period is not None:
+            p = replace(p, feedforward_reference_m=ff_period[0],
+                        feedforward_offset_drift_m_per_sample=ff_period[1])
+        return p
+
+    def _check_slew(self, run: StageRun) -> None:
+        """A scan must be followable, not cut: every table within its axis' slew limit."""
+        if run.line_rate_hz <= 0.0:
+            return
+        for a, table in run.tables.items():
+            c = self.loop(a).settings.chain
+            h = c.hysteresis
+            check_slew(a, np.asarray(table, float), self.rate_hz,
+                       h.voltage_scale_v / h.position_scale_m,
+                       c.limits.slew_rate_v_per_s, run.line_rate_hz)
+
+    def _check_decoupling(self, run: StageRun) -> None:
+        """Decoupling acts through the 2-DOF feedforward of every axis with a table; in a
+        learning run, on the periods the axes repeat, so every such axis must learn."""
+        off = [a for a in run.tables if not self.loop(a).latest_settings.two_dof_enabled]
+        if off:
+            raise ValueError(f'decoupling acts through the 2-DOF feedforward: axis '
+                             f'{", ".join(off)} has two_dof.enabled false')
+        if run.learn_axes:
+            still = [a for a in run.tables if a not in run.learn_axes]
+            if still:
+                raise ValueError(f'a decoupled learning run decouples the periods its axes '
+                                 f'repeat: axis {", ".join(still)} has a table and does not '
+                                 'learn')
 
     @staticmethod
     def _check_learning_axis(run: StageRun, a: str, n: int) -> None:
