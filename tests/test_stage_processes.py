@@ -38,6 +38,10 @@ def test_the_coupling_identified_through_the_stage_and_a_decoupled_raster(xy_sta
                       '10', '--lines', '4', '--line-rate-hz', '100', '--decoupling')
     # the stage runs on the node defaults here (no 2-DOF): the decoupling is refused, by name
     assert code == 1 and 'two_dof.enabled' in text, text[-3000:]
+    # and so in a learning scan, where it acts on the periods the axes learn
+    code, text = _run('stage_scan', 'lissajous', '--axes', 'x', 'y', '--span-um', '10', '10',
+                      '--frequency-hz', '50', '40', '--periods', '2', '--learn', '--decoupling')
+    assert code == 1 and 'two_dof.enabled' in text, text[-3000:]
     code, text = _run('stage_scan', 'raster', '--fast', 'x', '--slow', 'q', '--span-um', '10',
                       '10', '--lines', '4', '--line-rate-hz', '100')
     assert code == 1 and "unknown axis 'q'" in text, text[-3000:]
