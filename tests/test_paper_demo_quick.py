@@ -184,7 +184,11 @@ def test_the_two_axis_stage_is_in_the_report_with_its_figures(report):
     # model 39.3 / 35.3 %)
     assert wrong['best'] < 0.5 * min(wrong['paper'], wrong['open_loop']), wrong
     for a in ('x', 'y'):
-        assert 0 < r['lissajous']['lockstep'][a]['first_sight_erms_pct'] < 1.0
+        lis = r['lissajous']['lockstep'][a]
+        assert 0 < lis['first_sight_erms_pct'] < 1.0
+        # learning starts as the decoupled first-sight loop (without the decoupling its
+        # period 1 read 1.3 / 1.8x first sight on x / y)
+        assert lis['learned_erms_pct_per_period'][1] < 1.05 * lis['first_sight_erms_pct'], a
     # the same raster on the wall-clock fast loop of both axes (10 kHz): complete, no
     # fault, the decoupling working (its samples equal lockstep's: test_stage_fast_loop)
     w = r['raster']['100']['wall_clock']

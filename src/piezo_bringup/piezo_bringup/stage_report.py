@@ -14,7 +14,8 @@ LABELS = {'open_loop': 'open loop (linear map)', 'paper': "the paper's chain (PI
           'best_without_decoupling': 'best first sight, no decoupling',
           'best': 'best first sight, static decoupling',
           'best_dynamic_decoupling': 'best first sight, dynamic decoupling',
-          'learned': 'learned (both axes per line pair)'}
+          'learned': 'learned (both axes per line pair; lines from line pair 1: line pair 0 '
+                     'fades in from the held point)'}
 
 
 def _f(x: object, digits: int = 4) -> str:
@@ -67,10 +68,13 @@ def stage_md(R: Mapping[str, Any]) -> list[str]:
     sc = lj['scan']
     lines += ['', f"### Lissajous {sc['frequencies_hz'][0]:g} / {sc['frequencies_hz'][1]:g} Hz, "
               f"{sc['span_um']:g} um, {sc['periods']} periods", '',
-              '| axis | mode | first sight | learned, last period |', '|---|---|---|---|']
+              '| axis | mode | first sight | learning, worst period (from period 1) | '
+              'learned, last period |', '|---|---|---|---|---|']
     for mode, lm in R['lissajous'].items():
         for a in sc['axes']:
+            per = lm[a].get('learned_erms_pct_per_period') or [None, None]
             lines.append(f"| {a} | {mode} | {_f(lm[a]['first_sight_erms_pct'])} | "
+                         f"{_f(max(per[1:]) if None not in per else None)} | "
                          f"{_f(lm[a]['learned_erms_pct'])} |")
     return lines + wall_clock_md(R)
 

@@ -264,13 +264,18 @@ class StageScans:
             rec, periods = self.run_raster(scan, gain_set, dec, learn)
             self.records[(f_hz, label)] = rec
             row: dict[str, Any] = {}
+            # a learning run's line pair 0 fades in from the held point (not the table: a
+            # third of the span off at its start), so its whole-run figures start at line
+            # pair 1; 3.2 % of the span, with it, said nothing about what was learned
+            keep = slice(n if learn else 0, None)
             for role, a in (('fast', scan.fast_axis), ('slow', scan.slow_axis)):
                 e = rec[a].measured_m - tables[a]
                 lines = _per_line(e, n)
                 base = (ref_ld if learn else reference)[a].measured_m
-                row[role] = {'erms_pct': _pct(e), 'linear_erms_pct': _pct(e[linear]),
+                row[role] = {'erms_pct': _pct(e[keep]),
+                             'linear_erms_pct': _pct(e[keep][linear[keep]]),
                              'per_line_erms_pct': lines,
-                             'coupling_erms_pct': _pct(rec[a].measured_m - base)}
+                             'coupling_erms_pct': _pct((rec[a].measured_m - base)[keep])}
                 if learn:
                     p = self.learn_period
                     row[role]['learned_erms_pct'] = lines[p - 1]
