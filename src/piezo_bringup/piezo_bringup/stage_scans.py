@@ -326,8 +326,12 @@ class StageScans:
             out[label] = raster_image(scan, self.rate_hz, {a: r.true_position_m
                                                       for a, r in rec.items()},
                                       pitch_m=PITCH_M)
+        # the learned run's first row is line pair 0, faded in (its whole-run figures
+        # start at line pair 1 too: ``raster_section``)
+        first = {label: 1 if label == 'learned' else 0 for label in IMAGE_CONFIGS}
         return {'arrays': out, 'wrong_pixels_pct': {
-            label: image_error_pct(out[label], ideal) for label in IMAGE_CONFIGS}}
+            label: image_error_pct(out[label][first[label]:], ideal[first[label]:])
+            for label in IMAGE_CONFIGS}}
 
     def lissajous_section(self) -> dict[str, Any]:
         scan = self.lissajous
