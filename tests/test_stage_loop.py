@@ -11,6 +11,7 @@ import pytest
 from piezo_compensation.core.control_loop import ControlLoop
 from piezo_compensation.core.coupling import (
     CouplingModel,
+    PairResponse,
     decoupled_periods,
     decoupled_references,
     identify,
@@ -285,6 +286,28 @@ def test_decoupled_periods_are_the_whole_tables_decoupled() -> None:
         np.testing.assert_allclose(np.tile(ff, periods) + (d + slope) * k, whole[a],
                                    rtol=0, atol=1e-15)
         assert slope != 0.0          # either axis' ramp owes a share to the slow one's
+
+
+def test_dynamic_decoupling_of_one_period_is_that_of_its_repeats() -> None:
+    """The dynamic part of a learning run's decoupling, taken on one period circularly, is
+    what the same FFT gives over the period repeated: a repeated table holds only the
+    period's harmonics."""
+    f = tuple(float(x) for x in np.linspace(0.0, 5000.0, 51))
+    rise = tuple(0.02 * (1.0 + 1e-4 * x) * np.exp(-1j * 1e-4 * x) for x in f)
+    pairs = (PairResponse('x', 'y', f, rise, (1.0,) * len(f)),
+             PairResponse('y', 'x', f, tuple(0.5 * h for h in rise), (1.0,) * len(f)))
+    model = CouplingModel(AXES, ((1.0, 0.01), (0.02, 1.0)), pairs)
+    n, periods = 400, 3
+    t = np.arange(n) / RATE
+    one = {'x': 35e-6 + 10e-6 * np.sin(2 * np.pi * 50.0 * t),
+           'y': 30e-6 + 5e-6 * np.sign(np.sin(2 * np.pi * 100.0 * t))}
+    whole = decoupled_references({a: np.tile(v, periods) for a, v in one.items()}, model,
+                                 RATE, dynamic=True, periodic=True)
+    static = decoupled_periods(one, {}, model, RATE)
+    for a, (ff, slope) in decoupled_periods(one, {}, model, RATE, dynamic=True).items():
+        assert slope == 0.0
+        np.testing.assert_allclose(np.tile(ff, periods), whole[a], rtol=0, atol=1e-15)
+        assert np.max(np.abs(ff - static[a][0])) > 1e-9    # the dynamic part is there
 
 
 def test_a_decoupled_learning_run_starts_as_the_decoupled_first_sight_loop(
