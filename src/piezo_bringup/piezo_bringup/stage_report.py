@@ -72,9 +72,9 @@ def stage_md(R: Mapping[str, Any]) -> list[str]:
               'learned, last period |', '|---|---|---|---|---|']
     for mode, lm in R['lissajous'].items():
         for a in sc['axes']:
-            per = lm[a].get('learned_erms_pct_per_period') or [None, None]
+            per = lm[a].get('learned_erms_pct_per_period') or []
             lines.append(f"| {a} | {mode} | {_f(lm[a]['first_sight_erms_pct'])} | "
-                         f"{_f(max(per[1:]) if None not in per else None)} | "
+                         f"{_f(max(per[1:]) if len(per) > 1 else None)} | "
                          f"{_f(lm[a]['learned_erms_pct'])} |")
     return lines + wall_clock_md(R)
 
