@@ -84,6 +84,7 @@ CONFIGS = (('open_loop', 'open_loop_linear', '', False),
            ('best_dynamic_decoupling', 'two_dof_best', 'dynamic', False),
            ('learned', 'two_dof_best', 'static', True))
 IMAGE_CONFIGS = ('open_loop', 'paper', 'best', 'learned')
+LEARNING_CONFIGS = frozenset(label for label, _, _, learn in CONFIGS if learn)
 
 
 def default_stage_file() -> str:
@@ -326,11 +327,11 @@ class StageScans:
             out[label] = raster_image(scan, self.rate_hz, {a: r.true_position_m
                                                       for a, r in rec.items()},
                                       pitch_m=PITCH_M)
-        # the learned run's first row is line pair 0, faded in (its whole-run figures
+        # a learning run's first row is line pair 0, faded in (its whole-run figures
         # start at line pair 1 too: ``raster_section``)
-        first = {label: 1 if label == 'learned' else 0 for label in IMAGE_CONFIGS}
         return {'arrays': out, 'wrong_pixels_pct': {
-            label: image_error_pct(out[label][first[label]:], ideal[first[label]:])
+            label: image_error_pct(*((out[label][1:], ideal[1:]) if label in LEARNING_CONFIGS
+                                     else (out[label], ideal)))
             for label in IMAGE_CONFIGS}}
 
     def lissajous_section(self) -> dict[str, Any]:

@@ -165,13 +165,13 @@ def _fade_from(r: np.ndarray, p: float) -> float | None:
     return p if float(r.min()) <= p <= float(r.max()) else None
 
 
-def _feedforward_offset(prepared: PreparedRun, two_dof: bool) -> np.ndarray | None:
-    """What a learning run's feedforward tracks beyond its period (its feedforward
+def _feedforward_offset(prepared: PreparedRun, one: np.ndarray, two_dof: bool
+                        ) -> np.ndarray | None:
+    """What a learning run's feedforward tracks beyond its period ``one`` (its feedforward
     reference minus its values: a stage's decoupling), or None; ValueError if it cannot act."""
     source = prepared.feedforward_reference_m
     if source is None:
         return None
-    one = np.asarray(prepared.values, float)
     if not two_dof or len(source) != len(one):
         raise ValueError('a feedforward reference (decoupling) acts through the 2-DOF '
                          'feedforward: a learning run needs two_dof.enabled and one '
@@ -193,7 +193,7 @@ def learning_run(prepared: PreparedRun, s: LoopSettings, run_id: int, start_k: i
         and len(stored.correction_m) == n else None
     c = s.chain
     taps = s.two_dof_taps if s.two_dof_enabled else None
-    offset = _feedforward_offset(prepared, taps is not None)
+    offset = _feedforward_offset(prepared, one, taps is not None)
     first_ff = None
     p = reference_m
     r = one.clip(c.position_min_m, c.position_max_m)
